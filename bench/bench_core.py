@@ -20,8 +20,8 @@ import numpy as np
 from simple_pid import PID
 
 from pidplus import simulate_batch
-from pidplus.nmss import nmss
-from pidplus.plants import reeling_machine
+from pidplus.control._nmss import nmss
+from pidplus.sim.plants import reeling_machine
 
 
 def bench_step(n_samples: int = 2000, repeat: int = 7) -> dict[str, float]:

@@ -1,4 +1,4 @@
-"""Speed of the TVP-regression Kalman filter + fixed-interval smoother (pidplus.ident.kalman).
+"""Speed of the TVP-regression Kalman filter + fixed-interval smoother (pidplus.ident._kalman).
 
 Peer, in the same run: statsmodels' state-space smoother (``MLEModel.ssm.smooth()``, compiled
 Cython) on the *same* random-walk regression (same data, NVRs, noise variance and initial state;
@@ -18,7 +18,7 @@ import time
 import numpy as np
 from statsmodels.tsa.statespace.mlemodel import MLEModel
 
-from pidplus.ident.kalman import dlr, loglik
+from pidplus.ident._kalman import dlr, loglik
 
 
 class _RWReg(MLEModel):

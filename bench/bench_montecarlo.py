@@ -1,6 +1,6 @@
 """Monte Carlo robustness benchmark: serial vs local processes vs a Dask LocalCluster.
 
-Runs :func:`pidplus.montecarlo.robustness` on the reeling-machine loop (SDP-PID+, b3 = 150:230 and
+Runs :func:`pidplus.evaluation._montecarlo.robustness` on the reeling-machine loop (SDP-PID+, b3 = 150:230 and
 a1 = ±10 %, the scenario stretched to ``--samples`` samples) with the same seed on the three
 backends, checks that the three summaries are identical, and prints a table of wall time, draws/s
 and speed-up over the serial run.
@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from pidplus.montecarlo import robustness
+from pidplus.evaluation._montecarlo import robustness
 
 RANGES = "b3=150:230,a1=±10%"
 

@@ -1,4 +1,4 @@
-"""Speed of the SDP back-fitting (pidplus.ident.sdp.sdp), NVR optimisation included.
+"""Speed of the SDP back-fitting (pidplus.ident._sdp.sdp), NVR optimisation included.
 
 Model: the reeling machine of Eq. (40) with an offset, three SDPs on 10^4 samples:
 ``a1(u[k-2])``, ``b3(y[k-1])``, ``offset(y[k-1])`` (RW in sort order, ML NVRs in every pass).
@@ -10,7 +10,7 @@ Peers in the same run:
   textbook algorithm without the Anderson-accelerated inner passes;
 * statsmodels: ML estimation of *one* NVR of the same kind (a random-walk regression of the
   sorted partial residual on -y[k-1], parameters sigma^2 and the state variance, ``MLEModel.fit``)
-  against ``pidplus.ident.kalman.dlropt`` on the same data - the unit of work that ``sdp`` repeats
+  against ``pidplus.ident._kalman.dlropt`` on the same data - the unit of work that ``sdp`` repeats
   once per parameter and pass.
 
 Run: ``python bench/bench_sdp.py [--n 10000]``.
@@ -24,8 +24,8 @@ import time
 import numpy as np
 from statsmodels.tsa.statespace.mlemodel import MLEModel
 
-from pidplus.ident.kalman import dlropt
-from pidplus.ident.sdp import sdp
+from pidplus.ident._kalman import dlropt
+from pidplus.ident._sdp import sdp
 from pidplus.model import SDPModel
 
 

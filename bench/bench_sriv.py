@@ -2,7 +2,7 @@
 
 Run ``python bench/bench_sriv.py``. Prints one table: wall time (best of ``REPEAT`` runs) of
 
-* ``sriv``        - pidplus.ident.sriv (SRIV, Young 2011 Section 7.3), without / with offset,
+* ``sriv``        - pidplus.ident._sriv (SRIV, Young 2011 Section 7.3), without / with offset,
 * ``rivbj``       - the same with an ARMA(1, 1) noise model,
 * ``lstsq ARX``   - numpy.linalg.lstsq of the equation-error (ARX) regression on the same data,
 * ``OLS ARX``     - statsmodels OLS of the same regression (when statsmodels is installed),

@@ -1,4 +1,4 @@
-"""Tests for pidplus.baselines: PID, step/relay experiments, ZN/CHR tuning rules.
+"""Tests for pidplus.evaluation.baselines: PID, step/relay experiments, ZN/CHR tuning rules.
 
 Independent references: hand-computed table values, exact ZOH discretisations, and
 python-control (closed loops via ``feedback``, ultimate gain/period via ``margin``).
@@ -13,7 +13,7 @@ import control
 import numpy as np
 import pytest
 
-from pidplus.baselines import (
+from pidplus.evaluation.baselines import (
     FOPDT,
     PID,
     RULES,
@@ -29,7 +29,7 @@ from pidplus.baselines import (
     zn_step,
     zn_ultimate,
 )
-from pidplus.baselines.experiments import _run_loop
+from pidplus.evaluation.baselines._experiments import _run_loop
 from pidplus.model import SDPModel
 
 # ---------------------------------------------------------------------------- plants

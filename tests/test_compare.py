@@ -1,4 +1,4 @@
-"""pidplus.comparison / pidplus.report / ``pidplus compare``: every controller and metric, the same
+"""comparison / report / ``pidplus compare``: every controller and metric, the same
 noise for everybody, self-contained HTML, findings that follow the numbers, generic model files."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pidplus import SDPModel
-from pidplus.comparison import (
+from pidplus.evaluation._comparison import (
     CONTROLLERS,
     METRICS,
     auto_scenario,
@@ -23,7 +23,7 @@ from pidplus.comparison import (
     steady_state_y,
     tune_pids,
 )
-from pidplus.report import findings, render_html
+from pidplus.evaluation._report import findings, render_html
 
 
 @pytest.fixture(scope="module")

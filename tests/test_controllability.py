@@ -3,7 +3,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.polynomial import polynomial as Pw
 
-from pidplus.controllability import controllable
+from pidplus.control._controllability import controllable
 
 
 @settings(max_examples=300, deadline=None)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from pidplus import LQ, Poles, SDPModel, SDPPIDPlus, lq, nmss, simulate, simulate_batch
-from pidplus.design import incremental_coefficients, lq_gain
+from pidplus.control import incremental_coefficients, lq_gain
 
 REELING_DESIGN_MODEL = SDPModel(
     a=["0.0675*u[k-3] - 0.0564*u[k-2] + 0.2836"], b=[192.0957], delay=3, dt=0.5

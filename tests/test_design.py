@@ -7,7 +7,7 @@ import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pidplus.design import (
+from pidplus.control import (
     from_incremental,
     from_named,
     incremental_coefficients,
@@ -18,7 +18,7 @@ from pidplus.design import (
     place,
     riccati_step,
 )
-from pidplus.nmss import nmss
+from pidplus.control._nmss import nmss
 
 systems = st.tuples(
     st.integers(1, 4), st.integers(1, 3), st.integers(1, 4), st.integers(0, 2**32 - 1)

@@ -1,4 +1,4 @@
-"""Tests for pidplus.expr: the whitelist expression parser/compiler."""
+"""Tests for pidplus.model.expr: the whitelist expression parser/compiler."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pidplus.expr import FUNCTIONS, Expr, ExprError, parse
+from pidplus.model.expr import FUNCTIONS, Expr, ExprError, parse
 
 EQ37 = "1e-5*y[k-3]**2 - 0.00135*y[k-3] - 0.995"
 EQ42 = "0.0675*u[k-3] - 0.0564*u[k-2] + 0.2836"

@@ -1,4 +1,4 @@
-"""Parameterisation and output-error refinement of SDP estimates (pidplus.ident.fit)."""
+"""Parameterisation and output-error refinement of SDP estimates (pidplus.ident._fit)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from signals import random_levels
 
-from pidplus.expr import parse
+from pidplus.ident._fit import _poly_raw, fit
+from pidplus.ident._sdp import sdp
 from pidplus.ident._validate import IdentInputError
-from pidplus.ident.fit import _poly_raw, fit
-from pidplus.ident.sdp import sdp
 from pidplus.model import SDPModel
+from pidplus.model.expr import parse
 
 A1_BITUMEN = "1e-5*y[k-3]**2 - 0.00135*y[k-3] - 0.995"  # Eq. (37), corrected reading
 

@@ -1,4 +1,4 @@
-"""KF/FIS of the RW/IRW regression (pidplus.ident.kalman) against statsmodels' state-space smoother."""
+"""KF/FIS of the RW/IRW regression (pidplus.ident._kalman) against statsmodels' state-space smoother."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pidplus.ident.kalman import dlr, dlropt, loglik
+from pidplus.ident._kalman import dlr, dlropt, loglik
 
 sm_mlemodel = pytest.importorskip("statsmodels.tsa.statespace.mlemodel")
 

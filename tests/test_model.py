@@ -13,8 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.signal import lfilter, lfiltic
 
-from pidplus.expr import ExprError
 from pidplus.model import Param, SDPModel
+from pidplus.model.expr import ExprError
 
 EQ37_A1 = "1e-5*y[k-3]**2 - 0.00135*y[k-3] - 0.995"
 EQ42_A1 = "0.0675*u[k-3] - 0.0564*u[k-2] + 0.2836"

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pidplus.nmss import nmss, state_names
+from pidplus.control._nmss import nmss, state_names
 
 
 def tf_error(a_seq, b_seq, u):

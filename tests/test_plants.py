@@ -8,7 +8,7 @@ from scipy.optimize import brentq
 from typer.testing import CliRunner
 
 from pidplus.cli import app
-from pidplus.plants import bitumen_tank, reeling_machine
+from pidplus.sim.plants import bitumen_tank, reeling_machine
 
 
 def pole(demo, y):

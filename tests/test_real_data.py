@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pidplus.ident.fit import fit
-from pidplus.ident.sdp import sdp
+from pidplus.ident._fit import fit
+from pidplus.ident._sdp import sdp
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 TANKS = DATA / "cascaded_tanks.csv"
@@ -37,7 +37,7 @@ def _free_run_rms(model, u, y):
 
 def _linear_oe_rms(u, y, uv, yv, n, m, delay):
     """Linear output-error baseline: SRIV with offset (the colleague's estimator)."""
-    from pidplus.ident.sriv import sriv
+    from pidplus.ident._sriv import sriv
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -1,4 +1,4 @@
-"""pidplus.montecarlo: parsers, the vectorised plant, vectorised metrics, and seeded Monte Carlo runs
+"""Monte Carlo: parsers, the vectorised plant, vectorised metrics, and seeded Monte Carlo runs
 that give identical summaries serially, in local processes and on a Dask cluster."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pidplus import SDPModel, simulate, simulate_batch
-from pidplus.montecarlo import (
+from pidplus.evaluation._montecarlo import (
     Covariance,
     Perturbation,
     RangeError,
@@ -20,7 +20,7 @@ from pidplus.montecarlo import (
     parse_ranges,
     robustness,
 )
-from pidplus.plants import bitumen_tank, reeling_machine
+from pidplus.sim.plants import bitumen_tank, reeling_machine
 
 KW = dict(draws=200, chunk=50, samples=200, seed=11, ranges="b3=150:230,a1=±10%,a1.c0=±5%", progress=False)
 

@@ -1,4 +1,4 @@
-"""SDP back-fitting (pidplus.ident.sdp) on data simulated from the paper's two SDP models."""
+"""SDP back-fitting (pidplus.ident._sdp) on data simulated from the paper's two SDP models."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from signals import random_levels
 
+from pidplus.ident._sdp import sdp
 from pidplus.ident._validate import IdentInputError
-from pidplus.ident.sdp import sdp
 from pidplus.model import SDPModel
 
 # ---------------------------------------------------------------------------------------------- data

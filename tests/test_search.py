@@ -1,4 +1,4 @@
-"""Tests of pidplus.ident.search: triad identification by YIC / R_T^2 (Section 2.2 of the paper)."""
+"""Tests of pidplus.ident._search: triad identification by YIC / R_T^2 (Section 2.2 of the paper)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from scipy.signal import lfilter
 
 from pidplus.ident import IdentInputError, search
-from pidplus.ident.search import COLUMNS, CRITERIA
+from pidplus.ident._search import COLUMNS, CRITERIA
 
 
 def _prbs(rng: np.random.Generator, n_obs: int, hold: int) -> np.ndarray:

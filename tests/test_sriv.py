@@ -1,4 +1,4 @@
-"""Tests of pidplus.ident.sriv (SRIV / RIVBJ, Section 2.2 of the paper; Young 2011, Chapter 7)."""
+"""Tests of pidplus.ident._sriv (SRIV / RIVBJ, Section 2.2 of the paper; Young 2011, Chapter 7)."""
 
 from __future__ import annotations
 

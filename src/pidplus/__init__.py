@@ -1,34 +1,39 @@
 """pidplus: SDP-PID+ control on a non-minimal state space, from data to a running controller.
 
 The pipeline (see ``docs/architecture.md``): data -> :mod:`pidplus.ident` -> :class:`SDPModel` ->
-:func:`nmss` -> :mod:`pidplus.design` (:func:`lq`, :func:`place`) -> :class:`SDPPIDPlus` ->
+:func:`nmss` -> :mod:`pidplus.control` (:func:`lq`, :func:`place`) -> :class:`SDPPIDPlus` ->
 :func:`simulate` / runtime I/O.
 """
 
-from . import plants
-from .controllability import controllable
-from .controller import BatchSDPPIDPlus, SDPPIDPlus
-from .design import (
+from pidplus.control import (
     LQ,
+    NMSS,
     LQResult,
     Poles,
+    controllable,
     incremental_coefficients,
     incremental_u,
     lq,
     lq_gain,
     named_gains,
+    nmss,
     place,
+    state_names,
 )
-from .expr import ExprError, parse
-from .model import SDPModel
-from .nmss import NMSS, nmss, state_names
-from .simulation import BatchResult, SimResult, metrics, simulate, simulate_batch
+from pidplus.errors import DataError, DesignError, ModelError, PidplusError
+from pidplus.model import ExprError, SDPModel, parse
+from pidplus.runtime import BatchSDPPIDPlus, SDPPIDPlus
+from pidplus.sim import BatchResult, SimResult, metrics, plants, simulate, simulate_batch
 
 __version__ = "0.1.0"
 
 # the evaluation layer sits at the end of the pipeline (baselines, dask): imported on first use
-_LAZY = {"compare": ("comparison", "compare"), "robustness": ("montecarlo", "robustness"),
-         "baselines": ("baselines", None), "ident": ("ident", None)}
+_LAZY = {
+    "compare": ("evaluation._comparison", "compare"),
+    "robustness": ("evaluation._montecarlo", "robustness"),
+    "baselines": ("evaluation.baselines", None),
+    "ident": ("ident", None),
+}
 
 
 def __getattr__(name: str):
@@ -45,6 +50,10 @@ __all__ = [
     "NMSS",
     "BatchResult",
     "BatchSDPPIDPlus",
+    "DataError",
+    "DesignError",
+    "ModelError",
+    "PidplusError",
     "ExprError",
     "LQResult",
     "Poles",

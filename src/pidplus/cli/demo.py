@@ -10,7 +10,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ._app import app, console
+from pidplus.cli._app import app, console
 
 
 class DemoName(StrEnum):
@@ -42,8 +42,8 @@ def demo(
     as_json: Annotated[bool, typer.Option("--json", help="print the metrics as JSON")] = False,
 ) -> None:
     """Run a demonstrator closed loop with a setpoint change and a load disturbance; save a figure."""
-    from ..plants import bitumen_tank, reeling_machine
-    from ..plotting import plot_closed_loop
+    from pidplus.evaluation._plotting import plot_closed_loop
+    from pidplus.sim.plants import bitumen_tank, reeling_machine
 
     d = reeling_machine() if name is DemoName.reeling else bitumen_tank(reading.value)
     res = d.run(seed=seed, noise_std=noise)

@@ -12,7 +12,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from ._app import app, console
+from pidplus.cli._app import app, console
 
 
 class Reading(StrEnum):
@@ -68,8 +68,8 @@ def compare_cmd(
     reading: Annotated[Reading, typer.Option(help="bitumen: reading of Eq. (37)(ii)")] = Reading.corrected,
 ) -> None:
     """Compare SDP-PID+, the linear PID+ and ZN/CHR-tuned PIDs on the same scenario."""
-    from ..comparison import METRIC_LABELS, METRICS, compare
-    from ..report import fmt
+    from pidplus.evaluation._comparison import METRIC_LABELS, METRICS, compare
+    from pidplus.evaluation._report import fmt
 
     try:
         types = ("PID", "PI") if pi else ("PID",)
@@ -140,8 +140,8 @@ def robustness_cmd(
     reading: Annotated[Reading, typer.Option(help="bitumen: reading of Eq. (37)(ii)")] = Reading.corrected,
 ) -> None:
     """Monte Carlo robustness of the nominal controller against plant-parameter uncertainty."""
-    from ..montecarlo import RangeError, robustness
-    from ..report import fmt
+    from pidplus.evaluation._montecarlo import RangeError, robustness
+    from pidplus.evaluation._report import fmt
 
     sched: Any = scheduler
     if scheduler is None and workers is not None:

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from ._app import app, console
+from pidplus.cli._app import app, console
 
 _RANGE = re.compile(r"^\s*(n|m|delay)\s*=\s*(\d+)\s*(?::\s*(\d+))?\s*$")
 _PARAM = re.compile(r"^(a|b)([1-9]\d*)$")
@@ -145,9 +145,9 @@ def identify(
     ``const`` or the lagged signal it depends on. Without ``--form`` each function's form is chosen
     automatically: polynomial degree 0..3 by BIC on the weighted fit to the smoothed SDP.
     """
-    from ..ident import search, sriv
-    from ..ident.fit import fit
-    from ..ident.sdp import sdp
+    from pidplus.ident import search, sriv
+    from pidplus.ident._fit import fit
+    from pidplus.ident._sdp import sdp
 
     if search_spec is None and sdp_spec is None:
         raise typer.BadParameter("give --search (linear structure search), --sdp (SDP model), or both")

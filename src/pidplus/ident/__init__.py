@@ -9,12 +9,12 @@
 * input checks shared by every estimator: :mod:`pidplus.ident._validate` (``check_io``).
 """
 
-from ._validate import IdentInputError, check_io
-from .fit import fit
-from .kalman import KFResult, dlr, dlropt
-from .sdp import SDPResult, sdp
-from .search import search
-from .sriv import IdentificationError, IdentificationWarning, SRIVResult, sriv
+from pidplus.ident._fit import fit
+from pidplus.ident._kalman import KFResult, dlr, dlropt
+from pidplus.ident._sdp import SDPResult, sdp
+from pidplus.ident._search import search
+from pidplus.ident._sriv import IdentificationError, IdentificationWarning, SRIVResult, sriv
+from pidplus.ident._validate import IdentInputError, check_io
 
 __all__ = [
     "IdentInputError",

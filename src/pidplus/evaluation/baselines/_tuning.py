@@ -3,7 +3,7 @@
 All rules return the standard-form parameters ``(K, Ti, Td)`` of
 ``u = K (e + 1/Ti ∫e dt + Td de/dt)`` as a :class:`Tuning` named tuple (``Ti = inf`` without
 integral action, ``Td = 0`` without derivative action); ``Tuning.pid(dt, ...)`` builds the
-corresponding :class:`~pidplus.baselines.pid.PID` via :meth:`PID.from_standard`.
+corresponding :class:`~pidplus.evaluation.baselines._pid.PID` via :meth:`PID.from_standard`.
 
 Reaction-curve rules use the parameters of the step response: the dead time ``L``, the
 intercept ``a = K L / T`` of the inflection tangent with the vertical axis (per unit step)
@@ -40,8 +40,16 @@ from __future__ import annotations
 import math
 from typing import Any, Literal, NamedTuple
 
-from .experiments import FOPDT, Plant, RelayTest, StepTest, fopdt_from_step, relay_test, step_test
-from .pid import PID
+from pidplus.evaluation.baselines._experiments import (
+    FOPDT,
+    Plant,
+    RelayTest,
+    StepTest,
+    fopdt_from_step,
+    relay_test,
+    step_test,
+)
+from pidplus.evaluation.baselines._pid import PID
 
 __all__ = [
     "RULES",
@@ -346,9 +354,9 @@ def tune(
     """Run the on-site experiment for ``rule`` on a (simulated) plant and return the PID.
 
     Reaction-curve rules (``"zn-step"``, ``"chr-*"``) run an open-loop step test
-    (:func:`~pidplus.baselines.experiments.step_test`, step ``du`` from ``u0``) and fit a
+    (:func:`~pidplus.evaluation.baselines._experiments.step_test`, step ``du`` from ``u0``) and fit a
     FOPDT model with ``fit``; ``"zn-ultimate"`` runs a relay test
-    (:func:`~pidplus.baselines.experiments.relay_test`, relay amplitude ``du`` about ``u0``).
+    (:func:`~pidplus.evaluation.baselines._experiments.relay_test`, relay amplitude ``du`` about ``u0``).
     The controller is sampled at ``plant.dt`` and starts with its integral at ``u0``.
 
     Parameters

@@ -10,7 +10,7 @@ its own scalar state variable s_p,k (e.g. ``a1`` on ``y[k-3]``, Eq. 37 and Figur
 ``y[k-1]``, Eq. 40 and Figure 10).  Each SDP is modelled as a random walk (RW) or integrated random
 walk (IRW) *in the order of its state variable*: after sorting the samples by s_p, neighbouring
 samples have neighbouring states, so a smooth function theta_p(s) becomes a slowly varying
-parameter that the Kalman filter / fixed-interval smoother of :mod:`pidplus.ident.kalman` tracks.
+parameter that the Kalman filter / fixed-interval smoother of :mod:`pidplus.ident._kalman` tracks.
 The filter's "time" is the sort order.
 
 Back-fitting (one pass):
@@ -18,9 +18,9 @@ Back-fitting (one pass):
 1. constant parameters (state ``"const"``): ordinary least squares of the partial residual
    ``y - (SDP terms)`` on their regressors, jointly;
 2. for each SDP p in turn: partial residual r_k = y_k - sum_{q != p} theta_q,k x_q,k at the current
-   estimates; sort r and the regressor x_p by s_p; ML NVR (:func:`~pidplus.ident.kalman.dlropt`,
+   estimates; sort r and the regressor x_p by s_p; ML NVR (:func:`~pidplus.ident._kalman.dlropt`,
    prediction-error decomposition over log10 NVR in ``nvr_bounds``) unless given; KF + FIS
-   (:func:`~pidplus.ident.kalman.dlr`); unsort.
+   (:func:`~pidplus.ident._kalman.dlr`); unsort.
 
 The estimates start from the linear least-squares estimate (all parameters constant) and the
 passes stop when R_T^2 of the one-step fit changes by less than ``tol`` (or after ``max_passes``).
@@ -40,9 +40,9 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from pidplus.expr import Expr, ExprError, parse
+from pidplus.ident._kalman import NVR_BOUNDS, dlr, dlropt
 from pidplus.ident._validate import IdentInputError, check_io, check_orders
-from pidplus.ident.kalman import NVR_BOUNDS, dlr, dlropt
+from pidplus.model.expr import Expr, ExprError, parse
 
 __all__ = ["sdp", "SDPResult", "SDPParam", "parameter_names", "IdentInputError"]
 
@@ -278,7 +278,7 @@ def _regressor(spec: _Spec, u: NDArray, y: NDArray) -> NDArray[np.float64]:
 
 
 # --------------------------------------------------------------------------------------------------
-# simulation kernel (shared with pidplus.ident.fit)
+# simulation kernel (shared with pidplus.ident._fit)
 # --------------------------------------------------------------------------------------------------
 
 
@@ -635,7 +635,7 @@ class SDPResult:
     linear : dict[str, float]
         The initial (linear least-squares) estimate.
     u, y : ndarray
-        The data (used by :func:`pidplus.ident.fit.fit` to refine on the simulation error).
+        The data (used by :func:`pidplus.ident._fit.fit` to refine on the simulation error).
     k0 : int
         First sample with all lags available.
     fitted : ndarray (N,)
@@ -764,7 +764,7 @@ def _ols(y: NDArray, X: NDArray) -> NDArray[np.float64]:
 
 
 def _sriv_init(u: NDArray, y: NDArray, n: int, m: int, d: int, off: bool) -> NDArray[np.float64]:
-    from pidplus.ident.sriv import sriv
+    from pidplus.ident._sriv import sriv
 
     if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
         raise IdentInputError("init='sriv' needs a complete record (no NaN); use init='ls'")
@@ -873,7 +873,7 @@ def sdp(
 
     Young's nonparametric SDP estimation (Young 2011, Ch. 11; CAPTAIN ``sdp``): each parameter is a
     RW/IRW process in the order of its own state variable, estimated by the Kalman filter and
-    fixed-interval smoother (:func:`pidplus.ident.kalman.dlr`, Young 2011 Ch. 4) on the sorted
+    fixed-interval smoother (:func:`pidplus.ident._kalman.dlr`, Young 2011 Ch. 4) on the sorted
     partial residuals, with NVRs by maximum likelihood; see the module docstring.
 
     Parameters
@@ -881,14 +881,14 @@ def sdp(
     u, y : array_like, shape (N,)
         Input and output records; NaN marks a missing sample.
     structure : (n, m, delay) or (n, m, delay, offset) or dict
-        The triad {n, m, delta} of Eq. (3) (e.g. from :func:`pidplus.ident.search`); dict keys
+        The triad {n, m, delta} of Eq. (3) (e.g. from :func:`pidplus.ident._search`); dict keys
         ``n, m, delay[, offset]``.  Parameters: ``a1..an``, ``b<delay>..b<delay+m-1>`` and, with an
         offset, ``offset`` (an additive term, regressor 1).
     states : dict, optional
         State variable of each parameter, e.g. ``{"a1": "y[k-3]", "b3": "u[k-3]"}``: an
-        expression of past samples in the grammar of :mod:`pidplus.expr` (``y[k-i]``, ``u[k-j]``,
+        expression of past samples in the grammar of :mod:`pidplus.model.expr` (``y[k-i]``, ``u[k-j]``,
         i, j >= 1), an array with one value per sample (an external scheduling variable; cannot
-        be written to a model file by :func:`~pidplus.ident.fit.fit`), or ``"const"``.  Parameters
+        be written to a model file by :func:`~pidplus.ident._fit.fit`), or ``"const"``.  Parameters
         not listed are constant (ordinary regression, NVR 0).
     tvp : {"RW", "IRW"} or dict
         Stochastic model of each SDP in its sort order (RW: locally constant, IRW: locally linear
@@ -903,7 +903,7 @@ def sdp(
         Add an offset parameter (same as a 4th structure entry).
     init : {"ls", "sriv"} or dict, default "ls"
         Initial (constant) estimate: linear least squares, the SRIV estimate of
-        :func:`pidplus.ident.sriv.sriv` (complete records only; its output offset c becomes the
+        :func:`pidplus.ident._sriv.sriv` (complete records only; its output offset c becomes the
         equation offset c (1 + sum a_i)), or given values for (some of) the parameters (the others
         from least squares).  With the NVRs fixed the back-fitting fixed point does not depend on
         it; it matters through the NVRs of the first pass.

@@ -16,9 +16,9 @@ import numpy as np
 from numpy.polynomial import polynomial as Pw
 from numpy.typing import ArrayLike, NDArray
 
-from ..controllability import controllable
-from ..nmss import nmss
-from .gains import from_incremental
+from pidplus.control._controllability import controllable
+from pidplus.control._gains import from_incremental
+from pidplus.control._nmss import nmss
 
 __all__ = ["place", "desired_polynomial", "acker"]
 
@@ -65,7 +65,7 @@ def place(
         Desired closed-loop poles, one per NMSS state (n + m + delta - 1 for n >= 2, m + delta for
         PI+, m + delta + 1 for the n = 1 PID+ form); complex ones in conjugate pairs.
     form : {"pid+", "pi+"}, optional
-        NMSS form for n = 1 (see :func:`pidplus.nmss.nmss`).
+        NMSS form for n = 1 (see :func:`pidplus.control._nmss.nmss`).
     check : bool
         Raise ``ValueError`` when the NMSS is not controllable at this sample (Section 3.2).
     """

@@ -6,7 +6,7 @@
 * :func:`relay_test` - Åström-Hägglund relay feedback experiment giving the ultimate gain
   ``Ku`` and period ``Pu`` from the describing function of the relay.
 
-The experiments work on any *plant* with the :class:`pidplus.model.SDPModel` interface
+The experiments work on any *plant* with the :class:`pidplus.model._model.SDPModel` interface
 (:class:`Plant`): ``output(Y, U)`` (one output sample from lag-indexed histories ``Y[i] =
 y_{k-i}``, ``U[j] = u_{k-j}``), ``lags -> (ly, lu)``, ``dt`` and ``simulate(u, y0=None)``.
 The relay test closes the loop with its own sample-by-sample loop around ``plant.output``.
@@ -54,7 +54,7 @@ _LEVEL_63 = 1.0 - math.exp(-1.0)  # 0.6321
 
 @runtime_checkable
 class Plant(Protocol):
-    """What the experiments need from a plant (satisfied by ``pidplus.model.SDPModel``)."""
+    """What the experiments need from a plant (satisfied by ``pidplus.model._model.SDPModel``)."""
 
     dt: float
 

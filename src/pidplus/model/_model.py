@@ -7,7 +7,7 @@ The model is the difference equation of Eq. (3),
 
 equivalently y_k = B(chi_k, z^-1) / A(chi_k, z^-1) u_k (Eq. 4), with
 A = 1 + a_1 z^-1 + ... + a_n z^-n and B = b_delta z^-delta + ... + b_(delta+m-1) z^-(delta+m-1).
-Each parameter is a number, an expression string in the grammar of :mod:`pidplus.expr`
+Each parameter is a number, an expression string in the grammar of :mod:`pidplus.model.expr`
 (e.g. ``"1e-5*y[k-3]**2 - 0.00135*y[k-3] - 0.995"``, Eq. 37) or a Python callable ``f(Y, U)``.
 
 Signal-history convention (``docs/architecture.md``): functions receive lag-indexed ``Y`` and ``U``
@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from pidplus.expr import Expr, ExprError, parse
+from pidplus.model.expr import Expr, ExprError, parse
 
 __all__ = ["Param", "SDPModel", "ParamSpec"]
 
@@ -74,8 +74,8 @@ class Param:
     name : str
         ``"a1"``, ``"b3"``, ``"offset"``...
     spec : float, str, Expr or callable
-        A number, an expression string (parsed with :func:`pidplus.expr.parse`), an already
-        parsed :class:`~pidplus.expr.Expr`, or a callable ``f(Y, U)``.
+        A number, an expression string (parsed with :func:`pidplus.model.expr.parse`), an already
+        parsed :class:`~pidplus.model.expr.Expr`, or a callable ``f(Y, U)``.
 
     Attributes
     ----------
@@ -230,7 +230,7 @@ class SDPModel:
     ValueError
         delay < 1, n < 1, m < 1, dt <= 0, non-finite numbers, expressions using lag 0
         (``y[k]``, ``u[k]``), bad ``lags``.
-    pidplus.expr.ExprError
+    pidplus.model.expr.ExprError
         An expression that does not parse (a ValueError).
     TypeError
         Parameters of the wrong type.
@@ -842,7 +842,7 @@ class SDPModel:
         data = self.to_dict()
         header = (
             "# pidplus SDP-TF model (Eq. 3): y[k] = -sum_i a_i*y[k-i] + sum_j b_j*u[k-j] + offset\n"
-            "# parameters are numbers or expressions in y[k-i], u[k-j] (see pidplus.expr)\n"
+            "# parameters are numbers or expressions in y[k-i], u[k-j] (see pidplus.model.expr)\n"
         )
         path = Path(path)
         path.write_text(header + tomli_w.dumps(data), encoding="utf-8")

@@ -11,10 +11,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .controller import SDPPIDPlus
-from .design.specs import LQ
-from .model import SDPModel
-from .simulation import SimResult, simulate
+from pidplus.control._specs import LQ
+from pidplus.model._model import SDPModel
+from pidplus.runtime._controller import SDPPIDPlus
+from pidplus.sim._simulation import SimResult, simulate
 
 __all__ = ["Demonstrator", "reeling_machine", "bitumen_tank", "BITUMEN_READINGS", "bitumen_a1"]
 

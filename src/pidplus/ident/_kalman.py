@@ -618,7 +618,7 @@ class KFResult:
     -----
     The covariances are stored normalised (``P*``, as the recursions compute them) and scaled by
     sigma^2 when an attribute is first read, so that a caller that needs only the estimates (the
-    back-fitting of :func:`pidplus.ident.sdp.sdp`) does not pay for them.
+    back-fitting of :func:`pidplus.ident._sdp.sdp`) does not pay for them.
     """
 
     states_predicted: NDArray[np.float64]
@@ -722,7 +722,7 @@ def dlr(
     """Dynamic linear regression: Kalman filter and fixed-interval smoother of the RW/IRW model.
 
     Implements (M1)-(M2), (KF1)-(KF5), (FIS1)-(FIS3) and (L1)-(L3) of this module (Young 2011,
-    Ch. 4; CAPTAIN ``dlr``).  Used by :func:`pidplus.ident.sdp.sdp` on data sorted by a state
+    Ch. 4; CAPTAIN ``dlr``).  Used by :func:`pidplus.ident._sdp.sdp` on data sorted by a state
     variable (Section 2.2 of the paper).
 
     Parameters

@@ -4,7 +4,7 @@ experiments (open-loop step test, relay test) an engineer runs on site to tune i
 See ``docs/baselines.md``.
 """
 
-from .experiments import (
+from pidplus.evaluation.baselines._experiments import (
     FOPDT,
     Plant,
     RelayTest,
@@ -14,8 +14,8 @@ from .experiments import (
     relay_test,
     step_test,
 )
-from .pid import PID
-from .tuning import (
+from pidplus.evaluation.baselines._pid import PID
+from pidplus.evaluation.baselines._tuning import (
     RULES,
     TuneResult,
     Tuning,

@@ -1,7 +1,7 @@
 """Self-contained HTML evaluation reports and the plain-language findings they contain.
 
-:func:`write_html` renders one or more :class:`~pidplus.comparison.Comparison` (and optionally
-:class:`~pidplus.montecarlo.RobustnessResult`) into a single HTML file that needs nothing else: the
+:func:`write_html` renders one or more :class:`~pidplus.evaluation._comparison.Comparison` (and optionally
+:class:`RobustnessResult`) into a single HTML file that needs nothing else: the
 figures are embedded as base64 PNG (``data:image/png;base64,...``), the style sheet is inline, and
 there are no scripts and no external links.
 
@@ -26,7 +26,26 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["findings", "render_html", "write_html", "fmt"]
+__all__ = ["findings", "render_html", "write_html", "fmt", "SDP", "LINEAR", "METRICS", "METRIC_LABELS"]
+
+#: display names of the two SDP-PID+ variants in tables and findings
+SDP = "SDP-PID+"
+LINEAR = "PID+ (linear)"
+#: metric columns of the comparison table (keys of :func:`pidplus.sim._simulation.metrics`)
+METRICS: tuple[str, ...] = (
+    "iae", "ise", "overshoot_pct", "settling_time", "inside_band_pct", "tv_u", "saturated_pct",
+)
+#: human-readable metric names
+METRIC_LABELS: dict[str, str] = {
+    "iae": "IAE",
+    "ise": "ISE",
+    "overshoot_pct": "overshoot (%)",
+    "settling_time": "settling time (s)",
+    "inside_band_pct": "inside band (%)",
+    "tv_u": "TV(u)",
+    "saturated_pct": "saturated (%)",
+}
+
 
 REL_TOL = 0.05
 ABS_TOL = 0.5  # percentage points
@@ -99,7 +118,7 @@ def findings(c: Any) -> list[str]:
     Parameters
     ----------
     c : Comparison
-        A result of :func:`pidplus.comparison.compare`.
+        A result of :func:`pidplus.evaluation._comparison.compare`.
 
     Returns
     -------
@@ -108,7 +127,6 @@ def findings(c: Any) -> list[str]:
         PID that fails and the measured reason, each PID that does as well or better on some
         metric and at what price, and the metrics on which no PID matches SDP-PID+.
     """
-    from .comparison import LINEAR, SDP
 
     t = c.table
     d = c.demonstrator
@@ -300,7 +318,6 @@ def _esc(x: Any) -> str:
 
 
 def _metrics_table(c: Any) -> str:
-    from .comparison import METRIC_LABELS, METRICS
 
     t = c.table
     best: dict[str, float] = {}

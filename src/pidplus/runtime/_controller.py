@@ -29,13 +29,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .controllability import controllable
-from .design.gains import incremental_coefficients, named_gains
-from .design.lq import lq, lq_gain, riccati_step, weight_matrix
-from .design.place import place
-from .design.specs import LQ, Poles
-from .history import LagBuffer
-from .nmss import nmss, resolve_form, state_names
+from pidplus.control._controllability import controllable
+from pidplus.control._gains import incremental_coefficients, named_gains
+from pidplus.control._lq import lq, lq_gain, riccati_step, weight_matrix
+from pidplus.control._nmss import nmss, resolve_form, state_names
+from pidplus.control._place import place
+from pidplus.control._specs import LQ, Poles
+from pidplus.model._history import LagBuffer
 
 __all__ = ["SDPPIDPlus", "BatchSDPPIDPlus", "GainPlan"]
 

@@ -8,7 +8,7 @@ measurement noise, the same noise sequence for everybody) with
 * ``"PID+ (linear)"`` -- the same design with ``scheduled=False``: the gain computed once at the frozen
   point and held (what the state dependence buys);
 * six conventional PIDs tuned by the experiments an engineer runs on site, through
-  :func:`pidplus.baselines.tune`: ``"ZN step"`` (open-loop step test, Ziegler-Nichols reaction
+  :func:`pidplus.evaluation.baselines.tune`: ``"ZN step"`` (open-loop step test, Ziegler-Nichols reaction
   curve), ``"ZN ultimate"`` (relay test, Ziegler-Nichols ultimate gain) and the four
   Chien-Hrones-Reswick rules ``"CHR setpoint 0%"``, ``"CHR setpoint 20%"``, ``"CHR load 0%"`` and
   ``"CHR load 20%"`` (step test).
@@ -20,7 +20,7 @@ middle of the scenario's setpoint range; the step (and relay amplitude) is 5 % o
 ``experiment_noise=True`` (noise-free is the favourable case for the PID: the tangent fit is not
 disturbed).  The tuned PID is then commissioned at the scenario's start: integral preloaded with the
 starting input, the actuator limits of the loop, derivative filter Td/10, derivative on the
-measurement, clamping anti-windup (the defaults of :class:`pidplus.baselines.PID`).
+measurement, clamping anti-windup (the defaults of :class:`pidplus.evaluation.baselines.PID`).
 
 Scenario for a model that is not a demonstrator (:func:`auto_scenario`): the actuator range comes
 from the model's metadata if present (a table with ``u_min``/``u_max``), the operating input from a
@@ -45,15 +45,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .baselines import RULES, RelayTestError, relay_test, tune, zn_ultimate
-from .baselines.pid import PID
-from .baselines.tuning import Tuning
-from .controller import SDPPIDPlus
-from .design.gains import named_gains
-from .design.specs import LQ
-from .model import SDPModel
-from .plants import Demonstrator, bitumen_tank, reeling_machine
-from .simulation import SimResult, simulate
+from pidplus.control._gains import named_gains
+from pidplus.control._specs import LQ
+from pidplus.evaluation._report import LINEAR, METRIC_LABELS, METRICS, SDP
+from pidplus.evaluation.baselines import RULES, RelayTestError, relay_test, tune, zn_ultimate
+from pidplus.evaluation.baselines._pid import PID
+from pidplus.evaluation.baselines._tuning import Tuning
+from pidplus.model._model import SDPModel
+from pidplus.runtime._controller import SDPPIDPlus
+from pidplus.sim._simulation import SimResult, simulate
+from pidplus.sim.plants import Demonstrator, bitumen_tank, reeling_machine
 
 __all__ = [
     "CONTROLLERS",
@@ -70,9 +71,7 @@ __all__ = [
     "tune_pids",
 ]
 
-SDP = "SDP-PID+"
-LINEAR = "PID+ (linear)"
-#: display label of every tuning rule of :data:`pidplus.baselines.RULES`
+#: display label of every tuning rule of :data:`pidplus.evaluation.baselines.RULES`
 RULE_LABELS: dict[str, str] = {
     "zn-step": "ZN step",
     "zn-ultimate": "ZN ultimate",
@@ -83,21 +82,6 @@ RULE_LABELS: dict[str, str] = {
 }
 #: every controller :func:`compare` runs by default, in table order
 CONTROLLERS: tuple[str, ...] = (SDP, LINEAR, *(RULE_LABELS[r] for r in RULES))
-#: metric columns of :attr:`Comparison.table` (keys of :func:`pidplus.simulation.metrics`)
-METRICS: tuple[str, ...] = (
-    "iae", "ise", "overshoot_pct", "settling_time", "inside_band_pct", "tv_u", "saturated_pct",
-)
-#: human-readable metric names
-METRIC_LABELS: dict[str, str] = {
-    "iae": "IAE",
-    "ise": "ISE",
-    "overshoot_pct": "overshoot (%)",
-    "settling_time": "settling time (s)",
-    "inside_band_pct": "inside band (%)",
-    "tv_u": "TV(u)",
-    "saturated_pct": "saturated (%)",
-}
-
 #: fraction of the actuator span used for the on-site step / relay experiments
 EXPERIMENT_STEP = 0.05
 #: relay limit cycles with fewer samples per period are refused (see :func:`tune_pids`)
@@ -311,7 +295,7 @@ def resolve_target(target: Any, *, reading: str = "corrected") -> Demonstrator:
         ``pidplus identify`` / :meth:`SDPModel.save`, or a model.  An object with ``to_model()``
         (an identification result) is converted first.
     reading : str
-        Bitumen tank: the reading of Eq. (37)(ii) (see :func:`pidplus.plants.bitumen_tank`).
+        Bitumen tank: the reading of Eq. (37)(ii) (see :func:`pidplus.sim.plants.bitumen_tank`).
 
     Returns
     -------
@@ -401,7 +385,7 @@ class TunedPID:
     label : str
         ``"ZN step"``, ``"CHR load 20%"``...
     rule : str
-        The rule name of :data:`pidplus.baselines.RULES`.
+        The rule name of :data:`pidplus.evaluation.baselines.RULES`.
     controller_type : str
         ``"PID"``, ``"PI"`` or ``"P"``.
     y_op, u_op, du : float
@@ -482,7 +466,7 @@ def tune_pids(
     d : Demonstrator
         Plant, actuator range and scenario (the experiments run on ``d.plant``).
     rules : sequence of str
-        Rules of :data:`pidplus.baselines.RULES`.
+        Rules of :data:`pidplus.evaluation.baselines.RULES`.
     controller_type : {"PID", "PI", "P"}
         Controller structure given to the rules.
     tune_at : float, optional
@@ -503,7 +487,7 @@ def tune_pids(
     set by the sampling.  A process whose phase lag comes mostly from a dead time of ``delta``
     samples oscillates under relay feedback with a period of about ``2 delta`` samples, which *is* its
     phase crossover; for such a process (reeling machine: ``delta = 3``, 6 samples per period) the
-    relay test is repeated here with :func:`pidplus.baselines.relay_test` accepting down to
+    relay test is repeated here with :func:`pidplus.evaluation.baselines.relay_test` accepting down to
     :data:`MIN_RELAY_SAMPLES` samples per period, and the fact is recorded in ``notes``.
     """
     y_op, u_op, du = _experiment_point(d, tune_at)
@@ -644,8 +628,8 @@ class Comparison:
         return self.demonstrator.name
 
     def findings(self) -> list[str]:
-        """Plain-language findings derived from the table (see :func:`pidplus.report.findings`)."""
-        from .report import findings
+        """Plain-language findings derived from the table (see ``_report.findings``)."""
+        from pidplus.evaluation._report import findings
 
         return findings(self)
 
@@ -664,12 +648,12 @@ class Comparison:
         -------
         Path
         """
-        from .plotting import save_figure
+        from pidplus.evaluation._plotting import save_figure
 
         return save_figure(self.figure(), path)
 
     def to_html(self, path: str | Path) -> Path:
-        """Write a self-contained HTML report (see :mod:`pidplus.report`).
+        """Write a self-contained HTML report (see :mod:`pidplus.evaluation._report`).
 
         Parameters
         ----------
@@ -679,7 +663,7 @@ class Comparison:
         -------
         Path
         """
-        from .report import write_html
+        from pidplus.evaluation._report import write_html
 
         return write_html([self], path)
 

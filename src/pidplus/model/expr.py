@@ -31,7 +31,7 @@ Grammar
              | clip                              (clip(x, lo, hi))
 
 The precedence is Python's: ``-2**2 == -4`` and ``2**-1 == 0.5``.  ``y[k]`` (lag 0) is accepted by
-the parser; :class:`pidplus.model.SDPModel` rejects it for model parameters.  Anything else (other
+the parser; :class:`pidplus.model._model.SDPModel` rejects it for model parameters.  Anything else (other
 names, attributes, ``^``, comparisons, strings, keyword arguments, ``y[k+1]``, non-integer lags,
 wrong numbers of arguments...) raises :class:`ExprError`, whose message names the offending token
 and its (1-based) column.

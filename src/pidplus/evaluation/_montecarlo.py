@@ -6,7 +6,7 @@ load disturbance, measurement noise).  Parameters are drawn
 
 * **from a covariance** (multivariate normal on the parameter vector): from an identification
   result with ``.params`` / ``.cov`` (and optionally ``.param_names``, as
-  :class:`pidplus.ident.SRIVResult`), or from a model file / :class:`~pidplus.model.SDPModel` whose
+  :class:`pidplus.ident.SRIVResult`), or from a model file / :class:`~pidplus.model._model.SDPModel` whose
   ``meta`` has a table with ``cov`` (matrix), ``param_names`` and ``params``; a table with only the
   standard errors ``se = {name: value}`` (what :meth:`SRIVResult.to_model` writes) gives a diagonal
   covariance (correlations ignored, stated in the summary);
@@ -43,7 +43,7 @@ same whatever runs the chunks: serially, in local processes (:class:`concurrent.
 ProcessPoolExecutor`) or on a Dask cluster (``dask.distributed.Client``).
 
 Per draw: IAE, ISE, overshoot, settling time, % inside the band, TV(u), % saturated (as
-:func:`pidplus.simulation.metrics`), *stable* = finite and max |y| <= 10 max(|r|, |y0|, range of r),
+:func:`pidplus.sim._simulation.metrics`), *stable* = finite and max |y| <= 10 max(|r|, |y0|, range of r),
 *in band* = stable and |y - r| <= band |r| over the last 10 % of every constant-setpoint segment
 (the loop has settled inside the band before every setpoint change and at the end); segments whose
 setpoint is within 1 % of max |r| of zero are not checked (a band relative to zero is empty).  With a
@@ -73,8 +73,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .model import SDPModel
-from .simulation import SimResult, metrics, setpoint_changes, simulate, simulate_batch
+from pidplus.model._model import SDPModel
+from pidplus.sim._simulation import SimResult, metrics, setpoint_changes, simulate, simulate_batch
 
 __all__ = [
     "DEFAULT_RANGE",
@@ -105,7 +105,7 @@ class RangeError(ValueError):
 
 
 # ---------------------------------------------------------------------------------------------
-# expression trees (pidplus.expr) with replaceable literals
+# expression trees (pidplus.model.expr) with replaceable literals
 # ---------------------------------------------------------------------------------------------
 def _tree(param: Any) -> tuple | None:
     expr = getattr(param, "expr", None)
@@ -862,12 +862,12 @@ def batch_metrics(
     disturbance_start: int | None = None,
     u_limits: tuple[float, float] | None = None,
 ) -> dict[str, FloatArray]:
-    """:func:`pidplus.simulation.metrics` for N runs at once (``y``, ``u`` of shape (T, N)).
+    """:func:`pidplus.sim._simulation.metrics` for N runs at once (``y``, ``u`` of shape (T, N)).
 
     Returns
     -------
     dict of str to ndarray (N,)
-        The figures of :func:`pidplus.simulation.metrics`; NaN for runs with non-finite outputs.
+        The figures of :func:`pidplus.sim._simulation.metrics`; NaN for runs with non-finite outputs.
     """
     return metrics(t, r, np.asarray(y).reshape(len(t), -1), np.asarray(u).reshape(len(t), -1),
                    band=band, settle=settle, disturbance_start=disturbance_start, u_limits=u_limits)
@@ -915,7 +915,7 @@ class _Job:
     def controller(self) -> Any:
         if self.custom is not None:
             return copy.deepcopy(self.custom)
-        from .controller import SDPPIDPlus
+        from pidplus.runtime._controller import SDPPIDPlus
 
         return SDPPIDPlus(self.ctrl_model, self.ctrl_design, **self.ctrl_kwargs)
 
@@ -1064,7 +1064,7 @@ class RobustnessResult:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .comparison import _time_axis
+        from pidplus.evaluation._comparison import _time_axis
 
         fig, axes = plt.subplots(2, 2, figsize=(12, 7.5))
         te, xlabel = _time_axis(self.t_env)
@@ -1116,7 +1116,7 @@ class RobustnessResult:
         -------
         Path
         """
-        from .plotting import save_figure
+        from pidplus.evaluation._plotting import save_figure
 
         return save_figure(self.figure(), path)
 
@@ -1158,7 +1158,7 @@ def _mp_context() -> Any:
     methods = multiprocessing.get_all_start_methods()
     if "forkserver" in methods:
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["pidplus.montecarlo", "pidplus.controller"])
+        ctx.set_forkserver_preload(["pidplus.evaluation._montecarlo", "pidplus.runtime._controller"])
         return ctx
     return multiprocessing.get_context("spawn")
 
@@ -1184,7 +1184,7 @@ def robustness(
     Parameters
     ----------
     target : str, Path, Demonstrator, SDPModel or identification result
-        As for :func:`pidplus.comparison.compare`; an object with ``.params``/``.cov``/``.to_model()``
+        As for :func:`pidplus.compare`; an object with ``.params``/``.cov``/``.to_model()``
         (e.g. :class:`pidplus.ident.SRIVResult`) also supplies the covariance.
     draws : int
         Number of Monte Carlo draws.
@@ -1220,7 +1220,7 @@ def robustness(
     -------
     RobustnessResult
     """
-    from .comparison import resolve_target
+    from pidplus.evaluation._comparison import resolve_target
 
     t0 = time.perf_counter()
     if not (isinstance(draws, int | np.integer) and draws >= 1):

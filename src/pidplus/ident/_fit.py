@@ -6,7 +6,7 @@ squares or statistically efficient methods" (Section 2.3 of the paper; Young 201
 Estimation and Time-Series Analysis*, Ch. 11).  :func:`fit` does this in two steps:
 
 1. **Weighted least squares** of each nonparametric SDP estimate theta_p|N (from
-   :func:`pidplus.ident.sdp.sdp`) on a basis in its state variable s, with weights 1 / SE^2 from
+   :func:`pidplus.ident._sdp.sdp`) on a basis in its state variable s, with weights 1 / SE^2 from
    the fixed-interval smoother:
 
    ``"const"``           theta = c0
@@ -42,7 +42,7 @@ Estimation and Time-Series Analysis*, Ch. 11).  :func:`fit` does this in two ste
    bias that the one-step (equation-error) SDP estimates suffer when the output is noisy.  The
    refined coefficients are kept only if they improve R_T^2.
 
-The result is a :class:`pidplus.model.SDPModel` with the fitted SDPs as expression strings, e.g.
+The result is a :class:`pidplus.model._model.SDPModel` with the fitted SDPs as expression strings, e.g.
 
     "1.0137117271344856e-05*y[k-3]**2 - 0.0013962993283677338*y[k-3] - 0.9912104982413344"
 
@@ -65,8 +65,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import optimize
 from scipy.special import comb
 
-from pidplus.ident._validate import IdentInputError, check_io
-from pidplus.ident.sdp import (
+from pidplus.ident._sdp import (
     _ST_PRE,
     FORM_POLY,
     FORM_PWL,
@@ -77,6 +76,7 @@ from pidplus.ident.sdp import (
     rt2,
     simulate_specs,
 )
+from pidplus.ident._validate import IdentInputError, check_io
 
 __all__ = ["fit", "FORMS", "ParamFit", "simulate_fit"]
 
@@ -129,7 +129,7 @@ class ParamFit:
         }
 
     def text(self) -> str:
-        """The SDP as an expression string of :mod:`pidplus.expr`."""
+        """The SDP as an expression string of :mod:`pidplus.model.expr`."""
         s = self.state if re.fullmatch(r"[yu]\[k-\d+\]", self.state) else f"({self.state})"
         if self.kind == FORM_POLY:
             return _poly_text(_poly_raw(self.coef, self.shift, self.scale), s)
@@ -353,7 +353,7 @@ def fit(
     name: str | None = None,
     max_nfev: int | None = None,
 ) -> Any:
-    """Parameterise the SDPs of an :func:`~pidplus.ident.sdp.sdp` result and build an SDPModel.
+    """Parameterise the SDPs of an :func:`~pidplus.ident._sdp.sdp` result and build an SDPModel.
 
     Section 2.3 of the paper; see the module docstring for the forms, the BIC rule of ``"auto"``
     and the refinement.
@@ -361,7 +361,7 @@ def fit(
     Parameters
     ----------
     sdp_result : SDPResult
-        Nonparametric estimates from :func:`pidplus.ident.sdp.sdp`.
+        Nonparametric estimates from :func:`pidplus.ident._sdp.sdp`.
     forms : dict, optional
         Form per parameter name (``{"a1": "poly2", "b3": "const"}``); parameters not listed get
         ``"auto"`` (constant parameters of the SDP estimation stay ``"const"``).
@@ -379,7 +379,7 @@ def fit(
 
     Returns
     -------
-    pidplus.model.SDPModel
+    pidplus.model._model.SDPModel
         With ``meta["identification"]``: ``rt2`` (simulation, estimation data), ``rms``,
         ``rt2_onestep`` (of the SDP estimation), ``rt2_val``/``rms_val`` (if validated),
         ``forms``, ``states``, ``nvr``, ``coefficients`` (in state units), ``refined``.
@@ -390,10 +390,10 @@ def fit(
         Unknown parameter names or forms, a non-constant form for a parameter without a state,
         an external (array) state that a model file cannot express, bad validation data.
     """
-    from pidplus.model import SDPModel
+    from pidplus.model._model import SDPModel
 
     if not isinstance(sdp_result, SDPResult):
-        raise TypeError(f"sdp_result must be an SDPResult from pidplus.ident.sdp.sdp, got {type(sdp_result)}")
+        raise TypeError(f"sdp_result must be an SDPResult from pidplus.ident.sdp, got {type(sdp_result)}")
     res = sdp_result
     names = list(res.params)
     forms = dict(forms or {})

@@ -27,8 +27,8 @@ import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 
-from ._validate import IdentInputError, check_io, check_orders
-from .sriv import IdentificationWarning, sriv
+from pidplus.ident._sriv import IdentificationWarning, sriv
+from pidplus.ident._validate import IdentInputError, check_io, check_orders
 
 __all__ = ["CRITERIA", "search"]
 
@@ -235,7 +235,7 @@ def search(
     progress: bool | None = None,
     **sriv_kwargs: Any,
 ) -> pd.DataFrame:
-    """Fit every triad {n, m, delta} by :func:`~pidplus.ident.sriv` and rank them, best first.
+    """Fit every triad {n, m, delta} by :func:`~pidplus.ident._sriv` and rank them, best first.
 
     Implements the structure identification of Section 2.2 of the paper (R_T^2 and YIC, Young
     2011, Sections 7.3-7.6).
@@ -255,7 +255,7 @@ def search(
         Show a tqdm progress bar; default: automatically when there are more than 20 fits and
         stderr is a terminal.
     **sriv_kwargs
-        Passed to :func:`~pidplus.ident.sriv` (``offset``, ``tol``, ``max_iter``, ``method``,
+        Passed to :func:`~pidplus.ident._sriv` (``offset``, ``tol``, ``max_iter``, ``method``,
         ``p``, ``q``, ``dt``).
 
     Returns

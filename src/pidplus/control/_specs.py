@@ -21,7 +21,7 @@ class LQ:
     Parameters
     ----------
     Q : scalar, diagonal, matrix or mapping {state name: weight}
-        State weights (Eq. 27); names as in :func:`pidplus.nmss.state_names` (``"z"``, ``"e"``,
+        State weights (Eq. 27); names as in :func:`pidplus.control._nmss.state_names` (``"z"``, ``"e"``,
         ``"de"``, ``"e[k-2]"``, ``"u[k-1]"``...); names left out weigh 1.
     R : float
         Input weight (Eq. 26).

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .nmss import nmss
+from pidplus.control._nmss import nmss
 
 __all__ = ["controllable", "sylvester"]
 

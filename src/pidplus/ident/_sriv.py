@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.signal import lfilter, lfiltic
 
-from ._validate import IdentInputError, check_io, check_orders, min_samples_for
+from pidplus.ident._validate import IdentInputError, check_io, check_orders, min_samples_for
 
 __all__ = ["IdentificationError", "IdentificationWarning", "SRIVResult", "sriv"]
 
@@ -321,7 +321,7 @@ class SRIVResult:
         u0 : float or ``"first"``, optional
             Pre-sample input level. Without ``y0`` the model starts in the steady state for it
             (output G(1) u0 + c); default 0, the system at rest. ``"first"`` uses ``u[0]``.
-            With ``y0`` the default is ``u[0]`` (as :meth:`pidplus.model.SDPModel.simulate`).
+            With ``y0`` the default is ``u[0]`` (as :meth:`pidplus.model._model.SDPModel.simulate`).
         y0 : array_like, optional
             The first L >= n outputs (for example the measured ones): ``y[:L] = y0`` and the
             recursion of Eq. (3) runs from k = L, exactly as ``SDPModel.simulate(u, y0)``.
@@ -371,7 +371,7 @@ class SRIVResult:
         return lfilter(self.num, self.den, arr - u0v) + base
 
     def to_model(self, dt: float | None = None) -> Any:
-        """Return the estimate as a constant-parameter :class:`pidplus.model.SDPModel`.
+        """Return the estimate as a constant-parameter :class:`pidplus.model._model.SDPModel`.
 
         The SDP model's ``offset`` is the constant of the difference equation (Eq. 3),
         y_k = -sum a_i y_{k-i} + sum b_j u_{k-j} + offset, so it is A(1) c for the output
@@ -382,7 +382,9 @@ class SRIVResult:
         dt : float, optional
             Sampling interval; default the ``dt`` given to :func:`sriv`.
         """
-        from pidplus.model import SDPModel  # local: pidplus.model is a sibling (no import cycle)
+        from pidplus.model._model import (
+            SDPModel,  # local: pidplus.model._model is a sibling (no import cycle)
+        )
 
         off = float(self.offset * np.sum(self.den)) if self.has_offset else 0.0
         meta = {

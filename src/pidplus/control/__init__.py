@@ -1,0 +1,42 @@
+"""The control layer: NMSS form (Table 1), controllability, LQ (Section 3.3.1) and pole placement
+(Section 3.3.2), named PID+ gains and the design specifications."""
+
+from pidplus.control._controllability import controllable, sylvester
+from pidplus.control._gains import (
+    from_incremental,
+    from_named,
+    gain_name,
+    incremental_coefficients,
+    incremental_u,
+    named_gains,
+)
+from pidplus.control._lq import LQResult, lq, lq_gain, riccati_step, weight_matrix
+from pidplus.control._nmss import FORMS, NMSS, nmss, resolve_form, state_names
+from pidplus.control._place import acker, desired_polynomial, place
+from pidplus.control._specs import LQ, Poles
+
+__all__ = [
+    "FORMS",
+    "NMSS",
+    "controllable",
+    "nmss",
+    "resolve_form",
+    "state_names",
+    "sylvester",
+    "LQ",
+    "LQResult",
+    "Poles",
+    "acker",
+    "desired_polynomial",
+    "from_incremental",
+    "from_named",
+    "gain_name",
+    "incremental_coefficients",
+    "incremental_u",
+    "lq",
+    "lq_gain",
+    "named_gains",
+    "place",
+    "riccati_step",
+    "weight_matrix",
+]
