@@ -8,11 +8,15 @@ expect (``ValueError`` for bad values), so ``except ValueError`` keeps working.
 
 from __future__ import annotations
 
-__all__ = ["PidplusError", "DataError", "ModelError", "DesignError", "ConfigError", "RuntimeIOError"]
+__all__ = ["PidplusError", "UsageError", "DataError", "ModelError", "DesignError", "ConfigError", "RuntimeIOError"]
 
 
 class PidplusError(Exception):
     """Base class of every error pidplus raises for a user's mistake or an unusable input."""
+
+
+class UsageError(PidplusError, ValueError):
+    """A command-line option or argument that is wrong as written (the CLI exits with code 2)."""
 
 
 class DataError(PidplusError, ValueError):
