@@ -8,7 +8,15 @@ expect (``ValueError`` for bad values), so ``except ValueError`` keeps working.
 
 from __future__ import annotations
 
-__all__ = ["PidplusError", "UsageError", "DataError", "ModelError", "DesignError", "ConfigError", "RuntimeIOError"]
+__all__ = [
+    "ConfigError",
+    "DataError",
+    "DesignError",
+    "ModelError",
+    "PidplusError",
+    "RuntimeIOError",
+    "UsageError",
+]
 
 
 class PidplusError(Exception):
