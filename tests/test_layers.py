@@ -22,7 +22,7 @@ def _layer(module: str) -> int | None:
     if parts[0] != "pidplus":
         return None
     if len(parts) == 1:
-        return len(LAYERS)  # the package root re-exports everything: only the CLI may use it
+        return LAYERS.index("cli")  # the package root re-exports everything: only the CLI may use it
     head = parts[1]
     return LAYERS.index(head) if head in LAYERS else None
 

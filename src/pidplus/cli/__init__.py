@@ -7,4 +7,5 @@ __all__ = ["app", "main"]
 
 
 def main() -> None:  # pragma: no cover
+    """Run the ``pidplus`` command (the console-script entry point)."""
     app()

@@ -6,25 +6,117 @@ with exit code 2 for a usage mistake (:class:`~pidplus.errors.UsageError`) and 1
 else (data that cannot be identified, a design that cannot be computed...). With ``--json`` the
 line is a JSON object ``{"error": ..., "kind": ..., "exit_code": ...}``, still on stderr, so stdout
 only ever holds results. ``pidplus --debug CMD`` shows the traceback instead.
+
+Text is shown verbatim: the consoles have rich markup off (``y[k-1]`` is not a markup tag; style
+with ``console.print(text, style="yellow")``), ``--help`` is rendered without markup
+(``rich_markup_mode=None``), and :func:`print_table` falls back to plain ``name=value`` lines
+instead of truncating numbers when a table is wider than the terminal.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Sequence
+from enum import StrEnum
 from typing import Annotated, Any, NoReturn, TypeVar
 
-import typer
-from rich.console import Console
+from pidplus.errors import EXTRAS, PidplusError, UsageError, missing
 
-from pidplus.errors import PidplusError, UsageError
+try:
+    import typer
+    from rich.console import Console
+    from rich.measure import Measurement
+    from rich.table import Table
+except ModuleNotFoundError as _exc:  # the [cli] extra is not installed: say which one, in one line
+    raise missing(_exc.name or "typer", "cli", "the pidplus command line") from None
 
-app = typer.Typer(help="SDP-PID+ control: identify, design, simulate, evaluate.", no_args_is_help=True)
-console = Console()
+app = typer.Typer(
+    help="SDP-PID+ control: identify, design, simulate, evaluate.",
+    no_args_is_help=True,
+    rich_markup_mode=None,  # help text verbatim: y[k-1] stays y[k-1]
+)
+#: results (tables, summaries); markup off so square brackets in user text are never swallowed
+console = Console(markup=False, highlight=False)
 #: diagnostics (notes, warnings, errors): never mixed into stdout results
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, markup=False, highlight=False)
+
+
+class Reading(StrEnum):
+    """Bitumen tank: the reading of Eq. (37)(ii) (``docs/bitumen-reading.md``)."""
+
+    corrected = "corrected"
+    as_printed = "as-printed"
+
+
+def jsonable(v: Any) -> Any:
+    """Return ``v`` as strict JSON data: NaN/inf -> None, numpy scalars -> Python, recursively.
+
+    Examples
+    --------
+    >>> jsonable({"a": float("nan"), "b": (1, 2.5)})
+    {'a': None, 'b': [1, 2.5]}
+    """
+    if isinstance(v, dict):
+        return {str(k): jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [jsonable(x) for x in v]
+    if hasattr(v, "item") and not isinstance(v, str):
+        try:
+            v = v.item()
+        except (TypeError, ValueError):
+            return str(v)
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def print_table(
+    title: str,
+    columns: Sequence[str],
+    rows: Sequence[Sequence[str]],
+    *,
+    caption: str | None = None,
+    text: Collection[int] = (0,),
+    out: Console | None = None,
+) -> None:
+    """Print a table of strings, or plain ``name=value`` lines when it does not fit the terminal.
+
+    Parameters
+    ----------
+    title : str
+        Printed above the table (verbatim, no markup).
+    columns : sequence of str
+        Column headers.
+    rows : sequence of sequences of str
+        The cells, already formatted.
+    caption : str, optional
+        Printed below the table.
+    text : collection of int
+        Indices of the left-justified text columns; the others are right-justified numbers. The
+        first column labels the row in the plain layout.
+    out : Console, optional
+        The console (default: :data:`console`, stdout).
+    """
+    out = out or console
+    table = Table(title=title, caption=caption)
+    for i, col in enumerate(columns):
+        table.add_column(col, justify="left" if i in text else "right", no_wrap=i not in text)
+    for row in rows:
+        table.add_row(*row)
+    natural = Measurement.get(out, out.options.update_width(1 << 16), table).maximum  # unwrapped width
+    if natural <= out.width:
+        out.print(table)
+        return
+    # too wide: one line per row, nothing truncated (the terminal wraps long lines itself)
+    out.print(title, soft_wrap=True)
+    for row in rows:
+        pairs = "  ".join(f"{c}={v}" for c, v in zip(columns[1:], row[1:], strict=True))
+        out.print(f"  {row[0]}: {pairs}", soft_wrap=True)
+    if caption:
+        out.print(caption, soft_wrap=True)
 
 
 class _State:
@@ -32,10 +124,11 @@ class _State:
 
 
 def _version(value: bool) -> None:
+    """Print ``pidplus <version>`` and exit (the eager ``--version`` option)."""
     if value:
-        from importlib.metadata import version
+        from pidplus import __version__  # the one version source (pyproject reads it too)
 
-        typer.echo(f"pidplus {version('pidplus')}")
+        typer.echo(f"pidplus {__version__}")
         raise typer.Exit(0)
 
 
@@ -82,6 +175,12 @@ def command(fn: F) -> F:
                 raise
             code = 2 if isinstance(exc, UsageError) else 1
             fail(str(exc), code=code, as_json=as_json, kind=type(exc).__name__)
+        except ModuleNotFoundError as exc:
+            top = (exc.name or "").partition(".")[0]
+            if _State.debug or top not in EXTRAS:
+                raise
+            fail(str(missing(top, EXTRAS[top], f"pidplus {fn.__name__.removesuffix('_cmd')}")), code=1,
+                 as_json=as_json, kind="MissingDependencyError")
         except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
             if _State.debug:
                 raise

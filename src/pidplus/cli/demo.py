@@ -8,31 +8,19 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
-from pidplus.cli._app import app, console
+from pidplus.cli._app import Reading, app, command, console, jsonable, print_table
 
 
 class DemoName(StrEnum):
+    """The paper's demonstrators."""
+
     reeling = "reeling"
     bitumen = "bitumen"
 
 
-class Reading(StrEnum):
-    corrected = "corrected"
-    as_printed = "as-printed"
-
-
-def _print_metrics(title: str, metrics: dict[str, float]) -> None:
-    table = Table(title=title)
-    table.add_column("metric")
-    table.add_column("value", justify="right")
-    for k, v in metrics.items():
-        table.add_row(k, f"{v:.4g}")
-    console.print(table)
-
-
 @app.command()
+@command
 def demo(
     name: Annotated[DemoName, typer.Argument(help="reeling (Section 5) or bitumen (Section 4)")],
     out: Annotated[Path | None, typer.Option("--out", "-o", help="PNG path")] = None,
@@ -42,9 +30,15 @@ def demo(
     as_json: Annotated[bool, typer.Option("--json", help="print the metrics as JSON")] = False,
 ) -> None:
     """Run a demonstrator closed loop with a setpoint change and a load disturbance; save a figure."""
+    from pidplus.errors import UsageError, require
     from pidplus.evaluation._plotting import plot_closed_loop
     from pidplus.sim.plants import bitumen_tank, reeling_machine
 
+    if noise is not None and not noise >= 0.0:
+        raise UsageError(f"--noise {noise:g} is not a standard deviation; give a value >= 0")
+    if out is not None and out.is_dir():
+        raise UsageError(f"--out {out} is a directory; give a PNG file name, e.g. {out / 'demo.png'}")
+    require("matplotlib", "plot", "pidplus demo")
     d = reeling_machine() if name is DemoName.reeling else bitumen_tank(reading.value)
     res = d.run(seed=seed, noise_std=noise)
     m = res.metrics(band=d.band)
@@ -56,9 +50,9 @@ def demo(
     plot_closed_loop({"SDP-PID+": res}, out, band=d.band, y_label=d.y_label, u_label=d.u_label,
                      title=title, limits=d.limits)
     if as_json:
-        m = {k: (None if v != v else v) for k, v in m.items()}  # NaN -> null (strict JSON)
-        typer.echo(json.dumps({"demo": d.name, "figure": str(out), "metrics": m,
-                               "diverged_at": res.info.get("diverged_at")}, indent=2))
+        typer.echo(json.dumps(jsonable({"demo": d.name, "figure": str(out), "metrics": m,
+                                        "diverged_at": res.info.get("diverged_at")}), indent=2))
     else:
-        _print_metrics(f"{d.name}: {d.notes or d.plant.name}", m)
+        print_table(f"{d.name}: {d.notes or d.plant.name}", ["metric", "value"],
+                    [[k, f"{v:.4g}"] for k, v in m.items()])
         console.print(f"figure: {out}")

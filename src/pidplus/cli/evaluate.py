@@ -3,56 +3,60 @@
 from __future__ import annotations
 
 import json
-import math
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.markup import escape
-from rich.table import Table
 
-from pidplus.cli._app import app, console
-
-
-class Reading(StrEnum):
-    corrected = "corrected"
-    as_printed = "as-printed"
+from pidplus.cli._app import Reading, app, command, console, jsonable, print_table
+from pidplus.errors import DataError, PidplusError, UsageError, require
 
 
 class LoopController(StrEnum):
+    """The controller whose robustness is evaluated."""
+
     sdp = "sdp"
     linear = "linear"
 
 
-def _clean(v: Any) -> Any:
-    """NaN/inf -> None, numpy scalars -> Python, recursively (strict JSON)."""
-    if isinstance(v, dict):
-        return {str(k): _clean(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
-    if hasattr(v, "item") and not isinstance(v, str):
-        try:
-            v = v.item()
-        except (TypeError, ValueError):
-            return str(v)
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
-
-
 _TARGET_HELP = "reeling, bitumen, or a model file (TOML) from `pidplus identify`"
+_DEMONSTRATORS = ("reeling", "reeling_machine", "reeling-machine", "bitumen", "bitumen_tank", "bitumen-tank")
 #: short column headers for the terminal
 _SHORT = {"iae": "IAE", "ise": "ISE", "overshoot_pct": "OS %", "settling_time": "Ts (s)",
           "inside_band_pct": "band %", "tv_u": "TV(u)", "saturated_pct": "sat %"}
 
 
-def _fail(exc: Exception) -> None:
-    console.print(f"[red]error:[/red] {escape(str(exc))}")
-    raise typer.Exit(code=1)
+def _check_target(target: str) -> None:
+    """Reject a target that is neither a demonstrator nor an existing file, before any work."""
+    if target.lower() in _DEMONSTRATORS:
+        return
+    path = Path(target)
+    if not path.exists():
+        raise UsageError(f"{target!r} is neither a demonstrator ('reeling', 'bitumen') nor an existing "
+                         "model file; give one of those, or write a model with `pidplus identify`")
+    if path.is_dir():
+        raise UsageError(f"{target!r} is a directory; give a model file (TOML) from `pidplus identify`")
+
+
+def _check_outputs(command: str, **paths: Path | None) -> None:
+    """Reject output paths that are directories; figures and reports need the ``plot`` extra."""
+    for opt, path in paths.items():
+        if path is not None and path.is_dir():
+            raise UsageError(f"--{opt} {path} is a directory; give a file name, e.g. {path / ('out.' + opt)}")
+    if any(p is not None for p in paths.values()):
+        require("matplotlib", "plot", f"pidplus {command} --{'/--'.join(paths)}")
+
+
+def _data_error(target: str, exc: Exception) -> PidplusError:
+    """Wrap a plain ValueError/TypeError/OSError of the evaluation layer as a one-line DataError."""
+    if isinstance(exc, PidplusError):
+        return exc
+    return DataError(f"{target}: {exc}")
 
 
 @app.command("compare")
+@command
 def compare_cmd(
     target: Annotated[str, typer.Argument(help=_TARGET_HELP, metavar="MODEL_OR_PLANT")],
     html: Annotated[Path | None, typer.Option("--html", help="write a self-contained HTML report")] = None,
@@ -68,6 +72,10 @@ def compare_cmd(
     reading: Annotated[Reading, typer.Option(help="bitumen: reading of Eq. (37)(ii)")] = Reading.corrected,
 ) -> None:
     """Compare SDP-PID+, the linear PID+ and ZN/CHR-tuned PIDs on the same scenario."""
+    _check_target(target)
+    _check_outputs("compare", png=png, html=html)
+    if noise is not None and not noise >= 0.0:
+        raise UsageError(f"--noise {noise:g} is not a standard deviation; give a value >= 0")
     from pidplus.evaluation._comparison import METRIC_LABELS, METRICS, compare
     from pidplus.evaluation._report import fmt
 
@@ -76,7 +84,7 @@ def compare_cmd(
         c = compare(target, seed=seed, noise_std=noise, controller_types=types, tune_at=tune_at,
                     experiment_noise=experiment_noise, reading=reading.value)
     except (ValueError, TypeError, OSError) as exc:
-        _fail(exc)
+        raise _data_error(target, exc) from exc
     if png is not None:
         c.plot(png)
     if html is not None:
@@ -84,21 +92,15 @@ def compare_cmd(
     if as_json:
         out = c.to_dict()
         out["files"] = {"png": None if png is None else str(png), "html": None if html is None else str(html)}
-        typer.echo(json.dumps(_clean(out), indent=2))
+        typer.echo(json.dumps(jsonable(out), indent=2))
         return
     title = f"{c.name}: {c.demonstrator.plant.name or ''} (seed {c.seed}, noise σ {c.noise_std:g})"
     legend = ", ".join(f"{_SHORT[m]} = {METRIC_LABELS[m]}" for m in METRICS if _SHORT[m] != METRIC_LABELS[m])
-    table = Table(title=escape(title), caption=escape(legend))
-    table.add_column("controller", no_wrap=True)
-    for m in METRICS:
-        table.add_column(_SHORT[m], justify="right")
-    table.add_column("status")
-    for label, row in c.table.iterrows():
-        table.add_row(escape(str(label)), *(fmt(row[m]) for m in METRICS), str(row["status"]))
-    console.print(table)
-    tt = Table(title="PID tuning (simulated on-site experiments)")
-    for col in ("PID", "experiment", "K", "Ti", "Td"):
-        tt.add_column(col, justify="left" if col in ("PID", "experiment") else "right")
+    rows = [[str(label), *(fmt(row[m]) for m in METRICS), str(row["status"])]
+            for label, row in c.table.iterrows()]
+    print_table(title, ["controller", *(_SHORT[m] for m in METRICS), "status"], rows, caption=legend,
+                text=(0, len(METRICS) + 1))
+    tuning_rows = []
     for label, tp in c.tunings.items():
         e = tp.experiment
         if "Ku" in e:
@@ -108,17 +110,19 @@ def compare_cmd(
         else:
             exp = tp.error or "-"
         t = tp.tuning
-        tt.add_row(escape(label), escape(exp), *(fmt(getattr(t, k)) if t else "-" for k in ("K", "Ti", "Td")))
-    console.print(tt)
-    console.print("[bold]Findings[/bold]")
-    for s in c.findings():
-        console.print(f" • {s}", markup=False, highlight=False)
+        tuning_rows.append([label, exp, *(fmt(getattr(t, k)) if t else "-" for k in ("K", "Ti", "Td"))])
+    print_table("PID tuning (simulated on-site experiments)", ["PID", "experiment", "K", "Ti", "Td"],
+                tuning_rows, text=(0, 1))
+    console.print("Findings", style="bold")
+    for finding in c.findings():
+        console.print(f" • {finding}")
     for kind, path in (("figure", png), ("report", html)):
         if path is not None:
             console.print(f"{kind}: {path}")
 
 
 @app.command("robustness")
+@command
 def robustness_cmd(
     target: Annotated[str, typer.Argument(help=_TARGET_HELP, metavar="MODEL_OR_PLANT")],
     draws: Annotated[int, typer.Option(min=1, help="number of Monte Carlo draws")] = 10000,
@@ -140,6 +144,13 @@ def robustness_cmd(
     reading: Annotated[Reading, typer.Option(help="bitumen: reading of Eq. (37)(ii)")] = Reading.corrected,
 ) -> None:
     """Monte Carlo robustness of the nominal controller against plant-parameter uncertainty."""
+    _check_target(target)
+    _check_outputs("robustness", png=png)
+    if scheduler is not None and scheduler not in ("serial", "processes", "dask") and "://" not in scheduler:
+        raise UsageError(f"--scheduler {scheduler!r} is not a scheduler; use serial, processes, dask or a "
+                         "Dask address tcp://host:port")
+    if scheduler is not None and (scheduler == "dask" or "://" in scheduler):
+        require("dask.distributed", "dask", f"pidplus robustness --scheduler {scheduler}")
     from pidplus.evaluation._montecarlo import RangeError, robustness
     from pidplus.evaluation._report import fmt
 
@@ -152,36 +163,31 @@ def robustness_cmd(
                         controller="SDP-PID+" if controller is LoopController.sdp else "PID+ (linear)",
                         reading=reading.value)
     except RangeError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--ranges") from None
+        raise UsageError(f"--ranges: {exc}") from exc
     except (ValueError, TypeError, OSError) as exc:
-        _fail(exc)
+        raise _data_error(target, exc) from exc
     if png is not None:
         rr.plot(png)
     s = rr.summary()
     if as_json:
         out = {**s, "run": {"backend": rr.backend, "workers": rr.workers, "elapsed_s": rr.elapsed},
                "figure": None if png is None else str(png)}
-        typer.echo(json.dumps(_clean(out), indent=2))
+        typer.echo(json.dumps(jsonable(out), indent=2))
         return
     console.print(f"{s['target']}: {s['controller']}, {s['draws']} draws x {s['samples']} samples "
-                  f"({rr.backend}, {rr.workers} worker(s), {rr.elapsed:.1f} s)", markup=False)
+                  f"({rr.backend}, {rr.workers} worker(s), {rr.elapsed:.1f} s)")
     for line in s["perturbation"]:
-        console.print(f"  perturbed: {line}", markup=False, highlight=False)
-    table = Table(title=f"stable {100 * s['stable_fraction']:.2f} %  ·  "
-                        f"in band {100 * s['in_band_fraction']:.2f} %")
-    for col in ("metric", "nominal", "mean", "p5", "p50", "p95", "max"):
-        table.add_column(col, justify="left" if col == "metric" else "right")
+        console.print(f"  perturbed: {line}")
     rows = (("iae", "IAE"), ("overshoot_pct", "overshoot (%)"), ("inside_band_pct", "inside band (%)"),
             ("tv_u", "TV(u)"), ("settling_time", "settling time (s)"))
-    for key, lab in rows:
-        st = s[key]
-        nominal = s["nominal"].get(key)
-        table.add_row(lab, fmt(nominal), *(fmt(st[k]) for k in ("mean", "p5", "p50", "p95", "max")))
-    console.print(table)
+    cells = [[lab, fmt(s["nominal"].get(key)), *(fmt(s[key][k]) for k in ("mean", "p5", "p50", "p95", "max"))]
+             for key, lab in rows]
+    print_table(f"stable {100 * s['stable_fraction']:.2f} %  ·  in band {100 * s['in_band_fraction']:.2f} %",
+                ["metric", "nominal", "mean", "p5", "p50", "p95", "max"], cells)
     w = s["worst_draw"]
     state = "stable" if w["stable"] else "UNSTABLE"
     console.print(f"worst draw #{w['index']} ({state}, IAE {fmt(w['iae'])}); its drawn columns "
                   "(values, or relative changes for ±% ranges, as listed under 'perturbed'): "
-                  + ", ".join(f"{k}: {v:.6g}" for k, v in w["params"].items()), markup=False)
+                  + ", ".join(f"{k}: {v:.6g}" for k, v in w["params"].items()))
     if png is not None:
         console.print(f"figure: {png}")

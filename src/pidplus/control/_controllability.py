@@ -28,8 +28,10 @@ DEFAULT_TOL = 1e-8
 
 
 def _trim(c: np.ndarray, tol: float, lead: bool = True) -> np.ndarray:
-    """Drop the (relatively) zero highest-degree coefficients of an ascending polynomial, and with
-    ``lead`` also the lowest-degree ones (the delay's leading zeros of B)."""
+    """Drop the (relatively) zero highest-degree coefficients of an ascending polynomial.
+
+    With ``lead`` also drop the lowest-degree ones (the delay's leading zeros of B).
+    """
     scale = np.max(np.abs(c)) if c.size else 0.0
     if scale == 0.0:
         return c[:0]
@@ -57,7 +59,7 @@ def controllable(
     a: ArrayLike, b: ArrayLike, *, form: str | None = None, method: str = "sylvester",
     tol: float = DEFAULT_TOL,
 ) -> bool:
-    """True when the NMSS/SDP-PID+ form of (a, b) is controllable at this sample.
+    """Tell whether the NMSS/SDP-PID+ form of (a, b) is controllable at this sample.
 
     Parameters
     ----------

@@ -120,7 +120,7 @@ def from_incremental(coeffs: Mapping[str, float], states: Sequence[str], n: int)
 def incremental_u(
     coeffs: Mapping[str, float], e: Sequence[float], u: Sequence[float], n: int, nb: int
 ) -> float:
-    """The incremental control law of Eq. (36).
+    """Compute u_k by the incremental control law of Eq. (36).
 
     Parameters
     ----------

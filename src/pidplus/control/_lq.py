@@ -30,7 +30,7 @@ class LQResult(NamedTuple):
 def weight_matrix(
     Q: ArrayLike | Mapping[str, float], states: Sequence[str] | None = None, N: int | None = None
 ) -> NDArray[np.float64]:
-    """The state weighting matrix of Eq. (27) from a full matrix, a diagonal or names.
+    """Build the state weighting matrix of Eq. (27) from a full matrix, a diagonal or names.
 
     ``Q`` may be a scalar (times the identity), a 1-D diagonal, a 2-D symmetric matrix, or a mapping
     from state names (``"z"``, ``"e"``, ``"de"``, ``"e[k-2]"``, ``"u[k-1]"``...) to weights; states a
@@ -77,10 +77,11 @@ def _check_R(R: float) -> float:
 
 def lq_gain(P: ArrayLike, F: ArrayLike, g: ArrayLike, R: float) -> NDArray[np.float64]:
     """Eq. (30): ``k = (g' P g + R)^-1 g' P F`` for the current (unfrozen) F_k, g_k."""
-    P = np.asarray(P, dtype=float)
-    g = np.asarray(g, dtype=float).reshape(-1)
-    w = P @ g
-    return (w @ np.asarray(F, dtype=float)) / (g @ w + R)
+    Pm: NDArray[np.float64] = np.asarray(P, dtype=float)
+    gv: NDArray[np.float64] = np.asarray(g, dtype=float).reshape(-1)
+    w: NDArray[np.float64] = Pm @ gv
+    k: NDArray[np.float64] = (w @ np.asarray(F, dtype=float)) / (gv @ w + R)
+    return k
 
 
 def riccati_step(

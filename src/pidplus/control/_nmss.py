@@ -30,9 +30,12 @@ with the state vector of Eq. (8)
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from pidplus.errors import require
 
 __all__ = ["NMSS", "nmss", "state_names", "resolve_form", "FORMS"]
 
@@ -79,9 +82,12 @@ class NMSS:
         except ValueError:
             raise KeyError(f"no state {name!r}; the states are {list(self.states)}") from None
 
-    def to_control(self, dt: float = 1.0):
-        """python-control ``StateSpace`` of ``x_(k+1) = F x_k + g u_k``, ``y_k = h x_k``."""
-        import control
+    def to_control(self, dt: float = 1.0) -> Any:
+        """Return the python-control ``StateSpace`` of ``x_(k+1) = F x_k + g u_k``, ``y_k = h x_k``.
+
+        Needs the ``control`` extra (``pip install 'pidplus[control]'``).
+        """
+        control = require("control", "control", "NMSS.to_control()")
 
         N = self.order
         return control.ss(self.F, self.g.reshape(N, 1), self.h.reshape(1, N), 0.0, dt)

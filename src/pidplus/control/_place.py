@@ -49,7 +49,8 @@ def acker(F: ArrayLike, g: ArrayLike, poles: ArrayLike) -> NDArray[np.float64]:
         phi = phi @ F + c * np.eye(N)
     eN = np.zeros(N)
     eN[-1] = 1.0
-    return np.linalg.solve(C.T, eN) @ phi
+    k: NDArray[np.float64] = np.linalg.solve(C.T, eN) @ phi
+    return k
 
 
 def place(
