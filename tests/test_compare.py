@@ -201,4 +201,4 @@ def test_cli_compare_json_and_files(tmp_path):
     assert out["findings"] and (tmp_path / "f.png").stat().st_size > 0
     assert "data:image/png;base64," in (tmp_path / "r.html").read_text(encoding="utf-8")
     res = CliRunner().invoke(app, ["compare", "nowhere.toml"])
-    assert res.exit_code == 1 and "neither a demonstrator" in res.output
+    assert res.exit_code == 2 and "neither a demonstrator" in res.stderr  # a usage error (issue 8 item 4)

@@ -20,7 +20,7 @@ def test_readme_example_runs(tmp_path):
 
 def test_readme_has_the_two_setup_commands():
     text = README.read_text()
-    assert 'pip install -e . && pidplus demo reeling' in text
+    assert 'pip install -e ".[all]" && pidplus demo reeling' in text  # the demo needs the cli + plot extras
     ci = (README.parent / ".ci" / "run").read_text()
     cmd = 'pip install -e ".[test]" && python -m pytest -q -n 2'
     assert cmd in text and cmd in ci
