@@ -60,7 +60,8 @@ def test_demo_negative_noise_is_a_usage_error():
 
 
 def test_missing_extra_names_the_extra(monkeypatch, tmp_path):
-    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ModuleNotFoundError
+    for name in ("matplotlib", "matplotlib.pyplot"):  # import matplotlib -> ModuleNotFoundError
+        monkeypatch.setitem(sys.modules, name, None)
     line = _one_line_error(runner.invoke(app, ["demo", "reeling", "--out", str(tmp_path / "d.png")]), 1)
     assert line == "error: pidplus demo needs matplotlib, which is not installed: pip install 'pidplus[plot]'"
     assert not (tmp_path / "d.png").exists()
