@@ -39,6 +39,23 @@ def test_unknown_target_is_a_usage_error_on_stderr(cmd):
     assert err["kind"] == "UsageError" and err["exit_code"] == 2 and "reeling" in err["error"]
 
 
+@pytest.mark.parametrize("argv", [["demo", "reeling", "--reading", "sideways"],
+                                  ["robustness", "reeling", "--draws", "0"],
+                                  ["compare", "reeling", "--no-such-option"]])
+def test_option_parsing_errors_are_json_with_json(argv):
+    err = json.loads(_one_line_error(runner.invoke(app, [*argv, "--json"]), 2))
+    assert err["exit_code"] == 2 and err["error"]
+    plain = runner.invoke(app, argv)  # typer's own usage text, still on stderr
+    assert plain.exit_code == 2 and plain.stdout == "" and "Usage:" in plain.stderr
+
+
+def test_help_and_success_exit_zero_through_the_json_path(tmp_path):
+    res = runner.invoke(app, ["demo", "--help", "--json"])
+    assert res.exit_code == 0 and "Usage:" in res.stdout
+    res = runner.invoke(app, ["demo", "reeling", "--json", "--out", str(tmp_path / "d.png")])
+    assert res.exit_code == 0 and json.loads(res.stdout)["demo"] == "reeling" and res.stderr == ""
+
+
 def test_directory_target_and_outputs_are_usage_errors(tmp_path):
     assert "is a directory" in _one_line_error(runner.invoke(app, ["compare", str(tmp_path)]), 2)
     line = _one_line_error(runner.invoke(app, ["compare", "reeling", "--png", str(tmp_path)]), 2)

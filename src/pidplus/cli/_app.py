@@ -30,10 +30,46 @@ try:
     from rich.console import Console
     from rich.measure import Measurement
     from rich.table import Table
+    from typer.core import TyperGroup
 except ModuleNotFoundError as _exc:  # the [cli] extra is not installed: say which one, in one line
     raise missing(_exc.name or "typer", "cli", "the pidplus command line") from None
 
+#: click's base exception as typer uses it (typer >= 0.26 vendors click as typer._click)
+_ClickException: type[Exception] = next(
+    c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException"
+)
+
+
+class _Group(TyperGroup):
+    """The root command group: with ``--json``, option-parsing errors are JSON on stderr too."""
+
+    def main(
+        self,
+        args: Sequence[str] | None = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        windows_expand_args: bool = True,
+        **extra: Any,
+    ) -> Any:
+        """Run the command line; see :meth:`click.Command.main`."""
+        argv = list(sys.argv[1:] if args is None else args)
+        if not standalone_mode or "--json" not in argv:
+            return super().main(args, prog_name, complete_var, standalone_mode, windows_expand_args, **extra)
+        try:  # non-standalone: parse errors propagate here, Exit codes come back as the value
+            rv = super().main(argv, prog_name, complete_var, False, windows_expand_args, **extra)
+        except _ClickException as exc:  # a wrong option or value, found before the command ran
+            code = int(getattr(exc, "exit_code", 2))
+            _write_error(exc.format_message(), code, True, type(exc).__name__)  # type: ignore[attr-defined]
+            sys.exit(code)
+        except typer.Abort:
+            _write_error("aborted", 1, True, "Abort")
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
 app = typer.Typer(
+    cls=_Group,
     help="SDP-PID+ control: identify, design, simulate, evaluate.",
     no_args_is_help=True,
     rich_markup_mode=None,  # help text verbatim: y[k-1] stays y[k-1]
@@ -143,13 +179,17 @@ def _root(
     _State.debug = debug
 
 
-def fail(message: str, *, code: int = 1, as_json: bool = False, kind: str = "error") -> NoReturn:
-    """Print one error line on stderr (plain text or JSON) and exit with ``code``."""
+def _write_error(message: str, code: int, as_json: bool, kind: str) -> None:
     if as_json:
         sys.stderr.write(json.dumps({"error": message, "kind": kind, "exit_code": code}) + "\n")
     else:
         sys.stderr.write(f"error: {message}\n")
     sys.stderr.flush()
+
+
+def fail(message: str, *, code: int = 1, as_json: bool = False, kind: str = "error") -> NoReturn:
+    """Print one error line on stderr (plain text or JSON) and exit with ``code``."""
+    _write_error(message, code, as_json, kind)
     raise typer.Exit(code)
 
 
