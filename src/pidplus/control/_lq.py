@@ -10,7 +10,6 @@ from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["LQResult", "lq", "lq_gain", "riccati_step", "weight_matrix"]
@@ -137,6 +136,8 @@ def lq(
         raise ValueError(f"F must be square and g a vector of the same size, got {F.shape}, {g.shape}")
     Qm = weight_matrix(Q, states, N)
     R = _check_R(R)
+    import scipy.linalg  # imported here: the control layer loads without scipy (import time)
+
     try:
         P = scipy.linalg.solve_discrete_are(F, g.reshape(N, 1), Qm, np.array([[R]]))
     except (np.linalg.LinAlgError, ValueError) as exc:
