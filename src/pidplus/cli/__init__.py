@@ -1,5 +1,6 @@
 """The ``pidplus`` command line: one module per sub-command family, all on one typer app."""
 
+import pidplus.cli._app  # noqa: F401  (first: without the [cli] extra, fail in one line naming it)
 from pidplus.cli import demo, evaluate, identify  # noqa: F401  (register the sub-commands)
 from pidplus.cli._app import app
 
