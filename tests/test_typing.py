@@ -30,7 +30,7 @@ def _mypy(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_core_is_clean_under_strict():
-    res = _mypy("--strict", "--follow-imports=silent", *STRICT)
+    res = _mypy("--strict", "--follow-imports=silent", "--cache-dir", ".mypy_cache/strict", *STRICT)
     assert res.returncode == 0, res.stdout + res.stderr
 
 
