@@ -1,7 +1,5 @@
 site_name: pidplus
 site_description: SDP-PID+ control on a non-minimal state space, from data to a running controller
-repo_url: https://github.com/pidplus/pidplus
-edit_uri: ""
 strict: true
 
 theme:
