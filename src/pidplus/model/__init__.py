@@ -1,11 +1,28 @@
 """The model layer: SDP transfer functions (Eqs. 1-4), parameter expressions and signal histories.
 
-* :mod:`pidplus.model.expr` - the one whitelist interpreter of parameter expressions.
+* :mod:`pidplus.model.expr` - the one whitelist interpreter of parameter expressions, with its
+  public tree operations (``walk``, ``literals``, ``substitute_literals``, ``to_text``, ``emit``,
+  ``compile_tree``) for the other layers.
 * :class:`SDPModel` / :class:`Param` - the SDP-TF model and its parameters; model files (TOML).
 """
 
 from pidplus.model._history import LagBuffer
-from pidplus.model._model import Param, ParamSpec, SDPModel
-from pidplus.model.expr import Expr, ExprError, parse
+from pidplus.model._model import MAX_FILE_BYTES, MAX_ORDER, MAX_TOML_DEPTH, Param, ParamSpec, SDPModel
+from pidplus.model.expr import MAX_DEPTH, MAX_LAG, MAX_LENGTH, MAX_TERMS, Expr, ExprError, parse
 
-__all__ = ["Expr", "ExprError", "LagBuffer", "Param", "ParamSpec", "SDPModel", "parse"]
+__all__ = [
+    "MAX_DEPTH",
+    "MAX_FILE_BYTES",
+    "MAX_LAG",
+    "MAX_LENGTH",
+    "MAX_ORDER",
+    "MAX_TERMS",
+    "MAX_TOML_DEPTH",
+    "Expr",
+    "ExprError",
+    "LagBuffer",
+    "Param",
+    "ParamSpec",
+    "SDPModel",
+    "parse",
+]

@@ -52,9 +52,20 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from pidplus.model.expr import Expr, ExprError, parse
+from pidplus.errors import ModelError
+from pidplus.model.expr import MAX_LAG, Expr, ExprError, parse
 
-__all__ = ["Param", "SDPModel", "ParamSpec"]
+__all__ = ["MAX_FILE_BYTES", "MAX_ORDER", "MAX_TOML_DEPTH", "Param", "ParamSpec", "SDPModel"]
+
+#: Largest model order n + nb (= n + m + delay - 1): the NMSS of Eq. (7) has n + nb (+1) states
+#: and the controller design works on matrices of that size, so a delay of thousands of samples
+#: is refused here rather than as a MemoryError in the design.  Histories (``lags``) and
+#: expression lags are bounded by :data:`pidplus.model.expr.MAX_LAG`.
+MAX_ORDER = 200
+#: Largest model file :meth:`SDPModel.load` reads (bytes).
+MAX_FILE_BYTES = 1_000_000
+#: Deepest nesting of TOML arrays / inline tables in a model file (tomllib recurses on them).
+MAX_TOML_DEPTH = 16
 
 #: What a parameter may be given as.
 ParamSpec = float | int | str | Expr | Callable[[Any, Any], Any]
@@ -190,6 +201,16 @@ def _as_list(x: Any, what: str) -> list[Any]:
         raise TypeError(f"{what} must be a sequence of parameters, got {type(x).__name__}") from None
 
 
+def _check_order(n: int, m: int, delay: int) -> None:
+    """Refuse model orders above MAX_ORDER before anything is allocated for them."""
+    if delay > MAX_ORDER or n > MAX_ORDER or n + m + delay - 1 > MAX_ORDER:
+        raise ModelError(
+            f"delay = {delay} with n = {n} a- and m = {m} b-parameters gives the model order "
+            f"n + nb = {n + m + delay - 1}, more than MAX_ORDER = {MAX_ORDER} (the NMSS would have that "
+            "many states); resample more slowly so that the delay and orders are at most MAX_ORDER"
+        )
+
+
 def _as_int(x: Any, what: str) -> int:
     if isinstance(x, bool | np.bool_) or not _is_number(x) or not float(x).is_integer():
         raise TypeError(f"{what} must be an integer, got {x!r}")
@@ -266,6 +287,7 @@ class SDPModel:
             )
         if len(a_list) < 1:
             raise ValueError("a is empty: the model needs at least one output parameter a1 (n >= 1)")
+        _check_order(len(a_list), len(b_list), delay)
         if len(b_list) < 1:
             raise ValueError(f"b is empty: the model needs at least one input parameter b{delay} (m >= 1)")
         if not _is_number(dt) or not math.isfinite(float(dt)) or float(dt) <= 0:
@@ -291,6 +313,11 @@ class SDPModel:
             ly0, lu0 = _as_int(ly0, "lags[0]"), _as_int(lu0, "lags[1]")
             if ly0 < 0 or lu0 < 0:
                 raise ValueError(f"lags must be >= 0, got {lags!r}")
+            if max(ly0, lu0) > MAX_LAG:
+                raise ModelError(
+                    f"lags = [{ly0}, {lu0}] exceeds MAX_LAG = {MAX_LAG} samples of history; "
+                    "give the lags the parameters really use (at most MAX_LAG)"
+                )
             self._lags_given: tuple[int, int] | None = (ly0, lu0)
         else:
             ly0 = lu0 = 0
@@ -758,7 +785,7 @@ class SDPModel:
         b_idx: dict[int, Any] = {}
         offset: Any = 0.0
         for key, value in data["parameters"].items():
-            mt = re.fullmatch(r"([ab])([1-9]\d*)", key)
+            mt = re.fullmatch(r"([ab])([1-9][0-9]*)", key, flags=re.ASCII)
             if key == "offset":
                 target = None
             elif mt is None:
@@ -768,6 +795,11 @@ class SDPModel:
                 )
             else:
                 target = a_idx if mt.group(1) == "a" else b_idx
+                if len(mt.group(2)) > 6 or int(mt.group(2)) > MAX_ORDER:
+                    raise ModelError(
+                        f"{source}: [parameters] {key}: index above MAX_ORDER = {MAX_ORDER} (the model "
+                        "order); use a delay and orders of at most MAX_ORDER"
+                    )
             if isinstance(value, bool) or not isinstance(value, int | float | str):
                 raise ValueError(
                     f"{source}: parameter {key} must be a number or an expression string, got {value!r}"
@@ -827,7 +859,7 @@ class SDPModel:
         except ExprError as exc:
             raise ExprError(f"{source}: {exc.reason}", exc.text, exc.token, exc.column, exc.hint) from None
         except ValueError as exc:
-            raise ValueError(f"{source}: {exc}") from None
+            raise ModelError(f"{source}: {exc}") from None
 
     def save(self, path: str | Path) -> Path:
         """Write the model to a TOML file (format in the module docstring).
@@ -853,10 +885,31 @@ class SDPModel:
         """Read a model written by :meth:`save` (or by hand; format in the module docstring)."""
         path = Path(path)
         with path.open("rb") as fh:
-            try:
-                data = tomllib.load(fh)
-            except tomllib.TOMLDecodeError as exc:
-                raise ValueError(f"{path}: not a valid TOML file: {exc}") from None
+            raw = fh.read(MAX_FILE_BYTES + 1)  # bounded even for /dev/zero or a pipe
+        if len(raw) > MAX_FILE_BYTES:
+            raise ModelError(
+                f"{path}: larger than MAX_FILE_BYTES = {MAX_FILE_BYTES} bytes; a model file holds a few "
+                "parameters - keep data sets out of it"
+            )
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ModelError(
+                f"{path}: not UTF-8 text (byte {raw[exc.start]:#04x} at offset {exc.start}); save the "
+                "model file as UTF-8"
+            ) from None
+        depth, line = _toml_nesting(text)
+        if depth > MAX_TOML_DEPTH:
+            raise ModelError(
+                f"{path}: line {line}: arrays/inline tables nested {depth} deep, more than "
+                f"MAX_TOML_DEPTH = {MAX_TOML_DEPTH}; flatten the value"
+            )
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ModelError(f"{path}: not a valid TOML file: {exc}; fix the syntax there") from None
+        except RecursionError:  # pragma: no cover - _toml_nesting bounds the depth first
+            raise ModelError(f"{path}: nested too deeply for the TOML reader; flatten the values") from None
         return cls.from_dict(data, source=str(path))
 
     # ------------------------------------------------------------------ text
@@ -934,6 +987,48 @@ def _rebuild(
     meta: dict[str, Any],
 ) -> SDPModel:
     return SDPModel(a, b, delay, dt, offset=offset, name=name, lags=lags, meta=meta)
+
+
+def _toml_nesting(text: str) -> tuple[int, int]:
+    """Deepest nesting of ``[``/``{`` in TOML ``text`` outside strings and comments, and its line.
+
+    A lexical pre-scan (written by hand: tomllib has no depth limit and recurses once per level,
+    so ``[[[[...]]]]`` would raise RecursionError).  Table headers count too (depth 1-2).
+    """
+    depth = best = 0
+    line = best_line = 1
+    i, n = 0, len(text)
+    while i < n:
+        c = text[i]
+        if c == "\n":
+            line += 1
+        elif c == "#":
+            j = text.find("\n", i)
+            i = n if j < 0 else j
+            continue
+        elif c in "\"'":
+            quote = text[i : i + 3] if text.startswith(c * 3, i) else c
+            j = i + len(quote)
+            while j < n:
+                if c == '"' and text[j] == "\\":
+                    j += 2
+                    continue
+                if text.startswith(quote, j):
+                    break
+                if len(quote) == 1 and text[j] == "\n":
+                    break  # unterminated: tomllib reports it
+                j += 1
+            line += text.count("\n", i, j)
+            i = j + len(quote)
+            continue
+        elif c in "[{":
+            depth += 1
+            if depth > best:
+                best, best_line = depth, line
+        elif c in "]}":
+            depth = max(0, depth - 1)
+        i += 1
+    return best, best_line
 
 
 def _toml_clean(value: Any, where: str) -> Any:

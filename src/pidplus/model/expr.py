@@ -11,8 +11,11 @@ or the reeling-machine parameter of Eq. (42)::
 
 :func:`parse` turns such a string into an :class:`Expr`.  The text is tokenised and parsed by a
 small recursive-descent parser that accepts *only* the grammar below; nothing is ever passed to
-``eval``, ``exec`` or ``compile``.  The tree is compiled once into nested closures, so evaluating
-an expression costs about a microsecond on Python floats.
+``eval``, ``exec`` or ``compile``.  The tree is compiled once into closures, so evaluating an
+expression costs a fraction of a microsecond on Python floats.  This module is the one
+interpreter of the language: other layers (Monte Carlo, code generation) use its public tree
+operations (:func:`walk`, :func:`literals`, :func:`substitute_literals`, :func:`to_text`,
+:func:`emit`, :func:`compile_tree`); ``docs/expressions.md`` is the user-facing reference.
 
 Grammar
 -------
@@ -25,7 +28,7 @@ Grammar
     atom    := NUMBER | signal | call | '(' expr ')'
     signal  := ('y' | 'u') '[' 'k' ['-' INTEGER] ']'
     call    := FUNC '(' expr (',' expr)* ')'
-    NUMBER  := 12 | 1.5 | .5 | 5. | 1e-5 | 2.5E+3
+    NUMBER  := 12 | 1.5 | .5 | 5. | 1e-5 | 2.5E+3   (ASCII digits only)
     FUNC    := sqrt | exp | log | abs | tanh      (one argument)
              | min | max                         (two or more arguments, elementwise)
              | clip                              (clip(x, lo, hi))
@@ -33,8 +36,21 @@ Grammar
 The precedence is Python's: ``-2**2 == -4`` and ``2**-1 == 0.5``.  ``y[k]`` (lag 0) is accepted by
 the parser; :class:`pidplus.model._model.SDPModel` rejects it for model parameters.  Anything else (other
 names, attributes, ``^``, comparisons, strings, keyword arguments, ``y[k+1]``, non-integer lags,
-wrong numbers of arguments...) raises :class:`ExprError`, whose message names the offending token
-and its (1-based) column.
+wrong numbers of arguments, any non-ASCII character such as a Bengali digit or a superscript...)
+raises :class:`ExprError`, whose message names the offending token and its (1-based) column.
+
+Limits
+------
+Parsing is a total function: every string either gives an :class:`Expr` or raises
+:class:`ExprError` (never another exception), in time linear in its length.  The bounds are
+
+* :data:`MAX_LENGTH` characters of text,
+* :data:`MAX_DEPTH` nesting levels (each parenthesis, function call, sign and ``**`` is one),
+* :data:`MAX_TERMS` operands (numbers and signal samples),
+* :data:`MAX_LAG` samples for a lag ``y[k-i]`` (also the bound of model delays and histories).
+
+Long sums and products are compiled into n-ary closures, so an expression that parses evaluates
+with a Python stack depth bounded by a small multiple of :data:`MAX_DEPTH`, whatever its length.
 
 Evaluation convention
 ---------------------
@@ -44,19 +60,53 @@ y_{k-i} and ``U[j]`` is u_{k-j}.  ``Y`` and ``U`` may be sequences of floats (th
 is an array of shape ``(N,)`` (one value per run).  Domain errors follow IEEE/numpy semantics in
 both modes: ``log(0) == -inf``, ``sqrt(-1)`` is ``nan`` (numpy emits its usual RuntimeWarning),
 ``(-8)**(1/3)`` is ``nan`` (never a complex number).
+
+Tree format
+-----------
+:attr:`Expr.tree` is a nested tuple (a contract for code generators; it does not change)::
+
+    ("num", value) | ("y", lag) | ("u", lag) | ("neg", x)
+    | ("bin", op, left, right)      op in + - * / **
+    | ("call", name, (arg, ...))    name in FUNCTIONS
+
+Sums and products are left-deep (``a - b + c`` is ``("bin", "+", ("bin", "-", a, b), c)``), so a
+long sum is a deep tuple: walk trees with the iterative functions of this module, not with
+recursion.
 """
 
 from __future__ import annotations
 
 import math
 import re
-from collections.abc import Callable
+import unicodedata
+from collections.abc import Callable, Iterator, Sequence
 from functools import reduce
 from typing import Any
 
 import numpy as np
 
-__all__ = ["Expr", "ExprError", "parse", "FUNCTIONS"]
+from pidplus.errors import ModelError
+
+__all__ = [
+    "FUNCTIONS",
+    "MAX_DEPTH",
+    "MAX_LAG",
+    "MAX_LENGTH",
+    "MAX_TERMS",
+    "PRECEDENCE",
+    "Expr",
+    "ExprError",
+    "compile_tree",
+    "constant_term",
+    "emit",
+    "has_signal",
+    "literals",
+    "parse",
+    "substitute_literals",
+    "terms",
+    "to_text",
+    "walk",
+]
 
 #: Allowed function names -> (minimum, maximum) number of arguments (``None`` = unbounded).
 FUNCTIONS: dict[str, tuple[int, int | None]] = {
@@ -70,11 +120,35 @@ FUNCTIONS: dict[str, tuple[int, int | None]] = {
     "clip": (3, 3),
 }
 
+#: Longest expression text accepted by :func:`parse` (characters).
+MAX_LENGTH = 20_000
+#: Deepest nesting accepted: each '(', function call, unary sign and '**' is one level.
+MAX_DEPTH = 32
+#: Most operands (numbers and y/u samples) in one expression.
+MAX_TERMS = 2_000
+#: Largest lag i of ``y[k-i]``/``u[k-j]`` (samples); :class:`~pidplus.model.SDPModel` bounds its
+#: delay, orders and ``lags`` by the same number before allocating any history.
+MAX_LAG = 10_000
+
+#: Binding strength used by :func:`emit` (``group=``) and :func:`to_text`: Python's precedence.
+PRECEDENCE: dict[str, int] = {"+": 1, "-": 1, "*": 2, "/": 2, "neg": 3, "**": 4, "atom": 5}
+
 _SIGNALS = ("y", "u")
 
 
-class ExprError(ValueError):
+def _excerpt(text: str, column: int | None) -> str:
+    """The text, or for long texts about 60 characters around ``column`` (messages stay one line)."""
+    if len(text) <= 80:
+        return text
+    c = (column or 1) - 1
+    lo, hi = max(0, c - 30), min(len(text), c + 30)
+    return ("..." if lo else "") + text[lo:hi] + ("..." if hi < len(text) else "")
+
+
+class ExprError(ModelError):
     """An expression could not be parsed, or uses something outside the whitelist.
+
+    A :class:`pidplus.errors.ModelError` (hence a ``ValueError``).
 
     Attributes
     ----------
@@ -84,6 +158,8 @@ class ExprError(ValueError):
         The offending token.
     column : int or None
         1-based column of the offending token in ``text``.
+    reason, hint : str or None
+        The cause, and the suggested fix, as put in the message.
     """
 
     def __init__(
@@ -99,10 +175,11 @@ class ExprError(ValueError):
         self.column = column
         self.reason = message
         self.hint = hint
+        shown = _excerpt(text, column).replace("\n", " ").replace("\r", " ")
         if column is not None:
-            message = f'{message} at column {column} in "{text}"'
+            message = f'{message} at column {column} in "{shown}"'
         elif text:
-            message = f'{message} in "{text}"'
+            message = f'{message} in "{shown}"'
         if hint:
             message = f"{message}; {hint}"
         super().__init__(message)
@@ -112,11 +189,17 @@ class ExprError(ValueError):
 # Tokenizer
 # --------------------------------------------------------------------------------------------
 
-_NUMBER = re.compile(r"(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
-_NAME = re.compile(r"[A-Za-z_][A-Za-z_0-9]*")
-_JUNK_AFTER_NUMBER = re.compile(r"[A-Za-z_0-9.]+")
-# Multi-character operators are listed first so that they win over their prefixes.
-_OPERATORS = ("**", "//", "==", "!=", "<=", ">=", "+", "-", "*", "/", "(", ")", "[", "]", ",")
+# One scanner for all tokens (linear in the text).  ASCII only: [0-9] rather than \d, which
+# would also match Bengali or Arabic-Indic digits; parse() rejects non-ASCII text before this.
+_TOKEN = re.compile(
+    r"""(?P<space>[ \t\n\r\f\v]+)
+      | (?P<num>(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?)(?P<junk>[A-Za-z_0-9.]+)?
+      | (?P<name>[A-Za-z_][A-Za-z_0-9]*)
+      | (?P<op>\*\*|//|==|!=|<=|>=|[-+*/()\[\],])
+      | (?P<bad>.)""",
+    re.ASCII | re.VERBOSE | re.DOTALL,
+)
+_NON_ASCII = re.compile(r"[^\x00-\x7f]")
 _BAD_CHARS = {
     "^": "'^' is not allowed",
     "%": "the modulo operator '%' is not allowed",
@@ -159,39 +242,15 @@ def _tokenize(text: str) -> list[_Tok]:
     parser reaches them) so that errors are reported left to right.
     """
     toks: list[_Tok] = []
-    i, n = 0, len(text)
-    while i < n:
-        c = text[i]
-        if c.isspace():
-            i += 1
+    append = toks.append
+    for m in _TOKEN.finditer(text):
+        kind = m.lastgroup
+        if kind == "space":
             continue
-        col = i + 1
-        if c.isdigit() or (c == "." and i + 1 < n and text[i + 1].isdigit()):
-            m = _NUMBER.match(text, i)
-            assert m is not None
-            j = m.end()
-            junk = _JUNK_AFTER_NUMBER.match(text, j)
-            if junk is not None:
-                toks.append(_Tok("badnum", text[i : junk.end()], col))
-                i = junk.end()
-            else:
-                toks.append(_Tok("num", m.group(), col))
-                i = j
-            continue
-        if c.isascii() and (c.isalpha() or c == "_"):
-            m = _NAME.match(text, i)
-            assert m is not None
-            toks.append(_Tok("name", m.group(), col))
-            i = m.end()
-            continue
-        for op in _OPERATORS:
-            if text.startswith(op, i):
-                toks.append(_Tok("op", op, col))
-                i += len(op)
-                break
-        else:
-            toks.append(_Tok("bad", c, col))
-            i += 1
+        if kind == "num" and m.group("junk") is not None:
+            kind = "badnum"
+        append(_Tok(kind, m.group(), m.start() + 1))  # type: ignore[arg-type]
+    n = len(text)
     toks.append(_Tok("end", "", n + 1))
     return toks
 
@@ -216,6 +275,8 @@ class _Parser:
         self.text = text
         self.toks = _tokenize(text)
         self.pos = 0
+        self.depth = 0  # current nesting (parentheses, calls, signs, powers)
+        self.terms = 0  # operands (numbers and signal samples) so far
 
     # helpers -----------------------------------------------------------------------------
     @property
@@ -247,6 +308,25 @@ class _Parser:
         if expected:
             reason += f" (expected {expected})"
         return self.error(reason, tok)
+
+    def enter(self, tok: _Tok) -> None:
+        """One nesting level deeper; bounded so that the recursive descent stays shallow."""
+        self.depth += 1
+        if self.depth > MAX_DEPTH:
+            raise self.error(
+                f"nesting deeper than MAX_DEPTH = {MAX_DEPTH} levels (parentheses, function calls, "
+                "signs and powers)",
+                tok,
+                "split the expression or remove redundant parentheses",
+            )
+
+    def operand(self, tok: _Tok) -> None:
+        self.terms += 1
+        if self.terms > MAX_TERMS:
+            raise self.error(
+                f"more than MAX_TERMS = {MAX_TERMS} operands (numbers and signal samples)", tok,
+                "simplify the expression",
+            )
 
     def expect(self, text: str, what: str | None = None) -> _Tok:
         t = self.tok
@@ -284,21 +364,26 @@ class _Parser:
         t = self.tok
         if t.kind == "op" and t.text in ("+", "-"):
             self.advance()
+            self.enter(t)
             operand = self.unary()
+            self.depth -= 1
             return ("neg", operand) if t.text == "-" else operand
         return self.power()
 
     def power(self) -> tuple:
         base = self.atom()
         if self.tok.kind == "op" and self.tok.text == "**":
-            self.advance()
-            return ("bin", "**", base, self.unary())
+            self.enter(self.advance())
+            exponent = self.unary()
+            self.depth -= 1
+            return ("bin", "**", base, exponent)
         return base
 
     def atom(self) -> tuple:
         t = self.tok
         if t.kind == "num":
             self.advance()
+            self.operand(t)
             value = float(t.text)
             if not math.isfinite(value):
                 raise self.error(f"number {t.text!r} is not finite", t)
@@ -307,7 +392,9 @@ class _Parser:
             self.advance()
             if self.tok.kind == "op" and self.tok.text == ")":
                 raise self.error("empty parentheses '()'", self.tok)
+            self.enter(t)
             node = self.expr()
+            self.depth -= 1
             if not (self.tok.kind == "op" and self.tok.text == ")"):
                 if self.tok.kind == "end":
                     raise self.error("unclosed '('", t)
@@ -337,11 +424,15 @@ class _Parser:
                 raise self.error(
                     f"signal {name!r} must be indexed with a lag, e.g. {name}[k-1]", t
                 )
+            self.operand(t)
             return self.lag(name)
         if name in FUNCTIONS:
             if not (nxt.kind == "op" and nxt.text == "("):
                 raise self.error(f"function {name!r} must be called, e.g. {name}(...)", t)
-            return self.call(t)
+            self.enter(t)
+            node = self.call(t)
+            self.depth -= 1
+            return node
         raise self.error("'k' may only appear inside a lag subscript such as y[k-1]", t)
 
     def lag(self, signal: str) -> tuple:
@@ -365,7 +456,16 @@ class _Parser:
                 raise self.unexpected(num, "an integer lag, e.g. k-1")
             if not num.text.isdigit():
                 raise self.error(f"non-integer lag {num.text!r}", num)
-            lag = int(num.text)
+            # compare the digits before int(): a 5000-digit lag must not reach int() (Python's
+            # int-string limit) nor anything that allocates a history of that length
+            digits = num.text.lstrip("0") or "0"
+            if len(digits) > len(str(MAX_LAG)) or int(digits) > MAX_LAG:
+                raise self.error(
+                    f"lag {num.text} is larger than MAX_LAG = {MAX_LAG} samples",
+                    num,
+                    "SDP models use short histories; use a lag of at most MAX_LAG",
+                )
+            lag = int(digits)
             self.advance()
         elif t.kind == "op" and t.text == "+":
             raise self.error(
@@ -423,11 +523,306 @@ class _Parser:
 
 
 # --------------------------------------------------------------------------------------------
+# Tree primitives (iterative: a 2 000-term sum is a 2 000-deep tuple)
+# --------------------------------------------------------------------------------------------
+
+_LEAVES = ("num", "y", "u")
+Tree = tuple
+
+
+def _kids(node: Any) -> tuple:
+    """The sub-trees of ``node`` in text order; ExprError for something that is not a node."""
+    try:
+        kind = node[0]
+        if kind in _LEAVES:
+            if len(node) == 2:
+                return ()
+        elif kind == "neg":
+            if len(node) == 2:
+                return (node[1],)
+        elif kind == "bin":
+            if len(node) == 4 and node[1] in ("+", "-", "*", "/", "**"):
+                return (node[2], node[3])
+        elif kind == "call":
+            if len(node) == 3 and node[1] in FUNCTIONS and isinstance(node[2], tuple):
+                return node[2]
+    except (TypeError, IndexError, KeyError):
+        pass
+    text = repr(node) if not isinstance(node, tuple) else f"{node[:2]!r}..."
+    raise ExprError(f"not an expression tree node: {text[:80]}")
+
+
+def walk(tree: Tree) -> Iterator[Tree]:
+    """Yield every node of ``tree`` in post-order (children left to right, then the node).
+
+    Iterative, so trees of any depth are fine.  The leaves come in text order, hence
+    ``[n for n in walk(t) if n[0] == "num"]`` lists the literals as they are written.
+
+    Parameters
+    ----------
+    tree : tuple
+        A tree in the format of :attr:`Expr.tree`.
+
+    Yields
+    ------
+    tuple
+        The nodes.
+
+    Raises
+    ------
+    ExprError
+        If a node is not in the tree format.
+    """
+    stack: list[tuple[Tree, bool]] = [(tree, False)]
+    pop, push = stack.pop, stack.append
+    while stack:
+        node, expanded = pop()
+        if expanded:
+            yield node
+            continue
+        kids = _kids(node)
+        if not kids:
+            yield node
+            continue
+        push((node, True))
+        for kid in reversed(kids):
+            push((kid, False))
+
+
+def _rebuild(tree: Tree, leaf: Callable[[Tree], Tree]) -> Tree:
+    """A copy of ``tree`` with every leaf replaced by ``leaf(node)``, built iteratively."""
+    out: list[Tree] = []
+    for node in walk(tree):
+        kind = node[0]
+        if kind in _LEAVES:
+            out.append(leaf(node))
+        elif kind == "neg":
+            out[-1] = ("neg", out[-1])
+        elif kind == "bin":
+            right = out.pop()
+            out[-1] = ("bin", node[1], out[-1], right)
+        else:
+            n = len(node[2])
+            args = tuple(out[len(out) - n :])
+            del out[len(out) - n :]
+            out.append(("call", node[1], args))
+    return out[0]
+
+
+def literals(tree: Tree) -> list[Any]:
+    """The numeric literals of ``tree`` in text (left-to-right) order.
+
+    ``literals(parse("1e-5*y[k-3]**2 - 0.00135*y[k-3] - 0.995").tree)`` is
+    ``[1e-05, 2.0, 0.00135, 0.995]`` (the exponent is a literal too).  Signs are operators, not
+    part of a literal.
+    """
+    return [node[1] for node in walk(tree) if node[0] == "num"]
+
+
+def substitute_literals(tree: Tree, values: Sequence[Any]) -> Tree:
+    """``tree`` with its i-th literal (the order of :func:`literals`) replaced by ``values[i]``.
+
+    Parameters
+    ----------
+    tree : tuple
+        A tree in the format of :attr:`Expr.tree`.
+    values : sequence
+        One value per literal: floats, or numpy arrays of shape (N,) (one value per run) for
+        evaluation with :func:`compile_tree` in array mode.
+
+    Returns
+    -------
+    tuple
+        The new tree (same shape; the input is not modified).
+
+    Raises
+    ------
+    ValueError
+        If ``len(values)`` differs from the number of literals.
+    """
+    vals = list(values)
+    n = sum(1 for node in walk(tree) if node[0] == "num")
+    if len(vals) != n:
+        raise ValueError(f"the tree has {n} literal(s) but {len(vals)} value(s) were given")
+    it = iter(vals)
+    return _rebuild(tree, lambda node: ("num", next(it)) if node[0] == "num" else node)
+
+
+def has_signal(tree: Tree) -> bool:
+    """True when ``tree`` references ``y[k-i]`` or ``u[k-j]``."""
+    return any(node[0] in _SIGNALS for node in walk(tree))
+
+
+def terms(tree: Tree) -> list[tuple[float, Tree]]:
+    """The top-level additive terms of ``tree`` as ``(sign, node)`` pairs in text order.
+
+    ``+``, ``-`` and unary minus at the top are flattened: ``a - (b - c)`` gives
+    ``[(1, a), (-1, b), (1, c)]``, and ``tree`` equals the signed sum of the terms.
+    """
+    out: list[tuple[float, Tree]] = []
+    stack: list[tuple[Tree, float]] = [(tree, 1.0)]
+    while stack:
+        node, sign = stack.pop()
+        if node[0] == "bin" and node[1] in ("+", "-"):
+            stack.append((node[3], sign if node[1] == "+" else -sign))
+            stack.append((node[2], sign))
+        elif node[0] == "neg":
+            stack.append((node[1], -sign))
+        else:
+            out.append((sign, node))
+    return out
+
+
+def constant_term(tree: Tree) -> float | None:
+    """The sum of the signal-free top-level terms of ``tree`` (None if there is none).
+
+    ``constant_term(parse("0.0675*u[k-3] - 0.0564*u[k-2] + 0.2836").tree) == 0.2836``; the
+    terms are evaluated in text order with IEEE semantics.
+    """
+    found = False
+    total = 0.0
+    for sign, node in terms(tree):
+        if not has_signal(node):
+            found = True
+            with np.errstate(all="ignore"):
+                total += sign * float(compile_tree(node)(None, None))
+    return total if found else None
+
+
+def _num_text(value: Any) -> str:
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"literal {v!r} cannot be written as expression text (not finite)")
+    return repr(v) if math.copysign(1.0, v) > 0 else f"({v!r})"
+
+
+def emit(
+    tree: Tree,
+    *,
+    num: Callable[[Any], str],
+    var: Callable[[str, int], str],
+    neg: Callable[[str], str],
+    binop: Callable[[str, str, str], str],
+    call: Callable[[str, list[str]], str],
+    group: Callable[[str], str] | None = None,
+) -> str:
+    """Translate ``tree`` into target-language text through callbacks (for code generators).
+
+    The tree is visited iteratively in post-order and each node is replaced by the string its
+    callback returns for the strings of its children.
+
+    Parameters
+    ----------
+    tree : tuple
+        A tree in the format of :attr:`Expr.tree`.
+    num : callable ``num(value) -> str``
+        A literal (a float; whatever :func:`substitute_literals` put there).
+    var : callable ``var(signal, lag) -> str``
+        A sample, ``signal`` in ``{"y", "u"}``, e.g. ``lambda s, i: f"{s.upper()}[{i}]"``.
+    neg : callable ``neg(operand) -> str``
+        Unary minus.
+    binop : callable ``binop(op, left, right) -> str``
+        ``op`` in ``+ - * / **`` (a target without ``**`` returns e.g. ``f"pow({l}, {r})"``).
+    call : callable ``call(name, args) -> str``
+        ``name`` in :data:`FUNCTIONS`, ``args`` the list of argument strings.
+    group : callable ``group(text) -> str``, optional
+        Parenthesisation.  Without it, operand strings are passed on as returned and the
+        callbacks must bracket what their target needs (e.g. ``binop`` returning
+        ``f"({l} {op} {r})"``).  With it (e.g. ``lambda s: f"({s})"``), an operand is wrapped
+        exactly when Python's precedence (:data:`PRECEDENCE`: ``+ -`` < ``* /`` < unary ``-`` <
+        ``**`` < atoms; ``**`` right-associative with an atom as base, the others
+        left-associative) needs it to keep the tree's structure -- the minimal text that parses
+        back to the same tree.  A target whose precedence differs (e.g. C, where ``**`` is a
+        call) is still correct with ``group``, since calls bracket their arguments; a target
+        where ``--x`` means something else must return ``"-(" + x + ")"`` or similar from ``neg``.
+
+    Returns
+    -------
+    str
+        The text of the whole tree.
+
+    Examples
+    --------
+    >>> e = parse("-2*y[k-1]**2 + max(u[k-1], 0)")
+    >>> emit(e.tree, num=repr, var=lambda s, i: f"{s}{i}", neg=lambda x: "-" + x,
+    ...      binop=lambda op, l, r: f"{l} {op} {r}", call=lambda f, a: f"{f}({', '.join(a)})",
+    ...      group=lambda s: f"({s})")
+    '-2.0 * y1 ** 2.0 + max(u1, 0.0)'
+    """
+    atom = PRECEDENCE["atom"]
+    out: list[tuple[str, int]] = []
+    for node in walk(tree):
+        kind = node[0]
+        if kind == "num":
+            out.append((num(node[1]), atom))
+        elif kind in _SIGNALS:
+            out.append((var(kind, node[1]), atom))
+        elif kind == "neg":
+            s, p = out[-1]
+            if group is not None and p < PRECEDENCE["neg"]:
+                s = group(s)
+            out[-1] = (neg(s), PRECEDENCE["neg"])
+        elif kind == "bin":
+            op = node[1]
+            (rs, rp), (ls, lp) = out.pop(), out[-1]
+            prec = PRECEDENCE[op]
+            if group is not None:
+                if op == "**":
+                    lneed, rneed = atom, PRECEDENCE["neg"]  # power := atom ['**' unary]
+                else:
+                    lneed, rneed = prec, prec + 1  # left-associative
+                if lp < lneed:
+                    ls = group(ls)
+                if rp < rneed:
+                    rs = group(rs)
+            out[-1] = (binop(op, ls, rs), prec)
+        else:
+            n = len(node[2])
+            args = [s for s, _ in out[len(out) - n :]]
+            del out[len(out) - n :]
+            out.append((call(node[1], args), atom))
+    return out[0][0]
+
+
+def to_text(tree: Tree) -> str:
+    """Expression text of ``tree`` that :func:`parse` reads back.
+
+    Minimal parentheses (Python precedence), literals written with ``repr`` (exact round trip
+    of floats).  For trees from :func:`parse` the text parses to an equal tree; a negative
+    literal (put there by :func:`substitute_literals`) is written ``(-0.5)``, which parses as
+    ``("neg", ("num", 0.5))``: the same value.
+
+    Raises
+    ------
+    ValueError
+        If a literal is not a finite number (it cannot be written).
+    """
+    return emit(
+        tree,
+        num=_num_text,
+        var=lambda s, i: f"{s}[k-{i}]" if i else f"{s}[k]",
+        neg=lambda x: "-" + x if not x.startswith("-") else "-(" + x + ")",
+        binop=lambda op, a, b: f"{a}{op}{b}" if op == "**" else f"{a} {op} {b}",
+        call=lambda f, a: f"{f}({', '.join(a)})",
+        group=lambda s: f"({s})",
+    )
+
+
+# --------------------------------------------------------------------------------------------
 # Compiler: tuple tree -> closures.  Two closure trees are built from one tree: a scalar one
 # (math functions, Python floats) and an array one (numpy ufuncs).  Arithmetic is shared.
+# Chains of more than _CHAIN binary + - (or * /) are compiled into one n-ary closure that folds
+# left to right (bit-identical to the binary tree), so evaluation depth does not grow with the
+# length of a sum.  Hand-written (not numexpr/numba): the closures must accept both Python
+# floats and (L, N) arrays and cost ~0.2 us per call on floats.
 # --------------------------------------------------------------------------------------------
 
 Fn = Callable[[Any, Any], Any]
+_CHAIN = 2
+_ADD = ("+", "-")
+_MUL = ("*", "/")
+#: compiled closures may nest this deep (far above what MAX_DEPTH allows parsed text to reach)
+_MAX_EVAL_DEPTH = 8 * MAX_DEPTH
 
 
 def _smin2(a: float, b: float) -> float:
@@ -503,14 +898,14 @@ def _fn(item: tuple) -> Fn:
         return lambda Y, U: Y[v]
     if kind == "u":
         return lambda Y, U: U[v]
-    return v
+    return v  # type: ignore[no-any-return]
 
 
 def _binary(op: str, L: tuple, R: tuple, scalar: bool) -> Fn:  # noqa: C901 - a dispatch table
     lk, lv = L
     rk, rv = R
     if op == "**":
-        integral = rk == "c" and float(rv).is_integer()
+        integral = rk == "c" and isinstance(rv, float | int) and float(rv).is_integer()
         if integral:
             # x ** integer never produces a complex number; use the fast operator
             if lk == "y":
@@ -588,20 +983,90 @@ def _binary(op: str, L: tuple, R: tuple, scalar: bool) -> Fn:  # noqa: C901 - a 
     return lambda Y, U: f(Y, U) / g(Y, U)
 
 
-def _fold(fn: Fn) -> float:
+def _chain(first: Fn, rest: list[tuple[bool, Fn]], additive: bool) -> Fn:
+    """One closure for ``first (op g)...`` folded left to right; the flag says '-' (or '/')."""
+    if additive:
+
+        def f(Y: Any, U: Any) -> Any:
+            acc = first(Y, U)
+            for inverse, g in rest:
+                if inverse:
+                    acc = acc - g(Y, U)
+                else:
+                    acc = acc + g(Y, U)
+            return acc
+
+        return f
+
+    def h(Y: Any, U: Any) -> Any:
+        acc = first(Y, U)
+        for inverse, g in rest:
+            if inverse:
+                acc = acc / g(Y, U)
+            else:
+                acc = acc * g(Y, U)
+        return acc
+
+    return h
+
+
+def _const(v: Any) -> Any:
+    return np.float64(v) if np.ndim(v) == 0 else np.asarray(v, dtype=float)
+
+
+def _fold(fn: Fn) -> Any:
     """Evaluate a signal-free closure with IEEE semantics (inf/nan instead of exceptions)."""
     with np.errstate(all="ignore"):
-        return float(fn(None, None))
+        r = fn(None, None)
+    return float(r) if np.ndim(r) == 0 else np.asarray(r, dtype=float)
 
 
-def _compile(node: tuple, scalar: bool) -> tuple:
+def _expand(node: Tree) -> tuple[tuple, list[str] | None]:
+    """Children to compile, and the operators of an n-ary chain (None: an ordinary node)."""
     kind = node[0]
-    if kind == "num":
-        return ("c", node[1])
-    if kind in ("y", "u"):
-        return (kind, node[1])
+    if kind != "bin" or node[1] == "**":
+        return _kids(node), None
+    left = node[2]
+    if type(left) is not tuple or left[0] != "bin" or left[1] == "**":  # fast path: no chain
+        return _kids(node), None
+    cls = _ADD if node[1] in _ADD else _MUL
+    spine = node
+    count = 0
+    while spine[0] == "bin" and spine[1] in cls and count <= _CHAIN:
+        spine = spine[2]
+        count += 1
+    if count <= _CHAIN:
+        return _kids(node), None
+    rights: list[Tree] = []
+    ops: list[str] = []
+    spine = node
+    while spine[0] == "bin" and spine[1] in cls:
+        _kids(spine)  # validates
+        ops.append(spine[1])
+        rights.append(spine[3])
+        spine = spine[2]
+    rights.append(spine)
+    rights.reverse()
+    ops.reverse()
+    return tuple(rights), ops
+
+
+def _build(node: Tree, ops: list[str] | None, items: list[tuple], scalar: bool) -> tuple:
+    kind = node[0]
+    if ops is not None:  # n-ary chain; fold the constant prefix first (left to right)
+        additive = node[1] in _ADD
+        acc = items[0]
+        k = 0
+        while k < len(ops) and acc[0] == "c" and items[k + 1][0] == "c":
+            acc = ("c", _fold(_binary(ops[k], ("c", _const(acc[1])), ("c", _const(items[k + 1][1])), False)))
+            k += 1
+        if k == len(ops):
+            return acc
+        inv = "-" if additive else "/"
+        rest = [(op == inv, _fn(it)) for op, it in zip(ops[k:], items[k + 1 :], strict=True)]
+        return ("f", _chain(_fn(acc), rest, additive))
     if kind == "neg":
-        inner = _compile(node[1], scalar)
+        inner = items[0]
         if inner[0] == "c":
             return ("c", -inner[1])
         if inner[0] == "y":
@@ -614,51 +1079,105 @@ def _compile(node: tuple, scalar: bool) -> tuple:
         return ("f", lambda Y, U: -f(Y, U))
     if kind == "bin":
         op = node[1]
-        L = _compile(node[2], scalar)
-        R = _compile(node[3], scalar)
+        L, R = items
         if L[0] == "c" and R[0] == "c":
-            lc, rc = ("c", np.float64(L[1])), ("c", np.float64(R[1]))
-            return ("c", _fold(_binary(op, lc, rc, scalar=False)))
+            return ("c", _fold(_binary(op, ("c", _const(L[1])), ("c", _const(R[1])), False)))
         return ("f", _binary(op, L, R, scalar))
-    if kind == "call":
-        name = node[1]
-        items = [_compile(a, scalar) for a in node[2]]
-        if all(it[0] == "c" for it in items):
-            vals = [np.float64(it[1]) for it in items]
-            with np.errstate(all="ignore"):
-                return ("c", float(_ARRAY_FUNCS[name](*vals)))
-        func = (_SCALAR_FUNCS if scalar else _ARRAY_FUNCS)[name]
-        fns = [_fn(it) for it in items]
-        if len(fns) == 1:
-            (f,) = fns
-            if items[0][0] == "y":
-                i = items[0][1]
-                return ("f", lambda Y, U: func(Y[i]))
-            if items[0][0] == "u":
-                i = items[0][1]
-                return ("f", lambda Y, U: func(U[i]))
-            return ("f", lambda Y, U: func(f(Y, U)))
-        if len(fns) == 2:
-            f, g = fns
-            return ("f", lambda Y, U: func(f(Y, U), g(Y, U)))
-        return ("f", lambda Y, U: func(*[h(Y, U) for h in fns]))
-    raise AssertionError(f"unknown node {node!r}")  # pragma: no cover
+    # call
+    name = node[1]
+    if all(it[0] == "c" for it in items):
+        vals = [_const(it[1]) for it in items]
+        return ("c", _fold(lambda Y, U: _ARRAY_FUNCS[name](*vals)))
+    func = (_SCALAR_FUNCS if scalar else _ARRAY_FUNCS)[name]
+    fns = [_fn(it) for it in items]
+    if len(fns) == 1:
+        (f,) = fns
+        if items[0][0] == "y":
+            i = items[0][1]
+            return ("f", lambda Y, U: func(Y[i]))
+        if items[0][0] == "u":
+            i = items[0][1]
+            return ("f", lambda Y, U: func(U[i]))
+        return ("f", lambda Y, U: func(f(Y, U)))
+    if len(fns) == 2:
+        f, g = fns
+        return ("f", lambda Y, U: func(f(Y, U), g(Y, U)))
+    return ("f", lambda Y, U: func(*[h(Y, U) for h in fns]))
 
 
-def _collect(node: tuple, ys: set[int], us: set[int]) -> None:
-    kind = node[0]
-    if kind == "y":
-        ys.add(node[1])
-    elif kind == "u":
-        us.add(node[1])
-    elif kind == "neg":
-        _collect(node[1], ys, us)
-    elif kind == "bin":
-        _collect(node[2], ys, us)
-        _collect(node[3], ys, us)
-    elif kind == "call":
-        for a in node[2]:
-            _collect(a, ys, us)
+def _compile(tree: Tree, scalar: bool, lags: tuple[set[int], set[int]] | None = None) -> tuple:
+    """Compile iteratively (explicit stack) into a compiled item; depth-checked.
+
+    With ``lags``, the lags of y and u samples are added to those two sets.
+    """
+    stack: list[tuple[Tree, tuple | None, list[str] | None]] = [(tree, None, None)]
+    pop, push = stack.pop, stack.append
+    out: list[tuple] = []  # compiled items
+    depths: list[int] = []  # closure nesting of each item
+    while stack:
+        node, kids, ops = pop()
+        if kids is None:
+            kind = node[0] if type(node) is tuple and node else None
+            if kind == "num" and len(node) == 2:
+                out.append(("c", node[1]))
+                depths.append(0)
+                continue
+            if (kind == "y" or kind == "u") and len(node) == 2:
+                lag = node[1]
+                if type(lag) is not int or lag < 0:
+                    raise ExprError(f"lag of {node!r} must be an integer >= 0")
+                if lags is not None:
+                    lags[kind == "u"].add(lag)
+                out.append(node)
+                depths.append(0)
+                continue
+            kids, ops = _expand(node)
+            push((node, kids, ops))
+            for kid in reversed(kids):
+                push((kid, None, None))
+            continue
+        n = len(kids)
+        items = out[-n:]
+        del out[-n:]
+        depth = 1 + max(depths[-n:])
+        del depths[-n:]
+        if depth > _MAX_EVAL_DEPTH:
+            raise ExprError(
+                f"expression tree nests {depth} levels deep, more than {_MAX_EVAL_DEPTH} (evaluation "
+                "would need a deep Python stack)"
+            )
+        item = _build(node, ops, items, scalar)
+        out.append(item)
+        depths.append(depth if item[0] == "f" else 0)
+    return out[0]
+
+
+def compile_tree(tree: Tree, *, array: bool = True) -> Fn:
+    """Compile a tree (e.g. from :func:`substitute_literals`) into an evaluator ``f(Y, U)``.
+
+    Parameters
+    ----------
+    tree : tuple
+        A tree in the format of :attr:`Expr.tree`; literals may be floats or, in array mode,
+        arrays of shape (N,) (one value per run).
+    array : bool, default True
+        True: numpy semantics for (L, N) histories (``Y[i]`` of shape (N,)), the same code as
+        :attr:`Expr.array`; a signal-free tree returns a float or an (N,) array, broadcast it
+        yourself.  False: the float-only evaluator of :attr:`Expr.scalar` (literals must be
+        floats; may raise ``ValueError``/``ZeroDivisionError``/``OverflowError``).
+
+    Returns
+    -------
+    callable
+        ``f(Y, U)`` with ``Y[i] = y_(k-i)``, ``U[j] = u_(k-j)``.
+
+    Raises
+    ------
+    ExprError
+        If ``tree`` is not in the tree format, or nests too deeply to evaluate (trees from
+        :func:`parse` never do).
+    """
+    return _fn(_compile(tree, scalar=not array))
 
 
 # --------------------------------------------------------------------------------------------
@@ -667,6 +1186,20 @@ def _collect(node: tuple, ys: set[int], us: set[int]) -> None:
 
 _ndarray = np.ndarray
 _SCALAR_FAILURES = (TypeError, ValueError, OverflowError, ZeroDivisionError)
+
+
+def _key(tree: Tree) -> tuple:
+    """A flat, hashable description of ``tree`` (post-order; equal iff the trees are equal)."""
+    out: list[tuple] = []
+    for node in walk(tree):
+        kind = node[0]
+        if kind in _LEAVES:
+            out.append(node)
+        elif kind == "call":
+            out.append((kind, node[1], len(node[2])))
+        else:
+            out.append((kind, node[1] if kind == "bin" else None))
+    return tuple(out)
 
 
 class Expr:
@@ -688,25 +1221,33 @@ class Expr:
     ``expr(Y, U)`` evaluates with ``Y[i] = y_{k-i}``, ``U[j] = u_{k-j}`` (``docs/architecture.md``).
     Sequences of numbers give a ``float``; numpy arrays of shape ``(L, N)`` (first axis = lag)
     give an array of shape ``(N,)``; 1-D numpy arrays give a ``float``.
-    Expressions pickle by their text.
+    Expressions pickle by their text; equality and hashing compare trees.
     """
 
-    __slots__ = ("text", "y_lags", "u_lags", "constant", "value", "_scalar", "_array", "_tree")
+    __slots__ = ("text", "y_lags", "u_lags", "constant", "value", "_scalar", "_array", "_tree", "_k")
 
-    def __init__(self, text: str, tree: tuple) -> None:
+    def __init__(self, text: str, tree: Tree) -> None:
         ys: set[int] = set()
         us: set[int] = set()
-        _collect(tree, ys, us)
+        s = _compile(tree, scalar=True, lags=(ys, us))
+        a = _compile(tree, scalar=False)
         self.text = text
         self._tree = tree
+        self._k: tuple | None = None
         self.y_lags: tuple[int, ...] = tuple(sorted(ys))
         self.u_lags: tuple[int, ...] = tuple(sorted(us))
         self.constant: bool = not ys and not us
-        s = _compile(tree, scalar=True)
-        a = _compile(tree, scalar=False)
         self.value: float | None = float(s[1]) if s[0] == "c" else None
         self._scalar: Fn = _fn(s)
         self._array: Fn = _fn(a)
+
+    @property
+    def tree(self) -> Tree:
+        """The parse tree (nested tuples; the format of the module docstring, a stable contract).
+
+        Walk it with :func:`walk`/:func:`emit` rather than recursion: sums are left-deep.
+        """
+        return self._tree
 
     @property
     def scalar(self) -> Fn:
@@ -768,6 +1309,11 @@ class Expr:
             f"(Y[i] = y_(k-i)); got {_len(Y)} y and {_len(U)} u samples"
         )
 
+    def _flat(self) -> tuple:
+        if self._k is None:
+            self._k = _key(self._tree)
+        return self._k
+
     def __repr__(self) -> str:
         return f"Expr({self.text!r})"
 
@@ -776,11 +1322,11 @@ class Expr:
 
     def __eq__(self, other: object) -> bool:
         if isinstance(other, Expr):
-            return self._tree == other._tree
+            return self._flat() == other._flat()
         return NotImplemented
 
     def __hash__(self) -> int:
-        return hash(self._tree)
+        return hash(self._flat())
 
     def __reduce__(self) -> tuple:
         return (parse, (self.text,))
@@ -794,7 +1340,8 @@ def parse(text: str) -> Expr:
     text : str
         An expression in the whitelist grammar of this module, e.g.
         ``"1e-5*y[k-3]**2 - 0.00135*y[k-3] - 0.995"`` (Eq. 37 of the paper) or
-        ``"0.0675*u[k-3] - 0.0564*u[k-2] + 0.2836"`` (Eq. 42).
+        ``"0.0675*u[k-3] - 0.0564*u[k-2] + 0.2836"`` (Eq. 42).  ASCII only, at most
+        :data:`MAX_LENGTH` characters.
 
     Returns
     -------
@@ -804,7 +1351,9 @@ def parse(text: str) -> Expr:
     Raises
     ------
     ExprError
-        If the text is not in the grammar; the message names the token and its 1-based column.
+        For any text outside the grammar or the limits (:data:`MAX_LENGTH`, :data:`MAX_DEPTH`,
+        :data:`MAX_TERMS`, :data:`MAX_LAG`); the message names the token, its 1-based column
+        and, for a limit, its name and value.
     TypeError
         If ``text`` is not a string.
     """
@@ -812,5 +1361,22 @@ def parse(text: str) -> Expr:
         return text
     if not isinstance(text, str):
         raise TypeError(f"expression must be a string, got {type(text).__name__}")
+    if len(text) > MAX_LENGTH:
+        raise ExprError(
+            f"expression is {len(text)} characters long, more than MAX_LENGTH = {MAX_LENGTH}",
+            text,
+            hint="simplify the expression",
+        )
+    bad = _NON_ASCII.search(text)
+    if bad is not None:
+        c = bad.group()
+        name = unicodedata.name(c, "unnamed")
+        raise ExprError(
+            f"non-ASCII character {c!r} (U+{ord(c):04X} {name}) is not allowed",
+            text,
+            c,
+            bad.start() + 1,
+            "expressions are ASCII only: digits 0-9, '**' for powers, plain letters",
+        )
     tree = _Parser(text).parse()
     return Expr(text, tree)
