@@ -66,7 +66,6 @@ import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from functools import reduce
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +73,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pidplus.model._model import SDPModel
+from pidplus.model.expr import compile_tree, constant_term, literals, substitute_literals, to_text
 from pidplus.sim._simulation import SimResult, metrics, setpoint_changes, simulate, simulate_batch
 
 __all__ = [
@@ -102,125 +102,6 @@ FloatArray = NDArray[np.float64]
 
 class RangeError(ValueError):
     """A range or covariance specification that cannot be used (the message says why)."""
-
-
-# ---------------------------------------------------------------------------------------------
-# expression trees (pidplus.model.expr) with replaceable literals
-# ---------------------------------------------------------------------------------------------
-def _tree(param: Any) -> tuple | None:
-    expr = getattr(param, "expr", None)
-    return None if expr is None else expr._tree
-
-
-def _literals(node: tuple, out: list[float] | None = None) -> list[float]:
-    """Numeric literals of a tree in text (left-to-right) order."""
-    out = [] if out is None else out
-    kind = node[0]
-    if kind == "num":
-        out.append(float(node[1]))
-    elif kind == "neg":
-        _literals(node[1], out)
-    elif kind == "bin":
-        _literals(node[2], out)
-        _literals(node[3], out)
-    elif kind == "call":
-        for a in node[2]:
-            _literals(a, out)
-    return out
-
-
-def _has_signal(node: tuple) -> bool:
-    kind = node[0]
-    if kind in ("y", "u"):
-        return True
-    if kind == "neg":
-        return _has_signal(node[1])
-    if kind == "bin":
-        return _has_signal(node[2]) or _has_signal(node[3])
-    if kind == "call":
-        return any(_has_signal(a) for a in node[2])
-    return False
-
-
-_FUNCS: dict[str, Callable[..., Any]] = {
-    "sqrt": np.sqrt, "exp": np.exp, "log": np.log, "abs": np.abs, "tanh": np.tanh,
-    "min": lambda *a: reduce(np.minimum, a), "max": lambda *a: reduce(np.maximum, a),
-    "clip": lambda x, lo, hi: np.minimum(np.maximum(x, lo), hi),
-}
-_OPS: dict[str, Callable[[Any, Any], Any]] = {
-    "+": np.add, "-": np.subtract, "*": np.multiply, "/": np.divide, "**": np.power,
-}
-
-
-def _compile(node: tuple, values: Sequence[Any], counter: list[int]) -> Callable[[Any, Any], Any]:
-    """Closure f(Y, U) evaluating ``node`` with its i-th literal replaced by ``values[i]``."""
-    kind = node[0]
-    if kind == "num":
-        v = values[counter[0]]
-        counter[0] += 1
-        return lambda Y, U: v
-    if kind == "y":
-        i = node[1]
-        return lambda Y, U: Y[i]
-    if kind == "u":
-        j = node[1]
-        return lambda Y, U: U[j]
-    if kind == "neg":
-        f = _compile(node[1], values, counter)
-        return lambda Y, U: np.negative(f(Y, U))
-    if kind == "bin":
-        op = _OPS[node[1]]
-        fl = _compile(node[2], values, counter)
-        fr = _compile(node[3], values, counter)
-        return lambda Y, U: op(fl(Y, U), fr(Y, U))
-    if kind == "call":
-        fn = _FUNCS[node[1]]
-        args = [_compile(a, values, counter) for a in node[2]]
-        return lambda Y, U: fn(*[a(Y, U) for a in args])
-    raise AssertionError(f"unknown expression node {node!r}")  # pragma: no cover
-
-
-def _intercept(node: tuple) -> float | None:
-    """Sum of the signal-free terms of the top-level sum (None if there is none)."""
-    terms: list[tuple[float, tuple]] = []
-
-    def flat(n: tuple, sign: float) -> None:
-        if n[0] == "bin" and n[1] in ("+", "-"):
-            flat(n[2], sign)
-            flat(n[3], sign if n[1] == "+" else -sign)
-        elif n[0] == "neg":
-            flat(n[1], -sign)
-        else:
-            terms.append((sign, n))
-
-    flat(node, 1.0)
-    consts = [(s, n) for s, n in terms if not _has_signal(n)]
-    if not consts:
-        return None
-    total = 0.0
-    for s, n in consts:
-        lits = _literals(n)
-        total += s * float(_compile(n, lits, [0])(None, None))
-    return total
-
-
-def _text(node: tuple, values: Sequence[Any], counter: list[int]) -> str:
-    """Expression text of ``node`` with literals from ``values`` (floats)."""
-    kind = node[0]
-    if kind == "num":
-        v = float(values[counter[0]])
-        counter[0] += 1
-        return repr(v) if v >= 0 else f"({v!r})"
-    if kind in ("y", "u"):
-        return f"{kind}[k-{node[1]}]" if node[1] else f"{kind}[k]"
-    if kind == "neg":
-        return f"(-{_text(node[1], values, counter)})"
-    if kind == "bin":
-        left = _text(node[2], values, counter)
-        right = _text(node[3], values, counter)
-        return f"({left} {node[1]} {right})"
-    args = ", ".join(_text(a, values, counter) for a in node[2])
-    return f"{node[1]}({args})"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -382,14 +263,14 @@ def _check_range(r: Range, model: SDPModel, params: Mapping[str, Any] | None) ->
     p = _param(model, r.param, params)
     if p.kind == "callable":
         raise RangeError(f"{r.param} is a Python callable: only numbers and expressions can be perturbed")
-    tree = _tree(p) if not p.constant else None
+    tree = p.expr.tree if p.expr is not None and not p.constant else None
     if r.coef is not None:
         if tree is None:
             raise RangeError(f"{r.key}: {r.param} = {p.text()} is a constant; perturb it as {r.param}=...")
-        n = len(_literals(tree))
+        n = len(literals(tree))
         if r.coef >= n:
             raise RangeError(f"{r.key}: {r.param} = {p.text()!r} has {n} numeric literal(s) (c0..c{n - 1})")
-    elif tree is not None and r.mode == "uniform" and _intercept(tree) is None:
+    elif tree is not None and r.mode == "uniform" and constant_term(tree) is None:
         raise RangeError(
             f"{r.param} = {p.text()!r} has no constant term to draw from {r.lo:g}:{r.hi:g}; use ±x% (scales "
             f"the expression), ±x (shifts it) or a literal range such as {r.param}.c0=..."
@@ -643,11 +524,11 @@ class Perturbation:
             if r.mode != "uniform":
                 cols[r.key] = np.zeros(n)
             elif r.coef is not None:
-                cols[r.key] = np.full(n, _literals(_tree(p))[r.coef])
+                cols[r.key] = np.full(n, literals(p.expr.tree)[r.coef])
             elif p.constant:
                 cols[r.key] = np.full(n, float(p.value))
             else:
-                cols[r.key] = np.full(n, _intercept(_tree(p)))
+                cols[r.key] = np.full(n, constant_term(p.expr.tree))
         return cols
 
     def _recipes(self, cols: Mapping[str, FloatArray]) -> dict[str, dict[str, Any]]:
@@ -685,7 +566,7 @@ class Perturbation:
             x = np.asarray(cols[r.key], float)
             e = entry(r.param)
             if r.coef is not None:
-                nominal = _literals(_tree(p))[r.coef]
+                nominal = literals(p.expr.tree)[r.coef]
                 if r.mode == "uniform":
                     e["lits"][r.coef] = x
                 else:
@@ -698,7 +579,7 @@ class Perturbation:
                 else:
                     add(e, "shift", x, "+")
             elif r.mode == "uniform":
-                add(e, "shift", x - _intercept(_tree(p)), "+")
+                add(e, "shift", x - constant_term(p.expr.tree), "+")
             else:
                 add(e, "shift", x, "+")
         return rec
@@ -728,7 +609,7 @@ class Perturbation:
         for r in self.ranges:
             p = _param(self.model, r.param)
             if r.coef is not None:
-                lit = _literals(_tree(p))[r.coef]
+                lit = literals(p.expr.tree)[r.coef]
                 lines.append(f"{r.text()}: literal c{r.coef} = {lit:g} of {r.param} = {p.text()!r}")
             elif r.mode == "rel":
                 lines.append(f"{r.text()}: {r.param} = {p.text()} scaled by 1 + U({r.lo:+.3g}, {r.hi:+.3g})")
@@ -737,7 +618,7 @@ class Perturbation:
                        else f"+ U({r.lo:g}, {r.hi:g})")
                 lines.append(f"{r.text()}: {r.param} = {p.text()} {how}")
             elif r.mode == "uniform":
-                c0 = _intercept(_tree(p))
+                c0 = constant_term(p.expr.tree)
                 lines.append(f"{r.text()}: constant term {c0:g} of {r.param} = {p.text()!r} drawn uniformly "
                              f"from [{r.lo:g}, {r.hi:g}] (expression shifted)")
             else:
@@ -791,9 +672,9 @@ class PerturbedPlant:
             v = np.broadcast_to(np.asarray(v, float), (self.n_runs,)).copy()
             return lambda Y, U: v
         if rec.get("lits"):
-            nominal = _literals(_tree(p))
+            nominal = literals(p.expr.tree)
             values = [rec["lits"].get(i, x) for i, x in enumerate(nominal)]
-            base = _compile(_tree(p), values, [0])
+            base = compile_tree(substitute_literals(p.expr.tree, values))
         else:
             base = p.fn
         if shift is None and scale is None:
@@ -831,10 +712,10 @@ class PerturbedPlant:
                     v = v * scale
                 return v
             if rec.get("lits"):
-                nominal = _literals(_tree(p))
+                nominal = literals(p.expr.tree)
                 vals = [float(np.asarray(rec["lits"][j])[i]) if j in rec["lits"] else x
                         for j, x in enumerate(nominal)]
-                text = _text(_tree(p), vals, [0])
+                text = f"({to_text(substitute_literals(p.expr.tree, vals))})"
             else:
                 text = f"({p.expr.text})"
             if shift is not None:
