@@ -759,15 +759,15 @@ class SDPModel:
             raise TypeError(f"{source}: expected a mapping, got {type(data).__name__}")
         for req in ("model", "parameters"):
             if req not in data:
-                raise ValueError(f"{source}: missing the [{req}] table")
+                raise ModelError(f"{source}: missing the [{req}] table")
             if not isinstance(data[req], Mapping):
-                raise ValueError(f"{source}: [{req}] must be a table")
+                raise ModelError(f"{source}: [{req}] must be a table")
         meta: dict[str, Any] = {}
         for key, value in data.items():
             if key in ("model", "parameters"):
                 continue
             if not isinstance(value, Mapping):
-                raise ValueError(
+                raise ModelError(
                     f"{source}: unknown top-level key {key!r}; model settings go in [model], parameters in "
                     "[parameters], free-form data in a table such as [identification]"
                 )
@@ -777,7 +777,7 @@ class SDPModel:
         allowed = ("name", "delay", "dt", "lags")
         unknown = [k for k in mdl if k not in allowed]
         if unknown:
-            raise ValueError(
+            raise ModelError(
                 f"{source}: unknown key(s) {', '.join(map(repr, unknown))} in [model]; allowed: "
                 + ", ".join(allowed)
             )
@@ -789,7 +789,7 @@ class SDPModel:
             if key == "offset":
                 target = None
             elif mt is None:
-                raise ValueError(
+                raise ModelError(
                     f"{source}: unknown key {key!r} in [parameters]; expected a1..an, b<delay>..b<delay+m-1> "
                     "and optionally offset"
                 )
@@ -801,50 +801,51 @@ class SDPModel:
                         "order); use a delay and orders of at most MAX_ORDER"
                     )
             if isinstance(value, bool) or not isinstance(value, int | float | str):
-                raise ValueError(
-                    f"{source}: parameter {key} must be a number or an expression string, got {value!r}"
+                raise ModelError(
+                    f"{source}: parameter {key} must be a number or an expression string, "
+                    f"got {repr(value)[:60]}"
                 )
             if target is None:
                 offset = value
             else:
                 target[int(mt.group(2))] = value  # type: ignore[union-attr]
         if not a_idx:
-            raise ValueError(f"{source}: [parameters] has no a1 (the model needs n >= 1)")
+            raise ModelError(f"{source}: [parameters] has no a1 (the model needs n >= 1)")
         if not b_idx:
-            raise ValueError(f"{source}: [parameters] has no b parameter (the model needs m >= 1)")
+            raise ModelError(f"{source}: [parameters] has no b parameter (the model needs m >= 1)")
         n = max(a_idx)
         gaps = [f"a{i}" for i in range(1, n + 1) if i not in a_idx]
         if gaps:
-            raise ValueError(
+            raise ModelError(
                 f"{source}: a-parameters must be contiguous a1..a{n}; missing {', '.join(gaps)}"
                 " (write 0.0 for a zero coefficient)"
             )
         first, last = min(b_idx), max(b_idx)
         gaps = [f"b{j}" for j in range(first, last + 1) if j not in b_idx]
         if gaps:
-            raise ValueError(
+            raise ModelError(
                 f"{source}: b-parameters must be contiguous b{first}..b{last}; missing {', '.join(gaps)}"
                 " (write 0.0 for a zero coefficient)"
             )
         delay = mdl.get("delay", first)
         if isinstance(delay, bool) or not isinstance(delay, int):
-            raise ValueError(f"{source}: [model] delay must be an integer, got {delay!r}")
+            raise ModelError(f"{source}: [model] delay must be an integer, got {delay!r}")
         if delay != first:
-            raise ValueError(
+            raise ModelError(
                 f"{source}: [model] delay = {delay} but the first input parameter is b{first} "
                 f"(delay {first}); the b names must start at b<delay>"
             )
         dt = mdl.get("dt", 1.0)
         if isinstance(dt, bool) or not isinstance(dt, int | float):
-            raise ValueError(f"{source}: [model] dt must be a number, got {dt!r}")
+            raise ModelError(f"{source}: [model] dt must be a number, got {dt!r}")
         name = mdl.get("name")
         if name is not None and not isinstance(name, str):
-            raise ValueError(f"{source}: [model] name must be a string, got {name!r}")
+            raise ModelError(f"{source}: [model] name must be a string, got {name!r}")
         lags = mdl.get("lags")
         if lags is not None and (
             not isinstance(lags, list) or len(lags) != 2 or not all(type(v) is int for v in lags)
         ):
-            raise ValueError(f"{source}: [model] lags must be a list of two integers [ly, lu], got {lags!r}")
+            raise ModelError(f"{source}: [model] lags must be a list of two integers [ly, lu], got {lags!r}")
         try:
             return cls(
                 a=[a_idx[i] for i in range(1, n + 1)],

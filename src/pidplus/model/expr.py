@@ -121,11 +121,11 @@ FUNCTIONS: dict[str, tuple[int, int | None]] = {
 }
 
 #: Longest expression text accepted by :func:`parse` (characters).
-MAX_LENGTH = 20_000
+MAX_LENGTH = 50_000
 #: Deepest nesting accepted: each '(', function call, unary sign and '**' is one level.
 MAX_DEPTH = 32
 #: Most operands (numbers and y/u samples) in one expression.
-MAX_TERMS = 2_000
+MAX_TERMS = 5_000
 #: Largest lag i of ``y[k-i]``/``u[k-j]`` (samples); :class:`~pidplus.model.SDPModel` bounds its
 #: delay, orders and ``lags`` by the same number before allocating any history.
 MAX_LAG = 10_000
@@ -134,6 +134,11 @@ MAX_LAG = 10_000
 PRECEDENCE: dict[str, int] = {"+": 1, "-": 1, "*": 2, "/": 2, "neg": 3, "**": 4, "atom": 5}
 
 _SIGNALS = ("y", "u")
+
+
+def _clip(token: str) -> str:
+    """A token for a message: long ones are cut (a message stays one short line)."""
+    return token if len(token) <= 24 else token[:20] + "..."
 
 
 def _excerpt(text: str, column: int | None) -> str:
@@ -301,10 +306,10 @@ class _Parser:
             hint = "use '**' for powers, e.g. y[k-1]**2" if tok.text == "^" else None
             return self.error(_BAD_CHARS.get(tok.text, f"unexpected character {tok.text!r}"), tok, hint)
         if tok.kind == "badnum":
-            return self.error(f"malformed number {tok.text!r}", tok)
+            return self.error(f"malformed number {_clip(tok.text)!r}", tok)
         if tok.text in _BAD_OPERATOR_REASON:
             return self.error(_BAD_OPERATOR_REASON[tok.text], tok)
-        reason = f"unexpected {tok.text!r}"
+        reason = f"unexpected {_clip(tok.text)!r}"
         if expected:
             reason += f" (expected {expected})"
         return self.error(reason, tok)
@@ -386,7 +391,7 @@ class _Parser:
             self.operand(t)
             value = float(t.text)
             if not math.isfinite(value):
-                raise self.error(f"number {t.text!r} is not finite", t)
+                raise self.error(f"number {_clip(t.text)!r} is not finite", t)
             return ("num", value)
         if t.kind == "op" and t.text == "(":
             self.advance()
@@ -411,7 +416,7 @@ class _Parser:
         nxt = self.tok
         if name not in _SIGNALS and name not in FUNCTIONS and name != "k":
             raise self.error(
-                f"unknown name {name!r}",
+                f"unknown name {_clip(name)!r}",
                 t,
                 f"allowed are y[k-i], u[k-j], numbers and the functions {', '.join(FUNCTIONS)}",
             )
@@ -441,8 +446,8 @@ class _Parser:
         if not (t.kind == "name" and t.text == "k"):
             if t.kind == "num":
                 raise self.error(
-                    f"absolute index {signal}[{t.text}] is not allowed; "
-                    f"use a lag relative to k, e.g. {signal}[k-{t.text}]",
+                    f"absolute index {signal}[{_clip(t.text)}] is not allowed; "
+                    f"use a lag relative to k, e.g. {signal}[k-{_clip(t.text)}]",
                     t,
                 )
             raise self.unexpected(t, f"'k' in the lag subscript, e.g. {signal}[k-1]")
@@ -455,13 +460,13 @@ class _Parser:
             if num.kind != "num":
                 raise self.unexpected(num, "an integer lag, e.g. k-1")
             if not num.text.isdigit():
-                raise self.error(f"non-integer lag {num.text!r}", num)
+                raise self.error(f"non-integer lag {_clip(num.text)!r}", num)
             # compare the digits before int(): a 5000-digit lag must not reach int() (Python's
             # int-string limit) nor anything that allocates a history of that length
             digits = num.text.lstrip("0") or "0"
             if len(digits) > len(str(MAX_LAG)) or int(digits) > MAX_LAG:
                 raise self.error(
-                    f"lag {num.text} is larger than MAX_LAG = {MAX_LAG} samples",
+                    f"lag {_clip(num.text)} is larger than MAX_LAG = {MAX_LAG} samples",
                     num,
                     "SDP models use short histories; use a lag of at most MAX_LAG",
                 )
@@ -494,7 +499,7 @@ class _Parser:
             while True:
                 if self.tok.kind == "name" and self.toks[self.pos + 1].text == "=":
                     raise self.error(
-                        f"keyword argument {self.tok.text + '='!r} is not allowed", self.tok
+                        f"keyword argument {_clip(self.tok.text) + '='!r} is not allowed", self.tok
                     )
                 args.append(self.expr())
                 t = self.tok
