@@ -806,7 +806,7 @@ def to_text(tree: Tree) -> str:
         tree,
         num=_num_text,
         var=lambda s, i: f"{s}[k-{i}]" if i else f"{s}[k]",
-        neg=lambda x: "-" + x if not x.startswith("-") else "-(" + x + ")",
+        neg=lambda x: "-" + x if not x.startswith("-") else "- " + x,  # no extra nesting level
         binop=lambda op, a, b: f"{a}{op}{b}" if op == "**" else f"{a} {op} {b}",
         call=lambda f, a: f"{f}({', '.join(a)})",
         group=lambda s: f"({s})",
@@ -1250,7 +1250,9 @@ class Expr:
     def tree(self) -> Tree:
         """The parse tree (nested tuples; the format of the module docstring, a stable contract).
 
-        Walk it with :func:`walk`/:func:`emit` rather than recursion: sums are left-deep.
+        Walk it with :func:`walk`/:func:`emit` rather than recursion: sums are left-deep, so
+        even ``tree == other.tree`` may hit Python's recursion limit for a sum of ~1 000 terms
+        (compare :class:`Expr` objects instead: their equality is iterative).
         """
         return self._tree
 
