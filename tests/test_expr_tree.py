@@ -50,7 +50,9 @@ def _extend(children):
         st.tuples(st.just("bin"), st.sampled_from(["+", "-", "*", "/", "**"]), children, children),
         st.tuples(st.just("call"), unary, st.tuples(children)),
         st.tuples(
-            st.just("call"), st.sampled_from(["min", "max"]), st.lists(children, min_size=2, max_size=3).map(tuple)
+            st.just("call"),
+            st.sampled_from(["min", "max"]),
+            st.lists(children, min_size=2, max_size=3).map(tuple),
         ),
         st.tuples(st.just("call"), st.just("clip"), st.tuples(children, children, children)),
     )
