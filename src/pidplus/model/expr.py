@@ -1339,7 +1339,7 @@ class Expr:
         return (parse, (self.text,))
 
 
-def parse(text: str) -> Expr:
+def parse(text: str | Expr) -> Expr:
     """Parse and compile a parameter expression.
 
     Parameters
