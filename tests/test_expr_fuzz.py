@@ -33,7 +33,7 @@ def _check(text: str) -> None:
         e = parse(text)
     except ExprError as err:
         assert isinstance(err, ValueError)
-        assert err.column is None or 1 <= err.column <= len(text) + 1
+        assert err.column is not None and 1 <= err.column <= len(text) + 1
         assert "\n" not in str(err)
         return
     assert isinstance(e, Expr)

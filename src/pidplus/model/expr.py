@@ -342,7 +342,7 @@ class _Parser:
     # grammar -----------------------------------------------------------------------------
     def parse(self) -> tuple:
         if self.tok.kind == "end":
-            raise ExprError("empty expression", self.text)
+            raise ExprError("empty expression", self.text, "", 1, "write a number or y[k-i], u[k-j]")
         node = self.expr()
         t = self.tok
         if t.kind != "end":
@@ -1372,7 +1372,9 @@ def parse(text: str | Expr) -> Expr:
         raise ExprError(
             f"expression is {len(text)} characters long, more than MAX_LENGTH = {MAX_LENGTH}",
             text,
-            hint="simplify the expression",
+            text[MAX_LENGTH],
+            MAX_LENGTH + 1,
+            "simplify the expression",
         )
     bad = _NON_ASCII.search(text)
     if bad is not None:
