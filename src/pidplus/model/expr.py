@@ -1387,5 +1387,12 @@ def parse(text: str | Expr) -> Expr:
             bad.start() + 1,
             "expressions are ASCII only: digits 0-9, '**' for powers, plain letters",
         )
-    tree = _Parser(text).parse()
+    try:
+        tree = _Parser(text).parse()
+    except RecursionError:  # pragma: no cover - MAX_DEPTH keeps the descent ~200 frames deep
+        # only reachable when the caller itself is already near Python's recursion limit
+        raise ExprError(
+            "not enough Python stack left to parse this expression", text, "", 1,
+            "call parse() from a shallower place or raise sys.setrecursionlimit",
+        ) from None
     return Expr(text, tree)
