@@ -1235,7 +1235,6 @@ class Expr:
         ys: set[int] = set()
         us: set[int] = set()
         s = _compile(tree, scalar=True, lags=(ys, us))
-        a = _compile(tree, scalar=False)
         self.text = text
         self._tree = tree
         self._k: tuple | None = None
@@ -1244,7 +1243,8 @@ class Expr:
         self.constant: bool = not ys and not us
         self.value: float | None = float(s[1]) if s[0] == "c" else None
         self._scalar: Fn = _fn(s)
-        self._array: Fn = _fn(a)
+        # the numpy evaluator is compiled on first use (batch runs), halving parse time
+        self._array: Fn | None = _fn(s) if s[0] == "c" else None
 
     @property
     def tree(self) -> Tree:
@@ -1269,6 +1269,8 @@ class Expr:
     def array(self) -> Fn:
         """The compiled numpy evaluator ``f(Y, U)`` for (L, N) arrays, without dispatch or shape
         handling (a signal-free part may come back as a scalar; broadcast it yourself)."""
+        if self._array is None:
+            self._array = _fn(_compile(self._tree, scalar=False))
         return self._array
 
     def __call__(self, Y: Any, U: Any) -> Any:
@@ -1287,7 +1289,7 @@ class Expr:
         Ya = None if Y is None else np.asarray(Y, dtype=float)
         Ua = None if U is None else np.asarray(U, dtype=float)
         try:
-            out = self._array(Ya, Ua)
+            out = self.array(Ya, Ua)
         except (IndexError, TypeError):
             raise self._index_error(Y, U) from None
         shape: tuple[int, ...] = ()
