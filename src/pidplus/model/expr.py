@@ -340,7 +340,7 @@ class _Parser:
         raise self.unexpected(t, what or repr(text))
 
     # grammar -----------------------------------------------------------------------------
-    def parse(self) -> tuple:
+    def parse(self) -> tuple[Any, ...]:
         if self.tok.kind == "end":
             raise ExprError("empty expression", self.text, "", 1, "write a number or y[k-i], u[k-j]")
         node = self.expr()
@@ -351,21 +351,21 @@ class _Parser:
             raise self.unexpected(t, "an operator or the end of the expression")
         return node
 
-    def expr(self) -> tuple:
+    def expr(self) -> tuple[Any, ...]:
         node = self.term()
         while self.tok.kind == "op" and self.tok.text in ("+", "-"):
             op = self.advance().text
             node = ("bin", op, node, self.term())
         return node
 
-    def term(self) -> tuple:
+    def term(self) -> tuple[Any, ...]:
         node = self.unary()
         while self.tok.kind == "op" and self.tok.text in ("*", "/"):
             op = self.advance().text
             node = ("bin", op, node, self.unary())
         return node
 
-    def unary(self) -> tuple:
+    def unary(self) -> tuple[Any, ...]:
         t = self.tok
         if t.kind == "op" and t.text in ("+", "-"):
             self.advance()
@@ -375,7 +375,7 @@ class _Parser:
             return ("neg", operand) if t.text == "-" else operand
         return self.power()
 
-    def power(self) -> tuple:
+    def power(self) -> tuple[Any, ...]:
         base = self.atom()
         if self.tok.kind == "op" and self.tok.text == "**":
             self.enter(self.advance())
@@ -384,7 +384,7 @@ class _Parser:
             return ("bin", "**", base, exponent)
         return base
 
-    def atom(self) -> tuple:
+    def atom(self) -> tuple[Any, ...]:
         t = self.tok
         if t.kind == "num":
             self.advance()
@@ -410,7 +410,7 @@ class _Parser:
             return self.name()
         raise self.unexpected(t, "a number, y[k-i], u[k-j], a function call or '('")
 
-    def name(self) -> tuple:
+    def name(self) -> tuple[Any, ...]:
         t = self.advance()
         name = t.text
         nxt = self.tok
@@ -440,7 +440,7 @@ class _Parser:
             return node
         raise self.error("'k' may only appear inside a lag subscript such as y[k-1]", t)
 
-    def lag(self, signal: str) -> tuple:
+    def lag(self, signal: str) -> tuple[Any, ...]:
         self.advance()  # '['
         t = self.tok
         if not (t.kind == "name" and t.text == "k"):
@@ -489,10 +489,10 @@ class _Parser:
         self.advance()
         return (signal, lag)
 
-    def call(self, name_tok: _Tok) -> tuple:
+    def call(self, name_tok: _Tok) -> tuple[Any, ...]:
         name = name_tok.text
         open_tok = self.advance()  # '('
-        args: list[tuple] = []
+        args: list[tuple[Any, ...]] = []
         if self.tok.kind == "op" and self.tok.text == ")":
             self.advance()
         else:
@@ -532,10 +532,12 @@ class _Parser:
 # --------------------------------------------------------------------------------------------
 
 _LEAVES = ("num", "y", "u")
-Tree = tuple
+#: a parse tree (the format of the module docstring)
+Tree = tuple[Any, ...]
+_Item = tuple[Any, ...]  # a compiled item
 
 
-def _kids(node: Any) -> tuple:
+def _kids(node: Any) -> tuple[Any, ...]:
     """The sub-trees of ``node`` in text order; ExprError for something that is not a node."""
     try:
         kind = node[0]
@@ -895,7 +897,7 @@ _ARRAY_FUNCS: dict[str, Callable[..., Any]] = {
 # compiled item: ("c", value) constant | ("y", lag) | ("u", lag) | ("f", closure)
 
 
-def _fn(item: tuple) -> Fn:
+def _fn(item: tuple[Any, ...]) -> Fn:
     kind, v = item
     if kind == "c":
         return lambda Y, U: v
@@ -906,7 +908,7 @@ def _fn(item: tuple) -> Fn:
     return v  # type: ignore[no-any-return]
 
 
-def _binary(op: str, L: tuple, R: tuple, scalar: bool) -> Fn:  # noqa: C901 - a dispatch table
+def _binary(op: str, L: tuple[Any, ...], R: tuple[Any, ...], scalar: bool) -> Fn:  # noqa: C901 - a dispatch table
     lk, lv = L
     rk, rv = R
     if op == "**":
@@ -1026,7 +1028,7 @@ def _fold(fn: Fn) -> Any:
     return float(r) if np.ndim(r) == 0 else np.asarray(r, dtype=float)
 
 
-def _expand(node: Tree) -> tuple[tuple, list[str] | None]:
+def _expand(node: Tree) -> tuple[tuple[Any, ...], list[str] | None]:
     """Children to compile, and the operators of an n-ary chain (None: an ordinary node)."""
     kind = node[0]
     if kind != "bin" or node[1] == "**":
@@ -1056,7 +1058,7 @@ def _expand(node: Tree) -> tuple[tuple, list[str] | None]:
     return tuple(rights), ops
 
 
-def _build(node: Tree, ops: list[str] | None, items: list[tuple], scalar: bool) -> tuple:
+def _build(node: Tree, ops: list[str] | None, items: list[tuple[Any, ...]], scalar: bool) -> tuple[Any, ...]:
     kind = node[0]
     if ops is not None:  # n-ary chain; fold the constant prefix first (left to right)
         additive = node[1] in _ADD
@@ -1110,14 +1112,14 @@ def _build(node: Tree, ops: list[str] | None, items: list[tuple], scalar: bool) 
     return ("f", lambda Y, U: func(*[h(Y, U) for h in fns]))
 
 
-def _compile(tree: Tree, scalar: bool, lags: tuple[set[int], set[int]] | None = None) -> tuple:
+def _compile(tree: Tree, scalar: bool, lags: tuple[set[int], set[int]] | None = None) -> tuple[Any, ...]:
     """Compile iteratively (explicit stack) into a compiled item; depth-checked.
 
     With ``lags``, the lags of y and u samples are added to those two sets.
     """
-    stack: list[tuple[Tree, tuple | None, list[str] | None]] = [(tree, None, None)]
+    stack: list[tuple[Tree, tuple[Any, ...] | None, list[str] | None]] = [(tree, None, None)]
     pop, push = stack.pop, stack.append
-    out: list[tuple] = []  # compiled items
+    out: list[tuple[Any, ...]] = []  # compiled items
     depths: list[int] = []  # closure nesting of each item
     while stack:
         node, kids, ops = pop()
@@ -1193,9 +1195,9 @@ _ndarray = np.ndarray
 _SCALAR_FAILURES = (TypeError, ValueError, OverflowError, ZeroDivisionError)
 
 
-def _key(tree: Tree) -> tuple:
+def _key(tree: Tree) -> tuple[Any, ...]:
     """A flat, hashable description of ``tree`` (post-order; equal iff the trees are equal)."""
-    out: list[tuple] = []
+    out: list[tuple[Any, ...]] = []
     for node in walk(tree):
         kind = node[0]
         if kind in _LEAVES:
@@ -1237,7 +1239,7 @@ class Expr:
         s = _compile(tree, scalar=True, lags=(ys, us))
         self.text = text
         self._tree = tree
-        self._k: tuple | None = None
+        self._k: tuple[Any, ...] | None = None
         self.y_lags: tuple[int, ...] = tuple(sorted(ys))
         self.u_lags: tuple[int, ...] = tuple(sorted(us))
         self.constant: bool = not ys and not us
@@ -1318,7 +1320,7 @@ class Expr:
             f"(Y[i] = y_(k-i)); got {_len(Y)} y and {_len(U)} u samples"
         )
 
-    def _flat(self) -> tuple:
+    def _flat(self) -> tuple[Any, ...]:
         if self._k is None:
             self._k = _key(self._tree)
         return self._k
@@ -1337,7 +1339,7 @@ class Expr:
     def __hash__(self) -> int:
         return hash(self._flat())
 
-    def __reduce__(self) -> tuple:
+    def __reduce__(self) -> tuple[Any, ...]:
         return (parse, (self.text,))
 
 
