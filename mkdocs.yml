@@ -15,6 +15,7 @@ nav:
       - Conventions: conventions.md
       - SRIV identification: identification-sriv.md
       - SDP identification: identification-sdp.md
+      - Parameter expressions: expressions.md
       - Baseline PIDs: baselines.md
       - Evaluation: evaluation.md
       - The bitumen reading: bitumen-reading.md
