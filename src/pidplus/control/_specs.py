@@ -10,8 +10,72 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
-__all__ = ["LQ", "Poles"]
+from pidplus.control._nmss import resolve_form, state_names
+
+__all__ = ["LQ", "Poles", "grouped_weights"]
+
+
+def grouped_weights(
+    n: int, nb: int, form: str | None = None, *, output: float = 1.0, input: float = 1.0,
+    integral: float = 1.0,
+) -> NDArray[np.float64]:
+    """CAPTAIN-style grouped LQ weights as the equivalent full Q of this package's NMSS.
+
+    CAPTAIN's ``pipopt`` weights the PIP state ``[y_k .. y_(k-n+1), u_(k-1) .. u_(k-m+1), z_k]``
+    (Taylor et al.) by groups: the output states share the total weight ``output`` equally
+    (``output / n`` each), the past inputs share ``input`` (``input / (nb - 1)`` each) and the
+    integral-of-error state gets ``integral``.  pidplus's states (Eq. 8) are ``z, e, de,
+    e[k-2]..e[k-(n-1)], u[k-1]..``: for a regulator (constant setpoint) the output lags are
+    ``e_(k-i)`` up to sign, and ``e_(k-1) = e_k - de_k``, so the diagonal weight on the error lags
+    becomes the full block ``T' (output/n) T`` with ``[e_k, e_(k-1), e_(k-2)..] = T x``.  The
+    quadratic cost is then *the same number* as CAPTAIN's for every state trajectory, which is why
+    the gains agree (tests/test_design.py checks the equivalence against a full Q).
+
+    For n = 1 in the restored PID+ form (Eq. 21) the state ``de`` is the filtered difference of
+    Eq. (20), not an output lag: it joins the output group (``output / 2`` on ``e`` and on ``de``);
+    in the PI+ form (Eq. 18) ``e`` carries the whole output weight, as in CAPTAIN.
+
+    Parameters
+    ----------
+    n, nb : int
+        Model orders: a_1..a_n and b_1..b_nb (with the delay's leading zeros).
+    form : {"pid+", "pi+"}, optional
+        NMSS form (n = 1 only).
+    output, input, integral : float
+        Non-negative group weights.
+
+    Returns
+    -------
+    ndarray, shape (N, N)
+        Symmetric positive semi-definite Q in the state order of :func:`state_names`.
+    """
+    for name, v in (("output", output), ("input", input), ("integral", integral)):
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"grouped weight {name}={v} must be finite and >= 0")
+    form = resolve_form(int(n), form)
+    states = state_names(int(n), int(nb), form)
+    N = len(states)
+    Q = np.zeros((N, N))
+    Q[0, 0] = float(integral)
+    i_e = 1
+    if n >= 2:
+        # rows: e_k, e_(k-1), e_(k-2)..e_(k-n+1) in terms of the states e, de, e[k-2]..
+        T = np.zeros((n, N))
+        T[0, i_e] = 1.0
+        T[1, i_e], T[1, i_e + 1] = 1.0, -1.0
+        for i in range(2, n):
+            T[i, states.index(f"e[k-{i}]")] = 1.0
+        Q += T.T @ T * (float(output) / n)
+    elif form == "pid+":
+        Q[1, 1] = Q[2, 2] = float(output) / 2.0
+    else:
+        Q[1, 1] = float(output)
+    iu = [i for i, s in enumerate(states) if s.startswith("u[")]
+    for i in iu:
+        Q[i, i] = float(input) / len(iu)
+    return Q
 
 
 @dataclass(frozen=True)
@@ -47,6 +111,40 @@ class LQ:
     scheduled: bool = True
     max_iter: int = 200
     tol: float = 1e-10
+    #: the group weights an :meth:`LQ.grouped` design was built from (informational; Q holds them)
+    groups: Mapping[str, float] | None = None
+
+    @classmethod
+    def grouped(
+        cls, model: object, *, output: float = 1.0, input: float = 1.0, integral: float = 1.0,
+        R: float = 1.0, form: str | None = None, **kwargs: object,
+    ) -> LQ:
+        """An LQ design from CAPTAIN-style group weights (see :func:`grouped_weights`).
+
+        Parameters
+        ----------
+        model : SDPModel
+            The design model (its orders n, nb fix the NMSS states).
+        output, input, integral : float
+            Total weights of the output-lag, past-input and integral-of-error groups.
+        R : float
+            Input weight (Eq. 26).
+        form : {"pid+", "pi+"}, optional
+            NMSS form for n = 1 (must match the controller's ``form``).
+        **kwargs
+            Other :class:`LQ` fields (``frozen``, ``scheduled``, ``per_sample``...).
+
+        Examples
+        --------
+        >>> import pidplus
+        >>> m = pidplus.SDPModel(a=[-1.2, 0.35], b=[1.0, 0.5], delay=1)
+        >>> LQ.grouped(m, output=2.0, input=1.0, integral=0.1).Q.shape
+        (4, 4)
+        """
+        n, nb = int(model.n), int(model.nb)  # type: ignore[attr-defined]
+        Q = grouped_weights(n, nb, form, output=output, input=input, integral=integral)
+        groups = {"output": float(output), "input": float(input), "integral": float(integral)}
+        return cls(Q=Q, R=R, groups=groups, **kwargs)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.R) and self.R > 0):

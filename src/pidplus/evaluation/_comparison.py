@@ -47,14 +47,17 @@ import pandas as pd
 
 from pidplus.control._gains import named_gains
 from pidplus.control._specs import LQ
-from pidplus.evaluation._report import LINEAR, METRIC_LABELS, METRICS, SDP
+from pidplus.evaluation._plotting import time_axis as _time_axis  # old name kept for _montecarlo
+from pidplus.evaluation._report import LINEAR, METRIC_LABELS, METRICS, SDP, json_clean
 from pidplus.evaluation.baselines import RULES, RelayTestError, relay_test, tune, zn_ultimate
 from pidplus.evaluation.baselines._pid import PID
 from pidplus.evaluation.baselines._tuning import Tuning
 from pidplus.model._model import SDPModel
 from pidplus.runtime._controller import SDPPIDPlus
 from pidplus.sim._simulation import SimResult, simulate
-from pidplus.sim.plants import Demonstrator, bitumen_tank, reeling_machine
+from pidplus.sim.plants import DEMONSTRATORS, Demonstrator, demonstrator
+
+_DEMO_NAMES = {*DEMONSTRATORS, "reeling-machine", "bitumen-tank"}
 
 __all__ = [
     "CONTROLLERS",
@@ -291,7 +294,8 @@ def resolve_target(target: Any, *, reading: str = "corrected") -> Demonstrator:
     Parameters
     ----------
     target : str, Path, Demonstrator or SDPModel
-        ``"reeling"``, ``"bitumen"`` (the paper's demonstrators), a model file written by
+        ``"reeling"``, ``"bitumen"`` (the paper's demonstrators), ``"bitumen-heatup"``,
+        ``"reeling-fullrange"`` (their scenarios where the state dependence matters), a model file written by
         ``pidplus identify`` / :meth:`SDPModel.save`, or a model.  An object with ``to_model()``
         (an identification result) is converted first.
     reading : str
@@ -303,15 +307,14 @@ def resolve_target(target: Any, *, reading: str = "corrected") -> Demonstrator:
     """
     if isinstance(target, Demonstrator):
         return target
-    if isinstance(target, str) and target.lower() in ("reeling", "reeling_machine", "reeling-machine"):
-        return reeling_machine()
-    if isinstance(target, str) and target.lower() in ("bitumen", "bitumen_tank", "bitumen-tank"):
-        return bitumen_tank(reading)
+    if isinstance(target, str) and target.lower().replace("_", "-") in _DEMO_NAMES:
+        return demonstrator(target, reading=reading)
     if isinstance(target, str | Path):
         path = Path(target)
         if not path.exists():
             raise ValueError(
-                f"{target!r} is neither a demonstrator ('reeling', 'bitumen') nor an existing model file"
+                f"{target!r} is neither a demonstrator ({', '.join(DEMONSTRATORS)}) nor an existing "
+                "model file"
             )
         model = SDPModel.load(path)
         return auto_scenario(model, name=model.name or path.stem)
@@ -424,6 +427,8 @@ class TunedPID:
 
 
 def _experiment_point(d: Demonstrator, tune_at: float | None) -> tuple[float, float, float]:
+    if tune_at is None:
+        tune_at = getattr(d, "tune_at", None)
     y_op = 0.5 * (float(np.min(d.r)) + float(np.max(d.r))) if tune_at is None else float(tune_at)
     u_op = steady_state_u(d.plant, y_op, guess=d.u0)
     if not d.u_min <= u_op <= d.u_max:
@@ -637,20 +642,38 @@ class Comparison:
         """The comparison figure as a matplotlib ``Figure`` (outputs with setpoint and band; inputs)."""
         return _figure(self)
 
-    def plot(self, path: str | Path) -> Path:
-        """Save the comparison figure as a PNG.
+    def plot(self, path: str | Path | None = None) -> Any:
+        """The comparison figure (outputs with setpoint and band; inputs) as a matplotlib Figure.
 
         Parameters
         ----------
-        path : str or Path
+        path : str or Path, optional
+            Also save it there as a PNG.
 
         Returns
         -------
-        Path
+        matplotlib.figure.Figure
         """
-        from pidplus.evaluation._plotting import save_figure
+        fig = self.figure()
+        if path is not None:
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fig.savefig(path, dpi=110)
+        return fig
 
-        return save_figure(self.figure(), path)
+    def summary(self) -> str:
+        """The metrics table and the findings as plain text."""
+        from pidplus.evaluation._report import fmt
+
+        cols = [*METRICS, "status"]
+        head = ["controller", *(METRIC_LABELS.get(c, c) for c in cols)]
+        rows = [[str(label), *(fmt(row[c]) if c != "status" else str(row[c]) for c in cols)]
+                for label, row in self.table.iterrows()]
+        widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+        lines = [f"{self.name}: seed {self.seed}, noise sigma {self.noise_std:g}"]
+        lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in [head, *rows]]
+        lines += ["", *(f"- {f}" for f in self.findings())]
+        return "\n".join(lines)
 
     def to_html(self, path: str | Path) -> Path:
         """Write a self-contained HTML report (see :mod:`pidplus.evaluation._report`).
@@ -670,15 +693,6 @@ class Comparison:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: metrics, tunings, SDP gains, findings (NaN as None)."""
 
-        def clean(v: Any) -> Any:
-            if isinstance(v, float | np.floating):
-                return None if not math.isfinite(float(v)) else float(v)
-            if isinstance(v, dict):
-                return {str(k): clean(x) for k, x in v.items()}
-            if isinstance(v, list | tuple):
-                return [clean(x) for x in v]
-            return v
-
         metrics = {
             label: {k: row[k] for k in (*METRICS, "status")} for label, row in self.table.iterrows()
         }
@@ -692,7 +706,7 @@ class Comparison:
             }
             for label, t in self.tunings.items()
         }
-        return clean({
+        return json_clean({
             "target": self.name, "seed": self.seed, "noise_std": self.noise_std,
             "scenario": self.demonstrator.notes, "metrics": metrics, "tunings": tun,
             "sdp_gains": self.sdp_gains, "linear_gains": self.linear_gains, "findings": self.findings(),
@@ -858,15 +872,6 @@ def compare(
 # ---------------------------------------------------------------------------------------------
 # figure
 # ---------------------------------------------------------------------------------------------
-def _time_axis(t: np.ndarray) -> tuple[np.ndarray, str]:
-    span = float(t[-1] - t[0]) if t.size else 0.0
-    if span > 3 * 3600:
-        return t / 3600.0, "time (h)"
-    if span > 600:
-        return t / 60.0, "time (min)"
-    return t, "time (s)"
-
-
 def _style(label: str, i: int) -> dict[str, Any]:
     if label == SDP:
         return {"color": "black", "lw": 2.0, "zorder": 10}

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["plot_closed_loop", "save_figure"]
+__all__ = ["plot_closed_loop", "save_figure", "time_axis"]
 
 
 def save_figure(fig: Any, path: str | Path, dpi: int = 110) -> Path:
@@ -22,13 +22,29 @@ def save_figure(fig: Any, path: str | Path, dpi: int = 110) -> Path:
     return path
 
 
-def _time_axis(t: np.ndarray) -> tuple[np.ndarray, str]:
+def time_axis(t: np.ndarray) -> tuple[np.ndarray, str]:
+    """A time axis in s, min or h (whichever reads best for the span) and its label.
+
+    Parameters
+    ----------
+    t : ndarray
+        Sample times in seconds.
+
+    Returns
+    -------
+    (ndarray, str)
+        The scaled times and the axis label (``"time (h)"``...).
+    """
+    t = np.asarray(t, dtype=float)
     span = float(t[-1] - t[0]) if t.size else 0.0
     if span > 3 * 3600:
         return t / 3600.0, "time (h)"
     if span > 600:
         return t / 60.0, "time (min)"
     return t, "time (s)"
+
+
+_time_axis = time_axis  # the former private name
 
 
 def plot_closed_loop(
@@ -53,7 +69,7 @@ def plot_closed_loop(
 
     path = Path(path)
     first = next(iter(runs.values()))
-    t, xlabel = _time_axis(first.t)
+    t, xlabel = time_axis(first.t)
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True, height_ratios=[3, 2])
     ax1.plot(t, first.r, "k--", lw=1.2, label="setpoint")
     if band:

@@ -26,7 +26,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["findings", "render_html", "write_html", "fmt", "SDP", "LINEAR", "METRICS", "METRIC_LABELS"]
+__all__ = [
+    "json_clean", "findings", "render_html", "write_html", "fmt", "SDP", "LINEAR", "METRICS",
+    "METRIC_LABELS",
+]
 
 #: display names of the two SDP-PID+ variants in tables and findings
 SDP = "SDP-PID+"
@@ -45,6 +48,39 @@ METRIC_LABELS: dict[str, str] = {
     "tv_u": "TV(u)",
     "saturated_pct": "saturated (%)",
 }
+
+
+def json_clean(v: Any) -> Any:
+    """A value made strict-JSON ready, recursively: NaN/inf -> None, numpy scalars and arrays ->
+    Python floats/ints/lists, tuples -> lists, mapping keys -> str (the one cleaner of the package).
+
+    Parameters
+    ----------
+    v : object
+
+    Returns
+    -------
+    object
+
+    Examples
+    --------
+    >>> json_clean({"a": float("nan"), "b": (1, 2.5)})
+    {'a': None, 'b': [1, 2.5]}
+    """
+    if isinstance(v, dict):
+        return {str(k): json_clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [json_clean(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return json_clean(v.tolist())
+    if hasattr(v, "item") and not isinstance(v, str):
+        try:
+            v = v.item()
+        except (TypeError, ValueError):
+            return str(v)
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
 
 
 REL_TOL = 0.05

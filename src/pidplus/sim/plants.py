@@ -16,7 +16,17 @@ from pidplus.model._model import SDPModel
 from pidplus.runtime._controller import SDPPIDPlus
 from pidplus.sim._simulation import SimResult, simulate
 
-__all__ = ["Demonstrator", "reeling_machine", "bitumen_tank", "BITUMEN_READINGS", "bitumen_a1"]
+__all__ = [
+    "BITUMEN_READINGS",
+    "DEMONSTRATORS",
+    "Demonstrator",
+    "bitumen_a1",
+    "bitumen_heatup",
+    "bitumen_tank",
+    "demonstrator",
+    "reeling_full_range",
+    "reeling_machine",
+]
 
 #: The two readings of Eq. (37)(ii): the quadratic coefficient of a_1(y_(k-3)).
 BITUMEN_READINGS = {"as-printed": 0.1e-5, "corrected": 0.1e-4}
@@ -50,6 +60,8 @@ class Demonstrator:
     band: float = 0.05
     limits: dict[str, float] = field(default_factory=dict)
     notes: str = ""
+    #: output level at which on-site PID tuning experiments run (None: middle of the setpoint range)
+    tune_at: float | None = None
 
     @property
     def dt(self) -> float:
@@ -76,6 +88,12 @@ def _steps(T: int, levels: list[tuple[int, float]]) -> np.ndarray:
     for start, value in levels:
         r[start:] = value
     return r
+
+
+def _ramps(T: int, points: list[tuple[int, float]]) -> np.ndarray:
+    """Piecewise-linear setpoint through (sample, value) points, held after the last one."""
+    k, v = zip(*points, strict=True)
+    return np.interp(np.arange(T), np.asarray(k, float), np.asarray(v, float))
 
 
 def reeling_machine() -> Demonstrator:
@@ -136,3 +154,74 @@ def bitumen_tank(reading: str = "corrected") -> Demonstrator:
         r=r, y0=y0, u0=min(max(u0, 0.0), 100.0), d_out=np.zeros(T), d_in=d_in, noise_std=0.0,
         band=0.05, limits={"self_ignition": 220.0}, notes=f"Eq. (37)(ii) reading: {reading}",
     )
+
+
+def bitumen_heatup(reading: str = "corrected") -> Demonstrator:
+    """Bitumen tank heat-up from ambient: 30 C -> 150 C with the valve limits (Section 4).
+
+    The same plant, model and paper design as :func:`bitumen_tank`; the loop starts at 30 C with the
+    valve shut and the setpoint steps to 150 C after 20 min, so a_1(y_(k-3)) of Eq. (37)(ii) moves
+    over its whole range (the open-loop pole -a_1 goes from 1.027 at 30 C through 1 at 131 C to 0.973
+    at 150 C: in the corrected reading the model is open-loop unstable, i.e. self-heating, between
+    3.8 C and 131 C, and the heating-only valve cannot slow it down there).  A heat-loss load of -10 %
+    valve follows after 20 h; 450 samples (30 h), no measurement noise.
+    """
+    d = bitumen_tank(reading)
+    T = 450
+    d.name = "bitumen-heatup"
+    d.r = _steps(T, [(0, 30.0), (5, 150.0)])
+    d.y0, d.u0 = 30.0, 0.0
+    d.d_out, d.d_in = np.zeros(T), _steps(T, [(0, 0.0), (300, -10.0)])
+    d.notes = f"heat-up 30 -> 150 C; Eq. (37)(ii) reading: {reading}"
+    d.tune_at = 150.0  # experiments at the working temperature (below 131 C no steady state with u >= 0)
+    return d
+
+
+def reeling_full_range() -> Demonstrator:
+    """Reeling machine across its full speed range with setpoint ramps (Section 5, Eq. 40).
+
+    The same plant (input-dependent a_1, output-dependent b_3 of Eq. 40: the plant gain b_3 falls
+    from 192 at rest to 104 at 1300 rpm, a_1 from 0.28 to -0.24 at full input), design model (Eq. 42)
+    and paper design as :func:`reeling_machine`.  Scenario (dt = 0.5 s, 200 s): at rest until 5 s, a
+    ramp to 1300 rpm (the top of the range reachable with u <= 10 V) over 30 s, held to 70 s, a ramp
+    down to 200 rpm over 30 s, held to 130 s, a step to 700 rpm at 130 s, a -80 rpm output load at
+    165 s; 2 rpm measurement noise.
+    """
+    d = reeling_machine()
+    T = 400
+    d.name = "reeling-fullrange"
+    d.r = _ramps(T, [(0, 0.0), (10, 0.0), (70, 1300.0), (140, 1300.0), (200, 200.0), (259, 200.0),
+                     (260, 700.0)])
+    d.d_out = _steps(T, [(0, 0.0), (330, -80.0)])
+    d.d_in = np.zeros(T)
+    d.notes = "full speed range 0 -> 1300 -> 200 -> 700 rpm with ramps"
+    return d
+
+
+#: the demonstrators by name (:func:`demonstrator`)
+DEMONSTRATORS = {
+    "reeling": reeling_machine,
+    "bitumen": bitumen_tank,
+    "bitumen-heatup": bitumen_heatup,
+    "reeling-fullrange": reeling_full_range,
+}
+
+
+def demonstrator(name: str, *, reading: str = "corrected") -> Demonstrator:
+    """A demonstrator by name: one of :data:`DEMONSTRATORS` (``_`` and ``-`` are interchangeable).
+
+    Parameters
+    ----------
+    name : str
+        ``"reeling"``, ``"bitumen"``, ``"bitumen-heatup"`` or ``"reeling-fullrange"``
+        (``"reeling_machine"``, ``"bitumen_tank"`` are accepted too).
+    reading : str
+        Bitumen tank: reading of Eq. (37)(ii).
+    """
+    key = str(name).lower().replace("_", "-")
+    key = {"reeling-machine": "reeling", "bitumen-tank": "bitumen"}.get(key, key)
+    if key not in DEMONSTRATORS:
+        raise ValueError(f"unknown demonstrator {name!r}; choose from {', '.join(DEMONSTRATORS)}")
+    if key.startswith("bitumen"):
+        return DEMONSTRATORS[key](reading)  # type: ignore[operator]
+    return DEMONSTRATORS[key]()  # type: ignore[operator]
