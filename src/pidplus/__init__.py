@@ -33,6 +33,7 @@ _LAZY = {
     "robustness": ("evaluation._montecarlo", "robustness"),
     "baselines": ("evaluation.baselines", None),
     "ident": ("ident", None),
+    "tune": ("evaluation._tune", "tune"),
 }
 
 

@@ -1,0 +1,161 @@
+"""``pidplus tune``: design SDP-PID+ (or an optimised PID/PI) to a specification by simulation."""
+
+from __future__ import annotations
+
+import json
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from pidplus.cli._app import app, command, console, err_console
+from pidplus.errors import ConfigError, UsageError
+
+
+class Search(StrEnum):
+    lq = "lq"
+    lq_grouped = "lq-grouped"
+    poles = "poles"
+    pid = "pid"
+    pi = "pi"
+
+
+class Criterion(StrEnum):
+    iae = "iae"
+    ise = "ise"
+    itae = "itae"
+    iae_tv = "iae+tv"
+
+
+class Optimizer(StrEnum):
+    cma = "cma"
+    de = "de"
+
+
+class Robust(StrEnum):
+    nominal = "nominal"
+    worst = "worst"
+    p95 = "p95"
+
+
+def _spec(path: Path | None, options: dict[str, Any]) -> Any:
+    from pydantic import ValidationError
+
+    from pidplus.evaluation._tune import Spec
+
+    given = {k: v for k, v in options.items() if v is not None}
+    try:
+        if path is None:
+            return Spec(**given)
+        return Spec(**{**Spec.from_toml(path).model_dump(), **given})
+    except ValidationError as exc:
+        errs = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise UsageError(f"invalid spec: {errs}; see `pidplus tune --help`") from None
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _saver(out: Path) -> Any:
+    """``pidplus.runtime.save_controller``, looked up before the search so a missing writer fails fast."""
+    try:
+        from pidplus.runtime import save_controller  # type: ignore[attr-defined]
+    except ImportError:
+        raise ConfigError(
+            f"cannot write {out}: pidplus.runtime.save_controller is not available in this installation; "
+            "run without --out (the design is printed) or update pidplus"
+        ) from None
+    return save_controller
+
+
+@app.command("tune")
+@command
+def tune_cmd(
+    target: Annotated[str, typer.Argument(help="a model file (TOML), reeling, bitumen, bitumen-heatup or "
+                                               "reeling-fullrange")],
+    spec_file: Annotated[Path | None, typer.Option("--spec", help="spec TOML (keys of pidplus Spec)")] = None,
+    scenario: Annotated[str | None, typer.Option(help="a demonstrator whose scenario to use")] = None,
+    search: Annotated[Search, typer.Option(help="what to search")] = Search.lq,
+    linear: Annotated[bool, typer.Option("--linear", help="gains frozen at one point (linear PID+)")] = False,
+    criterion: Annotated[Criterion | None, typer.Option(help="minimised criterion")] = None,
+    tv_weight: Annotated[float | None, typer.Option(help="weight of TV(u) for iae+tv")] = None,
+    max_overshoot: Annotated[float | None, typer.Option(help="max overshoot, % of the move")] = None,
+    max_settling: Annotated[float | None, typer.Option(help="max settling time (s)")] = None,
+    min_band: Annotated[float | None, typer.Option(help="min % inside the band after the rise")] = None,
+    max_tv: Annotated[float | None, typer.Option(help="max TV(u)")] = None,
+    max_du: Annotated[float | None, typer.Option(help="max |u_k - u_(k-1)|")] = None,
+    max_saturated: Annotated[float | None, typer.Option(help="max % of the time at a limit")] = None,
+    band: Annotated[float | None, typer.Option(help="relative band (default 0.05)")] = None,
+    robust: Annotated[Robust | None, typer.Option(help="nominal, or worst / p95 over actuator gains")] = None,
+    optimizer: Annotated[Optimizer, typer.Option(help="CMA-ES or differential evolution")] = Optimizer.cma,
+    popsize: Annotated[int | None, typer.Option(help="population size")] = None,
+    max_iter: Annotated[int, typer.Option(help="max generations")] = 40,
+    seed: Annotated[int, typer.Option(help="seed of the search and the noise")] = 0,
+    compare: Annotated[bool, typer.Option("--compare", help="also tune linear PID+, PID, PI; score with "
+                                                            "the rule-tuned PIDs")] = False,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="write the tuned controller (TOML)")] = None,
+    png: Annotated[Path | None, typer.Option("--png", help="figure of the tuned loop")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress lines")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
+) -> None:
+    """Search LQ weights, poles or PID gains so that the closed loop meets a spec at minimum cost."""
+    from pidplus.evaluation._comparison import resolve_target
+    from pidplus.evaluation._tune import InfeasibleSpecError, compare_designs, tune, tune_pid
+
+    spec = _spec(spec_file, {
+        "criterion": None if criterion is None else criterion.value, "tv_weight": tv_weight,
+        "max_overshoot_pct": max_overshoot, "max_settling_time": max_settling,
+        "min_band_after_rise_pct": min_band, "max_tv_u": max_tv, "max_du": max_du,
+        "max_saturated_pct": max_saturated, "band": band, "robust": None if robust is None else robust.value,
+    })
+    if out is not None and search in (Search.pid, Search.pi):
+        raise UsageError("--out writes an SDP-PID+ controller file; a PID/PI search has no controller file")
+    save = _saver(out) if out is not None else None
+    try:
+        d = resolve_target(target)
+        if scenario is not None:
+            import dataclasses
+
+            d = dataclasses.replace(resolve_target(scenario), model=d.model)
+    except (ValueError, TypeError) as exc:
+        raise UsageError(str(exc)) from None
+
+    def show(rec: dict[str, Any]) -> None:
+        state = "feasible" if rec["feasible"] else f"violation {rec['violation']:.3g}"
+        err_console.print(f"gen {rec['generation']:3d}  evals {rec['n_evals']:5d}  "
+                          f"best {rec['best_cost']:.6g}  {state}", highlight=False, markup=False)
+
+    progress = None if quiet or as_json else show
+    kw = {"optimizer": optimizer.value, "popsize": popsize, "max_iter": max_iter, "seed": seed}
+    if compare:
+        if search in (Search.pid, Search.pi):
+            raise UsageError("--compare tunes SDP-PID+ with --search lq, lq-grouped or poles")
+        dc = compare_designs(d, spec, search=search.value, **kw)
+        if as_json:
+            typer.echo(json.dumps(dc.to_dict(), indent=2))
+        else:
+            console.print(dc.summary(), highlight=False, markup=False)
+        if png is not None:
+            dc.plot().savefig(png, dpi=110)
+        return
+    try:
+        if search in (Search.pid, Search.pi):
+            ctrl, res = tune_pid(d, spec, structure=search.value, progress=progress, **kw)
+        else:
+            ctrl, res = tune(d, spec, search=search.value, scheduled=not linear, progress=progress, **kw)
+    except InfeasibleSpecError as exc:
+        if not as_json:
+            err_console.print(exc.result.summary(), highlight=False, markup=False)
+        raise
+    if save is not None:
+        save(ctrl, out)
+    if png is not None:
+        res.plot().savefig(png, dpi=110)
+    if as_json:
+        payload = res.to_dict()
+        payload["controller_file"] = None if out is None else str(out)
+        typer.echo(json.dumps(payload, indent=2))
+    else:
+        console.print(res.summary(), highlight=False, markup=False)
+        if out is not None:
+            console.print(f"controller: {out}")

@@ -1,0 +1,1175 @@
+"""Design to a specification: search LQ weights, closed-loop poles or PID gains by simulation.
+
+The paper chooses Q and R "by trial and error".  :func:`tune` replaces the trial and error by a
+search: a population of candidate designs (log-scaled diagonal or CAPTAIN-grouped LQ weights, or a
+real-pole radius and spread) is simulated *at once* on the nonlinear SDP plant over the user's
+scenario (one batch simulation per generation, :func:`pidplus.sim.simulate_batch`), every candidate is
+scored by a closed-loop criterion (IAE by default; ISE, ITAE or IAE + w TV(u)) and checked against a
+specification (:class:`Spec`: overshoot, settling time, band after the rise, TV(u), input rate, time
+at the actuator limits, optionally the worst or p95 case over actuator-gain draws), and CMA-ES
+(:mod:`cma`) or scipy's differential evolution moves the population.  :func:`tune_pid` searches a
+discrete PID or PI (K, Ti, Td, derivative filter) with the same optimiser, specification, plant and
+scenario: the fair baseline.  :func:`compare_designs` tunes SDP-PID+, the linear PID+ (gains frozen
+at one point), the optimised PID and PI, and runs the rule-tuned PIDs, all scored on one table.
+
+Constraint handling (why it is written here): both optimisers only compare candidates, so a
+candidate that violates the specification is ranked after every feasible one, by its total
+normalised violation (Deb's feasibility rule); no penalty weight has to be tuned.
+
+The measurement noise is one sequence shared by every candidate (common random numbers), the one
+:func:`pidplus.sim.simulate` draws for ``seed``: the returned design re-simulated with ``simulate``
+reproduces the figures it was selected on.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from pidplus.control._nmss import state_names
+from pidplus.control._specs import LQ, Poles
+from pidplus.errors import DesignError
+from pidplus.evaluation._report import json_clean
+from pidplus.evaluation.baselines._pid import PID
+from pidplus.runtime._controller import BatchSDPPIDPlus, SDPPIDPlus
+from pidplus.sim._simulation import _first_change, setpoint_changes, simulate, simulate_batch
+from pidplus.sim.plants import Demonstrator
+
+__all__ = [
+    "CRITERIA",
+    "SEARCHES",
+    "DesignComparison",
+    "DesignResult",
+    "InfeasibleSpecError",
+    "Spec",
+    "compare_designs",
+    "spec_metrics",
+    "tune",
+    "tune_pid",
+]
+
+#: closed-loop criteria a :class:`Spec` may minimise
+CRITERIA = ("iae", "ise", "itae", "iae+tv")
+#: what :func:`tune` searches
+SEARCHES = ("lq", "lq-grouped", "poles")
+_BIG = 1e12  # violation of a diverged or undesignable candidate
+
+
+# ---------------------------------------------------------------------------------------------
+# the specification
+# ---------------------------------------------------------------------------------------------
+class Spec(BaseModel):
+    """What a tuned loop must achieve and what it minimises (from TOML or keyword arguments).
+
+    Every limit is optional (``None`` = not constrained).  The figures are those of
+    :func:`spec_metrics` over the scenario; a setpoint ramp counts as one move.
+
+    Parameters
+    ----------
+    criterion : {"iae", "ise", "itae", "iae+tv"}
+        Minimised: IAE = sum |e| dt (default), ISE, ITAE (time since the last setpoint move or
+        load change times |e|), or IAE + ``tv_weight`` TV(u).
+    tv_weight : float
+        Weight of TV(u) in ``"iae+tv"`` (units of IAE per unit of input movement).
+    max_overshoot_pct : float, optional
+        Largest excursion past a new setpoint, in % of the move.
+    max_settling_time : float, optional
+        Seconds from the end of each move until |e| stays within ``settle`` x |move|.
+    min_band_after_rise_pct : float, optional
+        % of the samples inside the +/-``band`` |r| band after the first entry into it following
+        each move (the rise excluded), up to the next move or the load change.
+    max_tv_u, max_du : float, optional
+        Total variation of u, largest |u_k - u_(k-1)|.
+    max_saturated_pct : float, optional
+        % of the time at an actuator limit.
+    robust : {"nominal", "worst", "p95"}
+        Score the nominal plant, or the worst / 95th-percentile value (of the criterion and of
+        every constrained figure) over ``n_draws`` plants whose actuator gain is drawn uniformly in
+        ``gain_range`` (the endpoints and 1 always included).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    criterion: Literal["iae", "ise", "itae", "iae+tv"] = "iae"
+    tv_weight: float = Field(0.0, ge=0.0)
+    max_overshoot_pct: float | None = Field(None, ge=0.0)
+    max_settling_time: float | None = Field(None, gt=0.0)
+    min_band_after_rise_pct: float | None = Field(None, ge=0.0, le=100.0)
+    max_tv_u: float | None = Field(None, gt=0.0)
+    max_du: float | None = Field(None, gt=0.0)
+    max_saturated_pct: float | None = Field(None, ge=0.0, le=100.0)
+    band: float = Field(0.05, gt=0.0)
+    settle: float = Field(0.02, gt=0.0)
+    robust: Literal["nominal", "worst", "p95"] = "nominal"
+    gain_range: tuple[float, float] = (0.8, 1.25)
+    n_draws: int = Field(5, ge=3, le=200)
+
+    @model_validator(mode="after")
+    def _check(self) -> Spec:
+        lo, hi = self.gain_range
+        if not 0.0 < lo <= 1.0 <= hi:
+            raise ValueError(f"gain_range must satisfy 0 < lo <= 1 <= hi, got {self.gain_range}")
+        return self
+
+    @classmethod
+    def no_overshoot(cls, overshoot_pct: float = 0.5, **kw: Any) -> Spec:
+        """The issue's spec: "no overshoot, inside the +/-5 % band after the rise".
+
+        ``overshoot_pct`` is the tolerance that stands for "no overshoot" (default 0.5 % of the move:
+        below the 2 rpm noise ripple of the reeling machine).
+        """
+        return cls(max_overshoot_pct=overshoot_pct, min_band_after_rise_pct=100.0, **kw)
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> Spec:
+        """Read a spec from a TOML file (the keys of this model, top level or under ``[spec]``)."""
+        import tomllib
+
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ValueError(f"cannot read the spec file {path}: {exc}") from exc
+        return cls(**data.get("spec", data))
+
+    def constraints(self) -> list[tuple[str, str, float]]:
+        """The active constraints as ``(field, figure, limit)``; ``figure`` is a key of
+        :func:`spec_metrics` (a ``min_`` field is a lower limit)."""
+        table = (
+            ("max_overshoot_pct", "overshoot_pct"), ("max_settling_time", "settling_time"),
+            ("min_band_after_rise_pct", "band_after_rise_pct"), ("max_tv_u", "tv_u"),
+            ("max_du", "max_du"), ("max_saturated_pct", "saturated_pct"),
+        )
+        return [(f, m, float(getattr(self, f))) for f, m in table if getattr(self, f) is not None]
+
+
+# ---------------------------------------------------------------------------------------------
+# figures
+# ---------------------------------------------------------------------------------------------
+def _moves(r: NDArray[np.float64]) -> list[tuple[int, int]]:
+    """Setpoint moves as (first change, last change): consecutive changes (a ramp) are one move."""
+    ch = setpoint_changes(r)
+    out: list[tuple[int, int]] = []
+    for c in ch:
+        if out and c - out[-1][1] <= 1:
+            out[-1] = (out[-1][0], c)
+        else:
+            out.append((c, c))
+    return out
+
+
+def spec_metrics(
+    t: NDArray[np.float64], r: NDArray[np.float64], y: NDArray[np.float64], u: NDArray[np.float64],
+    *, band: float = 0.05, settle: float = 0.02, disturbance_start: int | None = None,
+    u_limits: tuple[float, float] | None = None, tv_weight: float = 0.0,
+) -> dict[str, NDArray[np.float64]]:
+    """The figures a :class:`Spec` reads, for runs ``y``, ``u`` of shape (T, N).
+
+    Like :func:`pidplus.sim.metrics` (whose ``iae``, ``ise``, ``tv_u``, ``saturated_pct`` these are)
+    but a setpoint ramp is one move from its start level to its end level: ``overshoot_pct`` is the
+    largest excursion past the move's final value in % of the move, ``settling_time`` runs from the
+    end of the ramp, ``band_after_rise_pct`` counts the samples inside the band after the first
+    entry following the move's end, up to the next move or the load change.  ``itae`` weights |e| by
+    the time since the last move or load change; ``max_du`` is the largest input change per sample;
+    ``iae+tv`` = IAE + ``tv_weight`` TV(u).  Diverged runs (non-finite y) get NaN and
+    ``diverged = 1``.
+
+    Returns
+    -------
+    dict of str to ndarray, shape (N,)
+    """
+    t, r = np.asarray(t, float), np.asarray(r, float)
+    y, u = np.asarray(y, float), np.asarray(u, float)
+    if y.ndim == 1:
+        y, u = y[:, None], u[:, None]
+    T, N = y.shape
+    dt = float(t[1] - t[0]) if t.size > 1 else 1.0
+    finite = np.all(np.isfinite(y), axis=0)
+    moves = _moves(r)
+    events = sorted({0, *(c for c, _ in moves), *([disturbance_start] if disturbance_start else [])})
+    since = np.zeros(T)
+    for a, b in zip(events, [*events[1:], T], strict=True):
+        since[a:b] = np.arange(b - a) * dt
+    with np.errstate(all="ignore"):
+        e = r[:, None] - y
+        ae = np.abs(e)
+        du = np.abs(np.diff(u, axis=0))
+        out: dict[str, Any] = {
+            "iae": ae.sum(axis=0) * dt, "ise": (e**2).sum(axis=0) * dt,
+            "itae": (since[:, None] * ae).sum(axis=0) * dt, "tv_u": du.sum(axis=0),
+            "max_du": du.max(axis=0, initial=0.0),
+        }
+        out["iae+tv"] = out["iae"] + tv_weight * out["tv_u"]
+        ov, st = np.zeros(N), np.zeros(N)
+        n_in, n_all = np.zeros(N), np.zeros(N)
+        starts = [c for c, _ in moves]
+        for (c0, c1), nxt in zip(moves, [*starts[1:], T], strict=True):
+            end = disturbance_start if disturbance_start is not None and c1 < disturbance_start < nxt else nxt
+            target, step = r[c1], r[c1] - r[c0 - 1]
+            if step == 0.0 or end <= c1:
+                continue
+            dev = np.sign(step) * (y[c0:end] - target)
+            ov = np.maximum(ov, dev.max(axis=0, initial=0.0) / abs(step) * 100.0)
+            outside = ae[c1:end] > settle * abs(step)
+            S = end - c1
+            last = S - 1 - np.argmax(outside[::-1], axis=0)
+            ts = np.where(~outside.any(axis=0), 0.0, np.where(last == S - 1, np.nan, (last + 1) * dt))
+            st = np.maximum(st, ts)
+            inb = ae[c1:end] <= band * np.abs(r[c1:end])[:, None]
+            first = np.where(inb.any(axis=0), np.argmax(inb, axis=0), S)
+            after = np.arange(S)[:, None] >= first[None, :]
+            n_in += (inb & after).sum(axis=0)
+            n_all += np.where(first < S, after.sum(axis=0), S)  # never entered: all samples count out
+        out["overshoot_pct"], out["settling_time"] = ov, st
+        out["band_after_rise_pct"] = np.where(n_all > 0, n_in / np.maximum(n_all, 1) * 100.0, 100.0)
+        if u_limits is not None and all(map(math.isfinite, u_limits)):
+            lo, hi = u_limits
+            span = max(hi - lo, 1e-300)
+            at = (u <= lo + 1e-9 * span) | (u >= hi - 1e-9 * span)
+            out["saturated_pct"] = at.mean(axis=0) * 100.0
+        else:
+            out["saturated_pct"] = np.zeros(N)
+    for k in out:
+        out[k] = np.where(finite, out[k], np.nan)
+    out["diverged"] = (~finite).astype(float)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# a population of SDP-PID+ designs in one batch controller
+# ---------------------------------------------------------------------------------------------
+class _Population(BatchSDPPIDPlus):
+    """``BatchSDPPIDPlus`` whose runs carry different designs of one model (run = candidate-major).
+
+    The batch controller of the runtime layer advances one design over many runs; a design search
+    needs one design per run.  This subclass keeps everything of the runtime (state vector, limits,
+    back-calculation, non-finite handling) and replaces only the gain: per-run affine tables
+    (frozen-P LQ, Eq. 30), per-run fixed gains (linear PID+), per-run P (``lq`` kind) or a loop over
+    the runs' own gain plans (per-sample Riccati, SDP pole assignment).
+    """
+
+    def __init__(self, ctrls: Sequence[SDPPIDPlus], repeat: int = 1) -> None:
+        kinds = {c.plan.kind for c in ctrls}
+        if len(kinds) != 1:
+            raise ValueError(f"a population needs designs of one kind, got {sorted(kinds)}")
+        self.ctrls, self.repeat = list(ctrls), int(repeat)
+        super().__init__(ctrls[0], len(ctrls) * self.repeat)
+
+    def _per_run(self, a: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.repeat(a, self.repeat, axis=0)
+
+    def reset(self) -> None:
+        super().reset()
+        fresh = []
+        for c in self.ctrls:
+            c2 = copy.copy(c)
+            c2.reset()
+            fresh.append(c2)
+        self._X[0] = self._per_run(np.array([c._z for c in fresh]))
+        self.k = self._per_run(np.array([c.k for c in fresh]))
+        plans = [c.plan for c in self.ctrls]
+        self._plans = [p for p in plans for _ in range(self.repeat)]
+        self.P = [c._P for c in fresh for _ in range(self.repeat)]
+        if self.plan.kind == "affine":
+            self._negCs = self._per_run(np.array([-np.vstack([p.c0, p.C]) for p in plans]))
+        if self.plan.kind == "lq":
+            self._Ps = self._per_run(np.array([p.P for p in plans]))
+            self._Rs = self._per_run(np.array([p.R for p in plans]))
+
+    def _affine_u(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
+        S = np.einsum("nqj,jn->qn", self._negCs, X)
+        return S[0] + np.einsum("pn,pn->n", self.vals, S[1:])
+
+    def _u_raw(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
+        p = self.plan
+        if p.kind == "fixed":
+            return super()._u_raw(X)
+        if p.kind == "affine":
+            vals = self._param_values()
+            self._vals_prev = self.vals
+            if p.check_each:
+                ok = np.isfinite(vals).all(axis=0) & self._controllable(self._thetas(vals))
+                if not ok.all():
+                    self.n_uncontrollable += ~ok
+                    vals = np.where(ok, vals, self.vals)
+            self.vals = vals
+            return self._affine_u(X)
+        th = self._thetas(self._param_values())
+        ok = self._controllable(th)
+        if p.kind == "lq":
+            F = p.F0[None] + np.einsum("pn,pij->nij", th, p.Fp)
+            g = p.g0[None] + th.T @ p.gp
+            w = np.einsum("ni,nij->nj", g, self._Ps)
+            s = np.einsum("ni,ni->n", w, g) + self._Rs
+            knew = np.einsum("ni,nij->nj", w, F) / s[:, None]
+        else:
+            knew = self.k.copy()
+            for i in np.flatnonzero(ok):
+                try:
+                    knew[i], self.P[i] = self._plans[i].gain(th[:, i], self.P[i])
+                except (ValueError, np.linalg.LinAlgError):
+                    ok[i] = False
+        ok &= np.isfinite(knew).all(axis=1)
+        self.k = np.where(ok[:, None], knew, self.k)
+        self.n_uncontrollable += ~ok
+        return -np.einsum("nj,jn->n", self.k, X)
+
+    def _revalidate(self, X: NDArray[np.float64], u_raw: NDArray[np.float64]) -> NDArray[np.float64]:
+        p = self.plan
+        if p.kind != "affine" or p.check_each:
+            return u_raw
+        ok = np.isfinite(self.vals).all(axis=0)
+        if ok.all():
+            return u_raw
+        self.n_uncontrollable += ~ok
+        self.vals = np.where(ok, self.vals, self._vals_prev)
+        return self._affine_u(X)
+
+    def _kz(self) -> NDArray[np.float64]:
+        if self.plan.kind == "affine":
+            c = -self._negCs[:, :, 0]  # (runs, 1 + n_varying)
+            return c[:, 0] + np.einsum("np,pn->n", c[:, 1:], self.vals)
+        return self.k[:, 0]
+
+
+class _Measured:
+    """A controller that sees ``y + noise[k]``: one noise sequence shared by every run."""
+
+    def __init__(self, inner: Any, noise: NDArray[np.float64] | None) -> None:
+        self.inner, self.noise, self.k = inner, noise, 0
+
+    def __getattr__(self, name: str) -> Any:
+        if name in ("inner", "noise", "k"):
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.k = 0
+
+    def step(self, r: Any, y: Any) -> Any:
+        if self.noise is not None:
+            y = y + self.noise[self.k]
+        self.k += 1
+        return self.inner.step(r, y)
+
+
+class _GainScaled:
+    """The plant with its actuator gain scaled per run (the robustness draws)."""
+
+    def __init__(self, plant: Any, scale: NDArray[np.float64] | float) -> None:
+        self.plant, self.scale = plant, scale
+        self.lags, self.dt = plant.lags, plant.dt
+
+    def output(self, Y: Any, U: Any) -> Any:
+        return self.plant.output(Y, U * self.scale)
+
+
+# ---------------------------------------------------------------------------------------------
+# search spaces
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class _Space:
+    kind: str
+    names: list[str]
+    lo: NDArray[np.float64]
+    hi: NDArray[np.float64]
+    x0: NDArray[np.float64]
+    build: Callable[[NDArray[np.float64]], Any]
+    describe: Callable[[NDArray[np.float64]], dict[str, Any]]
+
+
+def _frozen_of(d: Demonstrator) -> Mapping[str, float] | None:
+    return getattr(d.design, "frozen", None)
+
+
+def _sdp_space(d: Demonstrator, search: str, scheduled: bool, form: str | None) -> _Space:
+    model = d.model
+    n, nb = int(model.n), int(model.nb)
+    states = list(state_names(n, nb, form))
+    frozen = _frozen_of(d)
+    opts = {"u_min": d.u_min, "u_max": d.u_max, "u0": d.u0, "y0": d.y0, "form": form}
+    if search == "lq":
+        q0 = np.zeros(len(states))
+        Qd = getattr(d.design, "Q", None)
+        if Qd is not None and np.ndim(Qd) == 2 and np.allclose(Qd, np.diag(np.diag(Qd))):
+            q0 = np.log10(np.maximum(np.diag(np.asarray(Qd, float)), 1e-4))
+
+        def build(x: NDArray[np.float64]) -> SDPPIDPlus:
+            design = LQ(Q=np.diag(10.0 ** x), R=1.0, frozen=frozen, scheduled=scheduled)
+            return SDPPIDPlus(model, design, **opts)
+
+        return _Space("lq", [f"log10 q[{s}]" for s in states], np.full(len(states), -4.0),
+                      np.full(len(states), 6.0), q0, build,
+                      lambda x: {"Q_diag": {s: float(10.0 ** v) for s, v in zip(states, x, strict=True)},
+                                 "R": 1.0})
+    if search == "lq-grouped":
+
+        def buildg(x: NDArray[np.float64]) -> SDPPIDPlus:
+            o, i, z = 10.0 ** x
+            design = LQ.grouped(model, output=o, input=i, integral=z, R=1.0, form=form, frozen=frozen,
+                                scheduled=scheduled)
+            return SDPPIDPlus(model, design, **opts)
+
+        return _Space("lq-grouped", ["log10 output", "log10 input", "log10 integral"], np.full(3, -4.0),
+                      np.full(3, 6.0), np.zeros(3), buildg,
+                      lambda x: {"groups": dict(zip(("output", "input", "integral"),
+                                                    (float(v) for v in 10.0 ** x), strict=True)),
+                                 "R": 1.0})
+    if search == "poles":
+        N = len(states)
+
+        def poles_of(x: NDArray[np.float64]) -> list[float]:
+            rho, spread = float(x[0]), float(x[1])
+            return [rho * (1.0 - spread * i / max(N - 1, 1)) for i in range(N)]
+
+        def buildp(x: NDArray[np.float64]) -> SDPPIDPlus:
+            design = Poles(poles_of(x), frozen=None if scheduled else frozen)
+            return SDPPIDPlus(model, design, **opts)
+
+        return _Space("poles", ["radius", "spread"], np.array([0.05, 0.0]), np.array([0.98, 0.95]),
+                      np.array([0.7, 0.5]), buildp, lambda x: {"poles": poles_of(x)})
+    raise ValueError(f"unknown search {search!r}; choose from {', '.join(SEARCHES)}")
+
+
+def _pid_start(d: Demonstrator, structure: str) -> tuple[NDArray[np.float64], float]:
+    """Starting point of a PID search: the CHR setpoint 0 % rule from a simulated step test."""
+    from pidplus.evaluation._comparison import tune_pids
+
+    for rule in ("chr-setpoint-0", "zn-step", "zn-ultimate"):
+        tp = tune_pids(d, rules=[rule], controller_type=structure.upper())[0]
+        if tp.tuning is not None:
+            K, Ti, Td = tp.tuning.K, tp.tuning.Ti, tp.tuning.Td
+            x = [math.log10(abs(K)), math.log10(Ti)]
+            if structure == "pid":
+                x += [math.log10(max(Td, d.dt / 10)), 1.0]
+            return np.array(x), math.copysign(1.0, K)
+    raise DesignError(f"no rule could start the {structure.upper()} search on {d.name}: every step/relay "
+                      "test failed; give x0")
+
+
+def _pid_space(d: Demonstrator, structure: str) -> tuple[_Space, float]:
+    if structure not in ("pid", "pi"):
+        raise ValueError(f"structure must be 'pid' or 'pi', got {structure!r}")
+    x0, sign = _pid_start(d, structure)
+    T = d.r.size * d.dt
+    lo = [x0[0] - 3.0, math.log10(d.dt)]
+    hi = [x0[0] + 2.0, math.log10(10 * T)]
+    names = ["log10 K", "log10 Ti"]
+    if structure == "pid":
+        lo += [math.log10(d.dt / 10), math.log10(2.0)]
+        hi += [math.log10(T / 4), math.log10(50.0)]
+        names += ["log10 Td", "log10 N"]
+    lo_a, hi_a = np.array(lo), np.array(hi)
+
+    def params(X: NDArray[np.float64]) -> dict[str, NDArray[np.float64]]:
+        X = np.atleast_2d(X)
+        K, Ti = sign * 10.0 ** X[:, 0], 10.0 ** X[:, 1]
+        if structure == "pid":
+            Td, Nf = 10.0 ** X[:, 2], 10.0 ** X[:, 3]
+        else:
+            Td, Nf = np.zeros(len(X)), np.full(len(X), 10.0)
+        return {"K": K, "Ti": Ti, "Td": Td, "N": Nf}
+
+    def build(X: NDArray[np.float64]) -> PID:
+        p: dict[str, Any] = params(X)
+        if np.ndim(X) == 1:  # one design: a scalar PID (step returns floats)
+            p = {k: float(v[0]) for k, v in p.items()}
+        # the same anti-windup as SDP-PID+ (exact back-calculation): tracking with tt = dt/100
+        pid = PID.from_standard(p["K"], p["Ti"], p["Td"], d.dt, tf=p["Td"] / p["N"], u_min=d.u_min,
+                                u_max=d.u_max, u0=d.u0, anti_windup="backcalc", tt=d.dt / 100)
+        return pid
+
+    def describe(x: NDArray[np.float64]) -> dict[str, Any]:
+        p = params(x)
+        return {k: float(v[0]) for k, v in p.items()}
+
+    return _Space(structure, names, lo_a, hi_a, np.clip(x0, lo_a, hi_a), build, describe), sign
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluation of a population
+# ---------------------------------------------------------------------------------------------
+class _Evaluator:
+    def __init__(self, d: Demonstrator, spec: Spec, space: _Space, seed: int, pid: bool) -> None:
+        self.d, self.spec, self.space, self.seed, self.pid = d, spec, space, int(seed), pid
+        T = d.r.size
+        self.noise = (np.random.default_rng(seed).normal(0.0, 1.0, T) * float(d.noise_std)
+                      if d.noise_std else None)
+        if spec.robust == "nominal":
+            self.draws = np.ones(1)
+        else:
+            lo, hi = spec.gain_range
+            extra = np.random.default_rng(seed + 7919).uniform(lo, hi, max(spec.n_draws - 3, 0))
+            self.draws = np.concatenate([[1.0, lo, hi], extra])
+        self.cons = spec.constraints()
+        self.n_evals = 0
+        self.elapsed = 0.0
+
+    def simulate(self, X: NDArray[np.float64]) -> tuple[dict[str, NDArray[np.float64]], NDArray[np.bool_]]:
+        """Figures of every candidate (aggregated over the draws) and which could be designed."""
+        t0 = time.perf_counter()
+        P, D = len(X), self.draws.size
+        ok = np.ones(P, dtype=bool)
+        d = self.d
+        if self.pid:
+            ctrl: Any = self.space.build(np.repeat(X, D, axis=0))
+        else:
+            ctrls = []
+            for i, x in enumerate(X):
+                try:
+                    with np.errstate(all="ignore"):
+                        ctrls.append(self.space.build(x))
+                except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+                    ok[i] = False
+            ctrl = _Population(ctrls, D) if ctrls else None
+        figs = {k: np.full(P, np.nan) for k in (*CRITERIA, "overshoot_pct", "settling_time",
+                                               "band_after_rise_pct", "tv_u", "max_du", "saturated_pct",
+                                               "diverged")}
+        if ctrl is not None:
+            n_ok = int(ok.sum())
+            plant = d.plant if D == 1 else _GainScaled(d.plant, np.tile(self.draws, n_ok))
+            with np.errstate(all="ignore"):
+                res = simulate_batch(plant, _Measured(ctrl, self.noise), d.r, n_ok * D, y0=d.y0, u0=d.u0,
+                                     d_out=d.d_out, d_in=d.d_in)
+            m = spec_metrics(res.t, res.r, res.y, res.u, band=self.spec.band, settle=self.spec.settle,
+                             disturbance_start=res.disturbance_start, u_limits=(d.u_min, d.u_max),
+                             tv_weight=self.spec.tv_weight)
+            for k, v in m.items():
+                v = v.reshape(n_ok, D)
+                if k == "band_after_rise_pct":
+                    agg = np.min(v, axis=1) if self.spec.robust == "worst" else np.percentile(v, 5, axis=1)
+                elif k == "diverged":
+                    agg = np.max(v, axis=1)
+                else:
+                    agg = np.max(v, axis=1) if self.spec.robust == "worst" else np.percentile(v, 95, axis=1)
+                if D == 1:
+                    agg = v[:, 0]
+                if k == "diverged":
+                    agg = np.where(np.isnan(v).any(axis=1), 1.0, agg)
+                figs[k][ok] = agg
+        figs["diverged"][~ok] = 1.0
+        self.n_evals += P
+        self.elapsed += time.perf_counter() - t0
+        return figs, ok
+
+    def violations(self, figs: Mapping[str, NDArray[np.float64]]) -> NDArray[np.float64]:
+        """Total normalised violation of every candidate (0 = meets the spec)."""
+        P = len(figs["iae"])
+        v = np.zeros(P)
+        for f, m, lim in self.cons:
+            val = figs[m]
+            scale = max(abs(lim), 1.0)
+            with np.errstate(invalid="ignore"):
+                gap = (lim - val) / scale if f.startswith("min_") else (val - lim) / scale
+            gap = np.where(np.isnan(gap), _BIG if m != "settling_time" else 1.0, gap)
+            v += np.maximum(gap, 0.0)
+        return np.where(figs["diverged"] > 0, _BIG, v)
+
+    def fitness(self, X: NDArray[np.float64]) -> tuple[NDArray[np.float64], dict, NDArray[np.float64]]:
+        figs, _ = self.simulate(X)
+        cost = figs[self.spec.criterion]
+        viol = self.violations(figs)
+        # Deb's rule: feasible by cost; infeasible after all feasible, by violation
+        f = np.where(viol > 0, 1e30 * (1.0 + np.minimum(viol, 1e6)), cost)
+        f = np.where(np.isfinite(f), f, 1e300)
+        return f, figs, viol
+
+
+def _margins(spec: Spec, figs: Mapping[str, float]) -> dict[str, dict[str, float]]:
+    out = {}
+    for f, m, lim in spec.constraints():
+        val = float(figs[m])
+        margin = (val - lim) if f.startswith("min_") else (lim - val)
+        out[f] = {"value": val, "limit": lim, "margin": margin if math.isfinite(margin) else -math.inf}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# results
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class DesignResult:
+    """The outcome of :func:`tune` / :func:`tune_pid`.
+
+    Attributes
+    ----------
+    controller : SDPPIDPlus or PID
+        The best design found, ready to run (scenario's actuator limits and operating point).
+    search : str
+        ``"lq"``, ``"lq-grouped"``, ``"poles"``, ``"pid"`` or ``"pi"``.
+    params : dict
+        The design in its own terms (Q diagonal and R, group weights, poles, or K/Ti/Td/N).
+    x : list of float
+        The optimiser's coordinates (names in ``names``).
+    cost : float
+        The criterion of the best design (re-simulated with :func:`pidplus.sim.simulate`).
+    figures : dict
+        Every :func:`spec_metrics` figure of the best design (robust aggregate if ``spec.robust``).
+    margins : dict
+        Per constraint: value, limit and margin (>= 0 met, < 0 violated).
+    feasible : bool
+    binding : str or None
+        The constraint with the smallest margin (the one that binds, or is violated most).
+    n_evals, n_generations : int
+    elapsed_s, sim_s : float
+        Wall time of the search and of its simulations.
+    history : list of dict
+        Best cost and feasibility after every generation.
+    """
+
+    controller: Any
+    search: str
+    params: dict[str, Any]
+    x: list[float]
+    names: list[str]
+    cost: float
+    criterion: str
+    figures: dict[str, float]
+    margins: dict[str, dict[str, float]]
+    feasible: bool
+    binding: str | None
+    spec: Spec
+    scenario: str
+    seed: int
+    optimizer: str
+    n_evals: int
+    n_generations: int
+    elapsed_s: float
+    sim_s: float
+    history: list[dict[str, Any]] = field(default_factory=list)
+    demonstrator: Demonstrator | None = None
+
+    @property
+    def evals_per_s(self) -> float:
+        """Candidate evaluations (closed-loop simulations of the scenario) per second of search."""
+        return self.n_evals / self.elapsed_s if self.elapsed_s > 0 else math.nan
+
+    def summary(self) -> str:
+        """The best design, its cost, the constraint margins and the search statistics as text."""
+        lines = [f"{self.search} design on {self.scenario} ({self.optimizer}, seed {self.seed}): "
+                 f"{'meets the spec' if self.feasible else 'INFEASIBLE'}"]
+        for k, v in self.params.items():
+            lines.append(f"  {k}: {_fmt_param(v)}")
+        lines.append(f"  {self.criterion.upper()} = {self.cost:.6g}")
+        for name, m in self.margins.items():
+            flag = "ok" if m["margin"] >= 0 else "VIOLATED"
+            bind = "  (binding)" if name == self.binding else ""
+            lines.append(f"  {name}: {m['value']:.4g} vs {m['limit']:.4g}, margin {m['margin']:.4g} "
+                         f"{flag}{bind}")
+        lines.append(f"  {self.n_evals} evaluations in {self.n_generations} generations, "
+                     f"{self.elapsed_s:.2f} s ({self.evals_per_s:.0f} evaluations/s)")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary (NaN as None)."""
+        return json_clean({
+            "search": self.search, "scenario": self.scenario, "params": self.params, "x": self.x,
+            "names": self.names, "criterion": self.criterion, "cost": self.cost, "feasible": self.feasible,
+            "binding": self.binding, "margins": self.margins, "figures": self.figures,
+            "spec": self.spec.model_dump(), "seed": self.seed, "optimizer": self.optimizer,
+            "n_evals": self.n_evals, "n_generations": self.n_generations, "elapsed_s": self.elapsed_s,
+            "evals_per_s": self.evals_per_s, "history": self.history,
+        })
+
+    def simulate(self) -> Any:
+        """The best design re-simulated on the nominal scenario (:func:`pidplus.sim.simulate`)."""
+        if self.demonstrator is None:
+            raise ValueError("this result carries no scenario")
+        return _run(self.demonstrator, self.controller, self.seed)
+
+    def plot(self) -> Any:
+        """Output with setpoint and band, and input, of the re-simulated best design (a Figure)."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from pidplus.evaluation._plotting import time_axis
+
+        res = self.simulate()
+        d = self.demonstrator
+        t, xl = time_axis(res.t)
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+        a1.plot(t, res.r, "k:", label="setpoint")
+        a1.fill_between(t, res.r * (1 - self.spec.band), res.r * (1 + self.spec.band), color="0.9")
+        a1.plot(t, res.y, label=self.search)
+        a2.step(t, res.u, where="post")
+        a1.set_ylabel(d.y_label if d else "y")
+        a2.set_ylabel(d.u_label if d else "u")
+        a2.set_xlabel(xl)
+        a1.legend()
+        a1.set_title(f"{self.scenario}: tuned {self.search}, {self.criterion.upper()} {self.cost:.4g}")
+        fig.tight_layout()
+        return fig
+
+
+def _fmt_param(v: Any) -> str:
+    if isinstance(v, Mapping):
+        return ", ".join(f"{k}={_fmt_param(x)}" for k, x in v.items())
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_fmt_param(x) for x in v) + "]"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+class InfeasibleSpecError(DesignError):
+    """No design met the specification; ``result`` holds the closest one (``binding`` names the
+    constraint that binds)."""
+
+    def __init__(self, message: str, result: DesignResult) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+# ---------------------------------------------------------------------------------------------
+# the search
+# ---------------------------------------------------------------------------------------------
+def _run(d: Demonstrator, ctrl: Any, seed: int, scale: float = 1.0) -> Any:
+    plant = d.plant if scale == 1.0 else _GainScaled(d.plant, scale)
+    with np.errstate(all="ignore"):
+        return simulate(plant, ctrl, d.r, y0=d.y0, u0=d.u0, d_out=d.d_out, d_in=d.d_in,
+                        noise_std=d.noise_std, seed=seed)
+
+
+def _resolve(model: Any, scenario: Any, reading: str) -> Demonstrator:
+    from pidplus.evaluation._comparison import apply_scenario, resolve_target
+
+    if isinstance(scenario, Demonstrator):
+        d = scenario
+        if model is not None and not isinstance(model, str | Demonstrator):
+            d = dataclasses.replace(d, model=model)
+        return d
+    d = resolve_target(model, reading=reading)
+    if isinstance(scenario, str):
+        d2 = resolve_target(scenario, reading=reading)
+        d = dataclasses.replace(d2, model=d.model) if not isinstance(model, str) else d2
+    elif isinstance(scenario, Mapping):
+        d = apply_scenario(d, scenario)
+    return d
+
+
+def _blas_single_thread() -> Any:
+    """Single-threaded BLAS for the search: thousands of 5 x 5 Riccati solves and small products run
+    ~10 x slower with a threaded BLAS on a loaded machine (measured: 42 ms vs 3.9 ms per DARE)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional (the "tune" extra): the search is then just slower
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _optimise(
+    ev: _Evaluator, space: _Space, *, optimizer: str, popsize: int | None, max_iter: int, seed: int,
+    progress: Callable[[dict[str, Any]], None] | None, x0: NDArray[np.float64] | None,
+) -> tuple[NDArray[np.float64], list[dict[str, Any]], int]:
+    lo, hi = space.lo, space.hi
+    span = hi - lo
+    start = np.clip(space.x0 if x0 is None else np.asarray(x0, float), lo, hi)
+    best: dict[str, Any] = {"f": math.inf, "x": start, "viol": math.inf, "cost": math.nan}
+    history: list[dict[str, Any]] = []
+    gen = 0
+
+    def evaluate(S: NDArray[np.float64]) -> NDArray[np.float64]:
+        nonlocal gen
+        X = lo + np.clip(S, 0.0, 1.0) * span
+        f, figs, viol = ev.fitness(X)
+        i = int(np.argmin(f))
+        if f[i] < best["f"]:
+            best.update(f=float(f[i]), x=X[i].copy(), viol=float(viol[i]),
+                        cost=float(figs[ev.spec.criterion][i]))
+        gen += 1
+        rec = {"generation": gen, "n_evals": ev.n_evals, "best_cost": best["cost"],
+               "feasible": best["viol"] == 0.0, "violation": best["viol"]}
+        history.append(rec)
+        if progress is not None:
+            progress(rec)
+        return f
+
+    s0 = (start - lo) / np.where(span > 0, span, 1.0)
+    with _blas_single_thread():
+        _search(evaluate, s0, optimizer, popsize, max_iter, seed, len(lo))
+    return best["x"], history, gen
+
+
+def _search(evaluate: Callable[[NDArray[np.float64]], NDArray[np.float64]], s0: NDArray[np.float64],
+            optimizer: str, popsize: int | None, max_iter: int, seed: int, dim: int) -> None:
+    if optimizer == "cma":
+        import cma
+
+        opts = {"seed": int(seed) + 1, "bounds": [0.0, 1.0], "maxiter": int(max_iter), "verbose": -9,
+                "tolx": 1e-4, "tolfun": 1e-9, "tolflatfitness": 3}
+        if popsize:
+            opts["popsize"] = int(popsize)
+        es = cma.CMAEvolutionStrategy(s0.tolist(), 0.2, opts)
+        # the start point itself is evaluated first (a good prior design is never lost)
+        evaluate(s0[None])
+        while not es.stop():
+            S = np.asarray(es.ask())
+            es.tell(list(S), evaluate(S).tolist())
+    elif optimizer == "de":
+        from scipy.optimize import differential_evolution
+
+        evaluate(s0[None])
+        differential_evolution(
+            lambda S: evaluate(np.asarray(S).T), [(0.0, 1.0)] * dim, seed=int(seed),
+            popsize=int(popsize or 8), maxiter=int(max_iter), vectorized=True, updating="deferred",
+            polish=False, init="latinhypercube", tol=1e-6,
+        )
+    else:
+        raise ValueError(f"optimizer must be 'cma' or 'de', got {optimizer!r}")
+
+
+def _finish(
+    ev: _Evaluator, space: _Space, x: NDArray[np.float64], history: list[dict[str, Any]], gens: int,
+    d: Demonstrator, spec: Spec, seed: int, optimizer: str, t0: float, raise_infeasible: bool,
+) -> DesignResult:
+    ctrl = space.build(x)
+    figs_nom = spec_metrics(*_arr4(_run(d, ctrl, seed)), band=spec.band, settle=spec.settle,
+                            disturbance_start=_dstart(d), u_limits=(d.u_min, d.u_max),
+                            tv_weight=spec.tv_weight)
+    if ev.draws.size > 1:  # the robust aggregate, re-simulated one draw at a time
+        figs_b, _ = ev.simulate(x[None])
+        figs = {k: float(v[0]) for k, v in figs_b.items()}
+    else:
+        figs = {k: float(v[0]) for k, v in figs_nom.items()}
+    margins = _margins(spec, figs)
+    feasible = all(m["margin"] >= 0 for m in margins.values()) and not figs["diverged"]
+    binding = min(margins, key=lambda k: margins[k]["margin"] / max(abs(margins[k]["limit"]), 1.0),
+                  default=None)
+    res = DesignResult(
+        controller=ctrl, search=space.kind, params=space.describe(x), x=[float(v) for v in x],
+        names=list(space.names), cost=figs[spec.criterion], criterion=spec.criterion, figures=figs,
+        margins=margins, feasible=bool(feasible), binding=binding, spec=spec, scenario=d.name,
+        seed=int(seed), optimizer=optimizer, n_evals=ev.n_evals, n_generations=gens,
+        elapsed_s=time.perf_counter() - t0, sim_s=ev.elapsed, history=history, demonstrator=d,
+    )
+    if not feasible and raise_infeasible:
+        m = margins.get(binding or "", {})
+        what = (f"{binding} = {m.get('value', math.nan):.4g} against {m.get('limit', math.nan):.4g}"
+                if binding else "the closed loop diverges")
+        raise InfeasibleSpecError(
+            f"spec infeasible on {d.name}: the closest {space.kind} design ({_fmt_param(res.params)}) "
+            f"misses {what}; relax that limit or change the search", res)
+    return res
+
+
+def _arr4(res: Any) -> tuple[Any, Any, Any, Any]:
+    return res.t, res.r, res.y, res.u
+
+
+def _dstart(d: Demonstrator) -> int | None:
+    starts = [s for s in (_first_change(d.d_out), _first_change(d.d_in)) if s is not None]
+    return min(starts) if starts else None
+
+
+def _printer(label: str) -> Callable[[dict[str, Any]], None]:
+    def show(rec: dict[str, Any]) -> None:
+        state = "feasible" if rec["feasible"] else f"violation {rec['violation']:.3g}"
+        print(f"{label} gen {rec['generation']:3d}  evals {rec['n_evals']:5d}  best {rec['best_cost']:.6g}  "
+              f"{state}", file=sys.stderr)
+
+    return show
+
+
+def tune(
+    model: Any,
+    spec: Spec | Mapping[str, Any] | None = None,
+    *,
+    scenario: Any = None,
+    search: str = "lq",
+    scheduled: bool = True,
+    form: str | None = None,
+    optimizer: str = "cma",
+    popsize: int | None = None,
+    max_iter: int = 40,
+    seed: int = 0,
+    x0: Sequence[float] | None = None,
+    verbose: bool = False,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+    raise_infeasible: bool = True,
+    reading: str = "corrected",
+) -> tuple[SDPPIDPlus, DesignResult]:
+    """Tune an SDP-PID+ design to a specification by batch simulation of the nonlinear plant.
+
+    Parameters
+    ----------
+    model : SDPModel, Demonstrator, str or Path
+        The design model, a demonstrator (``"reeling"``, ``"bitumen"``, ``"bitumen-heatup"``,
+        ``"reeling-fullrange"``) or a model file; a bare model gets the automatic scenario of
+        :func:`pidplus.evaluation._comparison.auto_scenario`.
+    spec : Spec or mapping, optional
+        The specification (default: IAE, no constraints).
+    scenario : Demonstrator, str or mapping, optional
+        The scenario (plant, setpoints, loads, noise, actuator range), a demonstrator name whose
+        scenario is used with ``model``, or overrides
+        (:func:`~pidplus.evaluation._comparison.apply_scenario`).
+    search : {"lq", "lq-grouped", "poles"}
+        Log-scaled diagonal Q (one weight per NMSS state, R = 1: only the ratio Q/R matters),
+        CAPTAIN-grouped weights (output, input, integral; :meth:`pidplus.LQ.grouped`) or real closed-loop
+        poles ``radius * (1 - spread * i / (N - 1))``, i = 0..N-1.
+    scheduled : bool
+        SDP gains (default) or the linear PID+ (gains frozen at the design's operating point).
+    form : {"pid+", "pi+"}, optional
+        NMSS form for n = 1.
+    optimizer : {"cma", "de"}
+        CMA-ES (:mod:`cma`) or :func:`scipy.optimize.differential_evolution` (vectorised).
+    popsize, max_iter : int
+        Population size (default CMA-ES's 4 + 3 ln(dim)) and largest number of generations.
+    seed : int
+        Seed of the optimiser and of the scenario's measurement noise: the result is reproducible.
+    x0 : sequence of float, optional
+        Start in the search coordinates (default: the demonstrator's own design, else Q = I).
+    verbose : bool
+        Print one progress line per generation to stderr.
+    progress : callable, optional
+        Called with a dict per generation (``generation``, ``n_evals``, ``best_cost``, ``feasible``).
+    raise_infeasible : bool
+        Raise :class:`InfeasibleSpecError` (carrying the closest design) when no design meets the
+        spec; ``False`` returns it with ``feasible = False``.
+
+    Returns
+    -------
+    (SDPPIDPlus, DesignResult)
+    """
+    t0 = time.perf_counter()
+    spec = spec if isinstance(spec, Spec) else Spec(**dict(spec or {}))
+    d = _resolve(model, scenario, reading)
+    space = _sdp_space(d, search, scheduled, form)
+    ev = _Evaluator(d, spec, space, seed, pid=False)
+    prog = progress if progress is not None else (_printer(search) if verbose else None)
+    x, hist, gens = _optimise(ev, space, optimizer=optimizer, popsize=popsize, max_iter=max_iter, seed=seed,
+                              progress=prog, x0=None if x0 is None else np.asarray(x0, float))
+    res = _finish(ev, space, x, hist, gens, d, spec, seed, optimizer, t0, raise_infeasible)
+    return res.controller, res
+
+
+def tune_pid(
+    target: Any,
+    spec: Spec | Mapping[str, Any] | None = None,
+    *,
+    structure: str = "pid",
+    scenario: Any = None,
+    optimizer: str = "cma",
+    popsize: int | None = None,
+    max_iter: int = 40,
+    seed: int = 0,
+    x0: Sequence[float] | None = None,
+    verbose: bool = False,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+    raise_infeasible: bool = True,
+    reading: str = "corrected",
+) -> tuple[PID, DesignResult]:
+    """Tune a discrete PID or PI to the same specification, plant and scenario as :func:`tune`.
+
+    The search runs over log10 K, log10 Ti (and log10 Td, log10 N with tf = Td/N for a PID), starting
+    from the CHR setpoint 0 % rule of a simulated step test; the controller is
+    :class:`pidplus.evaluation.baselines.PID` with the scenario's actuator limits, derivative on the
+    measurement and back-calculation anti-windup with tt = dt/100 (the near-exact tracking of
+    SDP-PID+'s integrator back-calculation).  All the population runs in one vectorised PID.
+
+    Parameters
+    ----------
+    target : Demonstrator, str, SDPModel or Path
+        As ``model`` of :func:`tune` (the plant is the scenario's).
+    structure : {"pid", "pi"}
+    Other parameters
+        As :func:`tune`.
+
+    Returns
+    -------
+    (PID, DesignResult)
+    """
+    t0 = time.perf_counter()
+    spec = spec if isinstance(spec, Spec) else Spec(**dict(spec or {}))
+    d = _resolve(target, scenario, reading)
+    space, _ = _pid_space(d, structure)
+    ev = _Evaluator(d, spec, space, seed, pid=True)
+    prog = progress if progress is not None else (_printer(structure) if verbose else None)
+    x, hist, gens = _optimise(ev, space, optimizer=optimizer, popsize=popsize, max_iter=max_iter, seed=seed,
+                              progress=prog, x0=None if x0 is None else np.asarray(x0, float))
+    res = _finish(ev, space, x, hist, gens, d, spec, seed, optimizer, t0, raise_infeasible)
+    return res.controller, res
+
+
+# ---------------------------------------------------------------------------------------------
+# the fair comparison
+# ---------------------------------------------------------------------------------------------
+TUNED_SDP = "SDP-PID+ (tuned)"
+TUNED_LINEAR = "PID+ linear (tuned)"
+OPT_PID = "PID (optimised)"
+OPT_PI = "PI (optimised)"
+
+
+@dataclass
+class DesignComparison:
+    """SDP-PID+ vs linear PID+ vs optimised PID/PI vs rule-tuned PID/PI, one spec, one scenario.
+
+    Attributes
+    ----------
+    scenario : str
+    spec : Spec
+    table : list of dict
+        One row per controller: ``controller``, ``how`` (tuned / rule), the criterion ``cost``,
+        every :func:`spec_metrics` figure, ``meets_spec`` and the worst constraint ``binding``.
+    results : dict of str to DesignResult
+        The searches.
+    best : str or None
+        The controller that meets the spec with the lowest cost.
+    """
+
+    scenario: str
+    spec: Spec
+    table: list[dict[str, Any]]
+    results: dict[str, DesignResult]
+    runs: dict[str, Any]
+    best: str | None
+    demonstrator: Demonstrator
+
+    def summary(self) -> str:
+        """The table and the verdict as text."""
+        cols = ["cost", "overshoot_pct", "band_after_rise_pct", "settling_time", "tv_u", "saturated_pct"]
+        head = ["controller", self.spec.criterion.upper(), "OS %", "band %", "Ts (s)", "TV(u)", "sat %",
+                "spec"]
+        rows = [[r["controller"], *(f"{r[c]:.4g}" if r[c] is not None and math.isfinite(r[c]) else "n/a"
+                                    for c in cols), "meets" if r["meets_spec"] else f"misses {r['binding']}"]
+                for r in self.table]
+        w = [max(len(x[i]) for x in [head, *rows]) for i in range(len(head))]
+        out = [f"{self.scenario}: {_spec_text(self.spec)}"]
+        out += ["  ".join(c.ljust(n) for c, n in zip(row, w, strict=True)) for row in [head, *rows]]
+        out += ["", self.verdict()]
+        return "\n".join(out)
+
+    def verdict(self) -> str:
+        """Which controller meets the spec best, and what the state dependence buys here."""
+        rows = {r["controller"]: r for r in self.table}
+        if self.best is None:
+            return "No controller meets the spec on this scenario."
+        crit = self.spec.criterion.upper()
+        s = f"Best meeting the spec: {self.best} ({crit} {rows[self.best]['cost']:.4g})."
+        a, b = rows.get(TUNED_SDP), rows.get(TUNED_LINEAR)
+        if a and b and a["meets_spec"] and b["meets_spec"]:
+            gain = (b["cost"] - a["cost"]) / b["cost"] * 100.0
+            s += (f" Scheduling {'pays' if gain > 2.0 else 'does not pay'} here: the tuned SDP-PID+ is "
+                  f"{abs(gain):.1f} % {'better' if gain >= 0 else 'worse'} than the tuned linear PID+.")
+        elif a and b and a["meets_spec"] and not b["meets_spec"]:
+            s += " Scheduling pays here: only the SDP-PID+ (not the linear PID+) meets the spec."
+        return s
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary."""
+        return json_clean({"scenario": self.scenario, "spec": self.spec.model_dump(), "table": self.table,
+                           "best": self.best, "verdict": self.verdict(),
+                           "searches": {k: v.to_dict() for k, v in self.results.items()}})
+
+    def plot(self) -> Any:
+        """Outputs and inputs of every controller (a matplotlib Figure)."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from pidplus.evaluation._plotting import time_axis
+
+        d = self.demonstrator
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(11, 7), sharex=True, height_ratios=[3, 2])
+        first = next(iter(self.runs.values()))
+        t, xl = time_axis(first.t)
+        a1.plot(t, first.r, "k:", label="setpoint")
+        for label, res in self.runs.items():
+            lw = 2.0 if label == TUNED_SDP else 1.0
+            a1.plot(t, res.y, lw=lw, label=label)
+            a2.step(t, res.u, where="post", lw=lw)
+        a1.set_ylabel(d.y_label)
+        a2.set_ylabel(d.u_label)
+        a2.set_xlabel(xl)
+        a1.legend(fontsize=7, loc="best")
+        a1.set_title(f"{self.scenario}: all controllers tuned to one spec")
+        fig.tight_layout()
+        return fig
+
+
+def _spec_text(spec: Spec) -> str:
+    parts = [f"minimise {spec.criterion.upper()}"]
+    parts += [f"{f} {lim:g}" for f, _, lim in spec.constraints()]
+    if spec.robust != "nominal":
+        parts.append(f"{spec.robust} over {spec.n_draws} actuator gains in {spec.gain_range}")
+    return ", ".join(parts)
+
+
+def compare_designs(
+    target: Any,
+    spec: Spec | Mapping[str, Any] | None = None,
+    *,
+    search: str = "lq",
+    pid: bool = True,
+    rules: Sequence[str] = ("zn-step", "zn-ultimate", "chr-setpoint-0", "chr-setpoint-20", "chr-load-0"),
+    optimizer: str = "cma",
+    popsize: int | None = None,
+    max_iter: int = 40,
+    seed: int = 0,
+    verbose: bool = False,
+    reading: str = "corrected",
+) -> DesignComparison:
+    """Tune SDP-PID+, the linear PID+, a PID and a PI to one spec and score them with the rule-tuned
+    PIDs and PIs on one scenario.
+
+    Every controller is simulated with :func:`pidplus.sim.simulate` on the scenario's plant, with the
+    same noise sequence, and scored with :func:`spec_metrics`.  The linear PID+ is the same search
+    with ``scheduled=False`` (gains frozen at the design's operating point).
+
+    Returns
+    -------
+    DesignComparison
+    """
+    from pidplus.evaluation._comparison import tune_pids
+
+    spec = spec if isinstance(spec, Spec) else Spec(**dict(spec or {}))
+    d = _resolve(target, None, reading)
+    kw = {"optimizer": optimizer, "popsize": popsize, "max_iter": max_iter, "seed": seed, "verbose": verbose,
+          "raise_infeasible": False}
+    results: dict[str, DesignResult] = {}
+    ctrls: dict[str, Any] = {}
+    how: dict[str, str] = {}
+    for label, sched in ((TUNED_SDP, True), (TUNED_LINEAR, False)):
+        c, r = tune(d, spec, search=search, scheduled=sched, **kw)
+        results[label], ctrls[label], how[label] = r, c, f"{search} search"
+    if pid:
+        for label, st in ((OPT_PID, "pid"), (OPT_PI, "pi")):
+            c, r = tune_pid(d, spec, structure=st, **kw)
+            results[label], ctrls[label], how[label] = r, c, f"{st} search"
+    for ct in ("PID", "PI"):
+        for tp in tune_pids(d, rules=list(rules), controller_type=ct):
+            if tp.pid is not None:
+                label = tp.label if ct == "PI" else f"{tp.label} PID"
+                ctrls[label], how[label] = tp.pid, "rule"
+    table, runs = [], {}
+    for label, c in ctrls.items():
+        res = _run(d, c, seed)
+        runs[label] = res
+        f = spec_metrics(res.t, res.r, res.y, res.u, band=spec.band, settle=spec.settle,
+                         disturbance_start=_dstart(d), u_limits=(d.u_min, d.u_max), tv_weight=spec.tv_weight)
+        figs = {k: float(v[0]) for k, v in f.items()}
+        if label in results and spec.robust != "nominal":
+            figs = dict(results[label].figures)
+        mg = _margins(spec, figs)
+        meets = all(m["margin"] >= 0 for m in mg.values()) and not figs["diverged"]
+        worst = min(mg, key=lambda k: mg[k]["margin"] / max(abs(mg[k]["limit"]), 1.0), default=None)
+        table.append({"controller": label, "how": how[label], "cost": figs[spec.criterion], **figs,
+                      "meets_spec": bool(meets), "binding": worst})
+    feas = [r for r in table if r["meets_spec"] and math.isfinite(r["cost"])]
+    best = min(feas, key=lambda r: r["cost"])["controller"] if feas else None
+    return DesignComparison(d.name, spec, table, results, runs, best, d)
