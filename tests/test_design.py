@@ -189,3 +189,108 @@ def test_place_errors():
         place([-0.3, -0.1], [1.0, -0.5], [0.5] * 4)
     with pytest.raises(ValueError, match="conjugate"):
         place([0.2, 0.1], [1.0], [0.5, 0.5 + 0.1j, 0.3])
+
+
+# ---------------------------------------------------------------------------------------------
+# issue 12: CAPTAIN-style grouped LQ weights and the PIP feedback structure (Rogers example)
+# ---------------------------------------------------------------------------------------------
+ROGERS = {"a": [-1.2, 0.35], "b": [1.0, 0.5], "delay": 1}  # a = [1 -1.2 0.35], b = [0 1 0.5] in CAPTAIN
+ROGERS_POLES = [0.6, 0.5, 0.3, 0.2]
+
+
+def test_grouped_weights_equal_captain_pip_lq_in_lag_coordinates():
+    """CAPTAIN weights [y_k, y_(k-1), u_(k-1), z_k] by groups; pidplus's states are [z, e, de, u[k-1]].
+    x_pidplus = T x_captain (e = -y for a regulator, de = -y_k + y_(k-1)), so the optimal gains
+    satisfy K_captain = k_pidplus T -- checked against python-control's dlqr in CAPTAIN's coordinates."""
+    from pidplus import LQ, SDPModel, SDPPIDPlus
+
+    wy, wu, wz = 2.0, 0.7, 0.1
+    m = SDPModel(**ROGERS)
+    k = SDPPIDPlus(m, LQ.grouped(m, output=wy, input=wu, integral=wz)).k
+    # CAPTAIN's PIP NMSS, regulator (r = 0): y+ = 1.2 y - 0.35 y1 + u + 0.5 u1, z+ = z - y+
+    Fy = np.array([1.2, -0.35, 0.5, 0.0])
+    Fc = np.array([Fy, [1.0, 0, 0, 0], [0, 0, 0, 0], -Fy + [0, 0, 0, 1.0]])
+    gc = np.array([[1.0], [0.0], [1.0], [-1.0]])
+    Qc = np.diag([wy / 2, wy / 2, wu, wz])
+    Kc, _, _ = control.dlqr(Fc, gc, Qc, 1.0)
+    T = np.array([[0, 0, 0, 1.0], [-1.0, 0, 0, 0], [-1.0, 1.0, 0, 0], [0, 0, 1.0, 0]])
+    np.testing.assert_allclose(k @ T, Kc.ravel(), rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("n, nb, form", [(1, 3, "pid+"), (1, 3, "pi+"), (3, 2, None), (2, 4, None)])
+def test_grouped_weights_shape_and_cost(n, nb, form):
+    """Q is PSD, and x'Qx is the group-weighted sum of squares of the output lags, inputs and z."""
+    from pidplus.control import grouped_weights
+    from pidplus.control._nmss import state_names
+
+    Q = grouped_weights(n, nb, form, output=3.0, input=2.0, integral=0.5)
+    states = state_names(n, nb, form)
+    assert Q.shape == (len(states),) * 2 and np.allclose(Q, Q.T)
+    assert np.min(np.linalg.eigvalsh(Q)) > -1e-12
+    x = np.random.default_rng(1).normal(size=len(states))
+    i = {s: j for j, s in enumerate(states)}
+    us = [x[j] for s, j in i.items() if s.startswith("u[")]
+    if n >= 2:
+        lags = [x[i["e"]], x[i["e"]] - x[i["de"]]] + [x[i[f"e[k-{q}]"]] for q in range(2, n)]
+        out = 3.0 / n * sum(v * v for v in lags)
+    elif form == "pid+":
+        out = 1.5 * (x[i["e"]] ** 2 + x[i["de"]] ** 2)
+    else:
+        out = 3.0 * x[i["e"]] ** 2
+    expect = 0.5 * x[0] ** 2 + out + 2.0 / len(us) * sum(v * v for v in us)
+    assert x @ Q @ x == pytest.approx(expect, rel=1e-12)
+    with pytest.raises(ValueError, match="output"):
+        grouped_weights(n, nb, form, output=-1.0)
+
+
+def _rogers_loops(k):
+    """Independent closed loops (python-control) of the unity and feedback PIP forms for gains k."""
+    kz, ke, kd, ku = k
+    z = control.tf([1, 0], [1], 1)
+    G = (z + 0.5) / (z**2 - 1.2 * z + 0.35)
+    W = z / (z + ku)
+    A = -kz * z / (z - 1) * W  # integral of error: u = A (r - y)
+    Bp = (ke + kd * (z - 1) / z) * W  # P and D acting on the output (u = +Bp y in the feedback form)
+    unity = control.feedback(G * (A - Bp), 1)  # every state on e = r - y (paper, Fig. 3)
+    feedback = control.feedback(G, A - Bp) * A  # setpoint through the integral only (CAPTAIN)
+    return unity, feedback
+
+
+def test_rogers_unity_form_poles_and_overshoot_against_python_control():
+    from pidplus import Poles, SDPModel, SDPPIDPlus, simulate
+
+    m = SDPModel(**ROGERS)
+    c = SDPPIDPlus(m, Poles(ROGERS_POLES))
+    unity, feedback = _rogers_loops(c.k)
+    for loop in (unity, feedback):  # same loop gain: the same characteristic polynomial
+        char = np.poly(ROGERS_POLES)
+        Ls = control.minreal(loop, verbose=False)
+        assert all(np.min(np.abs(np.roots(char) - p)) < 1e-8 for p in control.poles(Ls))
+    r = np.r_[np.zeros(3), np.ones(57)]
+    res = simulate(m, c, r, y0=0.0, u0=0.0)
+    _, yu = control.step_response(unity, T=np.arange(57))
+    np.testing.assert_allclose(res.y[3:], yu, atol=1e-10)  # the same loop, sample by sample
+    assert (res.y.max() - 1) * 100 == pytest.approx(3.9556, abs=1e-3)  # the issue's ~4 %
+    _, yf = control.step_response(feedback, T=np.arange(60))
+    assert yf.max() <= 1.0 + 1e-9  # the feedback form: no overshoot
+
+
+@pytest.mark.skipif(
+    "structure" not in __import__("inspect").signature(__import__("pidplus").SDPPIDPlus).parameters,
+    reason="SDPPIDPlus(structure=...) is not in this tree yet (NAME=ctrl); the lead removes this skip",
+)
+def test_rogers_feedback_structure_matches_the_independent_loop():
+    from pidplus import Poles, SDPModel, SDPPIDPlus, simulate
+
+    m = SDPModel(**ROGERS)
+    cu = SDPPIDPlus(m, Poles(ROGERS_POLES))
+    cf = SDPPIDPlus(m, Poles(ROGERS_POLES), structure="feedback")
+    np.testing.assert_allclose(cf.k, cu.k, rtol=1e-12)  # pole-placement gains unchanged
+    _, feedback = _rogers_loops(cu.k)
+    r = np.r_[np.zeros(3), np.ones(57)]
+    res = simulate(m, cf, r, y0=0.0, u0=0.0)
+    _, yf = control.step_response(feedback, T=np.arange(57))
+    np.testing.assert_allclose(res.y[3:], yf, atol=1e-10)
+    assert res.y.max() <= 1.0 + 1e-9
+    ru = simulate(m, cu, r, y0=0.0, u0=0.0)
+    assert (ru.y.max() - 1) * 100 == pytest.approx(3.9556, abs=1e-3)

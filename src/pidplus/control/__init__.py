@@ -13,7 +13,7 @@ from pidplus.control._gains import (
 from pidplus.control._lq import LQResult, lq, lq_gain, riccati_step, weight_matrix
 from pidplus.control._nmss import FORMS, NMSS, nmss, resolve_form, state_names
 from pidplus.control._place import acker, desired_polynomial, place
-from pidplus.control._specs import LQ, Poles
+from pidplus.control._specs import LQ, Poles, grouped_weights
 
 __all__ = [
     "FORMS",
@@ -30,6 +30,7 @@ __all__ = [
     "desired_polynomial",
     "from_incremental",
     "from_named",
+    "grouped_weights",
     "gain_name",
     "incremental_coefficients",
     "incremental_u",
