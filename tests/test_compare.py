@@ -202,3 +202,36 @@ def test_cli_compare_json_and_files(tmp_path):
     assert "data:image/png;base64," in (tmp_path / "r.html").read_text(encoding="utf-8")
     res = CliRunner().invoke(app, ["compare", "nowhere.toml"])
     assert res.exit_code == 1 and "neither a demonstrator" in res.output
+
+
+def test_comparison_result_convention(tmp_path, bitumen):
+    import matplotlib.figure
+
+    text = bitumen.summary()
+    assert isinstance(text, str) and "SDP-PID+" in text and "IAE" in text
+    fig = bitumen.plot()
+    assert isinstance(fig, matplotlib.figure.Figure)
+    fig2 = bitumen.plot(tmp_path / "c.png")
+    assert isinstance(fig2, matplotlib.figure.Figure) and (tmp_path / "c.png").stat().st_size > 0
+    d = bitumen.to_dict()
+    json.dumps(d, allow_nan=False)
+
+
+def test_one_time_axis_and_one_json_cleaner():
+    from pidplus.evaluation import _comparison, _plotting
+    from pidplus.evaluation._report import json_clean
+
+    assert _comparison._time_axis is _plotting.time_axis  # kept importable for _montecarlo
+    t = np.arange(0.0, 5 * 3600, 60.0)
+    assert _plotting.time_axis(t)[1] == "time (h)"
+    assert _plotting.time_axis(t[:20])[1] == "time (min)"
+    out = json_clean({"a": np.float64("nan"), "b": np.arange(2), 3: (np.int64(1), float("inf"))})
+    assert out == {"a": None, "b": [0, 1], "3": [1, None]}
+    json.dumps(out, allow_nan=False)
+
+
+@pytest.mark.parametrize("name", ["bitumen-heatup", "reeling-fullrange"])
+def test_nonlinear_scenarios_in_compare(name):
+    c = compare(name, controllers=["SDP-PID+", "PID+ (linear)", "CHR setpoint 0%"])
+    assert set(c.table.index) == {"SDP-PID+", "PID+ (linear)", "CHR setpoint 0%"}
+    assert resolve_target(name).name == name

@@ -92,3 +92,29 @@ def test_demo_cli_json_and_figure(tmp_path, name):
 def test_demo_cli_rejects_unknown_demo():
     result = CliRunner().invoke(app, ["demo", "furnace"])
     assert result.exit_code != 0
+
+
+def test_heatup_scenario_moves_a1_over_its_range_and_respects_the_valve():
+    from pidplus.sim import plants
+
+    d = plants.demonstrator("bitumen-heatup")
+    assert d.y0 == 30.0 and d.u0 == 0.0 and d.r[-1] == 150.0 and d.tune_at == 150.0
+    res = d.run()
+    a1 = [d.plant.frozen(y=y)[0][0] for y in (30.0, 150.0)]
+    assert -a1[0] > 1.0 > -a1[1]  # open-loop unstable at ambient, stable at the working point
+    assert res.u.min() >= 0.0 and res.u.max() <= 100.0
+    assert abs(res.y[280] - 150.0) < 0.5 * 0.05 * 150.0  # heated up and settled before the load
+
+
+def test_full_range_scenario_ramps_across_the_speed_range():
+    from pidplus.sim import plants
+
+    d = plants.demonstrator("reeling_fullrange")
+    assert d.r.max() == 1300.0 and d.r.min() == 0.0
+    assert np.count_nonzero(np.diff(d.r)) > 100  # ramps, not steps
+    res = d.run()
+    b3 = -0.0675 * res.y + 192.0957  # Eq. (40): the plant gain roughly halves at the top
+    assert b3.min() < 110.0 and np.all(np.isfinite(res.y))
+    assert res.u.max() <= 10.0
+    with pytest.raises(ValueError, match="unknown demonstrator"):
+        plants.demonstrator("nope")
