@@ -62,6 +62,23 @@ def test_population_equals_one_by_one_simulation(design):
             np.testing.assert_allclose(rb.y[:, j], rs.y, rtol=1e-10, atol=1e-9)
 
 
+@pytest.mark.parametrize("scheduled", [True, False])
+def test_population_equals_one_by_one_on_the_reeling_machine(scheduled):
+    """Parameters that read past inputs (Eq. 42: a_1(u_(k-2), u_(k-3))), the plant mismatch, limits."""
+    d = plants.reeling_machine()
+    designs = [LQ(Q=np.eye(5), frozen={"u[k-2]": 0.0, "u[k-3]": 0.0}, scheduled=scheduled),
+               LQ(Q=np.diag([3.0, 0.1, 1.0, 10.0, 1.0]), frozen={"u[k-2]": 0.0, "u[k-3]": 0.0},
+                  scheduled=scheduled)]
+    ctrls = [d.controller(design=x) for x in designs]
+    noise = np.random.default_rng(0).normal(0, 1, d.r.size) * 2.0
+    rb = simulate_batch(d.plant, _Measured(_Population(ctrls), noise), d.r, 2, y0=d.y0, u0=d.u0,
+                        d_out=d.d_out)
+    for i, c in enumerate(ctrls):
+        rs = simulate(d.plant, c, d.r, y0=d.y0, u0=d.u0, d_out=d.d_out, noise_std=2.0, seed=0)
+        np.testing.assert_allclose(rb.u[:, i], rs.u, rtol=1e-10, atol=1e-9)
+        assert np.any(rs.u == 10.0) or np.any(rs.u == 0.0)  # the limits and back-calculation act
+
+
 def test_spec_figures_agree_with_sim_metrics_on_steps():
     d = plants.reeling_machine()
     res = d.run()

@@ -23,7 +23,6 @@ reproduces the figures it was selected on.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 import sys
@@ -42,7 +41,7 @@ from pidplus.control._specs import LQ, Poles
 from pidplus.errors import DesignError
 from pidplus.evaluation._report import json_clean
 from pidplus.evaluation.baselines._pid import PID
-from pidplus.runtime._controller import BatchSDPPIDPlus, SDPPIDPlus
+from pidplus.runtime._controller import SDPPIDPlus
 from pidplus.sim._simulation import _first_change, setpoint_changes, simulate, simulate_batch
 from pidplus.sim.plants import Demonstrator
 
@@ -248,119 +247,182 @@ def spec_metrics(
 # ---------------------------------------------------------------------------------------------
 # a population of SDP-PID+ designs in one batch controller
 # ---------------------------------------------------------------------------------------------
-class _Population(BatchSDPPIDPlus):
-    """``BatchSDPPIDPlus`` whose runs carry different designs of one model (run = candidate-major).
+class _Population:
+    """Many SDP-PID+ designs of one model advanced together (numpy, vectorised over the runs).
 
-    The batch controller of the runtime layer advances one design over many runs; a design search
-    needs one design per run.  This subclass keeps everything of the runtime (state vector, limits,
-    back-calculation, non-finite handling) and replaces only the gain: per-run affine tables
-    (frozen-P LQ, Eq. 30), per-run fixed gains (linear PID+), per-run P (``lq`` kind) or a loop over
-    the runs' own gain plans (per-sample Riccati, SDP pole assignment).
+    Why it is written here: the runtime's :class:`~pidplus.runtime.BatchSDPPIDPlus` advances *one*
+    design over many runs; a design search needs one design per run.  This class runs the same
+    per-sample law as :meth:`SDPPIDPlus.step` with the defaults a search uses (state-feedback law
+    of Eq. 24, gains at chi_(k+1), actuator and rate limits, integrator back-calculation, the
+    bumpless start) and takes from each candidate only its public configuration and gain schedule
+    (``k``, ``states``, ``plan.kind``, ``plan.theta``, ``plan.gain``).  The gain is vectorised for the
+    ``fixed`` kind (linear PID+) and the ``affine`` kind (frozen-P LQ, Eq. 30: k = c0 + sum v_p C_p,
+    the tables probed from ``plan.gain``); other kinds (per-sample Riccati, SDP pole assignment,
+    varying g) call each run's own ``plan.gain``.  ``tests/test_tune.py`` checks sample-by-sample
+    agreement with one-by-one ``simulate`` of every candidate, so a change of the runtime law shows
+    up there.  Runs are candidate-major: run ``i * repeat + j`` is candidate i, copy j.
     """
 
     def __init__(self, ctrls: Sequence[SDPPIDPlus], repeat: int = 1) -> None:
+        c0 = ctrls[0]
         kinds = {c.plan.kind for c in ctrls}
         if len(kinds) != 1:
             raise ValueError(f"a population needs designs of one kind, got {sorted(kinds)}")
+        if getattr(c0, "law", "state") != "state":
+            raise ValueError("a population runs the state-feedback law (Eq. 24)")
         self.ctrls, self.repeat = list(ctrls), int(repeat)
-        super().__init__(ctrls[0], len(ctrls) * self.repeat)
+        self.N = len(self.ctrls) * self.repeat
+        self.kind = c0.plan.kind
+        self.model, self.states = c0.model, tuple(c0.states)
+        self.u_min, self.u_max, self.du_max, self.dt = c0.u_min, c0.u_max, c0.du_max, c0.dt
+        self.u0, self.y0 = float(c0.u0), float(c0.y0)
+        self.feedback = getattr(c0, "structure", "unity") == "feedback"
+        s = self.states
+        self.n = int(self.model.n)
+        self.nx = len(s)
+        self.has_de = "de" in s
+        self.filtered = self.n == 1 and self.has_de  # Eq. (20)
+        self.i_elag = [s.index(f"e[k-{i}]") for i in range(2, self.n)]
+        self.i_u = [i for i, name in enumerate(s) if name.startswith("u[")]
+        self.varying = [par for par in self.model.params.values() if not par.constant]
+        ly, lu = self.model.lags
+        self.ly, self.lu = max(int(ly), 1), max(int(lu), len(self.i_u) + 1, 2)
+        self._tables()
+        self.reset()
 
     def _per_run(self, a: NDArray[np.float64]) -> NDArray[np.float64]:
-        return np.repeat(a, self.repeat, axis=0)
+        return np.repeat(np.asarray(a, dtype=float), self.repeat, axis=0)
+
+    def _tables(self) -> None:
+        """Per-run gain tables: k0 (N, nx) for ``fixed``; c0 (N, nx) and C (N, P, nx) for ``affine``."""
+        plans = [c.plan for c in self.ctrls]
+        if self.kind == "affine":
+            P = len(self.varying)
+            c0s, Cs = [], []
+            for p in plans:
+                base, _ = p.gain(p.theta(np.zeros(P)), None)
+                rows = []
+                for q in range(P):
+                    v = np.zeros(P)
+                    v[q] = 1.0
+                    kq, _ = p.gain(p.theta(v), None)
+                    rows.append(np.asarray(kq, float) - base)
+                c0s.append(np.asarray(base, float))
+                Cs.append(np.array(rows).reshape(P, self.nx))
+            self.c0, self.C = self._per_run(np.array(c0s)), self._per_run(np.array(Cs))
+        self.plans = [p for p in plans for _ in range(self.repeat)]
 
     def reset(self) -> None:
-        super().reset()
-        fresh = []
+        """Every run at the operating point (u0, y0) with zero error (bumpless start)."""
+        N = self.N
+        self.Y = np.full((self.ly + 2, N), self.y0)  # Y[i] = y_(k+1-i) after a push
+        self.U = np.full((self.lu + 2, N), self.u0)  # U[j] = u_(k+1-j); U[1] = stand-in for u_(k+1)
+        self.Y[0] = self.U[0] = np.nan
+        s0 = -self.y0 if self.feedback else 0.0
+        self.S = np.full((max(self.n, 1) + 1, N), s0)  # S[i] = s_(k-i): e (unity) or -y (feedback)
+        self.de = np.zeros(N)
+        k0 = []
         for c in self.ctrls:
-            c2 = copy.copy(c)
-            c2.reset()
-            fresh.append(c2)
-        self._X[0] = self._per_run(np.array([c._z for c in fresh]))
-        self.k = self._per_run(np.array([c.k for c in fresh]))
-        plans = [c.plan for c in self.ctrls]
-        self._plans = [p for p in plans for _ in range(self.repeat)]
-        self.P = [c._P for c in fresh for _ in range(self.repeat)]
-        if self.plan.kind == "affine":
-            self._negCs = self._per_run(np.array([-np.vstack([p.c0, p.C]) for p in plans]))
-        if self.plan.kind == "lq":
-            self._Ps = self._per_run(np.array([p.P for p in plans]))
-            self._Rs = self._per_run(np.array([p.R for p in plans]))
+            c.reset()
+            k0.append(np.asarray(c.k, float))
+        self.k = self._per_run(np.array(k0))
+        self.vals = None
+        self.P = [None] * N
+        x = self._x(np.zeros(N), self.S[0], self.de)
+        kz = self.k[:, 0]
+        rest = np.einsum("nj,jn->n", self.k[:, 1:], x[1:])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self.z = np.where(kz != 0.0, -(self.u0 + rest) / kz, 0.0)
+        self.n_uncontrollable = np.zeros(N, dtype=int)
 
-    def _affine_u(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
-        S = np.einsum("nqj,jn->qn", self._negCs, X)
-        return S[0] + np.einsum("pn,pn->n", self.vals, S[1:])
+    def _x(self, z: NDArray[np.float64], s: NDArray[np.float64],
+           de: NDArray[np.float64]) -> NDArray[np.float64]:
+        X = np.empty((self.nx, self.N))
+        X[0], X[1] = z, s
+        if self.has_de:
+            X[2] = de
+        for q, i in enumerate(self.i_elag):  # e[k-2].. = S[2]..
+            X[i] = self.S[q + 2]
+        for q, i in enumerate(self.i_u):  # u[k-1].. = U[2]..
+            X[i] = self.U[q + 2]
+        return X
 
-    def _u_raw(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
-        p = self.plan
-        if p.kind == "fixed":
-            return super()._u_raw(X)
-        if p.kind == "affine":
-            vals = self._param_values()
-            self._vals_prev = self.vals
-            if p.check_each:
-                ok = np.isfinite(vals).all(axis=0) & self._controllable(self._thetas(vals))
-                if not ok.all():
-                    self.n_uncontrollable += ~ok
-                    vals = np.where(ok, vals, self.vals)
-            self.vals = vals
-            return self._affine_u(X)
-        th = self._thetas(self._param_values())
-        ok = self._controllable(th)
-        if p.kind == "lq":
-            F = p.F0[None] + np.einsum("pn,pij->nij", th, p.Fp)
-            g = p.g0[None] + th.T @ p.gp
-            w = np.einsum("ni,nij->nj", g, self._Ps)
-            s = np.einsum("ni,ni->n", w, g) + self._Rs
-            knew = np.einsum("ni,nij->nj", w, F) / s[:, None]
+    def _gain(self) -> None:
+        if self.kind == "fixed":
+            return
+        with np.errstate(all="ignore"):
+            vals = np.array([np.broadcast_to(par(self.Y, self.U), (self.N,)) for par in self.varying])
+        ok = np.isfinite(vals).all(axis=0)
+        if self.kind == "affine":
+            knew = self.c0 + np.einsum("pn,npj->nj", vals, self.C)
         else:
             knew = self.k.copy()
             for i in np.flatnonzero(ok):
+                p = self.plans[i]
+                th = p.theta(vals[:, i])
                 try:
-                    knew[i], self.P[i] = self._plans[i].gain(th[:, i], self.P[i])
-                except (ValueError, np.linalg.LinAlgError):
+                    if not p.is_controllable(th):
+                        ok[i] = False
+                        continue
+                    knew[i], self.P[i] = p.gain(th, self.P[i])
+                except (ValueError, np.linalg.LinAlgError, ArithmeticError):
                     ok[i] = False
         ok &= np.isfinite(knew).all(axis=1)
-        self.k = np.where(ok[:, None], knew, self.k)
+        self.k = np.where(ok[:, None], knew, self.k)  # the last valid gains are held
         self.n_uncontrollable += ~ok
-        return -np.einsum("nj,jn->n", self.k, X)
 
-    def _revalidate(self, X: NDArray[np.float64], u_raw: NDArray[np.float64]) -> NDArray[np.float64]:
-        p = self.plan
-        if p.kind != "affine" or p.check_each:
-            return u_raw
-        ok = np.isfinite(self.vals).all(axis=0)
-        if ok.all():
-            return u_raw
-        self.n_uncontrollable += ~ok
-        self.vals = np.where(ok, self.vals, self._vals_prev)
-        return self._affine_u(X)
-
-    def _kz(self) -> NDArray[np.float64]:
-        if self.plan.kind == "affine":
-            c = -self._negCs[:, :, 0]  # (runs, 1 + n_varying)
-            return c[:, 0] + np.einsum("np,pn->n", c[:, 1:], self.vals)
-        return self.k[:, 0]
+    def step(self, r: Any, y: NDArray[np.float64]) -> NDArray[np.float64]:
+        """One sample of every run (``r`` scalar or (N,), ``y`` (N,)); returns u (N,)."""
+        y = np.asarray(y, dtype=float)
+        e = r - y
+        s = -y if self.feedback else e
+        if self.n >= 2:
+            de = s - self.S[0]  # Eq. (11)
+        else:
+            de = 0.5 * (s - self.S[0] + self.de)  # Eq. (20)
+        self.S = np.roll(self.S, 1, axis=0)
+        self.S[0] = s
+        self.Y = np.roll(self.Y, 1, axis=0)
+        self.Y[1] = y
+        self._gain()
+        z = self.z + e
+        X = self._x(z, s, de)
+        u_raw = -np.einsum("nj,jn->n", self.k, X)
+        u_prev = self.U[2]
+        lo, hi = self.u_min, self.u_max
+        if self.du_max is not None:
+            lo, hi = np.maximum(u_prev - self.du_max, lo), np.minimum(u_prev + self.du_max, hi)
+        with np.errstate(invalid="ignore"):
+            u = np.minimum(np.maximum(u_raw, lo), hi)
+            lim = u != u_raw
+            kz = self.k[:, 0]
+            okz = lim & (kz != 0.0) & np.isfinite(u_raw)
+            z = np.where(okz, z + (u_raw - u) / np.where(okz, kz, 1.0), z)
+        self.z, self.de = z, de
+        self.U = np.roll(self.U, 1, axis=0)
+        self.U[1] = self.U[2] = u
+        return u
 
 
 class _Measured:
     """A controller that sees ``y + noise[k]``: one noise sequence shared by every run."""
 
     def __init__(self, inner: Any, noise: NDArray[np.float64] | None) -> None:
-        self.inner, self.noise, self.k = inner, noise, 0
+        self.inner, self.noise, self.i = inner, noise, 0
 
     def __getattr__(self, name: str) -> Any:
-        if name in ("inner", "noise", "k"):
+        if name in ("inner", "noise", "i"):
             raise AttributeError(name)
         return getattr(self.inner, name)
 
     def reset(self) -> None:
         self.inner.reset()
-        self.k = 0
+        self.i = 0
 
     def step(self, r: Any, y: Any) -> Any:
         if self.noise is not None:
-            y = y + self.noise[self.k]
-        self.k += 1
+            y = y + self.noise[self.i]
+        self.i += 1
         return self.inner.step(r, y)
 
 
@@ -442,28 +504,34 @@ def _sdp_space(d: Demonstrator, search: str, scheduled: bool, form: str | None) 
     raise ValueError(f"unknown search {search!r}; choose from {', '.join(SEARCHES)}")
 
 
-def _pid_start(d: Demonstrator, structure: str) -> tuple[NDArray[np.float64], float]:
-    """Starting point of a PID search: the CHR setpoint 0 % rule from a simulated step test."""
+def _pid_starts(d: Demonstrator, structure: str) -> tuple[list[NDArray[np.float64]], float]:
+    """Candidate starts of a PID search: every rule whose simulated step or relay test tuned."""
     from pidplus.evaluation._comparison import tune_pids
 
-    for rule in ("chr-setpoint-0", "zn-step", "zn-ultimate"):
-        tp = tune_pids(d, rules=[rule], controller_type=structure.upper())[0]
-        if tp.tuning is not None:
-            K, Ti, Td = tp.tuning.K, tp.tuning.Ti, tp.tuning.Td
-            x = [math.log10(abs(K)), math.log10(Ti)]
-            if structure == "pid":
-                x += [math.log10(max(Td, d.dt / 10)), 1.0]
-            return np.array(x), math.copysign(1.0, K)
-    raise DesignError(f"no rule could start the {structure.upper()} search on {d.name}: every step/relay "
-                      "test failed; give x0")
+    starts, sign = [], 1.0
+    for tp in tune_pids(d, rules=["chr-setpoint-0", "zn-step", "zn-ultimate", "chr-load-0",
+                                  "chr-setpoint-20"], controller_type=structure.upper()):
+        if tp.tuning is None:
+            continue
+        K, Ti, Td = tp.tuning.K, tp.tuning.Ti, tp.tuning.Td
+        x = [math.log10(abs(K)), math.log10(Ti)]
+        if structure == "pid":
+            x += [math.log10(max(Td, d.dt / 10)), 1.0]
+        starts.append(np.array(x))
+        sign = math.copysign(1.0, K)
+    if not starts:
+        raise DesignError(f"no rule could start the {structure.upper()} search on {d.name}: every "
+                          "step/relay test failed; give x0")
+    return starts, sign
 
 
 def _pid_space(d: Demonstrator, structure: str) -> tuple[_Space, float]:
     if structure not in ("pid", "pi"):
         raise ValueError(f"structure must be 'pid' or 'pi', got {structure!r}")
-    x0, sign = _pid_start(d, structure)
+    starts, sign = _pid_starts(d, structure)
+    x0 = starts[0]
     T = d.r.size * d.dt
-    lo = [x0[0] - 3.0, math.log10(d.dt)]
+    lo = [x0[0] - 3.0, math.log10(d.dt / 100)]
     hi = [x0[0] + 2.0, math.log10(10 * T)]
     names = ["log10 K", "log10 Ti"]
     if structure == "pid":
@@ -494,7 +562,9 @@ def _pid_space(d: Demonstrator, structure: str) -> tuple[_Space, float]:
         p = params(x)
         return {k: float(v[0]) for k, v in p.items()}
 
-    return _Space(structure, names, lo_a, hi_a, np.clip(x0, lo_a, hi_a), build, describe), sign
+    space = _Space(structure, names, lo_a, hi_a, np.clip(x0, lo_a, hi_a), build, describe)
+    space.starts = [np.clip(x, lo_a, hi_a) for x in starts]  # type: ignore[attr-defined]
+    return space, sign
 
 
 # ---------------------------------------------------------------------------------------------
@@ -811,7 +881,7 @@ def _search(evaluate: Callable[[NDArray[np.float64]], NDArray[np.float64]], s0: 
         import cma
 
         opts = {"seed": int(seed) + 1, "bounds": [0.0, 1.0], "maxiter": int(max_iter), "verbose": -9,
-                "tolx": 1e-4, "tolfun": 1e-9, "tolflatfitness": 3}
+                "tolx": 1e-4, "tolfun": 1e-9, "tolflatfitness": 20}
         if popsize:
             opts["popsize"] = int(popsize)
         es = cma.CMAEvolutionStrategy(s0.tolist(), 0.2, opts)
@@ -976,7 +1046,7 @@ def tune_pid(
     """Tune a discrete PID or PI to the same specification, plant and scenario as :func:`tune`.
 
     The search runs over log10 K, log10 Ti (and log10 Td, log10 N with tf = Td/N for a PID), starting
-    from the CHR setpoint 0 % rule of a simulated step test; the controller is
+    from the best of the ZN/CHR rules tuned by simulated step and relay tests; the controller is
     :class:`pidplus.evaluation.baselines.PID` with the scenario's actuator limits, derivative on the
     measurement and back-calculation anti-windup with tt = dt/100 (the near-exact tracking of
     SDP-PID+'s integrator back-calculation).  All the population runs in one vectorised PID.
@@ -998,6 +1068,10 @@ def tune_pid(
     d = _resolve(target, scenario, reading)
     space, _ = _pid_space(d, structure)
     ev = _Evaluator(d, spec, space, seed, pid=True)
+    if x0 is None:  # start from the best of the rule tunings (feasible and cheapest, else least violating)
+        starts = np.array(space.starts)  # type: ignore[attr-defined]
+        f, _, _ = ev.fitness(starts)
+        x0 = starts[int(np.argmin(f))]
     prog = progress if progress is not None else (_printer(structure) if verbose else None)
     x, hist, gens = _optimise(ev, space, optimizer=optimizer, popsize=popsize, max_iter=max_iter, seed=seed,
                               progress=prog, x0=None if x0 is None else np.asarray(x0, float))
@@ -1063,8 +1137,9 @@ class DesignComparison:
         a, b = rows.get(TUNED_SDP), rows.get(TUNED_LINEAR)
         if a and b and a["meets_spec"] and b["meets_spec"]:
             gain = (b["cost"] - a["cost"]) / b["cost"] * 100.0
-            s += (f" Scheduling {'pays' if gain > 2.0 else 'does not pay'} here: the tuned SDP-PID+ is "
-                  f"{abs(gain):.1f} % {'better' if gain >= 0 else 'worse'} than the tuned linear PID+.")
+            word = "pays" if gain > 5.0 else ("pays little" if gain > 1.0 else "does not pay")
+            s += (f" Scheduling {word} here: the tuned SDP-PID+ is {abs(gain):.1f} % "
+                  f"{'better' if gain >= 0 else 'worse'} than the tuned linear PID+ (the same search).")
         elif a and b and a["meets_spec"] and not b["meets_spec"]:
             s += " Scheduling pays here: only the SDP-PID+ (not the linear PID+) meets the spec."
         return s
