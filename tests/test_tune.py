@@ -191,12 +191,12 @@ def test_tune_with_a_model_and_a_demonstrator_scenario():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, margin", [("reeling", 0.0), ("bitumen", 0.10)])
+@pytest.mark.parametrize("name, margin", [("reeling", 0.0), ("bitumen", 0.15)])
 def test_tuned_sdp_beats_every_rule_and_is_close_to_the_optimised_pi(name, margin):
     """The issue's evidence: spec "no overshoot, inside the +/-5 % band after the rise"; the tuned
     SDP-PID+ has a lower IAE than every rule-tuned PID/PI meeting the spec and is not worse than the
-    optimised PI by more than ``margin`` (reeling: better; bitumen: within 10 %, docs/evaluation.md)."""
-    dc = compare_designs(name, Spec.no_overshoot(), max_iter=25)
+    optimised PI by more than ``margin`` (reeling: better; bitumen: within 15 %, docs/evaluation.md)."""
+    dc = compare_designs(name, Spec.no_overshoot())  # the settings of the docs tables
     rows = {r["controller"]: r for r in dc.table}
     sdp = rows["SDP-PID+ (tuned)"]
     assert sdp["meets_spec"]

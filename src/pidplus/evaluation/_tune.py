@@ -285,6 +285,8 @@ class _Population:
         self.i_elag = [s.index(f"e[k-{i}]") for i in range(2, self.n)]
         self.i_u = [i for i, name in enumerate(s) if name.startswith("u[")]
         self.varying = [par for par in self.model.params.values() if not par.constant]
+        # array evaluators of the parameters (the whitelist interpreter's numpy form when there is one)
+        self._fast = [getattr(getattr(par, "expr", None), "array", None) or par for par in self.varying]
         ly, lu = self.model.lags
         self.ly, self.lu = max(int(ly), 1), max(int(lu), len(self.i_u) + 1, 2)
         self._tables()
@@ -350,8 +352,11 @@ class _Population:
     def _gain(self) -> None:
         if self.kind == "fixed":
             return
-        with np.errstate(all="ignore"):
-            vals = np.array([np.broadcast_to(par(self.Y, self.U), (self.N,)) for par in self.varying])
+        N = self.N
+        vals = np.empty((len(self.varying), N))
+        for q, f in enumerate(self._fast):
+            v = f(self.Y, self.U)
+            vals[q] = v
         ok = np.isfinite(vals).all(axis=0)
         if self.kind == "affine":
             knew = self.c0 + np.einsum("pn,npj->nj", vals, self.C)
@@ -367,40 +372,43 @@ class _Population:
                     knew[i], self.P[i] = p.gain(th, self.P[i])
                 except (ValueError, np.linalg.LinAlgError, ArithmeticError):
                     ok[i] = False
-        ok &= np.isfinite(knew).all(axis=1)
-        self.k = np.where(ok[:, None], knew, self.k)  # the last valid gains are held
-        self.n_uncontrollable += ~ok
+        if not ok.all() or not np.isfinite(knew).all():
+            ok &= np.isfinite(knew).all(axis=1)
+            knew = np.where(ok[:, None], knew, self.k)  # the last valid gains are held
+            self.n_uncontrollable += ~ok
+        self.k = knew
 
     def step(self, r: Any, y: NDArray[np.float64]) -> NDArray[np.float64]:
         """One sample of every run (``r`` scalar or (N,), ``y`` (N,)); returns u (N,)."""
         y = np.asarray(y, dtype=float)
         e = r - y
         s = -y if self.feedback else e
+        S, Y, U = self.S, self.Y, self.U
         if self.n >= 2:
-            de = s - self.S[0]  # Eq. (11)
+            de = s - S[0]  # Eq. (11)
         else:
-            de = 0.5 * (s - self.S[0] + self.de)  # Eq. (20)
-        self.S = np.roll(self.S, 1, axis=0)
-        self.S[0] = s
-        self.Y = np.roll(self.Y, 1, axis=0)
-        self.Y[1] = y
+            de = 0.5 * (s - S[0] + self.de)  # Eq. (20)
+        S[1:] = S[:-1]  # shifts in place (no allocation)
+        S[0] = s
+        Y[2:] = Y[1:-1]
+        Y[1] = y
         self._gain()
         z = self.z + e
         X = self._x(z, s, de)
         u_raw = -np.einsum("nj,jn->n", self.k, X)
-        u_prev = self.U[2]
         lo, hi = self.u_min, self.u_max
         if self.du_max is not None:
-            lo, hi = np.maximum(u_prev - self.du_max, lo), np.minimum(u_prev + self.du_max, hi)
-        with np.errstate(invalid="ignore"):
-            u = np.minimum(np.maximum(u_raw, lo), hi)
-            lim = u != u_raw
+            lo, hi = np.maximum(U[2] - self.du_max, lo), np.minimum(U[2] + self.du_max, hi)
+        u = np.minimum(np.maximum(u_raw, lo), hi)
+        lim = u != u_raw
+        if lim.any():  # back-calculation of the integral state: -k x' = u
             kz = self.k[:, 0]
             okz = lim & (kz != 0.0) & np.isfinite(u_raw)
             z = np.where(okz, z + (u_raw - u) / np.where(okz, kz, 1.0), z)
         self.z, self.de = z, de
-        self.U = np.roll(self.U, 1, axis=0)
-        self.U[1] = self.U[2] = u
+        U[3:] = U[2:-1]
+        U[1] = u
+        U[2] = u
         return u
 
 
