@@ -238,3 +238,19 @@ def test_cli_tune_json_and_errors(tmp_path):
 
 def test_root_export_is_lazy():
     assert pidplus.tune is tune
+
+
+@pytest.mark.skipif(
+    "structure" not in __import__("inspect").signature(pidplus.SDPPIDPlus).parameters,
+    reason="SDPPIDPlus(structure=...) is not in this tree yet (NAME=ctrl); the lead removes this skip",
+)
+def test_feedback_structure_population_and_tune():
+    d = plants.reeling_machine()
+    other = LQ(Q=np.diag([3.0, 1, 10, 1, 1]), frozen=d.design.frozen)
+    ctrls = [d.controller(structure="feedback"), d.controller(structure="feedback", design=other)]
+    rb = simulate_batch(d.plant, _Population(ctrls), d.r, 2, y0=d.y0, u0=d.u0, d_out=d.d_out)
+    for i, c in enumerate(ctrls):
+        rs = simulate(d.plant, c, d.r, y0=d.y0, u0=d.u0, d_out=d.d_out)
+        np.testing.assert_allclose(rb.u[:, i], rs.u, rtol=1e-10, atol=1e-9)
+    c, r = tune("reeling", Spec(max_overshoot_pct=5.0), structure="feedback", **FAST)
+    assert c.structure == "feedback" and r.feasible

@@ -77,6 +77,7 @@ def tune_cmd(
     scenario: Annotated[str | None, typer.Option(help="a demonstrator whose scenario to use")] = None,
     search: Annotated[Search, typer.Option(help="what to search")] = Search.lq,
     linear: Annotated[bool, typer.Option("--linear", help="gains frozen at one point (linear PID+)")] = False,
+    structure: Annotated[str | None, typer.Option(help="unity (paper) or feedback (CAPTAIN)")] = None,
     criterion: Annotated[Criterion | None, typer.Option(help="minimised criterion")] = None,
     tv_weight: Annotated[float | None, typer.Option(help="weight of TV(u) for iae+tv")] = None,
     max_overshoot: Annotated[float | None, typer.Option(help="max overshoot, % of the move")] = None,
@@ -142,7 +143,8 @@ def tune_cmd(
         if search in (Search.pid, Search.pi):
             ctrl, res = tune_pid(d, spec, structure=search.value, progress=progress, **kw)
         else:
-            ctrl, res = tune(d, spec, search=search.value, scheduled=not linear, progress=progress, **kw)
+            ctrl, res = tune(d, spec, search=search.value, scheduled=not linear, structure=structure,
+                             progress=progress, **kw)
     except InfeasibleSpecError as exc:
         if not as_json:
             err_console.print(exc.result.summary(), highlight=False, markup=False)

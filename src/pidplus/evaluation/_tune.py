@@ -463,12 +463,15 @@ def _frozen_of(d: Demonstrator) -> Mapping[str, float] | None:
     return getattr(d.design, "frozen", None)
 
 
-def _sdp_space(d: Demonstrator, search: str, scheduled: bool, form: str | None) -> _Space:
+def _sdp_space(d: Demonstrator, search: str, scheduled: bool, form: str | None,
+               structure: str | None = None) -> _Space:
     model = d.model
     n, nb = int(model.n), int(model.nb)
     states = list(state_names(n, nb, form))
     frozen = _frozen_of(d)
-    opts = {"u_min": d.u_min, "u_max": d.u_max, "u0": d.u0, "y0": d.y0, "form": form}
+    opts: dict[str, Any] = {"u_min": d.u_min, "u_max": d.u_max, "u0": d.u0, "y0": d.y0, "form": form}
+    if structure is not None:  # SDPPIDPlus(structure=...): "unity" (the paper's) or "feedback" (CAPTAIN's)
+        opts["structure"] = structure
     if search == "lq":
         q0 = np.zeros(len(states))
         Qd = getattr(d.design, "Q", None)
@@ -971,6 +974,7 @@ def tune(
     search: str = "lq",
     scheduled: bool = True,
     form: str | None = None,
+    structure: str | None = None,
     optimizer: str = "cma",
     popsize: int | None = None,
     max_iter: int = 40,
@@ -1003,6 +1007,9 @@ def tune(
         SDP gains (default) or the linear PID+ (gains frozen at the design's operating point).
     form : {"pid+", "pi+"}, optional
         NMSS form for n = 1.
+    structure : {"unity", "feedback"}, optional
+        Passed to :class:`SDPPIDPlus` (the paper's unity form, or CAPTAIN's feedback form with the
+        setpoint through the integral only); default: the controller's default.
     optimizer : {"cma", "de"}
         CMA-ES (:mod:`cma`) or :func:`scipy.optimize.differential_evolution` (vectorised).
     popsize, max_iter : int
@@ -1026,7 +1033,7 @@ def tune(
     t0 = time.perf_counter()
     spec = spec if isinstance(spec, Spec) else Spec(**dict(spec or {}))
     d = _resolve(model, scenario, reading)
-    space = _sdp_space(d, search, scheduled, form)
+    space = _sdp_space(d, search, scheduled, form, structure)
     ev = _Evaluator(d, spec, space, seed, pid=False)
     prog = progress if progress is not None else (_printer(search) if verbose else None)
     x, hist, gens = _optimise(ev, space, optimizer=optimizer, popsize=popsize, max_iter=max_iter, seed=seed,
