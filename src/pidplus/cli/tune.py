@@ -127,7 +127,8 @@ def tune_cmd(
                           f"best {rec['best_cost']:.6g}  {state}", highlight=False, markup=False)
 
     progress = None if quiet or as_json else show
-    kw = {"optimizer": optimizer.value, "popsize": popsize, "max_iter": max_iter, "seed": seed}
+    kw: dict[str, Any] = {"optimizer": optimizer.value, "popsize": popsize, "max_iter": max_iter,
+                          "seed": seed}
     if compare:
         if search in (Search.pid, Search.pi):
             raise UsageError("--compare tunes SDP-PID+ with --search lq, lq-grouped or poles")
@@ -139,6 +140,7 @@ def tune_cmd(
         if png is not None:
             dc.plot().savefig(png, dpi=110)
         return
+    ctrl: Any
     try:
         if search in (Search.pid, Search.pi):
             ctrl, res = tune_pid(d, spec, structure=search.value, progress=progress, **kw)

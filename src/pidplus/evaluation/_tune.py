@@ -357,7 +357,7 @@ class _Population:
         for q, f in enumerate(self._fast):
             v = f(self.Y, self.U)
             vals[q] = v
-        ok = np.isfinite(vals).all(axis=0)
+        ok: NDArray[np.bool_] = np.asarray(np.isfinite(vals).all(axis=0))
         if self.kind == "affine":
             knew = self.c0 + np.einsum("pn,npj->nj", vals, self.C)
         else:
@@ -1229,12 +1229,13 @@ def compare_designs(
 
     spec = spec if isinstance(spec, Spec) else Spec(**dict(spec or {}))
     d = _resolve(target, None, reading)
-    kw = {"optimizer": optimizer, "popsize": popsize, "max_iter": max_iter, "seed": seed, "verbose": verbose,
-          "raise_infeasible": False}
+    kw: dict[str, Any] = {"optimizer": optimizer, "popsize": popsize, "max_iter": max_iter, "seed": seed,
+                          "verbose": verbose, "raise_infeasible": False}
     results: dict[str, DesignResult] = {}
     ctrls: dict[str, Any] = {}
     how: dict[str, str] = {}
     for label, sched in ((TUNED_SDP, True), (TUNED_LINEAR, False)):
+        c: Any
         c, r = tune(d, spec, search=search, scheduled=sched, **kw)
         results[label], ctrls[label], how[label] = r, c, f"{search} search"
     if pid:
@@ -1246,7 +1247,8 @@ def compare_designs(
             if tp.pid is not None:
                 label = tp.label if ct == "PI" else f"{tp.label} PID"
                 ctrls[label], how[label] = tp.pid, "rule"
-    table, runs = [], {}
+    table: list[dict[str, Any]] = []
+    runs: dict[str, Any] = {}
     for label, c in ctrls.items():
         res = _run(d, c, seed)
         runs[label] = res

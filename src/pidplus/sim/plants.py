@@ -7,7 +7,9 @@ scenario (setpoint changes, a load disturbance and measurement noise).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -69,7 +71,7 @@ class Demonstrator:
 
     def controller(self, **kwargs) -> SDPPIDPlus:
         """The paper's SDP-PID+/LQ controller for this demonstrator (keyword overrides allowed)."""
-        opts = {"u_min": self.u_min, "u_max": self.u_max, "u0": self.u0, "y0": self.y0}
+        opts: dict[str, Any] = {"u_min": self.u_min, "u_max": self.u_max, "u0": self.u0, "y0": self.y0}
         opts.update(kwargs)
         design = opts.pop("design", self.design)
         return SDPPIDPlus(self.model, design, **opts)
@@ -199,7 +201,7 @@ def reeling_full_range() -> Demonstrator:
 
 
 #: the demonstrators by name (:func:`demonstrator`)
-DEMONSTRATORS = {
+DEMONSTRATORS: dict[str, Callable[..., Demonstrator]] = {
     "reeling": reeling_machine,
     "bitumen": bitumen_tank,
     "bitumen-heatup": bitumen_heatup,
@@ -223,5 +225,5 @@ def demonstrator(name: str, *, reading: str = "corrected") -> Demonstrator:
     if key not in DEMONSTRATORS:
         raise ValueError(f"unknown demonstrator {name!r}; choose from {', '.join(DEMONSTRATORS)}")
     if key.startswith("bitumen"):
-        return DEMONSTRATORS[key](reading)  # type: ignore[operator]
-    return DEMONSTRATORS[key]()  # type: ignore[operator]
+        return DEMONSTRATORS[key](reading)
+    return DEMONSTRATORS[key]()
