@@ -126,7 +126,7 @@ class Spec(BaseModel):
         """The issue's spec: "no overshoot, inside the +/-5 % band after the rise".
 
         ``overshoot_pct`` is the tolerance that stands for "no overshoot" (default 0.5 % of the move:
-        below the 2 rpm noise ripple of the reeling machine).
+        the paper's reeling design, overshoot-free without noise, shows 0.49 % with its 2 rpm noise).
         """
         return cls(max_overshoot_pct=overshoot_pct, min_band_after_rise_pct=100.0, **kw)
 
