@@ -254,3 +254,18 @@ def test_feedback_structure_population_and_tune():
         np.testing.assert_allclose(rb.u[:, i], rs.u, rtol=1e-10, atol=1e-9)
     c, r = tune("reeling", Spec(max_overshoot_pct=5.0), structure="feedback", **FAST)
     assert c.structure == "feedback" and r.feasible
+
+
+@pytest.mark.slow
+def test_cli_tune_compare_small_budget(tmp_path):
+    from pidplus.cli import app
+
+    png = tmp_path / "cmp.png"
+    res = CliRunner().invoke(app, ["tune", "reeling", "--max-overshoot", "5", "--compare", "--max-iter", "1",
+                                   "--popsize", "3", "--json", "--png", str(png)])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    labels = [r["controller"] for r in out["table"]]
+    assert labels[:4] == ["SDP-PID+ (tuned)", "PID+ linear (tuned)", "PID (optimised)", "PI (optimised)"]
+    assert any(r["how"] == "rule" for r in out["table"]) and out["verdict"]
+    assert png.stat().st_size > 0
