@@ -132,7 +132,7 @@ def tune_cmd(
     if compare:
         if search in (Search.pid, Search.pi):
             raise UsageError("--compare tunes SDP-PID+ with --search lq, lq-grouped or poles")
-        dc = compare_designs(d, spec, search=search.value, **kw)
+        dc = compare_designs(d, spec, search=search.value, structure=structure, **kw)
         if as_json:
             typer.echo(json.dumps(dc.to_dict(), indent=2))
         else:

@@ -1205,6 +1205,7 @@ def compare_designs(
     spec: Spec | Mapping[str, Any] | None = None,
     *,
     search: str = "lq",
+    structure: str | None = None,
     pid: bool = True,
     rules: Sequence[str] = ("zn-step", "zn-ultimate", "chr-setpoint-0", "chr-setpoint-20", "chr-load-0"),
     optimizer: str = "cma",
@@ -1219,7 +1220,8 @@ def compare_designs(
 
     Every controller is simulated with :func:`pidplus.sim.simulate` on the scenario's plant, with the
     same noise sequence, and scored with :func:`spec_metrics`.  The linear PID+ is the same search
-    with ``scheduled=False`` (gains frozen at the design's operating point).
+    with ``scheduled=False`` (gains frozen at the design's operating point); ``structure`` is passed
+    to both SDP-PID+ searches (``"feedback"``: CAPTAIN's form).
 
     Returns
     -------
@@ -1236,7 +1238,7 @@ def compare_designs(
     how: dict[str, str] = {}
     for label, sched in ((TUNED_SDP, True), (TUNED_LINEAR, False)):
         c: Any
-        c, r = tune(d, spec, search=search, scheduled=sched, **kw)
+        c, r = tune(d, spec, search=search, scheduled=sched, structure=structure, **kw)
         results[label], ctrls[label], how[label] = r, c, f"{search} search"
     if pid:
         for label, st in ((OPT_PID, "pid"), (OPT_PI, "pi")):
