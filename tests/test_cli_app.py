@@ -181,7 +181,7 @@ def test_every_optional_import_is_an_extra():
 
     root = Path(__file__).resolve().parents[1]
     project = tomllib.loads((root / "pyproject.toml").read_text())["project"]
-    core = {"numpy", "scipy", "tomli_w"}
+    core = {"numpy", "scipy", "tomli_w", "pydantic"}
     assert {d.split(">")[0].replace("-", "_") for d in project["dependencies"]} == core
     extras = project["optional-dependencies"]
     found = set()

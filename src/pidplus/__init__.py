@@ -74,6 +74,7 @@ _LAZY: dict[str, tuple[str, str | None]] = {
     "robustness": ("evaluation._montecarlo", "robustness"),
     "baselines": ("evaluation.baselines", None),
     "ident": ("ident", None),
+    "tune": ("evaluation._tune", "tune"),
 }
 
 

@@ -68,6 +68,7 @@ EXTRAS: dict[str, str] = {
     "pymodbus": "io",
     "pyarrow": "io",
     "cma": "tune",
+    "threadpoolctl": "tune",
     "control": "control",
 }
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 import sys
 from collections.abc import Callable, Collection, Sequence
 from enum import StrEnum
@@ -88,25 +87,19 @@ class Reading(StrEnum):
 
 
 def jsonable(v: Any) -> Any:
-    """Return ``v`` as strict JSON data: NaN/inf -> None, numpy scalars -> Python, recursively.
+    """Return ``v`` as strict JSON data (NaN/inf -> None, numpy -> Python), recursively.
+
+    The one implementation is :func:`pidplus.evaluation._report.json_clean`; it is imported on use
+    so that ``pidplus --help`` does not import numpy.
 
     Examples
     --------
     >>> jsonable({"a": float("nan"), "b": (1, 2.5)})
     {'a': None, 'b': [1, 2.5]}
     """
-    if isinstance(v, dict):
-        return {str(k): jsonable(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [jsonable(x) for x in v]
-    if hasattr(v, "item") and not isinstance(v, str):
-        try:
-            v = v.item()
-        except (TypeError, ValueError):
-            return str(v)
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
+    from pidplus.evaluation._report import json_clean
+
+    return json_clean(v)
 
 
 def print_table(
