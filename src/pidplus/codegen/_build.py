@@ -59,6 +59,7 @@ class CController:
             ("set_manual", ctypes.c_int, [ctypes.c_void_p, t]),
             ("set_auto", None, [ctypes.c_void_p]),
             ("gain", t, [ctypes.c_void_p, ctypes.c_int]),
+            ("x", t, [ctypes.c_void_p, ctypes.c_int]),
             ("counter", ctypes.c_long, [ctypes.c_void_p, ctypes.c_int]),
         ):
             f = L[f"{name}_{fn}"]
@@ -89,6 +90,10 @@ class CController:
     @property
     def k(self) -> list[float]:
         return [float(self._gain(self._s, i)) for i in range(self.N)]
+
+    @property
+    def x(self) -> list[float]:
+        return [float(self._x(self._s, i)) for i in range(self.N)]
 
     @property
     def n_uncontrollable(self) -> int:

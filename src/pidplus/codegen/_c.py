@@ -85,10 +85,8 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     riccati = sp.kind == "riccati"
     exprs = [emit(tree, dialect) for _, tree in sp.varying]
     uses = " ".join(exprs)
-    need_min = P + "min2" in uses
-    need_max = P + "max2" in uses or "clip" in uses
-    if P + "min2(" + P + "max2" in uses:
-        need_min = need_max = True
+    need_min = P + "min2(" in uses
+    need_max = P + "max2(" in uses
     gain_kinds = ("lq", "riccati", "place")
     check_sylvester = sp.check_each and sp.m >= 2
     U_ = nm.upper()
@@ -139,6 +137,7 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     h(f"void {nm}_set_auto({nm}_state *s);")
     h(f"unsigned long {nm}_state_size(void);")
     h(f"{nm}_real {nm}_gain(const {nm}_state *s, int i);")
+    h(f"{nm}_real {nm}_x(const {nm}_state *s, int i);  /* NMSS state of the last sample */")
     h(f"long {nm}_counter(const {nm}_state *s, int which); /* 0 uncontrollable, 1 nonfinite, 2 limited */")
     h("")
     h(f"#endif /* {U_}_H */")
@@ -266,7 +265,7 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     del check_sylvester
 
     # matrices F(theta), g(theta) and the gain routines
-    if sp.kind in gain_kinds:
+    if sp.kind in ("lq", "riccati") or (sp.kind == "place" and n == 1):
         c("/* F_(k+1), g_(k+1) of Eq. (7): affine in theta (F = F0 + sum theta_p F_p) */")
         c(f"static void {P}matrices(const real_t *th, real_t F[{N}][{N}], real_t *g) {{")
         for i in range(N):
@@ -304,24 +303,24 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
         c("")
     if sp.kind == "place":
         dim = N
-        c(f"/* Gaussian elimination with partial pivoting, A ({dim} x {dim}, row-major) x = b in place;")
-        c("   0 on an exactly zero pivot (numpy.linalg.solve raises LinAlgError there) */")
+        c(f"/* LU with partial pivoting in LAPACK's operation order (dgetrf/dgetrs as numpy.linalg.solve:")
+        c("   multiply by the reciprocal pivot, rank-1 updates, column-oriented triangular solves);")
+        c(f"   A ({dim} x {dim}) x = b in place; 0 on an exactly zero pivot (numpy raises LinAlgError) */")
         c(f"static int {P}solve(real_t A[{dim}][{dim}], real_t *b) {{")
-        c("    int i, j, r, piv; real_t mx, t, f;")
+        c("    int i, j, r, piv; real_t mx, t, rp;")
         c(f"    for (i = 0; i < {dim}; ++i) {{")
         c(f"        piv = i; mx = fabs{fs}(A[i][i]);")
         c(f"        for (r = i + 1; r < {dim}; ++r) if (fabs{fs}(A[r][i]) > mx) {{ mx = fabs{fs}(A[r][i]); piv = r; }}")
         c("        if (A[piv][i] == 0) return 0;")
         c(f"        if (piv != i) {{ for (j = 0; j < {dim}; ++j) {{ t = A[i][j]; A[i][j] = A[piv][j]; A[piv][j] = t; }} t = b[i]; b[i] = b[piv]; b[piv] = t; }}")
-        c(f"        for (r = i + 1; r < {dim}; ++r) {{")
-        c("            f = A[r][i] / A[i][i];")
-        c(f"            for (j = i; j < {dim}; ++j) A[r][j] -= f * A[i][j];")
-        c("            b[r] -= f * b[i];")
-        c("        }")
+        c(f"        rp = {_lit(1.0, real)} / A[i][i];")
+        c(f"        for (r = i + 1; r < {dim}; ++r) A[r][i] *= rp;")
+        c(f"        for (j = i + 1; j < {dim}; ++j) for (r = i + 1; r < {dim}; ++r) A[r][j] -= A[r][i] * A[i][j];")
         c("    }")
+        c(f"    for (i = 0; i < {dim}; ++i) for (r = i + 1; r < {dim}; ++r) b[r] -= b[i] * A[r][i];")
         c(f"    for (i = {dim} - 1; i >= 0; --i) {{")
-        c(f"        t = b[i]; for (j = i + 1; j < {dim}; ++j) t -= A[i][j] * b[j];")
-        c("        b[i] = t / A[i][i];")
+        c("        b[i] /= A[i][i];")
+        c("        for (r = 0; r < i; ++r) b[r] -= b[i] * A[r][i];")
         c("    }")
         c("    return 1;")
         c("}")
@@ -382,6 +381,7 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
         c(f"for (i = 0; i < {N * N}; ++i) Pout[i] = Pc[i];")
     elif sp.kind == "place":
         c(f"int i; for (i = 0; i < {npar}; ++i) if (!isfinite(th[i])) return 0;  /* nmss(): a, b finite */")
+        c("(void)Pin; (void)Pout;")
         des = sp.desired
         if n == 1:
             c(f"/* Ackermann (n = 1 forms): k = e_N' C^-1 phi(F), C = [g, Fg, ..], phi = desired polynomial */")
@@ -484,6 +484,7 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     c("")
     c(f"unsigned long {nm}_state_size(void) {{ return (unsigned long)sizeof({nm}_state); }}")
     c(f"real_t {nm}_gain(const {nm}_state *s, int i) {{ return (i >= 0 && i < {N}) ? s->k[i] : (real_t)NAN; }}")
+    c(f"real_t {nm}_x(const {nm}_state *s, int i) {{ return (i >= 0 && i < {N}) ? s->x[i] : (real_t)NAN; }}")
     c(f"long {nm}_counter(const {nm}_state *s, int which) {{")
     c("    return which == 0 ? s->n_uncontrollable : which == 1 ? s->n_nonfinite : s->n_limited;")
     c("}")
@@ -618,10 +619,13 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     else:
         c("{   /* incremental law, Eq. (36) with the coefficients of Eq. (34) */")
         c.ind += 1
-        c(f"real_t kp[{n + 1}], ek[{n + 1}], ku[{max(nb - 1, 1)}], du[{max(nb - 1, 1)}], kPn[{n + 1}], kI, kP1, kD, s2;")
+        c(f"real_t kp[{n + 1}], ek[{n + 1}], ku[{max(nb - 1, 1)}], du[{max(nb - 1, 1)}], kI, kP1, kD, s2;")
+        if n >= 2:
+            c(f"real_t kPn[{n + 1}];")
         c("kI = -s->k[0]; kP1 = -s->k[1];")
         c(f"kD = {'-s->k[2]' if has_de else '0'};")
-        c(f"for (i = 0; i <= {n}; ++i) kPn[i] = 0;")
+        if n >= 2:
+            c(f"for (i = 0; i <= {n}; ++i) kPn[i] = 0;")
         for r in range(2, n):
             c(f"kPn[{r}] = -s->k[{i_elag + r - 2}];")
         c("kp[0] = kP1 + kI + kD;")

@@ -126,7 +126,7 @@ _C_FUNCS = {"sqrt": "sqrt", "exp": "exp", "log": "log", "abs": "fabs", "tanh": "
 
 
 def _c_dialect(suffix: str, fsuffix: str, prefix: str) -> Dialect:
-    funcs = {k: (v + fsuffix if k in ("sqrt", "exp", "log", "abs", "tanh") else f"{prefix}{v.lower()}")
+    funcs = {k: (v + fsuffix if k in ("sqrt", "exp", "log", "abs", "tanh") else f"{prefix}{k}2")
              for k, v in _C_FUNCS.items()}
     return Dialect(_c_literal(suffix), lambda sig, lag: f"s->{sig.upper()}[{lag}]", funcs,
                    power="pow" + fsuffix)
