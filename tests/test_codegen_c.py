@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_codegen_cases import all_cases, closed_loop, demo_cases
 
 from pidplus.codegen._build import CController, build_shared, compiler
 from pidplus.codegen._c import generate_c
 from pidplus.codegen._spec import spec_of
-from test_codegen_cases import all_cases, closed_loop, demo_cases
 
 pytestmark = pytest.mark.skipif(compiler() is None, reason="no C compiler (cc/gcc) on this machine")
 

@@ -1,3 +1,4 @@
+# ruff: noqa: E501  (lines of generated C are kept whole so the template reads like the output)
 """C99 generator (double or float) of the whole per-sample SDP-PID+ law of :class:`SDPPIDPlus`.
 
 The generated pair ``<name>.h`` / ``<name>.c`` has a state struct and ``<name>_init``,
@@ -303,7 +304,7 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
         c("")
     if sp.kind == "place":
         dim = N
-        c(f"/* LU with partial pivoting in LAPACK's operation order (dgetrf/dgetrs as numpy.linalg.solve:")
+        c("/* LU with partial pivoting in LAPACK's operation order (dgetrf/dgetrs as numpy.linalg.solve:")
         c("   multiply by the reciprocal pivot, rank-1 updates, column-oriented triangular solves);")
         c(f"   A ({dim} x {dim}) x = b in place; 0 on an exactly zero pivot (numpy raises LinAlgError) */")
         c(f"static int {P}solve(real_t A[{dim}][{dim}], real_t *b) {{")
@@ -338,7 +339,7 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     elif sp.kind == "affine":
         c(_table("c0", sp.c0, real))
         c(_table("C", [v for row in sp.C for v in row], real))
-        c(f"real_t acc; int i, p;")
+        c("real_t acc; int i, p;")
         c(f"static const int idx[{nv}] = {{{', '.join(str(i) for i, _ in sp.varying)}}};")
         c(f"for (i = 0; i < {N}; ++i) {{")
         c("    /* as numpy's c0 + theta[var] @ C at reset */")
@@ -384,7 +385,7 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
         c("(void)Pin; (void)Pout;")
         des = sp.desired
         if n == 1:
-            c(f"/* Ackermann (n = 1 forms): k = e_N' C^-1 phi(F), C = [g, Fg, ..], phi = desired polynomial */")
+            c("/* Ackermann (n = 1 forms): k = e_N' C^-1 phi(F), C = [g, Fg, ..], phi = desired polynomial */")
             c(_table("des", des, real))
             c(f"real_t F[{N}][{N}], g[{N}], Cm[{N}][{N}], v[{N}], vn[{N}], ph[{N}][{N}], tm[{N}][{N}], eN[{N}];")
             c("int j, q, r;")
@@ -527,7 +528,7 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     c("        u = s->manual_u;")
     c("    } else {")
     c("        u = u_raw;")
-    c(f"        if (s->du_max < (real_t)HUGE_VAL)")
+    c("        if (s->du_max < (real_t)HUGE_VAL)")
     c(f"            u = {P}pymin({P}pymax(u, s->U[2] - s->du_max), s->U[2] + s->du_max);")
     c("        if (u > s->u_max) u = s->u_max;")
     c("        else if (u < s->u_min) u = s->u_min;")

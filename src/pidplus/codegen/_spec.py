@@ -122,7 +122,9 @@ def spec_of(ctrl: SDPPIDPlus, name: str = "pidplus", *, riccati_iter: int | None
             sp.Q = p.Q.tolist()
             it = int(p.design.max_iter) if riccati_iter is None else int(riccati_iter)
             if it < 1 or it > 10000:
-                raise ConfigError(f"riccati_iter = {it}: the per-sample Riccati loop needs 1..10000 iterations")
+                raise ConfigError(
+                    f"riccati_iter = {it}: the per-sample Riccati loop needs 1..10000 iterations"
+                )
             if riccati_iter is not None and riccati_iter < p.design.max_iter:
                 raise ConfigError(
                     f"riccati_iter = {riccati_iter} is below the design's max_iter = {p.design.max_iter}: "
