@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_codegen_cases import all_cases, closed_loop, demo_cases
 
 from pidplus.codegen import generate
 from pidplus.codegen._build import compiler
-from test_codegen_cases import all_cases, closed_loop, demo_cases
 
 fmpy = pytest.importorskip("fmpy", reason="fmpy (PyPI) is needed to validate and run the FMU")
 pytestmark = pytest.mark.skipif(compiler() is None, reason="no C compiler (cc/gcc) for the FMU binary")

@@ -8,12 +8,12 @@ are refused with a message naming the C target.
 from __future__ import annotations
 
 import pytest
+from test_codegen_cases import all_cases, demo_cases
 
 from pidplus.codegen import generate
 from pidplus.codegen._spec import spec_of
 from pidplus.codegen._st import generate_st
 from pidplus.errors import ConfigError
-from test_codegen_cases import all_cases, demo_cases
 
 blark_parse = pytest.importorskip("blark.parse", reason="blark (PyPI) is needed to parse the ST")
 

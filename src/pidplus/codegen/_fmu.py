@@ -320,7 +320,8 @@ def build_fmu(sp: Spec, ctrl: Any = None) -> bytes:
             shutil.copy(hdr / h, d / h)
         lib = d / f"{sp.name}{ext}"
         cmd = [cc, "-std=c99", "-O2", "-fPIC", "-shared", "-Wall", "-Wextra", "-Werror",
-               "-ffp-contract=off", "-I", str(d), "-o", str(lib), str(d / f"{sp.name}.c"), str(d / "fmu.c"), "-lm"]
+               "-ffp-contract=off", "-I", str(d), "-o", str(lib), str(d / f"{sp.name}.c"),
+               str(d / "fmu.c"), "-lm"]
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if res.returncode != 0:
             raise ConfigError(f"compiling the FMU binary failed: {res.stderr.strip()[:2000]}")

@@ -1,0 +1,78 @@
+"""``pidplus codegen``: generate the controller for an embedded target (issue 10, docs/codegen.md)."""
+
+from __future__ import annotations
+
+import json
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from pidplus.cli._app import app, command, console, err_console
+from pidplus.errors import UsageError
+
+BUILTIN = ("reeling", "bitumen")
+
+
+class Target(StrEnum):
+    c = "c"
+    st = "st"
+    fmu = "fmu"
+    verilog = "verilog"
+
+
+class Real(StrEnum):
+    double = "double"
+    float = "float"
+
+
+def load(controller: str) -> Any:
+    """A built-in demonstrator's controller by name, or a controller file via
+    ``pidplus.runtime.load_controller`` (imported lazily: it is added by another change)."""
+    if controller in BUILTIN:
+        from pidplus.sim.plants import bitumen_tank, reeling_machine
+
+        return (reeling_machine() if controller == "reeling" else bitumen_tank()).controller()
+    path = Path(controller)
+    if not path.exists():
+        raise UsageError(
+            f"controller {controller!r} is neither a built-in ({', '.join(BUILTIN)}) nor an existing file; "
+            "give a demonstrator name or the path of a controller file"
+        )
+    try:
+        from pidplus.runtime import load_controller  # type: ignore[attr-defined]
+    except ImportError:
+        raise UsageError(
+            f"reading controller files needs pidplus.runtime.load_controller, which this installation "
+            f"does not have yet; use a built-in controller ({', '.join(BUILTIN)}) for now"
+        ) from None
+    return load_controller(path)
+
+
+@app.command("codegen")
+@command
+def codegen(
+    controller: Annotated[str, typer.Argument(help="built-in name (reeling, bitumen) or a controller file")],
+    target: Annotated[Target, typer.Option("--target", "-t", help="c, st, fmu or verilog")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="output directory (created)")],
+    name: Annotated[str | None, typer.Option(help="identifier prefix (default: the controller name)")] = None,
+    real: Annotated[Real, typer.Option(help="scalar type: double (LREAL) or float (REAL)")] = Real.double,
+    as_json: Annotated[bool, typer.Option("--json", help="print the written files as JSON")] = False,
+) -> None:
+    """Generate the whole per-sample SDP-PID+ law as C99, Structured Text or an FMI 2.0 FMU."""
+    from pidplus.codegen import generate
+
+    if target is Target.verilog:
+        raise UsageError(
+            "the verilog target (fixed-point datapath) is not implemented yet; use --target c, st or fmu"
+        )
+    ctrl = load(controller)
+    ident = name or (controller if controller in BUILTIN else Path(controller).stem.replace("-", "_"))
+    files = generate(ctrl, target.value, out, name=ident, real=real.value)
+    if as_json:
+        typer.echo(json.dumps({"target": target.value, "files": [str(f) for f in files]}, indent=2))
+    else:
+        for f in files:
+            console.print(str(f))
+        err_console.print(f"{target.value}: {len(files)} file(s) in {out}")
