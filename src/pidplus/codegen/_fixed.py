@@ -1,0 +1,558 @@
+# ruff: noqa: E501  (lines of generated C are kept whole so the template reads like the output)
+"""Fixed-point SDP-PID+: word-length analysis, a bit-true Python model and its generated C.
+
+Scope: the ``fixed`` and ``affine`` gain kinds with one varying parameter and no per-sample
+controllability check (the Eq. 30 fast path: both demonstrators), the state law, and polynomial
+parameter expressions (numbers, signals, + - * and integer powers).  Other designs are refused.
+
+Arithmetic (documented, identical in the model and the C):
+
+* every signal s is a two's-complement integer of W <= 32 bits (held in int32) with f_s
+  fractional bits (value = q / 2^f_s); f_s is chosen from the signal's range over the operating
+  envelope (a double closed-loop run of the design scenario): the integer bits cover twice the
+  largest magnitude seen (one bit of head-room), the rest are fractional bits;
+* every result saturates to [-2^(W-1), 2^(W-1) - 1] (no wrap-around);
+* a products is formed exactly in int64 and re-scaled by an arithmetic right shift with
+  **round half up** (add 2^(s-1), shift; ``>>`` of a negative int64 is arithmetic in gcc/clang and
+  in Python), a left shift saturates;
+* u_raw = -sum k_i x_i accumulates the exact products aligned to f_u + 8 guard bits in int64;
+* the back-calculation z += (u_raw - u) / k_z divides in int64 truncating toward zero (C99 ``/``);
+* inputs arrive quantised (``quantize``: round half up, saturate); a non-finite float reading is
+  held by the float wrapper (there is no NaN in integers).
+
+``FixedController.step_q`` is the bit-true model on integers; ``generate_c_fixed`` writes the same
+operations as C99 with ``<stdint.h>``; the tests check them bit-identical over closed-loop runs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pidplus.codegen._emit import fold_constants
+from pidplus.codegen._spec import spec_of
+from pidplus.errors import ConfigError
+
+__all__ = ["FixedController", "fixed_formats", "generate_c_fixed", "smallest_word_length"]
+
+GUARD = 8  # extra fractional bits of the u_raw accumulator
+I64 = (1 << 63) - 1
+
+
+def _sat64(x: int) -> int:
+    """Saturate to the symmetric int64 range [-(2^63 - 1), 2^63 - 1] (negation stays exact)."""
+    return I64 if x > I64 else (-I64 if x < -I64 else x)
+
+
+def _shift(x: int, s: int) -> int:
+    """x * 2^s with round half up for s < 0 (int64 semantics, saturating left shift)."""
+    if s >= 0:
+        return _sat64(x << s) if s < 63 or x == 0 else (I64 if x > 0 else -I64)
+    if s <= -63:
+        return -1 if x < 0 else 0
+    return (x >> (-s)) + ((x >> (-s - 1)) & 1)  # round half up: floor((x + 2^(-s-1)) / 2^-s)
+
+
+def _intbits(maxabs: float) -> int:
+    """Integer bits (above the binary point, sign excluded) covering 2 x maxabs."""
+    if not maxabs > 0:
+        return -8
+    return max(-16, math.ceil(math.log2(2.0 * maxabs)))
+
+
+@dataclass
+class _Op:
+    kind: str  # const | y | u | neg | add | sub | mul
+    dst: int
+    a: int = -1
+    b: int = -1
+    val: int = 0   # constant value (const) / lag (y, u)
+    sa: int = 0    # shift of operand a (add/sub) or of the product (mul)
+    sb: int = 0
+
+
+def _poly_tree(tree: tuple) -> tuple:
+    """The folded tree with integer powers expanded into products; refuses non-polynomial nodes."""
+    t = fold_constants(tree)
+    stack = [t]
+    while stack:
+        node = stack.pop()
+        k = node[0]
+        if k == "call":
+            raise ConfigError(f"the fixed-point target supports polynomial parameters only; {node[1]}() is not")
+        if k == "bin":
+            if node[1] == "/":
+                raise ConfigError("the fixed-point target supports polynomial parameters only; '/' is not")
+            if node[1] == "**" and not (node[3][0] == "num" and float(node[3][1]).is_integer() and 1 <= node[3][1] <= 8):
+                raise ConfigError("the fixed-point target supports integer powers 1..8 only")
+            stack.extend([node[2], node[3]])
+        elif k == "neg":
+            stack.append(node[1])
+
+    def expand(node: tuple) -> tuple:  # iterative enough for the small polynomial trees of SDPs
+        out: list[tuple] = []
+        st: list[tuple[tuple, bool]] = [(node, False)]
+        while st:
+            nd, seen = st.pop()
+            if nd[0] in ("num", "y", "u"):
+                out.append(nd)
+                continue
+            kids = [nd[1]] if nd[0] == "neg" else [nd[2]] if nd[1] == "**" else [nd[2], nd[3]]
+            if not seen:
+                st.append((nd, True))
+                st.extend((kd, False) for kd in reversed(kids))
+                continue
+            args = out[len(out) - len(kids):]
+            del out[len(out) - len(kids):]
+            if nd[0] == "neg":
+                out.append(("neg", args[0]))
+            elif nd[1] == "**":
+                acc = args[0]
+                for _ in range(int(nd[3][1]) - 1):
+                    acc = ("bin", "*", acc, args[0])
+                out.append(acc)
+            else:
+                out.append(("bin", nd[1], args[0], args[1]))
+        return out[0]
+
+    return expand(t)
+
+
+def _eval_float(tree: tuple, Y: Any, U: Any) -> list[float]:
+    """Values of every node in post-order (same order as the op program)."""
+    vals: list[float] = []
+    res: list[float] = []
+    st: list[tuple[tuple, bool]] = [(tree, False)]
+    while st:
+        nd, seen = st.pop()
+        k = nd[0]
+        if k in ("num", "y", "u"):
+            v = float(nd[1]) if k == "num" else float((Y if k == "y" else U)[nd[1]])
+            res.append(v)
+            vals.append(v)
+            continue
+        kids = [nd[1]] if k == "neg" else [nd[2], nd[3]]
+        if not seen:
+            st.append((nd, True))
+            st.extend((kd, False) for kd in reversed(kids))
+            continue
+        args = res[len(res) - len(kids):]
+        del res[len(res) - len(kids):]
+        v = -args[0] if k == "neg" else {"+": args[0] + args[1], "-": args[0] - args[1], "*": args[0] * args[1]}[nd[1]]
+        res.append(v)
+        vals.append(v)
+    return vals
+
+
+class FixedController:
+    """Bit-true fixed-point model of one SDP-PID+ controller (see the module docstring).
+
+    Parameters
+    ----------
+    ctrl : SDPPIDPlus
+        The (double) controller; its design and limits are quantised.
+    W : int
+        Word length, 8..32 bits.
+    envelope : dict, optional
+        ``{signal: max |value|}`` from :func:`envelope_of` (default: the controller's own
+        scenario given by ``run``; pass it to share one analysis between word lengths).
+    """
+
+    def __init__(self, ctrl: Any, W: int, envelope: dict[str, Any]) -> None:
+        if not 8 <= int(W) <= 32:
+            raise ConfigError(f"word length W = {W}: use 8..32 bits (int32 containers)")
+        sp = spec_of(ctrl, "fx")
+        if sp.law != "state" or sp.kind not in ("fixed", "affine") or (sp.kind == "affine" and not sp.affine1):
+            raise ConfigError(
+                "the fixed-point target supports the fixed and the affine (one varying parameter, "
+                f"no per-sample check) gain kinds with the state law; this design is {sp.kind}/{sp.law}"
+            )
+        self.sp, self.W = sp, int(W)
+        self.lo, self.hi = -(1 << (self.W - 1)), (1 << (self.W - 1)) - 1
+        env = envelope
+        W1 = self.W - 1
+        f = {}
+        for s in ("y", "u", "e", "de", "z"):
+            f[s] = W1 - _intbits(env[s])
+        f["y"] = min(f["y"], W1 - _intbits(env["r"]))
+        self.f = f
+        N = sp.N
+        self.fk = [W1 - _intbits(m) for m in env["k"]]
+        self.facc = f["u"] + GUARD
+        # gain program: k_i = c0_i + v * c1_i (affine) or embedded constants (fixed)
+        if sp.kind == "affine":
+            self.tree = _poly_tree(sp.varying[0][1])
+            node_max = env["nodes"]
+            self.f_nodes = [W1 - _intbits(m) for m in node_max]
+            self.fv = self.f_nodes[-1]
+            self.c0 = [self.q(v, fk) for v, fk in zip(sp.c0, self.fk, strict=True)]
+            self.fc1 = [W1 - _intbits(abs(v)) for v in sp.C[0]]
+            self.c1 = [self.q(v, fc) for v, fc in zip(sp.C[0], self.fc1, strict=True)]
+            self.ops = self._program()
+        else:
+            self.kq = [self.q(v, fk) for v, fk in zip(sp.k_frozen, self.fk, strict=True)]
+        self.fu = f["u"]
+        self.u_min_q = self.q(max(sp.u_min, -1e300), self.fu)
+        self.u_max_q = self.q(min(sp.u_max, 1e300), self.fu)
+        self.du_q = None if sp.du_max is None else self.q(sp.du_max, self.fu)
+        self.N = N
+        self.reset()
+
+    # -- arithmetic -----------------------------------------------------------------------------
+    def sat(self, x: int) -> int:
+        return self.hi if x > self.hi else (self.lo if x < self.lo else x)
+
+    def q(self, v: float, f: int) -> int:
+        """Quantise a float: round half up to f fractional bits, saturate to W bits."""
+        if not math.isfinite(v):
+            return self.hi if v > 0 else self.lo
+        return self.sat(math.floor(v * 2.0**f + 0.5))
+
+    def _program(self) -> list[_Op]:
+        ops: list[_Op] = []
+        fmt: list[int] = []
+        st: list[tuple[tuple, bool]] = [(self.tree, False)]
+        res: list[int] = []
+        while st:
+            nd, seen = st.pop()
+            k = nd[0]
+            i = len(ops)
+            fo = self.f_nodes[i]
+            if k in ("num", "y", "u"):
+                if k == "num":
+                    ops.append(_Op("const", i, val=self.q(float(nd[1]), fo)))
+                else:
+                    fs = self.f["y" if k == "y" else "u"]
+                    ops.append(_Op(k, i, val=int(nd[1]), sa=fo - fs))
+                fmt.append(fo)
+                res.append(i)
+                continue
+            kids = [nd[1]] if k == "neg" else [nd[2], nd[3]]
+            if not seen:
+                st.append((nd, True))
+                st.extend((kd, False) for kd in reversed(kids))
+                continue
+            args = res[len(res) - len(kids):]
+            del res[len(res) - len(kids):]
+            if k == "neg":
+                ops.append(_Op("neg", i, a=args[0], sa=fo - fmt[args[0]]))
+            elif nd[1] == "*":
+                ops.append(_Op("mul", i, a=args[0], b=args[1], sa=fo - fmt[args[0]] - fmt[args[1]]))
+            else:
+                ops.append(_Op("add" if nd[1] == "+" else "sub", i, a=args[0], b=args[1],
+                               sa=fo - fmt[args[0]], sb=fo - fmt[args[1]]))
+            fmt.append(fo)
+            res.append(i)
+        return ops
+
+    def _run_program(self) -> int:
+        R: list[int] = []
+        for op in self.ops:
+            if op.kind == "const":
+                v = op.val
+            elif op.kind == "y":
+                v = self.sat(_shift(self.Y[op.val], op.sa))
+            elif op.kind == "u":
+                v = self.sat(_shift(self.U[op.val], op.sa))
+            elif op.kind == "neg":
+                v = self.sat(_shift(-R[op.a], op.sa))
+            elif op.kind == "mul":
+                v = self.sat(_shift(R[op.a] * R[op.b], op.sa))
+            elif op.kind == "add":
+                v = self.sat(_sat64(_shift(R[op.a], op.sa) + _shift(R[op.b], op.sb)))
+            else:
+                v = self.sat(_sat64(_shift(R[op.a], op.sa) - _shift(R[op.b], op.sb)))
+            R.append(v)
+        return R[-1]
+
+    def _gain(self) -> list[int]:
+        if self.sp.kind == "fixed":
+            return list(self.kq)
+        v = self._run_program()
+        return [self.sat(_sat64(c0 + _shift(v * c1, fk - self.fv - fc)))
+                for c0, c1, fk, fc in zip(self.c0, self.c1, self.fk, self.fc1, strict=True)]
+
+    # -- controller -------------------------------------------------------------------------------
+    def reset(self) -> None:
+        sp, f = self.sp, self.f
+        y0, u0 = self.q(sp.y0, f["y"]), self.q(sp.u0, f["u"])
+        self.Y = [0] + [y0] * (sp.ly + 1)
+        self.U = [0, u0] + [u0] * (sp.lu + 1)
+        self.eh = [0] * (sp.n + 1)
+        self.de = 0
+        self.manual: int | None = None
+        self.n_limited = self.n_nonfinite = 0
+        self.k = self._gain()
+        # bumpless start: z = -(u0 + sum_j k_uj u0) / k_z
+        acc = _shift(u0, self.facc - f["u"])
+        for i in range(sp.i_u, sp.N):
+            acc = _sat64(acc + _shift(self.k[i] * u0, self.facc - self.fk[i] - f["u"]))
+        self.z = self._div(-acc, self.facc) if self.k[0] != 0 else 0
+        self.u_last = u0
+
+    def _div(self, num: int, fnum: int) -> int:
+        """num / k_z in the z format (num has fnum fractional bits); C99 truncation."""
+        s = self.f["z"] + self.fk[0] - fnum
+        n = _shift(num, s)
+        d = self.k[0]
+        qt = abs(n) // abs(d)
+        return self.sat(qt if (n >= 0) == (d > 0) else -qt)
+
+    def set_manual_q(self, u_q: int) -> None:
+        self.manual = min(max(int(u_q), self.u_min_q), self.u_max_q)
+
+    def set_auto(self) -> None:
+        self.manual = None
+
+    def step_q(self, r_q: int, y_q: int) -> int:
+        """One sample on quantised inputs (f_y fractional bits); returns u in f_u bits."""
+        sp, f = self.sp, self.f
+        # ---- the law: e, de, z, histories, gain at chi_(k+1) ----
+        e = self.sat(_shift(self.sat(r_q - y_q), f["e"] - f["y"]))
+        if sp.n >= 2:
+            de = self.sat(_shift(self.sat(e - self.eh[0]), f["de"] - f["e"]))
+        else:  # Eq. (20): (e - e_(k-1) + de) / 2
+            de = self.sat(_shift(_sat64(_shift(self.sat(e - self.eh[0]), f["de"] - f["e"]) + self.de), -1))
+        self.eh = [e] + self.eh[:-1]
+        self.Y = [0, y_q] + self.Y[1:-1]
+        self.k = self._gain()
+        z = self.sat(_sat64(self.z + _shift(e, f["z"] - f["e"])))
+        x = [(z, f["z"]), (e, f["e"])]
+        if sp.form == "pid+":
+            x.append((de, f["de"]))
+        x += [(self.eh[i], f["e"]) for i in range(2, sp.n)]
+        x += [(self.U[j], f["u"]) for j in range(2, sp.nb + 1)]
+        acc = 0
+        for (xi, fx), ki, fk in zip(x, self.k, self.fk, strict=True):
+            acc = _sat64(acc + _shift(ki * xi, self.facc - fk - fx))
+        u_raw_acc = -acc
+        u_raw = self.sat(_shift(u_raw_acc, f["u"] - self.facc))
+        # ---- GUARD / MANUAL / LIMITS (mirror of SDPPIDPlus.step's output stage) ----
+        if self.manual is not None:
+            u = self.manual
+        else:
+            u = u_raw
+            if self.du_q is not None:
+                u = min(max(u, self.U[2] - self.du_q), self.U[2] + self.du_q)
+            u = min(max(u, self.u_min_q), self.u_max_q)
+        if u != u_raw:
+            self.n_limited += self.manual is None
+            if self.k[0] != 0:
+                z = self.sat(z + self._div(_sat64(u_raw_acc - _shift(u, self.facc - f["u"])), self.facc))
+        self.z, self.de = z, de
+        self.U = [0, u, u] + self.U[2:-1]
+        return u
+
+    # -- float wrapper (closed loops with a float plant) ------------------------------------------
+    def step(self, r: float, y: float) -> float:
+        if not (math.isfinite(r) and math.isfinite(y)):
+            self.n_nonfinite += 1
+            return self.U[2] / 2.0 ** self.f["u"]
+        fy = self.f["y"]
+        return self.step_q(self.q(r, fy), self.q(y, fy)) / 2.0 ** self.f["u"]
+
+    def set_manual(self, u: float) -> None:
+        self.set_manual_q(self.q(u, self.f["u"]))
+
+
+def envelope_of(ctrl: Any, runs: list[tuple[Any, Any]]) -> dict[str, Any]:
+    """Largest magnitudes of every signal of the law over closed-loop runs of the double controller.
+
+    ``runs`` is a list of ``(r, y_measured)`` records; the controller is stepped through each and
+    its internal signals are collected (e, de, z, y, r, u, the gains and every node of the
+    parameter expression).
+    """
+    sp = spec_of(ctrl, "fx")
+    env: dict[str, Any] = {s: 0.0 for s in ("y", "u", "e", "de", "z", "r")}
+    kmax = np.zeros(sp.N)
+    tree = _poly_tree(sp.varying[0][1]) if sp.kind == "affine" else None
+    nodes = None
+    env["u"] = max(abs(ctrl.u_min) if math.isfinite(ctrl.u_min) else 0.0,
+                   abs(ctrl.u_max) if math.isfinite(ctrl.u_max) else 0.0, abs(ctrl.u0))
+    env["y"] = abs(ctrl.y0)
+    for r, ym in runs:
+        ctrl.reset()
+        for rk, yk in zip(r, ym, strict=True):
+            if tree is not None:  # the histories at chi_(k+1) as the step will see them
+                Y = [0.0, yk] + ctrl._Y[1:-1]
+                vals = np.abs(_eval_float(tree, Y, ctrl._U))
+                nodes = vals if nodes is None else np.maximum(nodes, vals)
+            u = ctrl.step(rk, yk)
+            x = ctrl._x_list
+            env["z"] = max(env["z"], abs(x[0]))
+            env["e"] = max(env["e"], abs(x[1]))
+            if sp.form == "pid+":
+                env["de"] = max(env["de"], abs(x[2]))
+            env["y"] = max(env["y"], abs(yk))
+            env["r"] = max(env["r"], abs(rk))
+            env["u"] = max(env["u"], abs(u))
+            kmax = np.maximum(kmax, np.abs(ctrl.k))
+    env["k"] = kmax.tolist()
+    env["nodes"] = [] if nodes is None else nodes.tolist()
+    ctrl.reset()
+    return env
+
+
+def fixed_formats(fx: FixedController) -> dict[str, int]:
+    """Fractional bits per signal (``Q(W - 1 - f).f``)."""
+    out = dict(fx.f)
+    out.update({f"k{i}": fk for i, fk in enumerate(fx.fk)})
+    return out
+
+
+def smallest_word_length(ok: Any, lo: int = 8, hi: int = 32) -> int | None:
+    """Smallest W in [lo, hi] with ``ok(W)`` true, scanning upward (claims are not monotone in W)."""
+    for W in range(lo, hi + 1):
+        if ok(W):
+            return W
+    return None
+
+
+def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
+    """C99 (``<stdint.h>`` only) of the bit-true model ``fx``: ``<name>_init``, ``_step(r_q, y_q)``,
+    ``_set_manual(u_q)``, ``_set_auto``; integers in the formats of :func:`fixed_formats`."""
+    sp, f = fx.sp, fx.f
+    N, n, nb = sp.N, sp.n, sp.nb
+    LY, LU = sp.ly + 2, sp.lu + 3
+    U_ = name.upper()
+    h = [f"/* {name}.h -- fixed-point SDP-PID+ (W = {fx.W} bits) generated by pidplus.codegen. */",
+         f"#ifndef {U_}_H", f"#define {U_}_H", "#include <stdint.h>",
+         f"/* formats (fractional bits): y, r: {f['y']}; u: {f['u']}; e: {f['e']}; de: {f['de']}; z: {f['z']} */",
+         f"#define {U_}_FY {f['y']}", f"#define {U_}_FU {f['u']}",
+         "typedef struct {",
+         f"    int32_t Y[{LY}], U[{LU}], eh[{n + 1}], k[{N}];",
+         "    int32_t z, de, manual_u; int manual; long n_limited;",
+         f"}} {name}_state;",
+         f"void {name}_init({name}_state *s);",
+         f"int32_t {name}_step({name}_state *s, int32_t r_q, int32_t y_q);",
+         f"void {name}_set_manual({name}_state *s, int32_t u_q);",
+         f"void {name}_set_auto({name}_state *s);",
+         f"unsigned long {name}_state_size(void);",
+         f"#endif /* {U_}_H */", ""]
+    c: list[str] = []
+    w = c.append
+    w(f"/* {name}.c -- generated by pidplus.codegen (bit-true to pidplus.codegen._fixed.FixedController). */")
+    w("#include <stdint.h>")
+    w(f'#include "{name}.h"')
+    w(f"static int32_t {name}_sat(int64_t x) {{ return x > {fx.hi} ? {fx.hi} : (x < {fx.lo} ? {fx.lo} : (int32_t)x); }}")
+    w(f"static int64_t {name}_sat64(int64_t a, int64_t b) {{  /* a + b saturating */")
+    w("    if (b > 0 && a > INT64_MAX - b) return INT64_MAX;")
+    w("    if (b < 0 && a < -INT64_MAX - b) return -INT64_MAX;")
+    w("    return a + b;")
+    w("}")
+    w("/* x * 2^s: round half up for s < 0 (arithmetic shift), saturating for s > 0 */")
+    w(f"static int64_t {name}_sh(int64_t x, int s) {{")
+    w("    if (s >= 0) {")
+    w("        if (s >= 63) return x > 0 ? INT64_MAX : (x < 0 ? -INT64_MAX : 0);")
+    w("        if (x > (INT64_MAX >> s)) return INT64_MAX;")
+    w("        if (x < -(INT64_MAX >> s)) return -INT64_MAX;")
+    w("        return x * ((int64_t)1 << s);")
+    w("    }")
+    w("    if (-s >= 63) return x < 0 ? -1 : 0;")
+    w("    return (x >> (-s)) + ((x >> (-s - 1)) & 1);  /* round half up without overflow */")
+    w("}")
+    w(f"static int32_t {name}_div(const {name}_state *s, int64_t num) {{  /* num / k_z into the z format */")
+    w(f"    int64_t nn = {name}_sh(num, {f['z'] + fx.fk[0] - fx.facc});")
+    w(f"    return {name}_sat(nn / (int64_t)s->k[0]);  /* C99: truncation toward zero */")
+    w("}")
+    # gain
+    w(f"static void {name}_gain({name}_state *s) {{")
+    if sp.kind == "fixed":
+        w(f"    static const int32_t kq[{N}] = {{{', '.join(map(str, fx.kq))}}};")
+        w("    int i;")
+        w(f"    for (i = 0; i < {N}; ++i) s->k[i] = kq[i];")
+    else:
+        w(f"    int32_t R[{len(fx.ops)}];")
+        for op in fx.ops:
+            i = op.dst
+            if op.kind == "const":
+                w(f"    R[{i}] = {op.val};")
+            elif op.kind in ("y", "u"):
+                w(f"    R[{i}] = {name}_sat({name}_sh(s->{op.kind.upper()}[{op.val}], {op.sa}));")
+            elif op.kind == "neg":
+                w(f"    R[{i}] = {name}_sat({name}_sh(-(int64_t)R[{op.a}], {op.sa}));")
+            elif op.kind == "mul":
+                w(f"    R[{i}] = {name}_sat({name}_sh((int64_t)R[{op.a}] * R[{op.b}], {op.sa}));")
+            else:
+                sign = "+" if op.kind == "add" else "-"
+                b = f"{name}_sh(R[{op.b}], {op.sb})"
+                b = b if sign == "+" else f"-{b}"
+                w(f"    R[{i}] = {name}_sat({name}_sat64({name}_sh(R[{op.a}], {op.sa}), {b}));")
+        v = f"R[{len(fx.ops) - 1}]"
+        for i in range(N):
+            w(f"    s->k[{i}] = {name}_sat({name}_sat64({fx.c0[i]}, {name}_sh((int64_t){v} * {fx.c1[i]}, {fx.fk[i] - fx.fv - fx.fc1[i]})));")
+    w("}")
+    w(f"unsigned long {name}_state_size(void) {{ return (unsigned long)sizeof({name}_state); }}")
+    # init
+    y0, u0 = fx.q(sp.y0, f["y"]), fx.q(sp.u0, f["u"])
+    w(f"void {name}_init({name}_state *s) {{")
+    w("    int i; int64_t acc;")
+    w("    s->Y[0] = 0;")
+    w(f"    for (i = 1; i < {LY}; ++i) s->Y[i] = {y0};")
+    w("    s->U[0] = 0;")
+    w(f"    for (i = 1; i < {LU}; ++i) s->U[i] = {u0};")
+    w(f"    for (i = 0; i <= {n}; ++i) s->eh[i] = 0;")
+    w("    s->de = 0; s->manual = 0; s->manual_u = 0; s->n_limited = 0;")
+    w(f"    {name}_gain(s);")
+    w(f"    acc = {name}_sh({u0}, {fx.facc - f['u']});")
+    w(f"    for (i = {sp.i_u}; i < {N}; ++i) {{")
+    fk_list = "{" + ", ".join(map(str, fx.fk)) + "}"
+    w(f"        static const int fk[{N}] = {fk_list};")
+    w(f"        acc = {name}_sat64(acc, {name}_sh((int64_t)s->k[i] * {u0}, {fx.facc} - fk[i] - {f['u']}));")
+    w("    }")
+    w(f"    s->z = s->k[0] != 0 ? {name}_div(s, -acc) : 0;")
+    w("}")
+    w(f"void {name}_set_manual({name}_state *s, int32_t u_q) {{")
+    w(f"    s->manual_u = u_q < {fx.u_min_q} ? {fx.u_min_q} : (u_q > {fx.u_max_q} ? {fx.u_max_q} : u_q);")
+    w("    s->manual = 1;")
+    w("}")
+    w(f"void {name}_set_auto({name}_state *s) {{ s->manual = 0; }}")
+    # step
+    w(f"int32_t {name}_step({name}_state *s, int32_t r_q, int32_t y_q) {{")
+    w("    int32_t e, de, z, u_raw; int64_t acc, u_raw_acc, u; int i;")
+    w(f"    e = {name}_sat({name}_sh({name}_sat((int64_t)r_q - y_q), {f['e'] - f['y']}));")
+    if n >= 2:
+        w(f"    de = {name}_sat({name}_sh({name}_sat((int64_t)e - s->eh[0]), {f['de'] - f['e']}));")
+    else:
+        w(f"    de = {name}_sat({name}_sh({name}_sat64({name}_sh({name}_sat((int64_t)e - s->eh[0]), {f['de'] - f['e']}), s->de), -1));")
+    w(f"    for (i = {n}; i > 0; --i) s->eh[i] = s->eh[i - 1];")
+    w("    s->eh[0] = e;")
+    w(f"    for (i = {LY - 1}; i > 1; --i) s->Y[i] = s->Y[i - 1];")
+    w("    s->Y[1] = y_q;")
+    w(f"    {name}_gain(s);")
+    w(f"    z = {name}_sat({name}_sat64(s->z, {name}_sh(e, {f['z'] - f['e']})));")
+    w("    acc = 0;")
+    terms = [("z", f["z"]), ("e", f["e"])]
+    if sp.form == "pid+":
+        terms.append(("de", f["de"]))
+    terms += [(f"s->eh[{i}]", f["e"]) for i in range(2, n)]
+    terms += [(f"s->U[{j}]", f["u"]) for j in range(2, nb + 1)]
+    for i, (xe, fxx) in enumerate(terms):
+        w(f"    acc = {name}_sat64(acc, {name}_sh((int64_t)s->k[{i}] * {xe}, {fx.facc - fx.fk[i] - fxx}));")
+    w("    u_raw_acc = -acc;")
+    w(f"    u_raw = {name}_sat({name}_sh(u_raw_acc, {f['u'] - fx.facc}));")
+    w("    /* ==== GUARD / MANUAL / LIMITS (mirror of SDPPIDPlus.step's output stage) ==== */")
+    w("    if (s->manual) {")
+    w("        u = s->manual_u;")
+    w("    } else {")
+    w("        u = u_raw;")
+    if fx.du_q is not None:
+        w(f"        if (u < (int64_t)s->U[2] - {fx.du_q}) u = (int64_t)s->U[2] - {fx.du_q};")
+        w(f"        if (u > (int64_t)s->U[2] + {fx.du_q}) u = (int64_t)s->U[2] + {fx.du_q};")
+    w(f"        if (u < {fx.u_min_q}) u = {fx.u_min_q};")
+    w(f"        if (u > {fx.u_max_q}) u = {fx.u_max_q};")
+    w("    }")
+    w("    if (u != u_raw) {")
+    w("        if (!s->manual) s->n_limited++;")
+    w(f"        if (s->k[0] != 0) z = {name}_sat((int64_t)z + {name}_div(s, {name}_sat64(u_raw_acc, -{name}_sh(u, {fx.facc - f['u']}))));")
+    w("    }")
+    w("    /* ==== end of the guard/limits block ==== */")
+    w("    s->z = z; s->de = de;")
+    w(f"    for (i = {LU - 1}; i > 2; --i) s->U[i] = s->U[i - 2 + 1];")
+    w("    s->U[2] = (int32_t)u; s->U[1] = (int32_t)u;")
+    w("    return (int32_t)u;")
+    w("}")
+    return {f"{name}.h": "\n".join(h), f"{name}.c": "\n".join(c) + "\n"}
