@@ -24,6 +24,16 @@ def test_codegen_c_and_st_for_both_demonstrators(demo, tmp_path):
         assert all((tmp_path / target / f"{demo}{e}").exists() for e in ext)
 
 
+@pytest.mark.parametrize("demo", ["reeling", "bitumen"])
+def test_codegen_fixed_point_c_and_verilog(demo, tmp_path):
+    res = runner.invoke(app, ["codegen", demo, "-t", "verilog", "-o", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    assert "module " + demo in (tmp_path / f"{demo}.v").read_text()
+    res = runner.invoke(app, ["codegen", demo, "-t", "c", "-w", "16", "-o", str(tmp_path / "fx")])
+    assert res.exit_code == 0, res.output
+    assert "int32_t" in (tmp_path / "fx" / f"{demo}.c").read_text()
+
+
 @pytest.mark.skipif(compiler() is None, reason="no C compiler for the FMU binary")
 def test_codegen_fmu(tmp_path):
     res = runner.invoke(app, ["codegen", "reeling", "-t", "fmu", "-o", str(tmp_path), "--name", "reel"])
@@ -32,8 +42,8 @@ def test_codegen_fmu(tmp_path):
 
 
 def test_codegen_mistakes_are_one_line(tmp_path):
-    res = runner.invoke(app, ["codegen", "reeling", "-t", "verilog", "-o", str(tmp_path)])
-    assert res.exit_code == 2 and "not implemented" in res.output
+    res = runner.invoke(app, ["codegen", "reeling", "-t", "st", "-w", "16", "-o", str(tmp_path)])
+    assert res.exit_code == 2 and "--word-length applies" in res.output
     res = runner.invoke(app, ["codegen", str(tmp_path / "nope.toml"), "-t", "c", "-o", str(tmp_path)])
     assert res.exit_code == 2 and "neither a built-in" in res.output
     res = runner.invoke(app, ["codegen", "reeling", "-t", "c", "-o", str(tmp_path), "--name", "9bad"])

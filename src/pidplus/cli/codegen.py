@@ -58,18 +58,34 @@ def codegen(
     out: Annotated[Path, typer.Option("--out", "-o", help="output directory (created)")],
     name: Annotated[str | None, typer.Option(help="identifier prefix (default: the controller name)")] = None,
     real: Annotated[Real, typer.Option(help="scalar type: double (LREAL) or float (REAL)")] = Real.double,
+    word_length: Annotated[int | None, typer.Option(
+        "--word-length", "-w", help="fixed point (c, verilog): word length 8..32 (verilog: 24)")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the written files as JSON")] = False,
 ) -> None:
-    """Generate the whole per-sample SDP-PID+ law as C99, Structured Text or an FMI 2.0 FMU."""
+    """Generate the whole per-sample SDP-PID+ law as C99 (double, float or fixed point),
+    Structured Text, an FMI 2.0 FMU or a fixed-point Verilog datapath."""
     from pidplus.codegen import generate
 
-    if target is Target.verilog:
+    fixed = target is Target.verilog or word_length is not None
+    if fixed and target not in (Target.c, Target.verilog):
+        raise UsageError(f"--word-length applies to --target c or verilog, not {target.value}")
+    if fixed and controller not in BUILTIN:
         raise UsageError(
-            "the verilog target (fixed-point datapath) is not implemented yet; use --target c, st or fmu"
+            "fixed point takes its formats from the design scenario's operating envelope, which a "
+            f"controller file does not carry yet; use a built-in ({', '.join(BUILTIN)})"
         )
     ctrl = load(controller)
+    runs = None
+    if fixed:
+        from pidplus.sim.plants import bitumen_tank, reeling_machine
+
+        demo = reeling_machine() if controller == "reeling" else bitumen_tank()
+        runs = [(r.r, r.ym) for r in (demo.run(ctrl, seed=s, noise_std=demo.noise_std or 0.1)
+                                      for s in range(3))]
+        runs.append((demo.r, demo.run(ctrl).ym))
     ident = name or (controller if controller in BUILTIN else Path(controller).stem.replace("-", "_"))
-    files = generate(ctrl, target.value, out, name=ident, real=real.value)
+    files = generate(ctrl, target.value, out, name=ident, real=real.value,
+                     word_length=(word_length or 24) if fixed else None, runs=runs)
     if as_json:
         typer.echo(json.dumps({"target": target.value, "files": [str(f) for f in files]}, indent=2))
     else:

@@ -11,20 +11,21 @@ from pidplus.errors import ConfigError
 
 __all__ = ["generate", "TARGETS"]
 
-TARGETS = ("c", "st", "fmu")
+TARGETS = ("c", "st", "fmu", "verilog")
 
 
 def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplus",
-             real: str = "double", riccati_iter: int | None = None) -> list[Path]:
+             real: str = "double", riccati_iter: int | None = None, word_length: int | None = None,
+             runs: list | None = None) -> list[Path]:
     """Generate code for the controller ``ctrl`` and write it into ``out_dir``.
 
     Parameters
     ----------
     ctrl : SDPPIDPlus
         The controller; its model, design, limits, rate limit and operating point are embedded.
-    target : {"c", "st", "fmu"}
-        C99 header + source, a Structured Text FUNCTION_BLOCK, or an FMI 2.0 co-simulation FMU
-        (built with the system C compiler).
+    target : {"c", "st", "fmu", "verilog"}
+        C99 header + source, a Structured Text FUNCTION_BLOCK, an FMI 2.0 co-simulation FMU
+        (built with the system C compiler), or the fixed-point Verilog datapath.
     out_dir : path
         Created if missing; files are written only after every file was generated.
     name : str
@@ -33,6 +34,12 @@ def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplu
         Scalar type (``LREAL``/``REAL`` in ST).
     riccati_iter : int, optional
         See :func:`pidplus.codegen._spec.spec_of`.
+    word_length : int, optional
+        Fixed point: with ``target="c"`` the int32 fixed-point C of that word length; required
+        for ``"verilog"`` (default 24 there).
+    runs : list of (r, y_measured), optional
+        Closed-loop records of the operating envelope for the word-length analysis (fixed point
+        and Verilog); see :func:`pidplus.codegen._fixed.envelope_of`.
 
     Returns
     -------
@@ -45,13 +52,30 @@ def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplu
         raise ConfigError(f"real must be 'double' or 'float', got {real!r}")
     sp = spec_of(ctrl, name, riccati_iter=riccati_iter)
     out = Path(out_dir)
-    if target == "c":
+    if target == "verilog" or word_length is not None:
+        from pidplus.codegen._fixed import FixedController, envelope_of, generate_c_fixed
+
+        if not runs:
+            raise ConfigError(
+                "fixed point needs the operating envelope for its word-length analysis: pass "
+                "runs=[(r, y_measured), ...] (closed-loop records of the design scenario)"
+            )
+        fx = FixedController(ctrl, int(word_length or 24), envelope_of(ctrl, runs))
+        if target == "verilog":
+            from pidplus.codegen._verilog import generate_verilog
+
+            files = {f"{name}.v": generate_verilog(fx, name)}
+        elif target == "c":
+            files = dict(generate_c_fixed(fx, name))
+        else:
+            raise ConfigError(f"word_length applies to the c and verilog targets, not {target!r}")
+    elif target == "c":
         files: dict[str, str | bytes] = dict(generate_c(sp, real))
     elif target == "st":
         from pidplus.codegen._st import generate_st
 
         files = dict(generate_st(sp, real))
-    else:
+    elif target == "fmu":
         from pidplus.codegen._fmu import build_fmu
 
         files = {f"{name}.fmu": build_fmu(sp, ctrl)}
