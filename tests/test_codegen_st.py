@@ -42,7 +42,7 @@ def _representatives() -> list:
     seen, out = set(), []
     for c in CASES:
         p = c.ctrl.plan
-        key = (p.kind, c.ctrl.form, c.ctrl.law, p.check_each, c.name.split("-")[0])
+        key = (p.kind, c.ctrl.form, c.ctrl.law, p.check_each, c.name.startswith("functions"))
         if _supported(c) and (key not in seen or c.name in ("reeling", "bitumen")):
             seen.add(key)
             out.append(c)
