@@ -19,6 +19,7 @@ nav:
       - Baseline PIDs: baselines.md
       - Evaluation: evaluation.md
       - The bitumen reading: bitumen-reading.md
+      - Code generation: codegen.md
       - Paper errata: paper-errata.md
   - API reference:
       - api/index.md
@@ -29,6 +30,7 @@ nav:
       - pidplus.runtime: api/runtime.md
       - pidplus.sim: api/sim.md
       - pidplus.evaluation: api/evaluation.md
+      - pidplus.codegen: api/codegen.md
       - pidplus.cli: api/cli.md
 
 markdown_extensions:
