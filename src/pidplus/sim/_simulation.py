@@ -247,7 +247,13 @@ def simulate(
 
 @dataclass
 class BatchResult:
-    """Many closed loops at once: arrays of shape (T, n_runs)."""
+    """Many closed loops at once: arrays of shape (T, n_runs), or (T', n_kept) for a traced
+    subsample (``runs`` says which runs, ``stride`` the time thinning), or none.
+
+    When the metrics were accumulated during the simulation (``simulate_batch(traces=False)`` or
+    ``traces=<int>``), :meth:`metrics` returns them (for the ``band``/``settle`` they were computed
+    with) and ``info`` also holds ``max_abs_y`` and, with a ``band_mask``, ``mask_in_band``.
+    """
 
     t: NDArray[np.float64]
     r: NDArray[np.float64]
@@ -256,18 +262,39 @@ class BatchResult:
     ym: NDArray[np.float64]
     u_limits: tuple[float, float] | None = None
     disturbance_start: int | None = None
+    runs: NDArray[np.int64] | None = None
+    stride: int = 1
+    n_loops: int | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+    _metrics: dict[str, NDArray[np.float64]] | None = None
+    _metrics_opts: tuple[float, float] | None = None
 
     @property
     def n_runs(self) -> int:
-        return self.y.shape[1]
+        return self.y.shape[1] if self.n_loops is None else int(self.n_loops)
+
+    @property
+    def complete(self) -> bool:
+        """True when every run is traced at every sample."""
+        return self.runs is None
 
     def run(self, i: int) -> SimResult:
-        """Run ``i`` as a :class:`SimResult`."""
-        z = np.zeros(self.t.size)
-        return SimResult(self.t, self.r, self.y[:, i], self.u[:, i], self.ym[:, i], z, z, self.u_limits)
+        """Run ``i`` as a :class:`SimResult` (``i`` indexes the traced runs)."""
+        t = self.t[:: self.stride]
+        z = np.zeros(t.size)
+        r = self.r[:: self.stride]
+        return SimResult(t, r, self.y[:, i], self.u[:, i], self.ym[:, i], z, z, self.u_limits)
 
     def metrics(self, band: float = 0.05, settle: float = 0.02) -> dict[str, NDArray[np.float64]]:
         """Per-run metrics as arrays of shape (n_runs,) (see :func:`metrics`)."""
+        if self._metrics is not None and self._metrics_opts == (band, settle):
+            return {k: v.copy() for k, v in self._metrics.items()}
+        if not self.complete:
+            raise ValueError(
+                f"the metrics were accumulated with band={self._metrics_opts[0] if self._metrics_opts else None}"
+                f", settle={self._metrics_opts[1] if self._metrics_opts else None} and the traces were not "
+                "kept; pass band/settle to simulate_batch or simulate with traces=True"
+            )
         return metrics(self.t, self.r, self.y, self.u, band=band, settle=settle,
                        disturbance_start=self.disturbance_start, u_limits=self.u_limits)
 
@@ -297,23 +324,125 @@ def simulate_batch(
     d_in: ArrayLike | None = None,
     noise_std: float = 0.0,
     seed: int | None = None,
+    traces: bool | int = True,
+    stride: int = 1,
+    band: float = 0.05,
+    settle: float = 0.02,
+    band_mask: ArrayLike | None = None,
+    engine: str = "auto",
 ) -> BatchResult:
-    """Simulate ``n_runs`` independent closed loops at once, vectorised over the runs.
+    """Simulate ``n_runs`` independent closed loops at once.
 
     ``plant.output(Y, U)`` is called with arrays of shape (L, n_runs) (an :class:`SDPModel`, or a
     plant whose parameters differ per run, for Monte Carlo); ``controller`` is an
     :class:`~pidplus.SDPPIDPlus` (its :meth:`~pidplus.SDPPIDPlus.batch` copy is used) or any object
     whose ``step`` accepts arrays.  Disturbances may be (T,) or (T, n_runs); each run gets its own
-    noise sequence from ``seed``.
+    noise sequence from ``seed`` (the same numbers whatever the engine).
+
+    Parameters
+    ----------
+    traces : bool or int
+        ``True``: keep y, u (and ym) of every run; ``False``: keep none and accumulate the metrics
+        (:func:`metrics` with ``band``, ``settle``) during the loop, O(n_runs) memory on the compiled
+        engine; an int m: the same, keeping the traces of the first m runs (thinned by ``stride``),
+        e.g. for envelope plots.
+    band, settle : float
+        Of the accumulated metrics (``traces`` not True).
+    band_mask : array_like of bool, shape (T,), optional
+        With ``traces`` not True: ``info["mask_in_band"]`` tells, per run, whether |y - r| <= band |r|
+        at every sample of the mask.
+    engine : {"auto", "kernel", "numpy"}
+        ``"auto"``: the compiled kernel (:mod:`pidplus.sim._kernel`, Eq. 30 fast path) when the
+        plant is an SDP-TF model and the controller an :class:`~pidplus.SDPPIDPlus` with a fixed or
+        affine gain, else the numpy path; ``"kernel"`` raises ``ValueError`` when the kernel cannot
+        run the case; ``"numpy"`` forces the vectorised numpy path.  ``info["engine"]`` says which ran.
     """
-    ctrl = controller.batch(n_runs) if hasattr(controller, "batch") else controller
-    if hasattr(ctrl, "reset"):
-        ctrl.reset()
+    if engine not in ("auto", "kernel", "numpy"):
+        raise ValueError(f"engine must be 'auto', 'kernel' or 'numpy', got {engine!r}")
+    if isinstance(traces, bool):
+        keep_all, n_keep = traces, 0
+    else:
+        n_keep = int(traces)
+        if n_keep < 0:
+            raise ValueError(f"traces must be True, False or a number of runs >= 0, got {traces!r}")
+        keep_all = False
+    stride = int(stride)
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    kp, why = (None, "engine='numpy'")
+    if engine != "numpy":
+        from pidplus.sim._kernel import plan
+
+        kp, why = plan(plant, controller, n_runs)
+        if kp is None and engine == "kernel":
+            raise ValueError(f"the compiled kernel cannot run this case: {why}; use engine='auto' or 'numpy'")
     r, L, y0, u0 = _setup(plant, r, y0, u0, controller)
     T, N = r.size, int(n_runs)
-    # disturbances stay (T,) when shared by all runs (broadcast per sample, no (T, N) copies)
     d_out_a = _disturbance(d_out, T, N, "d_out")
     d_in_a = _disturbance(d_in, T, N, "d_in")
+    mask = None
+    if band_mask is not None:
+        mask = np.asarray(band_mask, dtype=bool)
+        if mask.shape != (T,):
+            raise ValueError(f"band_mask must have shape ({T},), got {mask.shape}")
+    dt = float(getattr(controller, "dt", getattr(plant, "dt", 1.0)))
+    lim = (getattr(controller, "u_min", -np.inf), getattr(controller, "u_max", np.inf))
+    starts = [_first_change(d) for d in (d_out_a, d_in_a) if d is not None]
+    starts = [s for s in starts if s is not None]
+    dstart = min(starts) if starts else None
+    keep = np.arange(min(n_keep, N), dtype=np.int64)
+    t = np.arange(T) * dt
+    if kp is not None:
+        from pidplus.sim._kernel import run
+
+        out = run(kp, r, y0, u0, d_out_a, d_in_a, float(noise_std), seed, traced=keep_all,
+                  keep=keep, stride=stride, metrics=not keep_all, band=band, settle=settle, dt=dt,
+                  u_limits=lim, disturbance_start=dstart, mask=mask)
+        cnt = out["counters"]
+        info: dict[str, Any] = {"engine": "kernel", "n_nonfinite": cnt[:, 0], "n_uncontrollable": cnt[:, 1],
+                                "n_limited": cnt[:, 2]}
+        if keep_all:
+            return BatchResult(t=t, r=r, y=out["y"], u=out["u"], ym=out["ym"], u_limits=lim,
+                               disturbance_start=dstart, info=info)
+        info.update(max_abs_y=out["max_abs_y"])
+        if mask is not None:
+            info["mask_in_band"] = out["mask_in_band"]
+        ye = out.get("y_env", np.empty((-(-T // stride), 0)))
+        ue = out.get("u_env", np.empty((-(-T // stride), 0)))
+        return BatchResult(t=t, r=r, y=ye, u=ue, ym=ye, u_limits=lim, disturbance_start=dstart, runs=keep,
+                           stride=stride, n_loops=N, info=info, _metrics=out["metrics"],
+                           _metrics_opts=(band, settle))
+    res = _simulate_batch_numpy(plant, controller, r, N, L, y0, u0, d_out_a, d_in_a, noise_std, seed, t, lim,
+                                dstart)
+    res.info["engine"] = "numpy"
+    res.info["why_not_kernel"] = why
+    if keep_all:
+        return res
+    # metrics-only on the numpy path: computed from the full traces, which are then dropped
+    m = res.metrics(band=band, settle=settle)
+    with np.errstate(all="ignore"):
+        finite = np.all(np.isfinite(res.y), axis=0)
+        info = dict(res.info, max_abs_y=np.where(finite, np.max(np.abs(np.where(finite, res.y, 0.0)), axis=0),
+                                                 np.nan))
+        if mask is not None:
+            info["mask_in_band"] = np.all(np.abs(res.y[mask] - r[mask, None]) <= band * np.abs(r[mask, None]),
+                                          axis=0)
+    sl = slice(None, None, stride)
+    return BatchResult(t=t, r=r, y=res.y[sl, keep].copy(), u=res.u[sl, keep].copy(), ym=res.ym[sl, keep].copy(),
+                       u_limits=lim, disturbance_start=dstart, runs=keep, stride=stride, n_loops=N, info=info,
+                       _metrics=m, _metrics_opts=(band, settle))
+
+
+def _simulate_batch_numpy(
+    plant: Any, controller: Any, r: NDArray[np.float64], N: int, L: int, y0: float, u0: float,
+    d_out_a: NDArray[np.float64] | None, d_in_a: NDArray[np.float64] | None, noise_std: float,
+    seed: int | None, t: NDArray[np.float64], lim: tuple[float, float], dstart: int | None,
+) -> BatchResult:
+    """The general path: the controller's batch copy and ``plant.output`` vectorised over runs."""
+    ctrl = controller.batch(N) if hasattr(controller, "batch") else controller
+    if hasattr(ctrl, "reset"):
+        ctrl.reset()
+    T = r.size
     noise = (np.random.default_rng(seed).standard_normal((T, N)) * float(noise_std)) if noise_std else None
     ly, lu = plant.lags
     # the records double as the plant's lag-indexed histories: yp[L + k] = y_k (without d_out)
@@ -336,9 +465,5 @@ def simulate_batch(
         y = y + d_out_a
     if ym is None:
         ym = y
-    dt = float(getattr(controller, "dt", getattr(plant, "dt", 1.0)))
-    lim = (getattr(controller, "u_min", -np.inf), getattr(controller, "u_max", np.inf))
-    starts = [_first_change(d) for d in (d_out_a, d_in_a) if d is not None]
-    starts = [s for s in starts if s is not None]
-    return BatchResult(t=np.arange(T) * dt, r=r, y=y, u=u, ym=ym, u_limits=lim,
-                       disturbance_start=min(starts) if starts else None)
+    info = {c: np.asarray(getattr(ctrl, c)) for c in COUNTERS if hasattr(ctrl, c)}
+    return BatchResult(t=t, r=r, y=y, u=u, ym=ym, u_limits=lim, disturbance_start=dstart, info=info)

@@ -1,0 +1,721 @@
+"""Compiled batch kernel: many SDP-TF plants closed by SDP-PID+ controllers, in one numba loop.
+
+The fast path of :func:`pidplus.simulate_batch` (and of the Monte Carlo studies) when the plant is
+an :class:`~pidplus.model._model.SDPModel` (or a per-run perturbed copy of one, see
+:class:`pidplus.evaluation._montecarlo.PerturbedPlant`) and the controller is an
+:class:`~pidplus.runtime._controller.SDPPIDPlus` with a fixed gain or the affine gain of Eq. (30),
+k = c0 + sum_p theta_p c_p.  Anything else (callable parameters, per-sample Riccati, pole placement,
+the incremental law, manual mode, ``on_nonfinite="raise"``, per-sample controllability checks with
+m >= 2) runs the numpy path: :func:`plan` returns ``(None, reason)``.
+
+Why hand-written (numba): the loop carries a data-dependent recursion per run (the plant output
+feeds the controller, whose output and back-calculated integral state feed the next sample), so it
+cannot be vectorised over time; vectorised over runs (the numpy path) it pays ~70 us of
+interpreter overhead per sample, which dominates below ~10^4 runs.
+
+Parameter expressions are evaluated *inside* the kernel: each expression tree (``Expr._tree``, the
+contract format of ``pidplus.model.expr``) is lowered to a flat postfix program (opcode, integer
+operand and float operand arrays) that :func:`_eval` interprets with a small stack.  This is a
+compiled form of the one interpreter (same node types, same numpy semantics: NaN-propagating
+min/max/clip, IEEE division and powers), not a second parser.  The lowering lives here for now;
+it moves onto the public ``Expr.tree``/``walk`` operations when ``pidplus.model.expr`` has them.
+
+The control law is the one of :meth:`SDPPIDPlus.step` / :class:`BatchSDPPIDPlus`: the gains at
+chi_(k+1) (histories Y[i] = y_(k+1-i), U[j] = u_(k+1-j) with u_k replaced by u_(k-1)), the NMSS
+state of Eq. (8), u_raw = -k x (Eq. 24), the actuator guard (:func:`_guard`: rate limit, limits,
+integrator back-calculation -- the ONE place where the output contract lives), the hold of the last
+output on non-finite readings and the hold of the last valid gains when the parameters come out
+non-finite or controllability is lost.  tests/test_kernel.py checks it against the numpy path.
+
+Memory: the state of a run is a few rows of length ~(lags + states); traces are written only when
+asked for (all runs, a subsample, or none) and the closed-loop metrics of
+:func:`pidplus.sim._simulation.metrics` can be accumulated inside the loop, so a metrics-only run
+needs O(runs) memory whatever the number of samples.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+try:  # numba is a dependency of the core today; keep the numpy path if it ever becomes optional
+    from numba import njit
+except ImportError:  # pragma: no cover - exercised only without numba
+    njit = None
+
+__all__ = ["KernelPlan", "plan", "run", "lower", "NACC"]
+
+# ---------------------------------------------------------------------------------------------
+# lowering: expression tree -> postfix program
+# ---------------------------------------------------------------------------------------------
+OP_CONST, OP_PCONST, OP_Y, OP_U, OP_NEG = 0, 1, 2, 3, 4
+OP_ADD, OP_SUB, OP_MUL, OP_DIV, OP_POW = 5, 6, 7, 8, 9
+OP_SQRT, OP_EXP, OP_LOG, OP_ABS, OP_TANH, OP_MIN, OP_MAX, OP_CLIP = 10, 11, 12, 13, 14, 15, 16, 17
+_BIN = {"+": OP_ADD, "-": OP_SUB, "*": OP_MUL, "/": OP_DIV, "**": OP_POW}
+_CALL = {"sqrt": OP_SQRT, "exp": OP_EXP, "log": OP_LOG, "abs": OP_ABS, "tanh": OP_TANH,
+         "min": OP_MIN, "max": OP_MAX, "clip": OP_CLIP}
+
+
+class Unsupported(Exception):
+    """Raised while planning when the kernel cannot run a case (the numpy path is used)."""
+
+
+@dataclass
+class Program:
+    """A flat postfix program under construction (several parameters share one)."""
+
+    code: list[int] = field(default_factory=list)
+    iop: list[int] = field(default_factory=list)
+    fop: list[float] = field(default_factory=list)
+    starts: list[int] = field(default_factory=lambda: [0])
+    slots: list[NDArray[np.float64]] = field(default_factory=list)  # per-run constants (N,)
+
+    def emit(self, op: int, i: int = 0, f: float = 0.0) -> None:
+        self.code.append(op)
+        self.iop.append(int(i))
+        self.fop.append(float(f))
+
+    def slot(self, values: Any) -> int:
+        self.slots.append(np.asarray(values, dtype=float))
+        return len(self.slots) - 1
+
+    def end(self) -> int:
+        """Close the current parameter's program; returns its index."""
+        self.starts.append(len(self.code))
+        return len(self.starts) - 2
+
+    def arrays(self, N: int) -> tuple:
+        K = np.empty((len(self.slots), N)) if self.slots else np.zeros((1, 1))
+        for i, s in enumerate(self.slots):
+            K[i] = np.broadcast_to(s, (N,))
+        return (np.array(self.code or [0], np.int64), np.array(self.iop or [0], np.int64),
+                np.array(self.fop or [0.0], np.float64), np.array(self.starts, np.int64), K)
+
+
+def lower(node: tuple, prog: Program, lits: dict[int, Any] | None = None, counter: list[int] | None = None) -> None:
+    """Append the postfix program of an expression tree (``Expr._tree`` format) to ``prog``.
+
+    ``lits`` maps the index of a numeric literal (text order, as the Monte Carlo literal ranges
+    count them, sign excluded) to per-run values (N,) that replace it.
+    """
+    counter = [0] if counter is None else counter
+    kind = node[0]
+    if kind == "num":
+        i = counter[0]
+        counter[0] += 1
+        if lits and i in lits:
+            prog.emit(OP_PCONST, prog.slot(lits[i]))
+        else:
+            prog.emit(OP_CONST, 0, float(node[1]))
+    elif kind == "y":
+        prog.emit(OP_Y, int(node[1]))
+    elif kind == "u":
+        prog.emit(OP_U, int(node[1]))
+    elif kind == "neg":
+        lower(node[1], prog, lits, counter)
+        prog.emit(OP_NEG)
+    elif kind == "bin":
+        lower(node[2], prog, lits, counter)
+        lower(node[3], prog, lits, counter)
+        prog.emit(_BIN[node[1]])
+    elif kind == "call":
+        args = node[2]
+        for a in args:
+            lower(a, prog, lits, counter)
+        op = _CALL[node[1]]
+        if op in (OP_MIN, OP_MAX):
+            prog.emit(op, len(args))
+        else:
+            prog.emit(op)
+    else:  # pragma: no cover - the tree format is a contract
+        raise Unsupported(f"unknown expression node {node!r}")
+
+
+def _lower_param(prog: Program, p: Any, recipe: dict[str, Any] | None = None) -> int:
+    """One plant/controller parameter: a constant, an expression, or a Monte Carlo recipe
+    (``value``/``lits``/``shift``/``scale`` as in PerturbedPlant: (base + shift) * scale)."""
+    if p.kind == "callable":
+        raise Unsupported(f"parameter {p.name} is a Python callable")
+    rec = recipe or {}
+    shift, scale = rec.get("shift"), rec.get("scale")
+    if rec.get("value") is not None or p.constant:
+        if recipe is None:
+            prog.emit(OP_CONST, 0, float(p.value))
+        else:  # the value array exactly as PerturbedPlant builds it
+            v = np.asarray(rec["value"], float) if rec.get("value") is not None else float(p.value)
+            if shift is not None:
+                v = v + shift
+            if scale is not None:
+                v = v * scale
+            prog.emit(OP_PCONST, prog.slot(v))
+        return prog.end()
+    lower(p.expr._tree, prog, rec.get("lits") or None)
+    if shift is not None:
+        prog.emit(OP_PCONST, prog.slot(shift))
+        prog.emit(OP_ADD)
+    if scale is not None:
+        prog.emit(OP_PCONST, prog.slot(scale))
+        prog.emit(OP_MUL)
+    return prog.end()
+
+
+# ---------------------------------------------------------------------------------------------
+# the compiled pieces
+# ---------------------------------------------------------------------------------------------
+#: accumulator columns of the in-loop metrics
+A_IAE, A_ISE, A_TV, A_OV, A_SEGMAX, A_ST, A_LAST, A_NINB, A_NSET, A_NINBSET = range(10)
+A_FIRST, A_NSAT, A_FINITE, A_MAXABS, A_MASKOK, A_UPREV = range(10, 16)
+NACC = 16
+
+if njit is not None:
+    _jit = njit(cache=True, error_model="numpy", nogil=True)
+    _jit_inline = njit(cache=True, error_model="numpy", nogil=True, inline="always")
+else:  # pragma: no cover
+    def _jit(f):  # type: ignore[no-redef]
+        return f
+
+    _jit_inline = _jit
+
+
+@_jit_inline
+def _nmin(a, b):  # numpy.minimum: NaN propagates
+    if a <= b:
+        return a
+    if b < a:
+        return b
+    return math.nan
+
+
+@_jit_inline
+def _nmax(a, b):
+    if a >= b:
+        return a
+    if b > a:
+        return b
+    return math.nan
+
+
+@_jit
+def _eval(code, iop, fop, K, run, s, e, Y, U, stack):
+    """Interpret the postfix program code[s:e] for run ``run`` on the histories Y, U."""
+    sp = 0
+    for pc in range(s, e):
+        op = code[pc]
+        if op == 0:
+            stack[sp] = fop[pc]
+            sp += 1
+        elif op == 1:
+            stack[sp] = K[iop[pc], run]
+            sp += 1
+        elif op == 2:
+            stack[sp] = Y[iop[pc]]
+            sp += 1
+        elif op == 3:
+            stack[sp] = U[iop[pc]]
+            sp += 1
+        elif op == 4:
+            stack[sp - 1] = -stack[sp - 1]
+        elif op <= 9:
+            b = stack[sp - 1]
+            a = stack[sp - 2]
+            sp -= 1
+            if op == 5:
+                stack[sp - 1] = a + b
+            elif op == 6:
+                stack[sp - 1] = a - b
+            elif op == 7:
+                stack[sp - 1] = a * b
+            elif op == 8:
+                stack[sp - 1] = a / b
+            else:
+                stack[sp - 1] = np.power(a, b)
+        elif op <= 14:
+            a = stack[sp - 1]
+            if op == 10:
+                stack[sp - 1] = np.sqrt(a)
+            elif op == 11:
+                stack[sp - 1] = np.exp(a)
+            elif op == 12:
+                stack[sp - 1] = np.log(a)
+            elif op == 13:
+                stack[sp - 1] = abs(a)
+            else:
+                stack[sp - 1] = np.tanh(a)
+        elif op <= 16:
+            na = iop[pc]
+            acc = stack[sp - na]
+            for j in range(sp - na + 1, sp):
+                acc = _nmin(acc, stack[j]) if op == 15 else _nmax(acc, stack[j])
+            sp -= na - 1
+            stack[sp - 1] = acc
+        else:  # clip(x, lo, hi) = minimum(maximum(x, lo), hi)
+            hi = stack[sp - 1]
+            lo = stack[sp - 2]
+            x = stack[sp - 3]
+            sp -= 2
+            stack[sp - 1] = _nmin(_nmax(x, lo), hi)
+    return stack[0]
+
+
+@_jit_inline
+def _guard(u_raw, u_prev, u_min, u_max, du_max):
+    """The actuator guard of SDPPIDPlus.step / BatchSDPPIDPlus.step: rate limit, then limits.
+
+    The one place of the output contract in the kernel (NaN propagates as in the numpy path)."""
+    lo, hi = u_min, u_max
+    if du_max < math.inf:
+        lo = _nmax(u_prev - du_max, lo)
+        hi = _nmin(u_prev + du_max, hi)
+    return _nmin(_nmax(u_raw, lo), hi)
+
+
+@_jit
+def _block(k0, k1, r, dout, din, noise, noise_std,
+           pcode, piop, pfop, pstarts, pK, a_lags, b_lags, has_off, order,
+           ccode, ciop, cfop, cstarts, cK, kind, kfix, negC, last_var, theta_last, check_m1,
+           n, nb, nx, has_de, u_min, u_max, du_max,
+           PY, PU, CY, CU, CE, X, V, CNT,
+           traced, ytr, utr, ymtr,
+           acc_on, ACC, seg_c, seg_start, os_on, os_last, step_k, mask, band, settle, dt, sat_lo, sat_hi,
+           keep_col, stride, yenv, uenv):
+    """Advance every run over samples k0..k1-1 (state in the row arrays, updated in place)."""
+    N = PY.shape[0]
+    na = a_lags.shape[0]
+    nbt = b_lags.shape[0]
+    npar = V.shape[1]
+    stack = np.empty(max(pcode.shape[0], ccode.shape[0]) + 2)
+    vnew = np.empty(max(npar, 1))
+    S = np.empty(negC.shape[0])
+    ly = PY.shape[1] - 1
+    lu = PU.shape[1] - 1
+    lcy = CY.shape[1]
+    lcu = CU.shape[1]
+    lce = CE.shape[1]
+    dcol = dout.shape[1] > 1
+    icol = din.shape[1] > 1
+    has_noise = noise.shape[0] > 0
+    for run in range(N):
+        Yp = PY[run]
+        Up = PU[run]
+        Yc = CY[run]
+        Uc = CU[run]
+        Ec = CE[run]
+        x = X[run]
+        v = V[run]
+        A = ACC[run]
+        kc = keep_col[run]
+        for k in range(k0, k1):
+            # ---- plant: Eq. (3) with the parameters at chi_k
+            if order == 0:  # SDPModel.output: (sum b_j u) - (sum a_i y) + offset
+                sa = 0.0
+                for i in range(na):
+                    t = _eval(pcode, piop, pfop, pK, run, pstarts[i], pstarts[i + 1], Yp, Up, stack) * Yp[a_lags[i]]
+                    sa = t if i == 0 else sa + t
+                yk = 0.0
+                for j in range(nbt):
+                    q = na + j
+                    t = _eval(pcode, piop, pfop, pK, run, pstarts[q], pstarts[q + 1], Yp, Up, stack) * Up[b_lags[j]]
+                    yk = t if j == 0 else yk + t
+                yk = yk - sa
+            else:  # PerturbedPlant.output: 0 - a_1 y - .. + b u + ..
+                yk = 0.0
+                for i in range(na):
+                    yk = yk - _eval(pcode, piop, pfop, pK, run, pstarts[i], pstarts[i + 1], Yp, Up, stack) * Yp[a_lags[i]]
+                for j in range(nbt):
+                    q = na + j
+                    yk = yk + _eval(pcode, piop, pfop, pK, run, pstarts[q], pstarts[q + 1], Yp, Up, stack) * Up[b_lags[j]]
+            if has_off:
+                q = na + nbt
+                yk = yk + _eval(pcode, piop, pfop, pK, run, pstarts[q], pstarts[q + 1], Yp, Up, stack)
+            y = yk + dout[k, run if dcol else 0]
+            ym = y
+            if has_noise:
+                ym = y + noise[k - k0, run] * noise_std
+            # ---- controller: SDPPIDPlus.step(r_k, ym_k)
+            e = r[k] - ym
+            if not math.isfinite(e):  # hold the last output, state untouched
+                CNT[run, 0] += 1
+                u = Uc[2]
+            else:
+                if n >= 2:
+                    de = e - Ec[0]
+                elif has_de:
+                    de = 0.5 * (e - Ec[0] + x[2])
+                else:
+                    de = 0.0
+                for i in range(lce - 1, 0, -1):
+                    Ec[i] = Ec[i - 1]
+                Ec[0] = e
+                for i in range(lcy - 1, 1, -1):
+                    Yc[i] = Yc[i - 1]
+                Yc[1] = ym
+                if kind == 1:  # the affine gain at chi_(k+1); the last valid parameters are held
+                    ok = True
+                    for p in range(npar):
+                        vnew[p] = _eval(ccode, ciop, cfop, cK, run, cstarts[p], cstarts[p + 1], Yc, Uc, stack)
+                        if not math.isfinite(vnew[p]):
+                            ok = False
+                    if ok and check_m1:  # m = 1: controllable iff b_last != 0
+                        bl = vnew[last_var] if last_var >= 0 else theta_last
+                        ok = bl != 0.0
+                    if ok:
+                        for p in range(npar):
+                            v[p] = vnew[p]
+                    else:
+                        CNT[run, 1] += 1
+                # x_k of Eq. (8): [z, e, de, e_(k-2)..e_(k-(n-1)), u_(k-1)..u_(k-(nb-1))]
+                x[0] += e
+                x[1] = e
+                i0 = 2
+                if has_de:
+                    x[2] = de
+                    i0 = 3
+                for i in range(2, n):
+                    x[i0] = Ec[i]
+                    i0 += 1
+                for j in range(2, nb + 1):
+                    x[i0] = Uc[j]
+                    i0 += 1
+                if kind == 0:
+                    s = 0.0
+                    for j in range(nx):
+                        s += kfix[j] * x[j]
+                    u_raw = -s
+                    kz = kfix[0]
+                else:
+                    for q in range(negC.shape[0]):
+                        s = 0.0
+                        for j in range(nx):
+                            s += negC[q, j] * x[j]
+                        S[q] = s
+                    u_raw = S[0]
+                    kz = -negC[0, 0]
+                    for p in range(npar):
+                        u_raw += v[p] * S[p + 1]
+                        kz += -negC[p + 1, 0] * v[p]
+                u = _guard(u_raw, Uc[2], u_min, u_max, du_max)
+                if u != u_raw:
+                    CNT[run, 2] += 1
+                    if kz != 0.0:  # back-calculation: -k x' = u
+                        x[0] += (u_raw - u) / kz
+                for j in range(lcu - 1, 2, -1):
+                    Uc[j] = Uc[j - 1]
+                Uc[2] = u
+                Uc[1] = u
+            # ---- plant input and histories (PY[i] = y_(k-i), PU[j] = u_(k-j) + d_in)
+            for i in range(ly, 1, -1):
+                Yp[i] = Yp[i - 1]
+            Yp[1] = yk
+            for j in range(lu, 1, -1):
+                Up[j] = Up[j - 1]
+            Up[1] = u + din[k, run if icol else 0]
+            if traced:
+                ytr[k, run] = y
+                utr[k, run] = u
+                if has_noise:
+                    ymtr[k, run] = ym
+            if kc >= 0 and k % stride == 0:
+                yenv[k // stride, kc] = y
+                uenv[k // stride, kc] = u
+            if acc_on:  # the figures of sim._simulation.metrics, one sample at a time
+                rk = r[k]
+                er = rk - y
+                ae = abs(er)
+                if not math.isfinite(y):
+                    A[A_FINITE] = 0.0
+                else:
+                    A[A_MAXABS] = max(A[A_MAXABS], abs(y))
+                A[A_IAE] += ae
+                A[A_ISE] += er * er
+                if k > 0:
+                    A[A_TV] += abs(u - A[A_UPREV])
+                A[A_UPREV] = u
+                inb = ae <= band * abs(rk)
+                if seg_start[k]:
+                    A[A_SEGMAX] = 0.0
+                    A[A_LAST] = -1.0
+                    A[A_FIRST] = 0.0
+                if seg_c[k] < 0:
+                    settled = True
+                else:
+                    if A[A_FIRST] == 0.0 and inb:
+                        A[A_FIRST] = 1.0
+                    settled = A[A_FIRST] != 0.0
+                if inb:
+                    A[A_NINB] += 1.0
+                if settled:
+                    A[A_NSET] += 1.0
+                    if inb:
+                        A[A_NINBSET] += 1.0
+                if mask[k] and not inb:
+                    A[A_MASKOK] = 0.0
+                if os_on[k]:
+                    st = step_k[k]
+                    dev = np.sign(st) * (y - rk)
+                    A[A_SEGMAX] = _nmax(A[A_SEGMAX], dev)
+                    if ae > settle * abs(st):
+                        A[A_LAST] = k - seg_c[k]
+                    if os_last[k]:
+                        A[A_OV] = _nmax(A[A_OV], A[A_SEGMAX] / abs(st) * 100.0)
+                        last = A[A_LAST]
+                        if last < 0.0:
+                            ts = 0.0
+                        elif last == k - seg_c[k]:
+                            ts = math.nan
+                        else:
+                            ts = (last + 1.0) * dt
+                        A[A_ST] = _nmax(A[A_ST], ts)
+                if u <= sat_lo or u >= sat_hi:
+                    A[A_NSAT] += 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# planning
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class KernelPlan:
+    """Everything the kernel needs, prepared once per batch (arrays of the plant and the law)."""
+
+    N: int
+    plant: tuple
+    ctrl: tuple
+    law: dict[str, Any]
+    init: dict[str, Any]
+    why_not: str = ""
+
+
+def _plant_spec(plant: Any, N: int) -> tuple:
+    """Programs of a_1..a_n, b_delta.., offset of an SDPModel or a PerturbedPlant."""
+    from pidplus.model._model import SDPModel
+
+    spec = getattr(plant, "kernel_recipes", None)
+    if isinstance(plant, SDPModel):
+        model, recipes, order = plant, {}, 0
+        off_zero = plant.offset.constant and plant.offset.value == 0.0
+    elif spec is not None:
+        model, recipes, order = plant.model, spec(), 1
+        off_zero = bool(plant._off_zero)
+        if plant.n_runs != N:
+            raise Unsupported(f"the perturbed plant has {plant.n_runs} runs, the batch {N}")
+    else:
+        raise Unsupported(f"the plant {type(plant).__name__} is not an SDPModel")
+    prog = Program()
+    for p in model.a_params:
+        _lower_param(prog, p, recipes.get(p.name) if order else None)
+    for p in model.b_params:
+        _lower_param(prog, p, recipes.get(p.name) if order else None)
+    has_off = not off_zero
+    if has_off:
+        _lower_param(prog, model.offset, recipes.get("offset") if order else None)
+    a_lags = np.arange(1, model.n + 1, dtype=np.int64)
+    b_lags = np.arange(model.delay, model.delay + len(model.b_params), dtype=np.int64)
+    ly, lu = plant.lags
+    return (*prog.arrays(N), a_lags, b_lags, has_off, order), (int(ly), int(lu))
+
+
+def plan(plant: Any, controller: Any, n_runs: int) -> tuple[KernelPlan | None, str]:
+    """A kernel plan for this plant and controller, or ``(None, why not)``."""
+    try:
+        return _plan(plant, controller, int(n_runs)), ""
+    except Unsupported as exc:
+        return None, str(exc)
+
+
+def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
+    if njit is None:  # pragma: no cover
+        raise Unsupported("numba is not installed")
+    from pidplus.runtime._controller import SDPPIDPlus
+
+    if not isinstance(c, SDPPIDPlus):
+        raise Unsupported(f"the controller {type(c).__name__} is not an SDPPIDPlus")
+    p = c.plan
+    if c.law != "state":
+        raise Unsupported("the incremental law (Eq. 36) runs on the numpy path")
+    if c.on_nonfinite != "hold":
+        raise Unsupported("on_nonfinite='raise' runs on the numpy path")
+    if c.manual_u is not None:
+        raise Unsupported("manual mode runs on the numpy path")
+    if p.kind not in ("fixed", "affine"):
+        raise Unsupported(f"gain kind {p.kind!r} (only fixed and affine gains are compiled)")
+    m = p.nb - int(p.model.delay) + 1
+    if p.kind == "affine" and p.check_each and m != 1:
+        raise Unsupported("per-sample controllability checks with m >= 2 run on the numpy path")
+    pspec, (ly, lu) = _plant_spec(plant, N)
+    cprog = Program()
+    if p.kind == "affine":
+        for _, par in p.varying:
+            if par.expr is None:
+                raise Unsupported(f"controller parameter {par.name} is a Python callable")
+            lower(par.expr._tree, cprog)
+            cprog.end()
+    ccode, ciop, cfop, cstarts, cK = cprog.arrays(1)  # no per-run constants in the controller
+    npar = len(p.varying) if p.kind == "affine" else 0
+    if p.kind == "affine":
+        negC = -np.vstack([p.c0, p.C])
+        kfix = np.zeros(p.N)
+        where = np.flatnonzero(p.var_idx == p.n + p.nb - 1)
+        last_var = int(where[0]) if where.size else -1
+    else:
+        negC = np.zeros((1, p.N))
+        kfix = np.asarray(p.k_frozen, float).copy()
+        last_var = -1
+    law = dict(kind=1 if p.kind == "affine" else 0, kfix=kfix, negC=np.ascontiguousarray(negC),
+               last_var=last_var, theta_last=float(p.theta0[-1]), check_m1=bool(p.kind == "affine" and p.check_each),
+               n=int(p.n), nb=int(p.nb), nx=int(p.N), has_de=p.form == "pid+", u_min=float(c.u_min),
+               u_max=float(c.u_max), du_max=math.inf if c.du_max is None else float(c.du_max))
+    # the initial controller state: a fresh reset of a copy (as BatchSDPPIDPlus.reset)
+    import copy
+
+    c0 = copy.copy(c)
+    c0.reset()
+    vals0 = np.asarray(c0._param_values(), float) if npar else np.zeros(0)
+    x0 = np.zeros(p.N)
+    x0[0] = c0._z
+    x0[p.N - p.nb + 1:] = c0._u0
+    init = dict(Y=np.asarray(c0._Y, float), U=np.asarray(c0._U, float), E=np.asarray(c0._eh, float),
+                X=x0, V=vals0, ly=ly, lu=lu)
+    return KernelPlan(N=N, plant=pspec, ctrl=(ccode, ciop, cfop, cstarts, cK), law=law, init=init)
+
+
+# ---------------------------------------------------------------------------------------------
+# the driver
+# ---------------------------------------------------------------------------------------------
+def _segments(r: NDArray[np.float64], disturbance_start: int | None) -> tuple:
+    """Per-sample segment tables for the in-loop metrics (as sim._simulation.metrics splits r)."""
+    from pidplus.sim._simulation import setpoint_changes
+
+    T = r.size
+    seg_c = np.full(T, -1, np.int64)
+    seg_start = np.zeros(T, np.bool_)
+    os_on = np.zeros(T, np.bool_)
+    os_last = np.zeros(T, np.bool_)
+    step_k = np.zeros(T)
+    changes = setpoint_changes(r)
+    for c, end in zip(changes, changes[1:] + [T], strict=True):
+        cut = disturbance_start is not None and c < disturbance_start < end
+        end_s = disturbance_start if cut else end
+        seg_c[c:end] = c
+        seg_start[c] = True
+        os_on[c:end_s] = True
+        os_last[end_s - 1] = True
+        step_k[c:end] = r[c] - r[c - 1]
+    return seg_c, seg_start, os_on, os_last, step_k
+
+
+def finish_metrics(ACC: NDArray[np.float64], T: int, dt: float, u_limits: tuple[float, float]) -> dict[str, Any]:
+    """The dict of :func:`pidplus.sim._simulation.metrics` from the in-loop accumulators."""
+    finite = ACC[:, A_FINITE] != 0.0
+    n_set = ACC[:, A_NSET]
+    with np.errstate(all="ignore"):
+        out: dict[str, Any] = {
+            "iae": ACC[:, A_IAE] * dt,
+            "ise": ACC[:, A_ISE] * dt,
+            "tv_u": ACC[:, A_TV].copy(),
+            "overshoot_pct": ACC[:, A_OV].copy(),
+            "settling_time": ACC[:, A_ST].copy(),
+            "inside_band_pct": ACC[:, A_NINB] / T * 100.0,
+            "inside_band_settled_pct": np.where(n_set > 0, ACC[:, A_NINBSET] / np.maximum(n_set, 1) * 100.0, 0.0),
+        }
+        if u_limits is not None:
+            out["saturated_pct"] = ACC[:, A_NSAT] / T * 100.0
+    for k in out:
+        out[k] = np.where(finite, out[k], np.nan)
+    out["diverged"] = (~finite).astype(float)
+    return out
+
+
+def run(
+    kp: KernelPlan,
+    r: NDArray[np.float64],
+    y0: float,
+    u0: float,
+    d_out: NDArray[np.float64] | None,
+    d_in: NDArray[np.float64] | None,
+    noise_std: float,
+    seed: int | None,
+    *,
+    traced: bool,
+    keep: NDArray[np.int64],
+    stride: int,
+    metrics: bool,
+    band: float,
+    settle: float,
+    dt: float,
+    u_limits: tuple[float, float],
+    disturbance_start: int | None,
+    mask: NDArray[np.bool_] | None,
+    block: int | None = None,
+) -> dict[str, Any]:
+    """Run the kernel over all samples in blocks of samples (noise drawn block by block from the
+    same stream as ``default_rng(seed).standard_normal((T, N))``)."""
+    N, T = kp.N, r.size
+    (pcode, piop, pfop, pstarts, pK, a_lags, b_lags, has_off, order) = kp.plant
+    ccode, ciop, cfop, cstarts, cK = kp.ctrl
+    L = kp.law
+    ini = kp.init
+    ly, lu = ini["ly"], ini["lu"]
+    PY = np.full((N, ly + 1), float(y0))
+    PU = np.full((N, lu + 1), float(u0))
+    CY = np.tile(ini["Y"], (N, 1))
+    CU = np.tile(ini["U"], (N, 1))
+    CE = np.tile(ini["E"], (N, 1))
+    X = np.tile(ini["X"], (N, 1))
+    V = np.tile(ini["V"], (N, 1)) if ini["V"].size else np.zeros((N, 0))
+    CNT = np.zeros((N, 3), np.int64)
+    dout = np.zeros((T, 1)) if d_out is None else np.ascontiguousarray(d_out, float).reshape(T, -1)
+    din = np.zeros((T, 1)) if d_in is None else np.ascontiguousarray(d_in, float).reshape(T, -1)
+    e0 = np.empty((0, 0))
+    ytr = np.empty((T, N)) if traced else e0
+    utr = np.empty((T, N)) if traced else e0
+    noisy = bool(noise_std)
+    ymtr = np.empty((T, N)) if traced and noisy else e0
+    keep_col = np.full(N, -1, np.int64)
+    keep_col[keep] = np.arange(keep.size)
+    Te = (T + stride - 1) // stride
+    yenv = np.empty((Te, keep.size)) if keep.size else e0
+    uenv = np.empty((Te, keep.size)) if keep.size else e0
+    ACC = np.zeros((N, NACC) if metrics else (N, 0))
+    if metrics:
+        ACC[:, A_FINITE] = 1.0
+        ACC[:, A_MASKOK] = 1.0
+    if metrics:
+        seg = _segments(r, disturbance_start)
+    else:
+        seg = (np.full(T, -1, np.int64), *(np.zeros(T, np.bool_) for _ in range(3)), np.zeros(T))
+    mk = np.zeros(T, np.bool_) if mask is None else np.asarray(mask, np.bool_)
+    lo, hi = u_limits if u_limits is not None else (-math.inf, math.inf)
+    span = max(hi - lo, 1e-300) if math.isfinite(hi - lo) else 1.0
+    sat_lo, sat_hi = lo + 1e-9 * span, hi - 1e-9 * span
+    rng = np.random.default_rng(seed) if noisy else None
+    B = T if block is None else int(block)
+    if block is None and not traced:  # bounded noise block: ~2 MB whatever N
+        B = max(4, min(T, (1 << 18) // max(N, 1)))
+    elif block is None:
+        B = max(4, min(T, (1 << 21) // max(N, 1)))
+    r = np.ascontiguousarray(r, float)
+    for k0 in range(0, T, B):
+        k1 = min(T, k0 + B)
+        noise = rng.standard_normal((k1 - k0, N)) if rng is not None else e0
+        _block(k0, k1, r, dout, din, noise, float(noise_std),
+               pcode, piop, pfop, pstarts, pK, a_lags, b_lags, has_off, order,
+               ccode, ciop, cfop, cstarts, cK, L["kind"], L["kfix"], L["negC"], L["last_var"],
+               L["theta_last"], L["check_m1"], L["n"], L["nb"], L["nx"], L["has_de"],
+               L["u_min"], L["u_max"], L["du_max"],
+               PY, PU, CY, CU, CE, X, V, CNT,
+               traced, ytr, utr, ymtr,
+               metrics, ACC, *seg, mk, float(band), float(settle), float(dt), sat_lo, sat_hi,
+               keep_col, int(stride), yenv, uenv)
+    out: dict[str, Any] = {"counters": CNT}
+    if traced:
+        out.update(y=ytr, u=utr, ym=ymtr if noisy else ytr)
+    if keep.size:
+        out.update(y_env=yenv, u_env=uenv)
+    if metrics:
+        out["metrics"] = finish_metrics(ACC, T, dt, u_limits)
+        out["max_abs_y"] = np.where(ACC[:, A_FINITE] != 0.0, ACC[:, A_MAXABS], np.nan)
+        out["mask_in_band"] = ACC[:, A_MASKOK] != 0.0
+    return out
