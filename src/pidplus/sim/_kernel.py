@@ -40,14 +40,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 try:  # numba is a dependency of the core today; keep the numpy path if it ever becomes optional
     from numba import njit
 except ImportError:  # pragma: no cover - exercised only without numba
     njit = None
 
-__all__ = ["KernelPlan", "plan", "run", "lower", "NACC"]
+__all__ = ["KernelPlan", "NACC", "lower", "plan", "replay", "run"]
 
 # ---------------------------------------------------------------------------------------------
 # lowering: expression tree -> postfix program
@@ -281,8 +281,11 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
            PY, PU, CY, CU, CE, X, V, CNT,
            traced, ytr, utr, ymtr,
            acc_on, ACC, seg_c, seg_start, os_on, os_last, step_k, mask, band, settle, dt, sat_lo, sat_hi,
-           keep_col, stride, yenv, uenv):
-    """Advance every run over samples k0..k1-1 (state in the row arrays, updated in place)."""
+           keep_col, stride, yenv, uenv, yext):
+    """Advance every run over samples k0..k1-1 (state in the row arrays, updated in place).
+
+    With a non-empty ``yext`` (T, N) the plant is skipped and the controller reads y = yext (replay
+    of recorded measurements, NaN allowed: the test route against BatchSDPPIDPlus)."""
     N = PY.shape[0]
     na = a_lags.shape[0]
     nbt = b_lags.shape[0]
@@ -298,6 +301,7 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
     dcol = dout.shape[1] > 1
     icol = din.shape[1] > 1
     has_noise = noise.shape[0] > 0
+    replay = yext.shape[0] > 0
     for run in range(N):
         Yp = PY[run]
         Up = PU[run]
@@ -310,7 +314,9 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
         kc = keep_col[run]
         for k in range(k0, k1):
             # ---- plant: Eq. (3) with the parameters at chi_k
-            if order == 0:  # SDPModel.output: (sum b_j u) - (sum a_i y) + offset
+            if replay:
+                yk = yext[k, run]
+            elif order == 0:  # SDPModel.output: (sum b_j u) - (sum a_i y) + offset
                 sa = 0.0
                 for i in range(na):
                     t = _eval(pcode, piop, pfop, pK, run, pstarts[i], pstarts[i + 1], Yp, Up, stack) * Yp[a_lags[i]]
@@ -328,7 +334,7 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
                 for j in range(nbt):
                     q = na + j
                     yk = yk + _eval(pcode, piop, pfop, pK, run, pstarts[q], pstarts[q + 1], Yp, Up, stack) * Up[b_lags[j]]
-            if has_off:
+            if has_off and not replay:
                 q = na + nbt
                 yk = yk + _eval(pcode, piop, pfop, pK, run, pstarts[q], pstarts[q + 1], Yp, Up, stack)
             y = yk + dout[k, run if dcol else 0]
@@ -649,6 +655,7 @@ def run(
     disturbance_start: int | None,
     mask: NDArray[np.bool_] | None,
     block: int | None = None,
+    yext: NDArray[np.float64] | None = None,
 ) -> dict[str, Any]:
     """Run the kernel over all samples in blocks of samples (noise drawn block by block from the
     same stream as ``default_rng(seed).standard_normal((T, N))``)."""
@@ -708,7 +715,7 @@ def run(
                PY, PU, CY, CU, CE, X, V, CNT,
                traced, ytr, utr, ymtr,
                metrics, ACC, *seg, mk, float(band), float(settle), float(dt), sat_lo, sat_hi,
-               keep_col, int(stride), yenv, uenv)
+               keep_col, int(stride), yenv, uenv, e0 if yext is None else yext)
     out: dict[str, Any] = {"counters": CNT}
     if traced:
         out.update(y=ytr, u=utr, ym=ymtr if noisy else ytr)
@@ -719,3 +726,23 @@ def run(
         out["max_abs_y"] = np.where(ACC[:, A_FINITE] != 0.0, ACC[:, A_MAXABS], np.nan)
         out["mask_in_band"] = ACC[:, A_MASKOK] != 0.0
     return out
+
+
+def replay(controller: Any, r: ArrayLike, y: ArrayLike) -> NDArray[np.float64]:
+    """The kernel's controller alone on recorded measurements ``y`` (T, N) (NaN allowed): u (T, N).
+
+    The same law and guard as in :func:`run`; for checks against :class:`BatchSDPPIDPlus`.
+    """
+    Y = np.ascontiguousarray(y, dtype=float)
+    if Y.ndim != 2:
+        raise ValueError(f"y must have shape (T, N), got {Y.shape}")
+    T, N = Y.shape
+    r = np.broadcast_to(np.asarray(r, float), (T,)).copy()
+    model = controller.model
+    kp, why = plan(model, controller, N)
+    if kp is None:
+        raise ValueError(f"the compiled kernel cannot run this controller: {why}")
+    out = run(kp, r, 0.0, 0.0, None, None, 0.0, None, traced=True, keep=np.zeros(0, np.int64), stride=1,
+              metrics=False, band=0.05, settle=0.02, dt=1.0, u_limits=None, disturbance_start=None, mask=None,
+              yext=Y)
+    return out["u"]

@@ -1,0 +1,255 @@
+"""The compiled batch kernel against the numpy path, the batch controller and the expression
+interpreter: random SDP models (n 1-3, delay 1-4, limits, rate limits, NaN readings), both
+demonstrators, in-loop metrics against pidplus.metrics on the traces, and the automatic fallback."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pidplus import LQ, SDPModel, SDPPIDPlus, metrics, simulate_batch
+from pidplus.model.expr import parse
+from pidplus.sim import _kernel
+from pidplus.sim.plants import bitumen_tank, reeling_machine
+
+
+def _close(a, b, rel=1e-12):
+    """Equal to rel x the signal's scale (NaN where the other is NaN)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    scale = max(1.0, float(np.nanmax(np.abs(b))) if np.isfinite(b).any() else 1.0)
+    np.testing.assert_allclose(a, b, rtol=rel, atol=rel * scale, equal_nan=True)
+
+
+def _random_case(seed: int):
+    """A random stable-ish SDP model, its scheduled LQ controller (affine gain) and a scenario."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 4))
+    delay = int(rng.integers(1, 5))
+    m = 1  # m >= 2 with a state-dependent A needs per-sample controllability checks: numpy path
+    poles = rng.uniform(0.2, 0.8, n)
+    a = [float(v) for v in np.poly(poles)[1:]]  # a stable A(z^-1)
+    a_spec: list = [float(v) for v in a]
+    # a_1 state-dependent on a past input or output (lag >= 1), small so the loop stays stable
+    sig = ["u[k-1]", "u[k-2]", "y[k-1]", "y[k-2]"][int(rng.integers(0, 4))]
+    a_spec[0] = f"{a[0]!r} + 0.002*{sig} - 0.001*tanh({sig})"
+    if n >= 2 and rng.random() < 0.5:
+        a_spec[1] = f"{a[1]!r} + 0.001*min({sig}, 1.5) - 0.0005*clip(y[k-1], -1, 1)"
+    b = [float(v) for v in rng.uniform(0.2, 1.0, m)]
+    model = SDPModel(a=a_spec, b=b, delay=delay, dt=1.0)
+    frozen = {"y": 0.0, "u": 0.0}
+    ctrl_kw = {}
+    if rng.random() < 0.7:
+        ctrl_kw.update(u_min=-float(rng.uniform(0.5, 2.0)), u_max=float(rng.uniform(0.5, 2.0)))
+    if rng.random() < 0.5:
+        ctrl_kw["du_max"] = float(rng.uniform(0.05, 0.5))
+    if n == 1 and rng.random() < 0.3:
+        ctrl_kw["form"] = "pi+"
+    ctrl = SDPPIDPlus(model, LQ(Q=1.0, R=float(rng.uniform(0.5, 5.0)), frozen=frozen), **ctrl_kw)
+    T = 80
+    r = np.zeros(T)
+    r[5:] = rng.uniform(0.5, 2.0)
+    r[45:] = rng.uniform(-1.0, 1.0)
+    return model, ctrl, r, rng
+
+
+@pytest.mark.parametrize("seed", range(16))
+def test_kernel_equals_numpy_on_random_sdp_models(seed):
+    model, ctrl, r, rng = _random_case(seed)
+    assert ctrl.plan.kind == "affine"
+    N = 7
+    d_in = np.zeros((r.size, N))
+    d_in[60:] = rng.normal(0, 0.3, N)
+    kw = dict(d_in=d_in, d_out=0.1 * np.sin(np.arange(r.size) / 7.0), noise_std=0.05, seed=seed)
+    a = simulate_batch(model, ctrl, r, N, engine="kernel", **kw)
+    b = simulate_batch(model, ctrl, r, N, engine="numpy", **kw)
+    assert (a.info["engine"], b.info["engine"]) == ("kernel", "numpy")
+    assert np.isfinite(b.y).all()
+    _close(a.y, b.y)
+    _close(a.u, b.u)
+    _close(a.ym, b.ym)
+    # a limited, rate-limited or saturating case really exercises the guard in some seeds
+    if "u_max" in ctrl_kw_of(ctrl):
+        assert np.all(a.u <= ctrl.u_max) and np.all(a.u >= ctrl.u_min)
+
+
+def ctrl_kw_of(ctrl):
+    return {"u_max": ctrl.u_max} if np.isfinite(ctrl.u_max) else {}
+
+
+def test_random_cases_cover_the_guard():
+    """The random cases above include limited, rate-limited, n = 1..3 and delay 1..4 models."""
+    seen = {"n": set(), "delay": set(), "limited": 0, "rate": 0}
+    for seed in range(16):
+        model, ctrl, r, _ = _random_case(seed)
+        seen["n"].add(model.n)
+        seen["delay"].add(model.delay)
+        res = simulate_batch(model, ctrl, r, 2, engine="kernel")
+        seen["limited"] += int(res.info["n_limited"].sum() > 0 and np.isfinite(ctrl.u_max))
+        seen["rate"] += int(ctrl.du_max is not None and res.info["n_limited"].sum() > 0)
+    assert seen["n"] == {1, 2, 3} and seen["delay"] == {1, 2, 3, 4}
+    assert seen["limited"] >= 3 and seen["rate"] >= 2
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_replay_with_nan_readings_equals_batch_and_scalar_controllers(seed):
+    """The kernel's law against BatchSDPPIDPlus.step and SDPPIDPlus.step on the same readings."""
+    model, ctrl, r, rng = _random_case(100 + seed)
+    T, N = r.size, 5
+    Y = np.cumsum(rng.normal(0, 0.2, (T, N)), axis=0) + r[:, None] * 0.5
+    Y[rng.random((T, N)) < 0.08] = np.nan
+    Y[10, 0] = np.inf
+    u_kernel = _kernel.replay(ctrl, r, Y)
+    batch = ctrl.batch(N)
+    u_batch = np.array([batch.step(r[k], Y[k]) for k in range(T)])
+    _close(u_kernel, u_batch)
+    for i in range(N):
+        ctrl.reset()
+        u_scalar = [ctrl.step(float(r[k]), float(Y[k, i])) for k in range(T)]
+        _close(u_kernel[:, i], u_scalar)
+    assert np.isfinite(u_kernel).all()
+
+
+def test_replay_holds_the_gains_when_the_parameters_are_not_finite():
+    # a_1 = -0.8 + 0.01*log(y[k-1]): NaN for negative readings -> the last valid gains are held
+    model = SDPModel(a=["-0.8 + 0.01*log(y[k-1] + 2)"], b=[0.5], delay=2)
+    ctrl = SDPPIDPlus(model, LQ(Q=1.0, R=1.0, frozen={"y": 0.0}), u_min=-3, u_max=3)
+    rng = np.random.default_rng(3)
+    Y = rng.normal(0, 2.0, (60, 4))
+    u_kernel = _kernel.replay(ctrl, 1.0, Y)
+    batch = ctrl.batch(4)
+    u_batch = np.array([batch.step(1.0, Y[k]) for k in range(60)])
+    _close(u_kernel, u_batch)
+    assert batch.n_uncontrollable.sum() > 0
+
+
+@pytest.mark.parametrize("which", ["reeling", "bitumen"])
+def test_kernel_equals_numpy_on_the_demonstrators(which):
+    d = reeling_machine() if which == "reeling" else bitumen_tank()
+    ctrl = d.controller()
+    kw = dict(y0=d.y0, u0=d.u0, d_out=d.d_out, d_in=d.d_in, noise_std=d.noise_std or 0.1, seed=4)
+    a = simulate_batch(d.plant, ctrl, d.r, 20, engine="kernel", **kw)
+    b = simulate_batch(d.plant, ctrl, d.r, 20, engine="numpy", **kw)
+    _close(a.y, b.y)
+    _close(a.u, b.u)
+    _close(a.ym, b.ym)
+    # the linear PID+ (fixed gain) too
+    lin = d.controller(design=LQ(Q=d.design.Q, R=d.design.R, frozen=d.design.frozen, scheduled=False))
+    assert lin.plan.kind == "fixed"
+    _close(simulate_batch(d.plant, lin, d.r, 3, engine="kernel", **kw).y,
+           simulate_batch(d.plant, lin, d.r, 3, engine="numpy", **kw).y)
+
+
+@pytest.mark.parametrize("engine", ["kernel", "numpy"])
+def test_metrics_only_equals_metrics_of_the_traces(engine):
+    d = reeling_machine()
+    ctrl = d.controller()
+    kw = dict(y0=d.y0, u0=d.u0, d_out=d.d_out, noise_std=2.0, seed=8, engine=engine)
+    # a heavier load and noise so that some runs saturate and some never settle
+    full = simulate_batch(d.plant, ctrl, d.r, 30, **kw)
+    mask = np.zeros(d.r.size, bool)
+    mask[140:150] = True
+    lean = simulate_batch(d.plant, ctrl, d.r, 30, traces=4, stride=3, band=0.05, band_mask=mask, **kw)
+    ref = metrics(full.t, full.r, full.y, full.u, disturbance_start=150, u_limits=full.u_limits)
+    got = lean.metrics()
+    assert set(got) == set(ref)
+    for k in ref:
+        np.testing.assert_allclose(got[k], ref[k], rtol=1e-12, atol=1e-12, equal_nan=True, err_msg=k)
+    np.testing.assert_array_equal(lean.y, full.y[::3, :4])
+    np.testing.assert_array_equal(lean.u, full.u[::3, :4])
+    np.testing.assert_allclose(lean.info["max_abs_y"], np.max(np.abs(full.y), axis=0), rtol=1e-15)
+    inb = np.all(np.abs(full.y[mask] - d.r[mask, None]) <= 0.05 * np.abs(d.r[mask, None]), axis=0)
+    np.testing.assert_array_equal(lean.info["mask_in_band"], inb)
+    assert lean.n_runs == 30 and lean.y.shape == (74, 4)
+    with pytest.raises(ValueError, match="traces were not"):
+        lean.metrics(band=0.1)
+
+
+def test_metrics_only_with_diverging_and_unsettled_runs():
+    # an aggressive gain on a plant whose gain differs per... the kernel plant itself: unstable runs
+    plant = SDPModel(a=[-1.05], b=[0.05], delay=1)
+    model = SDPModel(a=[-0.9], b=[1.5], delay=1)
+    ctrl = SDPPIDPlus(model, LQ(Q=1.0, R=0.01))
+    r = np.r_[np.zeros(5), np.ones(300)]
+    full = simulate_batch(plant, ctrl, r, 3, noise_std=0.01, seed=1)
+    lean = simulate_batch(plant, ctrl, r, 3, noise_std=0.01, seed=1, traces=False)
+    ref = full.metrics()
+    for k, v in lean.metrics().items():
+        np.testing.assert_allclose(v, ref[k], rtol=1e-12, equal_nan=True, err_msg=k)
+    assert lean.y.shape[1] == 0
+
+
+def test_fallback_to_numpy_and_explicit_kernel_errors():
+    model = SDPModel(a=[lambda Y, U: -0.8 + 0.0 * Y[1]], b=[0.5], delay=2)
+    ctrl = SDPPIDPlus(model, LQ(Q=1.0, R=1.0, frozen={"y": 0.0}))
+    r = np.r_[0.0, np.ones(20)]
+    res = simulate_batch(model, ctrl, r, 2)
+    assert res.info["engine"] == "numpy" and "callable" in res.info["why_not_kernel"]
+    with pytest.raises(ValueError, match="cannot run this case"):
+        simulate_batch(model, ctrl, r, 2, engine="kernel")
+    # per-sample Riccati: numpy path, same answer as before
+    lin = SDPModel(a=["-0.8 + 0.01*y[k-1]"], b=[0.5], delay=2)
+    ric = SDPPIDPlus(lin, LQ(Q=1.0, R=1.0, frozen={"y": 0.0}, per_sample=True))
+    assert simulate_batch(lin, ric, r, 2).info["engine"] == "numpy"
+    # m = 2 with a state-dependent A: per-sample controllability checks on the numpy path
+    m2 = SDPModel(a=["-0.8 + 0.01*y[k-1]"], b=[0.5, 0.2], delay=2)
+    c2 = SDPPIDPlus(m2, LQ(Q=1.0, R=1.0, frozen={"y": 0.0}))
+    assert simulate_batch(m2, c2, r, 2).info["engine"] == "numpy"
+    # a plant that is no SDPModel
+    class Plant:
+        lags = (1, 2)
+        dt = 1.0
+
+        def output(self, Y, U):
+            return 0.8 * Y[1] + 0.5 * U[2]
+
+    assert simulate_batch(Plant(), SDPPIDPlus(SDPModel([-0.8], [0.5], 2), LQ(1.0, 1.0)), r, 2).info["engine"] == "numpy"
+    with pytest.raises(ValueError, match="engine must be"):
+        simulate_batch(lin, ctrl, r, 2, engine="gpu")
+
+
+EXPRESSIONS = [
+    "0.3*y[k-1] - 0.2*u[k-2] + 1",
+    "-(y[k-1]) ** 2 / (u[k-1] - 0.5)",
+    "sqrt(y[k-1]) + log(u[k-1]) - exp(-abs(y[k-2]))",
+    "tanh(y[k-1] * 3) ** 3 + u[k-2] ** 0.5",
+    "min(y[k-1], u[k-1], 0.2) + max(y[k-2], -0.1) * clip(u[k-2], -0.5, 0.5)",
+    "1 / y[k-1] + y[k-2] ** -1",
+    "2 ** y[k-1] - (-1.5) ** u[k-1]",
+]
+
+
+@pytest.mark.parametrize("text", EXPRESSIONS)
+def test_postfix_interpreter_equals_the_expression_evaluator(text):
+    """The lowered program gives the values of Expr on arrays (numpy semantics, NaN/inf included)."""
+    e = parse(text)
+    rng = np.random.default_rng(0)
+    Y = rng.normal(0, 1, (3, 200))
+    U = rng.normal(0, 1, (3, 200))
+    Y[:, :5] = [[0.0] * 5, [0.0, -1.0, np.nan, np.inf, 0.5], [0.0, np.nan, 1.0, -np.inf, 0.0]]
+    U[:, :5] = [[0.0] * 5, [0.5, 0.0, 1.0, np.nan, -2.0], [0.0, np.inf, -1.0, 0.0, 0.25]]
+    with np.errstate(all="ignore"):
+        ref = np.broadcast_to(np.asarray(e.array(Y, U), float), (200,))
+    prog = _kernel.Program()
+    _kernel.lower(e._tree, prog)
+    prog.end()
+    code, iop, fop, starts, K = prog.arrays(1)
+    stack = np.empty(code.size + 2)
+    got = np.array([_kernel._eval(code, iop, fop, K, 0, starts[0], starts[1],
+                                  np.ascontiguousarray(Y[:, i]), np.ascontiguousarray(U[:, i]), stack)
+                    for i in range(200)])
+    np.testing.assert_allclose(got, ref, rtol=1e-13, atol=0, equal_nan=True)  # SIMD vs libm: ulps
+    assert np.array_equal(np.isnan(got), np.isnan(ref))
+
+
+def test_block_noise_is_the_stream_of_one_draw():
+    """The kernel draws the noise block by block: the same numbers as one (T, N) draw."""
+    d = reeling_machine()
+    ctrl = d.controller()
+    kw = dict(y0=d.y0, u0=d.u0, d_out=d.d_out, noise_std=2.0, seed=21)
+    full = simulate_batch(d.plant, ctrl, d.r, 9, engine="numpy", **kw)
+    kp, _ = _kernel.plan(d.plant, ctrl, 9)
+    for block in (1, 7, 64):
+        out = _kernel.run(kp, d.r, d.y0, d.u0, d.d_out[:, None], None, 2.0, 21, traced=True,
+                          keep=np.zeros(0, np.int64), stride=1, metrics=False, band=0.05, settle=0.02, dt=0.5,
+                          u_limits=(0.0, 10.0), disturbance_start=150, mask=None, block=block)
+        _close(out["ym"], full.ym)
