@@ -202,7 +202,8 @@ def test_fallback_to_numpy_and_explicit_kernel_errors():
         def output(self, Y, U):
             return 0.8 * Y[1] + 0.5 * U[2]
 
-    assert simulate_batch(Plant(), SDPPIDPlus(SDPModel([-0.8], [0.5], 2), LQ(1.0, 1.0)), r, 2).info["engine"] == "numpy"
+    other = SDPPIDPlus(SDPModel([-0.8], [0.5], 2), LQ(1.0, 1.0))
+    assert simulate_batch(Plant(), other, r, 2).info["engine"] == "numpy"
     with pytest.raises(ValueError, match="engine must be"):
         simulate_batch(lin, ctrl, r, 2, engine="gpu")
 

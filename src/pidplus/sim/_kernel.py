@@ -96,7 +96,9 @@ class Program:
                 np.array(self.fop or [0.0], np.float64), np.array(self.starts, np.int64), K)
 
 
-def lower(node: tuple, prog: Program, lits: dict[int, Any] | None = None, counter: list[int] | None = None) -> None:
+def lower(
+    node: tuple, prog: Program, lits: dict[int, Any] | None = None, counter: list[int] | None = None
+) -> None:
     """Append the postfix program of an expression tree (``Expr._tree`` format) to ``prog``.
 
     ``lits`` maps the index of a numeric literal (text order, as the Monte Carlo literal ranges
@@ -262,6 +264,12 @@ def _eval(code, iop, fop, K, run, s, e, Y, U, stack):
 
 
 @_jit_inline
+def _evq(code, iop, fop, starts, K, q, run, Y, U, stack):
+    """Parameter q of a program set."""
+    return _eval(code, iop, fop, K, run, starts[q], starts[q + 1], Y, U, stack)
+
+
+@_jit_inline
 def _guard(u_raw, u_prev, u_min, u_max, du_max):
     """The actuator guard of SDPPIDPlus.step / BatchSDPPIDPlus.step: rate limit, then limits.
 
@@ -319,24 +327,21 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
             elif order == 0:  # SDPModel.output: (sum b_j u) - (sum a_i y) + offset
                 sa = 0.0
                 for i in range(na):
-                    t = _eval(pcode, piop, pfop, pK, run, pstarts[i], pstarts[i + 1], Yp, Up, stack) * Yp[a_lags[i]]
+                    t = _evq(pcode, piop, pfop, pstarts, pK, i, run, Yp, Up, stack) * Yp[a_lags[i]]
                     sa = t if i == 0 else sa + t
                 yk = 0.0
                 for j in range(nbt):
-                    q = na + j
-                    t = _eval(pcode, piop, pfop, pK, run, pstarts[q], pstarts[q + 1], Yp, Up, stack) * Up[b_lags[j]]
+                    t = _evq(pcode, piop, pfop, pstarts, pK, na + j, run, Yp, Up, stack) * Up[b_lags[j]]
                     yk = t if j == 0 else yk + t
                 yk = yk - sa
             else:  # PerturbedPlant.output: 0 - a_1 y - .. + b u + ..
                 yk = 0.0
                 for i in range(na):
-                    yk = yk - _eval(pcode, piop, pfop, pK, run, pstarts[i], pstarts[i + 1], Yp, Up, stack) * Yp[a_lags[i]]
+                    yk = yk - _evq(pcode, piop, pfop, pstarts, pK, i, run, Yp, Up, stack) * Yp[a_lags[i]]
                 for j in range(nbt):
-                    q = na + j
-                    yk = yk + _eval(pcode, piop, pfop, pK, run, pstarts[q], pstarts[q + 1], Yp, Up, stack) * Up[b_lags[j]]
+                    yk = yk + _evq(pcode, piop, pfop, pstarts, pK, na + j, run, Yp, Up, stack) * Up[b_lags[j]]
             if has_off and not replay:
-                q = na + nbt
-                yk = yk + _eval(pcode, piop, pfop, pK, run, pstarts[q], pstarts[q + 1], Yp, Up, stack)
+                yk = yk + _evq(pcode, piop, pfop, pstarts, pK, na + nbt, run, Yp, Up, stack)
             y = yk + dout[k, run if dcol else 0]
             ym = y
             if has_noise:
@@ -362,7 +367,7 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
                 if kind == 1:  # the affine gain at chi_(k+1); the last valid parameters are held
                     ok = True
                     for p in range(npar):
-                        vnew[p] = _eval(ccode, ciop, cfop, cK, run, cstarts[p], cstarts[p + 1], Yc, Uc, stack)
+                        vnew[p] = _evq(ccode, ciop, cfop, cstarts, cK, p, 0, Yc, Uc, stack)
                         if not math.isfinite(vnew[p]):
                             ok = False
                     if ok and check_m1:  # m = 1: controllable iff b_last != 0
@@ -570,7 +575,8 @@ def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
         kfix = np.asarray(p.k_frozen, float).copy()
         last_var = -1
     law = dict(kind=1 if p.kind == "affine" else 0, kfix=kfix, negC=np.ascontiguousarray(negC),
-               last_var=last_var, theta_last=float(p.theta0[-1]), check_m1=bool(p.kind == "affine" and p.check_each),
+               last_var=last_var, theta_last=float(p.theta0[-1]),
+               check_m1=bool(p.kind == "affine" and p.check_each),
                n=int(p.n), nb=int(p.nb), nx=int(p.N), has_de=p.form == "pid+", u_min=float(c.u_min),
                u_max=float(c.u_max), du_max=math.inf if c.du_max is None else float(c.du_max))
     # the initial controller state: a fresh reset of a copy (as BatchSDPPIDPlus.reset)
@@ -612,7 +618,9 @@ def _segments(r: NDArray[np.float64], disturbance_start: int | None) -> tuple:
     return seg_c, seg_start, os_on, os_last, step_k
 
 
-def finish_metrics(ACC: NDArray[np.float64], T: int, dt: float, u_limits: tuple[float, float]) -> dict[str, Any]:
+def finish_metrics(
+    ACC: NDArray[np.float64], T: int, dt: float, u_limits: tuple[float, float] | None
+) -> dict[str, Any]:
     """The dict of :func:`pidplus.sim._simulation.metrics` from the in-loop accumulators."""
     finite = ACC[:, A_FINITE] != 0.0
     n_set = ACC[:, A_NSET]
@@ -624,7 +632,8 @@ def finish_metrics(ACC: NDArray[np.float64], T: int, dt: float, u_limits: tuple[
             "overshoot_pct": ACC[:, A_OV].copy(),
             "settling_time": ACC[:, A_ST].copy(),
             "inside_band_pct": ACC[:, A_NINB] / T * 100.0,
-            "inside_band_settled_pct": np.where(n_set > 0, ACC[:, A_NINBSET] / np.maximum(n_set, 1) * 100.0, 0.0),
+            "inside_band_settled_pct": np.where(n_set > 0, ACC[:, A_NINBSET] / np.maximum(n_set, 1) * 100.0,
+                                                0.0),
         }
         if u_limits is not None:
             out["saturated_pct"] = ACC[:, A_NSAT] / T * 100.0

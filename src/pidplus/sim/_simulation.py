@@ -290,9 +290,9 @@ class BatchResult:
         if self._metrics is not None and self._metrics_opts == (band, settle):
             return {k: v.copy() for k, v in self._metrics.items()}
         if not self.complete:
+            band0, settle0 = self._metrics_opts or (None, None)
             raise ValueError(
-                f"the metrics were accumulated with band={self._metrics_opts[0] if self._metrics_opts else None}"
-                f", settle={self._metrics_opts[1] if self._metrics_opts else None} and the traces were not "
+                f"the metrics were accumulated with band={band0}, settle={settle0} and the traces were not "
                 "kept; pass band/settle to simulate_batch or simulate with traces=True"
             )
         return metrics(self.t, self.r, self.y, self.u, band=band, settle=settle,
@@ -375,7 +375,8 @@ def simulate_batch(
 
         kp, why = plan(plant, controller, n_runs)
         if kp is None and engine == "kernel":
-            raise ValueError(f"the compiled kernel cannot run this case: {why}; use engine='auto' or 'numpy'")
+            raise ValueError(f"the compiled kernel cannot run this case: {why}; use engine='auto' or "
+                             "'numpy'")
     r, L, y0, u0 = _setup(plant, r, y0, u0, controller)
     T, N = r.size, int(n_runs)
     d_out_a = _disturbance(d_out, T, N, "d_out")
@@ -428,9 +429,9 @@ def simulate_batch(
             info["mask_in_band"] = np.all(np.abs(res.y[mask] - r[mask, None]) <= band * np.abs(r[mask, None]),
                                           axis=0)
     sl = slice(None, None, stride)
-    return BatchResult(t=t, r=r, y=res.y[sl, keep].copy(), u=res.u[sl, keep].copy(), ym=res.ym[sl, keep].copy(),
-                       u_limits=lim, disturbance_start=dstart, runs=keep, stride=stride, n_loops=N, info=info,
-                       _metrics=m, _metrics_opts=(band, settle))
+    return BatchResult(t=t, r=r, y=res.y[sl, keep].copy(), u=res.u[sl, keep].copy(),
+                       ym=res.ym[sl, keep].copy(), u_limits=lim, disturbance_start=dstart, runs=keep,
+                       stride=stride, n_loops=N, info=info, _metrics=m, _metrics_opts=(band, settle))
 
 
 def _simulate_batch_numpy(
