@@ -187,9 +187,9 @@ def test_summaries_identical_serial_processes_dask():
         dask = robustness("reeling", scheduler=client, **KW)
     assert (serial.backend, procs.backend, dask.backend) == ("serial", "processes", "dask")
     assert procs.workers == 2 and dask.workers == 2
-    ref = json.dumps(serial.summary(), sort_keys=True)
-    assert json.dumps(procs.summary(), sort_keys=True) == ref
-    assert json.dumps(dask.summary(), sort_keys=True) == ref
+    ref = json.dumps(serial.to_dict(), sort_keys=True)
+    assert json.dumps(procs.to_dict(), sort_keys=True) == ref
+    assert json.dumps(dask.to_dict(), sort_keys=True) == ref
     for k in serial.metrics:
         np.testing.assert_array_equal(serial.metrics[k], dask.metrics[k])
     np.testing.assert_array_equal(serial.y_env, procs.y_env)
@@ -200,13 +200,18 @@ def test_summaries_identical_serial_processes_dask():
 
 def test_summary_contents_and_plot(tmp_path):
     rr = robustness("reeling", scheduler="serial", **KW)
-    s = rr.summary()
+    s = rr.to_dict()
     assert s["draws"] == 200 and s["samples"] == 200 and s["n_chunks"] == 4
     assert 0.0 <= s["in_band_fraction"] <= s["stable_fraction"] <= 1.0
     assert s["iae"]["p5"] <= s["iae"]["p50"] <= s["iae"]["p95"] <= s["iae"]["max"]
     assert len(s["perturbation"]) == 3 and "constant term 192.096" in " ".join(s["perturbation"])
     assert set(s["worst_draw"]["params"]) == {"a1", "a1.c0", "b3"}
-    assert rr.plot(tmp_path / "mc.png").stat().st_size > 0
+    fig = rr.plot(tmp_path / "mc.png")
+    assert (tmp_path / "mc.png").stat().st_size > 0 and len(fig.axes) == 4
+    text = rr.summary()
+    assert isinstance(text, str) and "200 draws x 200 samples" in text and "constant term 192.096" in text
+    assert f"stable {100 * s['stable_fraction']:.2f} %" in text
+    assert rr.engine == "kernel" and rr.env_draws.size == rr.y_env.shape[0]
 
 
 def test_zero_covariance_gives_the_nominal_loop():
@@ -217,13 +222,13 @@ def test_zero_covariance_gives_the_nominal_loop():
     rr = robustness(fit, draws=20, chunk=10, noise_std=0.0, scheduler="serial")
     nominal = rr.nominal.metrics(band=rr.band)
     np.testing.assert_allclose(rr.metrics["iae"], nominal["iae"], rtol=1e-9)
-    assert rr.summary()["stable_fraction"] == 1.0
+    assert rr.to_dict()["stable_fraction"] == 1.0
 
 
 def test_unstable_draws_are_counted():
     m = SDPModel(a=[-0.9], b=[0.1], delay=1, dt=1.0, name="first order")
     rr = robustness(m, draws=60, chunk=20, ranges="b1=0.05:3.0", scheduler="serial")
-    s = rr.summary()
+    s = rr.to_dict()
     assert 0.0 < s["stable_fraction"] < 1.0
     assert not s["worst_draw"]["stable"]
     # the statistics are over the stable draws only
@@ -255,3 +260,63 @@ def test_cli_robustness(tmp_path):
     assert (tmp_path / "mc.png").exists()
     res = runner.invoke(app, ["robustness", "reeling", "--draws", "10", "--ranges", "b3=oops"])
     assert res.exit_code == 2 and "cannot read the range" in res.output
+
+
+# ------------------------------------------------------------------------------ compiled kernel
+@pytest.mark.parametrize("which", ["reeling", "bitumen", "covariance"])
+def test_perturbed_plants_on_the_kernel_equal_the_numpy_path(which):
+    if which == "covariance":  # a covariance draw with the output offset (value recipes, offset)
+        m = SDPModel(a=[-1.5, 0.56], b=[0.05, 0.03], delay=2, offset=0.3)
+        c_nom = 0.3 / (1 - 1.5 + 0.56)
+        fit = types.SimpleNamespace(params=np.array([-1.5, 0.56, 0.05, 0.03, c_nom]),
+                                    cov=np.diag([1e-5, 1e-5, 1e-6, 1e-6, 1e-2]),
+                                    param_names=["a1", "a2", "b2", "b3", "offset"], to_model=lambda: m)
+        pert = Perturbation(m, covariance=covariance_from(fit))
+        from pidplus import LQ, SDPPIDPlus
+
+        ctrl = SDPPIDPlus(m, LQ(Q=1.0, R=1.0), u_min=-5, u_max=5)
+        r, kw = np.r_[np.zeros(5), np.ones(60)], {}
+    else:
+        d = reeling_machine() if which == "reeling" else bitumen_tank()
+        spec = "b3=150:230,a1=±10%,a1.c0=±5%" if which == "reeling" else "a1=±1%,a1.c1=±5%,b3=0.05:0.07"
+        pert = Perturbation(d.plant, ranges=parse_ranges(spec, d.plant))
+        ctrl, r = d.controller(), d.r
+        kw = dict(y0=d.y0, u0=d.u0, d_out=d.d_out, d_in=d.d_in)
+    plant = pert.plant(pert.draw(np.random.default_rng(5), 12))
+    a = simulate_batch(plant, ctrl, r, 12, engine="kernel", noise_std=0.5, seed=3, **kw)
+    b = simulate_batch(plant, ctrl, r, 12, engine="numpy", noise_std=0.5, seed=3, **kw)
+    scale = max(1.0, float(np.max(np.abs(b.y))))
+    np.testing.assert_allclose(a.y, b.y, rtol=1e-12, atol=1e-12 * scale)
+    np.testing.assert_allclose(a.u, b.u, rtol=1e-12, atol=1e-12 * max(1.0, float(np.max(np.abs(b.u)))))
+
+
+def test_chunk_figures_equal_the_traced_numpy_route():
+    """One Monte Carlo chunk (kernel, metrics in the loop) against traces + batch_metrics."""
+    from pidplus.evaluation._montecarlo import _band_tails, _child, _disturbance_start, _Job, _run_chunk
+
+    d = reeling_machine()
+    pert = Perturbation(d.plant, ranges=parse_ranges("b3=60:260,a1=±30%", d.plant))
+    job = _Job(plant=d.plant, perturbation=pert, ctrl_model=d.model, ctrl_design=d.design,
+               ctrl_kwargs={"u_min": d.u_min, "u_max": d.u_max, "u0": d.u0, "y0": d.y0}, custom=None, r=d.r,
+               y0=d.y0, u0=d.u0, d_out=d.d_out, d_in=d.d_in, noise_std=2.0, band=d.band, bound=9000.0,
+               stride=2, env_per_chunk=5)
+    seq = np.random.SeedSequence(4)
+    out = _run_chunk(job, 40, seq)
+    assert out["engine"] == "kernel" and out["y"].shape == (5, 110)
+    cols = pert.draw(np.random.default_rng(_child(seq, 0)), 40)
+    noise_seed = int(_child(seq, 1).generate_state(1, dtype=np.uint32)[0])
+    res = simulate_batch(pert.plant(cols), job.controller(), d.r, 40, y0=d.y0, u0=d.u0, d_out=d.d_out,
+                         d_in=d.d_in, noise_std=2.0, seed=noise_seed, engine="numpy")
+    m = batch_metrics(res.t, res.r, res.y, res.u, band=d.band,
+                      disturbance_start=_disturbance_start(d.d_out, d.d_in), u_limits=res.u_limits)
+    for k in m:
+        np.testing.assert_allclose(out["metrics"][k], m[k], rtol=1e-11, equal_nan=True, err_msg=k)
+    finite = np.all(np.isfinite(res.y), axis=0)
+    stable = finite & (np.max(np.abs(np.where(finite, res.y, 0.0)), axis=0) <= 9000.0)
+    tails = _band_tails(d.r)
+    rt = d.r[tails, None]
+    in_band = stable & np.all(np.abs(res.y[tails] - rt) <= d.band * np.abs(rt), axis=0)
+    np.testing.assert_array_equal(out["stable"], stable)
+    np.testing.assert_array_equal(out["in_band"], in_band)
+    assert 0 < in_band.sum() < 40  # the wide ranges give both outcomes
+    np.testing.assert_allclose(out["y"], res.y[::2, :5].T.astype(np.float32), rtol=1e-6)

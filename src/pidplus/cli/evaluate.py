@@ -157,7 +157,7 @@ def robustness_cmd(
         _fail(exc)
     if png is not None:
         rr.plot(png)
-    s = rr.summary()
+    s = rr.to_dict()
     if as_json:
         out = {**s, "run": {"backend": rr.backend, "workers": rr.workers, "elapsed_s": rr.elapsed},
                "figure": None if png is None else str(png)}

@@ -96,6 +96,9 @@ DEFAULT_RANGE = "±5%"
 AUTO_PROCESSES = 5_000_000
 #: at most this many time points are kept per draw for the envelope plot
 ENVELOPE_POINTS = 500
+#: at most about this many draws keep their (thinned) traces for the envelope plot; the metrics of
+#: every draw are accumulated inside the simulation loop (O(draws) memory)
+ENVELOPE_DRAWS = 2000
 
 FloatArray = NDArray[np.float64]
 
@@ -804,6 +807,11 @@ class PerturbedPlant:
             return lambda Y, U: base(Y, U) * scale
         return lambda Y, U: (base(Y, U) + shift) * scale
 
+    def kernel_recipes(self) -> dict[str, dict[str, Any]]:
+        """The per-parameter recipes (value / literal replacements / shift / scale arrays) from which
+        :mod:`pidplus.sim._kernel` builds the same parameters as :meth:`output` (compiled)."""
+        return self.recipes
+
     def output(self, Y: Any, U: Any) -> Any:
         """y_k for N runs from (L, N) histories (Eq. 3 with per-run parameters)."""
         acc: Any = 0.0
@@ -911,6 +919,7 @@ class _Job:
     band: float
     bound: float
     stride: int
+    env_per_chunk: int = ENVELOPE_DRAWS
 
     def controller(self) -> Any:
         if self.custom is not None:
@@ -927,26 +936,30 @@ def _child(seq: np.random.SeedSequence, k: int) -> np.random.SeedSequence:
 
 
 def _run_chunk(job: _Job, n: int, seq: np.random.SeedSequence) -> dict[str, Any]:
-    """Simulate ``n`` draws whose random numbers all come from ``seq``."""
+    """Simulate ``n`` draws whose random numbers all come from ``seq``.
+
+    The metrics, the stability bound and the band check are accumulated inside the simulation loop
+    (the compiled kernel for SDP-PID+ controllers; the numpy path otherwise); only the first
+    ``job.env_per_chunk`` draws keep their thinned traces (for the envelope plot).
+    """
     rng = np.random.default_rng(_child(seq, 0))
     cols = job.perturbation.draw(rng, n)
     noise_seed = int(_child(seq, 1).generate_state(1, dtype=np.uint32)[0])
     plant = job.perturbation.plant(cols)
     ctrl = job.controller()
+    keep = min(n, job.env_per_chunk)
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         res = simulate_batch(plant, ctrl, job.r, n, y0=job.y0, u0=job.u0, d_out=job.d_out, d_in=job.d_in,
-                             noise_std=job.noise_std, seed=noise_seed)
-        m = batch_metrics(res.t, res.r, res.y, res.u, band=job.band,
-                          disturbance_start=_disturbance_start(job.d_out, job.d_in), u_limits=res.u_limits)
-        finite = np.all(np.isfinite(res.y), axis=0)
-        stable = finite & (np.max(np.abs(np.where(finite, res.y, 0.0)), axis=0) <= job.bound)
-        tails = _band_tails(job.r)
-        inb = np.abs(res.y[tails] - job.r[tails, None]) <= job.band * np.abs(job.r[tails, None])
-        in_band = stable & np.all(inb, axis=0)
-        sl = slice(None, None, job.stride)
-        y_env, u_env = res.y[sl].T.astype(np.float32), res.u[sl].T.astype(np.float32)
-    return {"cols": cols, "metrics": m, "stable": stable, "in_band": in_band, "y": y_env, "u": u_env}
+                             noise_std=job.noise_std, seed=noise_seed, traces=keep, stride=job.stride,
+                             band=job.band, band_mask=_band_tails(job.r))
+        m = res.metrics(band=job.band)
+        finite = m["diverged"] == 0.0
+        stable = finite & (res.info["max_abs_y"] <= job.bound)
+        in_band = stable & res.info["mask_in_band"]
+        y_env, u_env = res.y.T.astype(np.float32), res.u.T.astype(np.float32)
+    return {"cols": cols, "metrics": m, "stable": stable, "in_band": in_band, "y": y_env, "u": u_env,
+            "engine": res.info.get("engine", "numpy")}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -983,14 +996,18 @@ class RobustnessResult:
         Time and setpoint.
     t_env : ndarray
         Time of the thinned envelope samples.
-    y_env, u_env : ndarray (draws, len(t_env)), float32
-        Thinned outputs and inputs of every draw.
+    y_env, u_env : ndarray (len(env_draws), len(t_env)), float32
+        Thinned outputs and inputs of a bounded subsample of the draws (:data:`ENVELOPE_DRAWS`):
+        the first draws of every chunk, so the subsample does not depend on the backend.
+    env_draws : ndarray of int
+        Indices of the draws in ``y_env``/``u_env``.
     nominal : SimResult
         The nominal plant with the same controller and scenario (noise seed ``seed``).
     band : float
     backend : str
-        ``"serial"``, ``"processes"`` or ``"dask"``; ``workers`` and ``elapsed`` (s) describe the run
-        (not part of :meth:`summary`, which is identical whatever the backend).
+        ``"serial"``, ``"processes"`` or ``"dask"``; ``workers``, ``engine`` (``"kernel"``: the
+        compiled batch kernel, ``"numpy"``) and ``elapsed`` (s) describe the run (not part of
+        :meth:`to_dict`, which is identical whatever the backend).
     """
 
     target: str
@@ -1018,9 +1035,40 @@ class RobustnessResult:
     backend: str = "serial"
     workers: int = 1
     elapsed: float = 0.0
+    env_draws: NDArray[np.int64] | None = None
+    engine: str = "numpy"
 
-    def summary(self) -> dict[str, Any]:
-        """Deterministic summary (identical for the same seed whatever the backend).
+    def summary(self) -> str:
+        """The summary as text: perturbation, stable/in-band fractions, a table of the figures.
+
+        Returns
+        -------
+        str
+        """
+        s = self.to_dict()
+
+        def f(v: float) -> str:
+            return "nan" if not math.isfinite(v) else f"{v:.4g}"
+
+        lines = [f"Monte Carlo robustness: {s['target']}, {s['controller']}, {s['draws']} draws x "
+                 f"{s['samples']} samples (seed {s['seed']}, {s['n_chunks']} chunk(s) of {s['chunk']})"]
+        lines += [f"  perturbed: {p}" for p in s["perturbation"]]
+        lines.append(f"stable {100 * s['stable_fraction']:.2f} %, "
+                     f"in band {100 * s['in_band_fraction']:.2f} %, "
+                     f"settled {100 * s['settled_fraction']:.2f} % of the stable draws")
+        lines.append(f"{'metric':<18}{'nominal':>11}{'mean':>11}{'p5':>11}{'p50':>11}{'p95':>11}{'max':>11}")
+        for key in ("iae", "overshoot_pct", "inside_band_pct", "tv_u", "settling_time"):
+            st = s[key]
+            lines.append(f"{key:<18}{f(s['nominal'][key]):>11}" + "".join(
+                f"{f(st[k]):>11}" for k in ("mean", "p5", "p50", "p95", "max")))
+        w = s["worst_draw"]
+        state = "stable" if w["stable"] else "UNSTABLE"
+        lines.append(f"worst draw #{w['index']} ({state}, IAE {f(w['iae'])}): "
+                     + ", ".join(f"{k} {v:.6g}" for k, v in w["params"].items()))
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Deterministic summary for JSON (identical for the same seed whatever the backend).
 
         Returns
         -------
@@ -1070,10 +1118,11 @@ class RobustnessResult:
         te, xlabel = _time_axis(self.t_env)
         tf, _ = _time_axis(self.t)
         ok = self.stable
+        env_ok = ok[self.env_draws] if self.env_draws is not None else ok
         for ax, env, nom, lab in ((axes[0, 0], self.y_env, self.nominal.y, self.y_label),
                                   (axes[0, 1], self.u_env, self.nominal.u, self.u_label)):
-            if ok.any():
-                e = env[ok].astype(float)
+            if env_ok.any():
+                e = env[env_ok].astype(float)
                 p = np.percentile(e, [5, 25, 50, 75, 95], axis=0)
                 ax.fill_between(te, p[0], p[4], color="tab:blue", alpha=0.2, label="5-95 %", lw=0)
                 ax.fill_between(te, p[1], p[3], color="tab:blue", alpha=0.4, label="25-75 %", lw=0)
@@ -1087,6 +1136,8 @@ class RobustnessResult:
             ax.set_xlabel(xlabel)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7, loc="best")
+        if self.env_draws is not None and self.env_draws.size < self.draws:
+            axes[0, 0].set_title(f"envelopes of {self.env_draws.size} of the {self.draws} draws", fontsize=8)
         nm = self.nominal.metrics(band=self.band)
         for ax, key, lab in ((axes[1, 0], "iae", "IAE"), (axes[1, 1], "overshoot_pct", "overshoot (%)")):
             x = self.metrics[key][ok]
@@ -1105,20 +1156,24 @@ class RobustnessResult:
         fig.tight_layout()
         return fig
 
-    def plot(self, path: str | Path) -> Path:
-        """Save :meth:`figure` as a PNG.
+    def plot(self, path: str | Path | None = None) -> Any:
+        """The envelopes and histograms as a matplotlib ``Figure`` (see :meth:`figure`).
 
         Parameters
         ----------
-        path : str or Path
+        path : str or Path, optional
+            Also save the figure there as a PNG.
 
         Returns
         -------
-        Path
+        matplotlib.figure.Figure
         """
-        from pidplus.evaluation._plotting import save_figure
-
-        return save_figure(self.figure(), path)
+        fig = self.figure()
+        if path is not None:
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fig.savefig(path, dpi=110)
+        return fig
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1272,6 +1327,7 @@ def robustness(
 
     n_chunks = math.ceil(draws / chunk)
     sizes = [min(chunk, draws - i * chunk) for i in range(n_chunks)]
+    job.env_per_chunk = max(1, math.ceil(ENVELOPE_DRAWS / n_chunks))
     seqs = np.random.SeedSequence(seed).spawn(n_chunks)
     ncpu = os.cpu_count() or 1
     nworkers = int(workers) if workers is not None else ncpu
@@ -1363,6 +1419,9 @@ def robustness(
     in_band = np.concatenate([p["in_band"] for p in parts])
     y_env = np.concatenate([p["y"] for p in parts])
     u_env = np.concatenate([p["u"] for p in parts])
+    offsets = np.cumsum([0, *sizes[:-1]])
+    env_draws = np.concatenate([o + np.arange(len(p["y"])) for o, p in zip(offsets, parts, strict=True)])
+    engines = {p.get("engine", "numpy") for p in parts}
     t = np.arange(T) * d.dt
     nominal_ctrl = job.controller()
     nominal = simulate(plant, nominal_ctrl, r, y0=d.y0, u0=d.u0, d_out=d_out, d_in=d_in, noise_std=noise,
@@ -1372,5 +1431,6 @@ def robustness(
         n_chunks=n_chunks, perturbation=pert.describe(), params=cols, metrics=mets, stable=stable,
         in_band=in_band, t=t, r=r, t_env=t[:: job.stride], y_env=y_env, u_env=u_env, nominal=nominal,
         band=d.band, u_limits=(d.u_min, d.u_max), y_label=d.y_label, u_label=d.u_label, backend=mode,
-        workers=int(used), elapsed=time.perf_counter() - t0,
+        workers=int(used), elapsed=time.perf_counter() - t0, env_draws=env_draws.astype(np.int64),
+        engine="/".join(sorted(engines)),
     )
