@@ -233,11 +233,13 @@ def test_postfix_interpreter_equals_the_expression_evaluator(text):
     prog = _kernel.Program()
     _kernel.lower(e._tree, prog)
     prog.end()
-    code, iop, fop, starts, K = prog.arrays(1)
-    stack = np.empty(code.size + 2)
-    got = np.array([_kernel._eval(code, iop, fop, K, 0, starts[0], starts[1],
-                                  np.ascontiguousarray(Y[:, i]), np.ascontiguousarray(U[:, i]), stack)
-                    for i in range(200)])
+    code, iop, fop, K = prog.arrays(1)[:4]
+    stack, out = np.empty(code.size + 2), np.empty(1)
+    got = np.empty(200)
+    for i in range(200):
+        _kernel._eval_all(code, iop, fop, K, 0, np.ascontiguousarray(Y[:, i]), np.ascontiguousarray(U[:, i]),
+                          stack, out)
+        got[i] = out[0]
     np.testing.assert_allclose(got, ref, rtol=1e-13, atol=0, equal_nan=True)  # SIMD vs libm: ulps
     assert np.array_equal(np.isnan(got), np.isnan(ref))
 

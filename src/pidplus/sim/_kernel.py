@@ -15,7 +15,7 @@ interpreter overhead per sample, which dominates below ~10^4 runs.
 
 Parameter expressions are evaluated *inside* the kernel: each expression tree (``Expr._tree``, the
 contract format of ``pidplus.model.expr``) is lowered to a flat postfix program (opcode, integer
-operand and float operand arrays) that :func:`_eval` interprets with a small stack.  This is a
+operand and float operand arrays) that :func:`_exec` interprets with a small stack.  This is a
 compiled form of the one interpreter (same node types, same numpy semantics: NaN-propagating
 min/max/clip, IEEE division and powers), not a second parser.  The lowering lives here for now;
 it moves onto the public ``Expr.tree``/``walk`` operations when ``pidplus.model.expr`` has them.
@@ -55,7 +55,13 @@ __all__ = ["KernelPlan", "NACC", "lower", "plan", "replay", "run"]
 OP_CONST, OP_PCONST, OP_Y, OP_U, OP_NEG = 0, 1, 2, 3, 4
 OP_ADD, OP_SUB, OP_MUL, OP_DIV, OP_POW = 5, 6, 7, 8, 9
 OP_SQRT, OP_EXP, OP_LOG, OP_ABS, OP_TANH, OP_MIN, OP_MAX, OP_CLIP = 10, 11, 12, 13, 14, 15, 16, 17
+# fused forms of the commonest shapes (same IEEE operations, fewer dispatches): store a result,
+# c * signal, and a binary operation with a constant right (x op c) or left (c op x) operand
+OP_STORE, OP_CMULY, OP_CMULU = 18, 19, 20
+OP_ADDC, OP_SUBC, OP_MULC, OP_DIVC, OP_RSUBC, OP_RDIVC = 21, 22, 23, 24, 25, 26
 _BIN = {"+": OP_ADD, "-": OP_SUB, "*": OP_MUL, "/": OP_DIV, "**": OP_POW}
+_RIGHT_C = {"+": OP_ADDC, "-": OP_SUBC, "*": OP_MULC, "/": OP_DIVC}
+_LEFT_C = {"+": OP_ADDC, "-": OP_RSUBC, "*": OP_MULC, "/": OP_RDIVC}  # + and * commute exactly
 _CALL = {"sqrt": OP_SQRT, "exp": OP_EXP, "log": OP_LOG, "abs": OP_ABS, "tanh": OP_TANH,
          "min": OP_MIN, "max": OP_MAX, "clip": OP_CLIP}
 
@@ -66,13 +72,19 @@ class Unsupported(Exception):
 
 @dataclass
 class Program:
-    """A flat postfix program under construction (several parameters share one)."""
+    """Flat postfix programs of several parameters under construction.
+
+    A parameter is either a constant (shared, or per run: a slot of ``K``), set once per run, or a
+    program ending with ``OP_STORE q`` that writes its value to ``out[q]`` at every sample.
+    """
 
     code: list[int] = field(default_factory=list)
     iop: list[int] = field(default_factory=list)
     fop: list[float] = field(default_factory=list)
-    starts: list[int] = field(default_factory=lambda: [0])
     slots: list[NDArray[np.float64]] = field(default_factory=list)  # per-run constants (N,)
+    ckind: list[int] = field(default_factory=list)  # per parameter: 0 program, 1 constant, 2 slot
+    cval: list[float] = field(default_factory=list)
+    cslot: list[int] = field(default_factory=list)
 
     def emit(self, op: int, i: int = 0, f: float = 0.0) -> None:
         self.code.append(op)
@@ -84,16 +96,40 @@ class Program:
         return len(self.slots) - 1
 
     def end(self) -> int:
-        """Close the current parameter's program; returns its index."""
-        self.starts.append(len(self.code))
-        return len(self.starts) - 2
+        """Close the current parameter's program (emits its store); returns its index."""
+        q = len(self.ckind)
+        self.emit(OP_STORE, q)
+        self.ckind.append(0)
+        self.cval.append(0.0)
+        self.cslot.append(0)
+        return q
+
+    def constant(self, value: float | None = None, slot: int | None = None) -> int:
+        """A constant parameter (``value``) or a per-run one (``slot``); returns its index."""
+        q = len(self.ckind)
+        self.ckind.append(1 if slot is None else 2)
+        self.cval.append(0.0 if value is None else float(value))
+        self.cslot.append(0 if slot is None else int(slot))
+        return q
 
     def arrays(self, N: int) -> tuple:
         K = np.empty((len(self.slots), N)) if self.slots else np.zeros((1, 1))
         for i, s in enumerate(self.slots):
             K[i] = np.broadcast_to(s, (N,))
-        return (np.array(self.code or [0], np.int64), np.array(self.iop or [0], np.int64),
-                np.array(self.fop or [0.0], np.float64), np.array(self.starts, np.int64), K)
+        return (np.array(self.code, np.int64), np.array(self.iop, np.int64), np.array(self.fop, np.float64),
+                K, np.array(self.ckind or [0], np.int64), np.array(self.cval or [0.0], np.float64),
+                np.array(self.cslot or [0], np.int64))
+
+
+def _plain_const(node: tuple, lits: dict[int, Any] | None, idx: int) -> float | None:
+    """The value of a literal (or a negated literal) that is not replaced per run, else None."""
+    if lits and idx in lits:
+        return None
+    if node[0] == "num":
+        return float(node[1])
+    if node[0] == "neg" and node[1][0] == "num":
+        return -float(node[1][1])
+    return None
 
 
 def lower(
@@ -102,7 +138,9 @@ def lower(
     """Append the postfix program of an expression tree (``Expr._tree`` format) to ``prog``.
 
     ``lits`` maps the index of a numeric literal (text order, as the Monte Carlo literal ranges
-    count them, sign excluded) to per-run values (N,) that replace it.
+    count them, sign excluded) to per-run values (N,) that replace it.  The operations are those
+    of the tree, in its order (fused forms only merge a constant operand into its operation), so
+    the values agree with ``Expr`` to rounding of the math functions.
     """
     counter = [0] if counter is None else counter
     kind = node[0]
@@ -118,12 +156,43 @@ def lower(
     elif kind == "u":
         prog.emit(OP_U, int(node[1]))
     elif kind == "neg":
-        lower(node[1], prog, lits, counter)
-        prog.emit(OP_NEG)
+        c = _plain_const(node, lits, counter[0])
+        if c is not None:  # -literal, folded as Expr folds it
+            counter[0] += 1
+            prog.emit(OP_CONST, 0, c)
+        else:
+            lower(node[1], prog, lits, counter)
+            prog.emit(OP_NEG)
     elif kind == "bin":
-        lower(node[2], prog, lits, counter)
-        lower(node[3], prog, lits, counter)
-        prog.emit(_BIN[node[1]])
+        op, L, R = node[1], node[2], node[3]
+        if op in _RIGHT_C:
+            lc = _plain_const(L, lits, counter[0])
+            if lc is not None:
+                counter[0] += 1
+                if op == "*" and R[0] in ("y", "u"):
+                    prog.emit(OP_CMULY if R[0] == "y" else OP_CMULU, int(R[1]), lc)
+                else:
+                    lower(R, prog, lits, counter)
+                    prog.emit(_LEFT_C[op], 0, lc)
+                return
+            if L[0] in ("y", "u"):
+                rc = _plain_const(R, lits, counter[0])
+                if rc is not None and op == "*":
+                    counter[0] += 1
+                    prog.emit(OP_CMULY if L[0] == "y" else OP_CMULU, int(L[1]), rc)
+                    return
+            lower(L, prog, lits, counter)
+            rc = _plain_const(R, lits, counter[0])
+            if rc is not None:
+                counter[0] += 1
+                prog.emit(_RIGHT_C[op], 0, rc)
+                return
+            lower(R, prog, lits, counter)
+            prog.emit(_BIN[op])
+            return
+        lower(L, prog, lits, counter)
+        lower(R, prog, lits, counter)
+        prog.emit(_BIN[op])
     elif kind == "call":
         args = node[2]
         for a in args:
@@ -146,15 +215,14 @@ def _lower_param(prog: Program, p: Any, recipe: dict[str, Any] | None = None) ->
     shift, scale = rec.get("shift"), rec.get("scale")
     if rec.get("value") is not None or p.constant:
         if recipe is None:
-            prog.emit(OP_CONST, 0, float(p.value))
-        else:  # the value array exactly as PerturbedPlant builds it
-            v = np.asarray(rec["value"], float) if rec.get("value") is not None else float(p.value)
-            if shift is not None:
-                v = v + shift
-            if scale is not None:
-                v = v * scale
-            prog.emit(OP_PCONST, prog.slot(v))
-        return prog.end()
+            return prog.constant(value=float(p.value))
+        # the value array exactly as PerturbedPlant builds it
+        v = np.asarray(rec["value"], float) if rec.get("value") is not None else float(p.value)
+        if shift is not None:
+            v = v + shift
+        if scale is not None:
+            v = v * scale
+        return prog.constant(slot=prog.slot(v))
     lower(p.expr._tree, prog, rec.get("lits") or None)
     if shift is not None:
         prog.emit(OP_PCONST, prog.slot(shift))
@@ -201,13 +269,38 @@ def _nmax(a, b):
     return math.nan
 
 
-@_jit
-def _eval(code, iop, fop, K, run, s, e, Y, U, stack):
-    """Interpret the postfix program code[s:e] for run ``run`` on the histories Y, U."""
+@_jit_inline
+def _exec(code, iop, fop, K, run, Y, U, stack, out):
+    """Interpret the postfix programs ``code`` for run ``run`` on the histories Y, U; each
+    ``OP_STORE q`` writes the value of one parameter to ``out[q]``.
+
+    Inlined at its two call sites (plant, controller): a call with array arguments inside the
+    sample loop costs more than the whole loop body."""
     sp = 0
-    for pc in range(s, e):
+    for pc in range(code.shape[0]):
         op = code[pc]
-        if op == 0:
+        if op == 19:  # CMULY
+            stack[sp] = fop[pc] * Y[iop[pc]]
+            sp += 1
+        elif op == 20:  # CMULU
+            stack[sp] = fop[pc] * U[iop[pc]]
+            sp += 1
+        elif op == 21:
+            stack[sp - 1] = stack[sp - 1] + fop[pc]
+        elif op == 22:
+            stack[sp - 1] = stack[sp - 1] - fop[pc]
+        elif op == 23:
+            stack[sp - 1] = stack[sp - 1] * fop[pc]
+        elif op == 24:
+            stack[sp - 1] = stack[sp - 1] / fop[pc]
+        elif op == 25:
+            stack[sp - 1] = fop[pc] - stack[sp - 1]
+        elif op == 26:
+            stack[sp - 1] = fop[pc] / stack[sp - 1]
+        elif op == 18:  # STORE
+            out[iop[pc]] = stack[sp - 1]
+            sp = 0
+        elif op == 0:
             stack[sp] = fop[pc]
             sp += 1
         elif op == 1:
@@ -254,19 +347,18 @@ def _eval(code, iop, fop, K, run, s, e, Y, U, stack):
                 acc = _nmin(acc, stack[j]) if op == 15 else _nmax(acc, stack[j])
             sp -= na - 1
             stack[sp - 1] = acc
-        else:  # clip(x, lo, hi) = minimum(maximum(x, lo), hi)
+        else:  # 17: clip(x, lo, hi) = minimum(maximum(x, lo), hi)
             hi = stack[sp - 1]
             lo = stack[sp - 2]
             x = stack[sp - 3]
             sp -= 2
             stack[sp - 1] = _nmin(_nmax(x, lo), hi)
-    return stack[0]
 
 
-@_jit_inline
-def _evq(code, iop, fop, starts, K, q, run, Y, U, stack):
-    """Parameter q of a program set."""
-    return _eval(code, iop, fop, K, run, starts[q], starts[q + 1], Y, U, stack)
+@_jit
+def _eval_all(code, iop, fop, K, run, Y, U, stack, out):
+    """:func:`_exec` as a callable kernel (tests)."""
+    _exec(code, iop, fop, K, run, Y, U, stack, out)
 
 
 @_jit_inline
@@ -283,8 +375,8 @@ def _guard(u_raw, u_prev, u_min, u_max, du_max):
 
 @_jit
 def _block(k0, k1, r, dout, din, noise, noise_std,
-           pcode, piop, pfop, pstarts, pK, a_lags, b_lags, has_off, order,
-           ccode, ciop, cfop, cstarts, cK, kind, kfix, negC, last_var, theta_last, check_m1,
+           pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
+           ccode, ciop, cfop, cK, kind, kfix, negC, last_var, theta_last, check_m1,
            n, nb, nx, has_de, u_min, u_max, du_max,
            PY, PU, CY, CU, CE, X, V, CNT,
            traced, ytr, utr, ymtr,
@@ -299,6 +391,7 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
     nbt = b_lags.shape[0]
     npar = V.shape[1]
     stack = np.empty(max(pcode.shape[0], ccode.shape[0]) + 2)
+    pv = np.empty(pckind.shape[0])  # plant parameters at this sample
     vnew = np.empty(max(npar, 1))
     S = np.empty(negC.shape[0])
     ly = PY.shape[1] - 1
@@ -320,28 +413,35 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
         v = V[run]
         A = ACC[run]
         kc = keep_col[run]
+        for q in range(pckind.shape[0]):  # constant parameters: once per run
+            if pckind[q] == 1:
+                pv[q] = pcval[q]
+            elif pckind[q] == 2:
+                pv[q] = pK[pcslot[q], run]
         for k in range(k0, k1):
             # ---- plant: Eq. (3) with the parameters at chi_k
             if replay:
                 yk = yext[k, run]
-            elif order == 0:  # SDPModel.output: (sum b_j u) - (sum a_i y) + offset
-                sa = 0.0
-                for i in range(na):
-                    t = _evq(pcode, piop, pfop, pstarts, pK, i, run, Yp, Up, stack) * Yp[a_lags[i]]
-                    sa = t if i == 0 else sa + t
-                yk = 0.0
-                for j in range(nbt):
-                    t = _evq(pcode, piop, pfop, pstarts, pK, na + j, run, Yp, Up, stack) * Up[b_lags[j]]
-                    yk = t if j == 0 else yk + t
-                yk = yk - sa
-            else:  # PerturbedPlant.output: 0 - a_1 y - .. + b u + ..
-                yk = 0.0
-                for i in range(na):
-                    yk = yk - _evq(pcode, piop, pfop, pstarts, pK, i, run, Yp, Up, stack) * Yp[a_lags[i]]
-                for j in range(nbt):
-                    yk = yk + _evq(pcode, piop, pfop, pstarts, pK, na + j, run, Yp, Up, stack) * Up[b_lags[j]]
-            if has_off and not replay:
-                yk = yk + _evq(pcode, piop, pfop, pstarts, pK, na + nbt, run, Yp, Up, stack)
+            else:
+                _exec(pcode, piop, pfop, pK, run, Yp, Up, stack, pv)
+                if order == 0:  # SDPModel.output: (sum b_j u) - (sum a_i y) + offset
+                    sa = 0.0
+                    for i in range(na):
+                        t = pv[i] * Yp[a_lags[i]]
+                        sa = t if i == 0 else sa + t
+                    yk = 0.0
+                    for j in range(nbt):
+                        t = pv[na + j] * Up[b_lags[j]]
+                        yk = t if j == 0 else yk + t
+                    yk = yk - sa
+                else:  # PerturbedPlant.output: 0 - a_1 y - .. + b u + ..
+                    yk = 0.0
+                    for i in range(na):
+                        yk = yk - pv[i] * Yp[a_lags[i]]
+                    for j in range(nbt):
+                        yk = yk + pv[na + j] * Up[b_lags[j]]
+                if has_off:
+                    yk = yk + pv[na + nbt]
             y = yk + dout[k, run if dcol else 0]
             ym = y
             if has_noise:
@@ -366,8 +466,8 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
                 Yc[1] = ym
                 if kind == 1:  # the affine gain at chi_(k+1); the last valid parameters are held
                     ok = True
+                    _exec(ccode, ciop, cfop, cK, 0, Yc, Uc, stack, vnew)
                     for p in range(npar):
-                        vnew[p] = _evq(ccode, ciop, cfop, cstarts, cK, p, 0, Yc, Uc, stack)
                         if not math.isfinite(vnew[p]):
                             ok = False
                     if ok and check_m1:  # m = 1: controllable iff b_last != 0
@@ -563,7 +663,7 @@ def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
                 raise Unsupported(f"controller parameter {par.name} is a Python callable")
             lower(par.expr._tree, cprog)
             cprog.end()
-    ccode, ciop, cfop, cstarts, cK = cprog.arrays(1)  # no per-run constants in the controller
+    ccode, ciop, cfop, cK = cprog.arrays(1)[:4]  # no per-run constants in the controller
     npar = len(p.varying) if p.kind == "affine" else 0
     if p.kind == "affine":
         negC = -np.vstack([p.c0, p.C])
@@ -590,7 +690,7 @@ def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
     x0[p.N - p.nb + 1:] = c0._u0
     init = dict(Y=np.asarray(c0._Y, float), U=np.asarray(c0._U, float), E=np.asarray(c0._eh, float),
                 X=x0, V=vals0, ly=ly, lu=lu)
-    return KernelPlan(N=N, plant=pspec, ctrl=(ccode, ciop, cfop, cstarts, cK), law=law, init=init)
+    return KernelPlan(N=N, plant=pspec, ctrl=(ccode, ciop, cfop, cK), law=law, init=init)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -669,8 +769,8 @@ def run(
     """Run the kernel over all samples in blocks of samples (noise drawn block by block from the
     same stream as ``default_rng(seed).standard_normal((T, N))``)."""
     N, T = kp.N, r.size
-    (pcode, piop, pfop, pstarts, pK, a_lags, b_lags, has_off, order) = kp.plant
-    ccode, ciop, cfop, cstarts, cK = kp.ctrl
+    (pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order) = kp.plant
+    ccode, ciop, cfop, cK = kp.ctrl
     L = kp.law
     ini = kp.init
     ly, lu = ini["ly"], ini["lu"]
@@ -717,8 +817,8 @@ def run(
         k1 = min(T, k0 + B)
         noise = rng.standard_normal((k1 - k0, N)) if rng is not None else e0
         _block(k0, k1, r, dout, din, noise, float(noise_std),
-               pcode, piop, pfop, pstarts, pK, a_lags, b_lags, has_off, order,
-               ccode, ciop, cfop, cstarts, cK, L["kind"], L["kfix"], L["negC"], L["last_var"],
+               pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
+               ccode, ciop, cfop, cK, L["kind"], L["kfix"], L["negC"], L["last_var"],
                L["theta_last"], L["check_m1"], L["n"], L["nb"], L["nx"], L["has_de"],
                L["u_min"], L["u_max"], L["du_max"],
                PY, PU, CY, CU, CE, X, V, CNT,
