@@ -245,7 +245,7 @@ def test_postfix_interpreter_equals_the_expression_evaluator(text):
 
 
 def test_block_noise_is_the_stream_of_one_draw():
-    """The kernel draws the noise block by block: the same numbers as one (T, N) draw."""
+    """The kernel draws the noise block by block of runs: the same numbers as one (N, T) draw."""
     d = reeling_machine()
     ctrl = d.controller()
     kw = dict(y0=d.y0, u0=d.u0, d_out=d.d_out, noise_std=2.0, seed=21)

@@ -374,7 +374,7 @@ def _guard(u_raw, u_prev, u_min, u_max, du_max):
 
 
 @_jit
-def _block(k0, k1, r, dout, din, noise, noise_std,
+def _block(r0, r1, r, dout, din, noise, noise_std,
            pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
            ccode, ciop, cfop, cK, kind, kfix, negC, last_var, theta_last, check_m1,
            n, nb, nx, has_de, u_min, u_max, du_max,
@@ -382,11 +382,11 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
            traced, ytr, utr, ymtr,
            acc_on, ACC, seg_c, seg_start, os_on, os_last, step_k, mask, band, settle, dt, sat_lo, sat_hi,
            keep_col, stride, yenv, uenv, yext):
-    """Advance every run over samples k0..k1-1 (state in the row arrays, updated in place).
+    """Run the loops r0..r1-1 over all samples (state rows, noise rows and ACC rows of these runs).
 
     With a non-empty ``yext`` (T, N) the plant is skipped and the controller reads y = yext (replay
     of recorded measurements, NaN allowed: the test route against BatchSDPPIDPlus)."""
-    N = PY.shape[0]
+    T = r.shape[0]
     na = a_lags.shape[0]
     nbt = b_lags.shape[0]
     npar = V.shape[1]
@@ -403,22 +403,23 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
     icol = din.shape[1] > 1
     has_noise = noise.shape[0] > 0
     replay = yext.shape[0] > 0
-    for run in range(N):
-        Yp = PY[run]
-        Up = PU[run]
-        Yc = CY[run]
-        Uc = CU[run]
-        Ec = CE[run]
-        x = X[run]
-        v = V[run]
-        A = ACC[run]
+    for run in range(r0, r1):
+        lr = run - r0
+        Yp = PY[lr]
+        Up = PU[lr]
+        Yc = CY[lr]
+        Uc = CU[lr]
+        Ec = CE[lr]
+        x = X[lr]
+        v = V[lr]
+        A = ACC[lr]
         kc = keep_col[run]
         for q in range(pckind.shape[0]):  # constant parameters: once per run
             if pckind[q] == 1:
                 pv[q] = pcval[q]
             elif pckind[q] == 2:
                 pv[q] = pK[pcslot[q], run]
-        for k in range(k0, k1):
+        for k in range(T):
             # ---- plant: Eq. (3) with the parameters at chi_k
             if replay:
                 yk = yext[k, run]
@@ -445,7 +446,7 @@ def _block(k0, k1, r, dout, din, noise, noise_std,
             y = yk + dout[k, run if dcol else 0]
             ym = y
             if has_noise:
-                ym = y + noise[k - k0, run] * noise_std
+                ym = y + noise[lr, k] * noise_std
             # ---- controller: SDPPIDPlus.step(r_k, ym_k)
             e = r[k] - ym
             if not math.isfinite(e):  # hold the last output, state untouched
@@ -721,22 +722,22 @@ def _segments(r: NDArray[np.float64], disturbance_start: int | None) -> tuple:
 def finish_metrics(
     ACC: NDArray[np.float64], T: int, dt: float, u_limits: tuple[float, float] | None
 ) -> dict[str, Any]:
-    """The dict of :func:`pidplus.sim._simulation.metrics` from the in-loop accumulators."""
-    finite = ACC[:, A_FINITE] != 0.0
-    n_set = ACC[:, A_NSET]
+    """The dict of :func:`pidplus.sim._simulation.metrics` from the in-loop accumulators (NACC, N)."""
+    finite = ACC[A_FINITE] != 0.0
+    n_set = ACC[A_NSET]
     with np.errstate(all="ignore"):
         out: dict[str, Any] = {
-            "iae": ACC[:, A_IAE] * dt,
-            "ise": ACC[:, A_ISE] * dt,
-            "tv_u": ACC[:, A_TV].copy(),
-            "overshoot_pct": ACC[:, A_OV].copy(),
-            "settling_time": ACC[:, A_ST].copy(),
-            "inside_band_pct": ACC[:, A_NINB] / T * 100.0,
-            "inside_band_settled_pct": np.where(n_set > 0, ACC[:, A_NINBSET] / np.maximum(n_set, 1) * 100.0,
+            "iae": ACC[A_IAE] * dt,
+            "ise": ACC[A_ISE] * dt,
+            "tv_u": ACC[A_TV].copy(),
+            "overshoot_pct": ACC[A_OV].copy(),
+            "settling_time": ACC[A_ST].copy(),
+            "inside_band_pct": ACC[A_NINB] / T * 100.0,
+            "inside_band_settled_pct": np.where(n_set > 0, ACC[A_NINBSET] / np.maximum(n_set, 1) * 100.0,
                                                 0.0),
         }
         if u_limits is not None:
-            out["saturated_pct"] = ACC[:, A_NSAT] / T * 100.0
+            out["saturated_pct"] = ACC[A_NSAT] / T * 100.0
     for k in out:
         out[k] = np.where(finite, out[k], np.nan)
     out["diverged"] = (~finite).astype(float)
@@ -766,22 +767,23 @@ def run(
     block: int | None = None,
     yext: NDArray[np.float64] | None = None,
 ) -> dict[str, Any]:
-    """Run the kernel over all samples in blocks of samples (noise drawn block by block from the
-    same stream as ``default_rng(seed).standard_normal((T, N))``)."""
+    """Run the kernel over all loops in blocks of runs; the noise of run i is row i of
+    ``default_rng(seed).standard_normal((N, T))`` (drawn block by block: the same numbers)."""
     N, T = kp.N, r.size
     (pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order) = kp.plant
     ccode, ciop, cfop, cK = kp.ctrl
     L = kp.law
     ini = kp.init
     ly, lu = ini["ly"], ini["lu"]
-    PY = np.full((N, ly + 1), float(y0))
-    PU = np.full((N, lu + 1), float(u0))
-    CY = np.tile(ini["Y"], (N, 1))
-    CU = np.tile(ini["U"], (N, 1))
-    CE = np.tile(ini["E"], (N, 1))
-    X = np.tile(ini["X"], (N, 1))
-    V = np.tile(ini["V"], (N, 1)) if ini["V"].size else np.zeros((N, 0))
-    CNT = np.zeros((N, 3), np.int64)
+    # loops run in blocks of R runs: the state, noise and accumulator rows of one block are reused
+    # (O(1) memory beyond the outputs); the noise of run i is row i of standard_normal((N, T))
+    R = int(block) if block is not None else max(1, min(N, (1 << 18) // max(T, 1)))
+    PY = np.empty((R, ly + 1))
+    PU = np.empty((R, lu + 1))
+    CY, CU, CE = np.empty((R, ini["Y"].size)), np.empty((R, ini["U"].size)), np.empty((R, ini["E"].size))
+    X, V = np.empty((R, ini["X"].size)), np.empty((R, ini["V"].size))
+    ACC = np.zeros((R, NACC if metrics else 0))
+    CNT = np.zeros((N, 3), np.int32)
     dout = np.zeros((T, 1)) if d_out is None else np.ascontiguousarray(d_out, float).reshape(T, -1)
     din = np.zeros((T, 1)) if d_in is None else np.ascontiguousarray(d_in, float).reshape(T, -1)
     e0 = np.empty((0, 0))
@@ -794,12 +796,9 @@ def run(
     Te = (T + stride - 1) // stride
     yenv = np.empty((Te, keep.size)) if keep.size else e0
     uenv = np.empty((Te, keep.size)) if keep.size else e0
-    ACC = np.zeros((N, NACC) if metrics else (N, 0))
-    if metrics:
-        ACC[:, A_FINITE] = 1.0
-        ACC[:, A_MASKOK] = 1.0
     if metrics:
         seg = _segments(r, disturbance_start)
+        res: dict[str, Any] = {}
     else:
         seg = (np.full(T, -1, np.int64), *(np.zeros(T, np.bool_) for _ in range(3)), np.zeros(T))
     mk = np.zeros(T, np.bool_) if mask is None else np.asarray(mask, np.bool_)
@@ -807,16 +806,19 @@ def run(
     span = max(hi - lo, 1e-300) if math.isfinite(hi - lo) else 1.0
     sat_lo, sat_hi = lo + 1e-9 * span, hi - 1e-9 * span
     rng = np.random.default_rng(seed) if noisy else None
-    B = T if block is None else int(block)
-    if block is None and not traced:  # bounded noise block: ~2 MB whatever N
-        B = max(4, min(T, (1 << 18) // max(N, 1)))
-    elif block is None:
-        B = max(4, min(T, (1 << 21) // max(N, 1)))
     r = np.ascontiguousarray(r, float)
-    for k0 in range(0, T, B):
-        k1 = min(T, k0 + B)
-        noise = rng.standard_normal((k1 - k0, N)) if rng is not None else e0
-        _block(k0, k1, r, dout, din, noise, float(noise_std),
+    for r0 in range(0, N, R):
+        r1 = min(N, r0 + R)
+        nr = r1 - r0
+        PY[:nr] = float(y0)
+        PU[:nr] = float(u0)
+        CY[:nr], CU[:nr], CE[:nr], X[:nr], V[:nr] = ini["Y"], ini["U"], ini["E"], ini["X"], ini["V"]
+        if metrics:
+            ACC[:nr] = 0.0
+            ACC[:nr, A_FINITE] = 1.0
+            ACC[:nr, A_MASKOK] = 1.0
+        noise = rng.standard_normal((nr, T)) if rng is not None else e0
+        _block(r0, r1, r, dout, din, noise, float(noise_std),
                pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
                ccode, ciop, cfop, cK, L["kind"], L["kfix"], L["negC"], L["last_var"],
                L["theta_last"], L["check_m1"], L["n"], L["nb"], L["nx"], L["has_de"],
@@ -825,15 +827,24 @@ def run(
                traced, ytr, utr, ymtr,
                metrics, ACC, *seg, mk, float(band), float(settle), float(dt), sat_lo, sat_hi,
                keep_col, int(stride), yenv, uenv, e0 if yext is None else yext)
+        if metrics:  # finish this block's figures into the (N,) outputs
+            blk = ACC[:nr].T
+            fig = finish_metrics(blk, T, dt, u_limits)
+            fig["max_abs_y"] = np.where(blk[A_FINITE] != 0.0, blk[A_MAXABS], np.nan)
+            fig["mask_in_band"] = blk[A_MASKOK] != 0.0
+            for key, val in fig.items():
+                if key not in res:
+                    res[key] = np.empty(N, dtype=val.dtype)
+                res[key][r0:r1] = val
     out: dict[str, Any] = {"counters": CNT}
     if traced:
         out.update(y=ytr, u=utr, ym=ymtr if noisy else ytr)
     if keep.size:
         out.update(y_env=yenv, u_env=uenv)
     if metrics:
-        out["metrics"] = finish_metrics(ACC, T, dt, u_limits)
-        out["max_abs_y"] = np.where(ACC[:, A_FINITE] != 0.0, ACC[:, A_MAXABS], np.nan)
-        out["mask_in_band"] = ACC[:, A_MASKOK] != 0.0
+        out["max_abs_y"] = res.pop("max_abs_y")
+        out["mask_in_band"] = res.pop("mask_in_band")
+        out["metrics"] = res
     return out
 
 

@@ -337,7 +337,8 @@ def simulate_batch(
     plant whose parameters differ per run, for Monte Carlo); ``controller`` is an
     :class:`~pidplus.SDPPIDPlus` (its :meth:`~pidplus.SDPPIDPlus.batch` copy is used) or any object
     whose ``step`` accepts arrays.  Disturbances may be (T,) or (T, n_runs); each run gets its own
-    noise sequence from ``seed`` (the same numbers whatever the engine).
+    noise sequence from ``seed``: run i takes row i of ``default_rng(seed).standard_normal((n_runs, T))``
+    (the same numbers whatever the engine; for one run, the stream of :func:`simulate`).
 
     Parameters
     ----------
@@ -444,7 +445,8 @@ def _simulate_batch_numpy(
     if hasattr(ctrl, "reset"):
         ctrl.reset()
     T = r.size
-    noise = (np.random.default_rng(seed).standard_normal((T, N)) * float(noise_std)) if noise_std else None
+    # the noise of run i is row i of standard_normal((N, T)) (the compiled kernel draws it run by run)
+    noise = (np.random.default_rng(seed).standard_normal((N, T)).T * float(noise_std)) if noise_std else None
     ly, lu = plant.lags
     # the records double as the plant's lag-indexed histories: yp[L + k] = y_k (without d_out)
     yp = np.full((T + L, N), y0)
