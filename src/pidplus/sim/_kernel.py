@@ -59,6 +59,10 @@ OP_SQRT, OP_EXP, OP_LOG, OP_ABS, OP_TANH, OP_MIN, OP_MAX, OP_CLIP = 10, 11, 12, 
 # c * signal, and a binary operation with a constant right (x op c) or left (c op x) operand
 OP_STORE, OP_CMULY, OP_CMULU = 18, 19, 20
 OP_ADDC, OP_SUBC, OP_MULC, OP_DIVC, OP_RSUBC, OP_RDIVC = 21, 22, 23, 24, 25, 26
+# a left-deep chain t1 +- t2 +- .. of terms c, c*signal, signal (the usual affine SDP parameter):
+# OP_LIN (iop = number of terms) followed by one entry per term (the same operations, in order)
+OP_LIN = 27
+T_CONST, T_Y, T_U = 100, 101, 102  # term entries; +3: subtracted
 _BIN = {"+": OP_ADD, "-": OP_SUB, "*": OP_MUL, "/": OP_DIV, "**": OP_POW}
 _RIGHT_C = {"+": OP_ADDC, "-": OP_SUBC, "*": OP_MULC, "/": OP_DIVC}
 _LEFT_C = {"+": OP_ADDC, "-": OP_RSUBC, "*": OP_MULC, "/": OP_RDIVC}  # + and * commute exactly
@@ -132,6 +136,47 @@ def _plain_const(node: tuple, lits: dict[int, Any] | None, idx: int) -> float | 
     return None
 
 
+def _term(node: tuple, lits: dict[int, Any] | None, counter: list[int]) -> tuple[int, int, float] | None:
+    """A chain term (kind, lag, coefficient): c, -c, signal, c*signal, signal*c; or None."""
+    c = _plain_const(node, lits, counter[0])
+    if c is not None:
+        counter[0] += 1
+        return (T_CONST, 0, c)
+    if node[0] in ("y", "u"):
+        return (T_Y if node[0] == "y" else T_U, int(node[1]), 1.0)  # 1.0 * x == x exactly
+    if node[0] == "bin" and node[1] == "*":
+        L, R = node[2], node[3]
+        if R[0] in ("y", "u"):
+            c = _plain_const(L, lits, counter[0])
+            sig = R
+        elif L[0] in ("y", "u"):
+            c = _plain_const(R, lits, counter[0])
+            sig = L
+        else:
+            return None
+        if c is None:
+            return None
+        counter[0] += 1
+        return (T_Y if sig[0] == "y" else T_U, int(sig[1]), c)
+    return None
+
+
+def _chain(
+    node: tuple, lits: dict[int, Any] | None, counter: list[int]
+) -> list[tuple[int, int, float]] | None:
+    """Terms of a left-deep +/- chain in evaluation order (subtracted terms coded +3), or None."""
+    if node[0] == "bin" and node[1] in ("+", "-"):
+        left = _chain(node[2], lits, counter)
+        if left is None:
+            return None
+        t = _term(node[3], lits, counter)
+        if t is None:
+            return None
+        return [*left, (t[0] + (3 if node[1] == "-" else 0), t[1], t[2])]
+    t = _term(node, lits, counter)
+    return None if t is None else [t]
+
+
 def lower(
     node: tuple, prog: Program, lits: dict[int, Any] | None = None, counter: list[int] | None = None
 ) -> None:
@@ -144,6 +189,15 @@ def lower(
     """
     counter = [0] if counter is None else counter
     kind = node[0]
+    if kind == "bin" and node[1] in ("+", "-"):
+        start = counter[0]
+        terms = _chain(node, lits, counter)
+        if terms is not None:
+            prog.emit(OP_LIN, len(terms))
+            for code, lag, coef in terms:
+                prog.emit(code, lag, coef)
+            return
+        counter[0] = start
     if kind == "num":
         i = counter[0]
         counter[0] += 1
@@ -277,9 +331,31 @@ def _exec(code, iop, fop, K, run, Y, U, stack, out):
     Inlined at its two call sites (plant, controller): a call with array arguments inside the
     sample loop costs more than the whole loop body."""
     sp = 0
-    for pc in range(code.shape[0]):
+    pc = 0
+    while pc < code.shape[0]:
         op = code[pc]
-        if op == 19:  # CMULY
+        if op == 27:  # LIN: t1 +- t2 +- ..
+            nt = iop[pc]
+            acc = 0.0
+            for j in range(pc + 1, pc + 1 + nt):
+                tk = code[j]
+                c = fop[j]
+                if tk == 100 or tk == 103:
+                    t = c
+                elif tk == 101 or tk == 104:
+                    t = c * Y[iop[j]]
+                else:
+                    t = c * U[iop[j]]
+                if j == pc + 1:
+                    acc = t
+                elif tk < 103:
+                    acc = acc + t
+                else:
+                    acc = acc - t
+            stack[sp] = acc
+            sp += 1
+            pc += nt
+        elif op == 19:  # CMULY
             stack[sp] = fop[pc] * Y[iop[pc]]
             sp += 1
         elif op == 20:  # CMULU
@@ -353,6 +429,7 @@ def _exec(code, iop, fop, K, run, Y, U, stack, out):
             x = stack[sp - 3]
             sp -= 2
             stack[sp - 1] = _nmin(_nmax(x, lo), hi)
+        pc += 1
 
 
 @_jit
