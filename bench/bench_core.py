@@ -1,137 +1,252 @@
-"""Core speed benchmarks, each measured as a ratio against a peer in the same run.
+"""Core speed benchmarks, each a ratio against a fairly written peer measured in the same run.
 
-1. ``SDPPIDPlus.step`` (reeling machine: 5 states, gain recomputed every sample from Eq. 30) against
-   simple-pid's ``PID.__call__``.  Goal: <= 3x its time per step.
-2. Batch closed loops: ``simulate_batch`` of 10 000 reeling loops x 1 000 samples against
-   python-control's ``input_output_response`` of the same loop written as one discrete-time
-   ``nlsys`` (one run).  Goal: >= 3 000x more controller-steps per second.
+1. ``SDPPIDPlus.step`` (reeling and bitumen controllers) against simple-pid's ``PID.__call__``:
+   plain Python float inputs for both (a numpy-scalar row for reference), the same warm-up and the
+   same number of interleaved repeats, a non-saturating and a saturating setpoint.
+2. Batch closed loops: ``simulate_batch`` of N reeling loops x 1 000 samples (compiled kernel with
+   traces, compiled kernel metrics-only, numpy path) against python-control's
+   ``input_output_response`` of the same loop as a discrete-time ``nlsys`` written with the same
+   folded gain (k = c0 + a_1(chi_(k+1)) c_1, Eq. 30; plain floats), one loop per call, and a second
+   python-control peer running all N loops at once (one ``nlsys`` with 7 N states, numpy inside).
+   Ratios are controller-steps per second.  Every side: one warm-up, best of ``--repeat``.
+3. Peak memory of the metrics-only batch (tracemalloc) against 2 x (loops x NMSS states x 8 B).
 
-Run: ``python bench/bench_core.py`` (add ``--quick`` for a smaller batch).
+Run: ``python bench/bench_core.py`` (``--quick``: 10^3 loops only; ``--repeat 5``).  The machine's
+load (``os.getloadavg``) is printed before and after: on a shared machine, compare ratios.
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
+import math
+import os
 import time
-import timeit
+import tracemalloc
 
 import control
 import numpy as np
 from simple_pid import PID
 
 from pidplus import simulate_batch
-from pidplus.control._nmss import nmss
-from pidplus.sim.plants import reeling_machine
+from pidplus.sim.plants import bitumen_tank, reeling_machine
 
 
-def bench_step(n_samples: int = 2000, repeat: int = 7) -> dict[str, float]:
-    demo = reeling_machine()
-    ctrl = demo.controller()
-    ys = list(np.random.default_rng(0).uniform(0, 900, n_samples))
-    pid = PID(0.004, 0.003, 0.0, setpoint=600.0, sample_time=None, output_limits=(0.0, 10.0))
+def load() -> str:
+    a, b, c = os.getloadavg()
+    return f"load average {a:.2f}, {b:.2f}, {c:.2f} ({os.cpu_count()} CPUs)"
+
+
+def best(fn, repeat: int) -> float:
+    fn()  # warm-up (imports, numba cache, first-touch memory)
+    out = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        out = min(out, time.perf_counter() - t0)
+    return out
+
+
+# ----------------------------------------------------------------------------- 1. one step
+def bench_step(
+    which: str, setpoint: float, floats: bool, n: int = 4000, repeat: int = 7
+) -> dict[str, float]:
+    d = reeling_machine() if which == "reeling" else bitumen_tank()
+    ctrl = d.controller()
+    lo, hi = d.u_min, d.u_max
+    rng = np.random.default_rng(0)
+    ys_np = d.y0 + rng.normal(0.0, 0.02 * max(abs(setpoint), 1.0), n) + 0.95 * (setpoint - d.y0)
+    ys = ys_np.tolist() if floats else list(ys_np)  # plain floats, or numpy.float64 scalars
+    r = float(setpoint) if floats else np.float64(setpoint)
+    pid = PID(0.004, 0.003, 0.0, setpoint=r, sample_time=None, output_limits=(lo, hi))
+    dt = d.dt
 
     def run_sdp() -> None:
+        ctrl.reset()
+        step = ctrl.step
         for y in ys:
-            ctrl.step(600.0, y)
+            step(r, y)
 
     def run_pid() -> None:
+        pid.reset()
         for y in ys:
-            pid(y, dt=0.5)
+            pid(y, dt=dt)
 
-    t_sdp, t_pid = [], []
+    run_sdp()
+    run_pid()  # the same warm-up for both
+    t_sdp, t_pid = math.inf, math.inf
     for _ in range(repeat):  # interleaved, so both see the same machine load
-        t_sdp.append(timeit.timeit(run_sdp, number=1) / n_samples)
-        t_pid.append(timeit.timeit(run_pid, number=1) / n_samples)
-    a, b = min(t_sdp), min(t_pid)
-    return {"sdp_us": a * 1e6, "simple_pid_us": b * 1e6, "ratio": a / b}
+        t0 = time.perf_counter()
+        run_sdp()
+        t1 = time.perf_counter()
+        run_pid()
+        t2 = time.perf_counter()
+        t_sdp, t_pid = min(t_sdp, t1 - t0), min(t_pid, t2 - t1)
+    ctrl.reset()
+    for y in ys:
+        ctrl.step(r, y)
+    return {"sdp_us": t_sdp / n * 1e6, "pid_us": t_pid / n * 1e6, "ratio": t_sdp / t_pid,
+            "limited_pct": 100.0 * ctrl.n_limited / n}
 
 
+# ----------------------------------------------------------------------------- 2. batch
 def reeling_nlsys(ctrl):
-    """The same closed loop (Eq. 40 plant, Eq. 42 SDP-PID+/LQ with frozen P) as a python-control nlsys.
+    """The reeling loop (Eq. 40 plant, Eq. 42 SDP-PID+/LQ) as one python-control nlsys, written like
+    pidplus's fast path: the gain folded to k = c0 + a_1 c_1 once, plain Python floats per step.
 
     State: [y_(k-1), u_(k-1), u_(k-2), u_(k-3), z_(k-1), e_(k-1), de_(k-1)].
     """
-    plan = ctrl.plan
-    P, R = plan.P, plan.R
-    umin, umax = ctrl.u_min, ctrl.u_max
-
-    def gain(u1, u2):
-        a1 = 0.0675 * u2 - 0.0564 * u1 + 0.2836  # a_1(chi_(k+1)), Eq. 43
-        s = nmss([a1], [0.0, 0.0, 192.0957])
-        w = P @ s.g
-        return (w @ s.F) / (s.g @ w + R)
-
-    def plant_y(x):
-        y1, u2, u3 = x[0], x[2], x[3]
-        a1 = -0.0564 * u2 + 0.2836  # Eq. 40 at sample k: u_(k-2)
-        b3 = -0.0675 * y1 + 192.0957
-        return -a1 * y1 + b3 * u3
+    p = ctrl.plan
+    c0 = p.c0.tolist()
+    c1 = p.C[0].tolist()
+    umin, umax = float(ctrl.u_min), float(ctrl.u_max)
 
     def control_u(x, r):
-        y = plant_y(x)
+        y1, u1, u2, u3, z1, e1, de1 = x.tolist()
+        y = -(-0.0564 * u2 + 0.2836) * y1 + (-0.0675 * y1 + 192.0957) * u3  # Eq. 40 at sample k
         e = r - y
-        z = x[4] + e
-        de = 0.5 * (e - x[5] + x[6])
-        k = gain(x[1], x[2])
-        xs = np.array([z, e, de, x[1], x[2]])
-        u_raw = -k @ xs
+        z = z1 + e
+        de = 0.5 * (e - e1 + de1)
+        a1 = 0.0675 * u2 - 0.0564 * u1 + 0.2836  # a_1(chi_(k+1)) of Eq. 42/43
+        k = [ci + a1 * di for ci, di in zip(c0, c1, strict=True)]
+        u_raw = -(k[0] * z + k[1] * e + k[2] * de + k[3] * u1 + k[4] * u2)
         u = min(max(u_raw, umin), umax)
         if u != u_raw:
             z += (u_raw - u) / k[0]
         return y, u, z, e, de
 
     def updfcn(t, x, r, params):
-        y, u, z, e, de = control_u(x, r[0])
+        y, u, z, e, de = control_u(x, float(r[0]))
         return np.array([y, u, x[1], x[2], z, e, de])
 
     def outfcn(t, x, r, params):
-        y, u, *_ = control_u(x, r[0])
+        y, u, *_ = control_u(x, float(r[0]))
         return np.array([y, u])
 
     return control.nlsys(updfcn, outfcn, states=7, inputs=1, outputs=2, dt=0.5, name="reeling")
 
 
-def bench_batch(n_runs: int = 10_000, n_samples: int = 1_000) -> dict[str, float]:
-    demo = reeling_machine()
-    ctrl = demo.controller()
-    r = np.r_[np.zeros(10), 700.0 * np.ones(n_samples - 10)]
-    # python-control: one run of the same loop (best of 3)
-    sys_ = reeling_nlsys(ctrl)
-    t = np.arange(n_samples) * 0.5
-    t_pc = np.inf
-    for _ in range(3):
-        t0 = time.perf_counter()
-        resp = control.input_output_response(sys_, t, r, X0=np.zeros(7))
-        t_pc = min(t_pc, time.perf_counter() - t0)
-    # pidplus: the batch simulator, best of 3 after a warm-up run that touches the memory once
-    # (this VM backs fresh pages slowly: the first 80 MB allocation of a process costs ~0.2 s)
-    simulate_batch(demo.plant, ctrl, r, n_runs)
-    t_pp = np.inf
-    for _ in range(3):
-        t0 = time.perf_counter()
-        res = simulate_batch(demo.plant, ctrl, r, n_runs)
-        t_pp = min(t_pp, time.perf_counter() - t0)
-    y_pc = np.asarray(resp.outputs)[0]
-    err = float(np.max(np.abs(res.y[:, 0] - y_pc)))
-    rate_pc = n_samples / t_pc
-    rate_pp = n_runs * n_samples / t_pp
-    return {"python_control_s": t_pc, "pidplus_s": t_pp, "steps_per_s_python_control": rate_pc,
-            "steps_per_s_pidplus": rate_pp, "ratio": rate_pp / rate_pc, "max_abs_diff_rpm": err}
+def reeling_nlsys_all(ctrl, N: int):
+    """The same loop for N runs at once: one nlsys with 7 N states (numpy over the runs)."""
+    p = ctrl.plan
+    c0, c1 = p.c0[:, None], p.C[0][:, None]
+    umin, umax = float(ctrl.u_min), float(ctrl.u_max)
+
+    def control_u(X, r):
+        y1, u1, u2, u3, z1, e1, de1 = X.reshape(7, N)
+        y = -(-0.0564 * u2 + 0.2836) * y1 + (-0.0675 * y1 + 192.0957) * u3
+        e = r - y
+        z = z1 + e
+        de = 0.5 * (e - e1 + de1)
+        a1 = 0.0675 * u2 - 0.0564 * u1 + 0.2836
+        k = c0 + a1 * c1
+        u_raw = -(k[0] * z + k[1] * e + k[2] * de + k[3] * u1 + k[4] * u2)
+        u = np.minimum(np.maximum(u_raw, umin), umax)
+        z = np.where(u != u_raw, z + (u_raw - u) / k[0], z)
+        return y, u, z, e, de, u1, u2
+
+    def updfcn(t, x, r, params):
+        y, u, z, e, de, u1, u2 = control_u(x, r[0])
+        return np.concatenate([y, u, u1, u2, z, e, de])
+
+    def outfcn(t, x, r, params):
+        y, u, *_ = control_u(x, r[0])
+        return np.concatenate([y, u])
+
+    return control.nlsys(updfcn, outfcn, states=7 * N, inputs=1, outputs=2 * N, dt=0.5,
+                         name="reeling-all")
+
+
+def bench_batch(N: int, T: int = 1000, repeat: int = 3, all_loops_peer: bool = True) -> dict[str, float]:
+    d = reeling_machine()
+    ctrl = d.controller()
+    r = np.r_[np.zeros(10), 700.0 * np.ones(T - 10)]
+    t = np.arange(T) * 0.5
+    sys1 = reeling_nlsys(ctrl)
+    out: dict[str, float] = {"N": N, "T": T}
+    resp = None
+
+    def pc_one() -> None:
+        nonlocal resp
+        resp = control.input_output_response(sys1, t, r, X0=np.zeros(7))
+
+    out["pc_one_s"] = best(pc_one, repeat)
+    if all_loops_peer:
+        sysN = reeling_nlsys_all(ctrl, N)
+        out["pc_all_s"] = best(lambda: control.input_output_response(sysN, t, r, X0=np.zeros(7 * N)),
+                               max(1, repeat - 1))
+    res = None
+
+    def kernel() -> None:
+        nonlocal res
+        res = simulate_batch(d.plant, ctrl, r, N)
+
+    out["kernel_s"] = best(kernel, repeat)
+    out["kernel_metrics_s"] = best(lambda: simulate_batch(d.plant, ctrl, r, N, traces=False), repeat)
+    out["numpy_s"] = best(lambda: simulate_batch(d.plant, ctrl, r, N, engine="numpy"), max(1, repeat - 1))
+    out["y_diff"] = float(np.max(np.abs(res.y[:, 0] - np.asarray(resp.outputs)[0])))
+    steps = N * T
+    out["rate_pc_one"] = T / out["pc_one_s"]
+    for k in ("kernel_s", "kernel_metrics_s", "numpy_s", "pc_all_s"):
+        if k in out:
+            out["rate_" + k[:-2]] = steps / out[k]
+    return out
+
+
+# ----------------------------------------------------------------------------- 3. memory
+def bench_memory(N: int, T: int = 1000) -> dict[str, float]:
+    d = reeling_machine()
+    ctrl = d.controller()
+    r = np.r_[np.zeros(10), 700.0 * np.ones(T - 10)]
+    simulate_batch(d.plant, ctrl, r, 10, traces=False, noise_std=2.0, seed=0)  # warm
+    tracemalloc.start()
+    simulate_batch(d.plant, ctrl, r, N, traces=False, noise_std=2.0, seed=0)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    nx = ctrl.plan.N
+    return {"N": N, "peak_MB": peak / 1e6, "per_loop_B": peak / N, "goal_B": 2 * nx * 8,
+            "traced_B": 3 * T * 8}
 
 
 def main() -> None:
-    quick = "--quick" in sys.argv
-    s = bench_step()
-    print("| SDPPIDPlus.step | simple-pid PID.__call__ | ratio (goal <= 3) |")
-    print("|---|---|---|")
-    print(f"| {s['sdp_us']:.2f} us | {s['simple_pid_us']:.2f} us | {s['ratio']:.2f}x |")
-    b = bench_batch(1000 if quick else 10_000)
-    print()
-    print("| python-control nlsys, 1 run | pidplus simulate_batch | steps/s ratio (goal >= 3000) | y diff |")
-    print("|---|---|---|---|")
-    print(f"| {b['python_control_s']:.3f} s ({b['steps_per_s_python_control']:.3g} steps/s) | "
-          f"{b['pidplus_s']:.3f} s ({b['steps_per_s_pidplus']:.3g} steps/s) | {b['ratio']:.0f}x | "
-          f"{b['max_abs_diff_rpm']:.2e} rpm |")
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--no-step", action="store_true")
+    args = ap.parse_args()
+    print(f"start: {load()}")
+    if not args.no_step:
+        print("\n| controller | setpoint | inputs | SDPPIDPlus.step | simple-pid PID.__call__ | ratio | "
+              "limited |")
+        print("|---|---|---|---|---|---|---|")
+        for which, sps in (("reeling", (600.0, 1400.0)), ("bitumen", (150.0, 400.0))):
+            for sp in sps:
+                for floats in (True, False):
+                    s = bench_step(which, sp, floats, repeat=max(args.repeat, 5))
+                    kind = "float" if floats else "np.float64"
+                    print(f"| {which} | {sp:g} | {kind} | {s['sdp_us']:.2f} us | {s['pid_us']:.2f} us | "
+                          f"{s['ratio']:.2f}x | {s['limited_pct']:.0f} % |", flush=True)
+    print("\n| loops x samples | python-control nlsys, 1 loop/call | python-control, all loops in one "
+          "nlsys | pidplus kernel (traces) | kernel metrics-only | numpy path | kernel vs 1-loop peer | "
+          "kernel vs all-loops peer | kernel vs numpy path | y diff |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for N in ((1000,) if args.quick else (1000, 10_000)):
+        b = bench_batch(N, repeat=args.repeat)
+        print(f"| {N} x {b['T']} | {b['pc_one_s']:.3f} s ({b['rate_pc_one']:.3g} steps/s) | "
+              f"{b['pc_all_s']:.2f} s ({b['rate_pc_all']:.3g}) | "
+              f"{b['kernel_s']:.3f} s ({b['rate_kernel']:.3g}) | "
+              f"{b['kernel_metrics_s']:.3f} s ({b['rate_kernel_metrics']:.3g}) | {b['numpy_s']:.3f} s "
+              f"({b['rate_numpy']:.3g}) | **{b['rate_kernel'] / b['rate_pc_one']:.0f}x** "
+              f"(metrics-only {b['rate_kernel_metrics'] / b['rate_pc_one']:.0f}x) | "
+              f"{b['rate_kernel'] / b['rate_pc_all']:.1f}x | {b['numpy_s'] / b['kernel_s']:.2f}x | "
+              f"{b['y_diff']:.1e} |", flush=True)
+    print("\n| loops | peak memory, metrics only (T = 1000, noise) | per loop | goal 2 x states x 8 B | "
+          "traces y, u, ym per loop |")
+    print("|---|---|---|---|---|")
+    for N in ((10_000,) if args.quick else (10_000, 100_000)):
+        m = bench_memory(N)
+        print(f"| {N} | {m['peak_MB']:.1f} MB | {m['per_loop_B']:.0f} B | {m['goal_B']} B | "
+              f"{m['traced_B']} B |", flush=True)
+    print(f"\nend: {load()}")
 
 
 if __name__ == "__main__":

@@ -234,12 +234,9 @@ def test_postfix_interpreter_equals_the_expression_evaluator(text):
     _kernel.lower(e._tree, prog)
     prog.end()
     code, iop, fop, K = prog.arrays(1)[:4]
-    stack, out = np.empty(code.size + 2), np.empty(1)
-    got = np.empty(200)
-    for i in range(200):
-        _kernel._eval_all(code, iop, fop, K, 0, np.ascontiguousarray(Y[:, i]), np.ascontiguousarray(U[:, i]),
-                          stack, out)
-        got[i] = out[0]
+    stack, out = np.empty((code.size + 2, 200)), np.empty((1, 200))
+    _kernel._exec(code, iop, fop, K, 0, np.ascontiguousarray(Y), np.ascontiguousarray(U), stack, out)
+    got = out[0]
     np.testing.assert_allclose(got, ref, rtol=1e-13, atol=0, equal_nan=True)  # SIMD vs libm: ulps
     assert np.array_equal(np.isnan(got), np.isnan(ref))
 

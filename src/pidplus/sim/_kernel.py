@@ -323,119 +323,151 @@ def _nmax(a, b):
     return math.nan
 
 
-@_jit_inline
-def _exec(code, iop, fop, K, run, Y, U, stack, out):
-    """Interpret the postfix programs ``code`` for run ``run`` on the histories Y, U; each
-    ``OP_STORE q`` writes the value of one parameter to ``out[q]``.
-
-    Inlined at its two call sites (plant, controller): a call with array arguments inside the
-    sample loop costs more than the whole loop body."""
+@_jit
+def _exec(code, iop, fop, K, r0, Y, U, stack, out):
+    """Interpret the postfix programs ``code`` for R runs at once (columns of the (lag, R)
+    histories Y, U; per-run constants ``K[:, r0 + j]``); each ``OP_STORE q`` writes one parameter
+    to ``out[q]``.  Every operation loops over the runs: the dispatch costs once per sample, and the
+    runs, independent of each other, fill the pipeline (SIMD where the loop allows)."""
+    R = Y.shape[1]
     sp = 0
     pc = 0
     while pc < code.shape[0]:
         op = code[pc]
-        if op == 27:  # LIN: t1 +- t2 +- ..
+        if op == 27:  # LIN: t1 +- t2 +- .. in order
             nt = iop[pc]
-            acc = 0.0
-            for j in range(pc + 1, pc + 1 + nt):
-                tk = code[j]
-                c = fop[j]
-                if tk == 100 or tk == 103:
-                    t = c
-                elif tk == 101 or tk == 104:
-                    t = c * Y[iop[j]]
-                else:
-                    t = c * U[iop[j]]
-                if j == pc + 1:
-                    acc = t
+            for t in range(pc + 1, pc + 1 + nt):
+                tk = code[t]
+                c = fop[t]
+                lag = iop[t]
+                kind = (tk - 100) % 3
+                H = Y if kind == 1 else U
+                if t == pc + 1:
+                    if kind == 0:
+                        for j in range(R):
+                            stack[sp, j] = c
+                    else:
+                        for j in range(R):
+                            stack[sp, j] = c * H[lag, j]
+                elif kind == 0:
+                    if tk < 103:
+                        for j in range(R):
+                            stack[sp, j] = stack[sp, j] + c
+                    else:
+                        for j in range(R):
+                            stack[sp, j] = stack[sp, j] - c
                 elif tk < 103:
-                    acc = acc + t
+                    for j in range(R):
+                        stack[sp, j] = stack[sp, j] + c * H[lag, j]
                 else:
-                    acc = acc - t
-            stack[sp] = acc
+                    for j in range(R):
+                        stack[sp, j] = stack[sp, j] - c * H[lag, j]
             sp += 1
             pc += nt
-        elif op == 19:  # CMULY
-            stack[sp] = fop[pc] * Y[iop[pc]]
+        elif op == 19 or op == 20:  # c * y[lag], c * u[lag]
+            H = Y if op == 19 else U
+            c = fop[pc]
+            lag = iop[pc]
+            for j in range(R):
+                stack[sp, j] = c * H[lag, j]
             sp += 1
-        elif op == 20:  # CMULU
-            stack[sp] = fop[pc] * U[iop[pc]]
-            sp += 1
-        elif op == 21:
-            stack[sp - 1] = stack[sp - 1] + fop[pc]
-        elif op == 22:
-            stack[sp - 1] = stack[sp - 1] - fop[pc]
-        elif op == 23:
-            stack[sp - 1] = stack[sp - 1] * fop[pc]
-        elif op == 24:
-            stack[sp - 1] = stack[sp - 1] / fop[pc]
-        elif op == 25:
-            stack[sp - 1] = fop[pc] - stack[sp - 1]
-        elif op == 26:
-            stack[sp - 1] = fop[pc] / stack[sp - 1]
+        elif op >= 21 and op <= 26:  # an operation with a constant operand
+            c = fop[pc]
+            i = sp - 1
+            if op == 21:
+                for j in range(R):
+                    stack[i, j] = stack[i, j] + c
+            elif op == 22:
+                for j in range(R):
+                    stack[i, j] = stack[i, j] - c
+            elif op == 23:
+                for j in range(R):
+                    stack[i, j] = stack[i, j] * c
+            elif op == 24:
+                for j in range(R):
+                    stack[i, j] = stack[i, j] / c
+            elif op == 25:
+                for j in range(R):
+                    stack[i, j] = c - stack[i, j]
+            else:
+                for j in range(R):
+                    stack[i, j] = c / stack[i, j]
         elif op == 18:  # STORE
-            out[iop[pc]] = stack[sp - 1]
+            q = iop[pc]
+            for j in range(R):
+                out[q, j] = stack[sp - 1, j]
             sp = 0
         elif op == 0:
-            stack[sp] = fop[pc]
+            c = fop[pc]
+            for j in range(R):
+                stack[sp, j] = c
             sp += 1
         elif op == 1:
-            stack[sp] = K[iop[pc], run]
+            s = iop[pc]
+            for j in range(R):
+                stack[sp, j] = K[s, r0 + j]
             sp += 1
-        elif op == 2:
-            stack[sp] = Y[iop[pc]]
-            sp += 1
-        elif op == 3:
-            stack[sp] = U[iop[pc]]
+        elif op == 2 or op == 3:
+            H = Y if op == 2 else U
+            lag = iop[pc]
+            for j in range(R):
+                stack[sp, j] = H[lag, j]
             sp += 1
         elif op == 4:
-            stack[sp - 1] = -stack[sp - 1]
+            for j in range(R):
+                stack[sp - 1, j] = -stack[sp - 1, j]
         elif op <= 9:
-            b = stack[sp - 1]
-            a = stack[sp - 2]
-            sp -= 1
+            a = sp - 2
+            b = sp - 1
             if op == 5:
-                stack[sp - 1] = a + b
+                for j in range(R):
+                    stack[a, j] = stack[a, j] + stack[b, j]
             elif op == 6:
-                stack[sp - 1] = a - b
+                for j in range(R):
+                    stack[a, j] = stack[a, j] - stack[b, j]
             elif op == 7:
-                stack[sp - 1] = a * b
+                for j in range(R):
+                    stack[a, j] = stack[a, j] * stack[b, j]
             elif op == 8:
-                stack[sp - 1] = a / b
+                for j in range(R):
+                    stack[a, j] = stack[a, j] / stack[b, j]
             else:
-                stack[sp - 1] = np.power(a, b)
+                for j in range(R):
+                    stack[a, j] = np.power(stack[a, j], stack[b, j])
+            sp -= 1
         elif op <= 14:
-            a = stack[sp - 1]
+            i = sp - 1
             if op == 10:
-                stack[sp - 1] = np.sqrt(a)
+                for j in range(R):
+                    stack[i, j] = np.sqrt(stack[i, j])
             elif op == 11:
-                stack[sp - 1] = np.exp(a)
+                for j in range(R):
+                    stack[i, j] = np.exp(stack[i, j])
             elif op == 12:
-                stack[sp - 1] = np.log(a)
+                for j in range(R):
+                    stack[i, j] = np.log(stack[i, j])
             elif op == 13:
-                stack[sp - 1] = abs(a)
+                for j in range(R):
+                    stack[i, j] = abs(stack[i, j])
             else:
-                stack[sp - 1] = np.tanh(a)
+                for j in range(R):
+                    stack[i, j] = np.tanh(stack[i, j])
         elif op <= 16:
             na = iop[pc]
-            acc = stack[sp - na]
-            for j in range(sp - na + 1, sp):
-                acc = _nmin(acc, stack[j]) if op == 15 else _nmax(acc, stack[j])
-            sp -= na - 1
-            stack[sp - 1] = acc
+            base = sp - na
+            for m in range(base + 1, sp):
+                for j in range(R):
+                    if op == 15:
+                        stack[base, j] = _nmin(stack[base, j], stack[m, j])
+                    else:
+                        stack[base, j] = _nmax(stack[base, j], stack[m, j])
+            sp = base + 1
         else:  # 17: clip(x, lo, hi) = minimum(maximum(x, lo), hi)
-            hi = stack[sp - 1]
-            lo = stack[sp - 2]
-            x = stack[sp - 3]
+            x = sp - 3
+            for j in range(R):
+                stack[x, j] = _nmin(_nmax(stack[x, j], stack[x + 1, j]), stack[x + 2, j])
             sp -= 2
-            stack[sp - 1] = _nmin(_nmax(x, lo), hi)
         pc += 1
-
-
-@_jit
-def _eval_all(code, iop, fop, K, run, Y, U, stack, out):
-    """:func:`_exec` as a callable kernel (tests)."""
-    _exec(code, iop, fop, K, run, Y, U, stack, out)
 
 
 @_jit_inline
@@ -459,154 +491,167 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
            traced, ytr, utr, ymtr,
            acc_on, ACC, seg_c, seg_start, os_on, os_last, step_k, mask, band, settle, dt, sat_lo, sat_hi,
            keep_col, stride, yenv, uenv, yext):
-    """Run the loops r0..r1-1 over all samples (state rows, noise rows and ACC rows of these runs).
+    """Run the loops r0..r1-1 over all samples, the runs side by side (state arrays (rows, R):
+    PY[i] = y_(k-i), PU[j] = u_(k-j) + d_in of the plant; CY, CU, CE, X, V the controller's
+    histories, NMSS state and parameters; ACC the metric accumulators; noise (T, R)).
 
     With a non-empty ``yext`` (T, N) the plant is skipped and the controller reads y = yext (replay
     of recorded measurements, NaN allowed: the test route against BatchSDPPIDPlus)."""
     T = r.shape[0]
+    R = r1 - r0
     na = a_lags.shape[0]
     nbt = b_lags.shape[0]
-    npar = V.shape[1]
-    stack = np.empty(max(pcode.shape[0], ccode.shape[0]) + 2)
-    pv = np.empty(pckind.shape[0])  # plant parameters at this sample
-    vnew = np.empty(max(npar, 1))
-    S = np.empty(negC.shape[0])
-    ly = PY.shape[1] - 1
-    lu = PU.shape[1] - 1
-    lcy = CY.shape[1]
-    lcu = CU.shape[1]
-    lce = CE.shape[1]
+    npar = V.shape[0]
+    depth = max(pcode.shape[0], ccode.shape[0]) + 2
+    stack = np.empty((depth, R))
+    pv = np.empty((pckind.shape[0], R))  # plant parameters at this sample
+    vnew = np.empty((max(npar, 1), R))
+    yk = np.empty(R)
+    ym = np.empty(R)
+    ok = np.empty(R, np.bool_)
+    ly = PY.shape[0] - 1
+    lu = PU.shape[0] - 1
+    lcy = CY.shape[0]
+    lcu = CU.shape[0]
+    lce = CE.shape[0]
+    nq = negC.shape[0]
     dcol = dout.shape[1] > 1
     icol = din.shape[1] > 1
     has_noise = noise.shape[0] > 0
     replay = yext.shape[0] > 0
-    for run in range(r0, r1):
-        lr = run - r0
-        Yp = PY[lr]
-        Up = PU[lr]
-        Yc = CY[lr]
-        Uc = CU[lr]
-        Ec = CE[lr]
-        x = X[lr]
-        v = V[lr]
-        A = ACC[lr]
-        kc = keep_col[run]
-        for q in range(pckind.shape[0]):  # constant parameters: once per run
+    for q in range(pckind.shape[0]):  # constant parameters: once per block
+        for j in range(R):
             if pckind[q] == 1:
-                pv[q] = pcval[q]
+                pv[q, j] = pcval[q]
             elif pckind[q] == 2:
-                pv[q] = pK[pcslot[q], run]
-        for k in range(T):
-            # ---- plant: Eq. (3) with the parameters at chi_k
-            if replay:
-                yk = yext[k, run]
-            else:
-                _exec(pcode, piop, pfop, pK, run, Yp, Up, stack, pv)
+                pv[q, j] = pK[pcslot[q], r0 + j]
+    for k in range(T):
+        # ---- plant: Eq. (3) with the parameters at chi_k
+        if replay:
+            for j in range(R):
+                yk[j] = yext[k, r0 + j]
+        else:
+            _exec(pcode, piop, pfop, pK, r0, PY, PU, stack, pv)
+            for j in range(R):
                 if order == 0:  # SDPModel.output: (sum b_j u) - (sum a_i y) + offset
                     sa = 0.0
                     for i in range(na):
-                        t = pv[i] * Yp[a_lags[i]]
+                        t = pv[i, j] * PY[a_lags[i], j]
                         sa = t if i == 0 else sa + t
-                    yk = 0.0
-                    for j in range(nbt):
-                        t = pv[na + j] * Up[b_lags[j]]
-                        yk = t if j == 0 else yk + t
-                    yk = yk - sa
+                    acc = 0.0
+                    for m in range(nbt):
+                        t = pv[na + m, j] * PU[b_lags[m], j]
+                        acc = t if m == 0 else acc + t
+                    acc = acc - sa
                 else:  # PerturbedPlant.output: 0 - a_1 y - .. + b u + ..
-                    yk = 0.0
+                    acc = 0.0
                     for i in range(na):
-                        yk = yk - pv[i] * Yp[a_lags[i]]
-                    for j in range(nbt):
-                        yk = yk + pv[na + j] * Up[b_lags[j]]
+                        acc = acc - pv[i, j] * PY[a_lags[i], j]
+                    for m in range(nbt):
+                        acc = acc + pv[na + m, j] * PU[b_lags[m], j]
                 if has_off:
-                    yk = yk + pv[na + nbt]
-            y = yk + dout[k, run if dcol else 0]
-            ym = y
+                    acc = acc + pv[na + nbt, j]
+                yk[j] = acc
+        # ---- controller, first half: error, e/y histories (SDPPIDPlus.step up to the schedule)
+        for j in range(R):
+            y = yk[j] + dout[k, r0 + j if dcol else 0]
+            m_ = y
             if has_noise:
-                ym = y + noise[lr, k] * noise_std
-            # ---- controller: SDPPIDPlus.step(r_k, ym_k)
-            e = r[k] - ym
-            if not math.isfinite(e):  # hold the last output, state untouched
+                m_ = y + noise[k, j] * noise_std
+            ym[j] = m_
+            e = r[k] - m_
+            ok[j] = math.isfinite(e)
+            if ok[j]:
+                for i in range(lce - 1, 0, -1):
+                    CE[i, j] = CE[i - 1, j]
+                CE[0, j] = e
+                for i in range(lcy - 1, 1, -1):
+                    CY[i, j] = CY[i - 1, j]
+                CY[1, j] = m_
+        # ---- the parameters at chi_(k+1) (runs with a non-finite reading are discarded below)
+        if kind == 1:
+            _exec(ccode, ciop, cfop, cK, 0, CY, CU, stack, vnew)
+        # ---- controller, second half: gains, x_k, law, guard, back-calculation; the plant input
+        for j in range(R):
+            run = r0 + j
+            if not ok[j]:  # hold the last output, state untouched
                 CNT[run, 0] += 1
-                u = Uc[2]
+                u = CU[2, j]
             else:
+                e = CE[0, j]
                 if n >= 2:
-                    de = e - Ec[0]
+                    de = e - CE[1, j]
                 elif has_de:
-                    de = 0.5 * (e - Ec[0] + x[2])
+                    de = 0.5 * (e - CE[1, j] + X[2, j])
                 else:
                     de = 0.0
-                for i in range(lce - 1, 0, -1):
-                    Ec[i] = Ec[i - 1]
-                Ec[0] = e
-                for i in range(lcy - 1, 1, -1):
-                    Yc[i] = Yc[i - 1]
-                Yc[1] = ym
-                if kind == 1:  # the affine gain at chi_(k+1); the last valid parameters are held
-                    ok = True
-                    _exec(ccode, ciop, cfop, cK, 0, Yc, Uc, stack, vnew)
+                if kind == 1:  # the affine gain; the last valid parameters are held
+                    good = True
                     for p in range(npar):
-                        if not math.isfinite(vnew[p]):
-                            ok = False
-                    if ok and check_m1:  # m = 1: controllable iff b_last != 0
-                        bl = vnew[last_var] if last_var >= 0 else theta_last
-                        ok = bl != 0.0
-                    if ok:
+                        if not math.isfinite(vnew[p, j]):
+                            good = False
+                    if good and check_m1:  # m = 1: controllable iff b_last != 0
+                        bl = vnew[last_var, j] if last_var >= 0 else theta_last
+                        good = bl != 0.0
+                    if good:
                         for p in range(npar):
-                            v[p] = vnew[p]
+                            V[p, j] = vnew[p, j]
                     else:
                         CNT[run, 1] += 1
                 # x_k of Eq. (8): [z, e, de, e_(k-2)..e_(k-(n-1)), u_(k-1)..u_(k-(nb-1))]
-                x[0] += e
-                x[1] = e
+                X[0, j] += e
+                X[1, j] = e
                 i0 = 2
                 if has_de:
-                    x[2] = de
+                    X[2, j] = de
                     i0 = 3
                 for i in range(2, n):
-                    x[i0] = Ec[i]
+                    X[i0, j] = CE[i, j]
                     i0 += 1
-                for j in range(2, nb + 1):
-                    x[i0] = Uc[j]
+                for m in range(2, nb + 1):
+                    X[i0, j] = CU[m, j]
                     i0 += 1
                 if kind == 0:
                     s = 0.0
-                    for j in range(nx):
-                        s += kfix[j] * x[j]
+                    for i in range(nx):
+                        s += kfix[i] * X[i, j]
                     u_raw = -s
                     kz = kfix[0]
                 else:
-                    for q in range(negC.shape[0]):
-                        s = 0.0
-                        for j in range(nx):
-                            s += negC[q, j] * x[j]
-                        S[q] = s
-                    u_raw = S[0]
+                    u_raw = 0.0
                     kz = -negC[0, 0]
-                    for p in range(npar):
-                        u_raw += v[p] * S[p + 1]
-                        kz += -negC[p + 1, 0] * v[p]
-                u = _guard(u_raw, Uc[2], u_min, u_max, du_max)
+                    for q in range(nq):
+                        s = 0.0
+                        for i in range(nx):
+                            s += negC[q, i] * X[i, j]
+                        if q == 0:
+                            u_raw = s
+                        else:
+                            u_raw += V[q - 1, j] * s
+                            kz += -negC[q, 0] * V[q - 1, j]
+                u = _guard(u_raw, CU[2, j], u_min, u_max, du_max)
                 if u != u_raw:
                     CNT[run, 2] += 1
                     if kz != 0.0:  # back-calculation: -k x' = u
-                        x[0] += (u_raw - u) / kz
-                for j in range(lcu - 1, 2, -1):
-                    Uc[j] = Uc[j - 1]
-                Uc[2] = u
-                Uc[1] = u
-            # ---- plant input and histories (PY[i] = y_(k-i), PU[j] = u_(k-j) + d_in)
+                        X[0, j] += (u_raw - u) / kz
+                for m in range(lcu - 1, 2, -1):
+                    CU[m, j] = CU[m - 1, j]
+                CU[2, j] = u
+                CU[1, j] = u
+            # ---- plant histories (PY[i] = y_(k-i), PU[m] = u_(k-m) + d_in)
+            y = yk[j] + dout[k, run if dcol else 0]
             for i in range(ly, 1, -1):
-                Yp[i] = Yp[i - 1]
-            Yp[1] = yk
-            for j in range(lu, 1, -1):
-                Up[j] = Up[j - 1]
-            Up[1] = u + din[k, run if icol else 0]
+                PY[i, j] = PY[i - 1, j]
+            PY[1, j] = yk[j]
+            for m in range(lu, 1, -1):
+                PU[m, j] = PU[m - 1, j]
+            PU[1, j] = u + din[k, run if icol else 0]
             if traced:
                 ytr[k, run] = y
                 utr[k, run] = u
                 if has_noise:
-                    ymtr[k, run] = ym
+                    ymtr[k, run] = ym[j]
+            kc = keep_col[run]
             if kc >= 0 and k % stride == 0:
                 yenv[k // stride, kc] = y
                 uenv[k // stride, kc] = u
@@ -615,51 +660,51 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
                 er = rk - y
                 ae = abs(er)
                 if not math.isfinite(y):
-                    A[A_FINITE] = 0.0
+                    ACC[A_FINITE, j] = 0.0
                 else:
-                    A[A_MAXABS] = max(A[A_MAXABS], abs(y))
-                A[A_IAE] += ae
-                A[A_ISE] += er * er
+                    ACC[A_MAXABS, j] = max(ACC[A_MAXABS, j], abs(y))
+                ACC[A_IAE, j] += ae
+                ACC[A_ISE, j] += er * er
                 if k > 0:
-                    A[A_TV] += abs(u - A[A_UPREV])
-                A[A_UPREV] = u
+                    ACC[A_TV, j] += abs(u - ACC[A_UPREV, j])
+                ACC[A_UPREV, j] = u
                 inb = ae <= band * abs(rk)
                 if seg_start[k]:
-                    A[A_SEGMAX] = 0.0
-                    A[A_LAST] = -1.0
-                    A[A_FIRST] = 0.0
+                    ACC[A_SEGMAX, j] = 0.0
+                    ACC[A_LAST, j] = -1.0
+                    ACC[A_FIRST, j] = 0.0
                 if seg_c[k] < 0:
                     settled = True
                 else:
-                    if A[A_FIRST] == 0.0 and inb:
-                        A[A_FIRST] = 1.0
-                    settled = A[A_FIRST] != 0.0
+                    if ACC[A_FIRST, j] == 0.0 and inb:
+                        ACC[A_FIRST, j] = 1.0
+                    settled = ACC[A_FIRST, j] != 0.0
                 if inb:
-                    A[A_NINB] += 1.0
+                    ACC[A_NINB, j] += 1.0
                 if settled:
-                    A[A_NSET] += 1.0
+                    ACC[A_NSET, j] += 1.0
                     if inb:
-                        A[A_NINBSET] += 1.0
+                        ACC[A_NINBSET, j] += 1.0
                 if mask[k] and not inb:
-                    A[A_MASKOK] = 0.0
+                    ACC[A_MASKOK, j] = 0.0
                 if os_on[k]:
                     st = step_k[k]
                     dev = np.sign(st) * (y - rk)
-                    A[A_SEGMAX] = _nmax(A[A_SEGMAX], dev)
+                    ACC[A_SEGMAX, j] = _nmax(ACC[A_SEGMAX, j], dev)
                     if ae > settle * abs(st):
-                        A[A_LAST] = k - seg_c[k]
+                        ACC[A_LAST, j] = k - seg_c[k]
                     if os_last[k]:
-                        A[A_OV] = _nmax(A[A_OV], A[A_SEGMAX] / abs(st) * 100.0)
-                        last = A[A_LAST]
+                        ACC[A_OV, j] = _nmax(ACC[A_OV, j], ACC[A_SEGMAX, j] / abs(st) * 100.0)
+                        last = ACC[A_LAST, j]
                         if last < 0.0:
                             ts = 0.0
                         elif last == k - seg_c[k]:
                             ts = math.nan
                         else:
                             ts = (last + 1.0) * dt
-                        A[A_ST] = _nmax(A[A_ST], ts)
+                        ACC[A_ST, j] = _nmax(ACC[A_ST, j], ts)
                 if u <= sat_lo or u >= sat_hi:
-                    A[A_NSAT] += 1.0
+                    ACC[A_NSAT, j] += 1.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -852,14 +897,15 @@ def run(
     L = kp.law
     ini = kp.init
     ly, lu = ini["ly"], ini["lu"]
-    # loops run in blocks of R runs: the state, noise and accumulator rows of one block are reused
-    # (O(1) memory beyond the outputs); the noise of run i is row i of standard_normal((N, T))
-    R = int(block) if block is not None else max(1, min(N, (1 << 18) // max(T, 1)))
-    PY = np.empty((R, ly + 1))
-    PU = np.empty((R, lu + 1))
-    CY, CU, CE = np.empty((R, ini["Y"].size)), np.empty((R, ini["U"].size)), np.empty((R, ini["E"].size))
-    X, V = np.empty((R, ini["X"].size)), np.empty((R, ini["V"].size))
-    ACC = np.zeros((R, NACC if metrics else 0))
+    # loops run in blocks of R runs side by side: the state, noise and accumulator arrays of a
+    # block are (rows, R), O(1) memory beyond the outputs; the noise of run i is row i of
+    # standard_normal((N, T)), drawn block by block
+    R = int(block) if block is not None else min(max(256, (1 << 18) // max(T, 1)), 4096)
+    R = max(1, min(R, N))
+
+    def col(v: NDArray[np.float64], nr: int) -> NDArray[np.float64]:
+        return np.repeat(np.asarray(v, float).reshape(-1, 1), nr, axis=1)
+
     CNT = np.zeros((N, 3), np.int32)
     dout = np.zeros((T, 1)) if d_out is None else np.ascontiguousarray(d_out, float).reshape(T, -1)
     din = np.zeros((T, 1)) if d_in is None else np.ascontiguousarray(d_in, float).reshape(T, -1)
@@ -887,14 +933,13 @@ def run(
     for r0 in range(0, N, R):
         r1 = min(N, r0 + R)
         nr = r1 - r0
-        PY[:nr] = float(y0)
-        PU[:nr] = float(u0)
-        CY[:nr], CU[:nr], CE[:nr], X[:nr], V[:nr] = ini["Y"], ini["U"], ini["E"], ini["X"], ini["V"]
+        PY, PU = np.full((ly + 1, nr), float(y0)), np.full((lu + 1, nr), float(u0))
+        CY, CU, CE, X, V = (col(ini[key], nr) for key in ("Y", "U", "E", "X", "V"))
+        ACC = np.zeros((NACC if metrics else 0, nr))
         if metrics:
-            ACC[:nr] = 0.0
-            ACC[:nr, A_FINITE] = 1.0
-            ACC[:nr, A_MASKOK] = 1.0
-        noise = rng.standard_normal((nr, T)) if rng is not None else e0
+            ACC[A_FINITE] = 1.0
+            ACC[A_MASKOK] = 1.0
+        noise = np.ascontiguousarray(rng.standard_normal((nr, T)).T) if rng is not None else e0
         _block(r0, r1, r, dout, din, noise, float(noise_std),
                pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
                ccode, ciop, cfop, cK, L["kind"], L["kfix"], L["negC"], L["last_var"],
@@ -905,7 +950,7 @@ def run(
                metrics, ACC, *seg, mk, float(band), float(settle), float(dt), sat_lo, sat_hi,
                keep_col, int(stride), yenv, uenv, e0 if yext is None else yext)
         if metrics:  # finish this block's figures into the (N,) outputs
-            blk = ACC[:nr].T
+            blk = ACC
             fig = finish_metrics(blk, T, dt, u_limits)
             fig["max_abs_y"] = np.where(blk[A_FINITE] != 0.0, blk[A_MAXABS], np.nan)
             fig["mask_in_band"] = blk[A_MASKOK] != 0.0
