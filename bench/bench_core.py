@@ -48,13 +48,15 @@ def best(fn, repeat: int) -> float:
 
 # ----------------------------------------------------------------------------- 1. one step
 def bench_step(
-    which: str, setpoint: float, floats: bool, n: int = 4000, repeat: int = 7
+    which: str, setpoint: float, floats: bool, saturating: bool, n: int = 4000, repeat: int = 7
 ) -> dict[str, float]:
     d = reeling_machine() if which == "reeling" else bitumen_tank()
     ctrl = d.controller()
     lo, hi = d.u_min, d.u_max
     rng = np.random.default_rng(0)
-    ys_np = d.y0 + rng.normal(0.0, 0.02 * max(abs(setpoint), 1.0), n) + 0.95 * (setpoint - d.y0)
+    # tracking: readings scattered around the setpoint; saturating: far below it (u at u_max)
+    centre = setpoint if saturating is False else d.y0 + 0.2 * (setpoint - d.y0)
+    ys_np = centre + rng.normal(0.0, 0.002 * max(abs(setpoint), 1.0), n)
     ys = ys_np.tolist() if floats else list(ys_np)  # plain floats, or numpy.float64 scalars
     r = float(setpoint) if floats else np.float64(setpoint)
     pid = PID(0.004, 0.003, 0.0, setpoint=r, sample_time=None, output_limits=(lo, hi))
@@ -215,15 +217,16 @@ def main() -> None:
     args = ap.parse_args()
     print(f"start: {load()}")
     if not args.no_step:
-        print("\n| controller | setpoint | inputs | SDPPIDPlus.step | simple-pid PID.__call__ | ratio | "
+        print("\n| controller | readings | inputs | SDPPIDPlus.step | simple-pid PID.__call__ | ratio | "
               "limited |")
         print("|---|---|---|---|---|---|---|")
-        for which, sps in (("reeling", (600.0, 1400.0)), ("bitumen", (150.0, 400.0))):
-            for sp in sps:
+        for which, sp in (("reeling", 600.0), ("bitumen", 150.0)):
+            for sat in (False, True):
                 for floats in (True, False):
-                    s = bench_step(which, sp, floats, repeat=max(args.repeat, 5))
+                    s = bench_step(which, sp, floats, sat, repeat=max(args.repeat, 5))
                     kind = "float" if floats else "np.float64"
-                    print(f"| {which} | {sp:g} | {kind} | {s['sdp_us']:.2f} us | {s['pid_us']:.2f} us | "
+                    case = "saturating" if sat else "tracking"
+                    print(f"| {which} | {case} | {kind} | {s['sdp_us']:.2f} us | {s['pid_us']:.2f} us | "
                           f"{s['ratio']:.2f}x | {s['limited_pct']:.0f} % |", flush=True)
     print("\n| loops x samples | python-control nlsys, 1 loop/call | python-control, all loops in one "
           "nlsys | pidplus kernel (traces) | kernel metrics-only | numpy path | kernel vs 1-loop peer | "

@@ -80,7 +80,8 @@ def main() -> None:
                   progress=False)
     print(f"pidplus Monte Carlo benchmark: reeling machine, {args.draws} draws x {args.samples} samples, "
           f"chunk {args.chunk}, {args.workers} workers")
-    print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}; start: {load()}")
+    print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}")
+    print(f"start: {load()}")
     _warm(0)  # the same warm-up for every side: imports and the numba cache of this process
 
     # the batch kernel on the same loops (all draws' plants in one call, metrics only)
@@ -110,7 +111,8 @@ def main() -> None:
         pids = set(ex.map(_warm, range(4 * args.workers)))
         t_pool = time.perf_counter() - t0
     try:
-        print(f"  process pool start-up (forkserver, {len(pids)} worker(s) warmed): {t_pool:.2f} s", flush=True)
+        print(f"  process pool start-up (forkserver, {len(pids)} worker(s) warmed): {t_pool:.2f} s",
+              flush=True)
         t_proc, rp = _best(lambda: robustness("reeling", scheduler=ex, **common), args.repeat)
         print(f"  processes: {t_proc:.2f} s", flush=True)
         rows.append(("local processes (ProcessPoolExecutor)", args.workers, t_pool, t_proc, rp.to_dict()))
