@@ -8,7 +8,8 @@
    ``input_output_response`` of the same loop as a discrete-time ``nlsys`` written with the same
    folded gain (k = c0 + a_1(chi_(k+1)) c_1, Eq. 30; plain floats), one loop per call, and a second
    python-control peer running all N loops at once (one ``nlsys`` with 7 N states, numpy inside).
-   Ratios are controller-steps per second.  Every side: one warm-up, best of ``--repeat``.
+   Ratios are controller-steps per second.  Every side: one warm-up, then ``--repeat`` interleaved
+   rounds (best of), so all sides see the same machine load.
 3. Peak memory of the metrics-only batch (tracemalloc) against 2 x (loops x NMSS states x 8 B).
 
 Run: ``python bench/bench_core.py`` (``--quick``: 10^3 loops only; ``--repeat 5``).  The machine's
@@ -171,20 +172,28 @@ def bench_batch(N: int, T: int = 1000, repeat: int = 3, all_loops_peer: bool = T
         nonlocal resp
         resp = control.input_output_response(sys1, t, r, X0=np.zeros(7))
 
-    out["pc_one_s"] = best(pc_one, repeat)
+    sides = {"pc_one_s": pc_one}
     if all_loops_peer:
         sysN = reeling_nlsys_all(ctrl, N)
-        out["pc_all_s"] = best(lambda: control.input_output_response(sysN, t, r, X0=np.zeros(7 * N)),
-                               max(1, repeat - 1))
+        sides["pc_all_s"] = lambda: control.input_output_response(sysN, t, r, X0=np.zeros(7 * N))
     res = None
 
     def kernel() -> None:
         nonlocal res
         res = simulate_batch(d.plant, ctrl, r, N)
 
-    out["kernel_s"] = best(kernel, repeat)
-    out["kernel_metrics_s"] = best(lambda: simulate_batch(d.plant, ctrl, r, N, traces=False), repeat)
-    out["numpy_s"] = best(lambda: simulate_batch(d.plant, ctrl, r, N, engine="numpy"), max(1, repeat - 1))
+    sides["kernel_s"] = kernel
+    sides["kernel_metrics_s"] = lambda: simulate_batch(d.plant, ctrl, r, N, traces=False)
+    sides["numpy_s"] = lambda: simulate_batch(d.plant, ctrl, r, N, engine="numpy")
+    for fn in sides.values():  # the same warm-up for every side
+        fn()
+    for k in sides:
+        out[k] = math.inf
+    for _ in range(repeat):  # interleaved rounds: every side sees the same machine load
+        for k, fn in sides.items():
+            t0 = time.perf_counter()
+            fn()
+            out[k] = min(out[k], time.perf_counter() - t0)
     out["y_diff"] = float(np.max(np.abs(res.y[:, 0] - np.asarray(resp.outputs)[0])))
     steps = N * T
     out["rate_pc_one"] = T / out["pc_one_s"]
@@ -232,7 +241,7 @@ def main() -> None:
           "nlsys | pidplus kernel (traces) | kernel metrics-only | numpy path | kernel vs 1-loop peer | "
           "kernel vs all-loops peer | kernel vs numpy path | y diff |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for N in ((1000,) if args.quick else (1000, 10_000)):
+    for N in ((1000,) if args.quick else (100, 1000, 10_000)):
         b = bench_batch(N, repeat=args.repeat)
         print(f"| {N} x {b['T']} | {b['pc_one_s']:.3f} s ({b['rate_pc_one']:.3g} steps/s) | "
               f"{b['pc_all_s']:.2f} s ({b['rate_pc_all']:.3g}) | "

@@ -900,7 +900,7 @@ def run(
     # loops run in blocks of R runs side by side: the state, noise and accumulator arrays of a
     # block are (rows, R), O(1) memory beyond the outputs; the noise of run i is row i of
     # standard_normal((N, T)), drawn block by block
-    R = int(block) if block is not None else min(max(256, (1 << 18) // max(T, 1)), 4096)
+    R = int(block) if block is not None else min(max(256, (1 << 21) // max(T, 1)), 2048)
     R = max(1, min(R, N))
 
     def col(v: NDArray[np.float64], nr: int) -> NDArray[np.float64]:
