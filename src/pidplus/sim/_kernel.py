@@ -819,17 +819,15 @@ def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
 # ---------------------------------------------------------------------------------------------
 # the driver
 # ---------------------------------------------------------------------------------------------
-def _segments(r: NDArray[np.float64], disturbance_start: int | None) -> tuple:
-    """Per-sample segment tables for the in-loop metrics (as sim._simulation.metrics splits r)."""
-    from pidplus.sim._simulation import setpoint_changes
-
+def _segments(r: NDArray[np.float64], disturbance_start: int | None, changes: list[int]) -> tuple:
+    """Per-sample segment tables for the in-loop metrics (as sim._simulation.metrics splits r at
+    the setpoint changes ``changes``)."""
     T = r.size
     seg_c = np.full(T, -1, np.int64)
     seg_start = np.zeros(T, np.bool_)
     os_on = np.zeros(T, np.bool_)
     os_last = np.zeros(T, np.bool_)
     step_k = np.zeros(T)
-    changes = setpoint_changes(r)
     for c, end in zip(changes, changes[1:] + [T], strict=True):
         cut = disturbance_start is not None and c < disturbance_start < end
         end_s = disturbance_start if cut else end
@@ -888,6 +886,7 @@ def run(
     mask: NDArray[np.bool_] | None,
     block: int | None = None,
     yext: NDArray[np.float64] | None = None,
+    changes: list[int] | None = None,
 ) -> dict[str, Any]:
     """Run the kernel over all loops in blocks of runs; the noise of run i is row i of
     ``default_rng(seed).standard_normal((N, T))`` (drawn block by block: the same numbers)."""
@@ -920,7 +919,9 @@ def run(
     yenv = np.empty((Te, keep.size)) if keep.size else e0
     uenv = np.empty((Te, keep.size)) if keep.size else e0
     if metrics:
-        seg = _segments(r, disturbance_start)
+        if changes is None:
+            raise ValueError("metrics=True needs the setpoint changes")
+        seg = _segments(r, disturbance_start, list(changes))
         res: dict[str, Any] = {}
     else:
         seg = (np.full(T, -1, np.int64), *(np.zeros(T, np.bool_) for _ in range(3)), np.zeros(T))

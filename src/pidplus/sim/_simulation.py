@@ -399,7 +399,7 @@ def simulate_batch(
 
         out = run(kp, r, y0, u0, d_out_a, d_in_a, float(noise_std), seed, traced=keep_all,
                   keep=keep, stride=stride, metrics=not keep_all, band=band, settle=settle, dt=dt,
-                  u_limits=lim, disturbance_start=dstart, mask=mask)
+                  u_limits=lim, disturbance_start=dstart, mask=mask, changes=setpoint_changes(r))
         cnt = out["counters"]
         info: dict[str, Any] = {"engine": "kernel", "n_nonfinite": cnt[:, 0], "n_uncontrollable": cnt[:, 1],
                                 "n_limited": cnt[:, 2]}
