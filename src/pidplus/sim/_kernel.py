@@ -22,12 +22,16 @@ it moves onto the public ``Expr.tree``/``walk`` operations when ``pidplus.model.
 
 The control law is the one of :meth:`SDPPIDPlus.step` / :class:`BatchSDPPIDPlus`: the gains at
 chi_(k+1) (histories Y[i] = y_(k+1-i), U[j] = u_(k+1-j) with u_k replaced by u_(k-1)), the NMSS
-state of Eq. (8), u_raw = -k x (Eq. 24), the actuator guard (:func:`_guard`: rate limit, limits,
-integrator back-calculation -- the ONE place where the output contract lives), the hold of the last
-output on non-finite readings and the hold of the last valid gains when the parameters come out
+state of Eq. (8), u_raw = -k x (Eq. 24), the actuator guard (:func:`_guard`: rate limit, then the
+limits -- the ONE place for the output contract of issue 13; the integrator back-calculation
+follows it), the hold of the last output on non-finite readings and the hold of the last valid gains when the parameters come out
 non-finite or controllability is lost.  tests/test_kernel.py checks it against the numpy path.
 
-Memory: the state of a run is a few rows of length ~(lags + states); traces are written only when
+Layout: the loops run in blocks of up to 2 048 runs side by side (state arrays (rows, runs)); the
+programs are interpreted once per sample for the whole block and the per-run law is a loop over
+the block's runs, which are independent, so the CPU overlaps them.
+
+Memory: the state of a block is reused for the next one; traces are written only when
 asked for (all runs, a subsample, or none) and the closed-loop metrics of
 :func:`pidplus.sim._simulation.metrics` can be accumulated inside the loop, so a metrics-only run
 needs O(runs) memory whatever the number of samples.
