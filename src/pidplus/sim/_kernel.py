@@ -24,8 +24,9 @@ The control law is the one of :meth:`SDPPIDPlus.step` / :class:`BatchSDPPIDPlus`
 chi_(k+1) (histories Y[i] = y_(k+1-i), U[j] = u_(k+1-j) with u_k replaced by u_(k-1)), the NMSS
 state of Eq. (8), u_raw = -k x (Eq. 24), the actuator guard (:func:`_guard`: rate limit, then the
 limits -- the ONE place for the output contract of issue 13; the integrator back-calculation
-follows it), the hold of the last output on non-finite readings and the hold of the last valid gains when the parameters come out
-non-finite or controllability is lost.  tests/test_kernel.py checks it against the numpy path.
+follows it), the hold of the last output on non-finite readings and the hold of the last valid
+gains when the parameters come out non-finite or controllability is lost.  tests/test_kernel.py
+checks it against the numpy path.
 
 Layout: the loops run in blocks of up to 2 048 runs side by side (state arrays (rows, runs)); the
 programs are interpreted once per sample for the whole block and the per-run law is a loop over
