@@ -469,7 +469,7 @@ def _comparison_section(c: Any) -> str:
 
 def _robustness_section(rr: Any) -> str:
     fig = _png(rr.figure())
-    s = rr.summary()
+    s = rr.to_dict()
     rows = []
     for key, val in s.items():
         if isinstance(val, dict):

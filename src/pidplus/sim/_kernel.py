@@ -1,0 +1,996 @@
+"""Compiled batch kernel: many SDP-TF plants closed by SDP-PID+ controllers, in one numba loop.
+
+The fast path of :func:`pidplus.simulate_batch` (and of the Monte Carlo studies) when the plant is
+an :class:`~pidplus.model._model.SDPModel` (or a per-run perturbed copy of one, see
+:class:`pidplus.evaluation._montecarlo.PerturbedPlant`) and the controller is an
+:class:`~pidplus.runtime._controller.SDPPIDPlus` with a fixed gain or the affine gain of Eq. (30),
+k = c0 + sum_p theta_p c_p.  Anything else (callable parameters, per-sample Riccati, pole placement,
+the incremental law, manual mode, ``on_nonfinite="raise"``, per-sample controllability checks with
+m >= 2) runs the numpy path: :func:`plan` returns ``(None, reason)``.
+
+Why hand-written (numba): the loop carries a data-dependent recursion per run (the plant output
+feeds the controller, whose output and back-calculated integral state feed the next sample), so it
+cannot be vectorised over time; vectorised over runs (the numpy path) it pays ~70 us of
+interpreter overhead per sample, which dominates below ~10^4 runs.
+
+Parameter expressions are evaluated *inside* the kernel: each expression tree (``Expr._tree``, the
+contract format of ``pidplus.model.expr``) is lowered to a flat postfix program (opcode, integer
+operand and float operand arrays) that :func:`_exec` interprets with a small stack.  This is a
+compiled form of the one interpreter (same node types, same numpy semantics: NaN-propagating
+min/max/clip, IEEE division and powers), not a second parser.  The lowering lives here for now;
+it moves onto the public ``Expr.tree``/``walk`` operations when ``pidplus.model.expr`` has them.
+
+The control law is the one of :meth:`SDPPIDPlus.step` / :class:`BatchSDPPIDPlus`: the gains at
+chi_(k+1) (histories Y[i] = y_(k+1-i), U[j] = u_(k+1-j) with u_k replaced by u_(k-1)), the NMSS
+state of Eq. (8), u_raw = -k x (Eq. 24), the actuator guard (:func:`_guard`: rate limit, then the
+limits -- the ONE place for the output contract of issue 13; the integrator back-calculation
+follows it), the hold of the last output on non-finite readings and the hold of the last valid
+gains when the parameters come out non-finite or controllability is lost.  tests/test_kernel.py
+checks it against the numpy path.
+
+Layout: the loops run in blocks of up to 2 048 runs side by side (state arrays (rows, runs)); the
+programs are interpreted once per sample for the whole block and the per-run law is a loop over
+the block's runs, which are independent, so the CPU overlaps them.
+
+Memory: the state of a block is reused for the next one; traces are written only when
+asked for (all runs, a subsample, or none) and the closed-loop metrics of
+:func:`pidplus.sim._simulation.metrics` can be accumulated inside the loop, so a metrics-only run
+needs O(runs) memory whatever the number of samples.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+try:  # numba is a dependency of the core today; keep the numpy path if it ever becomes optional
+    from numba import njit
+except ImportError:  # pragma: no cover - exercised only without numba
+    njit = None
+
+__all__ = ["KernelPlan", "NACC", "lower", "plan", "replay", "run"]
+
+# ---------------------------------------------------------------------------------------------
+# lowering: expression tree -> postfix program
+# ---------------------------------------------------------------------------------------------
+OP_CONST, OP_PCONST, OP_Y, OP_U, OP_NEG = 0, 1, 2, 3, 4
+OP_ADD, OP_SUB, OP_MUL, OP_DIV, OP_POW = 5, 6, 7, 8, 9
+OP_SQRT, OP_EXP, OP_LOG, OP_ABS, OP_TANH, OP_MIN, OP_MAX, OP_CLIP = 10, 11, 12, 13, 14, 15, 16, 17
+# fused forms of the commonest shapes (same IEEE operations, fewer dispatches): store a result,
+# c * signal, and a binary operation with a constant right (x op c) or left (c op x) operand
+OP_STORE, OP_CMULY, OP_CMULU = 18, 19, 20
+OP_ADDC, OP_SUBC, OP_MULC, OP_DIVC, OP_RSUBC, OP_RDIVC = 21, 22, 23, 24, 25, 26
+# a left-deep chain t1 +- t2 +- .. of terms c, c*signal, signal (the usual affine SDP parameter):
+# OP_LIN (iop = number of terms) followed by one entry per term (the same operations, in order)
+OP_LIN = 27
+T_CONST, T_Y, T_U = 100, 101, 102  # term entries; +3: subtracted
+_BIN = {"+": OP_ADD, "-": OP_SUB, "*": OP_MUL, "/": OP_DIV, "**": OP_POW}
+_RIGHT_C = {"+": OP_ADDC, "-": OP_SUBC, "*": OP_MULC, "/": OP_DIVC}
+_LEFT_C = {"+": OP_ADDC, "-": OP_RSUBC, "*": OP_MULC, "/": OP_RDIVC}  # + and * commute exactly
+_CALL = {"sqrt": OP_SQRT, "exp": OP_EXP, "log": OP_LOG, "abs": OP_ABS, "tanh": OP_TANH,
+         "min": OP_MIN, "max": OP_MAX, "clip": OP_CLIP}
+
+
+class Unsupported(Exception):
+    """Raised while planning when the kernel cannot run a case (the numpy path is used)."""
+
+
+@dataclass
+class Program:
+    """Flat postfix programs of several parameters under construction.
+
+    A parameter is either a constant (shared, or per run: a slot of ``K``), set once per run, or a
+    program ending with ``OP_STORE q`` that writes its value to ``out[q]`` at every sample.
+    """
+
+    code: list[int] = field(default_factory=list)
+    iop: list[int] = field(default_factory=list)
+    fop: list[float] = field(default_factory=list)
+    slots: list[NDArray[np.float64]] = field(default_factory=list)  # per-run constants (N,)
+    ckind: list[int] = field(default_factory=list)  # per parameter: 0 program, 1 constant, 2 slot
+    cval: list[float] = field(default_factory=list)
+    cslot: list[int] = field(default_factory=list)
+
+    def emit(self, op: int, i: int = 0, f: float = 0.0) -> None:
+        self.code.append(op)
+        self.iop.append(int(i))
+        self.fop.append(float(f))
+
+    def slot(self, values: Any) -> int:
+        self.slots.append(np.asarray(values, dtype=float))
+        return len(self.slots) - 1
+
+    def end(self) -> int:
+        """Close the current parameter's program (emits its store); returns its index."""
+        q = len(self.ckind)
+        self.emit(OP_STORE, q)
+        self.ckind.append(0)
+        self.cval.append(0.0)
+        self.cslot.append(0)
+        return q
+
+    def constant(self, value: float | None = None, slot: int | None = None) -> int:
+        """A constant parameter (``value``) or a per-run one (``slot``); returns its index."""
+        q = len(self.ckind)
+        self.ckind.append(1 if slot is None else 2)
+        self.cval.append(0.0 if value is None else float(value))
+        self.cslot.append(0 if slot is None else int(slot))
+        return q
+
+    def arrays(self, N: int) -> tuple:
+        K = np.empty((len(self.slots), N)) if self.slots else np.zeros((1, 1))
+        for i, s in enumerate(self.slots):
+            K[i] = np.broadcast_to(s, (N,))
+        return (np.array(self.code, np.int64), np.array(self.iop, np.int64), np.array(self.fop, np.float64),
+                K, np.array(self.ckind or [0], np.int64), np.array(self.cval or [0.0], np.float64),
+                np.array(self.cslot or [0], np.int64))
+
+
+def _plain_const(node: tuple, lits: dict[int, Any] | None, idx: int) -> float | None:
+    """The value of a literal (or a negated literal) that is not replaced per run, else None."""
+    if lits and idx in lits:
+        return None
+    if node[0] == "num":
+        return float(node[1])
+    if node[0] == "neg" and node[1][0] == "num":
+        return -float(node[1][1])
+    return None
+
+
+def _term(node: tuple, lits: dict[int, Any] | None, counter: list[int]) -> tuple[int, int, float] | None:
+    """A chain term (kind, lag, coefficient): c, -c, signal, c*signal, signal*c; or None."""
+    c = _plain_const(node, lits, counter[0])
+    if c is not None:
+        counter[0] += 1
+        return (T_CONST, 0, c)
+    if node[0] in ("y", "u"):
+        return (T_Y if node[0] == "y" else T_U, int(node[1]), 1.0)  # 1.0 * x == x exactly
+    if node[0] == "bin" and node[1] == "*":
+        L, R = node[2], node[3]
+        if R[0] in ("y", "u"):
+            c = _plain_const(L, lits, counter[0])
+            sig = R
+        elif L[0] in ("y", "u"):
+            c = _plain_const(R, lits, counter[0])
+            sig = L
+        else:
+            return None
+        if c is None:
+            return None
+        counter[0] += 1
+        return (T_Y if sig[0] == "y" else T_U, int(sig[1]), c)
+    return None
+
+
+def _chain(
+    node: tuple, lits: dict[int, Any] | None, counter: list[int]
+) -> list[tuple[int, int, float]] | None:
+    """Terms of a left-deep +/- chain in evaluation order (subtracted terms coded +3), or None."""
+    if node[0] == "bin" and node[1] in ("+", "-"):
+        left = _chain(node[2], lits, counter)
+        if left is None:
+            return None
+        t = _term(node[3], lits, counter)
+        if t is None:
+            return None
+        return [*left, (t[0] + (3 if node[1] == "-" else 0), t[1], t[2])]
+    t = _term(node, lits, counter)
+    return None if t is None else [t]
+
+
+def lower(
+    node: tuple, prog: Program, lits: dict[int, Any] | None = None, counter: list[int] | None = None
+) -> None:
+    """Append the postfix program of an expression tree (``Expr._tree`` format) to ``prog``.
+
+    ``lits`` maps the index of a numeric literal (text order, as the Monte Carlo literal ranges
+    count them, sign excluded) to per-run values (N,) that replace it.  The operations are those
+    of the tree, in its order (fused forms only merge a constant operand into its operation), so
+    the values agree with ``Expr`` to rounding of the math functions.
+    """
+    counter = [0] if counter is None else counter
+    kind = node[0]
+    if kind == "bin" and node[1] in ("+", "-"):
+        start = counter[0]
+        terms = _chain(node, lits, counter)
+        if terms is not None:
+            prog.emit(OP_LIN, len(terms))
+            for code, lag, coef in terms:
+                prog.emit(code, lag, coef)
+            return
+        counter[0] = start
+    if kind == "num":
+        i = counter[0]
+        counter[0] += 1
+        if lits and i in lits:
+            prog.emit(OP_PCONST, prog.slot(lits[i]))
+        else:
+            prog.emit(OP_CONST, 0, float(node[1]))
+    elif kind == "y":
+        prog.emit(OP_Y, int(node[1]))
+    elif kind == "u":
+        prog.emit(OP_U, int(node[1]))
+    elif kind == "neg":
+        c = _plain_const(node, lits, counter[0])
+        if c is not None:  # -literal, folded as Expr folds it
+            counter[0] += 1
+            prog.emit(OP_CONST, 0, c)
+        else:
+            lower(node[1], prog, lits, counter)
+            prog.emit(OP_NEG)
+    elif kind == "bin":
+        op, L, R = node[1], node[2], node[3]
+        if op in _RIGHT_C:
+            lc = _plain_const(L, lits, counter[0])
+            if lc is not None:
+                counter[0] += 1
+                if op == "*" and R[0] in ("y", "u"):
+                    prog.emit(OP_CMULY if R[0] == "y" else OP_CMULU, int(R[1]), lc)
+                else:
+                    lower(R, prog, lits, counter)
+                    prog.emit(_LEFT_C[op], 0, lc)
+                return
+            if L[0] in ("y", "u"):
+                rc = _plain_const(R, lits, counter[0])
+                if rc is not None and op == "*":
+                    counter[0] += 1
+                    prog.emit(OP_CMULY if L[0] == "y" else OP_CMULU, int(L[1]), rc)
+                    return
+            lower(L, prog, lits, counter)
+            rc = _plain_const(R, lits, counter[0])
+            if rc is not None:
+                counter[0] += 1
+                prog.emit(_RIGHT_C[op], 0, rc)
+                return
+            lower(R, prog, lits, counter)
+            prog.emit(_BIN[op])
+            return
+        lower(L, prog, lits, counter)
+        lower(R, prog, lits, counter)
+        prog.emit(_BIN[op])
+    elif kind == "call":
+        args = node[2]
+        for a in args:
+            lower(a, prog, lits, counter)
+        op = _CALL[node[1]]
+        if op in (OP_MIN, OP_MAX):
+            prog.emit(op, len(args))
+        else:
+            prog.emit(op)
+    else:  # pragma: no cover - the tree format is a contract
+        raise Unsupported(f"unknown expression node {node!r}")
+
+
+def _lower_param(prog: Program, p: Any, recipe: dict[str, Any] | None = None) -> int:
+    """One plant/controller parameter: a constant, an expression, or a Monte Carlo recipe
+    (``value``/``lits``/``shift``/``scale`` as in PerturbedPlant: (base + shift) * scale)."""
+    if p.kind == "callable":
+        raise Unsupported(f"parameter {p.name} is a Python callable")
+    rec = recipe or {}
+    shift, scale = rec.get("shift"), rec.get("scale")
+    if rec.get("value") is not None or p.constant:
+        if recipe is None:
+            return prog.constant(value=float(p.value))
+        # the value array exactly as PerturbedPlant builds it
+        v = np.asarray(rec["value"], float) if rec.get("value") is not None else float(p.value)
+        if shift is not None:
+            v = v + shift
+        if scale is not None:
+            v = v * scale
+        return prog.constant(slot=prog.slot(v))
+    lower(p.expr._tree, prog, rec.get("lits") or None)
+    if shift is not None:
+        prog.emit(OP_PCONST, prog.slot(shift))
+        prog.emit(OP_ADD)
+    if scale is not None:
+        prog.emit(OP_PCONST, prog.slot(scale))
+        prog.emit(OP_MUL)
+    return prog.end()
+
+
+# ---------------------------------------------------------------------------------------------
+# the compiled pieces
+# ---------------------------------------------------------------------------------------------
+#: accumulator columns of the in-loop metrics
+A_IAE, A_ISE, A_TV, A_OV, A_SEGMAX, A_ST, A_LAST, A_NINB, A_NSET, A_NINBSET = range(10)
+A_FIRST, A_NSAT, A_FINITE, A_MAXABS, A_MASKOK, A_UPREV = range(10, 16)
+NACC = 16
+
+if njit is not None:
+    _jit = njit(cache=True, error_model="numpy", nogil=True)
+    _jit_inline = njit(cache=True, error_model="numpy", nogil=True, inline="always")
+else:  # pragma: no cover
+    def _jit(f):  # type: ignore[no-redef]
+        return f
+
+    _jit_inline = _jit
+
+
+@_jit_inline
+def _nmin(a, b):  # numpy.minimum: NaN propagates
+    if a <= b:
+        return a
+    if b < a:
+        return b
+    return math.nan
+
+
+@_jit_inline
+def _nmax(a, b):
+    if a >= b:
+        return a
+    if b > a:
+        return b
+    return math.nan
+
+
+@_jit
+def _exec(code, iop, fop, K, r0, Y, U, stack, out):
+    """Interpret the postfix programs ``code`` for R runs at once (columns of the (lag, R)
+    histories Y, U; per-run constants ``K[:, r0 + j]``); each ``OP_STORE q`` writes one parameter
+    to ``out[q]``.  Every operation loops over the runs: the dispatch costs once per sample, and the
+    runs, independent of each other, fill the pipeline (SIMD where the loop allows)."""
+    R = Y.shape[1]
+    sp = 0
+    pc = 0
+    while pc < code.shape[0]:
+        op = code[pc]
+        if op == 27:  # LIN: t1 +- t2 +- .. in order
+            nt = iop[pc]
+            for t in range(pc + 1, pc + 1 + nt):
+                tk = code[t]
+                c = fop[t]
+                lag = iop[t]
+                kind = (tk - 100) % 3
+                H = Y if kind == 1 else U
+                if t == pc + 1:
+                    if kind == 0:
+                        for j in range(R):
+                            stack[sp, j] = c
+                    else:
+                        for j in range(R):
+                            stack[sp, j] = c * H[lag, j]
+                elif kind == 0:
+                    if tk < 103:
+                        for j in range(R):
+                            stack[sp, j] = stack[sp, j] + c
+                    else:
+                        for j in range(R):
+                            stack[sp, j] = stack[sp, j] - c
+                elif tk < 103:
+                    for j in range(R):
+                        stack[sp, j] = stack[sp, j] + c * H[lag, j]
+                else:
+                    for j in range(R):
+                        stack[sp, j] = stack[sp, j] - c * H[lag, j]
+            sp += 1
+            pc += nt
+        elif op == 19 or op == 20:  # c * y[lag], c * u[lag]
+            H = Y if op == 19 else U
+            c = fop[pc]
+            lag = iop[pc]
+            for j in range(R):
+                stack[sp, j] = c * H[lag, j]
+            sp += 1
+        elif op >= 21 and op <= 26:  # an operation with a constant operand
+            c = fop[pc]
+            i = sp - 1
+            if op == 21:
+                for j in range(R):
+                    stack[i, j] = stack[i, j] + c
+            elif op == 22:
+                for j in range(R):
+                    stack[i, j] = stack[i, j] - c
+            elif op == 23:
+                for j in range(R):
+                    stack[i, j] = stack[i, j] * c
+            elif op == 24:
+                for j in range(R):
+                    stack[i, j] = stack[i, j] / c
+            elif op == 25:
+                for j in range(R):
+                    stack[i, j] = c - stack[i, j]
+            else:
+                for j in range(R):
+                    stack[i, j] = c / stack[i, j]
+        elif op == 18:  # STORE
+            q = iop[pc]
+            for j in range(R):
+                out[q, j] = stack[sp - 1, j]
+            sp = 0
+        elif op == 0:
+            c = fop[pc]
+            for j in range(R):
+                stack[sp, j] = c
+            sp += 1
+        elif op == 1:
+            s = iop[pc]
+            for j in range(R):
+                stack[sp, j] = K[s, r0 + j]
+            sp += 1
+        elif op == 2 or op == 3:
+            H = Y if op == 2 else U
+            lag = iop[pc]
+            for j in range(R):
+                stack[sp, j] = H[lag, j]
+            sp += 1
+        elif op == 4:
+            for j in range(R):
+                stack[sp - 1, j] = -stack[sp - 1, j]
+        elif op <= 9:
+            a = sp - 2
+            b = sp - 1
+            if op == 5:
+                for j in range(R):
+                    stack[a, j] = stack[a, j] + stack[b, j]
+            elif op == 6:
+                for j in range(R):
+                    stack[a, j] = stack[a, j] - stack[b, j]
+            elif op == 7:
+                for j in range(R):
+                    stack[a, j] = stack[a, j] * stack[b, j]
+            elif op == 8:
+                for j in range(R):
+                    stack[a, j] = stack[a, j] / stack[b, j]
+            else:
+                for j in range(R):
+                    stack[a, j] = np.power(stack[a, j], stack[b, j])
+            sp -= 1
+        elif op <= 14:
+            i = sp - 1
+            if op == 10:
+                for j in range(R):
+                    stack[i, j] = np.sqrt(stack[i, j])
+            elif op == 11:
+                for j in range(R):
+                    stack[i, j] = np.exp(stack[i, j])
+            elif op == 12:
+                for j in range(R):
+                    stack[i, j] = np.log(stack[i, j])
+            elif op == 13:
+                for j in range(R):
+                    stack[i, j] = abs(stack[i, j])
+            else:
+                for j in range(R):
+                    stack[i, j] = np.tanh(stack[i, j])
+        elif op <= 16:
+            na = iop[pc]
+            base = sp - na
+            for m in range(base + 1, sp):
+                for j in range(R):
+                    if op == 15:
+                        stack[base, j] = _nmin(stack[base, j], stack[m, j])
+                    else:
+                        stack[base, j] = _nmax(stack[base, j], stack[m, j])
+            sp = base + 1
+        else:  # 17: clip(x, lo, hi) = minimum(maximum(x, lo), hi)
+            x = sp - 3
+            for j in range(R):
+                stack[x, j] = _nmin(_nmax(stack[x, j], stack[x + 1, j]), stack[x + 2, j])
+            sp -= 2
+        pc += 1
+
+
+@_jit_inline
+def _guard(u_raw, u_prev, u_min, u_max, du_max):
+    """The actuator guard of SDPPIDPlus.step / BatchSDPPIDPlus.step: rate limit, then limits.
+
+    The one place of the output contract in the kernel (NaN propagates as in the numpy path)."""
+    lo, hi = u_min, u_max
+    if du_max < math.inf:
+        lo = _nmax(u_prev - du_max, lo)
+        hi = _nmin(u_prev + du_max, hi)
+    return _nmin(_nmax(u_raw, lo), hi)
+
+
+@_jit
+def _block(r0, r1, r, dout, din, noise, noise_std,
+           pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
+           ccode, ciop, cfop, cK, kind, kfix, negC, last_var, theta_last, check_m1,
+           n, nb, nx, has_de, u_min, u_max, du_max,
+           PY, PU, CY, CU, CE, X, V, CNT,
+           traced, ytr, utr, ymtr,
+           acc_on, ACC, seg_c, seg_start, os_on, os_last, step_k, mask, band, settle, dt, sat_lo, sat_hi,
+           keep_col, stride, yenv, uenv, yext):
+    """Run the loops r0..r1-1 over all samples, the runs side by side (state arrays (rows, R):
+    PY[i] = y_(k-i), PU[j] = u_(k-j) + d_in of the plant; CY, CU, CE, X, V the controller's
+    histories, NMSS state and parameters; ACC the metric accumulators; noise (T, R)).
+
+    With a non-empty ``yext`` (T, N) the plant is skipped and the controller reads y = yext (replay
+    of recorded measurements, NaN allowed: the test route against BatchSDPPIDPlus)."""
+    T = r.shape[0]
+    R = r1 - r0
+    na = a_lags.shape[0]
+    nbt = b_lags.shape[0]
+    npar = V.shape[0]
+    depth = max(pcode.shape[0], ccode.shape[0]) + 2
+    stack = np.empty((depth, R))
+    pv = np.empty((pckind.shape[0], R))  # plant parameters at this sample
+    vnew = np.empty((max(npar, 1), R))
+    yk = np.empty(R)
+    ym = np.empty(R)
+    ok = np.empty(R, np.bool_)
+    ly = PY.shape[0] - 1
+    lu = PU.shape[0] - 1
+    lcy = CY.shape[0]
+    lcu = CU.shape[0]
+    lce = CE.shape[0]
+    nq = negC.shape[0]
+    dcol = dout.shape[1] > 1
+    icol = din.shape[1] > 1
+    has_noise = noise.shape[0] > 0
+    replay = yext.shape[0] > 0
+    for q in range(pckind.shape[0]):  # constant parameters: once per block
+        for j in range(R):
+            if pckind[q] == 1:
+                pv[q, j] = pcval[q]
+            elif pckind[q] == 2:
+                pv[q, j] = pK[pcslot[q], r0 + j]
+    for k in range(T):
+        # ---- plant: Eq. (3) with the parameters at chi_k
+        if replay:
+            for j in range(R):
+                yk[j] = yext[k, r0 + j]
+        else:
+            _exec(pcode, piop, pfop, pK, r0, PY, PU, stack, pv)
+            for j in range(R):
+                if order == 0:  # SDPModel.output: (sum b_j u) - (sum a_i y) + offset
+                    sa = 0.0
+                    for i in range(na):
+                        t = pv[i, j] * PY[a_lags[i], j]
+                        sa = t if i == 0 else sa + t
+                    acc = 0.0
+                    for m in range(nbt):
+                        t = pv[na + m, j] * PU[b_lags[m], j]
+                        acc = t if m == 0 else acc + t
+                    acc = acc - sa
+                else:  # PerturbedPlant.output: 0 - a_1 y - .. + b u + ..
+                    acc = 0.0
+                    for i in range(na):
+                        acc = acc - pv[i, j] * PY[a_lags[i], j]
+                    for m in range(nbt):
+                        acc = acc + pv[na + m, j] * PU[b_lags[m], j]
+                if has_off:
+                    acc = acc + pv[na + nbt, j]
+                yk[j] = acc
+        # ---- controller, first half: error, e/y histories (SDPPIDPlus.step up to the schedule)
+        for j in range(R):
+            y = yk[j] + dout[k, r0 + j if dcol else 0]
+            m_ = y
+            if has_noise:
+                m_ = y + noise[k, j] * noise_std
+            ym[j] = m_
+            e = r[k] - m_
+            ok[j] = math.isfinite(e)
+            if ok[j]:
+                for i in range(lce - 1, 0, -1):
+                    CE[i, j] = CE[i - 1, j]
+                CE[0, j] = e
+                for i in range(lcy - 1, 1, -1):
+                    CY[i, j] = CY[i - 1, j]
+                CY[1, j] = m_
+        # ---- the parameters at chi_(k+1) (runs with a non-finite reading are discarded below)
+        if kind == 1:
+            _exec(ccode, ciop, cfop, cK, 0, CY, CU, stack, vnew)
+        # ---- controller, second half: gains, x_k, law, guard, back-calculation; the plant input
+        for j in range(R):
+            run = r0 + j
+            if not ok[j]:  # hold the last output, state untouched
+                CNT[run, 0] += 1
+                u = CU[2, j]
+            else:
+                e = CE[0, j]
+                if n >= 2:
+                    de = e - CE[1, j]
+                elif has_de:
+                    de = 0.5 * (e - CE[1, j] + X[2, j])
+                else:
+                    de = 0.0
+                if kind == 1:  # the affine gain; the last valid parameters are held
+                    good = True
+                    for p in range(npar):
+                        if not math.isfinite(vnew[p, j]):
+                            good = False
+                    if good and check_m1:  # m = 1: controllable iff b_last != 0
+                        bl = vnew[last_var, j] if last_var >= 0 else theta_last
+                        good = bl != 0.0
+                    if good:
+                        for p in range(npar):
+                            V[p, j] = vnew[p, j]
+                    else:
+                        CNT[run, 1] += 1
+                # x_k of Eq. (8): [z, e, de, e_(k-2)..e_(k-(n-1)), u_(k-1)..u_(k-(nb-1))]
+                X[0, j] += e
+                X[1, j] = e
+                i0 = 2
+                if has_de:
+                    X[2, j] = de
+                    i0 = 3
+                for i in range(2, n):
+                    X[i0, j] = CE[i, j]
+                    i0 += 1
+                for m in range(2, nb + 1):
+                    X[i0, j] = CU[m, j]
+                    i0 += 1
+                if kind == 0:
+                    s = 0.0
+                    for i in range(nx):
+                        s += kfix[i] * X[i, j]
+                    u_raw = -s
+                    kz = kfix[0]
+                else:
+                    u_raw = 0.0
+                    kz = -negC[0, 0]
+                    for q in range(nq):
+                        s = 0.0
+                        for i in range(nx):
+                            s += negC[q, i] * X[i, j]
+                        if q == 0:
+                            u_raw = s
+                        else:
+                            u_raw += V[q - 1, j] * s
+                            kz += -negC[q, 0] * V[q - 1, j]
+                u = _guard(u_raw, CU[2, j], u_min, u_max, du_max)
+                if u != u_raw:
+                    CNT[run, 2] += 1
+                    if kz != 0.0:  # back-calculation: -k x' = u
+                        X[0, j] += (u_raw - u) / kz
+                for m in range(lcu - 1, 2, -1):
+                    CU[m, j] = CU[m - 1, j]
+                CU[2, j] = u
+                CU[1, j] = u
+            # ---- plant histories (PY[i] = y_(k-i), PU[m] = u_(k-m) + d_in)
+            y = yk[j] + dout[k, run if dcol else 0]
+            for i in range(ly, 1, -1):
+                PY[i, j] = PY[i - 1, j]
+            PY[1, j] = yk[j]
+            for m in range(lu, 1, -1):
+                PU[m, j] = PU[m - 1, j]
+            PU[1, j] = u + din[k, run if icol else 0]
+            if traced:
+                ytr[k, run] = y
+                utr[k, run] = u
+                if has_noise:
+                    ymtr[k, run] = ym[j]
+            kc = keep_col[run]
+            if kc >= 0 and k % stride == 0:
+                yenv[k // stride, kc] = y
+                uenv[k // stride, kc] = u
+            if acc_on:  # the figures of sim._simulation.metrics, one sample at a time
+                rk = r[k]
+                er = rk - y
+                ae = abs(er)
+                if not math.isfinite(y):
+                    ACC[A_FINITE, j] = 0.0
+                else:
+                    ACC[A_MAXABS, j] = max(ACC[A_MAXABS, j], abs(y))
+                ACC[A_IAE, j] += ae
+                ACC[A_ISE, j] += er * er
+                if k > 0:
+                    ACC[A_TV, j] += abs(u - ACC[A_UPREV, j])
+                ACC[A_UPREV, j] = u
+                inb = ae <= band * abs(rk)
+                if seg_start[k]:
+                    ACC[A_SEGMAX, j] = 0.0
+                    ACC[A_LAST, j] = -1.0
+                    ACC[A_FIRST, j] = 0.0
+                if seg_c[k] < 0:
+                    settled = True
+                else:
+                    if ACC[A_FIRST, j] == 0.0 and inb:
+                        ACC[A_FIRST, j] = 1.0
+                    settled = ACC[A_FIRST, j] != 0.0
+                if inb:
+                    ACC[A_NINB, j] += 1.0
+                if settled:
+                    ACC[A_NSET, j] += 1.0
+                    if inb:
+                        ACC[A_NINBSET, j] += 1.0
+                if mask[k] and not inb:
+                    ACC[A_MASKOK, j] = 0.0
+                if os_on[k]:
+                    st = step_k[k]
+                    dev = np.sign(st) * (y - rk)
+                    ACC[A_SEGMAX, j] = _nmax(ACC[A_SEGMAX, j], dev)
+                    if ae > settle * abs(st):
+                        ACC[A_LAST, j] = k - seg_c[k]
+                    if os_last[k]:
+                        ACC[A_OV, j] = _nmax(ACC[A_OV, j], ACC[A_SEGMAX, j] / abs(st) * 100.0)
+                        last = ACC[A_LAST, j]
+                        if last < 0.0:
+                            ts = 0.0
+                        elif last == k - seg_c[k]:
+                            ts = math.nan
+                        else:
+                            ts = (last + 1.0) * dt
+                        ACC[A_ST, j] = _nmax(ACC[A_ST, j], ts)
+                if u <= sat_lo or u >= sat_hi:
+                    ACC[A_NSAT, j] += 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# planning
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class KernelPlan:
+    """Everything the kernel needs, prepared once per batch (arrays of the plant and the law)."""
+
+    N: int
+    plant: tuple
+    ctrl: tuple
+    law: dict[str, Any]
+    init: dict[str, Any]
+    why_not: str = ""
+
+
+def _plant_spec(plant: Any, N: int) -> tuple:
+    """Programs of a_1..a_n, b_delta.., offset of an SDPModel or a PerturbedPlant."""
+    from pidplus.model._model import SDPModel
+
+    spec = getattr(plant, "kernel_recipes", None)
+    if isinstance(plant, SDPModel):
+        model, recipes, order = plant, {}, 0
+        off_zero = plant.offset.constant and plant.offset.value == 0.0
+    elif spec is not None:
+        model, recipes, order = plant.model, spec(), 1
+        off_zero = bool(plant._off_zero)
+        if plant.n_runs != N:
+            raise Unsupported(f"the perturbed plant has {plant.n_runs} runs, the batch {N}")
+    else:
+        raise Unsupported(f"the plant {type(plant).__name__} is not an SDPModel")
+    prog = Program()
+    for p in model.a_params:
+        _lower_param(prog, p, recipes.get(p.name) if order else None)
+    for p in model.b_params:
+        _lower_param(prog, p, recipes.get(p.name) if order else None)
+    has_off = not off_zero
+    if has_off:
+        _lower_param(prog, model.offset, recipes.get("offset") if order else None)
+    a_lags = np.arange(1, model.n + 1, dtype=np.int64)
+    b_lags = np.arange(model.delay, model.delay + len(model.b_params), dtype=np.int64)
+    ly, lu = plant.lags
+    return (*prog.arrays(N), a_lags, b_lags, has_off, order), (int(ly), int(lu))
+
+
+def plan(plant: Any, controller: Any, n_runs: int) -> tuple[KernelPlan | None, str]:
+    """A kernel plan for this plant and controller, or ``(None, why not)``."""
+    try:
+        return _plan(plant, controller, int(n_runs)), ""
+    except Unsupported as exc:
+        return None, str(exc)
+
+
+def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
+    if njit is None:  # pragma: no cover
+        raise Unsupported("numba is not installed")
+    from pidplus.runtime._controller import SDPPIDPlus
+
+    if not isinstance(c, SDPPIDPlus):
+        raise Unsupported(f"the controller {type(c).__name__} is not an SDPPIDPlus")
+    p = c.plan
+    if c.law != "state":
+        raise Unsupported("the incremental law (Eq. 36) runs on the numpy path")
+    if c.on_nonfinite != "hold":
+        raise Unsupported("on_nonfinite='raise' runs on the numpy path")
+    if c.manual_u is not None:
+        raise Unsupported("manual mode runs on the numpy path")
+    if p.kind not in ("fixed", "affine"):
+        raise Unsupported(f"gain kind {p.kind!r} (only fixed and affine gains are compiled)")
+    m = p.nb - int(p.model.delay) + 1
+    if p.kind == "affine" and p.check_each and m != 1:
+        raise Unsupported("per-sample controllability checks with m >= 2 run on the numpy path")
+    pspec, (ly, lu) = _plant_spec(plant, N)
+    cprog = Program()
+    if p.kind == "affine":
+        for _, par in p.varying:
+            if par.expr is None:
+                raise Unsupported(f"controller parameter {par.name} is a Python callable")
+            lower(par.expr._tree, cprog)
+            cprog.end()
+    ccode, ciop, cfop, cK = cprog.arrays(1)[:4]  # no per-run constants in the controller
+    npar = len(p.varying) if p.kind == "affine" else 0
+    if p.kind == "affine":
+        negC = -np.vstack([p.c0, p.C])
+        kfix = np.zeros(p.N)
+        where = np.flatnonzero(p.var_idx == p.n + p.nb - 1)
+        last_var = int(where[0]) if where.size else -1
+    else:
+        negC = np.zeros((1, p.N))
+        kfix = np.asarray(p.k_frozen, float).copy()
+        last_var = -1
+    law = dict(kind=1 if p.kind == "affine" else 0, kfix=kfix, negC=np.ascontiguousarray(negC),
+               last_var=last_var, theta_last=float(p.theta0[-1]),
+               check_m1=bool(p.kind == "affine" and p.check_each),
+               n=int(p.n), nb=int(p.nb), nx=int(p.N), has_de=p.form == "pid+", u_min=float(c.u_min),
+               u_max=float(c.u_max), du_max=math.inf if c.du_max is None else float(c.du_max))
+    # the initial controller state: a fresh reset of a copy (as BatchSDPPIDPlus.reset)
+    import copy
+
+    c0 = copy.copy(c)
+    c0.reset()
+    vals0 = np.asarray(c0._param_values(), float) if npar else np.zeros(0)
+    x0 = np.zeros(p.N)
+    x0[0] = c0._z
+    x0[p.N - p.nb + 1:] = c0._u0
+    init = dict(Y=np.asarray(c0._Y, float), U=np.asarray(c0._U, float), E=np.asarray(c0._eh, float),
+                X=x0, V=vals0, ly=ly, lu=lu)
+    return KernelPlan(N=N, plant=pspec, ctrl=(ccode, ciop, cfop, cK), law=law, init=init)
+
+
+# ---------------------------------------------------------------------------------------------
+# the driver
+# ---------------------------------------------------------------------------------------------
+def _segments(r: NDArray[np.float64], disturbance_start: int | None, changes: list[int]) -> tuple:
+    """Per-sample segment tables for the in-loop metrics (as sim._simulation.metrics splits r at
+    the setpoint changes ``changes``)."""
+    T = r.size
+    seg_c = np.full(T, -1, np.int64)
+    seg_start = np.zeros(T, np.bool_)
+    os_on = np.zeros(T, np.bool_)
+    os_last = np.zeros(T, np.bool_)
+    step_k = np.zeros(T)
+    for c, end in zip(changes, changes[1:] + [T], strict=True):
+        cut = disturbance_start is not None and c < disturbance_start < end
+        end_s = disturbance_start if cut else end
+        seg_c[c:end] = c
+        seg_start[c] = True
+        os_on[c:end_s] = True
+        os_last[end_s - 1] = True
+        step_k[c:end] = r[c] - r[c - 1]
+    return seg_c, seg_start, os_on, os_last, step_k
+
+
+def finish_metrics(
+    ACC: NDArray[np.float64], T: int, dt: float, u_limits: tuple[float, float] | None
+) -> dict[str, Any]:
+    """The dict of :func:`pidplus.sim._simulation.metrics` from the in-loop accumulators (NACC, N)."""
+    finite = ACC[A_FINITE] != 0.0
+    n_set = ACC[A_NSET]
+    with np.errstate(all="ignore"):
+        out: dict[str, Any] = {
+            "iae": ACC[A_IAE] * dt,
+            "ise": ACC[A_ISE] * dt,
+            "tv_u": ACC[A_TV].copy(),
+            "overshoot_pct": ACC[A_OV].copy(),
+            "settling_time": ACC[A_ST].copy(),
+            "inside_band_pct": ACC[A_NINB] / T * 100.0,
+            "inside_band_settled_pct": np.where(n_set > 0, ACC[A_NINBSET] / np.maximum(n_set, 1) * 100.0,
+                                                0.0),
+        }
+        if u_limits is not None:
+            out["saturated_pct"] = ACC[A_NSAT] / T * 100.0
+    for k in out:
+        out[k] = np.where(finite, out[k], np.nan)
+    out["diverged"] = (~finite).astype(float)
+    return out
+
+
+def run(
+    kp: KernelPlan,
+    r: NDArray[np.float64],
+    y0: float,
+    u0: float,
+    d_out: NDArray[np.float64] | None,
+    d_in: NDArray[np.float64] | None,
+    noise_std: float,
+    seed: int | None,
+    *,
+    traced: bool,
+    keep: NDArray[np.int64],
+    stride: int,
+    metrics: bool,
+    band: float,
+    settle: float,
+    dt: float,
+    u_limits: tuple[float, float],
+    disturbance_start: int | None,
+    mask: NDArray[np.bool_] | None,
+    block: int | None = None,
+    yext: NDArray[np.float64] | None = None,
+    changes: list[int] | None = None,
+) -> dict[str, Any]:
+    """Run the kernel over all loops in blocks of runs; the noise of run i is row i of
+    ``default_rng(seed).standard_normal((N, T))`` (drawn block by block: the same numbers)."""
+    N, T = kp.N, r.size
+    (pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order) = kp.plant
+    ccode, ciop, cfop, cK = kp.ctrl
+    L = kp.law
+    ini = kp.init
+    ly, lu = ini["ly"], ini["lu"]
+    # loops run in blocks of R runs side by side: the state, noise and accumulator arrays of a
+    # block are (rows, R), O(1) memory beyond the outputs; the noise of run i is row i of
+    # standard_normal((N, T)), drawn block by block
+    R = int(block) if block is not None else min(max(256, (1 << 21) // max(T, 1)), 2048)
+    R = max(1, min(R, N))
+
+    def col(v: NDArray[np.float64], nr: int) -> NDArray[np.float64]:
+        return np.repeat(np.asarray(v, float).reshape(-1, 1), nr, axis=1)
+
+    CNT = np.zeros((N, 3), np.int32)
+    dout = np.zeros((T, 1)) if d_out is None else np.ascontiguousarray(d_out, float).reshape(T, -1)
+    din = np.zeros((T, 1)) if d_in is None else np.ascontiguousarray(d_in, float).reshape(T, -1)
+    e0 = np.empty((0, 0))
+    ytr = np.empty((T, N)) if traced else e0
+    utr = np.empty((T, N)) if traced else e0
+    noisy = bool(noise_std)
+    ymtr = np.empty((T, N)) if traced and noisy else e0
+    keep_col = np.full(N, -1, np.int64)
+    keep_col[keep] = np.arange(keep.size)
+    Te = (T + stride - 1) // stride
+    yenv = np.empty((Te, keep.size)) if keep.size else e0
+    uenv = np.empty((Te, keep.size)) if keep.size else e0
+    if metrics:
+        if changes is None:
+            raise ValueError("metrics=True needs the setpoint changes")
+        seg = _segments(r, disturbance_start, list(changes))
+        res: dict[str, Any] = {}
+    else:
+        seg = (np.full(T, -1, np.int64), *(np.zeros(T, np.bool_) for _ in range(3)), np.zeros(T))
+    mk = np.zeros(T, np.bool_) if mask is None else np.asarray(mask, np.bool_)
+    lo, hi = u_limits if u_limits is not None else (-math.inf, math.inf)
+    span = max(hi - lo, 1e-300) if math.isfinite(hi - lo) else 1.0
+    sat_lo, sat_hi = lo + 1e-9 * span, hi - 1e-9 * span
+    rng = np.random.default_rng(seed) if noisy else None
+    r = np.ascontiguousarray(r, float)
+    for r0 in range(0, N, R):
+        r1 = min(N, r0 + R)
+        nr = r1 - r0
+        PY, PU = np.full((ly + 1, nr), float(y0)), np.full((lu + 1, nr), float(u0))
+        CY, CU, CE, X, V = (col(ini[key], nr) for key in ("Y", "U", "E", "X", "V"))
+        ACC = np.zeros((NACC if metrics else 0, nr))
+        if metrics:
+            ACC[A_FINITE] = 1.0
+            ACC[A_MASKOK] = 1.0
+        noise = np.ascontiguousarray(rng.standard_normal((nr, T)).T) if rng is not None else e0
+        _block(r0, r1, r, dout, din, noise, float(noise_std),
+               pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
+               ccode, ciop, cfop, cK, L["kind"], L["kfix"], L["negC"], L["last_var"],
+               L["theta_last"], L["check_m1"], L["n"], L["nb"], L["nx"], L["has_de"],
+               L["u_min"], L["u_max"], L["du_max"],
+               PY, PU, CY, CU, CE, X, V, CNT,
+               traced, ytr, utr, ymtr,
+               metrics, ACC, *seg, mk, float(band), float(settle), float(dt), sat_lo, sat_hi,
+               keep_col, int(stride), yenv, uenv, e0 if yext is None else yext)
+        if metrics:  # finish this block's figures into the (N,) outputs
+            blk = ACC
+            fig = finish_metrics(blk, T, dt, u_limits)
+            fig["max_abs_y"] = np.where(blk[A_FINITE] != 0.0, blk[A_MAXABS], np.nan)
+            fig["mask_in_band"] = blk[A_MASKOK] != 0.0
+            for key, val in fig.items():
+                if key not in res:
+                    res[key] = np.empty(N, dtype=val.dtype)
+                res[key][r0:r1] = val
+    out: dict[str, Any] = {"counters": CNT}
+    if traced:
+        out.update(y=ytr, u=utr, ym=ymtr if noisy else ytr)
+    if keep.size:
+        out.update(y_env=yenv, u_env=uenv)
+    if metrics:
+        out["max_abs_y"] = res.pop("max_abs_y")
+        out["mask_in_band"] = res.pop("mask_in_band")
+        out["metrics"] = res
+    return out
+
+
+def replay(controller: Any, r: ArrayLike, y: ArrayLike) -> NDArray[np.float64]:
+    """The kernel's controller alone on recorded measurements ``y`` (T, N) (NaN allowed): u (T, N).
+
+    The same law and guard as in :func:`run`; for checks against :class:`BatchSDPPIDPlus`.
+    """
+    Y = np.ascontiguousarray(y, dtype=float)
+    if Y.ndim != 2:
+        raise ValueError(f"y must have shape (T, N), got {Y.shape}")
+    T, N = Y.shape
+    r = np.broadcast_to(np.asarray(r, float), (T,)).copy()
+    model = controller.model
+    kp, why = plan(model, controller, N)
+    if kp is None:
+        raise ValueError(f"the compiled kernel cannot run this controller: {why}")
+    out = run(kp, r, 0.0, 0.0, None, None, 0.0, None, traced=True, keep=np.zeros(0, np.int64), stride=1,
+              metrics=False, band=0.05, settle=0.02, dt=1.0, u_limits=None, disturbance_start=None, mask=None,
+              yext=Y)
+    return out["u"]
