@@ -13,9 +13,13 @@ from pidplus.control._gains import (
 from pidplus.control._lq import LQResult, lq, lq_gain, riccati_step, weight_matrix
 from pidplus.control._nmss import FORMS, NMSS, nmss, resolve_form, state_names
 from pidplus.control._place import acker, desired_polynomial, place
+from pidplus.control._schedule import K_MAX, KINDS, GainSchedule
 from pidplus.control._specs import LQ, Poles
 
 __all__ = [
+    "K_MAX",
+    "KINDS",
+    "GainSchedule",
     "FORMS",
     "NMSS",
     "controllable",

@@ -1,5 +1,29 @@
 """The runtime layer: the per-sample SDP-PID+ controller (scalar and batch)."""
 
-from pidplus.runtime._controller import BatchSDPPIDPlus, GainPlan, SDPPIDPlus
+from pidplus.runtime._controller import (
+    SIGNAL_MAX,
+    STRUCTURES,
+    BatchSDPPIDPlus,
+    GainPlan,
+    SDPPIDPlus,
+    back_calculate,
+    difference,
+    initial_state,
+    law,
+    limit,
+    state_vector,
+)
 
-__all__ = ["BatchSDPPIDPlus", "GainPlan", "SDPPIDPlus"]
+__all__ = [
+    "SIGNAL_MAX",
+    "STRUCTURES",
+    "BatchSDPPIDPlus",
+    "GainPlan",
+    "SDPPIDPlus",
+    "back_calculate",
+    "difference",
+    "initial_state",
+    "law",
+    "limit",
+    "state_vector",
+]

@@ -3,187 +3,129 @@
 At sample k the controller measures y_k, forms the NMSS state x_k of Eq. (8) from measured
 signals only (no observer: the point of the NMSS), computes the gain from F_(k+1), g_(k+1) -- the
 matrices that carry x_k to x_(k+1), built from the parameters at chi_(k+1), which are known at time
-k (Eqs. 38 and 43 use a_1(chi_(k+1))) -- and applies u_k = -k x_k (Eq. 24).
+k (Eqs. 38 and 43 use a_1(chi_(k+1))) -- and applies u_k = -k x_k (Eq. 24).  The gain comes from a
+:class:`pidplus.control.GainSchedule` (the design layer); this module is the runtime only.
 
 Parameters at chi_(k+1) may reference y_k, y_(k-1).. (measured) and u_(k-1), u_(k-2).. (applied);
 a reference to u_k (``u[k-1]`` in the model's own indexing) is not yet known when u_k is computed:
 the documented fallback uses the most recent applied input u_(k-1) in its place.
 
-Anti-windup and bumpless transfer use one mechanism, *integrator back-calculation*: whenever the
-applied input differs from the law's output (actuator limits, rate limit, manual mode), the integral
-state z_k is recomputed so that the law reproduces the applied input exactly.  The other NMSS states
-are measured signals (including the past *applied* inputs), so after this correction the controller
-state is consistent with what the plant received; the law then leaves saturation as soon as the error
-changes sign, like the velocity (incremental) form of Eq. (36), and a switch from manual to automatic
-starts from the manual output without a bump.
+Anti-windup, bumpless transfer and tracking use one mechanism, *integrator back-calculation*:
+whenever the applied input differs from the law's output (actuator limits, rate limit, manual mode,
+an applied value reported through ``u_applied``), the integral state z_k is recomputed so that the
+law reproduces the applied input exactly.  The other NMSS states are measured signals (including
+the past *applied* inputs), so after this correction the controller state is consistent with what
+the plant received.
+
+The output contract (``docs/conventions.md``, "Output contract"): every returned value is finite
+and inside [u_min, u_max]; in automatic mode with ``du_max`` it is within ``du_max`` of the newest
+input in the history; the internal states are checked before they are committed and can never
+become non-finite.
+
+The per-sample pieces -- the difference state, the state vector, the law, the limits and the
+back-calculation -- are written once (:func:`difference`, :func:`state_vector`, :func:`law`,
+:func:`limit`, :func:`back_calculate`), on Python floats and on numpy arrays alike: the scalar
+controller calls them on floats, the batch controller on arrays of shape (n_runs,).
 """
 
 from __future__ import annotations
 
-import copy
 import math
 import operator
-from collections.abc import Mapping
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from pidplus.control._controllability import controllable
-from pidplus.control._gains import incremental_coefficients, named_gains
-from pidplus.control._lq import lq, lq_gain, riccati_step, weight_matrix
-from pidplus.control._nmss import nmss, resolve_form, state_names
-from pidplus.control._place import place
+from pidplus.control._gains import incremental_coefficients, incremental_u, named_gains
+from pidplus.control._schedule import K_MAX, GainSchedule
 from pidplus.control._specs import LQ, Poles
+from pidplus.errors import DesignError
 from pidplus.model._history import LagBuffer
 
-__all__ = ["SDPPIDPlus", "BatchSDPPIDPlus", "GainPlan"]
+__all__ = [
+    "SDPPIDPlus", "BatchSDPPIDPlus", "GainPlan", "SIGNAL_MAX", "STRUCTURES", "back_calculate",
+    "difference", "initial_state", "law", "limit", "state_vector",
+]
+
+#: A setpoint, reading or applied input with |value| >= SIGNAL_MAX is treated like a non-finite one:
+#: with |k_i| <= k_max and a few thousand states no sum or product of such signals can overflow.
+SIGNAL_MAX = 1e150
+
+#: "unity": the paper's form (Fig. 3): every error state uses e = r - y.  "feedback": CAPTAIN's PIP
+#: feedback form: the setpoint enters through the integral of error only; the proportional,
+#: derivative and compensator states act on -y.
+STRUCTURES = ("unity", "feedback")
+
+#: Compatibility alias: the gain schedule used to live here as ``GainPlan``.
+GainPlan = GainSchedule
+
+_mul = operator.mul
 
 
-class GainPlan:
-    """How the state-feedback gain of one model and design is computed at each sample.
+# -- the law, written once on floats and arrays ---------------------------------------------------
+def difference(s: Any, s1: Any, de1: Any, filtered: bool) -> Any:
+    """The difference state: ``s_k - s_(k-1)`` (Eq. 11) or the filtered ``(s_k - s_(k-1) + de_(k-1)) / 2``
+    of the n = 1 PID+ form (Eq. 20).  ``s`` is the error e (unity structure) or -y (feedback)."""
+    return 0.5 * (s - s1 + de1) if filtered else s - s1
 
-    ``F`` and ``g`` are affine in theta = [a_1..a_n, b_1..b_M]; the plan keeps that decomposition
-    (``F = F0 + sum theta_p F_p``), the varying parameters and, for a frozen-P LQ design with a
-    constant input vector, the gain itself as an affine function of theta:
-    ``k = c0 + sum theta_p c_p`` (the fast path of Eq. 30).
+
+def state_vector(
+    z: Any, s: Any, de: Any, s_lags: Sequence[Any], u_lags: Sequence[Any], has_de: bool
+) -> list[Any]:
+    """x_k of Eq. (8): ``[z, s, de, s_(k-2)..s_(k-(n-1)), u_(k-1)..u_(k-(M-1))]`` (no de for PI+)."""
+    x = [z, s, de] if has_de else [z, s]
+    x += s_lags
+    x += u_lags
+    return x
+
+
+def law(k: Sequence[Any], x: Sequence[Any]) -> Any:
+    """u = -k x (Eq. 24): an explicit dot product (k and x as sequences of floats or of arrays)."""
+    return -sum(map(_mul, k, x))
+
+
+def _clip_float(v: float, lo: float, hi: float) -> float:
+    return lo if v < lo else (hi if v > hi else v)
+
+
+def limit(u: Any, u_prev: Any, u_min: Any, u_max: Any, du_max: float | None, clip: Callable[..., Any]) -> Any:
+    """Rate limit around the newest input ``u_prev`` (if ``du_max``), then the actuator limits.
+
+    The actuator limits come last: they win over the rate limit when the two conflict (limits changed
+    while the last input lies outside them).  ``clip`` is :func:`_clip_float` or :func:`numpy.clip`.
     """
+    if du_max is not None:
+        u = clip(u, u_prev - du_max, u_prev + du_max)
+    return clip(u, u_min, u_max)
 
-    def __init__(self, model: Any, design: LQ | Poles, form: str | None = None) -> None:
-        if not isinstance(design, (LQ, Poles)):
-            raise TypeError(f"design must be pidplus.LQ(...) or pidplus.Poles(...), got {design!r}")
-        self.model, self.design = model, design
-        n, nb = int(model.n), int(model.nb)
-        self.n, self.nb = n, nb
-        self.form = resolve_form(n, form)
-        self.states = state_names(n, nb, self.form)
-        self.N = len(self.states)
-        npar = n + nb
-        base = nmss(np.zeros(n), np.zeros(nb), self.form)
-        self.F0, self.g0 = base.F, base.g
-        self.Fp = np.empty((npar, self.N, self.N))
-        self.gp = np.empty((npar, self.N))
-        for p in range(npar):
-            th = np.zeros(npar)
-            th[p] = 1.0
-            s = nmss(th[:n], th[n:], self.form)
-            self.Fp[p], self.gp[p] = s.F - self.F0, s.g - self.g0
-        # parameters: constant ones folded into theta0, varying ones evaluated each sample
-        self.theta0 = np.zeros(npar)
-        self.varying: list[tuple[int, Any]] = []
-        for name, par in model.params.items():
-            idx = int(name[1:]) - 1 + (n if name[0] == "b" else 0)
-            if par.constant:
-                self.theta0[idx] = par.value
-            else:
-                self.varying.append((idx, par))
-        self.var_idx = np.array([i for i, _ in self.varying], dtype=int)
-        # float-only evaluators for the scalar hot path (user callables are called as they are)
-        self.fast = [par.expr.scalar if par.expr is not None else par for _, par in self.varying]
-        self.b_varies = any(i >= n for i, _ in self.varying)
-        self.g_varies = any(i == n for i, _ in self.varying)  # only b_1 enters g
-        # controllability must be checked per sample only if B varies, or if A varies with m >= 2
-        m = nb - int(model.delay) + 1
-        self.check_each = self.b_varies or (m >= 2 and bool(self.varying))
-        self.affine1: tuple | None = None
-        self.kind = self._build()
 
-    # -- parameters -----------------------------------------------------------------------------
-    def theta(self, values: Any) -> NDArray[np.float64]:
-        th = self.theta0.copy()
-        if self.varying:
-            th[self.var_idx] = values
-        return th
+def back_calculate(z: Any, u_raw: Any, u: Any, kz_inv: Any) -> Any:
+    """Integrator back-calculation: z' = z + (u_raw - u) / k_z, so that -k x' = u exactly
+    (``kz_inv`` = 1 / k_z, or 0 when k_z = 0: no integral state to correct)."""
+    return z + (u_raw - u) * kz_inv
 
-    def ab(self, theta: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        return theta[: self.n], theta[self.n :]
 
-    def matrices(self, theta: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        F = self.F0 + np.tensordot(theta, self.Fp, axes=1)
-        g = self.g0 + theta @ self.gp
-        return F, g
+def _inv(kz: float) -> float:
+    return 1.0 / kz if kz != 0.0 else 0.0
 
-    def _frozen_theta(self, frozen: Mapping[str, float] | None, what: str) -> NDArray[np.float64]:
-        if frozen is None:
-            if self.varying:
-                raise ValueError(
-                    f"{what} needs an operating point for this state-dependent model, e.g. "
-                    f"frozen={{'y': 30.0}} (see SDPModel.frozen)"
-                )
-            return self.theta0.copy()
-        a, b = self.model.frozen(**dict(frozen))
-        return np.concatenate([np.asarray(a, float), np.asarray(b, float)])
 
-    # -- construction ---------------------------------------------------------------------------
-    def _build(self) -> str:
-        d = self.design
-        if isinstance(d, LQ):
-            self.Q = weight_matrix(d.Q, self.states, self.N)
-            self.R = float(d.R)
-            th = self._frozen_theta(d.frozen, "LQ")
-            F, g = self.matrices(th)
-            if not controllable(*self.ab(th), form=self.form):
-                raise ValueError(f"the NMSS is not controllable at the frozen point {dict(d.frozen or {})}")
-            res = lq(F, g, self.Q, self.R)
-            self.P = res.P
-            self.k_frozen = res.K
-            if not d.scheduled or not self.varying:
-                return "fixed"
-            if d.per_sample:
-                return "riccati"
-            if not self.g_varies:  # k = (w'F)/s with w = P g, s = g'Pg + R constant
-                w = self.P @ self.g0
-                s = float(self.g0 @ w + self.R)
-                self.c0 = (w @ (self.F0 + np.tensordot(self.theta0, self.Fp, axes=1))) / s
-                self.C = np.array([(w @ self.Fp[i]) / s for i in self.var_idx])
-                self._c0_list = self.c0.tolist()
-                self._C_list = [row.tolist() for row in self.C]
-                if len(self.varying) == 1 and not self.check_each:
-                    self.affine1 = (self.fast[0], self._c0_list, self._C_list[0])
-                return "affine"
-            return "lq"
-        poles = np.asarray(d.poles, dtype=complex)
-        if poles.size != self.N:
-            raise ValueError(f"need {self.N} poles for the NMSS states {list(self.states)}, got {poles.size}")
-        self.poles = poles
-        if d.frozen is not None or not self.varying:
-            th = self._frozen_theta(d.frozen, "Poles")
-            self.k_frozen = place(*self.ab(th), poles, self.form)
-            return "fixed"
-        self.k_frozen = None
-        return "place"
+def _start_z(k: Sequence[float], s0: float, u0: float, has_de: bool, n: int, nb: int) -> float:
+    """Bumpless start: the integral state for which -k x = u0 at x = [z, s0, 0, s0.., u0..]."""
+    x = state_vector(0.0, s0, 0.0, [s0] * max(n - 2, 0), [u0] * (nb - 1), has_de)
+    return (law(k, x) - u0) * _inv(k[0])
 
-    # -- one sample -----------------------------------------------------------------------------
-    def is_controllable(self, theta: NDArray[np.float64]) -> bool:
-        a, b = self.ab(theta)
-        if not self.check_each:
-            return True
-        m = self.nb - int(self.model.delay) + 1
-        if m == 1:
-            bd = b[-1]
-            return math.isfinite(bd) and bd != 0.0 and bool(np.all(np.isfinite(a)))
-        return controllable(a, b, form=self.form)
 
-    def gain(self, theta: NDArray[np.float64], P: NDArray[np.float64] | None = None) -> Any:
-        """Gain vector for the parameters theta (full vector); returns (k, P_new)."""
-        if self.kind == "fixed":
-            return self.k_frozen, P
-        if self.kind == "affine":
-            return self.c0 + theta[self.var_idx] @ self.C, P
-        F, g = self.matrices(theta)
-        if self.kind == "lq":
-            return lq_gain(self.P, F, g, self.R), P
-        if self.kind == "riccati":
-            P = self.P if P is None else P
-            k = None
-            for _ in range(self.design.max_iter):
-                Pn, k = riccati_step(P, F, g, self.Q, self.R)
-                done = np.max(np.abs(Pn - P)) <= self.design.tol * max(1.0, np.max(np.abs(Pn)))
-                P = Pn
-                if done:
-                    break
-            return lq_gain(P, F, g, self.R), P
-        return place(*self.ab(theta), self.poles, self.form, check=False), P
+def _check_limits(u_min: float, u_max: float, du_max: float | None) -> tuple[float, float, float | None]:
+    u_min, u_max = float(u_min), float(u_max)
+    if math.isnan(u_min) or math.isnan(u_max) or not u_min < u_max:
+        raise ValueError(f"u_min must be below u_max, got {u_min} >= {u_max}")
+    if du_max is not None:
+        du_max = float(du_max)
+        if not (du_max > 0 and math.isfinite(du_max)):
+            raise ValueError(f"du_max must be positive and finite, got {du_max}")
+    return u_min, u_max, du_max
 
 
 class SDPPIDPlus:
@@ -198,29 +140,47 @@ class SDPPIDPlus:
     u_min, u_max : float
         Actuator limits (anti-windup by integrator back-calculation, see the module docstring).
     du_max : float, optional
-        Largest change of u per sample (rate limit).
+        Largest change of u per sample (rate limit), in automatic and in manual mode.
     form : {"pid+", "pi+"}, optional
         NMSS form for n = 1 models (Table 1); default the restored PID+ form.
+    structure : {"unity", "feedback"}
+        Where the setpoint enters (see :data:`STRUCTURES`); the gains are the same.
     on_nonfinite : {"hold", "raise"}
-        A NaN/inf measurement or setpoint never reaches the actuator: ``"hold"`` returns the last
-        output and leaves the controller state untouched (the event is counted in
-        ``n_nonfinite``); ``"raise"`` raises ``ValueError``, also without changing the state.
+        A rejected sample (a NaN/inf or overflowing reading, setpoint or state, or an implausible
+        reading) never reaches the actuator: ``"hold"`` returns the last output (clipped into the
+        current limits) and leaves the controller state untouched (counted in ``n_nonfinite`` or
+        ``n_implausible``); ``"raise"`` raises ``ValueError``, also without changing the state.  In
+        manual mode the manual value is applied whatever the reading, and nothing is raised.
     law : {"state", "incremental"}
         State-feedback law (Eq. 24, default) or the incremental law (Eq. 36; not for the n = 1
-        PID+ form, whose difference state is filtered).
-    u0, y0 : float
+        PID+ form, whose difference state is filtered, and only with ``structure="unity"``).
+    u0, y0 : float, optional
         Operating point at start/reset: past inputs are u0, past outputs y0, and the integral
-        state is initialised so that at zero error the law returns u0 (bumpless start).
+        state is initialised so that at zero error the law returns u0 (bumpless start).  An explicit
+        u0 outside [u_min, u_max] raises ``ValueError``; the default u0 is 0 clipped into the limits.
+        Both must be finite with |value| < :data:`SIGNAL_MAX`.
+    y_range : (float, float), optional
+        Physical range of the measurement: a reading outside it is implausible.
+    dy_max : float, optional
+        Largest plausible change of the reading per sample: a reading further than
+        ``dy_max * j`` from the last accepted one, j samples ago, is implausible (so a real step is
+        accepted after ``|step| / dy_max`` samples, a single glitch is not).
+    k_max : float
+        Largest admissible |k_i| (:data:`pidplus.control.K_MAX`): larger gains are held like lost
+        controllability at a sample and refused with ``DesignError`` at the design/starting point.
 
     Attributes
     ----------
+    schedule : GainSchedule
+        The design (gain schedule) this controller runs.
     k : ndarray
         The gain vector used at the last sample (u = -k x).
     x : ndarray
-        The NMSS state at the last sample.
-    n_uncontrollable, n_nonfinite, n_limited : int
-        Samples at which controllability was lost (last valid gains held), non-finite
-        measurements were rejected, and the input was limited.
+        The NMSS state at the last sample (after any back-calculation).
+    n_uncontrollable, n_nonfinite, n_implausible, n_limited : int
+        Samples at which controllability was lost or a gain was not admissible (last valid gains
+        held), non-finite or overflowing values were rejected, implausible readings were rejected,
+        and the automatic output was limited.
     """
 
     def __init__(
@@ -232,76 +192,141 @@ class SDPPIDPlus:
         u_max: float = math.inf,
         du_max: float | None = None,
         form: str | None = None,
+        structure: str = "unity",
         on_nonfinite: str = "hold",
         law: str = "state",
-        u0: float = 0.0,
+        u0: float | None = None,
         y0: float = 0.0,
+        y_range: tuple[float, float] | None = None,
+        dy_max: float | None = None,
+        k_max: float = K_MAX,
     ) -> None:
-        if not u_min < u_max:
-            raise ValueError(f"u_min must be below u_max, got {u_min} >= {u_max}")
-        if du_max is not None and not du_max > 0:
-            raise ValueError(f"du_max must be positive, got {du_max}")
+        self.u_min, self.u_max, self.du_max = _check_limits(u_min, u_max, du_max)
         if on_nonfinite not in ("hold", "raise"):
-            raise ValueError("on_nonfinite must be 'hold' or 'raise'")
+            raise ValueError(f"on_nonfinite must be 'hold' or 'raise', got {on_nonfinite!r}")
         if law not in ("state", "incremental"):
-            raise ValueError("law must be 'state' (Eq. 24) or 'incremental' (Eq. 36)")
+            raise ValueError(f"law must be 'state' (Eq. 24) or 'incremental' (Eq. 36), got {law!r}")
+        if structure not in STRUCTURES:
+            raise ValueError(f"structure must be one of {list(STRUCTURES)}, got {structure!r}")
+        if law == "incremental" and structure != "unity":
+            raise ValueError("the incremental law (Eq. 36) is written for structure='unity'")
+        if y_range is not None:
+            lo, hi = (float(v) for v in y_range)
+            if not lo < hi:
+                raise ValueError(f"y_range must be (lo, hi) with lo < hi, got {y_range!r}")
+            y_range = (lo, hi)
+        if dy_max is not None and not (float(dy_max) > 0):
+            raise ValueError(f"dy_max must be positive, got {dy_max}")
         self.model, self.design = model, design
-        self.u_min, self.u_max, self.du_max = float(u_min), float(u_max), du_max
         self.dt = float(getattr(model, "dt", 1.0))
-        self.on_nonfinite, self.law = on_nonfinite, law
-        self.plan = GainPlan(model, design, form)
+        self.on_nonfinite, self.law, self.structure = on_nonfinite, law, structure
+        self.y_range, self.dy_max = y_range, None if dy_max is None else float(dy_max)
+        self.schedule = GainSchedule(model, design, form, k_max=k_max)
+        p = self.schedule
         if law == "incremental":
-            incremental_coefficients(np.zeros(self.plan.N), self.plan.states, self.plan.n)  # validates
-        self.states = self.plan.states
-        self.form = self.plan.form
+            incremental_coefficients(np.zeros(p.N), p.states, p.n)  # validates the form
+        self.states, self.form, self.k_max = p.states, p.form, p.k_max
+        self._n, self._nb = p.n, p.nb
         self._has_de = self.form == "pid+"
+        self._filtered = p.n == 1 and self._has_de
         self._state_law = law == "state"
+        self._feedback = structure == "feedback"
+        self._plaus = y_range is not None or dy_max is not None
         ly, lu = model.lags
-        self._ly, self._lu = max(int(ly), 1), max(int(lu), self.plan.nb, 2)
-        self._u0, self._y0 = float(u0), float(y0)
+        self._ly, self._lu = max(int(ly), 1), max(int(lu), p.nb, 2)
+        # the varying gains of the single-parameter affine schedule (issue 11: only those change)
+        self._aff1 = None
+        if p.kind == "affine" and p.interval is not None and not p.check_each:
+            c0, c1 = p.c0.tolist(), p.C[0].tolist()
+            idx = [j for j, c in enumerate(c1) if c != 0.0]
+            self._aff1 = (p.varying[0], p.interval[0], p.interval[1], idx, c0, c1)
+        if u0 is None:
+            u0 = _clip_float(0.0, self.u_min, self.u_max)
+        self._u0, self._y0 = self._check_point(u0, y0)
         self.reset()
 
     # -- state ----------------------------------------------------------------------------------
+    def _check_point(self, u0: Any, y0: Any) -> tuple[float, float]:
+        u0, y0 = float(u0), float(y0)
+        for name, v in (("u0", u0), ("y0", y0)):
+            if not -SIGNAL_MAX < v < SIGNAL_MAX:
+                raise ValueError(f"{name} = {v!r} is not a usable operating point (finite, |{name}| < "
+                                 f"{SIGNAL_MAX:g}); pass the plant's steady state")
+        if not self.u_min <= u0 <= self.u_max:
+            raise ValueError(f"u0 = {u0!r} is outside the actuator limits [{self.u_min}, {self.u_max}]; "
+                             "start from an input the actuator can apply")
+        return u0, y0
+
     def reset(self, u0: float | None = None, y0: float | None = None) -> None:
-        """Forget the past; start at the operating point (u0, y0) with zero error."""
-        if u0 is not None:
-            self._u0 = float(u0)
-        if y0 is not None:
-            self._y0 = float(y0)
-        p = self.plan
+        """Forget the past; start at the operating point (u0, y0) with zero error.
+
+        Raises ``ValueError`` (nothing changed) when u0/y0 are unusable, and ``DesignError`` when a
+        parameter, the gain or the integral state is not finite (or the gain not admissible) there.
+        """
+        u0, y0 = self._check_point(self._u0 if u0 is None else u0, self._y0 if y0 is None else y0)
+        old = self._u0, self._y0
+        self._u0, self._y0 = u0, y0
+        try:
+            self._reset()
+        except ValueError:
+            self._u0, self._y0 = old
+            raise
+
+    def _reset(self) -> None:
+        p = self.schedule
+        st = initial_state(p, self._u0, self._y0, self._feedback, self._ly, self._lu)
         # The histories are kept in the form the parameters read them at chi_(k+1) (Y[i] =
         # y_(k+1-i), U[j] = u_(k+1-j)), so the hot path builds no lists: after a step
         # _Y = [nan, y_k, y_(k-1), ..] and _U = [nan, u_k (stand-in for u_(k+1)), u_k, u_(k-1), ..].
-        self._Y = [math.nan] + [self._y0] * (self._ly + 1)
-        self._U = [math.nan, self._u0] + [self._u0] * (self._lu + 1)
-        self._eh = [0.0] * (p.n + 1)  # _eh[i] = e_(k-i)
+        Y, U, kl, P, z, s0 = st["Y"], st["U"], st["k"], st["P"], st["z"], st["s0"]
+        # commit
+        self._Y, self._U = Y, U
+        self._eh = [s0] * (p.n + 1)  # _eh[i] = s_(k-i)
         self._de = 0.0
+        self._z = z
+        self._k, self._P = kl, P
+        self._kb = list(kl)  # the spare gain list of the single-parameter affine path
+        self._x_list = state_vector(z, s0, 0.0, self._eh[2 : p.n], U[2 : p.nb + 1], self._has_de)
+        self._u_raw = self._u0
+        self._y_ref: float | None = None  # last accepted reading (dy_max)
+        self._dy_n = 1  # samples since then
         self.manual_u: float | None = None
-        self.n_uncontrollable = self.n_nonfinite = self.n_limited = 0
-        self._P = None
-        th = p.theta(self._param_values())
-        if not p.is_controllable(th):
-            raise ValueError("the NMSS is not controllable at the initial operating point")
-        k, self._P = p.gain(th, self._P)
-        self._k_list = np.asarray(k, dtype=float).tolist()
-        # bumpless start: z such that -k x = u0 at zero error (x = [z, 0, 0, .., u0, .., u0])
-        kz = self._k_list[0]
-        rest = sum(self._k_list[p.N - p.nb + 1 :]) * self._u0
-        self._z = -(self._u0 + rest) / kz if kz != 0.0 else 0.0
-        self._x_list = self._state(self._z, 0.0, 0.0)
+        self._bypass = False
+        self.n_uncontrollable = self.n_nonfinite = self.n_implausible = self.n_limited = 0
 
-    def set_manual(self, u: float) -> None:
-        """Switch to manual: ``step`` applies ``u`` and tracks it for a bumpless return."""
-        if not math.isfinite(u):
-            raise ValueError("the manual output must be finite")
-        self.manual_u = min(max(float(u), self.u_min), self.u_max)
+    def set_manual(self, u: float, *, bypass_rate: bool = False) -> None:
+        """Switch to manual: ``step`` applies ``u`` (clipped into the limits) whatever the reading.
+
+        The output moves toward ``u`` at most ``du_max`` per sample unless ``bypass_rate=True``.
+        The integral state tracks the applied value, so the return to automatic is bumpless.
+        """
+        u = float(u)
+        if not -SIGNAL_MAX < u < SIGNAL_MAX:
+            raise ValueError(f"the manual output must be finite, got {u!r}")
+        self.manual_u = _clip_float(u, self.u_min, self.u_max)
+        self._bypass = bool(bypass_rate)
 
     def set_auto(self) -> None:
         """Return to automatic control (bumpless: the integral state already tracks the output)."""
         self.manual_u = None
+        self._bypass = False
+
+    def set_limits(self, u_min: float | None = None, u_max: float | None = None, *,
+                   du_max: float | None | str = "keep") -> None:
+        """Change the actuator limits (and with ``du_max=`` the rate limit; ``None`` removes it).
+
+        The next output is inside the new limits even when that breaks the rate limit (limits win).
+        """
+        lo = self.u_min if u_min is None else u_min
+        hi = self.u_max if u_max is None else u_max
+        du = self.du_max if du_max == "keep" else du_max
+        self.u_min, self.u_max, self.du_max = _check_limits(lo, hi, du)  # type: ignore[arg-type]
+        if self.manual_u is not None:
+            self.manual_u = _clip_float(self.manual_u, self.u_min, self.u_max)
 
     @property
     def auto(self) -> bool:
+        """True in automatic mode."""
         return self.manual_u is None
 
     def named_gains(self) -> dict[str, float]:
@@ -309,120 +334,183 @@ class SDPPIDPlus:
         return named_gains(self.k, self.states)
 
     # -- one sample -----------------------------------------------------------------------------
-    def _param_values(self) -> list[float]:
-        # history at chi_(k+1): Y[i] = y_(k+1-i); U[j] = u_(k+1-j), with u_k (unknown) -> u_(k-1)
-        # at chi_(k+1) u_k is not yet known: U[1] holds u_(k-1) in its place (documented fallback)
+    def _values(self) -> list[Any]:
+        """The varying parameters at chi_(k+1), through the public ``Param`` callables."""
         Y, U = self._Y, self._U
         try:
-            return [f(Y, U) for f in self.plan.fast]
-        except (ArithmeticError, ValueError):  # a domain error: numpy semantics (inf/nan), gains held
-            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-                return [float(par(Y, U)) for _, par in self.plan.varying]
+            return [par(Y, U) for par in self.schedule.varying]
+        except (ArithmeticError, ValueError):  # a user callable failed: gains held this sample
+            return [math.nan] * len(self.schedule.varying)
 
-    def _state(self, z: float, e: float, de: float) -> list[float]:
-        p = self.plan
-        x = [z, e]
-        if p.form == "pid+":
-            x.append(de)
-        x.extend(self._eh[2 : p.n])
-        x.extend(self._U[2 : p.nb + 1])
-        return x
+    def _schedule_gain(self) -> tuple[list[float], Any] | None:
+        """Gains from F_(k+1), g_(k+1) for the general kinds; ``None`` when not usable (held)."""
+        p = self.schedule
+        vals = self._values()
+        if not all(map(math.isfinite, vals)):
+            return None
+        if p.kind == "affine":
+            kv = p.c0.tolist()
+            for v, row in zip(vals, p.C.tolist(), strict=True):
+                kv = [ki + v * ci for ki, ci in zip(kv, row, strict=True)]
+            ok = p.admissible(kv) and (not p.check_each or p.is_controllable(p.theta(vals)))
+            return (kv, self._P) if ok else None
+        th = p.theta(vals)
+        if not p.is_controllable(th):
+            return None
+        try:
+            k, P = p.gain(th, self._P)
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+        kl = np.asarray(k, float).tolist()
+        if not p.admissible(kl):
+            return None
+        return kl, P
 
-    def _schedule(self) -> None:
-        """Gains from F_(k+1), g_(k+1) for the numpy kinds; the last valid gains are held on failure."""
-        p = self.plan
-        th = p.theta(self._param_values())
-        ok = p.is_controllable(th)
-        if ok:
-            try:
-                k, P = p.gain(th, self._P)
-                ok = bool(np.all(np.isfinite(k)))
-            except (ValueError, np.linalg.LinAlgError):
-                ok = False
-        if ok:
-            self._k_list, self._P = np.asarray(k, float).tolist(), P
+    def _track(self, u_applied: Any) -> None:
+        """Tracking (external reset feedback): the actuator applied ``u_applied`` at the last sample."""
+        try:
+            ua = float(u_applied)
+        except (TypeError, ValueError):
+            ua = math.nan
+        if not -SIGNAL_MAX < ua < SIGNAL_MAX:
+            self.n_nonfinite += 1  # ignored: the commanded value is assumed applied
+            return
+        U = self._U
+        if ua != U[2]:
+            z = back_calculate(self._z, U[2], ua, _inv(self._k[0]))  # -k_(k-1) x_(k-1) = u_applied
+            if math.isfinite(z):
+                self._z = z
+                U[1] = U[2] = ua
+            else:
+                self.n_nonfinite += 1
+
+    def _reject(self, r: Any, y: Any, implausible: bool) -> float:
+        """A sample whose reading, setpoint or would-be state is unusable (see ``on_nonfinite``)."""
+        if implausible:
+            self.n_implausible += 1
         else:
-            self.n_uncontrollable += 1
-
-    def step(self, r: float, y: float) -> float:
-        """One control sample: measurement y_k and setpoint r_k in, u_k out."""
-        e = r - y
-        if not math.isfinite(e):  # NaN or inf in r or y
             self.n_nonfinite += 1
+        self._dy_n += 1
+        U = self._U
+        manual = self.manual_u
+        if manual is None:
             if self.on_nonfinite == "raise":
-                raise ValueError(f"non-finite measurement or setpoint (r={r}, y={y}); state unchanged")
-            return self._U[2]
-        p = self.plan
-        n, nb = p.n, p.nb
+                what = "implausible" if implausible else "non-finite or overflowing"
+                raise ValueError(f"{what} measurement or setpoint (r={r}, y={y}); state unchanged")
+            return _clip_float(U[2], self.u_min, self.u_max)
+        # manual wins: apply the manual value; the error states are held, the integral tracks u
+        du = None if self._bypass else self.du_max
+        u = limit(manual, U[2], self.u_min, self.u_max, du, _clip_float)
+        p = self.schedule
+        x = state_vector(self._z, self._eh[0], self._de, self._eh[2 : p.n], U[2 : p.nb + 1], self._has_de)
+        u_raw = law(self._k, x)
+        z = back_calculate(self._z, u_raw, u, _inv(self._k[0]))
+        if math.isfinite(z):
+            self._z = x[0] = z
+            self._x_list, self._u_raw = x, u_raw
+        U[1] = u
+        U.insert(1, u)
+        U.pop()
+        return u
+
+    def step(self, r: float, y: float, u_applied: float | None = None) -> float:
+        """One control sample: setpoint r_k and measurement y_k in, u_k out.
+
+        ``u_applied`` (optional): the value the actuator really applied after the previous sample
+        (a position read-back, or the value an override or a lower actuator limit let through); it
+        replaces the newest input of the history and the integral state is back-calculated to it.
+        The phases below follow the output contract of ``docs/conventions.md``.
+        """
+        # -- measure: setpoint and reading usable (finite, |.| < SIGNAL_MAX, plausible) ----------
+        if u_applied is not None:
+            self._track(u_applied)
+        if not (-SIGNAL_MAX < y < SIGNAL_MAX and -SIGNAL_MAX < r < SIGNAL_MAX):
+            return self._reject(r, y, False)
+        if self._plaus and not self._plausible(y):
+            return self._reject(r, y, True)
+        p = self.schedule
+        n, nb = self._n, self._nb
         eh, U, Y = self._eh, self._U, self._Y  # before the update U[2 + j] = u_(k-1-j)
-        de = e - eh[0] if n >= 2 else 0.5 * (e - eh[0] + self._de)  # Eq. (11) or Eq. (20)
-        eh.insert(0, e)
+        e = r - y
+        s = -y if self._feedback else e
+        de = difference(s, eh[0], self._de, self._filtered)  # Eq. (11) or Eq. (20)
+        y_last, s_last = Y[-1], eh[-1]  # to undo the pushes if the sample is rejected below
+        eh.insert(0, s)
         eh.pop()
         Y.insert(1, y)
         Y.pop()
-        kind = p.kind
-        if p.affine1 is not None:  # the hottest path: one varying parameter, no per-sample check
-            f, c0, c1 = p.affine1
+        # -- schedule: the gain at chi_(k+1) (last valid gain held when not usable) --------------
+        k, P = self._k, self._P
+        aff = self._aff1
+        if aff is not None:  # one varying parameter, affine gain: only the varying gains change
+            par, lo, hi, idx, c0, c1 = aff
             try:
-                v = f(Y, U)
+                v = par(Y, U)
             except (ArithmeticError, ValueError):
-                v = self._param_values()[0]
-            if v - v == 0.0:
-                self._k_list = [a + v * b for a, b in zip(c0, c1, strict=False)]
+                v = math.nan
+            if lo <= v <= hi:  # finite and every |k_i| <= k_max
+                k = self._kb
+                for j in idx:
+                    k[j] = c0[j] + v * c1[j]
             else:
                 self.n_uncontrollable += 1
-        elif kind == "affine":  # the hot path, inlined: k = c0 + sum theta_p c_p at chi_(k+1)
-            try:
-                vals = [f(Y, U) for f in p.fast]
-            except (ArithmeticError, ValueError):
-                vals = self._param_values()
-            kv = p._c0_list
-            for v, row in zip(vals, p._C_list, strict=False):  # equal lengths by construction
-                kv = [ki + v * ci for ki, ci in zip(kv, row, strict=False)]
-            if all(map(math.isfinite, vals)) and (not p.check_each or p.is_controllable(p.theta(vals))):
-                self._k_list = kv
-            else:
+        elif p.kind != "fixed":
+            kn = self._schedule_gain()
+            if kn is None:
                 self.n_uncontrollable += 1
-        elif kind != "fixed":
-            self._schedule()
-        k = self._k_list
-        z = self._z + e
-        # x_k of Eq. (8): [z, e, de, e_(k-2)..e_(k-(n-1)), u_(k-1)..u_(k-(M-1))]
-        x = [z, e, de] if self._has_de else [z, e]
-        if n > 2:
-            x += eh[2:n]
-        if nb > 1:
-            x += U[2 : nb + 1]
+            else:
+                k, P = kn
+        # -- state: x_k of Eq. (8) --------------------------------------------------------------
+        z = self._z + e  # the integral of the error r - y in every structure
+        x = state_vector(z, s, de, eh[2:n], U[2 : nb + 1], self._has_de)
+        # -- law: u = -k x (Eq. 24) or the incremental law (Eq. 36) ------------------------------
         if self._state_law:
-            u_raw = -sum(map(operator.mul, k, x))
+            u_raw = law(k, x)
         else:
-            c = incremental_coefficients(k, p.states, n)
-            kp = [c["k1"], -c["k2"]] + [c[f"k{i}"] for i in range(3, n + 2)]
-            u_raw = U[2] + sum(ci * eh[i] for i, ci in enumerate(kp))
-            u_raw -= sum(c[f"k_u{j}"] * (U[j + 1] - U[j + 2]) for j in range(1, nb))
+            u_raw = incremental_u(incremental_coefficients(k, p.states, n), eh, U[1:], n, nb)
+        # -- limits: manual value or rate limit, then the actuator limits ----------------------
         manual = self.manual_u
-        if manual is not None:
-            u = manual
+        if manual is None:
+            u = limit(u_raw, U[2], self.u_min, self.u_max, self.du_max, _clip_float)
         else:
-            u = u_raw
-            if self.du_max is not None:
-                u = min(max(u, U[2] - self.du_max), U[2] + self.du_max)
-            if u > self.u_max:
-                u = self.u_max
-            elif u < self.u_min:
-                u = self.u_min
+            u = limit(manual, U[2], self.u_min, self.u_max, None if self._bypass else self.du_max,
+                      _clip_float)
+        # -- back-calculation: -k x' = u (anti-windup, bumpless transfer) -----------------------
         if u != u_raw:
-            self.n_limited += manual is None
-            if k[0] != 0.0:  # back-calculation: -k x' = u with x'[0] = z'
-                z += (u_raw - u) / k[0]
-                x[0] = z
+            if manual is None:
+                self.n_limited += 1
+            x[0] = z = back_calculate(z, u_raw, u, _inv(k[0]))
+        # -- commit: only finite states (check before commit), else reject the sample ----------
+        if not -math.inf < z + u_raw < math.inf:
+            eh.pop(0)
+            eh.append(s_last)
+            Y.pop(1)
+            Y.append(y_last)
+            if manual is None:
+                self.n_limited -= u != u_raw
+            return self._reject(r, y, False)
+        if k is not self._k:
+            if k is self._kb:  # swap the gain lists: the old one is the next spare
+                self._kb = self._k
+            self._k = k
+            self._P = P
         self._z, self._de = z, de
         U[1] = u
         U.insert(1, u)
         U.pop()
-        self._x_list = x
+        self._x_list, self._u_raw = x, u_raw
+        if self._plaus:
+            self._y_ref, self._dy_n = y, 1
         return u
 
+    def _plausible(self, y: float) -> bool:
+        rg = self.y_range
+        if rg is not None and not rg[0] <= y <= rg[1]:
+            return False
+        ref = self._y_ref
+        return self.dy_max is None or ref is None or abs(y - ref) <= self.dy_max * self._dy_n
+
+    # -- views ----------------------------------------------------------------------------------
     @property
     def u0(self) -> float:
         """The operating-point input the controller starts from after ``reset()``."""
@@ -446,204 +534,480 @@ class SDPPIDPlus:
     @property
     def k(self) -> NDArray[np.float64]:
         """The gain vector used at the last sample (u = -k x)."""
-        return np.array(self._k_list)
+        return np.array(self._k)
 
     @property
     def x(self) -> NDArray[np.float64]:
         """The NMSS state x_k at the last sample (after any back-calculation)."""
         return np.array(self._x_list)
 
+    @property
+    def components(self) -> dict[str, float]:
+        """The last sample's terms of u = -k x, before the limits: ``I`` (integral), ``P`` (the
+        error/-y state and its lags), ``D`` (difference state), ``compensator`` (past inputs);
+        their sum ``u_raw``, the applied ``u`` and ``back_calculation`` = u - u_raw."""
+        k, x = self._k, list(self._x_list)
+        u = self._U[2]
+        x[0] = x[0] + (u - self._u_raw) * _inv(k[0]) if self._u_raw != u else x[0]  # z before it
+        terms = {"I": 0.0, "P": 0.0, "D": 0.0, "compensator": 0.0}
+        for name, ki, xi in zip(self.states, k, x, strict=True):
+            key = "I" if name == "z" else "D" if name == "de" else "compensator" if name[0] == "u" else "P"
+            terms[key] -= ki * xi
+        terms["u_raw"] = self._u_raw
+        terms["u"] = u
+        terms["back_calculation"] = u - self._u_raw
+        return terms
+
+    def __repr__(self) -> str:
+        mode = "auto" if self.manual_u is None else f"manual {self.manual_u!r}"
+        return (f"SDPPIDPlus(kind={self.schedule.kind!r}, states={list(self.states)}, "
+                f"structure={self.structure!r}, law={self.law!r}, u=[{self.u_min}, {self.u_max}], "
+                f"du_max={self.du_max}, {mode}, u_last={self._U[2]!r})")
+
+    # -- copies and pickling: the design is shared (immutable), the run-time state is copied ------
+    _STATE = ("_Y", "_U", "_eh", "_k", "_kb", "_x_list")
+
+    def __copy__(self) -> SDPPIDPlus:
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        for name in self._STATE:
+            setattr(new, name, list(getattr(self, name)))
+        if self._P is not None:
+            new._P = np.array(self._P)
+        return new
+
+    def __deepcopy__(self, memo: dict) -> SDPPIDPlus:
+        return self.__copy__()
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        for name in ("schedule", "_aff1"):  # rebuilt from model and design (holds the callables)
+            state.pop(name, None)
+        state["_form_arg"] = self.form
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        form = state.pop("_form_arg")
+        self.__dict__.update(state)
+        self.schedule = GainSchedule(self.model, self.design, form, k_max=self.k_max)
+        p = self.schedule
+        self._aff1 = None
+        if p.kind == "affine" and p.interval is not None and not p.check_each:
+            c0, c1 = p.c0.tolist(), p.C[0].tolist()
+            self._aff1 = (p.varying[0], p.interval[0], p.interval[1],
+                          [j for j, c in enumerate(c1) if c != 0.0], c0, c1)
+
+    @property
+    def plan(self) -> GainSchedule:
+        """Deprecated name of :attr:`schedule`."""
+        return self.schedule
+
     def batch(self, n_runs: int) -> BatchSDPPIDPlus:
-        """A vectorised copy running ``n_runs`` independent loops at once (same design)."""
+        """A vectorised controller running ``n_runs`` independent loops at once (same design)."""
         return BatchSDPPIDPlus(self, n_runs)
+
+
+def initial_state(
+    schedule: GainSchedule, u0: float, y0: float, feedback: bool, ly: int, lu: int
+) -> dict[str, Any]:
+    """The controller state at the operating point (u0, y0) with zero error, checked finite.
+
+    One implementation for the scalar and the batch controller: the histories in the layout of
+    the parameters at chi_(k+1), the varying parameter values, the gain (admissible), the integral
+    state of the bumpless start, and the start value s0 of the error states (0, or -y0 for the
+    feedback structure).  Raises ``DesignError`` naming the parameter and the point.
+    """
+    p = schedule
+    Y = [math.nan] + [y0] * (ly + 1)
+    U = [math.nan, u0] + [u0] * (lu + 1)
+    vals = []
+    for par in p.varying:
+        why = ""
+        with np.errstate(all="ignore"):
+            try:
+                v = par(Y, U)
+            except (ArithmeticError, ValueError) as exc:
+                v, why = math.nan, f" ({exc})"
+        if not np.all(np.isfinite(v)):
+            raise DesignError(
+                f"parameter {par.name} = {par.text()} is {v} at the starting point (y0 = {y0!r}, "
+                f"u0 = {u0!r}){why}; start from an operating point where it is finite "
+                "(SDPPIDPlus(..., y0=..., u0=...) or reset(u0=..., y0=...))"
+            )
+        vals.append(float(v))
+    th = p.theta(vals)
+    where = f"the starting point (y0 = {y0!r}, u0 = {u0!r})"
+    if not p.is_controllable(th):
+        raise DesignError(f"the NMSS is not controllable at {where}")
+    k, P = p.gain(th, None)
+    kl = p._check_design_gain(k, where).tolist()
+    s0 = -y0 if feedback else 0.0
+    has_de = p.form == "pid+"
+    z = _start_z(kl, s0, u0, has_de, p.n, p.nb)
+    if not math.isfinite(z):
+        raise DesignError(f"the integral state is not finite at {where} (k[z] = {kl[0]!r})")
+    return {"Y": Y, "U": U, "vals": vals, "k": kl, "P": P, "z": z, "s0": s0}
 
 
 class BatchSDPPIDPlus:
     """``n_runs`` independent SDP-PID+ controllers advanced together (numpy, vectorised over runs).
 
-    The same law as :meth:`SDPPIDPlus.step` (the tests check sample-by-sample agreement); ``r`` and
-    ``y`` are arrays of shape (n_runs,) (``r`` may be a scalar).  Gains of the ``fixed``, ``affine``
-    and ``lq`` kinds are vectorised; per-sample Riccati and pole placement loop over the runs.
+    The same law and the same output contract as :meth:`SDPPIDPlus.step` -- the per-sample pieces
+    are the very functions the scalar controller calls, here on arrays of shape (n_runs,) (the tests
+    check sample-by-sample agreement).  Built from a scalar controller's public configuration
+    (schedule, limits, structure, policies, operating point); it never reads its private state.
 
-    For the ``affine`` kind the gain is never formed: u = -(c0 x + sum_p theta_p C_p x), and
-    holding the last valid gain of a run is holding its last valid parameter values.
+    ``r`` and ``y`` are arrays of shape (n_runs,) (``r`` may be a scalar).  Gains of the ``fixed``,
+    ``affine`` and ``lq`` kinds are vectorised; per-sample Riccati and pole placement loop over the
+    runs.  Manual mode (:meth:`set_manual`) applies to every run; ``u`` may differ per run.
     """
 
     def __init__(self, ctrl: SDPPIDPlus, n_runs: int) -> None:
         if ctrl.law != "state":
             raise ValueError("batch mode runs the state-feedback law (Eq. 24)")
-        self.ctrl, self.plan, self.N = ctrl, ctrl.plan, int(n_runs)
+        n_runs = int(n_runs)
+        if n_runs < 1:
+            raise ValueError(f"n_runs must be at least 1, got {n_runs}")
+        self.schedule, self.model, self.design = ctrl.schedule, ctrl.model, ctrl.design
+        self.N = n_runs
         self.u_min, self.u_max, self.du_max, self.dt = ctrl.u_min, ctrl.u_max, ctrl.du_max, ctrl.dt
-        p = self.plan
-        if p.kind == "affine":
-            self._negC = -np.vstack([p.c0, p.C])  # u_raw = negC[0] x + sum_p theta_p negC[1+p] x
-        self._fast = [par.expr.array if par.expr is not None else par for _, par in p.varying]
-        # the fallback row U[1] (u_k at chi_(k+1)) is kept only if some parameter may read it
-        self._u1 = any(par.expr is None or 1 in par.expr.u_lags for _, par in p.varying)
-        self._reads_y = any(par.expr is None or par.expr.y_lags for _, par in p.varying)
+        self.on_nonfinite, self.structure, self.states = ctrl.on_nonfinite, ctrl.structure, ctrl.states
+        self.y_range, self.dy_max, self.k_max = ctrl.y_range, ctrl.dy_max, ctrl.k_max
+        self._u0, self._y0 = ctrl.u0, ctrl.y0
+        self._setup()
         self.reset()
 
-    def reset(self) -> None:
-        c, p, N = copy.copy(self.ctrl), self.plan, self.N
-        c.reset()  # a fresh scalar controller gives the initial state (the original is untouched)
-        # the scalar controller's layout: Y[i] = y_(k+1-i), U[j] = u_(k+1-j), U[1] = U[2] = u_k
-        self._Y = LagBuffer(c._ly, N, c._y0)
-        self._U = LagBuffer(c._lu, N, c._u0, dup=self._u1, head=2)
-        self._E = LagBuffer(p.n + 1, N, 0.0) if p.n > 2 else None  # E[1 + i] = e_(k-i)
-        # x_k of Eq. (8) is kept in one (Nx, N) array: rows z, e, de are the controller state
-        self._X = np.zeros((p.N, N))
-        self._X[0] = c._z
-        self._X[p.N - p.nb + 1 :] = c._u0
-        self.k = np.tile(np.asarray(c.k, float), (N, 1))
-        self.vals = np.tile(np.asarray(c._param_values(), float).reshape(-1, 1), (1, N))
-        self._vals_prev = self.vals
-        self.P = [c._P] * N
-        self.n_uncontrollable = np.zeros(N, dtype=int)
-        self.n_nonfinite = np.zeros(N, dtype=int)
+    def _setup(self) -> None:
+        p = self.schedule
+        self._has_de = p.form == "pid+"
+        self._filtered = p.n == 1 and self._has_de
+        self._feedback = self.structure == "feedback"
+        self._plaus = self.y_range is not None or self.dy_max is not None
+        ly, lu = self.model.lags
+        self._ly, self._lu = max(int(ly), 1), max(int(lu), p.nb, 2)
+        # the fallback row U[1] (u_k at chi_(k+1)) is kept only if some parameter may read it
+        self._u1 = any(par.u_lags is None or 1 in par.u_lags for par in p.varying)
+        self._reads_y = any(par.y_lags is None or bool(par.y_lags) for par in p.varying)
 
     @property
-    def z(self) -> NDArray[np.float64]:
-        """Integral-of-error states of the runs."""
-        return self._X[0]
+    def plan(self) -> GainSchedule:
+        """Deprecated name of :attr:`schedule`."""
+        return self.schedule
 
-    def _param_values(self) -> NDArray[np.float64]:
+    @property
+    def u0(self) -> float:
+        """The operating-point input after ``reset()``."""
+        return self._u0
+
+    @property
+    def y0(self) -> float:
+        """The operating-point output after ``reset()``."""
+        return self._y0
+
+    def reset(self, u0: float | None = None, y0: float | None = None) -> None:
+        """Every run back to the operating point (u0, y0) with zero error (see :meth:`SDPPIDPlus.reset`)."""
+        u0 = self._u0 if u0 is None else float(u0)
+        y0 = self._y0 if y0 is None else float(y0)
+        for name, v in (("u0", u0), ("y0", y0)):
+            if not -SIGNAL_MAX < v < SIGNAL_MAX:
+                raise ValueError(f"{name} = {v!r} is not a usable operating point")
+        if not self.u_min <= u0 <= self.u_max:
+            raise ValueError(f"u0 = {u0!r} is outside the actuator limits [{self.u_min}, {self.u_max}]")
+        p, N = self.schedule, self.N
+        st = initial_state(p, u0, y0, self._feedback, self._ly, self._lu)
+        self._u0, self._y0 = u0, y0
+        self._Y = LagBuffer(self._ly, N, y0)
+        self._U = LagBuffer(self._lu, N, u0, dup=self._u1, head=2)
+        self._E = LagBuffer(p.n + 1, N, st["s0"]) if p.n > 2 else None  # E[1 + i] = s_(k-i)
+        self.z = np.full(N, st["z"])
+        self.s1 = np.full(N, st["s0"])  # s_(k-1)
+        self.de = np.zeros(N)
+        self._kf = st["k"]  # the fixed kind's gains, floats
+        self.k_rows = np.tile(np.asarray(st["k"], float)[:, None], (1, N))  # (n_states, n_runs)
+        self.vals = np.tile(np.asarray(st["vals"], float).reshape(-1, 1), (1, N))
+        self.P = [st["P"]] * N
+        self.manual_u: NDArray[np.float64] | None = None
+        self._bypass = False
+        self._y_ref = np.full(N, np.nan)
+        self._dy_n = np.ones(N)
+        self.n_uncontrollable = np.zeros(N, dtype=int)
+        self.n_nonfinite = np.zeros(N, dtype=int)
+        self.n_implausible = np.zeros(N, dtype=int)
+        self.n_limited = np.zeros(N, dtype=int)
+
+    @property
+    def k(self) -> NDArray[np.float64]:
+        """Gain vectors of the runs, shape (n_runs, n_states)."""
+        return np.array(self.k_rows.T)
+
+    def set_manual(self, u: Any, *, bypass_rate: bool = False) -> None:
+        """Manual mode for every run (``u`` scalar or (n_runs,)), see :meth:`SDPPIDPlus.set_manual`."""
+        ua = np.broadcast_to(np.asarray(u, dtype=float), (self.N,))
+        if not np.all(np.abs(ua) < SIGNAL_MAX):
+            raise ValueError("the manual output must be finite")
+        self.manual_u = np.clip(ua, self.u_min, self.u_max)
+        self._bypass = bool(bypass_rate)
+
+    def set_auto(self) -> None:
+        """Every run back to automatic (bumpless)."""
+        self.manual_u = None
+        self._bypass = False
+
+    def set_limits(self, u_min: float | None = None, u_max: float | None = None, *,
+                   du_max: float | None | str = "keep") -> None:
+        """Change the limits of every run (see :meth:`SDPPIDPlus.set_limits`)."""
+        lo = self.u_min if u_min is None else u_min
+        hi = self.u_max if u_max is None else u_max
+        du = self.du_max if du_max == "keep" else du_max
+        self.u_min, self.u_max, self.du_max = _check_limits(lo, hi, du)  # type: ignore[arg-type]
+        if self.manual_u is not None:
+            self.manual_u = np.clip(self.manual_u, self.u_min, self.u_max)
+
+    @property
+    def auto(self) -> bool:
+        """True in automatic mode."""
+        return self.manual_u is None
+
+    # -- one sample -----------------------------------------------------------------------------
+    def _rows(self) -> Any:
+        return self._kf if self.schedule.kind == "fixed" else self.k_rows
+
+    def _kz_inv(self, k: Any) -> NDArray[np.float64]:
+        kz = np.broadcast_to(np.asarray(k[0], dtype=float), (self.N,))
+        return np.divide(1.0, kz, out=np.zeros(self.N), where=kz != 0.0)
+
+    def _values(self) -> NDArray[np.float64]:
         Y, U, N = self._Y.view(), self._U.view(), self.N
-        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # non-finite: gains held
-            try:
-                vals = [f(Y, U) for f in self._fast]
-            except (IndexError, TypeError):
-                vals = [par(Y, U) for _, par in self.plan.varying]
-        if len(vals) == 1 and np.shape(vals[0]) == (N,):
-            return np.asarray(vals[0], dtype=float)[None]
-        return np.array([np.broadcast_to(v, (N,)) for v in vals], dtype=float)
+        with np.errstate(all="ignore"):  # non-finite values: gains held
+            vals = []
+            for par in self.schedule.varying:
+                try:
+                    v = par(Y, U)
+                except (ArithmeticError, ValueError):
+                    v = math.nan
+                vals.append(np.broadcast_to(np.asarray(v, dtype=float), (N,)))
+        return np.array(vals, dtype=float).reshape(len(vals), N)
 
     def _controllable(self, th: NDArray[np.float64]) -> NDArray[np.bool_]:
-        p = self.plan
+        p = self.schedule
         if not p.check_each:
-            return np.ones(self.N, dtype=bool)
-        if p.nb - int(p.model.delay) + 1 == 1:
-            return np.isfinite(th).all(axis=0) & (th[-1] != 0.0)
+            return np.isfinite(th).all(axis=0)
         return np.array([p.is_controllable(th[:, i]) for i in range(self.N)])
 
-    def _thetas(self, vals: NDArray[np.float64]) -> NDArray[np.float64]:
-        p = self.plan
+    def _schedule_gain(self, counted: NDArray[np.bool_]) -> Any:
+        """Gains at chi_(k+1) for every run; runs whose new gain is not usable keep their last one."""
+        p = self.schedule
+        if p.kind == "fixed":
+            return self._kf
+        vals = self._values()
         th = np.repeat(p.theta0[:, None], self.N, axis=1)
         th[p.var_idx] = vals
-        return th
-
-    def _u_raw(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
-        """u_raw = -k x for every run (the gains at chi_(k+1), last valid ones held)."""
-        p = self.plan
-        if p.kind == "affine":
-            vals = self._param_values()
-            self._vals_prev = self.vals
-            if p.check_each:
-                ok = np.isfinite(vals).all(axis=0) & self._controllable(self._thetas(vals))
-                if not ok.all():
-                    self.n_uncontrollable += ~ok
-                    vals = np.where(ok, vals, self.vals)  # hold the last valid gains
-            # else non-finite values are caught by the bounds check of u in step (_revalidate)
-            self.vals = vals
-            S = self._negC @ X
-            if vals.shape[0] == 1:
-                np.multiply(vals[0], S[1], out=S[1])
-                return np.add(S[0], S[1], out=S[0])
-            return S[0] + np.einsum("pn,pn->n", vals, S[1:])
-        if p.kind != "fixed":
-            th = self._thetas(self._param_values())
-            ok = self._controllable(th)
-            if p.kind == "lq":
-                F = p.F0[None] + np.einsum("pn,pij->nij", th, p.Fp)
-                g = p.g0[None] + th.T @ p.gp
+        with np.errstate(all="ignore"):
+            if p.kind == "affine":
+                ok = self._controllable(th)
+                knew = p.c0[:, None] + p.C.T @ vals
+            elif p.kind == "lq":
+                ok = self._controllable(th)
+                F = p.Fc[None] + np.einsum("qn,qij->nij", vals, p.Fv)
+                g = p.gc[None] + vals.T @ p.gv
                 w = g @ p.P  # P symmetric: (P g)' = g' P
                 s = np.einsum("ni,ni->n", w, g) + p.R
-                knew = np.einsum("ni,nij->nj", w, F) / s[:, None]
+                knew = (np.einsum("ni,nij->nj", w, F) / s[:, None]).T
             else:
-                knew = self.k.copy()
+                ok = self._controllable(th)
+                knew = self.k_rows.copy()
+                Pn = list(self.P)
                 for i in np.flatnonzero(ok):
                     try:
-                        knew[i], self.P[i] = p.gain(th[:, i], self.P[i])
+                        ki, Pn[i] = p.gain(th[:, i], self.P[i])
+                        knew[:, i] = ki
                     except (ValueError, np.linalg.LinAlgError):
                         ok[i] = False
-            ok &= np.isfinite(knew).all(axis=1)
-            self.k = np.where(ok[:, None], knew, self.k)
-            self.n_uncontrollable += ~ok
-        return -np.einsum("nj,jn->n", self.k, X)
+            ok &= np.all(np.abs(knew) <= p.k_max, axis=0)  # False for NaN
+        if not ok.all():
+            self.n_uncontrollable += ~ok & counted
+            knew = np.where(ok, knew, self.k_rows)
+            vals = np.where(ok, vals, self.vals)
+        if p.kind in ("riccati", "place"):
+            self._P_new = [Pn[i] if ok[i] else self.P[i] for i in range(self.N)]
+        return knew, vals
 
-    def _revalidate(self, X: NDArray[np.float64], u_raw: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Hold the last valid gains of runs whose parameters came out non-finite (affine kind)."""
-        p = self.plan
-        if p.kind != "affine" or p.check_each:
-            return u_raw
-        ok = np.isfinite(self.vals).all(axis=0)
-        if ok.all():
-            return u_raw
-        self.n_uncontrollable += ~ok
-        self.vals = np.where(ok, self.vals, self._vals_prev)
-        S = self._negC @ X
-        return S[0] + np.einsum("pn,pn->n", self.vals, S[1:])
+    def _track(self, u_applied: Any) -> None:
+        ua = np.broadcast_to(np.asarray(u_applied, dtype=float), (self.N,))
+        with np.errstate(all="ignore"):
+            usable = np.abs(ua) < SIGNAL_MAX
+            self.n_nonfinite += ~usable
+            Uv = self._U.view()
+            ch = usable & (ua != Uv[2])
+            if not ch.any():
+                return
+            z = back_calculate(self.z, Uv[2], np.where(usable, ua, Uv[2]), self._kz_inv(self._rows()))
+            ch &= np.isfinite(z)
+        self.n_nonfinite += usable & ~np.isfinite(z)
+        self.z = np.where(ch, z, self.z)
+        Uv[2] = np.where(ch, ua, Uv[2])
+        if self._U.dup:
+            Uv[1] = Uv[2]
 
-    def _kz(self) -> NDArray[np.float64]:
-        """The current integral gains k_z of the runs."""
-        if self.plan.kind == "affine":
-            c = -self._negC[:, 0]
-            return c[0] + c[1:] @ self.vals
-        return self.k[:, 0]
+    def step(self, r: NDArray[np.float64] | float, y: NDArray[np.float64],
+             u_applied: NDArray[np.float64] | float | None = None) -> NDArray[np.float64]:
+        """One sample of every run: setpoints ``r`` (scalar or (n_runs,)), measurements ``y``.
 
-    def step(self, r: NDArray[np.float64] | float, y: NDArray[np.float64]) -> NDArray[np.float64]:
-        """One sample of every run: setpoints ``r`` (scalar or (n_runs,)), measurements ``y``."""
-        p = self.plan
-        y = np.asarray(y, dtype=float)
-        bad = None
-        rs = r if type(r) is float else float(np.add.reduce(r, axis=None))
-        if not math.isfinite(float(np.add.reduce(y, axis=None)) + rs):
-            bad = ~(np.isfinite(y) & np.isfinite(r))
-            if self.ctrl.on_nonfinite == "raise":
-                raise ValueError("non-finite measurement or setpoint in batch step")
-            self.n_nonfinite += bad
-            y, r = np.where(bad, 0.0, y), np.where(bad, 0.0, r)  # these runs are restored below
-            bufs = [b for b in (self._Y, self._U, self._E) if b is not None]
-            saved = [(b, b.view()[:, bad].copy()) for b in bufs]
-            saved_x = (self._X[:, bad].copy(), self.vals[:, bad].copy(), self.k[bad].copy())
-        X = self._X
-        e = r - y
-        if p.n >= 2:  # Eq. (11): de = e_k - e_(k-1)
-            np.subtract(e, X[1], out=X[2])
-        elif p.form == "pid+":  # Eq. (20): de = (e_k - e_(k-1) + de_(k-1)) / 2
-            X[2] += e
-            X[2] -= X[1]
-            X[2] *= 0.5
-        X[1] = e
-        X[0] += e
-        if self._reads_y:
-            self._Y.push(y)
-        if p.n > 2:
-            self._E.push(e)
-            i0 = 3
-            X[i0 : i0 + p.n - 2] = self._E.view()[3 : p.n + 1]
+        ``u_applied`` (scalar or (n_runs,)): the values the actuators applied after the previous
+        sample (tracking, see :meth:`SDPPIDPlus.step`).  The phases and guards are those of
+        :meth:`SDPPIDPlus.step`, per run.
+        """
+        p, N = self.schedule, self.N
+        n, nb = p.n, p.nb
+        # -- measure ------------------------------------------------------------------------------
+        if u_applied is not None:
+            self._track(u_applied)
+        y = np.broadcast_to(np.asarray(y, dtype=float), (N,))
+        r = np.broadcast_to(np.asarray(r, dtype=float), (N,))
+        with np.errstate(invalid="ignore"):
+            good = (np.abs(y) < SIGNAL_MAX) & (np.abs(r) < SIGNAL_MAX)
+        measured = good
+        if self._plaus:
+            pl = self._plausible(y)
+            self.n_implausible += good & ~pl
+            measured = good & pl
+        self.n_nonfinite += ~good
+        manual = self.manual_u
+        if self.on_nonfinite == "raise" and manual is None and not measured.all():
+            raise ValueError("non-finite, overflowing or implausible measurement or setpoint in "
+                             "batch step; state unchanged")
+        y, r = np.where(measured, y, 0.0), np.where(measured, r, 0.0)  # rejected runs restored below
+        bufs = [b for b in (self._Y if self._reads_y else None, self._E) if b is not None]
         Uv = self._U.view()
-        if p.nb > 1:
-            X[p.N - p.nb + 1 :] = Uv[2 : p.nb + 1]
-        u_raw = self._u_raw(X)
-        lo, hi = self.u_min, self.u_max
-        if self.du_max is not None:
-            lo = np.maximum(Uv[2] - self.du_max, lo)
-            hi = np.minimum(Uv[2] + self.du_max, hi)
-        mn, mx = float(np.minimum.reduce(u_raw)), float(np.maximum.reduce(u_raw))
-        if self.du_max is not None or not (math.isfinite(mn + mx) and lo <= mn and mx <= hi):
-            u_raw = self._revalidate(X, u_raw)
-            u = np.minimum(np.maximum(u_raw, lo), hi)
-            lim = u != u_raw
-            if lim.any():  # back-calculation of the integral state: -k x' = u
-                kz = np.broadcast_to(self._kz(), u.shape)
-                ok = lim & (kz != 0.0)
-                X[0] = np.where(ok, X[0] + (u_raw - u) / np.where(ok, kz, 1.0), X[0])
+        oldest = [b.view()[-1].copy() for b in bufs]  # to undo the pushes of rejected runs
+        u_oldest = Uv[-1].copy()
+        k_old, vals_old = self._rows(), self.vals
+        u_prev = Uv[2].copy()
+        u_lags = list(Uv[2 : nb + 1])
+        e = r - y
+        s = -y if self._feedback else e
+        de = difference(s, self.s1, self.de, self._filtered)
+        for b in bufs:
+            b.push(s if b is self._E else y)
+        # -- schedule -----------------------------------------------------------------------------
+        if p.kind == "fixed":
+            k, vals = self._kf, self.vals
         else:
-            u = u_raw
+            k, vals = self._schedule_gain(measured)
+        # -- state --------------------------------------------------------------------------------
+        z = self.z + e
+        s_lags = list(self._E.view()[3 : n + 1]) if self._E is not None else []
+        x = state_vector(z, s, de, s_lags, u_lags, self._has_de)
+        with np.errstate(all="ignore"):
+            # -- law ------------------------------------------------------------------------------
+            u_raw = law(k, x)
+            # -- limits ---------------------------------------------------------------------------
+            if manual is None:
+                u = limit(u_raw, u_prev, self.u_min, self.u_max, self.du_max, np.clip)
+            else:
+                u = limit(manual, u_prev, self.u_min, self.u_max, None if self._bypass else self.du_max,
+                          np.clip)
+            # -- back-calculation ---------------------------------------------------------------
+            lim = u != u_raw
+            if lim.any():
+                z = np.where(lim, back_calculate(z, u_raw, u, self._kz_inv(k)), z)
+            # -- commit: only finite states (check before commit) ---------------------------------
+            fin = np.isfinite(z + u_raw)
+        over = measured & ~fin
+        good = measured & fin
+        if manual is None:
+            self.n_limited += lim & good
+        if over.any():
+            self.n_nonfinite += over
+            if self.on_nonfinite == "raise" and manual is None:
+                for b, last in zip(bufs, oldest, strict=True):
+                    self._unpush(b, last, np.ones(N, dtype=bool))
+                raise ValueError("a state would become non-finite in batch step; state unchanged")
         self._U.push(u)
-        if bad is not None and bad.any():  # non-finite samples: hold the last output, keep the state
-            for buf, cols in saved:
-                buf.view()[:, bad] = cols
-            X[:, bad], self.vals[:, bad], self.k[bad] = saved_x
-            u = np.where(bad, self._U.view()[2], u)
+        P_new = getattr(self, "_P_new", None)
+        if good.all():
+            if p.kind != "fixed":
+                self.k_rows, self.vals = k, vals
+                if p.kind in ("riccati", "place"):
+                    self.P = P_new
+            self.z, self.s1, self.de = z, s, de
+            if self._plaus:
+                self._y_ref, self._dy_n = np.array(y), np.ones(N)
+            return u
+        # -- rejected runs: hold (auto) or apply the manual value on the held error states --------
+        bad = ~good
+        for b, last in zip(bufs, oldest, strict=True):
+            self._unpush(b, last, bad)
+        if p.kind != "fixed":
+            self.k_rows = np.where(good, k, k_old)
+            self.vals = np.where(good, vals, vals_old)
+            if p.kind in ("riccati", "place"):
+                self.P = [P_new[i] if good[i] else self.P[i] for i in range(N)]
+        if manual is None:
+            self._unpush(self._U, u_oldest, bad)  # held runs do not advance
+            u = np.where(bad, np.clip(u_prev, self.u_min, self.u_max), u)
+            zb = self.z
+        else:
+            s_held = list(self._E.view()[3 : n + 1]) if self._E is not None else []
+            xh = state_vector(self.z, self.s1, self.de, s_held, u_lags, self._has_de)
+            with np.errstate(all="ignore"):
+                zb = back_calculate(self.z, law(k_old, xh), u, self._kz_inv(k_old))
+            zb = np.where(np.isfinite(zb), zb, self.z)
+        self.z = np.where(good, z, zb)
+        self.s1 = np.where(good, s, self.s1)
+        self.de = np.where(good, de, self.de)
+        if self._plaus:
+            self._y_ref = np.where(good, y, self._y_ref)
+            self._dy_n = np.where(good, 1.0, self._dy_n + 1.0)
         return u
+
+    @staticmethod
+    def _unpush(buf: LagBuffer, oldest: NDArray[np.float64], cols: NDArray[np.bool_]) -> None:
+        """Undo the last push for the runs ``cols``: the view shifts back by one row (``oldest`` is
+        the row that push dropped)."""
+        v = buf.view()
+        h = buf.head
+        v[h:-1, cols] = v[h + 1 :, cols]
+        v[-1, cols] = oldest[cols]
+        if buf.dup:
+            v[1, cols] = v[2, cols]
+
+    def _plausible(self, y: NDArray[np.float64]) -> NDArray[np.bool_]:
+        ok = np.ones(self.N, dtype=bool)
+        with np.errstate(invalid="ignore"):
+            if self.y_range is not None:
+                ok &= (y >= self.y_range[0]) & (y <= self.y_range[1])
+            if self.dy_max is not None:
+                ref = self._y_ref
+                ok &= np.isnan(ref) | (np.abs(y - ref) <= self.dy_max * self._dy_n)
+        return ok
+
+    # -- copies and pickling ---------------------------------------------------------------------
+    def __copy__(self) -> BatchSDPPIDPlus:
+        import copy as _copy
+
+        new = object.__new__(type(self))
+        for key, v in self.__dict__.items():
+            if key in ("schedule", "model", "design"):
+                new.__dict__[key] = v
+            else:
+                new.__dict__[key] = _copy.deepcopy(v)
+        return new
+
+    def __deepcopy__(self, memo: dict) -> BatchSDPPIDPlus:
+        return self.__copy__()
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state.pop("schedule")
+        state["_form_arg"] = self.states and ("pi+" if "de" not in self.states else "pid+")
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        form = state.pop("_form_arg")
+        self.__dict__.update(state)
+        self.schedule = GainSchedule(self.model, self.design, form, k_max=self.k_max)
+
+    def __repr__(self) -> str:
+        return (f"BatchSDPPIDPlus(n_runs={self.N}, kind={self.schedule.kind!r}, "
+                f"structure={self.structure!r}, u=[{self.u_min}, {self.u_max}], du_max={self.du_max})")

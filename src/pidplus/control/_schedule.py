@@ -1,0 +1,281 @@
+"""The gain schedule of an SDP-PID+ design: which gain the controller uses at each sample.
+
+Design (this module, the control layer) is kept apart from the runtime (``pidplus.runtime``): a
+:class:`GainSchedule` is built once from a model and a design specification and answers one
+question per sample, ``gain(theta, P) -> (k, P)``, for the parameters theta = [a_1..a_n,
+b_1..b_M] at chi_(k+1) (Eqs. 30, 38, 43).  The controllers (scalar and batch) only evaluate the
+model's parameters, ask the schedule for the gain and run the law.
+
+``F`` and ``g`` are affine in theta (Eqs. 9-13).  The schedule keeps that decomposition only for
+the *varying* parameters, ``F = F_c + sum_(p varying) theta_p F_p`` with the constant ones folded
+into ``F_c``: memory is O((1 + n_varying) N^2), not O((n + M) N^2) (a delay of 1000 samples used to
+allocate 8 GB here).  For a frozen-P LQ design with a constant input vector the gain itself is
+affine in theta, ``k = c0 + sum_p theta_p c_p`` (the fast path of Eq. 30).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pidplus.control._controllability import DEFAULT_TOL, controllable
+from pidplus.control._lq import lq, lq_gain, riccati_step, weight_matrix
+from pidplus.control._nmss import nmss, resolve_form, state_names
+from pidplus.control._place import place
+from pidplus.control._specs import LQ, Poles
+from pidplus.errors import DesignError
+
+__all__ = ["GainSchedule", "KINDS", "K_MAX"]
+
+#: the kinds of schedule: a fixed gain; a gain affine in the varying parameters (frozen-P LQ, Eq. 30,
+#: g constant); Eq. (30) with g varying; the per-sample Riccati recursion (Eq. 28); per-sample pole
+#: placement (Eqs. 32-35).
+KINDS = ("fixed", "affine", "lq", "riccati", "place")
+
+#: Default bound on |k_i|: a larger gain is treated like lost controllability (held, counted) at a
+#: sample and refused with DesignError at design time.  Gains that large come from a numerator that
+#: vanishes relative to the rest of the model (b = 1e-300 gives k ~ 1e299); no actuator can follow them.
+K_MAX = 1e12
+
+
+class GainSchedule:
+    """How the state-feedback gain of one model and design is computed at each sample.
+
+    Parameters
+    ----------
+    model : SDPModel
+        The design model (Eq. 4); its parameters are read only through the public ``Param`` objects.
+    design : LQ or Poles
+        The design specification.
+    form : {"pid+", "pi+"}, optional
+        NMSS form for n = 1 (Table 1).
+    k_max : float
+        Largest admissible |k_i| (see :data:`K_MAX`).
+    tol : float
+        Relative tolerance of the controllability test (also: |b| at a sample below ``tol`` times
+        |b| at the design point counts as a vanished numerator).
+
+    Attributes
+    ----------
+    kind : str
+        One of :data:`KINDS`.
+    states : tuple of str
+        NMSS state names (Eq. 8).
+    varying : tuple of Param
+        The signal-dependent parameters, in the order of ``var_idx`` (their positions in theta).
+    theta0 : ndarray
+        theta with the constant parameters filled in (zeros at the varying positions).
+    k_design : ndarray or None
+        The gain at the design point (``None`` for per-sample pole placement without a frozen point).
+    P, Q, R : ndarray, ndarray, float
+        LQ designs only: the frozen Riccati solution (Eq. 29) and the weights.
+    c0, C : ndarray
+        ``affine`` kind only: ``k = c0 + values @ C``.
+    """
+
+    def __init__(
+        self, model: Any, design: LQ | Poles, form: str | None = None, *, k_max: float = K_MAX,
+        tol: float = DEFAULT_TOL,
+    ) -> None:
+        if not isinstance(design, (LQ, Poles)):
+            raise TypeError(f"design must be pidplus.LQ(...) or pidplus.Poles(...), got {design!r}")
+        if not (k_max > 0):
+            raise ValueError(f"k_max must be positive, got {k_max}")
+        self.model, self.design, self.k_max, self.tol = model, design, float(k_max), float(tol)
+        n, nb = int(model.n), int(model.nb)
+        self.n, self.nb = n, nb
+        self.form = resolve_form(n, form)
+        self.states = state_names(n, nb, self.form)
+        self.N = len(self.states)
+        npar = n + nb
+        self.theta0 = np.zeros(npar)
+        varying: list[tuple[int, Any]] = []
+        for name, par in model.params.items():
+            if name == "offset":
+                continue
+            idx = int(name[1:]) - 1 + (n if name[0] == "b" else 0)
+            if par.constant:
+                self.theta0[idx] = par.value
+            else:
+                varying.append((idx, par))
+        self.varying = tuple(par for _, par in varying)
+        self.var_idx = np.array([i for i, _ in varying], dtype=int)
+        self.names = tuple(par.name for par in self.varying)
+        base = nmss(self.theta0[:n], self.theta0[n:], self.form)
+        self.Fc, self.gc = base.F, base.g  # F, g with the constant parameters folded in
+        zero = nmss(np.zeros(n), np.zeros(nb), self.form)
+        self.Fv = np.empty((len(varying), self.N, self.N))  # only the varying parameters: O(N^2) each
+        self.gv = np.empty((len(varying), self.N))
+        for q, (idx, _) in enumerate(varying):
+            th = np.zeros(npar)
+            th[idx] = 1.0
+            s = nmss(th[:n], th[n:], self.form)
+            self.Fv[q], self.gv[q] = s.F - zero.F, s.g - zero.g
+        self.b_varies = any(i >= n for i, _ in varying)
+        self.g_varies = any(i == n for i, _ in varying)  # only b_1 enters g
+        # controllability can change from sample to sample only if B varies, or A with m >= 2
+        m = nb - int(model.delay) + 1
+        self.check_each = self.b_varies or (m >= 2 and bool(varying))
+        self.b_ref: float | None = None
+        self.k_design: NDArray[np.float64] | None = None
+        self.interval: tuple[float, float] | None = None
+        self.kind = self._build()
+
+    # -- parameters -----------------------------------------------------------------------------
+    def theta(self, values: Any) -> NDArray[np.float64]:
+        """The full theta from the values of the varying parameters (in ``varying`` order)."""
+        th = self.theta0.copy()
+        if self.varying:
+            th[self.var_idx] = values
+        return th
+
+    def ab(self, theta: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Split theta into a = [a_1..a_n] and b = [b_1..b_M]."""
+        return theta[: self.n], theta[self.n :]
+
+    def matrices(self, theta: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """F(theta), g(theta) of Eq. (7)."""
+        v = theta[self.var_idx]
+        if not v.size:
+            return self.Fc, self.gc
+        return self.Fc + np.tensordot(v, self.Fv, axes=1), self.gc + v @ self.gv
+
+    def _frozen_theta(self, frozen: Mapping[str, float] | None, what: str) -> NDArray[np.float64]:
+        if frozen is None:
+            if self.varying:
+                raise DesignError(
+                    f"{what} needs an operating point for this state-dependent model, e.g. "
+                    f"frozen={{'y': 30.0}} (see SDPModel.frozen)"
+                )
+            return self.theta0.copy()
+        a, b = self.model.frozen(**dict(frozen))
+        return np.concatenate([np.asarray(a, float), np.asarray(b, float)])
+
+    def _check_design_gain(self, k: NDArray[np.float64], where: str) -> NDArray[np.float64]:
+        k = np.asarray(k, dtype=float)
+        if not np.all(np.isfinite(k)):
+            raise DesignError(f"the design gain at {where} is not finite: k = {k.tolist()}")
+        big = np.flatnonzero(np.abs(k) > self.k_max)
+        if big.size:
+            i = int(big[0])
+            raise DesignError(
+                f"gain k[{self.states[i]}] = {k[i]:.3g} at {where} exceeds k_max = {self.k_max:g}: the "
+                "numerator b is (relatively) vanishing, treated like lost controllability; check b "
+                "or raise k_max"
+            )
+        return k
+
+    # -- construction ---------------------------------------------------------------------------
+    def _build(self) -> str:
+        d = self.design
+        if isinstance(d, LQ):
+            self.Q = weight_matrix(d.Q, self.states, self.N)
+            self.R = float(d.R)  # validated by LQ itself (the only R check)
+            th = self._frozen_theta(d.frozen, "LQ")
+            where = f"the frozen point {dict(d.frozen or {})}"
+            self._check_controllable_at(th, where)
+            F, g = self.matrices(th)
+            res = lq(F, g, self.Q, self.R)
+            self.P = res.P
+            self.k_design = self._check_design_gain(res.K, where)
+            if not d.scheduled or not self.varying:
+                return "fixed"
+            if d.per_sample:
+                return "riccati"
+            if not self.g_varies:  # k = (w'F)/s with w = P g, s = g'Pg + R constant
+                w = self.P @ self.gc
+                s = float(self.gc @ w + self.R)
+                self.c0 = (w @ self.Fc) / s
+                self.C = np.array([(w @ self.Fv[q]) / s for q in range(len(self.varying))])
+                if len(self.varying) == 1:
+                    self.interval = self._admissible_interval(self.c0, self.C[0])
+                return "affine"
+            return "lq"
+        poles = np.asarray(d.poles, dtype=complex)
+        if poles.size != self.N:
+            raise DesignError(
+                f"need {self.N} poles for the NMSS states {list(self.states)}, got {poles.size}"
+            )
+        self.poles = poles
+        if d.frozen is not None or not self.varying:
+            th = self._frozen_theta(d.frozen, "Poles")
+            where = f"the frozen point {dict(d.frozen or {})}"
+            self._check_controllable_at(th, where)
+            self.k_design = self._check_design_gain(place(*self.ab(th), poles, self.form), where)
+            return "fixed"
+        return "place"
+
+    def _check_controllable_at(self, th: NDArray[np.float64], where: str) -> None:
+        a, b = self.ab(th)
+        if not controllable(a, b, form=self.form, tol=self.tol):
+            raise DesignError(f"the NMSS is not controllable at {where} (a = {a.tolist()}, b = {b.tolist()})")
+        self.b_ref = float(np.max(np.abs(b)))
+
+    def _admissible_interval(self, c0: NDArray[np.float64], c1: NDArray[np.float64]) -> tuple[float, float]:
+        """The values v of the single varying parameter for which |c0 + v c1| <= k_max (all gains)."""
+        lo, hi = -math.inf, math.inf
+        for a, c in zip(c0.tolist(), c1.tolist(), strict=True):
+            if c == 0.0:
+                continue
+            v1, v2 = (-self.k_max - a) / c, (self.k_max - a) / c
+            lo, hi = max(lo, min(v1, v2)), min(hi, max(v1, v2))
+        return lo, hi
+
+    # -- one sample -----------------------------------------------------------------------------
+    def is_controllable(self, theta: NDArray[np.float64]) -> bool:
+        """Whether the NMSS at theta is usable: finite, and controllable where that can change.
+
+        The test is relative (Sylvester matrix with tolerance ``tol``, see
+        :func:`pidplus.control.controllable`), and the numerator must not have shrunk below ``tol``
+        times its size at the design point (for m = 1 the Sylvester test alone is scale-free).
+        """
+        if not np.all(np.isfinite(theta)):
+            return False
+        if not self.check_each:
+            return True
+        a, b = self.ab(theta)
+        if self.b_ref is not None and not float(np.max(np.abs(b))) > self.tol * self.b_ref:
+            return False
+        return controllable(a, b, form=self.form, tol=self.tol)
+
+    def admissible(self, k: Any) -> bool:
+        """True when every gain is finite and |k_i| <= ``k_max``."""
+        m = max(map(abs, k)) if len(k) else 0.0
+        return m <= self.k_max  # False for NaN
+
+    def gain(
+        self, theta: NDArray[np.float64], P: NDArray[np.float64] | None = None
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        """Gain vector for the full parameter vector theta at chi_(k+1); returns ``(k, P_new)``.
+
+        ``P`` is the warm start of the per-sample Riccati recursion (``riccati`` kind; passed through
+        unchanged by the other kinds).  No admissibility test here: see :meth:`is_controllable` and
+        :meth:`admissible`.
+        """
+        kind = self.kind
+        if kind == "fixed":
+            return self.k_design, P  # type: ignore[return-value]
+        if kind == "affine":
+            return self.c0 + theta[self.var_idx] @ self.C, P
+        F, g = self.matrices(theta)
+        if kind == "lq":
+            return lq_gain(self.P, F, g, self.R), P
+        if kind == "riccati":
+            d = self.design
+            P = self.P if P is None else P
+            for _ in range(d.max_iter):  # type: ignore[union-attr]
+                Pn, _k = riccati_step(P, F, g, self.Q, self.R)
+                done = np.max(np.abs(Pn - P)) <= d.tol * max(1.0, np.max(np.abs(Pn)))  # type: ignore[union-attr]
+                P = Pn
+                if done:
+                    break
+            return lq_gain(P, F, g, self.R), P
+        return place(*self.ab(theta), self.poles, self.form, check=False), P
+
+    def __repr__(self) -> str:
+        return (f"GainSchedule(kind={self.kind!r}, states={list(self.states)}, "
+                f"varying={list(self.names)}, design={self.design!r})")
