@@ -16,6 +16,7 @@ affine in theta, ``k = c0 + sum_p theta_p c_p`` (the fast path of Eq. 30).
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -179,7 +180,22 @@ class GainSchedule:
             where = f"the frozen point {dict(d.frozen or {})}"
             self._check_controllable_at(th, where)
             F, g = self.matrices(th)
-            res = lq(F, g, self.Q, self.R)
+            try:
+                with np.errstate(all="ignore"), warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    res = lq(F, g, self.Q, self.R)
+            except ValueError as exc:
+                raise DesignError(
+                    f"no LQ gain at {where} (b = {self.ab(th)[1].tolist()}): {exc}; a numerator that "
+                    "vanishes relative to the model is treated like lost controllability"
+                ) from None
+            rho = float(np.max(np.abs(res.E)))
+            if not rho < 1.0 - self.tol:  # a pole on the unit circle: numerically uncontrollable
+                raise DesignError(
+                    f"the LQ design at {where} is not stabilising: max |eig(F - g k)| = {rho!r} >= 1 - "
+                    f"{self.tol:g} (b = {self.ab(th)[1].tolist()} vanishes relative to the model: treated "
+                    "like lost controllability)"
+                )
             self.P = res.P
             self.k_design = self._check_design_gain(res.K, where)
             if not d.scheduled or not self.varying:
@@ -211,7 +227,9 @@ class GainSchedule:
 
     def _check_controllable_at(self, th: NDArray[np.float64], where: str) -> None:
         a, b = self.ab(th)
-        if not controllable(a, b, form=self.form, tol=self.tol):
+        with np.errstate(all="ignore"):
+            ok = controllable(a, b, form=self.form, tol=self.tol)
+        if not ok:
             raise DesignError(f"the NMSS is not controllable at {where} (a = {a.tolist()}, b = {b.tolist()})")
         self.b_ref = float(np.max(np.abs(b)))
 

@@ -236,14 +236,29 @@ class SDPPIDPlus:
         self._ly, self._lu = max(int(ly), 1), max(int(lu), p.nb, 2)
         # the varying gains of the single-parameter affine schedule (issue 11: only those change)
         self._aff1 = None
-        if p.kind == "affine" and p.interval is not None and not p.check_each:
-            c0, c1 = p.c0.tolist(), p.C[0].tolist()
-            idx = [j for j, c in enumerate(c1) if c != 0.0]
-            self._aff1 = (p.varying[0], p.interval[0], p.interval[1], idx, c0, c1)
+        self._setup_fast()
         if u0 is None:
             u0 = _clip_float(0.0, self.u_min, self.u_max)
         self._u0, self._y0 = self._check_point(u0, y0)
         self.reset()
+
+    def _setup_fast(self) -> None:
+        """The float evaluators of the varying parameters and the single-parameter affine path.
+
+        A parameter is evaluated through ``Param.fn`` (what the model itself evaluates, so any input
+        handling ``Param`` adds is inherited); when ``fn`` is the parameter's own expression, its
+        compiled float form ``expr.scalar`` is called instead, falling back to ``Param.__call__``
+        (numpy semantics) on a domain error.
+        """
+        p = self.schedule
+        self._evals = [
+            par.expr.scalar if par.expr is not None and par.fn is par.expr else par.fn for par in p.varying
+        ]
+        self._aff1 = None
+        if p.kind == "affine" and p.interval is not None and not p.check_each:
+            c0, c1 = p.c0.tolist(), p.C[0].tolist()
+            idx = [j for j, c in enumerate(c1) if c != 0.0]  # only these gains vary (issue 11)
+            self._aff1 = (self._evals[0], p.varying[0], p.interval[0], p.interval[1], idx, c0, c1)
 
     # -- state ----------------------------------------------------------------------------------
     def _check_point(self, u0: Any, y0: Any) -> tuple[float, float]:
@@ -338,9 +353,16 @@ class SDPPIDPlus:
         """The varying parameters at chi_(k+1), through the public ``Param`` callables."""
         Y, U = self._Y, self._U
         try:
-            return [par(Y, U) for par in self.schedule.varying]
-        except (ArithmeticError, ValueError):  # a user callable failed: gains held this sample
-            return [math.nan] * len(self.schedule.varying)
+            return [f(Y, U) for f in self._evals]
+        except (ArithmeticError, ValueError):  # a domain error: numpy semantics (inf/nan), gains held
+            out = []
+            for par in self.schedule.varying:
+                try:
+                    with np.errstate(all="ignore"):
+                        out.append(float(par(Y, U)))
+                except (ArithmeticError, ValueError):  # a user callable failed
+                    out.append(math.nan)
+            return out
 
     def _schedule_gain(self) -> tuple[list[float], Any] | None:
         """Gains from F_(k+1), g_(k+1) for the general kinds; ``None`` when not usable (held)."""
@@ -397,7 +419,11 @@ class SDPPIDPlus:
             if self.on_nonfinite == "raise":
                 what = "implausible" if implausible else "non-finite or overflowing"
                 raise ValueError(f"{what} measurement or setpoint (r={r}, y={y}); state unchanged")
-            return _clip_float(U[2], self.u_min, self.u_max)
+            u = _clip_float(U[2], self.u_min, self.u_max)
+            if u != U[2]:  # the limits moved past the held output: it moves with them (tracked)
+                self._z = back_calculate(self._z, U[2], u, _inv(self._k[0]))
+                U[1] = U[2] = u
+            return u
         # manual wins: apply the manual value; the error states are held, the integral tracks u
         du = None if self._bypass else self.du_max
         u = limit(manual, U[2], self.u_min, self.u_max, du, _clip_float)
@@ -443,11 +469,15 @@ class SDPPIDPlus:
         k, P = self._k, self._P
         aff = self._aff1
         if aff is not None:  # one varying parameter, affine gain: only the varying gains change
-            par, lo, hi, idx, c0, c1 = aff
+            f, par, lo, hi, idx, c0, c1 = aff
             try:
-                v = par(Y, U)
-            except (ArithmeticError, ValueError):
-                v = math.nan
+                v = f(Y, U)
+            except (ArithmeticError, ValueError):  # a domain error: numpy semantics, or a failed callable
+                try:
+                    with np.errstate(all="ignore"):
+                        v = float(par(Y, U))
+                except (ArithmeticError, ValueError):
+                    v = math.nan
             if lo <= v <= hi:  # finite and every |k_i| <= k_max
                 k = self._kb
                 for j in idx:
@@ -479,7 +509,8 @@ class SDPPIDPlus:
         if u != u_raw:
             if manual is None:
                 self.n_limited += 1
-            x[0] = z = back_calculate(z, u_raw, u, _inv(k[0]))
+            kz = k[0]
+            x[0] = z = back_calculate(z, u_raw, u, 1.0 / kz if kz != 0.0 else 0.0)
         # -- commit: only finite states (check before commit), else reject the sample ----------
         if not -math.inf < z + u_raw < math.inf:
             eh.pop(0)
@@ -581,7 +612,7 @@ class SDPPIDPlus:
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
-        for name in ("schedule", "_aff1"):  # rebuilt from model and design (holds the callables)
+        for name in ("schedule", "_aff1", "_evals"):  # rebuilt from model and design (callables)
             state.pop(name, None)
         state["_form_arg"] = self.form
         return state
@@ -590,12 +621,7 @@ class SDPPIDPlus:
         form = state.pop("_form_arg")
         self.__dict__.update(state)
         self.schedule = GainSchedule(self.model, self.design, form, k_max=self.k_max)
-        p = self.schedule
-        self._aff1 = None
-        if p.kind == "affine" and p.interval is not None and not p.check_each:
-            c0, c1 = p.c0.tolist(), p.C[0].tolist()
-            self._aff1 = (p.varying[0], p.interval[0], p.interval[1],
-                          [j for j, c in enumerate(c1) if c != 0.0], c0, c1)
+        self._setup_fast()
 
     @property
     def plan(self) -> GainSchedule:
@@ -945,8 +971,16 @@ class BatchSDPPIDPlus:
                 self.P = [P_new[i] if good[i] else self.P[i] for i in range(N)]
         if manual is None:
             self._unpush(self._U, u_oldest, bad)  # held runs do not advance
-            u = np.where(bad, np.clip(u_prev, self.u_min, self.u_max), u)
+            uh = np.clip(u_prev, self.u_min, self.u_max)
+            u = np.where(bad, uh, u)
+            moved = bad & (uh != u_prev)  # the limits moved past the held output: tracked
             zb = self.z
+            if moved.any():
+                zb = np.where(moved, back_calculate(self.z, u_prev, uh, self._kz_inv(k_old)), self.z)
+                Uv = self._U.view()
+                Uv[2] = np.where(moved, uh, Uv[2])
+                if self._U.dup:
+                    Uv[1] = Uv[2]
         else:
             s_held = list(self._E.view()[3 : n + 1]) if self._E is not None else []
             xh = state_vector(self.z, self.s1, self.de, s_held, u_lags, self._has_de)
