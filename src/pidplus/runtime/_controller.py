@@ -501,7 +501,11 @@ class SDPPIDPlus:
         # -- limits: manual value or rate limit, then the actuator limits ----------------------
         manual = self.manual_u
         if manual is None:
-            u = limit(u_raw, U[2], self.u_min, self.u_max, self.du_max, _clip_float)
+            du = self.du_max
+            if du is None and self.u_min <= u_raw <= self.u_max:
+                u = u_raw  # what limit() returns here, without the calls (the unsaturated hot path)
+            else:
+                u = limit(u_raw, U[2], self.u_min, self.u_max, du, _clip_float)
         else:
             u = limit(manual, U[2], self.u_min, self.u_max, None if self._bypass else self.du_max,
                       _clip_float)
