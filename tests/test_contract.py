@@ -433,7 +433,7 @@ def test_output_contract_under_random_faults(make, data):
         yb = np.array([y, y_plant, math.nan if k % 7 == 0 else y])
         ub = b.step(r, yb, u_applied=ua)
         assert np.all(np.isfinite(ub)) and np.all(ub >= b.u_min) and np.all(ub <= b.u_max)
-        assert np.all(np.isfinite(b.z)) and np.all(np.isfinite(b.k_rows))
+        assert np.all(np.isfinite(b.z)) and np.all(np.isfinite(b.k))
         if b.du_max is not None and prev_b is not None and ua is None and not bypass:
             inside = (prev_b >= b.u_min) & (prev_b <= b.u_max)
             assert np.all(~inside | (np.abs(ub - prev_b) <= b.du_max * (1 + 1e-12) + 1e-12))
@@ -466,6 +466,6 @@ def test_soak_a_million_faulty_samples_memory_flat():
         if k in (100, T - 1):
             mem.append(tracemalloc.get_traced_memory()[0])
     tracemalloc.stop()
-    assert np.all(np.isfinite(b.z)) and np.all(np.isfinite(b.k_rows))
+    assert np.all(np.isfinite(b.z)) and np.all(np.isfinite(b.k))
     assert b.n_nonfinite.sum() + b.n_implausible.sum() > 0.04 * runs * T
     assert mem[1] - mem[0] < 1_000_000  # flat: no growth with the number of samples

@@ -67,3 +67,16 @@ class LagBuffer:
         self.buf[s + self.head] = row
         if self.dup:
             self.buf[s + 1] = row
+
+    def unpush(self, cols: NDArray[np.bool_]) -> None:
+        """Undo the last push for the columns ``cols`` (a boolean mask): their history shifts back.
+
+        The row that push dropped is still in the buffer, just below the view (a push only writes
+        above it, and the block copy leaves the old window intact), so nothing needs saving.
+        """
+        s, h, R = self.start, self.head, self.rows
+        w = self.buf[s : s + R + 1]  # the view and the dropped row
+        w[h:R, cols] = w[h + 1 : R + 1, cols]
+        if self.dup:
+            w[1, cols] = w[2, cols]
+

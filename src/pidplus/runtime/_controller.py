@@ -30,8 +30,8 @@ controller calls them on floats, the batch controller on arrays of shape (n_runs
 
 from __future__ import annotations
 
+import copy
 import math
-import operator
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -61,8 +61,6 @@ STRUCTURES = ("unity", "feedback")
 #: Compatibility alias: the gain schedule used to live here as ``GainPlan``.
 GainPlan = GainSchedule
 
-_mul = operator.mul
-
 
 # -- the law, written once on floats and arrays ---------------------------------------------------
 def difference(s: Any, s1: Any, de1: Any, filtered: bool) -> Any:
@@ -82,8 +80,12 @@ def state_vector(
 
 
 def law(k: Sequence[Any], x: Sequence[Any]) -> Any:
-    """u = -k x (Eq. 24): an explicit dot product (k and x as sequences of floats or of arrays)."""
-    return -sum(map(_mul, k, x))
+    """u = -k x (Eq. 24): an explicit dot product in state order, k and x sequences of floats or of
+    arrays: ``u = -k_0 x_0 - k_1 x_1 - ...`` (on arrays the accumulation is in place)."""
+    acc = -(k[0] * x[0])
+    for i in range(1, len(x)):
+        acc -= k[i] * x[i]
+    return acc
 
 
 def _clip_float(v: float, lo: float, hi: float) -> float:
@@ -704,6 +706,7 @@ class BatchSDPPIDPlus:
         self.on_nonfinite, self.structure, self.states = ctrl.on_nonfinite, ctrl.structure, ctrl.states
         self.y_range, self.dy_max, self.k_max = ctrl.y_range, ctrl.dy_max, ctrl.k_max
         self._u0, self._y0 = ctrl.u0, ctrl.y0
+        self._evals: list[Any] | None = None
         self._setup()
         self.reset()
 
@@ -718,6 +721,7 @@ class BatchSDPPIDPlus:
         # the fallback row U[1] (u_k at chi_(k+1)) is kept only if some parameter may read it
         self._u1 = any(par.u_lags is None or 1 in par.u_lags for par in p.varying)
         self._reads_y = any(par.y_lags is None or bool(par.y_lags) for par in p.varying)
+        self._aff_rows = list(zip(p.c0.tolist(), p.C[0].tolist(), strict=True)) if p.kind == "affine" else []
 
     @property
     def plan(self) -> GainSchedule:
@@ -768,7 +772,13 @@ class BatchSDPPIDPlus:
     @property
     def k(self) -> NDArray[np.float64]:
         """Gain vectors of the runs, shape (n_runs, n_states)."""
-        return np.array(self.k_rows.T)
+        return np.array(self._full(self.k_rows).T)
+
+    def _full(self, k: Any) -> NDArray[np.float64]:
+        """Gain rows (floats for gains that do not vary, or arrays) as one (n_states, n_runs) array."""
+        if isinstance(k, np.ndarray):
+            return k
+        return np.array([np.broadcast_to(np.asarray(row, dtype=float), (self.N,)) for row in k])
 
     def set_manual(self, u: Any, *, bypass_rate: bool = False) -> None:
         """Manual mode for every run (``u`` scalar or (n_runs,)), see :meth:`SDPPIDPlus.set_manual`."""
@@ -802,20 +812,35 @@ class BatchSDPPIDPlus:
     def _rows(self) -> Any:
         return self._kf if self.schedule.kind == "fixed" else self.k_rows
 
-    def _kz_inv(self, k: Any) -> NDArray[np.float64]:
-        kz = np.broadcast_to(np.asarray(k[0], dtype=float), (self.N,))
+    def _kz_inv(self, k: Any) -> Any:
+        kz = k[0]
+        if type(kz) is float:  # an integral gain that does not vary: one number for all runs
+            return _inv(kz)
+        if type(kz) is not np.ndarray or kz.shape != (self.N,):
+            kz = np.broadcast_to(np.asarray(kz, dtype=float), (self.N,))
         return np.divide(1.0, kz, out=np.zeros(self.N), where=kz != 0.0)
 
     def _values(self) -> NDArray[np.float64]:
+        """The varying parameters at chi_(k+1), shape (n_varying, n_runs) (see ``_evals``)."""
         Y, U, N = self._Y.view(), self._U.view(), self.N
+        if self._evals is None:  # built lazily (not pickled): Param.fn, or expr.array when fn is expr
+            self._evals = [par.expr.array if par.expr is not None and par.fn is par.expr else par.fn
+                           for par in self.schedule.varying]
         with np.errstate(all="ignore"):  # non-finite values: gains held
             vals = []
-            for par in self.schedule.varying:
+            for f, par in zip(self._evals, self.schedule.varying, strict=True):
                 try:
-                    v = par(Y, U)
-                except (ArithmeticError, ValueError):
-                    v = math.nan
-                vals.append(np.broadcast_to(np.asarray(v, dtype=float), (N,)))
+                    v = f(Y, U)
+                except (ArithmeticError, ValueError, IndexError, TypeError):
+                    try:
+                        v = par(Y, U)
+                    except (ArithmeticError, ValueError):
+                        v = math.nan
+                if type(v) is not np.ndarray or v.shape != (N,):
+                    v = np.broadcast_to(np.asarray(v, dtype=float), (N,))
+                vals.append(v)
+        if len(vals) == 1:
+            return np.asarray(vals[0], dtype=float)[None]
         return np.array(vals, dtype=float).reshape(len(vals), N)
 
     def _controllable(self, th: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -830,6 +855,12 @@ class BatchSDPPIDPlus:
         if p.kind == "fixed":
             return self._kf
         vals = self._values()
+        if p.kind == "affine" and p.interval is not None and not p.check_each:
+            v = vals[0]  # one varying parameter: finite and admissible iff lo <= v <= hi
+            lo, hi = p.interval
+            if lo <= float(np.minimum.reduce(v)) and float(np.maximum.reduce(v)) <= hi:
+                # only the varying gains are computed (rows with c1 = 0 stay floats)
+                return [c0 if c1 == 0.0 else c0 + c1 * v for c0, c1 in self._aff_rows], vals
         th = np.repeat(p.theta0[:, None], self.N, axis=1)
         th[p.var_idx] = vals
         with np.errstate(all="ignore"):
@@ -845,7 +876,7 @@ class BatchSDPPIDPlus:
                 knew = (np.einsum("ni,nij->nj", w, F) / s[:, None]).T
             else:
                 ok = self._controllable(th)
-                knew = self.k_rows.copy()
+                knew = self._full(self.k_rows).copy()
                 Pn = list(self.P)
                 for i in np.flatnonzero(ok):
                     try:
@@ -856,7 +887,7 @@ class BatchSDPPIDPlus:
             ok &= np.all(np.abs(knew) <= p.k_max, axis=0)  # False for NaN
         if not ok.all():
             self.n_uncontrollable += ~ok & counted
-            knew = np.where(ok, knew, self.k_rows)
+            knew = np.where(ok, self._full(knew), self._full(self.k_rows))
             vals = np.where(ok, vals, self.vals)
         if p.kind in ("riccati", "place"):
             self._P_new = [Pn[i] if ok[i] else self.P[i] for i in range(self.N)]
@@ -892,27 +923,43 @@ class BatchSDPPIDPlus:
         # -- measure ------------------------------------------------------------------------------
         if u_applied is not None:
             self._track(u_applied)
-        y = np.broadcast_to(np.asarray(y, dtype=float), (N,))
-        r = np.broadcast_to(np.asarray(r, dtype=float), (N,))
-        with np.errstate(invalid="ignore"):
-            good = (np.abs(y) < SIGNAL_MAX) & (np.abs(r) < SIGNAL_MAX)
-        measured = good
-        if self._plaus:
-            pl = self._plausible(y)
-            self.n_implausible += good & ~pl
-            measured = good & pl
-        self.n_nonfinite += ~good
+        if type(y) is not np.ndarray or y.shape != (N,) or y.dtype != np.float64:
+            y = np.broadcast_to(np.asarray(y, dtype=float), (N,))
+        if type(r) is float:
+            pass  # a common setpoint: broadcasts in the arithmetic below
+        elif type(r) is not np.ndarray or r.shape != (N,) or r.dtype != np.float64:
+            r = np.broadcast_to(np.asarray(r, dtype=float), (N,))
         manual = self.manual_u
-        if self.on_nonfinite == "raise" and manual is None and not measured.all():
-            raise ValueError("non-finite, overflowing or implausible measurement or setpoint in "
-                             "batch step; state unchanged")
-        y, r = np.where(measured, y, 0.0), np.where(measured, r, 0.0)  # rejected runs restored below
+        # the common case first: two reductions (NaN propagates, so NaN/inf fail the bounds too)
+        if type(r) is float:
+            r_lo = r_hi = r
+        else:
+            r_lo, r_hi = float(np.minimum.reduce(r)), float(np.maximum.reduce(r))
+        all_in = (-SIGNAL_MAX < float(np.minimum.reduce(y)) and float(np.maximum.reduce(y)) < SIGNAL_MAX
+                  and -SIGNAL_MAX < r_lo and r_hi < SIGNAL_MAX)
+        if all_in and not self._plaus:
+            measured = None  # every run usable
+        else:
+            with np.errstate(invalid="ignore"):
+                good = (np.abs(y) < SIGNAL_MAX) & (np.abs(r) < SIGNAL_MAX)
+            measured = good
+            if self._plaus:
+                pl = self._plausible(y)
+                self.n_implausible += good & ~pl
+                measured = good & pl
+            self.n_nonfinite += ~good
+            if measured.all():
+                measured = None
+            else:
+                if self.on_nonfinite == "raise" and manual is None:
+                    raise ValueError("non-finite, overflowing or implausible measurement or setpoint in "
+                                     "batch step; state unchanged")
+                y, r = np.where(measured, y, 0.0), np.where(measured, r, 0.0)  # restored below
+                r = np.broadcast_to(r, (N,))
         bufs = [b for b in (self._Y if self._reads_y else None, self._E) if b is not None]
         Uv = self._U.view()
-        oldest = [b.view()[-1].copy() for b in bufs]  # to undo the pushes of rejected runs
-        u_oldest = Uv[-1].copy()
         k_old, vals_old = self._rows(), self.vals
-        u_prev = Uv[2].copy()
+        u_prev = Uv[2]  # a view; still valid after the push (push writes rows 0 and 1 of this view)
         u_lags = list(Uv[2 : nb + 1])
         e = r - y
         s = -y if self._feedback else e
@@ -920,10 +967,11 @@ class BatchSDPPIDPlus:
         for b in bufs:
             b.push(s if b is self._E else y)
         # -- schedule -----------------------------------------------------------------------------
+        counted = np.ones(N, dtype=bool) if measured is None else measured
         if p.kind == "fixed":
             k, vals = self._kf, self.vals
         else:
-            k, vals = self._schedule_gain(measured)
+            k, vals = self._schedule_gain(counted)
         # -- state --------------------------------------------------------------------------------
         z = self.z + e
         s_lags = list(self._E.view()[3 : n + 1]) if self._E is not None else []
@@ -933,29 +981,36 @@ class BatchSDPPIDPlus:
             u_raw = law(k, x)
             # -- limits ---------------------------------------------------------------------------
             if manual is None:
-                u = limit(u_raw, u_prev, self.u_min, self.u_max, self.du_max, np.clip)
+                if (self.du_max is None and self.u_min <= float(np.minimum.reduce(u_raw))
+                        and float(np.maximum.reduce(u_raw)) <= self.u_max):
+                    u = u_raw  # what limit() returns here (NaN fails the test above)
+                else:
+                    u = limit(u_raw, u_prev, self.u_min, self.u_max, self.du_max, np.clip)
             else:
                 u = limit(manual, u_prev, self.u_min, self.u_max, None if self._bypass else self.du_max,
                           np.clip)
             # -- back-calculation ---------------------------------------------------------------
-            lim = u != u_raw
-            if lim.any():
-                z = np.where(lim, back_calculate(z, u_raw, u, self._kz_inv(k)), z)
+            lim = None if u is u_raw else u != u_raw
+            if lim is not None:  # where u == u_raw the correction is exactly 0
+                z = back_calculate(z, u_raw, u, self._kz_inv(k))
             # -- commit: only finite states (check before commit) ---------------------------------
-            fin = np.isfinite(z + u_raw)
-        over = measured & ~fin
-        good = measured & fin
-        if manual is None:
-            self.n_limited += lim & good
-        if over.any():
+            t = float(np.add.reduce(z)) + float(np.add.reduce(u_raw))
+            fin = None if -math.inf < t < math.inf else np.isfinite(z + u_raw)
+        if fin is None:
+            good = counted
+        else:
+            over = counted & ~fin
+            good = counted & fin
             self.n_nonfinite += over
-            if self.on_nonfinite == "raise" and manual is None:
-                for b, last in zip(bufs, oldest, strict=True):
-                    self._unpush(b, last, np.ones(N, dtype=bool))
+            if self.on_nonfinite == "raise" and manual is None and over.any():
+                for b in bufs:
+                    b.unpush(np.ones(N, dtype=bool))
                 raise ValueError("a state would become non-finite in batch step; state unchanged")
+        if manual is None and lim is not None:
+            self.n_limited += lim & good
         self._U.push(u)
         P_new = getattr(self, "_P_new", None)
-        if good.all():
+        if (measured is None and fin is None) or good.all():
             if p.kind != "fixed":
                 self.k_rows, self.vals = k, vals
                 if p.kind in ("riccati", "place"):
@@ -966,21 +1021,22 @@ class BatchSDPPIDPlus:
             return u
         # -- rejected runs: hold (auto) or apply the manual value on the held error states --------
         bad = ~good
-        for b, last in zip(bufs, oldest, strict=True):
-            self._unpush(b, last, bad)
+        for b in bufs:
+            b.unpush(bad)
         if p.kind != "fixed":
-            self.k_rows = np.where(good, k, k_old)
+            self.k_rows = np.where(good, self._full(k), self._full(k_old))
             self.vals = np.where(good, vals, vals_old)
             if p.kind in ("riccati", "place"):
                 self.P = [P_new[i] if good[i] else self.P[i] for i in range(N)]
         if manual is None:
-            self._unpush(self._U, u_oldest, bad)  # held runs do not advance
             uh = np.clip(u_prev, self.u_min, self.u_max)
-            u = np.where(bad, uh, u)
             moved = bad & (uh != u_prev)  # the limits moved past the held output: tracked
+            self._U.unpush(bad)  # held runs do not advance (u_prev, a view, moves with it)
+            u = np.where(bad, uh, u)
             zb = self.z
             if moved.any():
-                zb = np.where(moved, back_calculate(self.z, u_prev, uh, self._kz_inv(k_old)), self.z)
+                zb = np.where(moved, back_calculate(self.z, self._U.view()[2], uh, self._kz_inv(k_old)),
+                              self.z)
                 Uv = self._U.view()
                 Uv[2] = np.where(moved, uh, Uv[2])
                 if self._U.dup:
@@ -999,17 +1055,6 @@ class BatchSDPPIDPlus:
             self._dy_n = np.where(good, 1.0, self._dy_n + 1.0)
         return u
 
-    @staticmethod
-    def _unpush(buf: LagBuffer, oldest: NDArray[np.float64], cols: NDArray[np.bool_]) -> None:
-        """Undo the last push for the runs ``cols``: the view shifts back by one row (``oldest`` is
-        the row that push dropped)."""
-        v = buf.view()
-        h = buf.head
-        v[h:-1, cols] = v[h + 1 :, cols]
-        v[-1, cols] = oldest[cols]
-        if buf.dup:
-            v[1, cols] = v[2, cols]
-
     def _plausible(self, y: NDArray[np.float64]) -> NDArray[np.bool_]:
         ok = np.ones(self.N, dtype=bool)
         with np.errstate(invalid="ignore"):
@@ -1022,14 +1067,12 @@ class BatchSDPPIDPlus:
 
     # -- copies and pickling ---------------------------------------------------------------------
     def __copy__(self) -> BatchSDPPIDPlus:
-        import copy as _copy
-
         new = object.__new__(type(self))
         for key, v in self.__dict__.items():
-            if key in ("schedule", "model", "design"):
+            if key in ("schedule", "model", "design", "_evals"):  # immutable, shared
                 new.__dict__[key] = v
             else:
-                new.__dict__[key] = _copy.deepcopy(v)
+                new.__dict__[key] = copy.deepcopy(v)
         return new
 
     def __deepcopy__(self, memo: dict) -> BatchSDPPIDPlus:
@@ -1038,6 +1081,7 @@ class BatchSDPPIDPlus:
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
         state.pop("schedule")
+        state["_evals"] = None
         state["_form_arg"] = self.states and ("pi+" if "de" not in self.states else "pid+")
         return state
 
