@@ -469,3 +469,17 @@ def test_soak_a_million_faulty_samples_memory_flat():
     assert np.all(np.isfinite(b.z)) and np.all(np.isfinite(b.k))
     assert b.n_nonfinite.sum() + b.n_implausible.sum() > 0.04 * runs * T
     assert mem[1] - mem[0] < 1_000_000  # flat: no growth with the number of samples
+
+
+@pytest.mark.parametrize("make", [REELING, BITUMEN], ids=["reeling", "bitumen"])
+@pytest.mark.parametrize("du_max", [None, 0.3])
+def test_scalar_and_batch_are_one_implementation_bit_for_bit(make, du_max):
+    from pidplus import simulate, simulate_batch
+
+    d = make()
+    c = d.controller(du_max=du_max)
+    kw = dict(y0=d.y0, u0=d.u0, d_in=d.d_in, d_out=d.d_out)
+    rs = simulate(d.plant, c, d.r, **kw)
+    rb = simulate_batch(d.plant, c, d.r, 2, **kw)
+    np.testing.assert_array_equal(rb.u[:, 0], rs.u)  # the same functions on floats and on arrays
+    np.testing.assert_array_equal(rb.y[:, 1], rs.y)

@@ -103,20 +103,25 @@ def limit(u: Any, u_prev: Any, u_min: Any, u_max: Any, du_max: float | None, cli
     return clip(u, u_min, u_max)
 
 
-def back_calculate(z: Any, u_raw: Any, u: Any, kz_inv: Any) -> Any:
-    """Integrator back-calculation: z' = z + (u_raw - u) / k_z, so that -k x' = u exactly
-    (``kz_inv`` = 1 / k_z, or 0 when k_z = 0: no integral state to correct)."""
-    return z + (u_raw - u) * kz_inv
+def back_calculate(z: Any, u_raw: Any, u: Any, kz: Any) -> Any:
+    """Integrator back-calculation: z' = z + (u_raw - u) / k_z, so that -k x' = u exactly.
+
+    ``kz`` is the integral gain k_z, or inf where k_z = 0 (no integral state to correct: z' = z)."""
+    return z + (u_raw - u) / kz
 
 
-def _inv(kz: float) -> float:
-    return 1.0 / kz if kz != 0.0 else 0.0
+def _kz(kz: float) -> float:
+    """k_z for :func:`back_calculate` (inf for a zero integral gain)."""
+    return kz if kz != 0.0 else math.inf
 
 
 def _start_z(k: Sequence[float], s0: float, u0: float, has_de: bool, n: int, nb: int) -> float:
     """Bumpless start: the integral state for which -k x = u0 at x = [z, s0, 0, s0.., u0..]."""
-    x = state_vector(0.0, s0, 0.0, [s0] * max(n - 2, 0), [u0] * (nb - 1), has_de)
-    return (law(k, x) - u0) * _inv(k[0])
+    N = len(k)
+    rest = sum(k[N - nb + 1 :]) * u0  # the past-input states, all u0
+    if s0 != 0.0:  # feedback structure: the error-like states hold -y0
+        rest += s0 * (k[1] + sum(k[(3 if has_de else 2) : N - nb + 1]))
+    return -(u0 + rest) / k[0] if k[0] != 0.0 else 0.0
 
 
 def _check_limits(u_min: float, u_max: float, du_max: float | None) -> tuple[float, float, float | None]:
@@ -401,7 +406,7 @@ class SDPPIDPlus:
             return
         U = self._U
         if ua != U[2]:
-            z = back_calculate(self._z, U[2], ua, _inv(self._k[0]))  # -k_(k-1) x_(k-1) = u_applied
+            z = back_calculate(self._z, U[2], ua, _kz(self._k[0]))  # -k_(k-1) x_(k-1) = u_applied
             if math.isfinite(z):
                 self._z = z
                 U[1] = U[2] = ua
@@ -423,7 +428,7 @@ class SDPPIDPlus:
                 raise ValueError(f"{what} measurement or setpoint (r={r}, y={y}); state unchanged")
             u = _clip_float(U[2], self.u_min, self.u_max)
             if u != U[2]:  # the limits moved past the held output: it moves with them (tracked)
-                self._z = back_calculate(self._z, U[2], u, _inv(self._k[0]))
+                self._z = back_calculate(self._z, U[2], u, _kz(self._k[0]))
                 U[1] = U[2] = u
             return u
         # manual wins: apply the manual value; the error states are held, the integral tracks u
@@ -432,7 +437,7 @@ class SDPPIDPlus:
         p = self.schedule
         x = state_vector(self._z, self._eh[0], self._de, self._eh[2 : p.n], U[2 : p.nb + 1], self._has_de)
         u_raw = law(self._k, x)
-        z = back_calculate(self._z, u_raw, u, _inv(self._k[0]))
+        z = back_calculate(self._z, u_raw, u, _kz(self._k[0]))
         if math.isfinite(z):
             self._z = x[0] = z
             self._x_list, self._u_raw = x, u_raw
@@ -515,8 +520,8 @@ class SDPPIDPlus:
         if u != u_raw:
             if manual is None:
                 self.n_limited += 1
-            kz = k[0]
-            x[0] = z = back_calculate(z, u_raw, u, 1.0 / kz if kz != 0.0 else 0.0)
+            if k[0] != 0.0:
+                x[0] = z = back_calculate(z, u_raw, u, k[0])
         # -- commit: only finite states (check before commit), else reject the sample ----------
         if not -math.inf < z + u_raw < math.inf:
             eh.pop(0)
@@ -585,7 +590,7 @@ class SDPPIDPlus:
         their sum ``u_raw``, the applied ``u`` and ``back_calculation`` = u - u_raw."""
         k, x = self._k, list(self._x_list)
         u = self._U[2]
-        x[0] = x[0] + (u - self._u_raw) * _inv(k[0]) if self._u_raw != u else x[0]  # z before it
+        x[0] = back_calculate(x[0], u, self._u_raw, _kz(k[0]))  # z before the back-calculation
         terms = {"I": 0.0, "P": 0.0, "D": 0.0, "compensator": 0.0}
         for name, ki, xi in zip(self.states, k, x, strict=True):
             key = "I" if name == "z" else "D" if name == "de" else "compensator" if name[0] == "u" else "P"
@@ -812,13 +817,13 @@ class BatchSDPPIDPlus:
     def _rows(self) -> Any:
         return self._kf if self.schedule.kind == "fixed" else self.k_rows
 
-    def _kz_inv(self, k: Any) -> Any:
+    def _kz(self, k: Any) -> Any:
+        """The integral gains for :func:`back_calculate` (inf where k_z = 0)."""
         kz = k[0]
         if type(kz) is float:  # an integral gain that does not vary: one number for all runs
-            return _inv(kz)
-        if type(kz) is not np.ndarray or kz.shape != (self.N,):
-            kz = np.broadcast_to(np.asarray(kz, dtype=float), (self.N,))
-        return np.divide(1.0, kz, out=np.zeros(self.N), where=kz != 0.0)
+            return _kz(kz)
+        kz = np.broadcast_to(np.asarray(kz, dtype=float), (self.N,))
+        return np.where(kz != 0.0, kz, np.inf)
 
     def _values(self) -> NDArray[np.float64]:
         """The varying parameters at chi_(k+1), shape (n_varying, n_runs) (see ``_evals``)."""
@@ -902,7 +907,7 @@ class BatchSDPPIDPlus:
             ch = usable & (ua != Uv[2])
             if not ch.any():
                 return
-            z = back_calculate(self.z, Uv[2], np.where(usable, ua, Uv[2]), self._kz_inv(self._rows()))
+            z = back_calculate(self.z, Uv[2], np.where(usable, ua, Uv[2]), self._kz(self._rows()))
             ch &= np.isfinite(z)
         self.n_nonfinite += usable & ~np.isfinite(z)
         self.z = np.where(ch, z, self.z)
@@ -992,7 +997,7 @@ class BatchSDPPIDPlus:
             # -- back-calculation ---------------------------------------------------------------
             lim = None if u is u_raw else u != u_raw
             if lim is not None:  # where u == u_raw the correction is exactly 0
-                z = back_calculate(z, u_raw, u, self._kz_inv(k))
+                z = back_calculate(z, u_raw, u, self._kz(k))
             # -- commit: only finite states (check before commit) ---------------------------------
             t = float(np.add.reduce(z)) + float(np.add.reduce(u_raw))
             fin = None if -math.inf < t < math.inf else np.isfinite(z + u_raw)
@@ -1035,7 +1040,7 @@ class BatchSDPPIDPlus:
             u = np.where(bad, uh, u)
             zb = self.z
             if moved.any():
-                zb = np.where(moved, back_calculate(self.z, self._U.view()[2], uh, self._kz_inv(k_old)),
+                zb = np.where(moved, back_calculate(self.z, self._U.view()[2], uh, self._kz(k_old)),
                               self.z)
                 Uv = self._U.view()
                 Uv[2] = np.where(moved, uh, Uv[2])
@@ -1045,7 +1050,7 @@ class BatchSDPPIDPlus:
             s_held = list(self._E.view()[3 : n + 1]) if self._E is not None else []
             xh = state_vector(self.z, self.s1, self.de, s_held, u_lags, self._has_de)
             with np.errstate(all="ignore"):
-                zb = back_calculate(self.z, law(k_old, xh), u, self._kz_inv(k_old))
+                zb = back_calculate(self.z, law(k_old, xh), u, self._kz(k_old))
             zb = np.where(np.isfinite(zb), zb, self.z)
         self.z = np.where(good, z, zb)
         self.s1 = np.where(good, s, self.s1)
