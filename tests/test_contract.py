@@ -414,9 +414,10 @@ def test_output_contract_under_random_faults(make, data):
     evs = data.draw(st.lists(st.sampled_from(EVENTS), min_size=T, max_size=T))
     vs = data.draw(st.lists(st.floats(0, 1), min_size=T, max_size=T))
     du0 = data.draw(st.sampled_from([None, 0.5, 3.0]))
+    structure = data.draw(st.sampled_from(["unity", "feedback", "forward"]))
     lo0, hi0 = demo.u_min, demo.u_max
-    c = demo.controller(du_max=du0)
-    b = demo.controller(du_max=du0).batch(3)
+    c = demo.controller(du_max=du0, structure=structure)
+    b = demo.controller(du_max=du0, structure=structure).batch(3)
     Y, U = [demo.y0] * 5, [demo.u0] * 5
     prev, prev_b = None, None
     for k in range(T):

@@ -1,4 +1,5 @@
-"""Where the setpoint enters: the paper's unity form and CAPTAIN's PIP feedback form (issue 12 item 1).
+"""Where the setpoint enters: the paper's unity form, CAPTAIN's PIP feedback form and the forward-path
+PIP (issue 12 item 1).
 
 Rogers' example (CAPTAIN): A = 1 - 1.2 z^-1 + 0.35 z^-2, B = z^-1 + 0.5 z^-2 (pidplus: a = [-1.2, 0.35],
 b = [1, 0.5], delay 1), poles 0.6 0.5 0.3 0.2.  The closed loops are rebuilt independently with
@@ -94,6 +95,52 @@ def test_feedback_structure_starts_bumpless_from_the_operating_point():
 
 def test_unknown_structure_is_refused():
     with pytest.raises(ValueError, match="structure"):
-        SDPPIDPlus(ROGERS, Poles(POLES), structure="forward")
+        SDPPIDPlus(ROGERS, Poles(POLES), structure="bogus")
     with pytest.raises(ValueError, match="incremental"):
         SDPPIDPlus(ROGERS, Poles(POLES), structure="feedback", law="incremental")
+
+
+def forward_closed_loop(a_plant, b_plant, a_model, b_model, k, states):
+    """y/r of the forward-path PIP with python-control: the proportional, derivative and compensator
+    terms act on y_hat = Gm u (internal model), the integral on r - y measured:
+    u = D (-k_z I (r - y) + Ks y_hat)  =>  u = H (-k_z I) (r - y),  H = D / (1 - D Ks Gm)."""
+    k = dict(zip(states, k, strict=True))
+    Gp = _ztf(np.r_[0.0, b_plant]) / _ztf(np.r_[1.0, a_plant])
+    Gm = _ztf(np.r_[0.0, b_model]) / _ztf(np.r_[1.0, a_model])
+    ks = np.zeros(max(len(a_model), 2))
+    ks[0] = k["e"] + k.get("de", 0.0)
+    ks[1] -= k.get("de", 0.0)
+    D = 1 / _ztf(np.r_[1.0, [k[f"u[k-{j}]"] for j in range(1, len(b_model))]])
+    I = control.tf([1.0, 0.0], [1.0, -1.0], 1.0)  # noqa: E741
+    H = control.feedback(D, _ztf(ks) * Gm, sign=1)  # D / (1 - D Ks Gm)
+    return control.feedback(Gp * H * (-k["z"]) * I, 1)
+
+
+def test_forward_path_equals_the_feedback_form_on_the_nominal_model():
+    r = np.r_[np.zeros(5), np.ones(60)]
+    y = {st: simulate(ROGERS, SDPPIDPlus(ROGERS, Poles(POLES), structure=st), r, y0=0.0, u0=0.0).y
+         for st in ("feedback", "forward")}
+    np.testing.assert_array_equal(y["forward"], y["feedback"])  # y_hat = y exactly
+
+
+@pytest.mark.parametrize("plant_ab", [([-1.2, 0.35], [1.0, 0.5]), ([-1.25, 0.38], [0.8, 0.5])],
+                         ids=["nominal", "mismatch"])
+def test_forward_path_closed_loop_against_python_control(plant_ab):
+    a_p, b_p = plant_ab
+    plant = SDPModel(a=a_p, b=b_p, delay=1)
+    c = SDPPIDPlus(ROGERS, Poles(POLES), structure="forward")
+    T = forward_closed_loop(a_p, b_p, [-1.2, 0.35], [1.0, 0.5], c.k, c.states)
+    N = 80
+    r = np.r_[np.zeros(5), np.ones(N - 5)]
+    res = simulate(plant, c, r, y0=0.0, u0=0.0)
+    np.testing.assert_allclose(res.y, control.forced_response(T, T=np.arange(N), U=r).outputs, atol=1e-9)
+    assert res.y[-1] == pytest.approx(1.0, abs=1e-4)  # integral action on the measured output
+    if a_p == [-1.2, 0.35]:  # nominal: the designed poles, plus the internal model's (they cancel)
+        p = control.poles(T)
+        p = p[np.abs(p) > 1e-6]
+        model_poles = np.roots([1.0, -1.2, 0.35]).real  # 0.7, 0.5
+        np.testing.assert_allclose(np.sort(p.real), sorted([*POLES, *model_poles]), atol=1e-6)
+        pm = control.poles(control.minreal(T, tol=1e-6, verbose=False))
+        np.testing.assert_allclose(np.sort(pm.real), sorted(POLES), atol=1e-6)
+    rb = simulate_batch(plant, c, r, 2, y0=0.0, u0=0.0)
+    np.testing.assert_array_equal(rb.y[:, 0], res.y)

@@ -55,8 +55,10 @@ SIGNAL_MAX = 1e150
 
 #: "unity": the paper's form (Fig. 3): every error state uses e = r - y.  "feedback": CAPTAIN's PIP
 #: feedback form: the setpoint enters through the integral of error only; the proportional,
-#: derivative and compensator states act on -y.
-STRUCTURES = ("unity", "feedback")
+#: derivative and compensator states act on -y.  "forward": the forward-path PIP of Taylor et al.:
+#: as "feedback", but those states act on -y_hat, the output of an internal copy of the design model
+#: driven by the controller's own (applied) inputs; only the integral of error sees the measurement.
+STRUCTURES = ("unity", "feedback", "forward")
 
 #: Compatibility alias: the gain schedule used to live here as ``GainPlan``.
 GainPlan = GainSchedule
@@ -150,8 +152,10 @@ class SDPPIDPlus:
         Largest change of u per sample (rate limit), in automatic and in manual mode.
     form : {"pid+", "pi+"}, optional
         NMSS form for n = 1 models (Table 1); default the restored PID+ form.
-    structure : {"unity", "feedback"}
-        Where the setpoint enters (see :data:`STRUCTURES`); the gains are the same.
+    structure : {"unity", "feedback", "forward"}
+        Where the setpoint enters (see :data:`STRUCTURES`); the gains are the same.  ``"forward"``
+        runs an internal copy of ``model`` driven by the controller's input history (it is not
+        advanced at rejected samples).
     on_nonfinite : {"hold", "raise"}
         A rejected sample (a NaN/inf or overflowing reading, setpoint or state, or an implausible
         reading) never reaches the actuator: ``"hold"`` returns the last output (clipped into the
@@ -237,7 +241,8 @@ class SDPPIDPlus:
         self._has_de = self.form == "pid+"
         self._filtered = p.n == 1 and self._has_de
         self._state_law = law == "state"
-        self._feedback = structure == "feedback"
+        self._feedback = structure != "unity"  # the error-like states act on -y (or -y_hat)
+        self._forward = structure == "forward"
         self._plaus = y_range is not None or dy_max is not None
         ly, lu = model.lags
         self._ly, self._lu = max(int(ly), 1), max(int(lu), p.nb, 2)
@@ -303,6 +308,7 @@ class SDPPIDPlus:
         Y, U, kl, P, z, s0 = st["Y"], st["U"], st["k"], st["P"], st["z"], st["s0"]
         # commit
         self._Y, self._U = Y, U
+        self._Yh = list(Y) if self._forward else []  # the internal model's outputs, as Y
         self._eh = [s0] * (p.n + 1)  # _eh[i] = s_(k-i)
         self._de = 0.0
         self._z = z
@@ -465,7 +471,12 @@ class SDPPIDPlus:
         n, nb = self._n, self._nb
         eh, U, Y = self._eh, self._U, self._Y  # before the update U[2 + j] = u_(k-1-j)
         e = r - y
-        s = -y if self._feedback else e
+        if self._forward:  # the internal model: y_hat_k from its own past outputs and the inputs
+            Yh = self._Yh
+            yh = float(self.model.output(Yh, U[1:]))
+            s = -yh
+        else:
+            s = -y if self._feedback else e
         de = difference(s, eh[0], self._de, self._filtered)  # Eq. (11) or Eq. (20)
         y_last, s_last = Y[-1], eh[-1]  # to undo the pushes if the sample is rejected below
         eh.insert(0, s)
@@ -523,7 +534,7 @@ class SDPPIDPlus:
             if k[0] != 0.0:
                 x[0] = z = back_calculate(z, u_raw, u, k[0])
         # -- commit: only finite states (check before commit), else reject the sample ----------
-        if not -math.inf < z + u_raw < math.inf:
+        if not -math.inf < z + u_raw < math.inf:  # (a non-finite y_hat lands here too)
             eh.pop(0)
             eh.append(s_last)
             Y.pop(1)
@@ -537,6 +548,9 @@ class SDPPIDPlus:
             self._k = k
             self._P = P
         self._z, self._de = z, de
+        if self._forward:
+            Yh.insert(1, yh)
+            Yh.pop()
         U[1] = u
         U.insert(1, u)
         U.pop()
@@ -607,7 +621,7 @@ class SDPPIDPlus:
                 f"du_max={self.du_max}, {mode}, u_last={self._U[2]!r})")
 
     # -- copies and pickling: the design is shared (immutable), the run-time state is copied ------
-    _STATE = ("_Y", "_U", "_eh", "_k", "_kb", "_x_list")
+    _STATE = ("_Y", "_U", "_Yh", "_eh", "_k", "_kb", "_x_list")
 
     def __copy__(self) -> SDPPIDPlus:
         new = object.__new__(type(self))
@@ -719,7 +733,8 @@ class BatchSDPPIDPlus:
         p = self.schedule
         self._has_de = p.form == "pid+"
         self._filtered = p.n == 1 and self._has_de
-        self._feedback = self.structure == "feedback"
+        self._feedback = self.structure != "unity"
+        self._forward = self.structure == "forward"
         self._plaus = self.y_range is not None or self.dy_max is not None
         ly, lu = self.model.lags
         self._ly, self._lu = max(int(ly), 1), max(int(lu), p.nb, 2)
@@ -758,6 +773,7 @@ class BatchSDPPIDPlus:
         self._Y = LagBuffer(self._ly, N, y0)
         self._U = LagBuffer(self._lu, N, u0, dup=self._u1, head=2)
         self._E = LagBuffer(p.n + 1, N, st["s0"]) if p.n > 2 else None  # E[1 + i] = s_(k-i)
+        self._Yh = LagBuffer(self._ly, N, y0) if self._forward else None  # internal model outputs
         self.z = np.full(N, st["z"])
         self.s1 = np.full(N, st["s0"])  # s_(k-1)
         self.de = np.zeros(N)
@@ -961,16 +977,21 @@ class BatchSDPPIDPlus:
                                      "batch step; state unchanged")
                 y, r = np.where(measured, y, 0.0), np.where(measured, r, 0.0)  # restored below
                 r = np.broadcast_to(r, (N,))
-        bufs = [b for b in (self._Y if self._reads_y else None, self._E) if b is not None]
+        bufs = [b for b in (self._Y if self._reads_y else None, self._E, self._Yh) if b is not None]
         Uv = self._U.view()
         k_old, vals_old = self._rows(), self.vals
         u_prev = Uv[2]  # a view; still valid after the push (push writes rows 0 and 1 of this view)
         u_lags = list(Uv[2 : nb + 1])
         e = r - y
-        s = -y if self._feedback else e
+        if self._forward:  # the internal model, driven by the inputs (see SDPPIDPlus.step)
+            with np.errstate(all="ignore"):
+                yh = self.model.output(self._Yh.view(), Uv[1:])
+            s = -yh
+        else:
+            s = -y if self._feedback else e
         de = difference(s, self.s1, self.de, self._filtered)
         for b in bufs:
-            b.push(s if b is self._E else y)
+            b.push(s if b is self._E else (yh if b is self._Yh else y))
         # -- schedule -----------------------------------------------------------------------------
         counted = np.ones(N, dtype=bool) if measured is None else measured
         if p.kind == "fixed":
