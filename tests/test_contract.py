@@ -165,27 +165,29 @@ def test_a_single_temperature_glitch_does_not_slam_the_valve():
     demo = BITUMEN()
     T = 120
 
-    def run(**kw):
+    def run(glitch=True, **kw):
         c = demo.controller(**kw)
         Y, U = [demo.y0] * 4, [demo.u0] * 4
         us = []
         for k in range(T):
             y = float(demo.plant.output([math.nan, *Y[::-1]], [math.nan, *U[::-1]]))
             Y.append(y)
-            us.append(c.step(150.0, 1000.0 if k == 30 else y))
+            us.append(c.step(150.0, 1000.0 if glitch and k == 30 else y))
             U.append(us[-1])
         return np.array(us), c
 
+    def at_limit(u):
+        return int(np.sum((u[28:80] <= 0.0) | (u[28:80] >= 100.0)))
+
+    u_clean, _ = run(glitch=False)
     u_plain, _ = run()
-    u_guard, c = run(y_range=(0.0, 300.0))
-    u_dy, c2 = run(dy_max=5.0)
-    assert np.sum((u_plain == 0.0) | (u_plain == 100.0)) >= 3  # the glitch slams the valve today
-    for u, cc, counter in ((u_guard, c, "n_implausible"), (u_dy, c2, "n_implausible")):
-        assert getattr(cc, counter) == 1
-        assert u[30] == u[29]  # held
-        assert np.sum((u[25:60] == 0.0) | (u[25:60] == 100.0)) <= np.sum(
-            (u_plain[25:29] == 0.0) | (u_plain[25:29] == 100.0)
-        ) + 0
+    assert at_limit(u_plain) >= at_limit(u_clean) + 3  # today the glitch slams the valve
+    for kw in ({"y_range": (0.0, 300.0)}, {"dy_max": 5.0}):
+        u, c = run(**kw)
+        assert c.n_implausible == 1 and c.n_nonfinite == 0
+        assert u[30] == u[29]  # held, like a non-finite reading
+        assert at_limit(u) <= at_limit(u_clean) + 1
+        assert np.max(np.abs(u - u_clean)) < 5.0  # one held sample: a small deviation only
 
 
 def test_dy_max_accepts_a_real_step_after_step_over_dy_samples():
