@@ -174,7 +174,7 @@ class GainSchedule:
     def _build(self) -> str:
         d = self.design
         if isinstance(d, LQ):
-            self.Q = weight_matrix(d.Q, self.states, self.N)
+            self.Q = weight_matrix(d.Q, self.states, self.N)  # type: ignore[arg-type]
             self.R = float(d.R)  # validated by LQ itself (the only R check)
             th = self._frozen_theta(d.frozen, "LQ")
             where = f"the frozen point {dict(d.frozen or {})}"

@@ -33,7 +33,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -247,7 +247,6 @@ class SDPPIDPlus:
         ly, lu = model.lags
         self._ly, self._lu = max(int(ly), 1), max(int(lu), p.nb, 2)
         # the varying gains of the single-parameter affine schedule (issue 11: only those change)
-        self._aff1 = None
         self._setup_fast()
         if u0 is None:
             u0 = _clip_float(0.0, self.u_min, self.u_max)
@@ -266,7 +265,7 @@ class SDPPIDPlus:
         self._evals = [
             par.expr.scalar if par.expr is not None and par.fn is par.expr else par.fn for par in p.varying
         ]
-        self._aff1 = None
+        self._aff1: tuple[Any, ...] | None = None
         if p.kind == "affine" and p.interval is not None and not p.check_each:
             c0, c1 = p.c0.tolist(), p.C[0].tolist()
             idx = [j for j, c in enumerate(c1) if c != 0.0]  # only these gains vary (issue 11)
@@ -867,8 +866,8 @@ class BatchSDPPIDPlus:
     def _controllable(self, th: NDArray[np.float64]) -> NDArray[np.bool_]:
         p = self.schedule
         if not p.check_each:
-            return np.isfinite(th).all(axis=0)
-        return np.array([p.is_controllable(th[:, i]) for i in range(self.N)])
+            return np.asarray(np.isfinite(th).all(axis=0), dtype=bool)
+        return np.array([p.is_controllable(th[:, i]) for i in range(self.N)], dtype=bool)
 
     def _schedule_gain(self, counted: NDArray[np.bool_]) -> Any:
         """Gains at chi_(k+1) for every run; runs whose new gain is not usable keep their last one."""
@@ -985,7 +984,7 @@ class BatchSDPPIDPlus:
         e = r - y
         if self._forward:  # the internal model, driven by the inputs (see SDPPIDPlus.step)
             with np.errstate(all="ignore"):
-                yh = self.model.output(self._Yh.view(), Uv[1:])
+                yh = self.model.output(cast(LagBuffer, self._Yh).view(), Uv[1:])
             s = -yh
         else:
             s = -y if self._feedback else e
@@ -1035,7 +1034,7 @@ class BatchSDPPIDPlus:
         if manual is None and lim is not None:
             self.n_limited += lim & good
         self._U.push(u)
-        P_new = getattr(self, "_P_new", None)
+        P_new: Any = getattr(self, "_P_new", None)
         if (measured is None and fin is None) or good.all():
             if p.kind != "fixed":
                 self.k_rows, self.vals = k, vals
