@@ -244,6 +244,9 @@ class SDPPIDPlus:
         self._feedback = structure != "unity"  # the error-like states act on -y (or -y_hat)
         self._forward = structure == "forward"
         self._plaus = y_range is not None or dy_max is not None
+        # the hot path reads its configuration in one tuple unpacking
+        self._cfg = (p.n, p.nb, self._has_de, self._filtered, self._feedback, self._forward,
+                     p.kind not in ("fixed", "affine") or self._aff1_possible(p), self._state_law)
         ly, lu = model.lags
         self._ly, self._lu = max(int(ly), 1), max(int(lu), p.nb, 2)
         # the varying gains of the single-parameter affine schedule (issue 11: only those change)
@@ -252,6 +255,11 @@ class SDPPIDPlus:
             u0 = _clip_float(0.0, self.u_min, self.u_max)
         self._u0, self._y0 = self._check_point(u0, y0)
         self.reset()
+
+    @staticmethod
+    def _aff1_possible(p: GainSchedule) -> bool:
+        """True for the affine kind when the single-parameter fast path does not apply."""
+        return p.kind == "affine" and not (p.interval is not None and not p.check_each)
 
     def _setup_fast(self) -> None:
         """The float evaluators of the varying parameters and the single-parameter affine path.
@@ -466,17 +474,16 @@ class SDPPIDPlus:
             return self._reject(r, y, False)
         if self._plaus and not self._plausible(y):
             return self._reject(r, y, True)
-        p = self.schedule
-        n, nb = self._n, self._nb
+        n, nb, has_de, filtered, feedback, forward, general, state_law = self._cfg
         eh, U, Y = self._eh, self._U, self._Y  # before the update U[2 + j] = u_(k-1-j)
         e = r - y
-        if self._forward:  # the internal model: y_hat_k from its own past outputs and the inputs
+        if forward:  # the internal model: y_hat_k from its own past outputs and the inputs
             Yh = self._Yh
             yh = float(self.model.output(Yh, U[1:]))
             s = -yh
         else:
-            s = -y if self._feedback else e
-        de = difference(s, eh[0], self._de, self._filtered)  # Eq. (11) or Eq. (20)
+            s = -y if feedback else e
+        de = difference(s, eh[0], self._de, filtered)  # Eq. (11) or Eq. (20)
         y_last, s_last = Y[-1], eh[-1]  # to undo the pushes if the sample is rejected below
         eh.insert(0, s)
         eh.pop()
@@ -501,7 +508,7 @@ class SDPPIDPlus:
                     k[j] = c0[j] + v * c1[j]
             else:
                 self.n_uncontrollable += 1
-        elif p.kind != "fixed":
+        elif general:
             kn = self._schedule_gain()
             if kn is None:
                 self.n_uncontrollable += 1
@@ -509,12 +516,12 @@ class SDPPIDPlus:
                 k, P = kn
         # -- state: x_k of Eq. (8) --------------------------------------------------------------
         z = self._z + e  # the integral of the error r - y in every structure
-        x = state_vector(z, s, de, eh[2:n], U[2 : nb + 1], self._has_de)
+        x = state_vector(z, s, de, eh[2:n], U[2 : nb + 1], has_de)
         # -- law: u = -k x (Eq. 24) or the incremental law (Eq. 36) ------------------------------
-        if self._state_law:
+        if state_law:
             u_raw = law(k, x)
         else:
-            u_raw = incremental_u(incremental_coefficients(k, p.states, n), eh, U[1:], n, nb)
+            u_raw = incremental_u(incremental_coefficients(k, self.states, n), eh, U[1:], n, nb)
         # -- limits: manual value or rate limit, then the actuator limits ----------------------
         manual = self.manual_u
         if manual is None:
@@ -547,7 +554,7 @@ class SDPPIDPlus:
             self._k = k
             self._P = P
         self._z, self._de = z, de
-        if self._forward:
+        if forward:
             Yh.insert(1, yh)
             Yh.pop()
         U[1] = u
