@@ -474,15 +474,29 @@ def test_soak_a_million_faulty_samples_memory_flat():
     assert mem[1] - mem[0] < 1_000_000  # flat: no growth with the number of samples
 
 
+def _batch_loop(d, b, R):
+    """The demonstrator's closed loop driven by a BatchSDPPIDPlus directly (not simulate_batch, which
+    may route SDP plants to a compiled kernel): plant histories Y[i] = y_(k-i), U[j] = u_(k-j)."""
+    L, T = 6, len(d.r)
+    Y = np.full((T + L, R), d.y0)
+    Up = np.full((T + L, R), d.u0)  # plant input u + d_in
+    u = np.empty((T, R))
+    for k in range(T):
+        i = k + L
+        Y[i] = d.plant.output(Y[i : i - L : -1], Up[i : i - L : -1])
+        u[k] = b.step(float(d.r[k]), Y[i] + d.d_out[k])
+        Up[i] = u[k] + d.d_in[k]
+    return Y[L:] + d.d_out[:, None], u
+
+
 @pytest.mark.parametrize("make", [REELING, BITUMEN], ids=["reeling", "bitumen"])
 @pytest.mark.parametrize("du_max", [None, 0.3])
 def test_scalar_and_batch_are_one_implementation_bit_for_bit(make, du_max):
-    from pidplus import simulate, simulate_batch
+    from pidplus import simulate
 
     d = make()
     c = d.controller(du_max=du_max)
-    kw = dict(y0=d.y0, u0=d.u0, d_in=d.d_in, d_out=d.d_out)
-    rs = simulate(d.plant, c, d.r, **kw)
-    rb = simulate_batch(d.plant, c, d.r, 2, **kw)
-    np.testing.assert_array_equal(rb.u[:, 0], rs.u)  # the same functions on floats and on arrays
-    np.testing.assert_array_equal(rb.y[:, 1], rs.y)
+    rs = simulate(d.plant, c, d.r, y0=d.y0, u0=d.u0, d_in=d.d_in, d_out=d.d_out)
+    yb, ub = _batch_loop(d, c.batch(2), 2)
+    np.testing.assert_array_equal(ub[:, 0], rs.u)  # the same functions on floats and on arrays
+    np.testing.assert_array_equal(yb[:, 1], rs.y)

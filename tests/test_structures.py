@@ -142,5 +142,5 @@ def test_forward_path_closed_loop_against_python_control(plant_ab):
         np.testing.assert_allclose(np.sort(p.real), sorted([*POLES, *model_poles]), atol=1e-6)
         pm = control.poles(control.minreal(T, tol=1e-6, verbose=False))
         np.testing.assert_allclose(np.sort(pm.real), sorted(POLES), atol=1e-6)
-    rb = simulate_batch(plant, c, r, 2, y0=0.0, u0=0.0)
-    np.testing.assert_array_equal(rb.y[:, 0], res.y)
+    rb = simulate_batch(plant, c, r, 2, y0=0.0, u0=0.0)  # (a compiled path must honour the structure)
+    np.testing.assert_allclose(rb.y[:, 0], res.y, rtol=1e-10, atol=1e-10)

@@ -66,8 +66,10 @@ class GainSchedule:
         One of :data:`KINDS`.
     states : tuple of str
         NMSS state names (Eq. 8).
-    varying : tuple of Param
-        The signal-dependent parameters, in the order of ``var_idx`` (their positions in theta).
+    varying : tuple of (int, Param)
+        The signal-dependent parameters with their positions in theta (as ``GainPlan`` had them).
+    parameters : tuple of Param
+        The same parameters alone, in the order of ``var_idx``.
     theta0 : ndarray
         theta with the constant parameters filled in (zeros at the varying positions).
     k_design : ndarray or None
@@ -103,9 +105,10 @@ class GainSchedule:
                 self.theta0[idx] = par.value
             else:
                 varying.append((idx, par))
-        self.varying = tuple(par for _, par in varying)
+        self.varying = tuple(varying)  # (position in theta, Param), as GainPlan had it
+        self.parameters = tuple(par for _, par in varying)
         self.var_idx = np.array([i for i, _ in varying], dtype=int)
-        self.names = tuple(par.name for par in self.varying)
+        self.names = tuple(par.name for par in self.parameters)
         base = nmss(self.theta0[:n], self.theta0[n:], self.form)
         self.Fc, self.gc = base.F, base.g  # F, g with the constant parameters folded in
         zero = nmss(np.zeros(n), np.zeros(nb), self.form)
@@ -293,6 +296,11 @@ class GainSchedule:
                     break
             return lq_gain(P, F, g, self.R), P
         return place(*self.ab(theta), self.poles, self.form, check=False), P
+
+    @property
+    def k_frozen(self) -> NDArray[np.float64] | None:
+        """Compatibility name of :attr:`k_design` (``GainPlan.k_frozen``)."""
+        return self.k_design
 
     def __repr__(self) -> str:
         return (f"GainSchedule(kind={self.kind!r}, states={list(self.states)}, "

@@ -271,13 +271,13 @@ class SDPPIDPlus:
         """
         p = self.schedule
         self._evals = [
-            par.expr.scalar if par.expr is not None and par.fn is par.expr else par.fn for par in p.varying
+            par.expr.scalar if par.expr is not None and par.fn is par.expr else par.fn for par in p.parameters
         ]
         self._aff1: tuple[Any, ...] | None = None
         if p.kind == "affine" and p.interval is not None and not p.check_each:
             c0, c1 = p.c0.tolist(), p.C[0].tolist()
             idx = [j for j, c in enumerate(c1) if c != 0.0]  # only these gains vary (issue 11)
-            self._aff1 = (self._evals[0], p.varying[0], p.interval[0], p.interval[1], idx, c0, c1)
+            self._aff1 = (self._evals[0], p.parameters[0], p.interval[0], p.interval[1], idx, c0, c1)
 
     # -- state ----------------------------------------------------------------------------------
     def _check_point(self, u0: Any, y0: Any) -> tuple[float, float]:
@@ -376,13 +376,17 @@ class SDPPIDPlus:
             return [f(Y, U) for f in self._evals]
         except (ArithmeticError, ValueError):  # a domain error: numpy semantics (inf/nan), gains held
             out = []
-            for par in self.schedule.varying:
+            for par in self.schedule.parameters:
                 try:
                     with np.errstate(all="ignore"):
                         out.append(float(par(Y, U)))
                 except (ArithmeticError, ValueError):  # a user callable failed
                     out.append(math.nan)
             return out
+
+    def _param_values(self) -> list[Any]:
+        """Compatibility name of :meth:`_values` (the compiled batch kernel reads it)."""
+        return self._values()
 
     def _schedule_gain(self) -> tuple[list[float], Any] | None:
         """Gains from F_(k+1), g_(k+1) for the general kinds; ``None`` when not usable (held)."""
@@ -678,7 +682,7 @@ def initial_state(
     Y = [math.nan] + [y0] * (ly + 1)
     U = [math.nan, u0] + [u0] * (lu + 1)
     vals = []
-    for par in p.varying:
+    for par in p.parameters:
         why = ""
         with np.errstate(all="ignore"):
             try:
@@ -745,8 +749,8 @@ class BatchSDPPIDPlus:
         ly, lu = self.model.lags
         self._ly, self._lu = max(int(ly), 1), max(int(lu), p.nb, 2)
         # the fallback row U[1] (u_k at chi_(k+1)) is kept only if some parameter may read it
-        self._u1 = any(par.u_lags is None or 1 in par.u_lags for par in p.varying)
-        self._reads_y = any(par.y_lags is None or bool(par.y_lags) for par in p.varying)
+        self._u1 = any(par.u_lags is None or 1 in par.u_lags for par in p.parameters)
+        self._reads_y = any(par.y_lags is None or bool(par.y_lags) for par in p.parameters)
         self._aff_rows = list(zip(p.c0.tolist(), p.C[0].tolist(), strict=True)) if p.kind == "affine" else []
 
     @property
@@ -852,10 +856,10 @@ class BatchSDPPIDPlus:
         Y, U, N = self._Y.view(), self._U.view(), self.N
         if self._evals is None:  # built lazily (not pickled): Param.fn, or expr.array when fn is expr
             self._evals = [par.expr.array if par.expr is not None and par.fn is par.expr else par.fn
-                           for par in self.schedule.varying]
+                           for par in self.schedule.parameters]
         with np.errstate(all="ignore"):  # non-finite values: gains held
             vals = []
-            for f, par in zip(self._evals, self.schedule.varying, strict=True):
+            for f, par in zip(self._evals, self.schedule.parameters, strict=True):
                 try:
                     v = f(Y, U)
                 except (ArithmeticError, ValueError, IndexError, TypeError):
