@@ -76,11 +76,15 @@ def test_feedback_form_does_not_overshoot_where_the_unity_form_does():
     assert ov["feedback"] == pytest.approx(0.0, abs=1e-9)
 
 
-@pytest.mark.parametrize("structure", ["unity", "feedback"])
-def test_batch_runs_the_same_structure(structure):
+@pytest.mark.parametrize("structure", ["unity", "feedback", "forward"])
+@pytest.mark.parametrize("design", ["place", "lq"])
+def test_batch_runs_the_same_structure(structure, design):
+    from pidplus import LQ
+
     model = SDPModel(a=["-1.2 + 0.001*y[k-1]", 0.35, -0.02], b=[1.0, 0.5], delay=2)
-    c = SDPPIDPlus(model, Poles([0.6, 0.5, 0.4, 0.3, 0.2, 0.1]), structure=structure,
-                   u_min=-3.0, u_max=3.0, du_max=0.5, y0=2.0, u0=0.5)
+    spec = Poles([0.6, 0.5, 0.4, 0.3, 0.2, 0.1]) if design == "place" else LQ(frozen={"y": 2.0})
+    c = SDPPIDPlus(model, spec, structure=structure, u_min=-3.0, u_max=3.0, du_max=0.5, y0=2.0, u0=0.5)
+    assert c.schedule.kind == ("place" if design == "place" else "affine")
     r = np.r_[np.full(5, 2.0), np.full(60, 3.0)]
     rb = simulate_batch(model, c, r, 2, y0=2.0, u0=0.5)
     rs = simulate(model, c, r, y0=2.0, u0=0.5)
