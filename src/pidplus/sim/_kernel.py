@@ -778,6 +778,10 @@ def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
         raise Unsupported("on_nonfinite='raise' runs on the numpy path")
     if c.manual_u is not None:
         raise Unsupported("manual mode runs on the numpy path")
+    if getattr(c, "structure", "unity") != "unity":
+        raise Unsupported(f"structure {c.structure!r} runs on the numpy path")
+    if getattr(c, "y_range", None) is not None or getattr(c, "dy_max", None) is not None:
+        raise Unsupported("measurement plausibility checks (y_range, dy_max) run on the numpy path")
     if p.kind not in ("fixed", "affine"):
         raise Unsupported(f"gain kind {p.kind!r} (only fixed and affine gains are compiled)")
     m = p.nb - int(p.model.delay) + 1
