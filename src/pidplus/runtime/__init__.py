@@ -1,5 +1,36 @@
-"""The runtime layer: the per-sample SDP-PID+ controller (scalar and batch)."""
+"""The runtime layer: the per-sample SDP-PID+ controller (scalar and batch), the controller file,
+and ``pidplus run`` (configuration, fixed-rate loop, plant I/O, safety, historian)."""
 
+from pidplus.runtime._config import RunConfig, load_config, parse_config
 from pidplus.runtime._controller import BatchSDPPIDPlus, GainPlan, SDPPIDPlus
+from pidplus.runtime._file import controller_from_dict, controller_to_dict, load_controller, save_controller
+from pidplus.runtime._io import Backend, CsvBackend, ModbusBackend, OpcuaBackend, PlantCore, SimBackend
+from pidplus.runtime._log import read_events, read_log
+from pidplus.runtime._loop import RunResult, check, run
+from pidplus.runtime._safety import Flags, Safety
 
-__all__ = ["BatchSDPPIDPlus", "GainPlan", "SDPPIDPlus"]
+__all__ = [
+    "Backend",
+    "BatchSDPPIDPlus",
+    "CsvBackend",
+    "Flags",
+    "GainPlan",
+    "ModbusBackend",
+    "OpcuaBackend",
+    "PlantCore",
+    "RunConfig",
+    "RunResult",
+    "SDPPIDPlus",
+    "Safety",
+    "SimBackend",
+    "check",
+    "controller_from_dict",
+    "controller_to_dict",
+    "load_config",
+    "load_controller",
+    "parse_config",
+    "read_events",
+    "read_log",
+    "run",
+    "save_controller",
+]

@@ -1,0 +1,350 @@
+"""``pidplus design``, ``pidplus run``, ``pidplus serve-plant``, ``pidplus plot-log``.
+
+Built-in plant names (``reeling``, ``bitumen``) are resolved here: ``pidplus.sim.plants`` lies in a
+layer above ``pidplus.runtime``, so the runtime receives them through a resolver.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from pidplus.cli._app import app, command, console, err_console
+from pidplus.errors import ConfigError, UsageError
+
+BUILTIN = ("reeling", "bitumen")
+
+
+def _builtin(name: str) -> Any:
+    from pidplus.sim.plants import bitumen_tank, reeling_machine
+
+    if name == "reeling":
+        return reeling_machine()
+    if name == "bitumen":
+        return bitumen_tank()
+    raise UsageError(f"unknown built-in plant {name!r}; choose one of {list(BUILTIN)} or give a model file")
+
+
+def _numbers(text: str, what: str) -> list[float]:
+    try:
+        return [float(v) for v in text.replace(";", ",").split(",") if v.strip()]
+    except ValueError:
+        raise UsageError(f"{what} {text!r}: expected comma-separated numbers, e.g. 1,1,20000,1,1") from None
+
+
+def _frozen(items: list[str] | None) -> dict[str, float] | None:
+    if not items:
+        return None
+    out: dict[str, float] = {}
+    for item in items:
+        for part in item.split(","):
+            if "=" not in part:
+                raise UsageError(f"--frozen {part!r}: expected name=value, e.g. y=30 or u[k-2]=0")
+            name, value = part.split("=", 1)
+            try:
+                out[name.strip()] = float(value)
+            except ValueError:
+                raise UsageError(f"--frozen {part!r}: {value!r} is not a number") from None
+    return out
+
+
+def _poles(text: str) -> list[complex]:
+    try:
+        return [complex(v.strip().replace("i", "j")) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UsageError(f"--poles {text!r}: expected comma-separated numbers, complex as 0.6+0.1j") from None
+
+
+@app.command()
+@command
+def design(
+    model: Annotated[str, typer.Argument(help="model file (.toml) or built-in plant: reeling | bitumen")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="controller file to write")],
+    lq: Annotated[bool, typer.Option("--lq", help="SDP-PID+/LQ design (Section 3.3.1)")] = False,
+    q: Annotated[
+        str | None, typer.Option("--q", help="LQ state weights: one number, or one per state")
+    ] = None,
+    r: Annotated[float | None, typer.Option("--r", help="LQ input weight R")] = None,
+    poles: Annotated[
+        str | None, typer.Option("--poles", help="pole placement: comma-separated poles")
+    ] = None,
+    frozen: Annotated[list[str] | None, typer.Option("--frozen", help="operating point, e.g. y=30")] = None,
+    fixed: Annotated[bool, typer.Option("--fixed", help="linear PID+: gains frozen, not scheduled")] = False,
+    u_min: Annotated[float | None, typer.Option("--u-min", help="actuator lower limit")] = None,
+    u_max: Annotated[float | None, typer.Option("--u-max", help="actuator upper limit")] = None,
+    du_max: Annotated[float | None, typer.Option("--du-max", help="rate limit per sample")] = None,
+    u0: Annotated[float | None, typer.Option("--u0", help="operating-point input")] = None,
+    y0: Annotated[float | None, typer.Option("--y0", help="operating-point output")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
+) -> None:
+    """Design an SDP-PID+ and write the controller file read by `run`, `compare` and code generation."""
+    from pidplus.control._specs import LQ, Poles
+    from pidplus.model._model import SDPModel
+    from pidplus.runtime import SDPPIDPlus, save_controller
+
+    if lq and poles is not None:
+        raise UsageError("give either --lq (with --q/--r) or --poles, not both")
+    demo = _builtin(model) if model in BUILTIN else None
+    if demo is None:
+        try:
+            mdl = SDPModel.load(model)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+    else:
+        mdl = demo.model
+    fz = _frozen(frozen)
+    if poles is not None:
+        spec: Any = Poles(poles=_poles(poles), frozen=fz)
+    elif lq or q is not None or r is not None or demo is None:
+        Q: Any = 1.0
+        if q is not None:
+            vals = _numbers(q, "--q")
+            Q = vals[0] if len(vals) == 1 else vals
+        spec = LQ(Q=Q, R=1.0 if r is None else r, frozen=fz, scheduled=not fixed)
+    else:  # the paper's design of the built-in plant
+        spec = (
+            demo.design
+            if fz is None
+            else LQ(Q=demo.design.Q, R=demo.design.R, frozen=fz, scheduled=not fixed)
+        )
+    lo = u_min if u_min is not None else (demo.u_min if demo is not None else None)
+    hi = u_max if u_max is not None else (demo.u_max if demo is not None else None)
+    if lo is None or hi is None:
+        raise UsageError("--u-min and --u-max are required: a controller file states the actuator range")
+    kw: dict[str, Any] = {"u_min": lo, "u_max": hi, "du_max": du_max}
+    kw["u0"] = u0 if u0 is not None else (demo.u0 if demo is not None else min(max(0.0, lo), hi))
+    kw["y0"] = y0 if y0 is not None else (demo.y0 if demo is not None else 0.0)
+    try:
+        ctrl = SDPPIDPlus(mdl, spec, **kw)
+    except ValueError as exc:
+        from pidplus.errors import DesignError
+
+        raise DesignError(f"the design cannot be computed: {exc}") from None
+    save_controller(ctrl, out)
+    gains = {k: float(v) for k, v in ctrl.named_gains().items()}
+    if as_json:
+        typer.echo(
+            json.dumps(
+                {"controller": str(out), "states": list(ctrl.states), "k": ctrl.k.tolist(), "gains": gains}
+            )
+        )
+    else:
+        console.print(f"controller file: {out}")
+        console.print("gains at the start: " + ", ".join(f"{k}={v:.4g}" for k, v in gains.items()))
+
+
+@app.command()
+@command
+def run(
+    config: Annotated[Path, typer.Argument(help="run configuration (TOML, see docs/runtime.md)")],
+    check: Annotated[
+        bool, typer.Option("--check", help="validate, connect, read every tag once, exit")
+    ] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON")] = False,
+) -> None:
+    """Run the controller on a plant (OPC UA, Modbus TCP, simulated, CSV replay) at a fixed rate."""
+    from pidplus.runtime import check as check_fn
+    from pidplus.runtime import load_config
+    from pidplus.runtime import run as run_fn
+
+    cfg = load_config(config)
+    if check:
+        info = check_fn(cfg, resolve=_builtin)
+        if as_json:
+            typer.echo(json.dumps(info))
+        else:
+            console.print(f"configuration OK; {info['backend']} connected; tags read: {info['values']}")
+        return
+    res = run_fn(cfg, resolve=_builtin)
+    summary = {
+        "samples": res.samples,
+        "overruns": res.overruns,
+        "missed": res.missed,
+        "events": res.events,
+        "reason": res.reason,
+        "last_u": res.last_u,
+    }
+    if as_json:
+        typer.echo(json.dumps(summary))
+    else:
+        err_console.print(
+            f"stopped ({res.reason}): {res.samples} samples, {res.overruns} overruns, "
+            f"{res.missed} missed deadlines"
+        )
+
+
+@app.command("serve-plant")
+@command
+def serve_plant(
+    plant: Annotated[str, typer.Argument(help="reeling | bitumen | model.toml")],
+    opcua: Annotated[str | None, typer.Option("--opcua", help="serve OPC UA at this opc.tcp:// URL")] = None,
+    modbus: Annotated[str | None, typer.Option("--modbus", help="serve Modbus TCP at host:port")] = None,
+    time_scale: Annotated[float, typer.Option("--time-scale", help="speed-up of the plant clock")] = 1.0,
+    noise: Annotated[float | None, typer.Option("--noise", help="measurement noise std")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="noise seed")] = 0,
+    scenario: Annotated[
+        bool, typer.Option("--scenario", help="built-in plant: serve its setpoint and disturbance scenario")
+    ] = False,
+    fault: Annotated[
+        list[str] | None, typer.Option("--fault", help="kind@sample+samples, e.g. nan@40+5")
+    ] = None,
+    y0: Annotated[float | None, typer.Option("--y0", help="initial output")] = None,
+    u0: Annotated[float | None, typer.Option("--u0", help="initial input")] = None,
+    samples: Annotated[
+        int | None, typer.Option("--samples", help="stop after this many plant samples")
+    ] = None,
+    log: Annotated[Path | None, typer.Option("--log", help="server-side CSV log of y and u applied")] = None,
+    allow_remote: Annotated[
+        bool, typer.Option("--allow-remote", help="allow binding to a non-loopback address")
+    ] = False,
+    cert: Annotated[
+        Path | None, typer.Option("--cert", help="OPC UA server certificate (enables Basic256Sha256)")
+    ] = None,
+    key: Annotated[Path | None, typer.Option("--key", help="OPC UA server private key")] = None,
+    trust: Annotated[list[Path] | None, typer.Option("--trust", help="trusted client certificate(s)")] = None,
+    users_file: Annotated[
+        Path | None, typer.Option("--users-file", help="OPC UA users: lines 'name:password'")
+    ] = None,
+) -> None:
+    """Serve a plant simulator (advancing in real time) over OPC UA or Modbus TCP."""
+    from pidplus.sim._server import PlantSim, parse_fault, serve
+
+    if (opcua is None) == (modbus is None):
+        raise UsageError("give exactly one of --opcua opc.tcp://127.0.0.1:4840 or --modbus 127.0.0.1:5020")
+    if not time_scale > 0:
+        raise UsageError(f"--time-scale must be positive, got {time_scale}")
+    host = _host(opcua, modbus)
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        if not allow_remote:
+            raise UsageError(
+                f"refusing to bind to {host}: the simulator binds to 127.0.0.1 unless --allow-remote"
+            )
+        err_console.print(
+            f"warning: binding to {host}"
+            + (
+                ": Modbus has no authentication, anyone on the network can write the actuator"
+                if modbus
+                else ""
+            )
+        )
+    try:
+        faults = [parse_fault(f) for f in fault or []]
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if plant in BUILTIN:
+        d = _builtin(plant)
+        model, yi, ui = d.plant, d.y0, d.u0
+        noise_std = d.noise_std if noise is None else noise
+        scen = {"r": d.r, "d_out": d.d_out, "d_in": d.d_in} if scenario else {}
+    else:
+        from pidplus.model._model import SDPModel
+
+        if scenario:
+            raise UsageError("--scenario needs a built-in plant (reeling or bitumen)")
+        try:
+            model = SDPModel.load(plant)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        yi, ui, noise_std, scen = 0.0, 0.0, noise or 0.0, {}
+    yi = yi if y0 is None else y0
+    ui = ui if u0 is None else u0
+    sim = PlantSim(model, y0=yi, u0=ui, noise_std=noise_std, seed=seed, faults=faults, **scen)
+    security = None
+    if cert is not None or key is not None:
+        if cert is None or key is None or opcua is None:
+            raise UsageError("--cert and --key go together, with --opcua")
+        security = {
+            "certificate": str(cert),
+            "private_key": str(key),
+            "trusted": [str(p) for p in trust or []],
+        }
+    users = None
+    if users_file is not None:
+        users = {}
+        for line in users_file.read_text(encoding="utf-8").splitlines():
+            if line.strip() and not line.startswith("#"):
+                name, _, pw = line.partition(":")
+                users[name.strip()] = pw.strip()
+    addr = None if modbus is None else (host, _port(modbus))
+    err_console.print(f"serving {plant} (dt = {model.dt} s, time scale {time_scale:g}) at {opcua or modbus}")
+
+    def ready() -> None:
+        err_console.print("ready")
+
+    n = serve(
+        sim,
+        opcua=opcua,
+        modbus=addr,
+        dt=model.dt,
+        time_scale=time_scale,
+        setpoint=yi,
+        samples=samples,
+        log=None if log is None else str(log),
+        security=security,
+        users=users,
+        ready=ready,
+    )
+    err_console.print(f"stopped after {n} plant samples")
+
+
+def _host(opcua: str | None, modbus: str | None) -> str:
+    if opcua is not None:
+        from urllib.parse import urlparse
+
+        u = urlparse(opcua)
+        if u.scheme != "opc.tcp" or not u.hostname or not u.port:
+            raise UsageError(
+                f"--opcua {opcua!r}: expected opc.tcp://host:port, e.g. opc.tcp://127.0.0.1:4840"
+            )
+        return u.hostname
+    host, sep, _ = (modbus or "").rpartition(":")
+    if not sep or not host:
+        raise UsageError(f"--modbus {modbus!r}: expected host:port, e.g. 127.0.0.1:5020")
+    return host
+
+
+def _port(modbus: str) -> int:
+    try:
+        return int(modbus.rpartition(":")[2])
+    except ValueError:
+        raise UsageError(f"--modbus {modbus!r}: the port must be an integer") from None
+
+
+@app.command("plot-log")
+@command
+def plot_log(
+    log: Annotated[Path, typer.Argument(help="a run log (.parquet directory/file or .csv)")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="PNG path")] = None,
+    y_label: Annotated[str, typer.Option(help="label of the measurement")] = "y",
+    u_label: Annotated[str, typer.Option(help="label of the actuator")] = "u",
+) -> None:
+    """Draw a run log (setpoint, measurement, written actuator value) in the demos' figure style."""
+    import numpy as np
+
+    from pidplus.evaluation._plotting import plot_closed_loop
+    from pidplus.runtime import read_log
+    from pidplus.sim._simulation import SimResult
+
+    if not log.exists():
+        raise UsageError(f"log {log} not found; give the log path of the run configuration")
+    frame = read_log(log)
+    if frame.empty or not {"t", "r", "y", "u"} <= set(frame.columns):
+        raise ConfigError(f"{log}: not a pidplus run log (needs columns t, r, y, u)")
+    z = np.zeros(len(frame))
+    res = SimResult(
+        t=frame.t.to_numpy(float),
+        r=frame.r.to_numpy(float),
+        y=frame.y.to_numpy(float),
+        u=frame.u.to_numpy(float),
+        ym=frame.y.to_numpy(float),
+        d_out=z,
+        d_in=z,
+    )
+    out = out or log.with_suffix(".png")
+    n_bad = int((frame.flags.to_numpy() != 0).sum()) if "flags" in frame else 0
+    title = f"pidplus run: {len(frame)} samples, {n_bad} flagged"
+    plot_closed_loop({"SDP-PID+ (run)": res}, out, band=None, y_label=y_label, u_label=u_label, title=title)
+    console.print(f"figure: {out}")

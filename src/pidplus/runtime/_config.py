@@ -1,0 +1,269 @@
+"""The ``pidplus run`` configuration (TOML), validated strictly with pydantic.
+
+Unknown keys are refused, tags and limits have no silent defaults, and a wrong file is reported in
+one line naming every wrong field.  The layout is documented in ``docs/runtime.md``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from pidplus.errors import ConfigError
+from pidplus.runtime._file import pydantic_message
+
+__all__ = ["RunConfig", "load_config", "parse_config", "TAG_NAMES"]
+
+#: the tags the loop reads (y .. u_applied) and writes (u, heartbeat)
+TAG_NAMES = ("y", "setpoint", "auto", "manual_u", "trip_reset", "u_applied", "u", "heartbeat")
+
+_Finite = Annotated[float, Field(allow_inf_nan=False)]
+_Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class ControllerRef(_Strict):
+    """Which controller: a controller file, or a built-in plant's (resolved by the CLI layer)."""
+
+    file: str | None = None
+    builtin: Literal["reeling", "bitumen"] | None = None
+
+    @model_validator(mode="after")
+    def _one(self) -> ControllerRef:
+        if (self.file is None) == (self.builtin is None):
+            raise ValueError("give exactly one of file = 'controller.toml' or builtin = 'reeling'|'bitumen'")
+        return self
+
+
+class LoopConfig(_Strict):
+    dt: _Pos
+    time_scale: _Pos = 1.0
+    samples: Annotated[int, Field(gt=0)] | None = None
+    setpoint: _Finite | None = None
+    safe_output: _Finite
+    status: bool = True
+
+
+class ModbusTag(_Strict):
+    table: Literal["holding", "input", "coil", "discrete"]
+    address: Annotated[int, Field(ge=0, le=65535)]
+    type: Literal["int16", "uint16", "float32"] = "float32"
+    word_order: Literal["big", "little"] = "big"
+    scale: _Finite = 1.0
+    offset: _Finite = 0.0
+
+    @model_validator(mode="after")
+    def _scale(self) -> ModbusTag:
+        if self.scale == 0:
+            raise ValueError("scale must not be 0")
+        return self
+
+
+class OpcuaTag(_Strict):
+    node: str | None = None
+    path: str | None = None
+
+    @model_validator(mode="after")
+    def _one(self) -> OpcuaTag:
+        if (self.node is None) == (self.path is None):
+            raise ValueError("give exactly one of node = 'ns=2;s=...' or path = '0:Objects/2:Plant/2:y'")
+        return self
+
+
+class _Tags(_Strict):
+    """y and u are required; every other tag is optional and unused when absent."""
+
+    @model_validator(mode="after")
+    def _required(self) -> Any:
+        missing = [t for t in ("y", "u") if getattr(self, t) is None]
+        if missing:
+            raise ValueError(f"tag(s) {missing} are required (the measurement and the actuator)")
+        return self
+
+
+class ModbusTags(_Tags):
+    y: ModbusTag | None = None
+    setpoint: ModbusTag | None = None
+    auto: ModbusTag | None = None
+    manual_u: ModbusTag | None = None
+    trip_reset: ModbusTag | None = None
+    u_applied: ModbusTag | None = None
+    u: ModbusTag | None = None
+    heartbeat: ModbusTag | None = None
+
+
+class OpcuaTags(_Tags):
+    y: OpcuaTag | None = None
+    setpoint: OpcuaTag | None = None
+    auto: OpcuaTag | None = None
+    manual_u: OpcuaTag | None = None
+    trip_reset: OpcuaTag | None = None
+    u_applied: OpcuaTag | None = None
+    u: OpcuaTag | None = None
+    heartbeat: OpcuaTag | None = None
+
+
+class _Net(_Strict):
+    reconnect_min: _Pos = 0.2
+    reconnect_max: _Pos = 30.0
+    timeout: _Pos = 2.0
+
+
+class ModbusIO(_Net):
+    backend: Literal["modbus"]
+    host: str
+    port: Annotated[int, Field(gt=0, le=65535)]
+    device_id: Annotated[int, Field(ge=0, le=255)] = 1
+    tags: ModbusTags
+
+
+class OpcuaSecurity(_Strict):
+    policy: Literal["Basic256Sha256"]
+    mode: Literal["Sign", "SignAndEncrypt"]
+    certificate: str
+    private_key: str
+    server_certificate: str | None = None
+
+
+class OpcuaUser(_Strict):
+    name: str
+    password_env: str | None = None
+    password_file: str | None = None
+
+    @model_validator(mode="after")
+    def _one(self) -> OpcuaUser:
+        if (self.password_env is None) == (self.password_file is None):
+            raise ValueError(
+                "give exactly one of password_env = 'VAR' or password_file = 'path' "
+                "(a password is never written in the configuration)"
+            )
+        return self
+
+
+class OpcuaIO(_Net):
+    backend: Literal["opcua"]
+    url: str
+    security: OpcuaSecurity | None = None
+    user: OpcuaUser | None = None
+    tags: OpcuaTags
+
+
+class SimIO(_Strict):
+    backend: Literal["sim"]
+    plant: str  # a model file, or a built-in plant name (resolved by the CLI layer)
+    noise_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    seed: int | None = 0
+    scenario: bool = False  # a built-in plant's setpoint and disturbance scenario
+    y0: _Finite | None = None
+    u0: _Finite | None = None
+
+
+class CsvIO(_Strict):
+    backend: Literal["csv"]
+    path: str
+    y: str
+    setpoint: str | None = None
+    u_applied: str | None = None
+
+
+class SafetyConfig(_Strict):
+    y_range: Annotated[list[_Finite], Field(min_length=2, max_length=2)]
+    reaction: Literal["hold", "safe", "manual"]
+    frozen_samples: Annotated[int, Field(ge=2)] | None = None
+    frozen_tol: Annotated[float, Field(ge=0)] = 0.0
+    spike: _Pos | None = None
+    trip_high: _Finite | None = None
+    trip_low: _Finite | None = None
+    trip_output: _Finite | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> SafetyConfig:
+        if not self.y_range[0] < self.y_range[1]:
+            raise ValueError(f"y_range = {self.y_range} must be [low, high] with low < high")
+        if (self.trip_high is not None or self.trip_low is not None) and self.trip_output is None:
+            raise ValueError(
+                "a trip (trip_high/trip_low) needs trip_output, the output written while tripped"
+            )
+        if self.trip_high is not None and self.trip_low is not None and not self.trip_low < self.trip_high:
+            raise ValueError("trip_low must be below trip_high")
+        return self
+
+
+class LogConfig(_Strict):
+    path: str
+    events: str | None = None
+    chunk: Annotated[int, Field(gt=0)] = 200
+
+
+class RunConfig(_Strict):
+    controller: ControllerRef
+    loop: LoopConfig
+    io: Annotated[ModbusIO | OpcuaIO | SimIO | CsvIO, Field(discriminator="backend")]
+    safety: SafetyConfig
+    log: LogConfig | None = None
+
+    @model_validator(mode="after")
+    def _cross(self) -> RunConfig:
+        tags = getattr(self.io, "tags", None)
+        has_sp_tag = tags is not None and tags.setpoint is not None
+        if isinstance(self.io, CsvIO):
+            has_sp_tag = self.io.setpoint is not None
+        if isinstance(self.io, SimIO):
+            has_sp_tag = self.io.scenario  # the scenario's setpoint sequence
+        if has_sp_tag == (self.loop.setpoint is not None):
+            raise ValueError(
+                "give the setpoint exactly once: as a tag (io.tags.setpoint) or as loop.setpoint"
+            )
+        if self.safety.reaction == "manual" and (tags is None or tags.auto is None):
+            raise ValueError(
+                "safety.reaction = 'manual' needs an io.tags.auto tag so the operator can return to automatic"
+            )
+        if (
+            tags is not None
+            and tags.trip_reset is None
+            and (self.safety.trip_high is not None or self.safety.trip_low is not None)
+        ):
+            raise ValueError("a latching trip needs an io.tags.trip_reset tag (the operator reset)")
+        return self
+
+
+def parse_config(
+    data: dict[str, Any], *, source: str = "configuration", base: Path | None = None
+) -> RunConfig:
+    """Validate a configuration dict; relative file names are taken relative to ``base``."""
+    try:
+        cfg = RunConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(pydantic_message(exc, source)) from None
+    if base is not None:
+
+        def rel(p: str | None) -> str | None:
+            return None if p is None or Path(p).is_absolute() else str(base / p)
+
+        if cfg.controller.file is not None:
+            cfg.controller.file = rel(cfg.controller.file)
+        if isinstance(cfg.io, CsvIO):
+            cfg.io.path = rel(cfg.io.path)  # type: ignore[assignment]
+        if isinstance(cfg.io, SimIO) and cfg.io.plant.endswith(".toml"):
+            cfg.io.plant = rel(cfg.io.plant)  # type: ignore[assignment]
+        if cfg.log is not None:
+            cfg.log.path = rel(cfg.log.path)  # type: ignore[assignment]
+            cfg.log.events = rel(cfg.log.events)
+    return cfg
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """Read and validate a ``pidplus run`` configuration file."""
+    path = Path(path)
+    with path.open("rb") as fh:
+        try:
+            data = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not a valid TOML file: {exc}") from None
+    return parse_config(data, source=str(path), base=path.parent)

@@ -1,0 +1,468 @@
+"""Plant I/O behind one small interface: ``connect``, ``read``, ``write``, ``close``.
+
+``read()`` returns a dict with the configured tags among ``y, setpoint, auto, manual_u, trip_reset,
+u_applied`` (floats; ``auto`` and ``trip_reset`` as bools); ``write(u, heartbeat)`` writes the
+actuator value and the heartbeat counter.  A lost connection raises
+:class:`~pidplus.errors.RuntimeIOError`; the loop then reconnects with exponential back-off.
+
+Backends: an in-process simulated plant (:class:`SimBackend`, any SDPModel), CSV replay
+(:class:`CsvBackend`, open loop), Modbus TCP (:class:`ModbusBackend`, pymodbus) and OPC UA
+(:class:`OpcuaBackend`, asyncua).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pidplus.errors import ConfigError, RuntimeIOError
+
+__all__ = ["Backend", "PlantCore", "SimBackend", "CsvBackend", "ModbusBackend", "OpcuaBackend", "read_secret"]
+
+READ_TAGS = ("y", "setpoint", "auto", "manual_u", "trip_reset", "u_applied")
+BOOL_TAGS = ("auto", "trip_reset")
+
+
+class Backend:
+    """The interface every backend implements (see the module docstring)."""
+
+    #: the tags read by :meth:`read`
+    tags: tuple[str, ...] = ("y",)
+
+    def connect(self) -> None:  # pragma: no cover - trivial
+        pass
+
+    def read(self) -> dict[str, Any]:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def write(self, u: float, heartbeat: int) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def close(self) -> None:  # pragma: no cover - trivial
+        pass
+
+    @property
+    def finished(self) -> bool:
+        """True when a finite source (CSV replay) has no more samples."""
+        return False
+
+
+class PlantCore:
+    """An SDP-TF plant advanced one sample at a time: the same recursion as :func:`pidplus.simulate`.
+
+    ``advance(u_prev)`` records the plant input of the previous sample (the value the actuator
+    received, plus the input disturbance) and returns the new output y_k (plus the output
+    disturbance and measurement noise).  The simulators of ``pidplus serve-plant`` and the in-process
+    backend share it, so a served plant is the simulated plant.
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        *,
+        y0: float,
+        u0: float,
+        noise_std: float = 0.0,
+        seed: int | None = 0,
+        d_out: Any = None,
+        d_in: Any = None,
+    ) -> None:
+        self.model = model
+        ly, lu = model.lags
+        self.ly, self.lu = int(ly), int(lu)
+        self.L = max(self.ly, self.lu) + 1
+        self._y = [float(y0)] * (self.L + 1)  # newest first: the plant output without d_out
+        self._u = [float(u0)] * (self.L + 1)  # newest first: plant input (u + d_in)
+        self.noise_std = float(noise_std)
+        self.rng = np.random.default_rng(seed)
+        self.d_out = None if d_out is None else np.asarray(d_out, float)
+        self.d_in = None if d_in is None else np.asarray(d_in, float)
+        self.k = -1
+        self.y_true = float(y0)
+
+    @staticmethod
+    def _at(d: Any, k: int) -> float:
+        if d is None or k < 0:
+            return 0.0
+        return float(d[min(k, d.size - 1)])
+
+    def advance(self, u_prev: float | None) -> float:
+        """Apply u_(k-1) (None at the first sample: the operating point) and return y_k (measured)."""
+        if u_prev is not None and self.k >= 0:
+            self._u[0] = float(u_prev) + self._at(self.d_in, self.k)
+        self.k += 1
+        Y = [math.nan] + self._y[: self.ly]
+        U = [math.nan] + self._u[: self.lu]
+        y = float(self.model.output(Y, U))
+        self._y.insert(0, y)
+        self._y.pop()
+        self._u.insert(0, self._u[0])  # placeholder for u_k until it is applied
+        self._u.pop()
+        self.y_true = y + self._at(self.d_out, self.k)
+        noise = float(self.rng.normal()) * self.noise_std if self.noise_std else 0.0
+        return self.y_true + noise
+
+
+class SimBackend(Backend):
+    """In-process simulated plant (dry runs, soak tests): lock-step with the loop.
+
+    Each ``read`` advances the plant by one sample using the last written u; the optional
+    ``setpoint`` sequence is served as the setpoint tag.  With the same plant, noise seed and
+    scenario the loop reproduces :func:`pidplus.simulate` exactly.
+    """
+
+    def __init__(
+        self,
+        plant: Any,
+        *,
+        y0: float,
+        u0: float,
+        noise_std: float = 0.0,
+        seed: int | None = 0,
+        setpoint: Any = None,
+        d_out: Any = None,
+        d_in: Any = None,
+    ) -> None:
+        self.core = PlantCore(plant, y0=y0, u0=u0, noise_std=noise_std, seed=seed, d_out=d_out, d_in=d_in)
+        self.r = None if setpoint is None else np.asarray(setpoint, float)
+        self.tags = ("y", "setpoint") if self.r is not None else ("y",)
+        self._u: float | None = None
+        self.written: list[float] = []
+        self.heartbeat = -1
+
+    def read(self) -> dict[str, Any]:
+        y = self.core.advance(self._u)
+        out: dict[str, Any] = {"y": y}
+        if self.r is not None:
+            out["setpoint"] = float(self.r[min(self.core.k, self.r.size - 1)])
+        return out
+
+    def write(self, u: float, heartbeat: int) -> None:
+        self._u = float(u)
+        self.heartbeat = heartbeat
+
+
+class CsvBackend(Backend):
+    """CSV replay of recorded measurements (open loop: what the controller would have done).
+
+    The written values go to the log only.  ``finished`` turns True after the last row.
+    """
+
+    def __init__(self, path: str | Path, y: str, setpoint: str | None = None, u_applied: str | None = None):
+        import pandas as pd
+
+        frame = pd.read_csv(path)
+        cols = {"y": y, "setpoint": setpoint, "u_applied": u_applied}
+        missing = [c for c in cols.values() if c is not None and c not in frame.columns]
+        if missing:
+            raise ConfigError(f"{path}: column(s) {missing} not found; the file has {list(frame.columns)}")
+        self.data = {k: frame[c].to_numpy(float) for k, c in cols.items() if c is not None}
+        self.tags = tuple(self.data)
+        self.n = len(frame)
+        self.i = 0
+
+    def read(self) -> dict[str, Any]:
+        if self.i >= self.n:
+            raise RuntimeIOError("CSV replay: no more rows")
+        out = {k: float(v[self.i]) for k, v in self.data.items()}
+        self.i += 1
+        return out
+
+    def write(self, u: float, heartbeat: int) -> None:
+        pass
+
+    @property
+    def finished(self) -> bool:
+        return self.i >= self.n
+
+
+def read_secret(env: str | None, file: str | None, what: str) -> str:
+    """A password from an environment variable or a file (never from the command line)."""
+    if env is not None:
+        value = os.environ.get(env)
+        if value is None:
+            raise ConfigError(f"{what}: environment variable {env} is not set; export it before starting")
+        return value
+    assert file is not None
+    try:
+        return Path(file).read_text(encoding="utf-8").strip()
+    except OSError as exc:
+        raise ConfigError(f"{what}: cannot read the password file {file}: {exc.strerror}") from None
+
+
+# ---------------------------------------------------------------------------------------- Modbus
+class ModbusBackend(Backend):
+    """Modbus TCP client (pymodbus): holding/input registers, coils/discrete inputs.
+
+    Registers hold int16, uint16 or float32 (two registers, ``word_order`` big or little); the
+    engineering value is ``raw * scale + offset``.  Tags in the same table are read in one request
+    spanning them (one request per table per sample), the two writes are one request each.
+    """
+
+    def __init__(self, cfg: Any) -> None:
+        self.cfg = cfg
+        self.client = None
+        self.tags = tuple(t for t in READ_TAGS if getattr(cfg.tags, t) is not None)
+        self._groups: dict[str, tuple[int, int, list[tuple[str, Any]]]] = {}
+        for name in self.tags:
+            tag = getattr(cfg.tags, name)
+            width = 2 if tag.type == "float32" and tag.table in ("holding", "input") else 1
+            lo, hi, members = self._groups.get(tag.table, (tag.address, tag.address + width, []))
+            members.append((name, tag))
+            self._groups[tag.table] = (min(lo, tag.address), max(hi, tag.address + width), members)
+        for name in ("u", "heartbeat"):
+            tag = getattr(cfg.tags, name)
+            if tag is not None and tag.table not in ("holding", "coil"):
+                raise ConfigError(f"io.tags.{name}: table = {tag.table!r} is read-only; use 'holding'")
+
+    def connect(self) -> None:
+        from pymodbus.client import ModbusTcpClient
+
+        self.close()
+        self.client = ModbusTcpClient(
+            self.cfg.host, port=self.cfg.port, timeout=self.cfg.timeout, retries=0, reconnect_delay=0
+        )
+        if not self.client.connect():
+            self.client = None
+            raise RuntimeIOError(
+                f"modbus: cannot connect to {self.cfg.host}:{self.cfg.port}; is the server "
+                "running and the port right?"
+            )
+
+    def _dt(self, tag: Any) -> Any:
+        from pymodbus.client import ModbusTcpClient
+
+        return {
+            "int16": ModbusTcpClient.DATATYPE.INT16,
+            "uint16": ModbusTcpClient.DATATYPE.UINT16,
+            "float32": ModbusTcpClient.DATATYPE.FLOAT32,
+        }[tag.type]
+
+    def _call(self, fn: Any, *args: Any, **kw: Any) -> Any:
+        from pymodbus.exceptions import ModbusException
+
+        if self.client is None:
+            raise RuntimeIOError("modbus: not connected")
+        try:
+            rr = fn(*args, device_id=self.cfg.device_id, **kw)
+        except (ModbusException, OSError) as exc:
+            self.close()
+            raise RuntimeIOError(
+                f"modbus: connection to {self.cfg.host}:{self.cfg.port} lost: {exc}"
+            ) from None
+        if rr.isError():
+            raise RuntimeIOError(f"modbus: the server refused the request: {rr}")
+        return rr
+
+    def read(self) -> dict[str, Any]:
+        c = self.client
+        if c is None:
+            raise RuntimeIOError("modbus: not connected")
+        out: dict[str, Any] = {}
+        fns = {
+            "holding": c.read_holding_registers,
+            "input": c.read_input_registers,
+            "coil": c.read_coils,
+            "discrete": c.read_discrete_inputs,
+        }
+        for table, (lo, hi, members) in self._groups.items():
+            rr = self._call(fns[table], lo, count=hi - lo)
+            for name, tag in members:
+                if table in ("coil", "discrete"):
+                    raw = float(bool(rr.bits[tag.address - lo]))
+                else:
+                    width = 2 if tag.type == "float32" else 1
+                    regs = rr.registers[tag.address - lo : tag.address - lo + width]
+                    raw = float(c.convert_from_registers(regs, self._dt(tag), word_order=tag.word_order))
+                value = raw * tag.scale + tag.offset
+                out[name] = bool(value) if name in BOOL_TAGS else value
+        return out
+
+    def _regs(self, tag: Any, value: float) -> list[int]:
+        raw = (value - tag.offset) / tag.scale
+        if tag.type != "float32":
+            raw = int(round(raw))
+            lo, hi = (-32768, 32767) if tag.type == "int16" else (0, 65535)
+            raw = min(max(raw, lo), hi)
+        return self.client.convert_to_registers(raw, self._dt(tag), word_order=tag.word_order)
+
+    def write(self, u: float, heartbeat: int) -> None:
+        c = self.client
+        if c is None:
+            raise RuntimeIOError("modbus: not connected")
+        for name, value in (("u", u), ("heartbeat", heartbeat % 32768)):
+            tag = getattr(self.cfg.tags, name)
+            if tag is None:
+                continue
+            if tag.table == "coil":
+                self._call(c.write_coil, tag.address, bool(value))
+            else:
+                self._call(c.write_registers, tag.address, self._regs(tag, float(value)))
+
+    def close(self) -> None:
+        if self.client is not None:
+            try:
+                self.client.close()
+            finally:
+                self.client = None
+
+
+# ---------------------------------------------------------------------------------------- OPC UA
+class _AsyncThread:
+    """One asyncio loop in a daemon thread; the synchronous loop submits coroutines to it."""
+
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True, name="pidplus-opcua")
+        self.thread.start()
+
+    def run(self, coro: Any, timeout: float) -> Any:
+        fut = asyncio.run_coroutine_threadsafe(coro, self.loop)
+        try:
+            return fut.result(timeout)
+        except TimeoutError:
+            fut.cancel()
+            raise
+
+    def stop(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(timeout=5)
+
+
+class OpcuaBackend(Backend):
+    """OPC UA client (asyncua): tags by node id or browse path, optional Basic256Sha256 security.
+
+    All read tags are read in one Read request and the two written tags in one Write request
+    per sample.  The password comes from an environment variable or a file and is never logged.
+    """
+
+    def __init__(self, cfg: Any) -> None:
+        self.cfg = cfg
+        self.tags = tuple(t for t in READ_TAGS if getattr(cfg.tags, t) is not None)
+        self._thread: _AsyncThread | None = None
+        self.client = None
+        self._read_nodes: list[Any] = []
+        self._write: dict[str, Any] = {}
+        self._variant: dict[str, Any] = {}
+
+    async def _connect(self) -> None:
+        from asyncua import Client, ua
+
+        cfg = self.cfg
+        client = Client(cfg.url, timeout=cfg.timeout)
+        if cfg.security is not None:
+            s = cfg.security
+            mode = ua.MessageSecurityMode.Sign if s.mode == "Sign" else ua.MessageSecurityMode.SignAndEncrypt
+            from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
+
+            await client.set_security(
+                SecurityPolicyBasic256Sha256,
+                s.certificate,
+                s.private_key,
+                server_certificate=s.server_certificate,
+                mode=mode,
+            )
+        if cfg.user is not None:
+            client.set_user(cfg.user.name)
+            client.set_password(read_secret(cfg.user.password_env, cfg.user.password_file, "io.user"))
+        await client.connect()
+        self.client = client
+        try:
+            nodes = {}
+            for name in (*self.tags, "u", "heartbeat"):
+                tag = getattr(cfg.tags, name)
+                if tag is None:
+                    continue
+                if tag.node is not None:
+                    nodes[name] = client.get_node(tag.node)
+                else:
+                    parts = tag.path.split("/")
+                    if parts and parts[0] in ("0:Objects", "Objects"):
+                        parts = parts[1:]
+                    nodes[name] = await client.nodes.objects.get_child(parts)
+            self._read_nodes = [nodes[t] for t in self.tags]
+            await client.read_values(self._read_nodes)  # every read tag must exist
+            self._write = {n: nodes[n] for n in ("u", "heartbeat") if n in nodes}
+            for name, node in self._write.items():
+                self._variant[name] = await node.read_data_type_as_variant_type()
+        except Exception:
+            await client.disconnect()
+            self.client = None
+            raise
+
+    def connect(self) -> None:
+        self.close()
+        self._thread = _AsyncThread()
+        try:
+            self._thread.run(self._connect(), self.cfg.timeout * 4)
+        except Exception as exc:
+            self.close()
+            raise RuntimeIOError(f"opcua: cannot connect to {self.cfg.url}: {_opcua_reason(exc)}") from None
+
+    def read(self) -> dict[str, Any]:
+        if self.client is None:
+            raise RuntimeIOError("opcua: not connected")
+        try:
+            values = self._thread.run(self.client.read_values(self._read_nodes), self.cfg.timeout)
+        except Exception as exc:
+            self.close()
+            raise RuntimeIOError(f"opcua: read failed, connection lost? ({_opcua_reason(exc)})") from None
+        out: dict[str, Any] = {}
+        for name, v in zip(self.tags, values, strict=True):
+            out[name] = bool(v) if name in BOOL_TAGS else float(v)
+        return out
+
+    def write(self, u: float, heartbeat: int) -> None:
+        if self.client is None:
+            raise RuntimeIOError("opcua: not connected")
+        from asyncua import ua
+
+        nodes, vals = [], []
+        for name, value in (("u", float(u)), ("heartbeat", int(heartbeat))):
+            if name not in self._write:
+                continue
+            vt = self._variant[name]
+            if vt in (ua.VariantType.Double, ua.VariantType.Float):
+                value = float(value)
+            else:
+                value = int(value) % 32768
+            nodes.append(self._write[name])
+            vals.append(ua.DataValue(ua.Variant(value, vt)))
+        try:
+            self._thread.run(self.client.write_values(nodes, vals), self.cfg.timeout)
+        except Exception as exc:
+            self.close()
+            raise RuntimeIOError(f"opcua: write failed, connection lost? ({_opcua_reason(exc)})") from None
+
+    def close(self) -> None:
+        if self.client is not None and self._thread is not None:
+            try:
+                self._thread.run(self.client.disconnect(), 2.0)
+            except Exception:  # noqa: BLE001 - the connection is gone anyway
+                pass
+        self.client = None
+        if self._thread is not None:
+            self._thread.stop()
+            self._thread = None
+
+
+def _opcua_reason(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    low = text.lower()
+    if "badusernameinvalid" in low or "badidentitytokenrejected" in low or "badidentitytokeninvalid" in low:
+        return "user name or password refused by the server (BadUserAccessDenied); check io.user"
+    if "baduseraccessdenied" in low:
+        return "user name or password refused by the server (BadUserAccessDenied); check io.user"
+    if "badsecuritychecksfailed" in low or "badcertificate" in low:
+        return f"the server refused our certificate ({text}); add it to the server's trusted certificates"
+    if isinstance(exc, ConnectionRefusedError):
+        return "connection refused; is the server running and the port right?"
+    if isinstance(exc, TimeoutError | asyncio.TimeoutError):
+        return "timed out; is the server reachable?"
+    return text

@@ -1,0 +1,525 @@
+"""The fixed-rate control loop of ``pidplus run``: read -> validate -> step -> write, every sample.
+
+Schedule: deadline_j = start + j * dt / time_scale on the monotonic clock (never accumulated
+sleeps, so no drift).  A sample that ends after the next deadline is an *overrun* (counted, flagged
+in the log, an event); if the loop falls more than a whole period behind, the missed deadlines are
+skipped (counted in ``missed``) rather than run back to back.  SIGINT/SIGTERM end the loop after
+the current sample: the safe output is written, the logs are flushed, and :func:`run` returns
+normally (the CLI exits 0).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pidplus.errors import ConfigError, RuntimeIOError
+from pidplus.runtime._config import CsvIO, ModbusIO, OpcuaIO, RunConfig, SimIO, load_config
+from pidplus.runtime._file import load_controller
+from pidplus.runtime._io import Backend, CsvBackend, ModbusBackend, OpcuaBackend, SimBackend
+from pidplus.runtime._log import EventLog, Historian
+from pidplus.runtime._safety import Flags, Safety
+
+__all__ = ["run", "check", "RunResult", "make_backend", "Resolver"]
+
+#: resolve(name) -> an object with ``controller()``, ``plant``, ``y0``, ``u0``, ``r``, ``d_out``,
+#: ``d_in``, ``noise_std`` (a built-in plant; supplied by the CLI layer, which may import pidplus.sim)
+Resolver = Callable[[str], Any]
+
+
+@dataclass
+class RunResult:
+    """What a run did: samples, overruns, skipped deadlines, events, why it stopped."""
+
+    samples: int = 0
+    overruns: int = 0
+    missed: int = 0
+    events: int = 0
+    reason: str = ""
+    last_u: float | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _accepts_u_applied(ctrl: Any) -> bool:
+    try:
+        return "u_applied" in inspect.signature(ctrl.step).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _controller(cfg: RunConfig, resolve: Resolver | None) -> Any:
+    if cfg.controller.file is not None:
+        ctrl = load_controller(cfg.controller.file)
+    else:
+        if resolve is None:
+            raise ConfigError(
+                f"controller.builtin = {cfg.controller.builtin!r} needs the built-in plants; "
+                "run it through `pidplus run` or pass resolve="
+            )
+        ctrl = resolve(cfg.controller.builtin).controller()
+    dt_model = float(ctrl.dt)
+    if abs(dt_model - cfg.loop.dt) > 1e-9 * max(1.0, dt_model):
+        raise ConfigError(
+            f"loop.dt = {cfg.loop.dt} but the controller was designed for dt = {dt_model}; a "
+            "controller runs only at its design sample time (use time_scale to accelerate)"
+        )
+    return ctrl
+
+
+def make_backend(cfg: RunConfig, ctrl: Any, resolve: Resolver | None = None) -> Backend:
+    """The backend named by ``cfg.io``."""
+    io = cfg.io
+    if isinstance(io, ModbusIO):
+        return ModbusBackend(io)
+    if isinstance(io, OpcuaIO):
+        return OpcuaBackend(io)
+    if isinstance(io, CsvIO):
+        return CsvBackend(io.path, io.y, io.setpoint, io.u_applied)
+    assert isinstance(io, SimIO)
+    scen = None
+    if io.plant.endswith(".toml"):
+        from pidplus.model._model import SDPModel
+
+        plant = SDPModel.load(io.plant)
+    else:
+        if resolve is None:
+            raise ConfigError(
+                f"io.plant = {io.plant!r}: give a model file (.toml) or run through `pidplus run`"
+            )
+        scen = resolve(io.plant)
+        plant = scen.plant
+    y0 = io.y0 if io.y0 is not None else (scen.y0 if scen is not None else ctrl.y0)
+    u0 = io.u0 if io.u0 is not None else (scen.u0 if scen is not None else ctrl.u0)
+    if io.scenario and scen is None:
+        raise ConfigError("io.scenario = true needs a built-in plant (io.plant = 'reeling' or 'bitumen')")
+    if io.scenario:
+        return SimBackend(
+            plant,
+            y0=y0,
+            u0=u0,
+            noise_std=io.noise_std,
+            seed=io.seed,
+            setpoint=scen.r,
+            d_out=scen.d_out,
+            d_in=scen.d_in,
+        )
+    return SimBackend(plant, y0=y0, u0=u0, noise_std=io.noise_std, seed=io.seed)
+
+
+class _Stop:
+    """SIGINT/SIGTERM -> stop after the current sample (installed only in the main thread)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signal: str | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _Stop:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        self.signal = signal.Signals(signum).name
+        self.event.set()
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+class _Status:
+    """A live status line on a terminal (rich); nothing when stderr is not a TTY."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.live = None
+        self._last = 0.0
+        if enabled and sys.stderr.isatty():
+            from rich.console import Console
+            from rich.live import Live
+
+            self.live = Live("", console=Console(stderr=True), refresh_per_second=4, transient=False)
+            self.live.start()
+
+    def update(self, k: int, r: float, y: float, u: float, mode: str, overruns: int) -> None:
+        if self.live is None:
+            return
+        now = time.monotonic()
+        if now - self._last < 0.25:
+            return
+        self._last = now
+        self.live.update(f"k={k}  r={r:.4g}  y={y:.4g}  u={u:.4g}  mode={mode}  overruns={overruns}")
+
+    def close(self) -> None:
+        if self.live is not None:
+            self.live.stop()
+
+
+def check(cfg: RunConfig | str, *, resolve: Resolver | None = None) -> dict[str, Any]:
+    """Validate the configuration, build the controller, connect, read every tag once, disconnect."""
+    cfg = load_config(cfg) if isinstance(cfg, str) else cfg
+    ctrl = _controller(cfg, resolve)
+    backend = make_backend(cfg, ctrl, resolve)
+    backend.connect()
+    try:
+        values = backend.read()
+    finally:
+        backend.close()
+    return {"controller": type(ctrl).__name__, "dt": ctrl.dt, "backend": cfg.io.backend, "values": values}
+
+
+def run(
+    config: RunConfig | str,
+    *,
+    controller: Any = None,
+    backend: Backend | None = None,
+    resolve: Resolver | None = None,
+    stop: threading.Event | None = None,
+) -> RunResult:
+    """Run the loop described by ``config`` (a :class:`RunConfig` or a path to its TOML file).
+
+    Parameters
+    ----------
+    controller, backend : optional
+        Override the configured controller / I/O (tests, embedding).
+    resolve : callable, optional
+        Resolves built-in plant names (``pidplus.sim.plants``), supplied by the CLI layer.
+    stop : threading.Event, optional
+        Set it to end the loop (as SIGTERM does).
+    """
+    cfg = load_config(config) if isinstance(config, str) else config
+    ctrl = controller if controller is not None else _controller(cfg, resolve)
+    io = backend if backend is not None else make_backend(cfg, ctrl, resolve)
+    s = cfg.safety
+    safety = Safety(
+        y_range=(s.y_range[0], s.y_range[1]),
+        u_min=ctrl.u_min,
+        u_max=ctrl.u_max,
+        du_max=ctrl.du_max,
+        frozen_samples=s.frozen_samples,
+        frozen_tol=s.frozen_tol,
+        spike=s.spike,
+        trip_high=s.trip_high,
+        trip_low=s.trip_low,
+    )
+    safe_u = safety.limit(cfg.loop.safe_output, None)
+    trip_u = safety.limit(s.trip_output, None) if s.trip_output is not None else safe_u
+    hist = Historian(cfg.log.path, cfg.log.chunk) if cfg.log is not None else None
+    events_path = None
+    if cfg.log is not None:
+        events_path = cfg.log.events or str(cfg.log.path).rsplit(".", 1)[0] + ".events.jsonl"
+    ev = EventLog(events_path)
+    res = RunResult()
+    # SHIM (until NAME=ctrl's step(r, y, u_applied=None) is merged): feature-detect the tracking
+    # input; without it the applied value replaces the controller's last-input history (u_(k-1)).
+    native_tracking = _accepts_u_applied(ctrl)
+    dt = cfg.loop.dt
+    period = dt / cfg.loop.time_scale
+    n_max = cfg.loop.samples
+    status = _Status(cfg.loop.status)
+    stop_ev = stop if stop is not None else threading.Event()
+
+    connected = False
+    next_try = 0.0
+    backoff = getattr(cfg.io, "reconnect_min", 0.2)
+    backoff_max = getattr(cfg.io, "reconnect_max", 30.0)
+    u_last: float | None = None  # the last value written
+    heartbeat = 0
+    resync = True  # the next valid sample re-enters the controller bumplessly from u_last
+    op_manual_latched = False  # safety.reaction = "manual" latched until the operator toggles auto
+    auto_prev: bool | None = None
+    prev_bad = 0
+    reset_prev = False
+    k = 0
+    tick = 0
+    with _Stop() as sig:
+        start = time.monotonic()
+        ev.emit("start", 0, 0.0, backend=cfg.io.backend, dt=dt, time_scale=cfg.loop.time_scale)
+        try:
+            while n_max is None or k < n_max:
+                if sig.event.is_set() or stop_ev.is_set():
+                    res.reason = sig.signal or "stopped"
+                    break
+                deadline = start + tick * period
+                delay = deadline - time.monotonic()
+                if delay > 0:
+                    if sig.event.wait(delay) or stop_ev.is_set():
+                        res.reason = sig.signal or "stopped"
+                        break
+                t = tick * dt
+                flags = 0
+                # -- connection ------------------------------------------------------------------
+                if not connected:
+                    now = time.monotonic()
+                    if now >= next_try:
+                        try:
+                            io.connect()
+                            connected = True
+                            backoff = getattr(cfg.io, "reconnect_min", 0.2)
+                            ev.emit("connected", k, t)
+                            resync = True
+                        except RuntimeIOError as exc:
+                            next_try = now + backoff
+                            ev.emit("connect_failed", k, t, reason=str(exc), retry_in=backoff)
+                            backoff = min(backoff * 2.0, backoff_max)
+                # -- read ------------------------------------------------------------------------
+                vals: dict[str, Any] | None = None
+                if connected:
+                    try:
+                        vals = io.read()
+                    except RuntimeIOError as exc:
+                        if io.finished:
+                            res.reason = "end of data"
+                            break
+                        connected = False
+                        next_try = time.monotonic() + backoff
+                        ev.emit("disconnected", k, t, reason=str(exc))
+                if vals is None:  # nothing can be written either: the PLC watchdog sees no heartbeat
+                    flags |= Flags.DISCONNECTED
+                    resync = True
+                    row = _row(
+                        k,
+                        tick,
+                        t,
+                        time.monotonic() - start,
+                        math.nan,
+                        math.nan,
+                        math.nan,
+                        math.nan,
+                        "disconnected",
+                        flags,
+                        False,
+                        heartbeat,
+                        ctrl,
+                        False,
+                    )
+                    if hist is not None:
+                        hist.append(row)
+                    k += 1
+                    tick += 1
+                    continue
+                y = float(vals["y"])
+                r = float(vals["setpoint"]) if "setpoint" in vals else float(cfg.loop.setpoint)
+                auto = bool(vals.get("auto", True))
+                if auto_prev is not None and auto and not auto_prev and op_manual_latched:
+                    op_manual_latched = False
+                    ev.emit("manual_released", k, t, y=y)
+                auto_prev = auto
+                # -- validate ----------------------------------------------------------------------
+                bad = safety.validate(y)
+                flags |= bad
+                if bad != prev_bad:  # one event per change of the validation state
+                    if bad:
+                        ev.emit(
+                            "invalid_measurement", k, t, y=y, flags=Flags.describe(bad), reaction=s.reaction
+                        )
+                    else:
+                        ev.emit("measurement_valid", k, t, y=y)
+                prev_bad = bad
+                reset_now = bool(vals.get("trip_reset", False))
+                reset_edge, reset_prev = reset_now and not reset_prev, reset_now  # rising edge only
+                if reset_edge and safety.tripped:
+                    if safety.reset_trip(y):
+                        ev.emit("trip_reset", k, t, y=y)
+                        resync = True
+                    else:
+                        ev.emit(
+                            "trip_reset_refused", k, t, y=y, reason="measurement still beyond the trip limit"
+                        )
+                if not bad and safety.check_trip(y, bad):
+                    ev.emit("trip", k, t, y=y, trip_high=s.trip_high, trip_low=s.trip_low, u=trip_u)
+                if safety.tripped:
+                    flags |= Flags.TRIP
+                if bad and s.reaction == "manual" and not op_manual_latched:
+                    op_manual_latched = True
+                    ev.emit("switched_to_manual", k, t, y=y, reason=Flags.describe(bad))
+                # -- step --------------------------------------------------------------------------
+                u_applied = vals.get("u_applied")
+                u_comp = math.nan
+                rate = True
+                if safety.tripped:
+                    mode, u, rate = "trip", trip_u, False
+                    resync = True
+                elif bad or op_manual_latched:
+                    if op_manual_latched:
+                        mode = "manual"
+                        flags |= Flags.MANUAL
+                        mu = vals.get("manual_u")
+                        u = (
+                            float(mu)
+                            if mu is not None and math.isfinite(mu)
+                            else (u_last if u_last is not None else safe_u)
+                        )
+                    elif s.reaction == "hold":
+                        mode, u = "hold", (u_last if u_last is not None else safe_u)
+                    else:
+                        mode, u, rate = "safe", safe_u, False
+                    resync = True
+                else:
+                    manual = not auto
+                    if manual:
+                        flags |= Flags.MANUAL
+                        mu = vals.get("manual_u")
+                        target = (
+                            float(mu)
+                            if mu is not None and math.isfinite(mu)
+                            else (u_last if u_last is not None else ctrl.u0)
+                        )
+                        ctrl.set_manual(safety.limit(target, u_last))
+                        mode = "manual"
+                    elif resync and u_last is not None:
+                        ctrl.set_manual(u_last)  # one tracking sample: bumpless re-entry
+                        mode = "auto"
+                    else:
+                        ctrl.set_auto()
+                        mode = "auto"
+                    if u_applied is not None and math.isfinite(u_applied):
+                        if native_tracking:
+                            u_comp = ctrl.step(r, y, u_applied=u_applied)
+                        else:
+                            _shim_track(ctrl, u_applied)
+                            u_comp = ctrl.step(r, y)
+                    else:
+                        u_comp = ctrl.step(r, y)
+                    if not manual:
+                        if resync and u_last is not None:
+                            ctrl.set_auto()
+                            if k > 0:
+                                ev.emit("resumed_auto", k, t, u=u_last)
+                        resync = False
+                    u = u_comp
+                u_write = safety.limit(u, u_last, rate=rate)
+                # -- write -------------------------------------------------------------------------
+                try:
+                    io.write(u_write, heartbeat)
+                    written = True
+                except RuntimeIOError as exc:
+                    written = False
+                    connected = False
+                    resync = True
+                    flags |= Flags.DISCONNECTED
+                    next_try = time.monotonic() + backoff
+                    ev.emit("disconnected", k, t, reason=str(exc))
+                if written:
+                    u_last = u_write
+                    heartbeat = (heartbeat + 1) % 32768
+                # -- bookkeeping --------------------------------------------------------------------
+                end = time.monotonic()
+                overrun = end > start + (tick + 1) * period
+                if overrun:
+                    flags |= Flags.OVERRUN
+                    res.overruns += 1
+                    if res.overruns <= 10 or res.overruns % 1000 == 0:
+                        ev.emit("overrun", k, t, late=end - (start + (tick + 1) * period), count=res.overruns)
+                row = _row(
+                    k,
+                    tick,
+                    t,
+                    end - start,
+                    r,
+                    y,
+                    u_write if written else math.nan,
+                    u_comp,
+                    mode,
+                    flags,
+                    overrun,
+                    heartbeat,
+                    ctrl,
+                    mode in ("auto", "manual"),
+                )
+                if hist is not None:
+                    hist.append(row)
+                status.update(k, r, y, u_write, mode, res.overruns)
+                k += 1
+                tick += 1
+                behind = int((time.monotonic() - start) / period) - tick
+                if behind > 0:  # more than a whole period late: skip the missed deadlines
+                    res.missed += behind
+                    tick += behind
+            else:
+                res.reason = "samples"
+            # -- stop: the safe output, then flush -------------------------------------------------
+            if res.reason not in ("samples", "end of data") and connected:
+                try:
+                    io.write(safe_u, heartbeat)
+                    u_last = safe_u
+                    ev.emit("safe_output", k, tick * dt, u=safe_u, reason=res.reason)
+                except RuntimeIOError as exc:
+                    ev.emit("safe_output_failed", k, tick * dt, reason=str(exc))
+        finally:
+            status.close()
+            res.samples = k
+            res.last_u = u_last
+            ev.emit(
+                "stop",
+                k,
+                tick * dt,
+                reason=res.reason or "error",
+                samples=k,
+                overruns=res.overruns,
+                missed=res.missed,
+            )
+            res.events = ev.count
+            if hist is not None:
+                hist.close()
+            ev.close()
+            try:
+                io.close()
+            except RuntimeIOError:
+                pass
+    res.info = {"n_limited": getattr(ctrl, "n_limited", None), "native_tracking": native_tracking}
+    return res
+
+
+def _shim_track(ctrl: Any, u_applied: float) -> None:
+    # SHIM: the applied value replaces u_(k-1) in the controller's history (SDPPIDPlus keeps
+    # _U[1] = _U[2] = u_(k-1) between samples); remove once step(..., u_applied=) is merged.
+    U = getattr(ctrl, "_U", None)
+    if U is not None and len(U) > 2:
+        U[1] = U[2] = min(max(float(u_applied), ctrl.u_min), ctrl.u_max)
+
+
+def _row(
+    k: int,
+    tick: int,
+    t: float,
+    wall: float,
+    r: float,
+    y: float,
+    u: float,
+    u_comp: float,
+    mode: str,
+    flags: int,
+    overrun: bool,
+    heartbeat: int,
+    ctrl: Any,
+    stepped: bool,
+) -> dict[str, Any]:
+    row: dict[str, Any] = {
+        "k": k,
+        "tick": tick,
+        "t": t,
+        "wall": wall,
+        "r": r,
+        "y": y,
+        "u": u,
+        "u_computed": u_comp,
+        "mode": mode,
+        "flags": flags,
+        "overrun": overrun,
+        "heartbeat": heartbeat,
+    }
+    kv, xv = ctrl.k.tolist(), ctrl.x.tolist()
+    for i, v in enumerate(kv):
+        row[f"k{i}"] = float(v) if stepped else math.nan
+    for i, v in enumerate(xv):
+        row[f"x{i}"] = float(v) if stepped else math.nan
+    return row

@@ -1,0 +1,382 @@
+"""Plant simulators as real servers (``pidplus serve-plant``): OPC UA (asyncua) or Modbus TCP (pymodbus).
+
+The plant (an SDPModel, or a built-in demonstrator) advances in (optionally accelerated) real time,
+one sample per ``dt / time_scale`` seconds of the monotonic clock, with the recursion of
+:class:`pidplus.runtime.PlantCore` (the same as :func:`pidplus.simulate`): at each tick the value
+last written to the ``u`` tag is applied as u_(k-1), y_k is computed and published.
+
+Tags (OPC UA: ``ns=2;s=Plant.<name>`` under ``Objects/2:Plant``; Modbus: the map below):
+
+============  ==========================  =====================================================
+tag           Modbus                      meaning
+============  ==========================  =====================================================
+y             holding 0-1 (float32, big)  measurement (noise and faults applied)
+u             holding 2-3 (float32)       actuator value (written by the controller)
+setpoint      holding 4-5 (float32)       operator setpoint (follows the scenario with --scenario)
+manual_u      holding 6-7 (float32)       operator manual output
+u_applied     holding 8-9 (float32)       the value the actuator really applied (read back)
+k             holding 10-11 (float32)     the plant's sample counter
+fault         holding 12 (int16)          fault code (0 none, 1 nan, 2 frozen, 3 spike, 4 range, 5 stuck)
+heartbeat     holding 13 (int16)          the controller's heartbeat counter
+auto          coil 0                      operator auto (1) / manual (0)
+trip_reset    coil 1                      operator trip reset
+============  ==========================  =====================================================
+
+Faults are set through the ``fault`` tag or scheduled with ``--fault kind@sample+samples``.
+A server log (``--log server.csv``) records k, the true output, the published y and the u applied.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import math
+import re
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pidplus.runtime._io import PlantCore
+
+__all__ = ["FAULTS", "Fault", "parse_fault", "PlantSim", "serve", "MODBUS_MAP"]
+
+FAULTS = {"none": 0, "nan": 1, "frozen": 2, "spike": 3, "range": 4, "stuck": 5, "disconnect": 6}
+
+#: Modbus holding-register map (address, type) and coils
+MODBUS_MAP = {
+    "y": (0, "float32"),
+    "u": (2, "float32"),
+    "setpoint": (4, "float32"),
+    "manual_u": (6, "float32"),
+    "u_applied": (8, "float32"),
+    "k": (10, "float32"),
+    "fault": (12, "int16"),
+    "heartbeat": (13, "int16"),
+}
+MODBUS_COILS = {"auto": 0, "trip_reset": 1}
+
+
+@dataclass
+class Fault:
+    kind: str
+    start: int
+    length: int
+
+
+def parse_fault(text: str) -> Fault:
+    """``kind@start+length`` (samples), e.g. ``nan@40+5``; kinds: nan frozen spike range stuck disconnect."""
+    m = re.fullmatch(r"(\w+)@(\d+)(?:\+(\d+))?", text.strip())
+    if m is None or m.group(1) not in FAULTS or m.group(1) == "none":
+        raise ValueError(
+            f"--fault {text!r}: expected kind@start+samples, kind one of "
+            f"{[k for k in FAULTS if k != 'none']}, e.g. nan@40+5"
+        )
+    return Fault(m.group(1), int(m.group(2)), int(m.group(3) or 1))
+
+
+class PlantSim:
+    """The served plant: PlantCore + scenario + faults; ``tick(u, fault_code)`` -> published values."""
+
+    def __init__(
+        self,
+        model: Any,
+        *,
+        y0: float,
+        u0: float,
+        noise_std: float = 0.0,
+        seed: int | None = 0,
+        r: Any = None,
+        d_out: Any = None,
+        d_in: Any = None,
+        faults: list[Fault] | None = None,
+        spike: float | None = None,
+        out_of_range: float | None = None,
+    ) -> None:
+        self.core = PlantCore(model, y0=y0, u0=u0, noise_std=noise_std, seed=seed, d_out=d_out, d_in=d_in)
+        self.r = None if r is None else np.asarray(r, float)
+        self.faults = faults or []
+        self.spike = spike if spike is not None else 10.0 * max(1.0, abs(y0))
+        self.out_of_range = out_of_range if out_of_range is not None else -1e6
+        self._frozen: float | None = None
+        self._stuck: float | None = None
+        self.u0 = float(u0)
+        self.rows: list[tuple[int, float, float, float]] = []
+
+    def active(self, k: int, code: int) -> str:
+        for f in self.faults:
+            if f.start <= k < f.start + f.length:
+                return f.kind
+        for name, c in FAULTS.items():
+            if c == code:
+                return name
+        return "none"
+
+    def tick(self, u_written: float | None, code: int = 0) -> dict[str, float]:
+        k = self.core.k + 1
+        kind = self.active(k, code)
+        u = u_written
+        if kind == "stuck":
+            if self._stuck is None:
+                self._stuck = u_written if u_written is not None else self.u0
+            u = self._stuck
+        else:
+            self._stuck = None
+        y = self.core.advance(u)
+        if kind == "nan":
+            pub = math.nan
+        elif kind == "frozen":
+            if self._frozen is None:
+                self._frozen = y
+            pub = self._frozen
+        elif kind == "spike":
+            pub = y + self.spike
+        elif kind == "range":
+            pub = self.out_of_range
+        else:
+            pub = y
+        if kind != "frozen":
+            self._frozen = None
+        applied = u if u is not None else self.u0
+        self.rows.append((k, self.core.y_true, pub, applied))
+        out = {"y": pub, "u_applied": applied, "k": float(k)}
+        if self.r is not None:
+            out["setpoint"] = float(self.r[min(k, self.r.size - 1)])
+        return out
+
+
+class _OpcuaIO:
+    def __init__(self, url: str, security: dict[str, Any] | None, users: dict[str, str] | None) -> None:
+        self.url, self.security, self.users = url, security, users
+
+    async def start(self, initial: dict[str, Any]) -> None:
+        from asyncua import Server, ua
+
+        server = Server()
+        await server.init()
+        server.set_endpoint(self.url)
+        server.set_server_name("pidplus plant simulator")
+        if self.security is not None:
+            await server.load_certificate(self.security["certificate"])
+            await server.load_private_key(self.security["private_key"])
+            server.set_security_policy(
+                [
+                    ua.SecurityPolicyType.Basic256Sha256_Sign,
+                    ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt,
+                ]
+            )
+            trusted = self.security.get("trusted")
+            if trusted:
+                from asyncua.crypto.truststore import TrustStore
+                from asyncua.crypto.validator import CertificateValidator
+
+                store = TrustStore([Path(p) for p in trusted], [])
+                await store.load()
+                server.set_certificate_validator(CertificateValidator(trust_store=store))
+        if self.users is not None:
+            from asyncua.crypto.permission_rules import SimpleRoleRuleset
+            from asyncua.server.user_managers import UserManager
+            from asyncua.server.users import User, UserRole
+
+            users = self.users
+
+            class _Users(UserManager):
+                def get_user(
+                    self,
+                    iserver: Any,
+                    username: str | None = None,
+                    password: str | None = None,
+                    certificate: Any = None,
+                ) -> Any:
+                    if username in users and password == users[username]:
+                        return User(role=UserRole.User, name=username)
+                    return None
+
+            server.iserver.set_user_manager(_Users())
+            server.set_security_IDs(["Username"])
+            _ = SimpleRoleRuleset
+        else:
+            server.set_security_IDs(["Anonymous"])
+        idx = await server.register_namespace("urn:pidplus:plant")
+        plant = await server.nodes.objects.add_object(idx, "Plant")
+        self.vars = {}
+        for name, value in initial.items():
+            vt = (
+                ua.VariantType.Boolean
+                if isinstance(value, bool)
+                else (ua.VariantType.Int32 if isinstance(value, int) else ua.VariantType.Double)
+            )
+            var = await plant.add_variable(
+                ua.NodeId(f"Plant.{name}", idx), f"{idx}:{name}", value, varianttype=vt
+            )
+            if name not in ("y", "u_applied", "k"):
+                await var.set_writable()
+            self.vars[name] = var
+        self.server = server
+        await server.start()
+
+    async def get(self, name: str) -> Any:
+        return await self.vars[name].read_value()
+
+    async def set(self, name: str, value: Any) -> None:
+        await self.vars[name].write_value(value)
+
+    async def stop(self) -> None:
+        await self.server.stop()
+
+
+class _ModbusIO:
+    def __init__(self, host: str, port: int) -> None:
+        self.host, self.port = host, port
+
+    async def start(self, initial: dict[str, Any]) -> None:
+        import logging
+
+        from pymodbus.server import ModbusTcpServer
+        from pymodbus.simulator import DataType, SimData, SimDevice
+
+        logging.getLogger("pymodbus").setLevel(logging.ERROR)
+        bits = [SimData(0, count=8, values=False, datatype=DataType.BITS)]
+        regs = [SimData(0, count=32, values=0, datatype=DataType.REGISTERS)]
+        dev = SimDevice(
+            1,
+            simdata=(
+                bits,
+                [SimData(0, count=8, values=False, datatype=DataType.BITS)],
+                regs,
+                [SimData(0, count=8, values=0, datatype=DataType.REGISTERS)],
+            ),
+        )
+        self.server = ModbusTcpServer(dev, address=(self.host, self.port))
+        self._task = asyncio.create_task(self.server.serve_forever())
+        for name, value in initial.items():
+            await self.set(name, value)
+
+    async def get(self, name: str) -> Any:
+        from pymodbus.client import ModbusTcpClient as C
+
+        if name in MODBUS_COILS:
+            return bool((await self.server.async_getValues(1, 1, MODBUS_COILS[name], 1))[0])
+        addr, typ = MODBUS_MAP[name]
+        if typ == "float32":
+            return float(
+                C.convert_from_registers(await self.server.async_getValues(1, 3, addr, 2), C.DATATYPE.FLOAT32)
+            )
+        return int(
+            C.convert_from_registers(await self.server.async_getValues(1, 3, addr, 1), C.DATATYPE.INT16)
+        )
+
+    async def set(self, name: str, value: Any) -> None:
+        from pymodbus.client import ModbusTcpClient as C
+
+        if name in MODBUS_COILS:
+            await self.server.async_setValues(1, 5, MODBUS_COILS[name], [bool(value)])
+            return
+        addr, typ = MODBUS_MAP[name]
+        dt = C.DATATYPE.FLOAT32 if typ == "float32" else C.DATATYPE.INT16
+        await self.server.async_setValues(
+            1, 16, addr, C.convert_to_registers(float(value) if typ == "float32" else int(value), dt)
+        )
+
+    async def stop(self) -> None:
+        await self.server.shutdown()
+        self._task.cancel()
+
+
+async def _serve(
+    sim: PlantSim,
+    io: Any,
+    *,
+    dt: float,
+    time_scale: float,
+    setpoint: float,
+    samples: int | None,
+    log: str | None,
+    ready: Any = None,
+) -> int:
+    initial: dict[str, Any] = {
+        "y": float(sim.core._y[0]),
+        "u": sim.u0,
+        "setpoint": float(setpoint),
+        "manual_u": sim.u0,
+        "u_applied": sim.u0,
+        "k": -1.0,
+        "fault": 0,
+        "heartbeat": 0,
+        "auto": True,
+        "trip_reset": False,
+    }
+    await io.start(initial)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except (NotImplementedError, RuntimeError):  # not the main thread
+            pass
+    if ready is not None:
+        ready()
+    period = dt / time_scale
+    start = time.monotonic()
+    j = 0
+    fh = None
+    writer = None
+    if log is not None:
+        fh = open(log, "w", newline="", encoding="utf-8")  # noqa: SIM115 - closed in finally
+        writer = csv.writer(fh)
+        writer.writerow(["k", "y_true", "y_published", "u_applied", "wall"])
+    try:
+        while samples is None or j < samples:
+            delay = start + j * period - time.monotonic()
+            if delay > 0:
+                try:
+                    await asyncio.wait_for(stop.wait(), delay)
+                    break
+                except TimeoutError:
+                    pass
+            elif stop.is_set():
+                break
+            u = await io.get("u") if j > 0 else None
+            code = int(await io.get("fault"))
+            out = sim.tick(u if u is None or math.isfinite(u) else None, code)
+            for name, value in out.items():
+                await io.set(name, value)
+            if writer is not None:
+                k, yt, yp, ua = sim.rows[-1]
+                writer.writerow([k, yt, yp, ua, time.monotonic() - start])
+                fh.flush()
+            sim.rows.clear()
+            j += 1
+    finally:
+        if fh is not None:
+            fh.close()
+        await io.stop()
+    return j
+
+
+def serve(
+    sim: PlantSim,
+    *,
+    opcua: str | None = None,
+    modbus: tuple[str, int] | None = None,
+    dt: float,
+    time_scale: float = 1.0,
+    setpoint: float,
+    samples: int | None = None,
+    log: str | None = None,
+    security: dict[str, Any] | None = None,
+    users: dict[str, str] | None = None,
+    ready: Any = None,
+) -> int:
+    """Serve ``sim`` until SIGINT/SIGTERM (or ``samples`` ticks); returns the number of ticks."""
+    if (opcua is None) == (modbus is None):
+        raise ValueError("serve needs exactly one of opcua= (an opc.tcp:// URL) or modbus= (host, port)")
+    io = _OpcuaIO(opcua, security, users) if opcua is not None else _ModbusIO(*modbus)  # type: ignore[misc]
+    return asyncio.run(
+        _serve(
+            sim, io, dt=dt, time_scale=time_scale, setpoint=setpoint, samples=samples, log=log, ready=ready
+        )
+    )
