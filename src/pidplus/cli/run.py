@@ -197,6 +197,9 @@ def serve_plant(
         int | None, typer.Option("--samples", help="stop after this many plant samples")
     ] = None,
     log: Annotated[Path | None, typer.Option("--log", help="server-side CSV log of y and u applied")] = None,
+    wait_client: Annotated[
+        bool, typer.Option("--wait-client", help="start the plant clock at the controller's first write")
+    ] = False,
     allow_remote: Annotated[
         bool, typer.Option("--allow-remote", help="allow binding to a non-loopback address")
     ] = False,
@@ -286,6 +289,7 @@ def serve_plant(
         security=security,
         users=users,
         ready=ready,
+        wait_client=wait_client,
     )
     err_console.print(f"stopped after {n} plant samples")
 

@@ -352,8 +352,11 @@ class OpcuaBackend(Backend):
         self._variant: dict[str, Any] = {}
 
     async def _connect(self) -> None:
+        import logging
+
         from asyncua import Client, ua
 
+        logging.getLogger("asyncua").setLevel(logging.ERROR)
         cfg = self.cfg
         client = Client(cfg.url, timeout=cfg.timeout)
         if cfg.security is not None:

@@ -37,6 +37,12 @@ class Historian:
                 f"log {self.path} exists already; choose a new name (a log is never overwritten)"
             )
         if self.kind == "parquet":
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            # warm-up: the first write_table initialises pyarrow (~1 s); not inside the control loop
+            pq.write_table(pa.table({"k": [0]}), pa.BufferOutputStream())
+
             self.path.mkdir(parents=True)
         else:
             self.path.parent.mkdir(parents=True, exist_ok=True)

@@ -232,7 +232,7 @@ def run(
     backoff = getattr(cfg.io, "reconnect_min", 0.2)
     backoff_max = getattr(cfg.io, "reconnect_max", 30.0)
     u_last: float | None = None  # the last value written
-    heartbeat = 0
+    heartbeat = 1  # 1..32767, never 0: a PLC sees 0 only before the first write
     resync = True  # the next valid sample re-enters the controller bumplessly from u_last
     op_manual_latched = False  # safety.reaction = "manual" latched until the operator toggles auto
     auto_prev: bool | None = None
@@ -241,8 +241,16 @@ def run(
     k = 0
     tick = 0
     with _Stop() as sig:
-        start = time.monotonic()
         ev.emit("start", 0, 0.0, backend=cfg.io.backend, dt=dt, time_scale=cfg.loop.time_scale)
+        try:  # the first connection is made before the schedule starts (it may take a while)
+            io.connect()
+            connected = True
+            ev.emit("connected", 0, 0.0)
+        except RuntimeIOError as exc:
+            next_try = time.monotonic() + backoff
+            ev.emit("connect_failed", 0, 0.0, reason=str(exc), retry_in=backoff)
+            backoff = min(backoff * 2.0, backoff_max)
+        start = time.monotonic()
         try:
             while n_max is None or k < n_max:
                 if sig.event.is_set() or stop_ev.is_set():
@@ -410,7 +418,7 @@ def run(
                     ev.emit("disconnected", k, t, reason=str(exc))
                 if written:
                     u_last = u_write
-                    heartbeat = (heartbeat + 1) % 32768
+                    heartbeat = heartbeat % 32767 + 1
                 # -- bookkeeping --------------------------------------------------------------------
                 end = time.monotonic()
                 overrun = end > start + (tick + 1) * period

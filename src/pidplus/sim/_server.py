@@ -159,7 +159,12 @@ class _OpcuaIO:
         await server.init()
         server.set_endpoint(self.url)
         server.set_server_name("pidplus plant simulator")
-        if self.security is not None:
+        import logging
+
+        logging.getLogger("asyncua").setLevel(logging.ERROR)
+        if self.security is None:
+            server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+        else:
             await server.load_certificate(self.security["certificate"])
             await server.load_private_key(self.security["private_key"])
             server.set_security_policy(
@@ -177,7 +182,6 @@ class _OpcuaIO:
                 await store.load()
                 server.set_certificate_validator(CertificateValidator(trust_store=store))
         if self.users is not None:
-            from asyncua.crypto.permission_rules import SimpleRoleRuleset
             from asyncua.server.user_managers import UserManager
             from asyncua.server.users import User, UserRole
 
@@ -196,10 +200,9 @@ class _OpcuaIO:
                     return None
 
             server.iserver.set_user_manager(_Users())
-            server.set_security_IDs(["Username"])
-            _ = SimpleRoleRuleset
+            server.set_identity_tokens([ua.UserNameIdentityToken])
         else:
-            server.set_security_IDs(["Anonymous"])
+            server.set_identity_tokens([ua.AnonymousIdentityToken])
         idx = await server.register_namespace("urn:pidplus:plant")
         plant = await server.nodes.objects.add_object(idx, "Plant")
         self.vars = {}
@@ -296,6 +299,7 @@ async def _serve(
     samples: int | None,
     log: str | None,
     ready: Any = None,
+    wait_client: bool = False,
 ) -> int:
     initial: dict[str, Any] = {
         "y": float(sim.core._y[0]),
@@ -320,8 +324,18 @@ async def _serve(
     if ready is not None:
         ready()
     period = dt / time_scale
-    start = time.monotonic()
     j = 0
+    out = sim.tick(None, 0)  # y_0 comes from the operating point alone
+    for name, value in out.items():
+        await io.set(name, value)
+    j = 1
+    if wait_client:  # the plant clock starts at the controller's first write (reproducible runs)
+        while not stop.is_set() and int(await io.get("heartbeat")) == 0:
+            await asyncio.sleep(min(period / 20, 0.005))
+        # ticks half a period after the controller's samples: tick j falls between its samples j-1 and j
+        start = time.monotonic() - period / 2
+    else:
+        start = time.monotonic()
     fh = None
     writer = None
     if log is not None:
@@ -339,14 +353,14 @@ async def _serve(
                     pass
             elif stop.is_set():
                 break
-            u = await io.get("u") if j > 0 else None
+            u = await io.get("u")
             code = int(await io.get("fault"))
             out = sim.tick(u if u is None or math.isfinite(u) else None, code)
             for name, value in out.items():
                 await io.set(name, value)
             if writer is not None:
-                k, yt, yp, ua = sim.rows[-1]
-                writer.writerow([k, yt, yp, ua, time.monotonic() - start])
+                now = time.monotonic() - start
+                writer.writerows([[k, yt, yp, ua, now] for k, yt, yp, ua in sim.rows])
                 fh.flush()
             sim.rows.clear()
             j += 1
@@ -370,6 +384,7 @@ def serve(
     security: dict[str, Any] | None = None,
     users: dict[str, str] | None = None,
     ready: Any = None,
+    wait_client: bool = False,
 ) -> int:
     """Serve ``sim`` until SIGINT/SIGTERM (or ``samples`` ticks); returns the number of ticks."""
     if (opcua is None) == (modbus is None):
@@ -377,6 +392,14 @@ def serve(
     io = _OpcuaIO(opcua, security, users) if opcua is not None else _ModbusIO(*modbus)  # type: ignore[misc]
     return asyncio.run(
         _serve(
-            sim, io, dt=dt, time_scale=time_scale, setpoint=setpoint, samples=samples, log=log, ready=ready
+            sim,
+            io,
+            dt=dt,
+            time_scale=time_scale,
+            setpoint=setpoint,
+            samples=samples,
+            log=log,
+            ready=ready,
+            wait_client=wait_client,
         )
     )
