@@ -140,14 +140,44 @@ def test_cli_design_model_file_lq_and_poles(tmp_path):
     model = SDPModel(a=["-0.8 + 0.001*y[k-1]"], b=[0.5], delay=1, dt=2.0)
     model.save(tmp_path / "m.toml")
     out = tmp_path / "c.toml"
-    args = ["design", str(tmp_path / "m.toml"), "--out", str(out), "--lq", "--q", "1,2,3", "--r", "4",
-            "--frozen", "y=10", "--u-min", "0", "--u-max", "100"]
+    args = [
+        "design",
+        str(tmp_path / "m.toml"),
+        "--out",
+        str(out),
+        "--lq",
+        "--q",
+        "1,2,3",
+        "--r",
+        "4",
+        "--frozen",
+        "y=10",
+        "--u-min",
+        "0",
+        "--u-max",
+        "100",
+    ]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     ref = SDPPIDPlus(model, LQ(Q=[1.0, 2.0, 3.0], R=4.0, frozen={"y": 10.0}), u_min=0.0, u_max=100.0)
     np.testing.assert_allclose(load_controller(out).k, ref.k, rtol=1e-12)
-    res = runner.invoke(app, ["design", str(tmp_path / "m.toml"), "--out", str(out), "--poles", "0.5,0.6,0.7",
-                              "--frozen", "y=10", "--u-min", "0", "--u-max", "100"])
+    res = runner.invoke(
+        app,
+        [
+            "design",
+            str(tmp_path / "m.toml"),
+            "--out",
+            str(out),
+            "--poles",
+            "0.5,0.6,0.7",
+            "--frozen",
+            "y=10",
+            "--u-min",
+            "0",
+            "--u-max",
+            "100",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert controller_to_dict(load_controller(out))["design"]["kind"] == "poles"
 

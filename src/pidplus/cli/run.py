@@ -348,7 +348,7 @@ def plot_log(
         d_in=z,
     )
     out = out or log.with_suffix(".png")
-    n_bad = int((frame.flags.to_numpy() != 0).sum()) if "flags" in frame else 0
+    n_bad = int((frame["flags"].to_numpy() != 0).sum()) if "flags" in frame else 0
     title = f"pidplus run: {len(frame)} samples, {n_bad} flagged"
     plot_closed_loop({"SDP-PID+ (run)": res}, out, band=None, y_label=y_label, u_label=u_label, title=title)
     console.print(f"figure: {out}")

@@ -220,7 +220,7 @@ class RunConfig(_Strict):
             raise ValueError(
                 "give the setpoint exactly once: as a tag (io.tags.setpoint) or as loop.setpoint"
             )
-        if self.safety.reaction == "manual" and (tags is None or tags.auto is None):
+        if self.safety.reaction == "manual" and tags is not None and tags.auto is None:
             raise ValueError(
                 "safety.reaction = 'manual' needs an io.tags.auto tag so the operator can return to automatic"
             )

@@ -488,11 +488,17 @@ def run(
 
 
 def _shim_track(ctrl: Any, u_applied: float) -> None:
-    # SHIM: the applied value replaces u_(k-1) in the controller's history (SDPPIDPlus keeps
-    # _U[1] = _U[2] = u_(k-1) between samples); remove once step(..., u_applied=) is merged.
-    U = getattr(ctrl, "_U", None)
-    if U is not None and len(U) > 2:
-        U[1] = U[2] = min(max(float(u_applied), ctrl.u_min), ctrl.u_max)
+    # SHIM (remove once NAME=ctrl's step(r, y, u_applied=) is merged): the controller's own
+    # back-calculation applied to the previous sample -- the applied value replaces u_(k-1) in its
+    # history (SDPPIDPlus keeps _U[1] = _U[2] = u_(k-1) between samples) and the integral state is
+    # corrected so that the law would have produced it (-k x' = u_applied, Eq. 24).
+    U, kz = getattr(ctrl, "_U", None), getattr(ctrl, "_k_list", [0.0])[0]
+    if U is None or len(U) <= 2:
+        return
+    ua = min(max(float(u_applied), ctrl.u_min), ctrl.u_max)
+    if kz != 0.0:
+        ctrl._z += (U[2] - ua) / kz
+    U[1] = U[2] = ua
 
 
 def _row(
@@ -525,7 +531,10 @@ def _row(
         "overrun": overrun,
         "heartbeat": heartbeat,
     }
-    kv, xv = ctrl.k.tolist(), ctrl.x.tolist()
+    kv = getattr(ctrl, "_k_list", None)  # SDPPIDPlus keeps them as lists (cheaper than .k/.x arrays)
+    xv = getattr(ctrl, "_x_list", None)
+    if kv is None or xv is None:
+        kv, xv = ctrl.k.tolist(), ctrl.x.tolist()
     for i, v in enumerate(kv):
         row[f"k{i}"] = float(v) if stepped else math.nan
     for i, v in enumerate(xv):

@@ -255,6 +255,15 @@ class _ModbusIO:
         )
         self.server = ModbusTcpServer(dev, address=(self.host, self.port))
         self._task = asyncio.create_task(self.server.serve_forever())
+        for _ in range(200):  # "ready" only once the port accepts connections (bounded: 10 s)
+            try:
+                _, writer = await asyncio.open_connection(self.host, self.port)
+                writer.close()
+                break
+            except OSError:
+                await asyncio.sleep(0.05)
+        else:
+            raise OSError(f"the Modbus server did not start listening on {self.host}:{self.port}")
         for name, value in initial.items():
             await self.set(name, value)
 

@@ -1,0 +1,388 @@
+"""`pidplus serve-plant` and `pidplus run` as separate processes on 127.0.0.1 (Modbus TCP and OPC UA).
+
+Every server is started and stopped by its test (free ports chosen here); every wait is bounded.
+The plant runs in accelerated real time (``--time-scale``) and starts its clock at the controller's
+first write (``--wait-client``) half a period out of phase, so each controller sample falls between
+two plant samples: the loop is then the loop of :func:`pidplus.simulate`, up to float32 rounding on
+Modbus and to timing jitter on this shared machine (a late sample shifts one input by one sample).
+Tolerance, stated: the IAE and ISE of the measured tracking error within 3 % of the simulation, and
+at least 90 % of the written inputs within 1e-3 (relative to the actuator range) of the simulated ones.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pidplus.runtime import read_events, read_log
+from pidplus.sim import metrics, plants
+
+pytest.importorskip("pymodbus")
+pytest.importorskip("asyncua")
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+ENV = {**os.environ, "PYTHONPATH": str(SRC) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+CLI = [sys.executable, "-c", "import sys; from pidplus.cli import app; sys.argv[0] = 'pidplus'; app()"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Proc:
+    """A pidplus sub-process whose stderr lines are collected by a reader thread."""
+
+    def __init__(self, *args: str, cwd: Path) -> None:
+        self.p = subprocess.Popen(
+            [*CLI, *args], cwd=cwd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.err: list[str] = []
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        for line in self.p.stderr:
+            self.err.append(line)
+            self.lines.put(line)
+
+    def wait_for(self, text: str, timeout: float = 30.0) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                if text in self.lines.get(timeout=0.2):
+                    return
+            except queue.Empty:
+                if self.p.poll() is not None:
+                    break
+        raise AssertionError(f"no {text!r} from {self.p.args[3:]}; stderr: {''.join(self.err)}")
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+            try:
+                self.p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(5)
+        self._t.join(5)
+        return self.p.returncode
+
+    def finish(self, timeout: float) -> tuple[int, str]:
+        try:
+            out, _ = self.p.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            out, _ = self.p.communicate(timeout=5)
+            raise AssertionError(f"timed out; stderr: {''.join(self.err)}") from None
+        self._t.join(5)
+        return self.p.returncode, out
+
+
+def modbus_tags() -> str:
+    return """[io.tags]
+y = { table = "holding", address = 0 }
+u = { table = "holding", address = 2 }
+setpoint = { table = "holding", address = 4 }
+manual_u = { table = "holding", address = 6 }
+u_applied = { table = "holding", address = 8 }
+heartbeat = { table = "holding", address = 13, type = "int16" }
+auto = { table = "coil", address = 0 }
+trip_reset = { table = "coil", address = 1 }
+"""
+
+
+def opcua_tags() -> str:
+    names = ("y", "u", "manual_u", "u_applied", "heartbeat", "auto", "trip_reset")
+    lines = [f'{n} = {{ node = "ns=2;s=Plant.{n}" }}' for n in names]
+    lines.append('setpoint = { path = "0:Objects/2:Plant/2:setpoint" }')  # a browse path, for both forms
+    return "[io.tags]\n" + "\n".join(lines) + "\n"
+
+
+def wait_event(path: Path, name: str, count: int = 1, timeout: float = 30.0) -> None:
+    """Wait until the run's event log (flushed line by line) holds ``count`` ``name`` events."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if path.exists() and sum(e["event"] == name for e in read_events(path)) >= count:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"no {name!r} event in {path} within {timeout} s")
+
+
+def write_config(
+    tmp: Path,
+    *,
+    plant: str,
+    io: str,
+    samples: int | None,
+    time_scale: float,
+    safety: str = "",
+    safe_output: float = 0.0,
+    name: str = "run",
+) -> Path:
+    d = plants.reeling_machine() if plant == "reeling" else plants.bitumen_tank()
+    y_range = "[-100.0, 1500.0]" if plant == "reeling" else "[0.0, 300.0]"
+    text = f"""[controller]
+builtin = "{plant}"
+[loop]
+dt = {d.dt}
+time_scale = {time_scale}
+{"" if samples is None else f"samples = {samples}"}
+safe_output = {safe_output}
+status = false
+{io}
+[safety]
+y_range = {y_range}
+reaction = "hold"
+{safety}
+[log]
+path = "{name}.parquet"
+chunk = 50
+"""
+    path = tmp / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def compare_with_simulation(log: pd.DataFrame, d, n: int) -> None:
+    ref = d.run(seed=0)
+    t = np.arange(n) * d.dt
+    dist = 240 if d.name == "bitumen" else 150
+    dist = dist if dist < n else None
+    m_run = metrics(
+        t, log.r.to_numpy()[:n], log.y.to_numpy()[:n], log.u.to_numpy()[:n], disturbance_start=dist
+    )
+    m_sim = metrics(t, ref.r[:n], ref.ym[:n], ref.u[:n], disturbance_start=dist)
+    for key in ("iae", "ise"):
+        assert abs(m_run[key] - m_sim[key]) <= 0.03 * abs(m_sim[key]), (key, m_run[key], m_sim[key])
+    close = np.abs(log.u.to_numpy()[:n] - ref.u[:n]) <= 1e-3 * (d.u_max - d.u_min)
+    assert close.mean() >= 0.90, f"only {close.mean():.0%} of the inputs match the simulation"
+
+
+def test_modbus_reeling_closed_loop_matches_simulate(tmp_path):
+    d = plants.reeling_machine()
+    port = free_port()
+    srv = Proc(
+        "serve-plant",
+        "reeling",
+        "--modbus",
+        f"127.0.0.1:{port}",
+        "--time-scale",
+        "20",
+        "--scenario",
+        "--wait-client",
+        "--log",
+        "server.csv",
+        cwd=tmp_path,
+    )
+    try:
+        srv.wait_for("ready")
+        io = f'[io]\nbackend = "modbus"\nhost = "127.0.0.1"\nport = {port}\n' + modbus_tags()
+        cfg = write_config(tmp_path, plant="reeling", io=io, samples=220, time_scale=20)
+        code, out = Proc("run", str(cfg), "--json", cwd=tmp_path).finish(timeout=90)
+        assert code == 0, out
+    finally:
+        assert srv.stop() == 0
+    log = read_log(tmp_path / "run.parquet")
+    np.testing.assert_array_equal(log.k.to_numpy(), np.arange(220))
+    compare_with_simulation(log, d, 220)
+    server = pd.read_csv(tmp_path / "server.csv")
+    # what the plant applied is what the controller wrote (float32 on the wire), one sample later
+    k = np.arange(1, 200)
+    np.testing.assert_allclose(server.u_applied.to_numpy()[k + 1], log.u.to_numpy()[k], rtol=1e-6, atol=1e-6)
+
+
+def test_opcua_bitumen_closed_loop_matches_simulate(tmp_path):
+    d = plants.bitumen_tank()
+    port = free_port()
+    scale = 240.0 / 0.15  # OPC UA costs a few ms of CPU per sample; this machine is shared (load ~10)
+    srv = Proc(
+        "serve-plant",
+        "bitumen",
+        "--opcua",
+        f"opc.tcp://127.0.0.1:{port}",
+        "--time-scale",
+        str(scale),
+        "--scenario",
+        "--wait-client",
+        cwd=tmp_path,
+    )
+    try:
+        srv.wait_for("ready", timeout=60)
+        io = f'[io]\nbackend = "opcua"\nurl = "opc.tcp://127.0.0.1:{port}"\n' + opcua_tags()
+        cfg = write_config(tmp_path, plant="bitumen", io=io, samples=150, time_scale=scale)
+        code, out = Proc("run", str(cfg), "--json", cwd=tmp_path).finish(timeout=120)
+        assert code == 0, out
+    finally:
+        assert srv.stop() == 0
+    log = read_log(tmp_path / "run.parquet")
+    np.testing.assert_array_equal(log.k.to_numpy(), np.arange(150))
+    compare_with_simulation(log, d, 150)  # the setpoint step 140 -> 150 C and its settling
+
+
+def test_server_killed_and_restarted_mid_run_reconnects_bumplessly(tmp_path):
+    port = free_port()
+    args = (
+        "serve-plant",
+        "reeling",
+        "--modbus",
+        f"127.0.0.1:{port}",
+        "--time-scale",
+        "20",
+        "--y0",
+        "600",
+        "--u0",
+        "4.6",
+    )
+    srv = Proc(*args, cwd=tmp_path)
+    srv.wait_for("ready")
+    io = f'[io]\nbackend = "modbus"\nhost = "127.0.0.1"\nport = {port}\n'
+    io += "reconnect_min = 0.05\nreconnect_max = 0.2\n"
+    io += modbus_tags()
+    cfg = write_config(tmp_path, plant="reeling", io=io, samples=None, time_scale=20)
+    events = tmp_path / "run.events.jsonl"
+    run = Proc("run", str(cfg), "--json", cwd=tmp_path)
+    try:
+        wait_event(events, "connected")
+        time.sleep(1.5)
+        srv.stop(signal.SIGKILL)  # the server dies: nothing can be read or written
+        wait_event(events, "disconnected")
+        time.sleep(0.5)
+        srv = Proc(*args, cwd=tmp_path)  # and comes back (a fresh plant at the same operating point)
+        srv.wait_for("ready")
+        wait_event(events, "connected", count=2)
+        time.sleep(1.0)
+        assert run.stop(signal.SIGTERM) == 0
+    finally:
+        run.stop()
+        srv.stop()
+    log = read_log(tmp_path / "run.parquet")
+    n = len(log)
+    np.testing.assert_array_equal(log.k.to_numpy(), np.arange(n))  # every sample, outage included
+    mode = log["mode"].to_numpy()
+    down = np.flatnonzero(mode == "disconnected")
+    assert down.size > 5 and np.isnan(log.u.to_numpy()[down]).all()  # nothing written while down
+    first, last = down[0], down[-1]
+    assert (mode[last + 1 :] == "auto").all()
+    u = log.u.to_numpy()
+    flags = log["flags"].to_numpy()
+    written = ~np.isnan(u)
+    assert np.all(flags[~written] & 32), "a sample without a write is flagged disconnected"
+    before = u[:first][written[:first]][-1]
+    assert u[last + 1] == before, "bumpless: the first output after reconnecting is the last one written"
+    events = [e["event"] for e in read_events(tmp_path / "run.events.jsonl")]
+    assert "disconnected" in events and events.count("connected") >= 2
+
+
+def test_sigterm_writes_the_safe_output_flushes_and_exits_0(tmp_path):
+    port = free_port()
+    srv = Proc(
+        "serve-plant",
+        "reeling",
+        "--modbus",
+        f"127.0.0.1:{port}",
+        "--time-scale",
+        "20",
+        "--y0",
+        "600",
+        "--u0",
+        "4.6",
+        "--log",
+        "server.csv",
+        cwd=tmp_path,
+    )
+    srv.wait_for("ready")
+    io = f'[io]\nbackend = "modbus"\nhost = "127.0.0.1"\nport = {port}\n' + modbus_tags()
+    cfg = write_config(tmp_path, plant="reeling", io=io, samples=None, time_scale=20, safe_output=1.25)
+    (tmp_path / "run.toml").write_text(
+        cfg.read_text()
+        .replace("[loop]\n", "[loop]\nsetpoint = 600.0\n")
+        .replace('setpoint = { table = "holding", address = 4 }\n', "")
+    )
+    run = Proc("run", str(cfg), cwd=tmp_path)
+    try:
+        wait_event(tmp_path / "run.events.jsonl", "connected")
+        time.sleep(1.5)
+        assert run.stop(signal.SIGTERM) == 0
+        time.sleep(0.3)
+    finally:
+        srv.stop()
+    log = read_log(tmp_path / "run.parquet")
+    n = len(log)
+    assert n > 20
+    np.testing.assert_array_equal(log.k.to_numpy(), np.arange(n))
+    events = read_events(tmp_path / "run.events.jsonl")
+    assert [e["event"] for e in events][-2:] == ["safe_output", "stop"] and events[-1]["reason"] == "SIGTERM"
+    assert events[-1]["samples"] == n  # the partial last chunk was flushed: nothing lost
+    server = pd.read_csv(tmp_path / "server.csv")
+    assert server.u_applied.to_numpy()[-1] == 1.25  # the plant ended on the safe output
+
+
+def test_bitumen_over_temperature_trip_over_modbus(tmp_path):
+    """The setpoint rises 140 -> 150 C; with the trip at 145 C the valve closes, stays closed after the
+    tank cools, and the operator's reset (coil) returns the loop to automatic control."""
+    from pymodbus.client import ModbusTcpClient
+
+    port = free_port()
+    scale = 240.0 / 0.03
+    srv = Proc(
+        "serve-plant",
+        "bitumen",
+        "--modbus",
+        f"127.0.0.1:{port}",
+        "--time-scale",
+        str(scale),
+        "--scenario",
+        "--wait-client",
+        "--noise",
+        "0",
+        cwd=tmp_path,
+    )
+    srv.wait_for("ready")
+    io = f'[io]\nbackend = "modbus"\nhost = "127.0.0.1"\nport = {port}\n' + modbus_tags()
+    cfg = write_config(
+        tmp_path,
+        plant="bitumen",
+        io=io,
+        samples=260,
+        time_scale=scale,
+        safety="trip_high = 145.0\ntrip_output = 0.0\n",
+    )
+    run = Proc("run", str(cfg), cwd=tmp_path)
+    try:
+        wait_event(tmp_path / "run.events.jsonl", "connected")
+        time.sleep(0.03 * 200)  # by then the tank has tripped and cooled below 145 C
+        c = ModbusTcpClient("127.0.0.1", port=port)
+        assert c.connect()
+        c.write_coil(1, True, device_id=1)  # the operator's reset
+        time.sleep(0.5)
+        c.write_coil(1, False, device_id=1)
+        c.close()
+        code, _ = run.finish(timeout=60)
+        assert code == 0
+    finally:
+        run.stop()
+        srv.stop()
+    log = read_log(tmp_path / "run.parquet")
+    np.testing.assert_array_equal(log.k.to_numpy(), np.arange(260))
+    events = read_events(tmp_path / "run.events.jsonl")
+    trip = next(e for e in events if e["event"] == "trip")
+    reset = next(e for e in events if e["event"] == "trip_reset")
+    y, u, mode = log.y.to_numpy(), log.u.to_numpy(), log["mode"].to_numpy()
+    assert y[trip["k"]] >= 145.0 and y[trip["k"] - 1] < 145.0
+    assert np.all(u[trip["k"] : reset["k"]] == 0.0) and (mode[trip["k"] : reset["k"]] == "trip").all()
+    assert np.any(y[trip["k"] : reset["k"]] < 144.0), "cooled below the limit, still closed: latched"
+    assert (mode[reset["k"] :] == "auto").all()
