@@ -207,7 +207,10 @@ def serve_plant(
         Path | None, typer.Option("--cert", help="OPC UA server certificate (enables Basic256Sha256)")
     ] = None,
     key: Annotated[Path | None, typer.Option("--key", help="OPC UA server private key")] = None,
-    trust: Annotated[list[Path] | None, typer.Option("--trust", help="trusted client certificate(s)")] = None,
+    trust: Annotated[
+        list[Path] | None,
+        typer.Option("--trust", help="directory of trusted client certificates (.der/.pem)"),
+    ] = None,
     users_file: Annotated[
         Path | None, typer.Option("--users-file", help="OPC UA users: lines 'name:password'")
     ] = None,
@@ -277,20 +280,28 @@ def serve_plant(
     def ready() -> None:
         err_console.print("ready")
 
-    n = serve(
-        sim,
-        opcua=opcua,
-        modbus=addr,
-        dt=model.dt,
-        time_scale=time_scale,
-        setpoint=yi,
-        samples=samples,
-        log=None if log is None else str(log),
-        security=security,
-        users=users,
-        ready=ready,
-        wait_client=wait_client,
-    )
+    for d in trust or []:
+        if not d.is_dir() or not (any(d.glob("*.der")) or any(d.glob("*.pem"))):
+            raise UsageError(f"--trust {d}: expected a directory holding the trusted client certificates")
+    try:
+        n = serve(
+            sim,
+            opcua=opcua,
+            modbus=addr,
+            dt=model.dt,
+            time_scale=time_scale,
+            setpoint=yi,
+            samples=samples,
+            log=None if log is None else str(log),
+            security=security,
+            users=users,
+            ready=ready,
+            wait_client=wait_client,
+        )
+    except OSError as exc:
+        from pidplus.errors import RuntimeIOError
+
+        raise RuntimeIOError(f"cannot serve at {opcua or modbus}: {exc}; is the port free?") from None
     err_console.print(f"stopped after {n} plant samples")
 
 

@@ -364,6 +364,7 @@ class OpcuaBackend(Backend):
             mode = ua.MessageSecurityMode.Sign if s.mode == "Sign" else ua.MessageSecurityMode.SignAndEncrypt
             from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 
+            client.application_uri = _certificate_uri(s.certificate) or client.application_uri
             await client.set_security(
                 SecurityPolicyBasic256Sha256,
                 s.certificate,
@@ -373,7 +374,7 @@ class OpcuaBackend(Backend):
             )
         if cfg.user is not None:
             client.set_user(cfg.user.name)
-            client.set_password(read_secret(cfg.user.password_env, cfg.user.password_file, "io.user"))
+            client.set_password(self._password)
         await client.connect()
         self.client = client
         try:
@@ -401,6 +402,17 @@ class OpcuaBackend(Backend):
 
     def connect(self) -> None:
         self.close()
+        cfg = self.cfg
+        # configuration problems are ConfigErrors (not retried), found before any connection attempt
+        self._password = None
+        if cfg.user is not None:
+            self._password = read_secret(cfg.user.password_env, cfg.user.password_file, "io.user")
+        if cfg.security is not None:
+            for key in ("certificate", "private_key", "server_certificate"):
+                path = getattr(cfg.security, key)
+                if path is not None and not Path(path).is_file():
+                    raise ConfigError(f"io.security.{key}: {path} is not a file; give the PEM/DER file")
+            _certificate_uri(cfg.security.certificate)
         self._thread = _AsyncThread()
         try:
             self._thread.run(self._connect(), self.cfg.timeout * 4)
@@ -455,6 +467,24 @@ class OpcuaBackend(Backend):
             self._thread = None
 
 
+def _certificate_uri(path: str) -> str | None:
+    """The application URI in a certificate's subject-alternative names (OPC UA checks it)."""
+    from cryptography import x509
+
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"io.security.certificate: cannot read {path}: {exc.strerror}") from None
+    try:
+        pem = b"-----BEGIN" in data
+        cert = x509.load_pem_x509_certificate(data) if pem else x509.load_der_x509_certificate(data)
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        uris = san.get_values_for_type(x509.UniformResourceIdentifier)
+    except (ValueError, x509.ExtensionNotFound):
+        return None
+    return uris[0] if uris else None
+
+
 def _opcua_reason(exc: BaseException) -> str:
     text = str(exc) or type(exc).__name__
     low = text.lower()
@@ -464,6 +494,8 @@ def _opcua_reason(exc: BaseException) -> str:
         return "user name or password refused by the server (BadUserAccessDenied); check io.user"
     if "badsecuritychecksfailed" in low or "badcertificate" in low:
         return f"the server refused our certificate ({text}); add it to the server's trusted certificates"
+    if "no matching endpoints" in low:
+        return f"the server offers no endpoint with this security setting ({text}); check io.security"
     if isinstance(exc, ConnectionRefusedError):
         return "connection refused; is the server running and the port right?"
     if isinstance(exc, TimeoutError | asyncio.TimeoutError):

@@ -153,15 +153,36 @@ class _OpcuaIO:
         self.url, self.security, self.users = url, security, users
 
     async def start(self, initial: dict[str, Any]) -> None:
-        from asyncua import Server, ua
+        import hmac
+        import logging
 
-        server = Server()
+        from asyncua import Server, ua
+        from asyncua.crypto.permission_rules import User, UserRole
+        from asyncua.server.user_managers import UserManager
+
+        logging.getLogger("asyncua").setLevel(logging.ERROR)
+        manager = None
+        if self.users is not None:
+            users = self.users
+
+            class _Users(UserManager):
+                def get_user(
+                    self,
+                    iserver: Any,
+                    username: str | None = None,
+                    password: str | None = None,
+                    certificate: Any = None,
+                ) -> Any:
+                    known = users.get(username or "")
+                    if known is not None and hmac.compare_digest(known, password or ""):
+                        return User(role=UserRole.User, name=username)
+                    return None
+
+            manager = _Users()
+        server = Server(user_manager=manager)
         await server.init()
         server.set_endpoint(self.url)
         server.set_server_name("pidplus plant simulator")
-        import logging
-
-        logging.getLogger("asyncua").setLevel(logging.ERROR)
         if self.security is None:
             server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
         else:
@@ -177,32 +198,14 @@ class _OpcuaIO:
             if trusted:
                 from asyncua.crypto.truststore import TrustStore
                 from asyncua.crypto.validator import CertificateValidator
+                from asyncua.crypto.validator import CertificateValidatorOptions as Opt
 
                 store = TrustStore([Path(p) for p in trusted], [])
                 await store.load()
-                server.set_certificate_validator(CertificateValidator(trust_store=store))
-        if self.users is not None:
-            from asyncua.server.user_managers import UserManager
-            from asyncua.server.users import User, UserRole
-
-            users = self.users
-
-            class _Users(UserManager):
-                def get_user(
-                    self,
-                    iserver: Any,
-                    username: str | None = None,
-                    password: str | None = None,
-                    certificate: Any = None,
-                ) -> Any:
-                    if username in users and password == users[username]:
-                        return User(role=UserRole.User, name=username)
-                    return None
-
-            server.iserver.set_user_manager(_Users())
-            server.set_identity_tokens([ua.UserNameIdentityToken])
-        else:
-            server.set_identity_tokens([ua.AnonymousIdentityToken])
+                opts = Opt.TRUSTED_VALIDATION | Opt.PEER_CLIENT
+                server.set_certificate_validator(CertificateValidator(opts, trust_store=store))
+        tokens = [ua.UserNameIdentityToken] if self.users is not None else [ua.AnonymousIdentityToken]
+        server.set_identity_tokens(tokens)
         idx = await server.register_namespace("urn:pidplus:plant")
         plant = await server.nodes.objects.add_object(idx, "Plant")
         self.vars = {}
