@@ -337,16 +337,12 @@ def _rss() -> int:
 @pytest.mark.skipif(
     not __import__("os").path.exists("/proc/self/statm"), reason="needs /proc (Linux) for RSS"
 )
-def test_soak_flat_memory_and_bounded_missed_deadlines(tmp_path):
-    """10^5 samples at 0.4 ms per sample (a 0.5 s loop 1250x accelerated) with the Parquet log.
-
-    Memory: the resident set after the first 20 % of the run grows by less than 8 MB to the end (a leak
-    of one float per sample would add 800 kB per 10^5 samples in lists, a row dict per sample ~40 MB).
-    Deadlines: the loop keeps its schedule by skipping whole missed periods; on this shared machine
-    (2 cores, 8 developers) at most half of them may be missed -- the figure is printed.
-    """
+def test_soak_flat_memory(tmp_path):
+    """10^5 samples, as fast as the loop goes, with the Parquet log: the resident set after the first
+    20 % of the run grows by less than 8 MB to the end (keeping one row dict per sample would add
+    ~40 MB, one float per sample ~3 MB)."""
     n = 100_000
-    cfg = config(tmp_path, samples=n, loop__time_scale=0.5 / 0.4e-3, log="soak.parquet")
+    cfg = config(tmp_path, samples=n, loop__time_scale=1e12, log="soak.parquet")
     cfg["log"]["chunk"] = 2000
     be = SimBackend(REELING.plant, y0=0.0, u0=0.0, noise_std=2.0, seed=0, setpoint=np.full(n, 600.0))
 
@@ -366,12 +362,33 @@ def test_soak_flat_memory_and_bounded_missed_deadlines(tmp_path):
 
     probe = Probe()
     res = run(parse_config(cfg), resolve=resolve, backend=probe)
-    print(
-        f"soak: {res.samples} samples, {res.missed} missed deadlines, {res.overruns} overruns, "
-        f"RSS {[m // 1_000_000 for m in probe.mem]} MB"
-    )
+    print(f"soak: {res.samples} samples, RSS {[m // 1_000_000 for m in probe.mem]} MB")
     assert res.samples == n
-    assert res.missed <= 0.5 * n
     growth = probe.mem[-1] - probe.mem[1]
     assert growth < 8_000_000, f"memory grew by {growth} bytes over the run: {probe.mem}"
-    assert len(read_log(tmp_path / "soak.parquet")) == n
+    log = read_log(tmp_path / "soak.parquet")
+    assert len(log) == n and log.k.is_monotonic_increasing
+
+
+@pytest.mark.slow
+def test_deadlines_are_kept_at_a_5_ms_period(tmp_path):
+    """2000 samples of a 0.5 s loop accelerated 100x (5 ms period): the schedule is start + k dt
+    (no drift) and at most 20 % of the deadlines are missed on this shared 2-core machine (the figure
+    is printed; on an idle machine it is 0)."""
+    n = 2000
+    cfg = config(
+        tmp_path,
+        samples=n,
+        loop__time_scale=100.0,
+        log="dl.parquet",
+        io__scenario=False,
+        loop__setpoint=600.0,
+    )
+    res, log, _ = go(tmp_path, cfg)
+    print(f"deadlines: {res.missed} missed, {res.overruns} overruns of {n}")
+    assert res.missed <= 0.2 * n
+    # drift-free: sample k started no earlier than its deadline, and the run took ~ n periods
+    wall = log.wall.to_numpy()
+    period = 0.5 / 100.0
+    assert np.all(wall >= log.tick.to_numpy() * period - 1e-3)
+    assert wall[-1] <= (n + res.missed) * period + 1.0

@@ -96,10 +96,10 @@ def modbus_tags() -> str:
     return """[io.tags]
 y = { table = "holding", address = 0 }
 u = { table = "holding", address = 2 }
-setpoint = { table = "holding", address = 4 }
-manual_u = { table = "holding", address = 6 }
-u_applied = { table = "holding", address = 8 }
-heartbeat = { table = "holding", address = 13, type = "int16" }
+heartbeat = { table = "holding", address = 4, type = "int16" }
+setpoint = { table = "holding", address = 6 }
+manual_u = { table = "holding", address = 8 }
+u_applied = { table = "holding", address = 10 }
 auto = { table = "coil", address = 0 }
 trip_reset = { table = "coil", address = 1 }
 """
@@ -310,7 +310,7 @@ def test_sigterm_writes_the_safe_output_flushes_and_exits_0(tmp_path):
     (tmp_path / "run.toml").write_text(
         cfg.read_text()
         .replace("[loop]\n", "[loop]\nsetpoint = 600.0\n")
-        .replace('setpoint = { table = "holding", address = 4 }\n', "")
+        .replace('setpoint = { table = "holding", address = 6 }\n', "")
     )
     run = Proc("run", str(cfg), cwd=tmp_path)
     try:

@@ -296,6 +296,16 @@ class ModbusBackend(Backend):
         c = self.client
         if c is None:
             raise RuntimeIOError("modbus: not connected")
+        tu, th = self.cfg.tags.u, self.cfg.tags.heartbeat
+        if (
+            th is not None
+            and tu.table == th.table == "holding"
+            and th.address == tu.address + (2 if tu.type == "float32" else 1)
+        ):
+            # u and the heartbeat in adjacent registers: one request for both
+            regs = self._regs(tu, float(u)) + self._regs(th, float(heartbeat % 32768))
+            self._call(c.write_registers, tu.address, regs)
+            return
         for name, value in (("u", u), ("heartbeat", heartbeat % 32768)):
             tag = getattr(self.cfg.tags, name)
             if tag is None:

@@ -12,12 +12,12 @@ tag           Modbus                      meaning
 ============  ==========================  =====================================================
 y             holding 0-1 (float32, big)  measurement (noise and faults applied)
 u             holding 2-3 (float32)       actuator value (written by the controller)
-setpoint      holding 4-5 (float32)       operator setpoint (follows the scenario with --scenario)
-manual_u      holding 6-7 (float32)       operator manual output
-u_applied     holding 8-9 (float32)       the value the actuator really applied (read back)
-k             holding 10-11 (float32)     the plant's sample counter
-fault         holding 12 (int16)          fault code (0 none, 1 nan, 2 frozen, 3 spike, 4 range, 5 stuck)
-heartbeat     holding 13 (int16)          the controller's heartbeat counter
+heartbeat     holding 4 (int16)           the controller's heartbeat counter (right after u: one write)
+fault         holding 5 (int16)           fault code (0 none, 1 nan, 2 frozen, 3 spike, 4 range, 5 stuck)
+setpoint      holding 6-7 (float32)       operator setpoint (follows the scenario with --scenario)
+manual_u      holding 8-9 (float32)       operator manual output
+u_applied     holding 10-11 (float32)     the value the actuator really applied (read back)
+k             holding 12-13 (float32)     the plant's sample counter
 auto          coil 0                      operator auto (1) / manual (0)
 trip_reset    coil 1                      operator trip reset
 ============  ==========================  =====================================================
@@ -50,12 +50,12 @@ FAULTS = {"none": 0, "nan": 1, "frozen": 2, "spike": 3, "range": 4, "stuck": 5, 
 MODBUS_MAP = {
     "y": (0, "float32"),
     "u": (2, "float32"),
-    "setpoint": (4, "float32"),
-    "manual_u": (6, "float32"),
-    "u_applied": (8, "float32"),
-    "k": (10, "float32"),
-    "fault": (12, "int16"),
-    "heartbeat": (13, "int16"),
+    "heartbeat": (4, "int16"),
+    "fault": (5, "int16"),
+    "setpoint": (6, "float32"),
+    "manual_u": (8, "float32"),
+    "u_applied": (10, "float32"),
+    "k": (12, "float32"),
 }
 MODBUS_COILS = {"auto": 0, "trip_reset": 1}
 
