@@ -386,3 +386,41 @@ def test_bitumen_over_temperature_trip_over_modbus(tmp_path):
     assert np.all(u[trip["k"] : reset["k"]] == 0.0) and (mode[trip["k"] : reset["k"]] == "trip").all()
     assert np.any(y[trip["k"] : reset["k"]] < 144.0), "cooled below the limit, still closed: latched"
     assert (mode[reset["k"] :] == "auto").all()
+
+
+def test_readme_run_against_a_plant_commands_work(tmp_path):
+    """The README's two commands, as written (a free port and 40x instead of 10x), then plot-log."""
+    import re
+    import shlex
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "README.md").read_text()
+    block = re.search(r"## Run against a plant.*?```bash\n(.*?)```", text, re.S).group(1)
+    serve_cmd, run_cmd = [shlex.split(line) for line in block.strip().splitlines()]
+    assert serve_cmd[:2] == ["pidplus", "serve-plant"] and run_cmd[:2] == ["pidplus", "run"]
+    port = free_port()
+
+    def fix(arg: str) -> str:
+        return arg.replace("4840", str(port)).replace("--time-scale 10", "")
+
+    serve_args = [fix(a) for a in serve_cmd[1:]]
+    serve_args[serve_args.index("--time-scale") + 1] = "40"
+    cfg_text = (
+        (root / run_cmd[2])
+        .read_text()
+        .replace("4840", str(port))
+        .replace("time_scale = 10.0", "time_scale = 40.0")
+    )
+    (tmp_path / "run.toml").write_text(cfg_text)
+    srv = Proc(*serve_args, cwd=tmp_path)
+    try:
+        srv.wait_for("ready", timeout=90)
+        code, out = Proc("run", "run.toml", cwd=tmp_path).finish(timeout=120)
+        assert code == 0, out
+    finally:
+        srv.stop()
+    log = read_log(tmp_path / "reeling-run.parquet")
+    assert len(log) == 220 and (log["mode"] == "auto").all()
+    assert abs(log.y.to_numpy()[-20:].mean() - 900.0) < 0.02 * 900  # back on 900 rpm after the load step
+    code, _ = Proc("plot-log", "reeling-run.parquet", "--out", "run.png", cwd=tmp_path).finish(timeout=120)
+    assert code == 0 and (tmp_path / "run.png").stat().st_size > 10_000

@@ -44,7 +44,7 @@ from pidplus.runtime._io import PlantCore
 
 __all__ = ["FAULTS", "Fault", "parse_fault", "PlantSim", "serve", "MODBUS_MAP"]
 
-FAULTS = {"none": 0, "nan": 1, "frozen": 2, "spike": 3, "range": 4, "stuck": 5, "disconnect": 6}
+FAULTS = {"none": 0, "nan": 1, "frozen": 2, "spike": 3, "range": 4, "stuck": 5}
 
 #: Modbus holding-register map (address, type) and coils
 MODBUS_MAP = {
@@ -68,7 +68,7 @@ class Fault:
 
 
 def parse_fault(text: str) -> Fault:
-    """``kind@start+length`` (samples), e.g. ``nan@40+5``; kinds: nan frozen spike range stuck disconnect."""
+    """``kind@start+length`` (samples), e.g. ``nan@40+5``; kinds: nan frozen spike range stuck."""
     m = re.fullmatch(r"(\w+)@(\d+)(?:\+(\d+))?", text.strip())
     if m is None or m.group(1) not in FAULTS or m.group(1) == "none":
         raise ValueError(
