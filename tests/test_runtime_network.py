@@ -424,3 +424,54 @@ def test_readme_run_against_a_plant_commands_work(tmp_path):
     assert abs(log.y.to_numpy()[-20:].mean() - 900.0) < 0.02 * 900  # back on 900 rpm after the load step
     code, _ = Proc("plot-log", "reeling-run.parquet", "--out", "run.png", cwd=tmp_path).finish(timeout=120)
     assert code == 0 and (tmp_path / "run.png").stat().st_size > 10_000
+
+
+def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):
+    """`--fault nan@60+5 --fault spike@120`: the run holds the last output while the reading is bad; the
+    plant receives exactly that (server log), and the log holds every sample."""
+    port = free_port()
+    srv = Proc(
+        "serve-plant",
+        "reeling",
+        "--modbus",
+        f"127.0.0.1:{port}",
+        "--time-scale",
+        "20",
+        "--scenario",
+        "--wait-client",
+        "--fault",
+        "nan@60+5",
+        "--fault",
+        "spike@120",
+        "--spike",
+        "800",
+        "--log",
+        "server.csv",
+        cwd=tmp_path,
+    )
+    try:
+        srv.wait_for("ready")
+        io = f'[io]\nbackend = "modbus"\nhost = "127.0.0.1"\nport = {port}\n' + modbus_tags()
+        cfg = write_config(
+            tmp_path, plant="reeling", io=io, samples=160, time_scale=20, safety="spike = 500.0\n"
+        )
+        code, out = Proc("run", str(cfg), cwd=tmp_path).finish(timeout=90)
+        assert code == 0, out
+    finally:
+        srv.stop()
+    log = read_log(tmp_path / "run.parquet")
+    np.testing.assert_array_equal(log.k.to_numpy(), np.arange(160))
+    u, flags, mode = log.u.to_numpy(), log["flags"].to_numpy(), log["mode"].to_numpy()
+    # the controller's samples fall between the plant's (a late sample may shift them by one)
+    nan = np.flatnonzero(flags & 1)
+    assert 4 <= nan.size <= 6 and np.all(np.diff(nan) == 1) and abs(nan[0] - 60) <= 2
+    assert np.all(u[nan] == u[nan[0] - 1]) and (mode[nan] == "hold").all()
+    spike = np.flatnonzero(flags & 8)
+    assert spike.size == 1 and abs(spike[0] - 120) <= 2 and u[spike[0]] == u[spike[0] - 1]
+    assert ((mode == "auto") | (mode == "hold")).all() and (mode == "hold").sum() == nan.size + 1
+    server = pd.read_csv(tmp_path / "server.csv")
+    bad_tick = int(server.k[server.y_published.isna()].iloc[0])
+    # while the plant publishes NaN, it receives the held output (float32 on the wire)
+    np.testing.assert_allclose(
+        server.u_applied.to_numpy()[bad_tick + 2 : bad_tick + 5], u[nan[0] - 1], rtol=1e-6
+    )

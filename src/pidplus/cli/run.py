@@ -191,6 +191,9 @@ def serve_plant(
     fault: Annotated[
         list[str] | None, typer.Option("--fault", help="kind@sample+samples, e.g. nan@40+5")
     ] = None,
+    spike: Annotated[
+        float | None, typer.Option("--spike", help="size of a spike fault (default 10 x max(1, |y0|))")
+    ] = None,
     y0: Annotated[float | None, typer.Option("--y0", help="initial output")] = None,
     u0: Annotated[float | None, typer.Option("--u0", help="initial input")] = None,
     samples: Annotated[
@@ -257,7 +260,7 @@ def serve_plant(
         yi, ui, noise_std, scen = 0.0, 0.0, noise or 0.0, {}
     yi = yi if y0 is None else y0
     ui = ui if u0 is None else u0
-    sim = PlantSim(model, y0=yi, u0=ui, noise_std=noise_std, seed=seed, faults=faults, **scen)
+    sim = PlantSim(model, y0=yi, u0=ui, noise_std=noise_std, seed=seed, faults=faults, spike=spike, **scen)
     security = None
     if cert is not None or key is not None:
         if cert is None or key is None or opcua is None:
