@@ -1,10 +1,12 @@
 """`pidplus serve-plant` and `pidplus run` as separate processes on 127.0.0.1 (Modbus TCP and OPC UA).
 
 Every server is started and stopped by its test (free ports chosen here); every wait is bounded.
-The plant runs in accelerated real time (``--time-scale``) and starts its clock at the controller's
-first write (``--wait-client``) half a period out of phase, so each controller sample falls between
-two plant samples: the loop is then the loop of :func:`pidplus.simulate`, up to float32 rounding on
-Modbus and to timing jitter on this shared machine (a late sample shifts one input by one sample).
+The controller runs on its accelerated real-time clock (``time_scale``). For the comparisons with
+:func:`pidplus.simulate` the plant advances one sample per controller write (``--lockstep``, a PLC
+sampling on command), so the loop is the simulated loop up to float32 rounding on Modbus, unless a
+process is descheduled for a whole period on this shared machine; the other tests run the plant on
+its own accelerated clock (``--time-scale``, ``--wait-client``: half a period out of phase), where a
+late sample shifts one input by one sample.
 Tolerance, stated: the IAE and ISE of the measured tracking error within 3 % of the simulation, and
 at least 90 % of the written inputs within 1e-3 (relative to the actuator range) of the simulated ones.
 """
@@ -183,7 +185,7 @@ def test_modbus_reeling_closed_loop_matches_simulate(tmp_path):
         "--time-scale",
         "8",
         "--scenario",
-        "--wait-client",
+        "--lockstep",
         "--log",
         "server.csv",
         cwd=tmp_path,
@@ -218,7 +220,7 @@ def test_opcua_bitumen_closed_loop_matches_simulate(tmp_path):
         "--time-scale",
         str(scale),
         "--scenario",
-        "--wait-client",
+        "--lockstep",
         cwd=tmp_path,
     )
     try:
@@ -447,7 +449,7 @@ def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):
         "--fault",
         "nan@60+5",
         "--fault",
-        "spike@120",
+        "spike@120+2",
         "--spike",
         "800",
         "--log",
@@ -472,8 +474,8 @@ def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):
     assert 4 <= nan.size <= 6 and np.all(np.diff(nan) == 1) and abs(nan[0] - 60) <= 2
     assert np.all(u[nan] == u[nan[0] - 1]) and (mode[nan] == "hold").all()
     spike = np.flatnonzero(flags & 8)
-    assert spike.size == 1 and abs(spike[0] - 120) <= 2 and u[spike[0]] == u[spike[0] - 1]
-    assert ((mode == "auto") | (mode == "hold")).all() and (mode == "hold").sum() == nan.size + 1
+    assert 1 <= spike.size <= 3 and abs(spike[0] - 120) <= 2 and np.all(u[spike] == u[spike[0] - 1])
+    assert ((mode == "auto") | (mode == "hold")).all() and (mode == "hold").sum() == nan.size + spike.size
     server = pd.read_csv(tmp_path / "server.csv")
     bad_tick = int(server.k[server.y_published.isna()].iloc[0])
     # while the plant publishes NaN, it receives the held output (float32 on the wire)

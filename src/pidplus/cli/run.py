@@ -203,6 +203,10 @@ def serve_plant(
     wait_client: Annotated[
         bool, typer.Option("--wait-client", help="start the plant clock at the controller's first write")
     ] = False,
+    lockstep: Annotated[
+        bool,
+        typer.Option("--lockstep", help="advance one plant sample per controller write (exact comparisons)"),
+    ] = False,
     allow_remote: Annotated[
         bool, typer.Option("--allow-remote", help="allow binding to a non-loopback address")
     ] = False,
@@ -300,6 +304,7 @@ def serve_plant(
             users=users,
             ready=ready,
             wait_client=wait_client,
+            lockstep=lockstep,
         )
     except OSError as exc:
         from pidplus.errors import RuntimeIOError

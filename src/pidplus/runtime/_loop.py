@@ -219,7 +219,7 @@ def run(
     ev = EventLog(events_path)
     res = RunResult()
     # SHIM (until NAME=ctrl's step(r, y, u_applied=None) is merged): feature-detect the tracking
-    # input; without it the applied value replaces the controller's last-input history (u_(k-1)).
+    # input; without it _shim_track applies the same back-calculation from outside.
     native_tracking = _accepts_u_applied(ctrl)
     dt = cfg.loop.dt
     period = dt / cfg.loop.time_scale
@@ -242,16 +242,17 @@ def run(
     tick = 0
     with _Stop() as sig:
         ev.emit("start", 0, 0.0, backend=cfg.io.backend, dt=dt, time_scale=cfg.loop.time_scale)
-        try:  # the first connection is made before the schedule starts (it may take a while)
-            io.connect()
-            connected = True
-            ev.emit("connected", 0, 0.0)
-        except RuntimeIOError as exc:
-            next_try = time.monotonic() + backoff
-            ev.emit("connect_failed", 0, 0.0, reason=str(exc), retry_in=backoff)
-            backoff = min(backoff * 2.0, backoff_max)
         start = time.monotonic()
         try:
+            try:  # the first connection is made before the schedule starts (it may take a while)
+                io.connect()
+                connected = True
+                ev.emit("connected", 0, 0.0)
+            except RuntimeIOError as exc:
+                next_try = time.monotonic() + backoff
+                ev.emit("connect_failed", 0, 0.0, reason=str(exc), retry_in=backoff)
+                backoff = min(backoff * 2.0, backoff_max)
+            start = time.monotonic()
             while n_max is None or k < n_max:
                 if sig.event.is_set() or stop_ev.is_set():
                     res.reason = sig.signal or "stopped"

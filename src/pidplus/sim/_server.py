@@ -312,6 +312,7 @@ async def _serve(
     log: str | None,
     ready: Any = None,
     wait_client: bool = False,
+    lockstep: bool = False,
 ) -> int:
     initial: dict[str, Any] = {
         "y": float(sim.core._y[0]),
@@ -341,6 +342,8 @@ async def _serve(
     for name, value in out.items():
         await io.set(name, value)
     j = 1
+    if lockstep:
+        wait_client = False  # the first write (heartbeat 1) is the first step
     if wait_client:  # the plant clock starts at the controller's first write (reproducible runs)
         while not stop.is_set() and int(await io.get("heartbeat")) == 0:
             await asyncio.sleep(min(period / 20, 0.005))
@@ -355,8 +358,20 @@ async def _serve(
         writer = csv.writer(fh)
         writer.writerow(["k", "y_true", "y_published", "u_applied", "wall"])
     try:
+        hb_last = int(await io.get("heartbeat"))
         while samples is None or j < samples:
-            delay = start + j * period - time.monotonic()
+            if lockstep:  # one plant sample per controller write (a new heartbeat), bounded waits
+                while not stop.is_set():
+                    hb = int(await io.get("heartbeat"))
+                    if hb != hb_last:
+                        hb_last = hb
+                        break
+                    await asyncio.sleep(0.0005)
+                if stop.is_set():
+                    break
+                delay = 0.0
+            else:
+                delay = start + j * period - time.monotonic()
             if delay > 0:
                 try:
                     await asyncio.wait_for(stop.wait(), delay)
@@ -397,6 +412,7 @@ def serve(
     users: dict[str, str] | None = None,
     ready: Any = None,
     wait_client: bool = False,
+    lockstep: bool = False,
 ) -> int:
     """Serve ``sim`` until SIGINT/SIGTERM (or ``samples`` ticks); returns the number of ticks."""
     if (opcua is None) == (modbus is None):
@@ -413,5 +429,6 @@ def serve(
             log=log,
             ready=ready,
             wait_client=wait_client,
+            lockstep=lockstep,
         )
     )
