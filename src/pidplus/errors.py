@@ -67,6 +67,7 @@ EXTRAS: dict[str, str] = {
     "asyncua": "io",
     "pymodbus": "io",
     "pyarrow": "io",
+    "cryptography": "io",
     "cma": "tune",
     "threadpoolctl": "tune",
     "control": "control",

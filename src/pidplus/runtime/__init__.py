@@ -1,5 +1,7 @@
-"""The runtime layer: the per-sample SDP-PID+ controller (scalar and batch)."""
+"""The runtime layer: the per-sample SDP-PID+ controller (scalar and batch), the controller file,
+and ``pidplus run`` (configuration, fixed-rate loop, plant I/O, safety, historian)."""
 
+from pidplus.runtime._config import RunConfig, load_config, parse_config
 from pidplus.runtime._controller import (
     SIGNAL_MAX,
     STRUCTURES,
@@ -13,17 +15,42 @@ from pidplus.runtime._controller import (
     limit,
     state_vector,
 )
+from pidplus.runtime._file import controller_from_dict, controller_to_dict, load_controller, save_controller
+from pidplus.runtime._io import Backend, CsvBackend, ModbusBackend, OpcuaBackend, PlantCore, SimBackend
+from pidplus.runtime._log import read_events, read_log
+from pidplus.runtime._loop import RunResult, check, run
+from pidplus.runtime._safety import Flags, Safety
 
 __all__ = [
+    "Backend",
+    "BatchSDPPIDPlus",
+    "CsvBackend",
+    "Flags",
+    "GainPlan",
+    "ModbusBackend",
+    "OpcuaBackend",
+    "PlantCore",
+    "RunConfig",
+    "RunResult",
+    "SDPPIDPlus",
     "SIGNAL_MAX",
     "STRUCTURES",
-    "BatchSDPPIDPlus",
-    "GainPlan",
-    "SDPPIDPlus",
+    "Safety",
+    "SimBackend",
     "back_calculate",
+    "check",
+    "controller_from_dict",
+    "controller_to_dict",
     "difference",
     "initial_state",
     "law",
     "limit",
+    "load_config",
+    "load_controller",
+    "parse_config",
+    "read_events",
+    "read_log",
+    "run",
+    "save_controller",
     "state_vector",
 ]
