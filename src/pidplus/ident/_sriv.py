@@ -49,6 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.signal import lfilter, lfiltic
 
+from pidplus.errors import DataError
 from pidplus.ident._validate import IdentInputError, check_io, check_orders, min_samples_for
 
 __all__ = ["IdentificationError", "IdentificationWarning", "SRIVResult", "sriv"]
@@ -60,8 +61,9 @@ class IdentificationWarning(UserWarning):
     """A fit finished but needs attention (stabilised denominator, no convergence, ...)."""
 
 
-class IdentificationError(RuntimeError):
-    """The estimation broke down numerically (non-finite estimates)."""
+class IdentificationError(DataError, RuntimeError):
+    """The estimation broke down numerically (non-finite estimates): data that cannot be identified
+    (a :class:`pidplus.errors.DataError`, still a ``RuntimeError`` as before)."""
 
 
 # ----------------------------------------------------------------------------------------------

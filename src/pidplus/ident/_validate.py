@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pidplus.errors import DataError
+
 __all__ = [
     "IdentInputError",
     "check_io",
@@ -31,8 +33,11 @@ __all__ = [
 ]
 
 
-class IdentInputError(ValueError):
-    """Raised when the data or the model orders cannot be used for identification."""
+class IdentInputError(DataError):
+    """Raised when the data or the model orders cannot be used for identification.
+
+    A :class:`pidplus.errors.DataError` (hence a ``ValueError``): the command line prints it as
+    one line and exits with code 1."""
 
 
 def _as_signal(x: Any, name: str) -> NDArray[np.float64]:

@@ -25,6 +25,9 @@ Model file format (TOML, read with :mod:`tomllib`, written with :mod:`tomli_w`):
     dt = 240.0                   # sample time in seconds (optional, default 1.0)
     # lags = [3, 3]              # optional history override (see SDPModel(lags=...))
 
+    # bounds = { y = [20.0, 180.0], u = [0.0, 100.0] }  # optional scheduling range (see SDPModel)
+    # clip = true                # clip the signals of the SDPs to bounds (default when bounds given)
+
     [parameters]
     a1 = "1e-5*y[k-3]**2 - 0.00135*y[k-3] - 0.995"   # number or expression string
     b3 = 0.063
@@ -66,6 +69,51 @@ def _is_number(x: Any) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool | np.bool_)
 
 
+#: scheduling bounds: signal ("y" or "u") -> (lo, hi)
+Bounds = Mapping[str, tuple[float, float]]
+
+
+def _clip_tree(node: tuple, bounds: Bounds) -> tuple:
+    """``node`` with every signal leaf ``y[k-i]``/``u[k-j]`` replaced by ``clip(leaf, lo, hi)``.
+
+    Written here rather than in the expression module because it is a model-level policy (the
+    SDPs are only trusted over the scheduling range of the estimation data, Section 2.3); it uses
+    the expression language's own ``clip`` so every evaluator (scalar, array, code generators
+    walking the tree) inherits it.
+    """
+    tag = node[0]
+    if tag in ("y", "u"):
+        b = bounds.get(tag)
+        if b is None:
+            return node
+        return ("call", "clip", (node, ("num", float(b[0])), ("num", float(b[1]))))
+    if tag == "neg":
+        return ("neg", _clip_tree(node[1], bounds))
+    if tag == "bin":
+        return ("bin", node[1], _clip_tree(node[2], bounds), _clip_tree(node[3], bounds))
+    if tag == "call":
+        return ("call", node[1], tuple(_clip_tree(a, bounds) for a in node[2]))
+    return node
+
+
+def _check_bounds(bounds: Any) -> dict[str, tuple[float, float]]:
+    """Validate ``{"y": (lo, hi), "u": (lo, hi)}`` (either key optional)."""
+    if not isinstance(bounds, Mapping):
+        raise ValueError(f"bounds must be a mapping such as {{'y': (0.0, 10.0)}}, got {bounds!r}")
+    out: dict[str, tuple[float, float]] = {}
+    for key, val in bounds.items():
+        if key not in ("y", "u"):
+            raise ValueError(f"bounds key {key!r} is not a signal; use 'y' and/or 'u'")
+        try:
+            lo, hi = (float(v) for v in val)
+        except (TypeError, ValueError):
+            raise ValueError(f"bounds[{key!r}] = {val!r} must be a pair [lo, hi] of numbers") from None
+        if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+            raise ValueError(f"bounds[{key!r}] = {val!r} must be finite with lo <= hi")
+        out[key] = (lo, hi)
+    return out
+
+
 class Param:
     """One SDP parameter (a_i, b_j or the offset) of an :class:`SDPModel`.
 
@@ -90,6 +138,10 @@ class Param:
         True for numbers and signal-free expressions.
     y_lags, u_lags : tuple of int or None
         Lags referenced (``None`` for a callable: unknown).
+    bounds : dict or None
+        The scheduling range ``{"y": (lo, hi), "u": (lo, hi)}`` the signals are clipped to before
+        the expression is evaluated (``None``: no clipping).  ``source`` keeps the unclipped text;
+        ``expr`` (and so ``expr.scalar``/``expr.array`` and ``p(Y, U)``) evaluates the clipped one.
 
     Notes
     -----
@@ -98,12 +150,13 @@ class Param:
     broadcasts).
     """
 
-    __slots__ = ("name", "kind", "source", "expr", "value", "y_lags", "u_lags", "fn")
+    __slots__ = ("name", "kind", "source", "expr", "value", "y_lags", "u_lags", "fn", "bounds")
 
-    def __init__(self, name: str, spec: ParamSpec) -> None:
+    def __init__(self, name: str, spec: ParamSpec, bounds: Bounds | None = None) -> None:
         self.name = name
         self.expr: Expr | None = None
         self.value: float | None = None
+        self.bounds: dict[str, tuple[float, float]] | None = None
         if _is_number(spec):
             value = float(spec)  # type: ignore[arg-type]
             if not math.isfinite(value):
@@ -139,6 +192,9 @@ class Param:
                 self.value = value
                 self.fn = lambda Y, U: value
             else:
+                if bounds:
+                    self.bounds = _check_bounds(bounds)
+                    self.expr = expr = Expr(expr.text, _clip_tree(expr._tree, self.bounds))
                 self.fn = expr
         elif callable(spec):
             self.kind = "callable"
@@ -173,8 +229,8 @@ class Param:
         return f"Param({self.name!r}, {self.source!r})"
 
     def __reduce__(self) -> tuple:
-        spec = self.expr if self.kind == "expression" else self.source
-        return (Param, (self.name, spec))
+        spec = self.source if self.kind == "expression" else self.source
+        return (Param, (self.name, spec, self.bounds))
 
 
 def _as_list(x: Any, what: str) -> list[Any]:
@@ -224,6 +280,13 @@ class SDPModel:
     meta : dict, optional
         Free-form metadata (e.g. ``{"identification": {"R2T": 0.95}}``), kept in ``model.meta``
         and written to model files as extra TOML tables.
+    bounds : dict, optional
+        Scheduling range ``{"y": (lo, hi), "u": (lo, hi)}`` (either key optional), normally the
+        range of the estimation data.  With ``clip=True`` every signal an SDP reads is clipped
+        to it before the SDP is evaluated, so simulation, :meth:`frozen` and the controller never
+        extrapolate a fitted polynomial outside the data that identified it.
+    clip : bool, default True
+        Apply ``bounds``; ``False`` keeps them on record (model file) but extrapolates on purpose.
 
     Raises
     ------
@@ -255,6 +318,8 @@ class SDPModel:
         name: str | None = None,
         lags: tuple[int, int] | None = None,
         meta: Mapping[str, Any] | None = None,
+        bounds: Bounds | None = None,
+        clip: bool = True,
     ) -> None:
         a_list = _as_list(a, "a")
         b_list = _as_list(b, "b")
@@ -276,9 +341,12 @@ class SDPModel:
         self._delay = delay
         self._dt = float(dt)
         self._name = name
-        self._a = tuple(Param(f"a{i}", s) for i, s in enumerate(a_list, 1))
-        self._b = tuple(Param(f"b{delay + j}", s) for j, s in enumerate(b_list))
-        self._offset = Param("offset", offset)
+        self._bounds = _check_bounds(bounds) if bounds is not None else None
+        self._clip = bool(clip)
+        active = self._bounds if self._clip else None
+        self._a = tuple(Param(f"a{i}", s, active) for i, s in enumerate(a_list, 1))
+        self._b = tuple(Param(f"b{delay + j}", s, active) for j, s in enumerate(b_list))
+        self._offset = Param("offset", offset, active)
         params: dict[str, Param] = {p.name: p for p in self._a}
         params.update({p.name: p for p in self._b})
         self._params = params
@@ -322,6 +390,16 @@ class SDPModel:
         self._off_fn = self._offset.fn
 
     # ------------------------------------------------------------------ properties
+    @property
+    def bounds(self) -> dict[str, tuple[float, float]] | None:
+        """Scheduling range ``{"y": (lo, hi), "u": (lo, hi)}`` of the SDPs, or None."""
+        return None if self._bounds is None else dict(self._bounds)
+
+    @property
+    def clip(self) -> bool:
+        """Whether the SDPs clip their signals to :attr:`bounds` (no effect without bounds)."""
+        return self._clip
+
     @property
     def n(self) -> int:
         """Number of output parameters a_1..a_n (order of A, Eq. 4)."""
@@ -717,6 +795,9 @@ class SDPModel:
         model["dt"] = self._dt
         if self._lags_given is not None:
             model["lags"] = list(self._lags_given)
+        if self._bounds is not None:
+            model["bounds"] = {k: [lo, hi] for k, (lo, hi) in self._bounds.items()}
+            model["clip"] = self._clip
         params: dict[str, Any] = {p.name: p.source for p in (*self._a, *self._b)}
         if self._offset.kind != "number" or self._offset.value != 0.0:
             params["offset"] = self._offset.source
@@ -747,7 +828,7 @@ class SDPModel:
             meta[key] = copy.deepcopy(dict(value))
 
         mdl = data["model"]
-        allowed = ("name", "delay", "dt", "lags")
+        allowed = ("name", "delay", "dt", "lags", "bounds", "clip")
         unknown = [k for k in mdl if k not in allowed]
         if unknown:
             raise ValueError(
@@ -823,6 +904,8 @@ class SDPModel:
                 name=name,
                 lags=tuple(lags) if lags is not None else None,  # type: ignore[arg-type]
                 meta=meta,
+                bounds=mdl.get("bounds"),
+                clip=_file_bool(mdl.get("clip", True), "clip", source),
             )
         except ExprError as exc:
             raise ExprError(f"{source}: {exc.reason}", exc.text, exc.token, exc.column, exc.hint) from None
@@ -899,6 +982,10 @@ class SDPModel:
                 deps = [f"y[k-{i}]" for i in p.y_lags] + [f"u[k-{j}]" for j in p.u_lags]  # type: ignore[union-attr]
                 note = f"   (state-dependent on {', '.join(deps)})"
             lines.append(f"  {p.name} = {p.text()}{note}")
+        if self._bounds is not None and not self.is_linear:
+            rng = ", ".join(f"{k} in [{lo:.6g}, {hi:.6g}]" for k, (lo, hi) in self._bounds.items())
+            how = "clipped to" if self._clip else "identified over (not clipped)"
+            lines.append(f"  scheduling signals {how} {rng}")
         ly, lu = self._lags
         kind = "linear (constant parameters)" if self.is_linear else "state-dependent"
         lines.append(f"  {kind}; needs {ly} past output(s) and {lu} past input(s)")
@@ -919,6 +1006,8 @@ class SDPModel:
                 self._name,
                 self._lags_given,
                 self.meta,
+                self._bounds,
+                self._clip,
             ),
         )
 
@@ -932,8 +1021,17 @@ def _rebuild(
     name: str | None,
     lags: tuple[int, int] | None,
     meta: dict[str, Any],
+    bounds: Bounds | None = None,
+    clip: bool = True,
 ) -> SDPModel:
-    return SDPModel(a, b, delay, dt, offset=offset, name=name, lags=lags, meta=meta)
+    return SDPModel(a, b, delay, dt, offset=offset, name=name, lags=lags, meta=meta, bounds=bounds,
+                    clip=clip)
+
+
+def _file_bool(value: Any, key: str, source: str) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{source}: [model] {key} must be true or false, got {value!r}")
+    return value
 
 
 def _toml_clean(value: Any, where: str) -> Any:
