@@ -35,9 +35,10 @@ def reeling_data(N=2000, noise=0.05, seed=0):
     return u, y + noise * np.std(y) * rng.normal(size=N)
 
 
-def model_rt2(model, u, y):
-    L = max(model.lags)
-    ys = model.simulate(u, y0=y[:L])
+def model_rt2(model, u, y, y0):
+    """R_T^2 and RMS of the free run from the initial outputs ``y0`` that fit() estimated."""
+    L = len(y0)
+    ys = model.simulate(u, y0=y0)
     e = y[L:] - ys[L:]
     return 1.0 - np.var(e) / np.var(y[L:]), float(np.sqrt(np.mean(e**2)))
 
@@ -57,7 +58,7 @@ def test_reeling_coefficients_within_ten_percent(seed, tmp_path):
     assert c1 == pytest.approx(-0.0564, rel=0.03) and d1 == pytest.approx(-0.0675, rel=0.03)
     assert ident["rt2"] >= 0.95 and ident["rt2_val"] >= 0.95
     # the expressions are what the model simulates: SDPModel.simulate reproduces the reported fit
-    r2v, rmsv = model_rt2(model, uv, yv)
+    r2v, rmsv = model_rt2(model, uv, yv, ident["y0_val"])
     assert r2v == pytest.approx(ident["rt2_val"], abs=1e-9)
     assert rmsv == pytest.approx(ident["rms_val"], rel=1e-9)
     assert model.delay == 3 and model.dt == 0.5 and model.params["a1"].u_lags == (2,)
@@ -83,7 +84,7 @@ def test_bitumen_coefficients_within_ten_percent(seed):
     assert ident["refined"] and ident["rt2"] >= 0.95 and ident["rt2_val"] >= 0.95
     # the refinement on the response error removes most of the equation-error bias
     assert ident["rt2"] >= ident["rt2_wls"]
-    assert model_rt2(model, uv, yv)[0] == pytest.approx(ident["rt2_val"], abs=1e-9)
+    assert model_rt2(model, uv, yv, ident["y0_val"])[0] == pytest.approx(ident["rt2_val"], abs=1e-9)
     # what the data pin down best: a1 over the operated range and the open-loop pole crossing
     s = np.linspace(135.0, 155.0, 21)
     a1_fit = k2 * s**2 + k1 * s + k0
@@ -141,7 +142,7 @@ def test_pwl_and_rbf_forms_write_whitelisted_expressions():
         ident = model.meta["identification"]
         assert ident["forms"]["b1"] == form
         assert ident["rt2"] > 0.99, form
-        assert model_rt2(model, u, y)[0] == pytest.approx(ident["rt2"], abs=1e-9)
+        assert model_rt2(model, u, y, ident["y0"])[0] == pytest.approx(ident["rt2"], abs=1e-9)
         if form == "poly3":  # a cubic cannot follow the tanh within 0.1, the fit is still good
             continue
         s = np.linspace(0.5, 3.5, 7)
@@ -157,7 +158,8 @@ def test_refine_false_and_offset_expression():
     res = sdp(u, y, (1, 1, 1), states={"a1": "u[k-1]", "offset": "u[k-1]"}, offset=True)
     raw = fit(res, forms={"a1": "linear", "offset": "linear"}, refine=False)
     assert raw.meta["identification"]["refined"] is False
-    assert raw.meta["identification"]["rt2"] == raw.meta["identification"]["rt2_wls"]
+    # rt2 is from the estimated initial state, rt2_wls from the measured one: equal up to the start
+    assert raw.meta["identification"]["rt2"] == pytest.approx(raw.meta["identification"]["rt2_wls"], abs=1e-6)
     assert raw.offset.kind == "expression" and raw.offset.u_lags == (1,)
     ref = fit(res, forms={"a1": "linear", "offset": "const"})
     ident = ref.meta["identification"]

@@ -65,6 +65,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import optimize
 from scipy.special import comb
 
+from pidplus.ident._kalman import NVR_BOUNDS
 from pidplus.ident._sdp import (
     _ST_PRE,
     FORM_POLY,
@@ -77,6 +78,7 @@ from pidplus.ident._sdp import (
     simulate_specs,
 )
 from pidplus.ident._validate import IdentInputError, check_io
+from pidplus.model._model import SDPModel
 
 __all__ = ["fit", "FORMS", "ParamFit", "simulate_fit"]
 
@@ -103,6 +105,9 @@ class ParamFit:
     width: float
     state: str
     bic: dict[int, float] | None = None
+    #: scheduling range of a plain-lag state (the simulation clips the state to it)
+    lo: float = -math.inf
+    hi: float = math.inf
 
     def __call__(self, s: ArrayLike) -> NDArray[np.float64]:
         z = (np.asarray(s, dtype=float) - self.shift) / self.scale
@@ -247,7 +252,7 @@ def _wls(B: NDArray, t: NDArray, w: NDArray) -> tuple[NDArray, float]:
     return coef, float(r @ r)
 
 
-def _fit_param(p: Any, form: str) -> ParamFit:
+def _fit_param(p: Any, form: str, clip: bool = False) -> ParamFit:
     """Weighted least-squares parameterisation of one nonparametric SDP estimate."""
     canon, kind, size = _parse_form(p.name, form)
     s = p.state_values
@@ -294,8 +299,11 @@ def _fit_param(p: Any, form: str) -> ParamFit:
         knots = np.quantile(z, (np.arange(1, size + 1) - 0.5) / size)
         width = float(np.mean(np.diff(knots))) if size > 1 else float(np.ptp(z)) / 2 or 1.0
         coef, _ = _wls(_basis(FORM_RBF, z, knots, width, size + 1), t, w)
+    lo, hi = -math.inf, math.inf
+    if clip and re.fullmatch(r"[yu]\[k-\d+\]", str(p.state)):
+        lo, hi = float(np.min(s)), float(np.max(s))
     return ParamFit(p.name, canon, kind, np.asarray(coef, float), np.asarray(knots, float), shift,
-                    scale, float(width), p.state, bic)
+                    scale, float(width), p.state, bic, lo, hi)
 
 
 def _const_fit(p: Any) -> ParamFit:
@@ -322,6 +330,8 @@ def _sim_forms(fits: list[ParamFit]) -> SimForms:
         sf.shift[p] = f.shift
         sf.scale[p] = f.scale
         sf.width[p] = f.width
+        sf.slo[p] = f.lo  # type: ignore[index]
+        sf.shi[p] = f.hi  # type: ignore[index]
     return sf
 
 
@@ -343,6 +353,100 @@ def _metrics(y: NDArray, ysim: NDArray, k0: int) -> tuple[float, float]:
 # --------------------------------------------------------------------------------------------------
 
 
+#: forms tried jointly for the "auto" parameters when they are chosen by simulation error
+SIM_CANDIDATES = ("const", "linear", "poly2", "poly3", "pwl2")
+#: the SDP model must beat the linear one on the hold-out by this fraction of its RMS
+LINEAR_MARGIN = 0.02
+
+
+def _linear_start(res: SDPResult) -> dict[str, float] | None:
+    """Equation-form constants of the linear SRIV model of the same structure (a refinement start)."""
+    import warnings
+
+    from pidplus.ident._sriv import sriv
+
+    n, m, d, off = res.structure
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            lin = sriv(res.u, res.y, n, m, d, offset=off, warn=False)
+    except (ValueError, ArithmeticError, RuntimeError, np.linalg.LinAlgError):
+        return None
+    out = {f"a{i}": float(v) for i, v in enumerate(lin.a, 1)}
+    out.update({f"b{d + j}": float(v) for j, v in enumerate(lin.b)})
+    # SRIV's offset is an output level c (y = B/A u + c); Eq. (3)'s offset is c * A(1)
+    out["offset"] = float(lin.offset) * (1.0 + float(np.sum(lin.a))) if off else 0.0
+    if not all(math.isfinite(v) for v in out.values()):
+        return None
+    return out
+
+
+def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0: int, stop: int,
+            starts: list[NDArray], max_nfev: int | None) -> tuple[list[ParamFit], float]:
+    """Least squares on the free-run error over samples k0..stop-1 from each start; the best."""
+    sizes = [len(f.coef) for f in fits]
+    ok = np.isfinite(y)
+    ok[:k0] = False
+    ok[stop:] = False
+
+    def unpack(x: NDArray) -> list[ParamFit]:
+        out, i = [], 0
+        for f, nc in zip(fits, sizes, strict=True):
+            out.append(ParamFit(f.name, f.form, f.kind, x[i: i + nc].copy(), f.knots, f.shift,
+                                f.scale, f.width, f.state, f.bic, f.lo, f.hi))
+            i += nc
+        return out
+
+    def sse(x: NDArray) -> float:
+        with np.errstate(all="ignore"):
+            e = (simulate_fit(specs, unpack(x), u[:stop], y[:stop], k0) - y[:stop])[ok[:stop]]
+        return float(e @ e) if np.all(np.isfinite(e)) else math.inf
+
+    def resid(x: NDArray) -> NDArray:
+        with np.errstate(all="ignore"):
+            e = (simulate_fit(specs, unpack(x), u[:stop], y[:stop], k0) - y[:stop])[ok[:stop]]
+        return np.where(np.isfinite(e), np.clip(e, -1e150, 1e150), 1e150)
+
+    best_x, best = starts[0], sse(starts[0])
+    for x0 in starts:
+        cands = [x0]
+        try:
+            sol = optimize.least_squares(resid, x0, method="trf", x_scale="jac",
+                                         max_nfev=max_nfev or 100 * len(x0))
+            cands.append(sol.x)
+        except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - defensive
+            pass
+        for x in cands:
+            v = sse(x)
+            if v < best:
+                best_x, best = x, v
+    return unpack(best_x), best
+
+
+def _holdout_rms(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0: int,
+                 cut: int) -> float:
+    """RMS of the free run over the hold-out samples cut..N-1 (inf when it diverges)."""
+    with np.errstate(all="ignore"):
+        ys = simulate_fit(specs, fits, u, y, k0)
+    e = (y - ys)[cut:]
+    e = e[np.isfinite(y[cut:])]
+    fin = y[np.isfinite(y)]
+    if not np.all(np.isfinite(ys)) or np.max(np.abs(ys - fin.mean())) > 100.0 * max(np.ptp(fin), 1e-300):
+        return math.inf
+    return float(np.sqrt(np.mean(e**2)))
+
+
+def _to_model(res: SDPResult, fits: list[ParamFit], dt: float, name: str | None,
+              bounds: dict[str, tuple[float, float]], clip: bool) -> SDPModel:
+    by_name = {f.name: (f.text() if f.kind != FORM_POLY or len(f.coef) > 1 else float(f.coef[0]))
+               for f in fits}
+    n, m, d, off = res.structure
+    a = [by_name[f"a{i}"] for i in range(1, n + 1)]
+    b = [by_name[f"b{d + j}"] for j in range(m)]
+    return SDPModel(a=a, b=b, delay=d, dt=dt, offset=by_name["offset"] if off else 0.0, name=name,
+                    bounds=bounds, clip=clip)
+
+
 def fit(
     sdp_result: SDPResult,
     forms: Mapping[str, str] | None = None,
@@ -352,11 +456,14 @@ def fit(
     dt: float = 1.0,
     name: str | None = None,
     max_nfev: int | None = None,
-) -> Any:
+    select: str = "sim",
+    holdout: float = 0.25,
+    margin: float = LINEAR_MARGIN,
+    clip: bool = True,
+) -> SDPModel:
     """Parameterise the SDPs of an :func:`~pidplus.ident._sdp.sdp` result and build an SDPModel.
 
-    Section 2.3 of the paper; see the module docstring for the forms, the BIC rule of ``"auto"``
-    and the refinement.
+    Section 2.3 of the paper; see the module docstring for the forms and the refinement.
 
     Parameters
     ----------
@@ -366,23 +473,41 @@ def fit(
         Form per parameter name (``{"a1": "poly2", "b3": "const"}``); parameters not listed get
         ``"auto"`` (constant parameters of the SDP estimation stay ``"const"``).
     validate : (u_val, y_val), optional
-        Validation record: the model is simulated from the first samples of ``y_val`` and
-        ``rt2_val`` / ``rms_val`` are stored in the metadata.
+        Validation record: the model is simulated from an estimated initial state
+        (:func:`pidplus.ident._checks.simulate_checked`) and ``rt2_val`` / ``rms_val`` /
+        ``diverged_val`` are stored in the metadata.
     refine : bool, default True
-        Refine all coefficients together on the simulation error (nonlinear least squares).
+        Refine all coefficients together on the simulation error (nonlinear least squares),
+        from the weighted fit to the smoothed SDPs and from the linear SRIV model; the better
+        start wins.
     dt : float, default 1.0
         Sample time of the model.
     name : str, optional
         Model name.
     max_nfev : int, optional
-        Cap on model simulations in the refinement (default 100 per coefficient).
+        Cap on model simulations per refinement (default 100 per coefficient).
+    select : {"sim", "bic"}, default "sim"
+        How ``"auto"`` chooses: ``"sim"`` tries :data:`SIM_CANDIDATES` jointly for the auto
+        parameters, refines each on the first ``1 - holdout`` of the record and keeps the one
+        with the smallest free-run RMS on the last ``holdout`` part; ``"bic"`` is the weighted
+        fit's BIC of the module docstring (fast, but blind to the response error).
+    holdout : float, default 0.25
+        Fraction of the estimation record held out for ``select="sim"``.
+    margin : float, default 0.02
+        With ``select="sim"`` the linear model (all parameters constant, output-error refined
+        from SRIV) is kept unless the SDP model's hold-out RMS is smaller by this fraction;
+        ``meta["identification"]["selection"]`` gives both figures.
+    clip : bool, default True
+        Clip the scheduling signals to the range of the estimation data (``SDPModel(bounds=,
+        clip=)``); the bounds are recorded either way.
 
     Returns
     -------
     pidplus.model._model.SDPModel
-        With ``meta["identification"]``: ``rt2`` (simulation, estimation data), ``rms``,
-        ``rt2_onestep`` (of the SDP estimation), ``rt2_val``/``rms_val`` (if validated),
-        ``forms``, ``states``, ``nvr``, ``coefficients`` (in state units), ``refined``.
+        With ``meta["identification"]``: ``rt2``/``rms`` (simulation, estimation data),
+        ``rt2_onestep``, ``rt2_val``/``rms_val``/``diverged_val`` (if validated), ``forms``,
+        ``states``, ``nvr``, ``nvr_at_bound``, ``coefficients``, ``refined``, ``selection``,
+        ``checks`` (:func:`pidplus.ident._checks.check_model`) and ``notes``.
 
     Raises
     ------
@@ -390,16 +515,20 @@ def fit(
         Unknown parameter names or forms, a non-constant form for a parameter without a state,
         an external (array) state that a model file cannot express, bad validation data.
     """
-    from pidplus.model._model import SDPModel
+    from pidplus.ident._checks import check_model, data_bounds, simulate_checked
 
     if not isinstance(sdp_result, SDPResult):
         raise TypeError(f"sdp_result must be an SDPResult from pidplus.ident.sdp, got {type(sdp_result)}")
+    if select not in ("sim", "bic"):
+        raise IdentInputError(f"select must be 'sim' or 'bic', got {select!r}")
     res = sdp_result
     names = list(res.params)
     forms = dict(forms or {})
     unknown = [k for k in forms if k not in names]
     if unknown:
         raise IdentInputError(f"unknown parameter name(s) {unknown} in forms; the model has {names}")
+    for k, f in forms.items():
+        _parse_form(k, f)  # every form name checked before any estimation
     specs = res.specs
     for s in specs:
         if s.state_kind == _ST_PRE and s.external is not None and not s.constant:
@@ -407,21 +536,6 @@ def fit(
                 f"parameter {s.name} depends on an external state array, which an SDPModel expression "
                 "cannot reference; give its state as an expression of y[k-i]/u[k-j]"
             )
-    fits: list[ParamFit] = []
-    for nm in names:
-        p = res.params[nm]
-        form = forms.get(nm, "auto")
-        if p.constant:
-            canon = _parse_form(nm, form)[0]
-            if canon not in ("const", "auto"):
-                raise IdentInputError(
-                    f"forms[{nm!r}] = {form!r}, but {nm} was estimated as a constant (no state); "
-                    "give it a state in sdp(..., states=...) first"
-                )
-            fits.append(_const_fit(p))
-        else:
-            fits.append(_fit_param(p, form))
-
     u, y, k0 = res.u, res.y, res.k0
     feasible = bool(np.all(np.isfinite(u)) and np.all(np.isfinite(y[:k0])))
     if not feasible:
@@ -429,55 +543,7 @@ def fit(
             "the estimation record has missing input samples (or missing initial outputs): the model "
             "cannot be simulated on it for the refinement / R_T^2; interpolate u first"
         )
-    ysim = simulate_fit(specs, fits, u, y, k0)
-    r2_wls, _ = _metrics(y, ysim, k0)
-    refined = False
-    if refine:
-        sizes = [len(f.coef) for f in fits]
-        x0 = np.concatenate([f.coef for f in fits])
-        ok = np.isfinite(y)
-        ok[:k0] = False
-
-        def unpack(x: NDArray) -> list[ParamFit]:
-            out = []
-            i = 0
-            for f, nc in zip(fits, sizes, strict=True):
-                out.append(ParamFit(f.name, f.form, f.kind, x[i: i + nc].copy(), f.knots, f.shift,
-                                    f.scale, f.width, f.state, f.bic))
-                i += nc
-            return out
-
-        def resid(x: NDArray) -> NDArray:
-            ys = simulate_fit(specs, unpack(x), u, y, k0)
-            return (ys - y)[ok]
-
-        try:
-            sol = optimize.least_squares(resid, x0, method="trf", x_scale="jac",
-                                         max_nfev=max_nfev or 100 * len(x0))
-            cand = unpack(sol.x)
-            r2_ref, _ = _metrics(y, simulate_fit(specs, cand, u, y, k0), k0)
-            if np.isfinite(r2_ref) and (not np.isfinite(r2_wls) or r2_ref > r2_wls):
-                fits = cand
-                refined = True
-        except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - defensive
-            refined = False
-    ysim = simulate_fit(specs, fits, u, y, k0)
-    r2_est, rms_est = _metrics(y, ysim, k0)
-
-    ident: dict[str, Any] = {
-        "method": "sdp back-fitting + fit",
-        "structure": list(res.structure[:3]),
-        "rt2": r2_est,
-        "rms": rms_est,
-        "rt2_wls": r2_wls,
-        "rt2_onestep": res.rt2,
-        "refined": refined,
-        "forms": {f.name: f.form for f in fits},
-        "states": {f.name: f.state for f in fits},
-        "nvr": {k: float(v) for k, v in res.nvr.items()},
-        "coefficients": {f.name: _flat_raw(f) for f in fits},
-        "expressions": {f.name: f.text() for f in fits},
-    }
+    val_data = None
     if validate is not None:
         try:
             u_val, y_val = validate
@@ -486,16 +552,129 @@ def fit(
         uv, yv = check_io(u_val, y_val, min_samples=k0 + 2, allow_nan=True, purpose="for validation")
         if not np.all(np.isfinite(uv)) or not np.all(np.isfinite(yv[:k0])):
             raise IdentInputError("validation input has missing samples; the model cannot be simulated")
-        ysv = simulate_fit(specs, fits, uv, yv, k0)
-        ident["rt2_val"], ident["rms_val"] = _metrics(yv, ysv, k0)
+        val_data = (uv, yv)
 
-    by_name = {f.name: (f.text() if f.kind != FORM_POLY or len(f.coef) > 1 else float(f.coef[0]))
-               for f in fits}
-    n, m, d, off = res.structure
-    a = [by_name[f"a{i}"] for i in range(1, n + 1)]
-    b = [by_name[f"b{d + j}"] for j in range(m)]
-    model = SDPModel(a=a, b=b, delay=d, dt=dt, offset=by_name["offset"] if off else 0.0, name=name,
-                     meta={"identification": ident})
+    notes: list[str] = []
+    lo_nvr = 10.0 ** float(NVR_BOUNDS[0])  # the bounds are on log10 NVR
+    at_bound = [k for k, v in res.nvr.items() if not res.params[k].constant and 0 < v <= lo_nvr * 1.0001]
+    if at_bound:
+        notes.append(
+            f"the ML NVRs of {', '.join(at_bound)} are at their lower bound {lo_nvr:g}: the smoothed "
+            "SDPs are nearly constant in the one-step fit, so the forms are chosen by simulation error"
+        )
+    lin0 = _linear_start(res) if refine else None
+
+    def build(form_of: Mapping[str, str]) -> list[ParamFit]:
+        out = []
+        for nm in names:
+            p = res.params[nm]
+            form = form_of.get(nm, "auto")
+            if p.constant:
+                canon = _parse_form(nm, form)[0]
+                if canon not in ("const", "auto"):
+                    raise IdentInputError(
+                        f"forms[{nm!r}] = {form!r}, but {nm} was estimated as a constant (no state); "
+                        "give it a state in sdp(..., states=...) first"
+                    )
+                out.append(_const_fit(p))
+            else:
+                out.append(_fit_param(p, form, clip))
+        return out
+
+    def starts(fits: list[ParamFit]) -> list[NDArray]:
+        xs = [np.concatenate([f.coef for f in fits])]
+        if lin0 is not None:
+            xs.append(np.concatenate([np.r_[lin0.get(f.name, f.coef[0]), np.zeros(len(f.coef) - 1)]
+                                      for f in fits]))
+        return xs
+
+    N = y.size
+    bounds = data_bounds(u, y)
+
+    def stable(fs: list[ParamFit]) -> bool:
+        return bool(check_model(_to_model(res, fs, dt, name, bounds, clip), bounds, grid=7)["stable"])
+
+    auto = [nm for nm in names if not res.params[nm].constant and
+            _parse_form(nm, forms.get(nm, "auto"))[0] == "auto"]
+    selection: dict[str, Any] = {"method": "bic" if (select == "bic" or not auto) else "holdout"}
+    if auto and select == "sim" and refine:
+        cut = int(round(N * (1.0 - holdout)))
+        cut = min(max(cut, k0 + 10), N - 10)
+        scores: dict[str, float] = {}
+        for cand in SIM_CANDIDATES:
+            form_of = {**forms, **{nm: cand for nm in auto}}
+            try:
+                f0 = build(form_of)
+            except IdentInputError:
+                continue
+            fc, _ = _refine(specs, f0, u, y, k0, cut, starts(f0), max_nfev)
+            scores[cand] = _holdout_rms(specs, fc, u, y, k0, cut) if stable(fc) else math.inf
+        finite = {k: v for k, v in scores.items() if math.isfinite(v)}
+        lin_rms = scores.get("const", math.inf)
+        best = min(finite, key=finite.__getitem__) if finite else "const"
+        sdp_rms = finite.get(best, math.inf)
+        kept_linear = best == "const" or not (sdp_rms < (1.0 - margin) * lin_rms)
+        if kept_linear and best != "const" and math.isfinite(lin_rms):
+            notes.append(
+                f"kept the linear model: the best SDP form ({best}) has hold-out RMS {sdp_rms:.4g} "
+                f"against {lin_rms:.4g} for linear, not better by the {100 * margin:g} % margin"
+            )
+        chosen = "const" if kept_linear else best
+        selection.update({"holdout_fraction": holdout, "holdout_rms": scores, "chosen": chosen,
+                          "linear_rms": lin_rms, "sdp_rms": sdp_rms, "kept_linear": kept_linear,
+                          "margin": margin})
+        forms = {**forms, **{nm: chosen for nm in auto}}
+    def final(form_of: Mapping[str, str]) -> tuple[list[ParamFit], float, bool]:
+        fs = build(form_of)
+        r2_w, _ = _metrics(y, simulate_fit(specs, fs, u, y, k0), k0)
+        done = False
+        if refine:
+            cand, _ = _refine(specs, fs, u, y, k0, N, starts(fs), max_nfev)
+            r2_ref, _ = _metrics(y, simulate_fit(specs, cand, u, y, k0), k0)
+            if np.isfinite(r2_ref) and (not np.isfinite(r2_w) or r2_ref > r2_w):
+                fs, done = cand, True
+        return fs, r2_w, done
+
+    fits, r2_wls, refined = final(forms)
+    if selection.get("method") == "holdout" and selection["chosen"] != "const" and not stable(fits):
+        # the refit on the whole record went unstable: fall back to the linear model
+        notes.append(f"the {selection['chosen']} SDP model refitted on the whole record is unstable "
+                     "over the data range; kept the linear model")
+        selection["kept_linear"] = True
+        selection["chosen"] = "const"
+        fits, r2_wls, refined = final({**forms, **{nm: "const" for nm in auto}})
+    model = _to_model(res, fits, dt, name, bounds, clip)
+    est = simulate_checked(model, u, y)
+    checks = check_model(model, bounds)
+    ident: dict[str, Any] = {
+        "method": "sdp back-fitting + fit",
+        "structure": list(res.structure[:3]),
+        "rt2": est["rt2"],
+        "rms": est["rms"],
+        "diverged": est["diverged"],
+        "y0": est["y0"].tolist(),
+        "rt2_wls": r2_wls,
+        "rt2_onestep": res.rt2,
+        "refined": refined,
+        "forms": {f.name: f.form for f in fits},
+        "states": {f.name: f.state for f in fits},
+        "nvr": {k: float(v) for k, v in res.nvr.items()},
+        "nvr_at_bound": at_bound,
+        "coefficients": {f.name: _flat_raw(f) for f in fits},
+        "expressions": {f.name: f.text() for f in fits},
+        "selection": selection,
+        "initial_state": "estimated (least squares on the first samples' simulation error)",
+    }
+    if val_data is not None:
+        vr = simulate_checked(model, *val_data)
+        ident.update({"rt2_val": vr["rt2"], "rms_val": vr["rms"], "diverged_val": vr["diverged"],
+                      "y0_val": vr["y0"].tolist()})
+        if vr["diverged"]:
+            notes.append("the model diverges in its validation run (free run leaves the data range)")
+    notes.extend(checks["warnings"])
+    ident["checks"] = checks
+    ident["notes"] = notes
+    model.meta["identification"] = ident
     return model
 
 

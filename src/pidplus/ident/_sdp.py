@@ -361,11 +361,14 @@ def simulate_kernel(
     ntab: NDArray,
     lo: float,
     hi: float,
+    slo: NDArray,
+    shi: NDArray,
 ) -> NDArray:  # pragma: no cover - compiled
     """Free-run simulation of Eq. (3) with parameterised SDPs, y_k for k >= k0 from y_init[:k0].
 
     The states that depend on y are recomputed from the *simulated* output.  The output is held in
-    [lo, hi] so that an unstable candidate model still gives finite residuals.
+    [lo, hi] so that an unstable candidate model still gives finite residuals; each state is
+    clipped to [slo_p, shi_p] (the scheduling range, as ``SDPModel(bounds=)`` does).
     """
     N = u.shape[0]
     P = reg_kind.shape[0]
@@ -388,6 +391,10 @@ def simulate_kernel(
                 s = st_pre[p, k]
             else:
                 s = 0.0
+            if s < slo[p]:
+                s = slo[p]
+            elif s > shi[p]:
+                s = shi[p]
             th = eval_form(
                 form[p],
                 coef[p],
@@ -426,6 +433,8 @@ class SimForms:
     tab_x: NDArray[np.float64]
     tab_f: NDArray[np.float64]
     ntab: NDArray[np.int64]
+    slo: NDArray[np.float64] | None = None
+    shi: NDArray[np.float64] | None = None
 
     @classmethod
     def empty(cls, P: int, nc: int = 1, nk: int = 1, nt: int = 1) -> SimForms:
@@ -441,6 +450,8 @@ class SimForms:
             tab_x=np.zeros((P, max(nt, 1))),
             tab_f=np.zeros((P, max(nt, 1))),
             ntab=np.ones(P, np.int64),
+            slo=np.full(P, -np.inf),
+            shi=np.full(P, np.inf),
         )
 
 
@@ -496,6 +507,8 @@ def simulate_specs(
             f.ntab,
             lo,
             hi,
+            f.slo if f.slo is not None else np.full(P, -np.inf),
+            f.shi if f.shi is not None else np.full(P, np.inf),
         )
     # general y-dependent state expressions: evaluate them step by step from the simulated output
     ys = y0
@@ -519,6 +532,8 @@ def simulate_specs(
                 sv = float(s.expr(Y, U))  # type: ignore[misc]
             else:
                 sv = 0.0
+            if f.slo is not None and f.shi is not None:
+                sv = min(max(sv, float(f.slo[p])), float(f.shi[p]))
             th = eval_form(
                 int(f.form[p]),
                 f.coef[p],

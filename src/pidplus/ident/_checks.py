@@ -1,0 +1,185 @@
+"""Checks an identified model must pass before it is written (Sections 2.3 and 3.3 of the paper).
+
+* :func:`data_bounds` - the scheduling range seen in the estimation data (``SDPModel(bounds=)``).
+* :func:`check_model` - over that range, on a grid of frozen models (Section 3.3, "frozen
+  system"): poles inside the unit circle, a steady-state gain B(1)/A(1) of constant sign, no
+  near pole-zero cancellation, no pole at z = 1 (an integrator, usually a DC level fitted
+  without an offset).
+* :func:`simulate_checked` - the free-run (response-error) figure of a model on a record, from an
+  estimated initial state, reported as *diverged* (RMS = inf) when the run leaves any sensible
+  range, never as a finite RMS over the finite samples.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import optimize
+
+from pidplus.ident._sdp import rt2
+
+__all__ = ["check_model", "data_bounds", "simulate_checked", "DIVERGE_FACTOR"]
+
+#: a free run whose deviation from the data mean exceeds this many data ranges has diverged
+DIVERGE_FACTOR = 100.0
+#: |pole - zero| below this is a near pole-zero cancellation; |pole - 1| below it an integrator
+CANCEL_TOL = 1e-2
+
+
+def data_bounds(u: NDArray[np.float64], y: NDArray[np.float64]) -> dict[str, tuple[float, float]]:
+    """``{"y": (min, max), "u": (min, max)}`` over the finite samples of the estimation record."""
+    out = {}
+    for key, arr in (("y", y), ("u", u)):
+        v = np.asarray(arr, float)
+        v = v[np.isfinite(v)]
+        out[key] = (float(v.min()), float(v.max()))
+    return out
+
+
+def _signals(model: Any) -> set[str]:
+    sig: set[str] = set()
+    for p in (*model.a_params, *model.b_params):
+        if not p.constant:
+            if p.y_lags:
+                sig.add("y")
+            if p.u_lags:
+                sig.add("u")
+    return sig
+
+
+def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 11) -> dict[str, Any]:
+    """Frozen-model checks over the scheduling range (a grid of ``grid`` points per signal).
+
+    Returns
+    -------
+    dict
+        ``ok`` (bool: stable, constant gain sign, no cancellation, no integrator), ``stable``,
+        ``max_pole`` (largest pole modulus), ``gain_min``/``gain_max``, ``gain_sign_constant``,
+        ``cancellation``, ``integrator`` and ``warnings`` (one line each, naming where).
+    """
+    sig = sorted(_signals(model))
+    axes = [np.linspace(bounds[s][0], bounds[s][1], grid) for s in sig]
+    points = [dict(zip(sig, map(float, pt), strict=True)) for pt in itertools.product(*axes)] or [{}]
+    warnings: list[str] = []
+    max_pole, gains, worst_cancel, near_one = 0.0, [], math.inf, math.inf
+    where_unstable = where_cancel = None
+    d = model.delay
+    for op in points:
+        a, b = model.frozen(**op)
+        poles = np.roots(np.r_[1.0, a])
+        bb = np.trim_zeros(np.asarray(b[d - 1:], float), "b")
+        zeros = np.roots(bb) if bb.size > 1 and bb[0] != 0 else np.zeros(0)
+        pm = float(np.max(np.abs(poles))) if poles.size else 0.0
+        if pm > max_pole:
+            max_pole = pm
+            where_unstable = op
+        if poles.size:
+            near_one = min(near_one, float(np.min(np.abs(poles - 1.0))))
+        if poles.size and zeros.size:
+            dist = float(np.min(np.abs(poles[:, None] - zeros[None, :])))
+            if dist < worst_cancel:
+                worst_cancel, where_cancel = dist, op
+        den = 1.0 + float(np.sum(a))
+        gains.append(float(np.sum(b)) / den if den != 0.0 else math.inf)
+    g = np.asarray(gains)
+    finite = g[np.isfinite(g)]
+    gmin = float(finite.min()) if finite.size else math.nan
+    gmax = float(finite.max()) if finite.size else math.nan
+    sign_ok = bool(finite.size == g.size and (gmin > 0 or gmax < 0))
+
+    def at(op: dict | None) -> str:
+        return ", ".join(f"{k} = {v:.4g}" for k, v in (op or {}).items()) or "every operating point"
+
+    stable = max_pole < 1.0
+    if not stable:
+        warnings.append(f"unstable frozen model: pole modulus {max_pole:.4g} >= 1 at {at(where_unstable)}")
+    if not sign_ok:
+        i0 = int(np.argmin(g)) if finite.size else 0
+        warnings.append(
+            f"the steady-state gain changes sign over the data range ({gmin:.4g} .. {gmax:.4g}; "
+            f"{gains[i0]:.4g} at {at(points[i0])}): a controller would act the wrong way there"
+        )
+    cancel = worst_cancel < CANCEL_TOL
+    if cancel:
+        warnings.append(f"near pole-zero cancellation (distance {worst_cancel:.2g}) at {at(where_cancel)}")
+    integrator = near_one < CANCEL_TOL
+    if integrator:
+        warnings.append(
+            "a pole at z = 1 (an integrator): with a DC level in the data this usually means a "
+            "missing offset; use --offset on (offset=True)"
+        )
+    return {
+        "ok": bool(stable and sign_ok and not cancel and not integrator),
+        "stable": bool(stable),
+        "max_pole": max_pole,
+        "gain_min": gmin,
+        "gain_max": gmax,
+        "gain_sign_constant": sign_ok,
+        "cancellation": bool(cancel),
+        "integrator": bool(integrator),
+        "grid": {s: [bounds[s][0], bounds[s][1], grid] for s in sig},
+        "warnings": warnings,
+    }
+
+
+def _diverged(ys: NDArray, y: NDArray) -> bool:
+    fin = y[np.isfinite(y)]
+    span = float(np.ptp(fin)) if fin.size else 1.0
+    centre = float(np.mean(fin)) if fin.size else 0.0
+    span = span if span > 0 else max(abs(centre), 1.0)
+    with np.errstate(invalid="ignore"):
+        return bool(not np.all(np.isfinite(ys)) or np.max(np.abs(ys - centre)) > DIVERGE_FACTOR * span)
+
+
+def simulate_checked(model: Any, u: NDArray, y: NDArray, n_init: int | None = None) -> dict[str, Any]:
+    """Free-run simulation of ``model`` on ``(u, y)`` from an estimated initial state.
+
+    The L = max(lags) initial outputs are estimated by least squares on the simulation error of
+    the first ``n_init`` samples (default ``min(T, 10 L + 50)``), starting from the measured
+    ones, so the figure does not hinge on a few noisy start values.  A run that is non-finite or
+    strays more than :data:`DIVERGE_FACTOR` data ranges from the data mean is *diverged*.
+
+    Returns
+    -------
+    dict
+        ``y_sim``, ``y0`` (the initial outputs used), ``rms`` (inf when diverged), ``rt2``
+        (Young's R_T^2 of :func:`pidplus.ident._sdp.rt2`; -inf when diverged), ``diverged``.
+    """
+    u = np.asarray(u, float)
+    y = np.asarray(y, float)
+    L = max(model.lags[0], 1)
+    T = y.size
+    W = min(T, n_init or 10 * L + 50)
+
+    def run(y0: NDArray, uu: NDArray) -> NDArray:
+        with np.errstate(all="ignore"):
+            return model.simulate(uu, y0=y0)
+
+    y0 = y[:L].copy()
+    if np.all(np.isfinite(y0)) and W > 2 * L:
+        ok = np.isfinite(y[:W])
+
+        def resid(x: NDArray) -> NDArray:
+            e = (run(x, u[:W]) - y[:W])[ok]
+            return np.where(np.isfinite(e), e, 1e12)
+
+        try:
+            sol = optimize.least_squares(resid, y0, method="lm", max_nfev=50 * (L + 1))
+            if np.all(np.isfinite(sol.x)) and sol.cost <= 0.5 * float(resid(y0) @ resid(y0)):
+                y0 = sol.x
+        except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - defensive
+            pass
+    ys = run(y0, u)
+    diverged = _diverged(ys, y)
+    e = (y - ys)[L:]
+    ok = np.isfinite(y[L:])
+    if diverged:
+        rms, r2 = math.inf, -math.inf
+    else:
+        rms = float(np.sqrt(np.mean(e[ok] ** 2)))
+        r2 = rt2(y[L:], ys[L:])
+    return {"y_sim": ys, "y0": np.asarray(y0, float), "rms": rms, "rt2": r2, "diverged": diverged}
