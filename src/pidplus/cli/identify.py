@@ -1,20 +1,33 @@
-"""``pidplus identify``: from a CSV of input/output data to an SDP-TF model file (Section 2)."""
+"""``pidplus identify``: from a CSV of input/output data to an SDP-TF model file (Section 2).
+
+Everything a user can get wrong (the file, its columns and rows, the options, the state and form
+names) is checked before any estimation runs and ends as one line naming the value, the cause and
+the fix (:class:`~pidplus.errors.UsageError`, exit 2, for options; :class:`~pidplus.errors.DataError`,
+exit 1, for data that cannot be identified).  Files (model, figures) are written only once the
+model has passed its checks (:mod:`pidplus.ident._checks`), so a failed run leaves nothing behind.
+"""
 
 from __future__ import annotations
 
 import json
 import math
 import re
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 import typer
 
-from pidplus.cli._app import app, console
+from pidplus.cli._app import app, command, console, err_console
+from pidplus.errors import DataError, UsageError
 
 _RANGE = re.compile(r"^\s*(n|m|delay)\s*=\s*(\d+)\s*(?::\s*(\d+))?\s*$")
 _PARAM = re.compile(r"^(a|b)([1-9]\d*)$")
+#: R_T^2 below this on the best candidate: no structure explains the data
+RT2_NONE = 0.05
 
 
 def parse_search(text: str) -> dict[str, list[int]]:
@@ -23,12 +36,23 @@ def parse_search(text: str) -> dict[str, list[int]]:
     for part in filter(None, (p.strip() for p in text.split(","))):
         mt = _RANGE.match(part)
         if not mt:
-            raise typer.BadParameter(
-                f"cannot read {part!r} in --search; write e.g. n=1:3,m=1:3,delay=1:6", param_hint="--search"
-            )
+            raise UsageError(f"--search: cannot read {part!r}; write e.g. n=1:3,m=1:3,delay=1:6")
         key, lo, hi = mt.group(1), int(mt.group(2)), int(mt.group(3) or mt.group(2))
         if hi < lo:
-            raise typer.BadParameter(f"empty range {part!r}", param_hint="--search")
+            raise UsageError(f"--search: empty range {part!r} (stop below start); write e.g. {key}={hi}:{lo}")
+        if key == "delay" and lo < 1:
+            raise UsageError(
+                f"--search: {part!r} includes delay 0, but an SDP-PID+ model needs a delay of at least "
+                f"one sample (Eq. 3); write delay=1:{max(hi, 1)}"
+            )
+        if key == "m" and lo < 1:
+            raise UsageError(
+                f"--search: {part!r} includes m = 0; the model needs m >= 1, write m=1:{max(hi, 1)}"
+            )
+        if key == "n" and lo < 1:
+            raise UsageError(
+                f"--search: {part!r} includes n = 0; the model needs n >= 1, write n=1:{max(hi, 1)}"
+            )
         out[key] = list(range(lo, hi + 1))
     return out
 
@@ -57,17 +81,16 @@ def parse_assignments(text: str, option: str) -> dict[str, str]:
         name, sep, value = part.partition("=")
         name, value = name.strip(), value.strip()
         if not sep or not value:
-            raise typer.BadParameter(f"{part!r} is not name=value", param_hint=option)
+            raise UsageError(f"{option}: {part!r} is not name=value; write e.g. a1=y[k-1],b1=const")
         if not _PARAM.match(name) and name != "offset":
-            raise typer.BadParameter(
-                f"unknown parameter name {name!r}: use a1..an, b<delay>..b<delay+m-1> or offset",
-                param_hint=option,
+            raise UsageError(
+                f"{option}: unknown parameter name {name!r}; use a1..an, b<delay>..b<delay+m-1> or offset"
             )
         if name in out:
-            raise typer.BadParameter(f"{name} given twice", param_hint=option)
+            raise UsageError(f"{option}: {name} given twice; give each parameter once")
         out[name] = value
     if not out:
-        raise typer.BadParameter("nothing to read", param_hint=option)
+        raise UsageError(f"{option}: nothing to read; write e.g. a1=y[k-1],b1=const")
     return out
 
 
@@ -76,150 +99,467 @@ def structure_from_names(names: list[str]) -> tuple[int, int, int]:
     a = sorted(int(n[1:]) for n in names if n.startswith("a"))
     b = sorted(int(n[1:]) for n in names if n.startswith("b"))
     if not a or a != list(range(1, len(a) + 1)):
-        raise typer.BadParameter(f"the a parameters must be a1..an without gaps, got {a}", param_hint="--sdp")
+        raise UsageError(
+            f"--sdp: the a parameters must be a1..an without gaps, got {a}; add the missing "
+            "ones as a<i>=const"
+        )
     if not b or b != list(range(b[0], b[-1] + 1)):
-        raise typer.BadParameter(f"the b parameters must be contiguous b_delta.., got {b}",
-                                 param_hint="--sdp")
+        raise UsageError(
+            f"--sdp: the b parameters must be contiguous b<delay>..b<delay+m-1>, got {b}; "
+            "add the missing ones as b<j>=const"
+        )
     return len(a), len(b), b[0]
 
 
-def _rows(text: str | None, size: int, option: str) -> slice:
+def _rows(text: str | None, size: int, option: str, path: Path) -> slice:
+    """``start:stop`` (Python slice of the data rows, 0 = the first row after the header)."""
     if not text:
         return slice(None)
     mt = re.match(r"^\s*(-?\d*)\s*:\s*(-?\d*)\s*$", text)
     if not mt:
-        raise typer.BadParameter(f"write a row range as start:stop, got {text!r}", param_hint=option)
+        raise UsageError(f"{option} {text!r}: write a row range as start:stop, e.g. 0:2000")
     lo = int(mt.group(1)) if mt.group(1) else None
     hi = int(mt.group(2)) if mt.group(2) else None
-    return slice(lo, hi)
+    sl = slice(lo, hi)
+    if len(range(size)[sl]) == 0:
+        raise UsageError(f"{option} {text!r} selects no rows: {path} has {size} data rows (0..{size - 1})")
+    return sl
 
 
 def _load(path: Path, u: str, y: str, rows: str | None, option: str) -> tuple[np.ndarray, np.ndarray]:
+    """Read the u and y columns of a CSV file; every problem is one line naming file, column, row."""
     import pandas as pd
 
     if not path.exists():
-        raise typer.BadParameter(f"no such file: {path}", param_hint=option)
-    df = pd.read_csv(path)
+        raise UsageError(f"no such file: {path}; check the path")
+    if path.is_dir():
+        raise UsageError(f"{path} is a folder; give a CSV file")
+    if u == y:
+        raise UsageError(f"--u and --y are the same column {u!r}; the input and output must differ")
+    try:
+        df = pd.read_csv(path, dtype=str, keep_default_na=False)
+    except pd.errors.EmptyDataError:
+        raise DataError(
+            f"{path} is empty; expected a header line with column names and rows of numbers"
+        ) from None
+    except (pd.errors.ParserError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path} is not a readable CSV file ({str(exc).splitlines()[0]})") from None
     for col in (u, y):
         if col not in df.columns:
-            raise typer.BadParameter(f"{path} has no column {col!r}; columns: {list(df.columns)}",
-                                     param_hint=option)
-    sl = _rows(rows, len(df), "--rows" if option == "DATA" else "--val-rows")
-    sub = df[[u, y]].iloc[sl]
-    # columns of different lengths (e.g. Cascaded Tanks' Ts column) leave trailing NaN rows: drop
-    # them only where both signals are missing
-    sub = sub.dropna(how="all")
-    return sub[u].to_numpy(float), sub[y].to_numpy(float)
+            raise UsageError(f"{path} has no column {col!r}; columns: {', '.join(map(repr, df.columns))}")
+    if len(df) == 0:
+        raise DataError(f"{path} has a header but no data rows")
+    sub = df[[u, y]]
+    blank = sub.apply(lambda c: c.str.strip() == "")
+    # columns of different lengths (e.g. Cascaded Tanks' Ts column) leave trailing rows where both
+    # signals are blank: drop only those at the end of the file
+    both = blank.all(axis=1).to_numpy()
+    last = len(both) - int(np.argmax(~both[::-1])) if (~both).any() else 0
+    sub, blank = sub.iloc[:last], blank.iloc[:last]
+    sl = _rows(rows, len(sub), "--rows" if option == "DATA" else "--val-rows", path)
+    sub, blank = sub.iloc[sl], blank.iloc[sl]
+    out = []
+    for col in (u, y):
+        b = blank[col].to_numpy()
+        if b.any():
+            i = int(np.flatnonzero(b)[0])
+            raise DataError(
+                f"{path} column {col!r}: {int(b.sum())} blank cell(s), the first on line {sub.index[i] + 2}; "
+                "fill them (interpolate) or select complete rows with --rows"
+            )
+        vals = pd.to_numeric(sub[col].str.strip(), errors="coerce").to_numpy(float)
+        bad = ~np.isfinite(vals)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise DataError(
+                f"{path} column {col!r} line {sub.index[i] + 2}: {sub[col].iloc[i]!r} is not a finite number; "
+                "fix or remove that row"
+            )
+        out.append(vals)
+    if out[0].size < 10:
+        raise DataError(
+            f"{path}: only {out[0].size} row(s) selected; identification needs a record of many samples "
+            "(hundreds at least)"
+        )
+    return out[0], out[1]
 
 
 def _fmt(x: Any) -> Any:
     if isinstance(x, float):
         return None if not math.isfinite(x) else x
+    if isinstance(x, dict):
+        return {k: _fmt(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_fmt(v) for v in x]
+    if isinstance(x, np.generic):
+        return _fmt(x.item())
     return x
 
 
+def _check_states(states: dict[str, str]) -> None:
+    """Parse every --sdp state before the estimation (whitelist parser, never eval)."""
+    from pidplus.model.expr import ExprError, parse
+
+    for name, text in states.items():
+        if text.lower() == "const":
+            continue
+        try:
+            expr = parse(text)
+        except ExprError as exc:
+            raise UsageError(
+                f"--sdp {name}={text!r}: {exc.reason}; write e.g. {name}=y[k-1] or {name}=const"
+            ) from None
+        if expr.constant:
+            raise UsageError(
+                f"--sdp {name}={text!r} is a number, not a signal; write {name}=const or a lag such as y[k-1]"
+            )
+        if 0 in expr.y_lags or 0 in expr.u_lags:
+            raise UsageError(
+                f"--sdp {name}={text!r} uses lag 0 (y[k] or u[k]); an SDP may only depend on past samples, e.g. y[k-1]"
+            )
+
+
+def _check_forms(forms: dict[str, str], states: dict[str, str]) -> None:
+    from pidplus.ident._fit import _parse_form
+
+    for name, form in forms.items():
+        if name not in states:
+            raise UsageError(
+                f"--form {name}={form}: {name} is not in --sdp ({', '.join(states)}); add it there first"
+            )
+        try:
+            canon = _parse_form(name, form)[0]
+        except DataError as exc:
+            raise UsageError(
+                f"--form {name}={form}: unknown form; use auto, const, linear, poly2, poly3, pwl3, rbf5 ..."
+            ) from exc
+        if states[name].lower() == "const" and canon not in ("const", "auto"):
+            raise UsageError(
+                f"--form {name}={form}, but --sdp gives {name}=const; give it a state such as {name}=y[k-1]"
+            )
+
+
+@contextmanager
+def _status(text: str) -> Iterator[None]:
+    """A spinner on stderr while a slow stage runs - on a terminal only."""
+    if sys.stderr.isatty():
+        with err_console.status(text):
+            yield
+    else:
+        yield
+
+
+def _dc_level(y: np.ndarray) -> bool:
+    """Does the output have a DC level (|mean| beyond a fifth of its standard deviation)?"""
+    return bool(abs(float(np.mean(y))) > 0.2 * float(np.std(y)))
+
+
+def _linear_checks(res: Any, bounds: dict) -> dict[str, Any]:
+    from pidplus.ident._checks import check_model
+
+    return check_model(res.to_model(), bounds)
+
+
 @app.command()
+@command
 def identify(
     data: Annotated[Path, typer.Argument(help="CSV file with the input and output columns")],
     u: Annotated[str, typer.Option("--u", help="input column")],
     y: Annotated[str, typer.Option("--y", help="output column")],
     out: Annotated[Path, typer.Option("--out", "-o", help="model file to write (TOML)")] = Path("model.toml"),
     search_spec: Annotated[str | None, typer.Option("--search", help="e.g. n=1:3,m=1:3,delay=1:6")] = None,
-    sdp_spec: Annotated[str | None, typer.Option("--sdp", help='e.g. "a1=y[k-3],b3=const"')] = None,
+    sdp_spec: Annotated[str | None, typer.Option("--sdp", help='e.g. "a1=y\\[k-3],b3=const"')] = None,
     form_spec: Annotated[str | None, typer.Option("--form", help="e.g. a1=poly2,b3=linear")] = None,
-    criterion: Annotated[str, typer.Option(help="ranking criterion: yic, rt2, aic, bic")] = "yic",
-    offset: Annotated[bool, typer.Option(help="estimate a constant offset (data with a DC level)")] = False,
+    criterion: Annotated[
+        str, typer.Option(help="ranking criterion: yic, rt2, aic, bic or sim (free-run RMS on --validate)")
+    ] = "yic",
+    offset: Annotated[
+        str,
+        typer.Option(
+            help="constant offset: auto (when the data have a DC level or it improves the criterion), on, off"
+        ),
+    ] = "auto",
     dt: Annotated[float, typer.Option(help="sampling period (s)")] = 1.0,
     rows: Annotated[str | None, typer.Option(help="estimation rows start:stop")] = None,
     validate: Annotated[Path | None, typer.Option(help="CSV file with validation data")] = None,
     val_u: Annotated[str | None, typer.Option(help="validation input column (default --u)")] = None,
     val_y: Annotated[str | None, typer.Option(help="validation output column (default --y)")] = None,
     val_rows: Annotated[str | None, typer.Option(help="validation rows start:stop")] = None,
+    clip: Annotated[bool, typer.Option(help="clip the scheduling signals to the estimation range")] = True,
     plots: Annotated[Path | None, typer.Option(help="folder for the figures (default: beside --out)")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
 ) -> None:
-    """Identify an SDP-TF model: structure search (SRIV, YIC/R_T^2), SDP estimation, parameterisation.
+    """Identify an SDP-TF model: structure search (SRIV), SDP estimation, parameterisation, checks.
 
-    Without ``--sdp`` the best linear TF of the search is written (constant parameters). With
-    ``--sdp`` the parameter names imply the structure (a1..an, b_delta..b_(delta+m-1)); each is
-    ``const`` or the lagged signal it depends on. Without ``--form`` each function's form is chosen
-    automatically: polynomial degree 0..3 by BIC on the weighted fit to the smoothed SDP.
+    Without ``--sdp`` the best acceptable linear TF of the search is written. With ``--sdp`` the
+    parameter names imply the structure (a1..an, b_delta..b_(delta+m-1)); each is ``const`` or
+    the lagged signal it depends on. Without ``--form`` each SDP's form is chosen by the free-run
+    error on a hold-out part of the record, and the linear model is kept when the SDP model is
+    not better. Nothing is written when identification fails.
     """
     from pidplus.ident import search, sriv
+    from pidplus.ident._checks import data_bounds
     from pidplus.ident._fit import fit
     from pidplus.ident._sdp import sdp
+    from pidplus.ident._validate import min_samples_for
 
+    # ---- every option and the data checked before any estimation
     if search_spec is None and sdp_spec is None:
-        raise typer.BadParameter("give --search (linear structure search), --sdp (SDP model), or both")
-    if criterion not in ("yic", "rt2", "aic", "bic"):
-        raise typer.BadParameter("criterion must be yic, rt2, aic or bic", param_hint="--criterion")
+        raise UsageError(
+            "give --search (linear structure search, e.g. n=1:3,m=1:3,delay=1:6), --sdp "
+            "(SDP model, e.g. a1=y[k-1],b1=const), or both"
+        )
+    criterion = criterion.lower()
+    if criterion not in ("yic", "rt2", "aic", "bic", "sim"):
+        raise UsageError(f"--criterion {criterion!r}: use yic, rt2, aic, bic or sim")
+    offset = offset.lower()
+    if offset not in ("auto", "on", "off", "true", "false", "yes", "no"):
+        raise UsageError(f"--offset {offset!r}: use auto, on or off")
+    offset = {"true": "on", "yes": "on", "false": "off", "no": "off"}.get(offset, offset)
+    if not (math.isfinite(dt) and dt > 0):
+        raise UsageError(f"--dt {dt}: the sampling period must be a number > 0 (seconds)")
+    if out.suffix.lower() != ".toml":
+        raise UsageError(f"--out {out}: the model file must end in .toml")
+    ranges = parse_search(search_spec) if search_spec is not None else None
+    states: dict[str, str] | None = None
+    forms: dict[str, str] | None = None
+    if sdp_spec is not None:
+        states = parse_assignments(sdp_spec, "--sdp")
+        _check_states(states)
+        n, m, d = structure_from_names([k for k in states if k != "offset"])
+        forms = parse_assignments(form_spec, "--form") if form_spec else None
+        if forms:
+            _check_forms(forms, states)
+    elif form_spec is not None:
+        raise UsageError("--form needs --sdp (the forms of the state-dependent parameters)")
     uu, yy = _load(data, u, y, rows, "DATA")
     val = None
     if validate is not None:
         val = _load(validate, val_u or u, val_y or y, val_rows, "--validate")
+    elif val_u or val_y or val_rows:
+        raise UsageError("--val-u/--val-y/--val-rows need --validate FILE (it may be the same file as DATA)")
+    if criterion == "sim" and val is None:
+        err_console.print(
+            "note: --criterion sim without --validate ranks by the free-run error on the estimation data",
+            markup=False,
+            highlight=False,
+        )
+    from pidplus.ident._validate import check_io
+
+    uu, yy = check_io(uu, yy)  # constant input/output etc.: DataError naming the signal
+    biggest = (max(ranges["n"]), max(ranges["m"]), max(ranges["delay"])) if ranges else (n, m, d)
+    need = min_samples_for(*biggest, biggest[0] + biggest[1] + 1) + 20
+    if uu.size < need:
+        raise DataError(
+            f"{data}: {uu.size} samples are too few for the structure {{{biggest[0]}, {biggest[1]}, "
+            f"{biggest[2]}}}; give at least {need} rows or smaller orders"
+        )
     plots = plots or out.parent
-    summary: dict[str, Any] = {"data": str(data), "samples": int(uu.size)}
+    summary: dict[str, Any] = {"data": str(data), "samples": int(uu.size), "criterion": criterion}
+    notes: list[str] = []
+    bounds = data_bounds(uu, yy)
+
+    # ---- offset: auto includes it when the output has a DC level, else when it improves the fit
+    dc = _dc_level(yy)
+    if offset == "auto":
+        use_offset = dc
+        why = "the output has a DC level" if dc else "the output has no DC level"
+    else:
+        use_offset = offset == "on"
+        why = "--offset " + offset
+        if not use_offset and dc:
+            notes.append("the output has a DC level but --offset off: expect an integrator-like fit")
 
     table = None
-    if search_spec is not None:
-        ranges = parse_search(search_spec)
-        table = search(uu, yy, criterion=criterion, offset=offset, dt=dt, **ranges)
-        best = table.iloc[0]
+    best = None
+    if ranges is not None:
+
+        def run_search(off: bool) -> Any:
+            with _status(
+                f"SRIV structure search ({len(ranges['n']) * len(ranges['m']) * len(ranges['delay'])} fits)"
+            ):
+                return search(uu, yy, criterion=criterion, offset=off, dt=dt, validate=val, **ranges)
+
+        table = run_search(use_offset)
+        if offset == "auto" and not use_offset:
+            alt = run_search(True)
+            if alt["ok"].any() and (not table["ok"].any() or _better(alt.iloc[0], table.iloc[0], criterion)):
+                table, use_offset, why = alt, True, f"it improves {criterion}"
+        ok = table[table["ok"]]
         summary["search"] = table.head(10).to_dict(orient="records")
         if not as_json:
-            from rich.table import Table
+            _print_table(table, criterion)
+        if ok.empty:
+            reasons = "; ".join(sorted({str(r) for r in table["message"] if r}))[:300]
+            raise DataError(
+                f"no acceptable structure among {len(table)} candidates ({reasons}); try "
+                + ("--offset on, " if not use_offset else "")
+                + "a shorter delay range, smaller orders, or more (and more exciting) data"
+            )
+        best = ok.iloc[0]
+        if float(best["rt2"]) < RT2_NONE:
+            raise DataError(
+                f"no candidate explains the data: the best R_T^2 is {float(best['rt2']):.3g} (the output "
+                f"hardly depends on the input {u!r}); check the columns, the delay range and the excitation"
+            )
 
-            t = Table(title=f"structure search, ranked by {criterion}")
-            for c in ("n", "m", "delay", "yic", "rt2", "aic", "bic"):
-                t.add_column(c, justify="right")
-            for _, row in table.head(10).iterrows():
-                t.add_row(*(f"{row[c]:.4g}" if isinstance(row[c], float) else str(row[c])
-                            for c in ("n", "m", "delay", "yic", "rt2", "aic", "bic")))
-            console.print(t)
-
-    if sdp_spec is None:
+    if states is None:
+        assert best is not None
         n, m, d = int(best["n"]), int(best["m"]), int(best["delay"])
-        res = sriv(uu, yy, n, m, d, offset=offset, dt=dt)
+        res = sriv(uu, yy, n, m, d, offset=use_offset, dt=dt, warn=False)
         model = res.to_model(dt=dt)
+        checks = _linear_checks(res, bounds)
         summary.update({"structure": [n, m, d], "rt2": res.rt2, "yic": res.yic})
         if not as_json:
-            console.print(res.summary())
+            console.print(res.summary(), markup=False, highlight=False, soft_wrap=True)
     else:
-        states = parse_assignments(sdp_spec, "--sdp")
-        use_offset = offset or "offset" in states
-        n, m, d = structure_from_names([k for k in states if k != "offset"])
-        if table is not None and (n, m, d) != (int(best["n"]), int(best["m"]), int(best["delay"])):
-            console.print(f"[yellow]note: --sdp implies {{{n}, {m}, {d}}}; the search ranked "
-                          f"{{{int(best['n'])}, {int(best['m'])}, {int(best['delay'])}}} first[/yellow]")
+        if (
+            ranges is not None
+            and best is not None
+            and (n, m, d) != (int(best["n"]), int(best["m"]), int(best["delay"]))
+        ):
+            notes.append(
+                f"--sdp implies {{{n}, {m}, {d}}}; the search ranked "
+                f"{{{int(best['n'])}, {int(best['m'])}, {int(best['delay'])}}} first"
+            )
+        if "offset" in states:
+            use_offset, why = True, "--sdp gives an offset state"
         st = {k: v for k, v in states.items() if v.lower() != "const"}
-        result = sdp(uu, yy, (n, m, d), states=st, offset=use_offset)
-        forms = parse_assignments(form_spec, "--form") if form_spec else None
-        model = fit(result, forms=forms, validate=val, dt=dt, name=f"identified from {data.name}")
-        ident = model.meta.get("identification", {})
+        with _status("SDP estimation (KF/FIS back-fitting, ML NVRs)"):
+            result = sdp(uu, yy, (n, m, d), states=st, offset=use_offset)
+        with _status("SDP parameterisation (forms by hold-out simulation error)"):
+            model = fit(
+                result, forms=forms, validate=val, dt=dt, name=f"identified from {data.name}", clip=clip
+            )
+        ident = model.meta["identification"]
+        checks = ident["checks"]
+        notes.extend(ident.get("notes", []))
         summary["structure"] = [n, m, d]
-        summary.update({k: ident.get(k) for k in ("rt2", "rt2_val", "rms", "rms_val")})
-        plots.mkdir(parents=True, exist_ok=True)
+        summary.update(
+            {
+                k: ident.get(k)
+                for k in ("rt2", "rt2_val", "rms", "rms_val", "diverged_val", "forms", "selection")
+            }
+        )
+        if not as_json:
+            console.print(result.summary(), markup=False, highlight=False, soft_wrap=True)
+        if ident.get("diverged_val"):
+            raise DataError(
+                "the identified model diverges on the validation input (its free run leaves the data "
+                "range); try --form const or linear, --offset on, or a different state"
+            )
+        if ident.get("diverged"):
+            raise DataError(
+                "the identified model diverges on its own estimation input; try --form const or linear"
+            )
+    if not model.is_linear:
+        model = _with_bounds(model, bounds, clip)
+    summary["offset"] = {"used": use_offset, "why": why}
+    summary["checks"] = checks
+    if val is not None and "rms_val" not in summary:
+        from pidplus.ident._checks import simulate_checked
+
+        vr = simulate_checked(model, *val)
+        summary["rms_val"], summary["diverged_val"] = vr["rms"], vr["diverged"]
+    if not checks["stable"]:
+        raise DataError(
+            f"the identified model is not usable: {'; '.join(checks['warnings'])}; try "
+            "--offset on, smaller orders or another --sdp state"
+        )
+    if checks["integrator"] or checks["cancellation"]:
+        raise DataError(f"the identified model is not usable: {'; '.join(checks['warnings'])}")
+    notes.extend(w for w in checks["warnings"] if w not in notes)
+    model.meta.setdefault("identification", {})["checks"] = checks
+    model.meta["identification"]["offset"] = {"used": use_offset, "why": why}
+
+    choice = (
+        f"chose {{n, m, delay}} = {{{n}, {m}, {d}}}, offset {'on' if use_offset else 'off'} ({why}), "
+        + (f"ranked by {criterion}" if ranges is not None else "structure from --sdp")
+    )
+    if states is not None:
+        fm = model.meta["identification"].get("forms", {})
+        choice += ", forms " + ", ".join(f"{k}={v}" for k, v in fm.items() if k != "offset")
+    if "rms_val" in summary and summary["rms_val"] is not None:
+        choice += f", validation RMS {summary['rms_val']:.4g}"
+    summary["choice"] = choice
+    summary["notes"] = notes
+
+    # ---- only now: files
+    plots.mkdir(parents=True, exist_ok=True)
+    if states is not None:
         sdp_png = plots / f"{out.stem}-sdp.png"
         result.plot(sdp_png)
         summary["sdp_figure"] = str(sdp_png)
-        if not as_json:
-            console.print(result.summary())
-    if val is not None and "rms_val" not in summary:
-        ys = model.simulate(val[0], y0=val[1][: max(model.lags[0], 1)])
-        summary["rms_val"] = float(np.sqrt(np.mean((ys - val[1]) ** 2)))
-    plots.mkdir(parents=True, exist_ok=True)
     fit_png = plots / f"{out.stem}-fit.png"
     _plot_fit(model, uu, yy, val, fit_png)
     summary["fit_figure"] = str(fit_png)
     path = model.save(out)
     summary["model"] = str(path)
     summary["model_text"] = model.describe()
+    for note in notes:
+        err_console.print(f"note: {note}", markup=False, highlight=False, soft_wrap=True)
+    err_console.print(choice, markup=False, highlight=False, soft_wrap=True)
     if as_json:
-        typer.echo(json.dumps({k: _fmt(v) for k, v in summary.items()}, indent=2, default=float))
+        typer.echo(json.dumps(_fmt(summary), indent=2, default=float))
     else:
-        console.print(model.describe())
-        figs = [str(fit_png)] + ([summary["sdp_figure"]] if sdp_spec else [])
-        console.print(f"model: {path}\nfigures: {', '.join(figs)}")
+        console.print(model.describe(), markup=False, highlight=False, soft_wrap=True)
+        figs = [str(fit_png)] + ([summary["sdp_figure"]] if states is not None else [])
+        console.print(f"model: {path}\nfigures: {', '.join(figs)}", markup=False, highlight=False, soft_wrap=True)
+
+
+def _better(a: Any, b: Any, criterion: str) -> bool:
+    from pidplus.ident._search import CRITERIA
+
+    va, vb = float(a[criterion]), float(b[criterion])
+    return va < vb if CRITERIA[criterion] else va > vb
+
+
+def _with_bounds(model: Any, bounds: dict, clip: bool) -> Any:
+    if model.bounds is not None:
+        return model
+    from pidplus.model import SDPModel
+
+    d = model.to_dict()
+    d["model"]["bounds"] = {k: list(v) for k, v in bounds.items()}
+    d["model"]["clip"] = clip
+    return SDPModel.from_dict(d)
+
+
+def _print_table(table: Any, criterion: str) -> None:
+    """The ranked candidates; acceptable ones first, the others with the reason."""
+    import shutil
+
+    cols = ("n", "m", "delay", "yic", "rt2", "aic", "bic", "sim", "ok")
+    head = table.head(10)
+    width = shutil.get_terminal_size((100, 20)).columns
+    rows = [
+        [f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in cols] + [str(r["message"])]
+        for _, r in head.iterrows()
+    ]
+    if width < 100 or not sys.stdout.isatty():
+        # plain layout: never truncates a number
+        console.print(
+            f"structure search, ranked by {criterion} (acceptable fits first)", markup=False, highlight=False
+        )
+        console.print("  ".join(f"{c:>7}" for c in cols) + "  why not ok", markup=False, highlight=False, soft_wrap=True)
+        for r in rows:
+            console.print(
+                "  ".join(f"{v:>7}" for v in r[:-1]) + "  " + r[-1],
+                markup=False,
+                highlight=False,
+                soft_wrap=True,
+            )
+        return
+    from rich.markup import escape
+    from rich.table import Table
+
+    t = Table(title=f"structure search, ranked by {criterion} (acceptable fits first)")
+    for c in cols:
+        t.add_column(c, justify="right", no_wrap=True)
+    t.add_column("why not ok", overflow="fold")
+    for r in rows:
+        t.add_row(*(escape(v) for v in r))
+    console.print(t)
 
 
 def _plot_fit(model: Any, u: np.ndarray, y: np.ndarray, val: tuple | None, path: Path) -> None:

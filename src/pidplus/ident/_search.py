@@ -33,7 +33,9 @@ from pidplus.ident._validate import IdentInputError, check_io, check_orders
 __all__ = ["CRITERIA", "search"]
 
 #: criterion -> sort ascending?
-CRITERIA: dict[str, bool] = {"yic": True, "rt2": False, "aic": True, "bic": True}
+CRITERIA: dict[str, bool] = {"yic": True, "rt2": False, "aic": True, "bic": True, "sim": True}
+#: a pole or zero this close to z = 1 flags the fit (an integrator / differentiator)
+UNIT_TOL = 1e-2
 
 COLUMNS = [
     "n",
@@ -43,6 +45,7 @@ COLUMNS = [
     "rt2",
     "aic",
     "bic",
+    "sim",
     "converged",
     "stable",
     "cancellation",
@@ -71,9 +74,25 @@ def _ints(values: Iterable[int] | int, name: str) -> list[int]:
     return out
 
 
+def _sim_rms(res: Any, u: NDArray, y: NDArray) -> float:
+    """Free-run RMS of a fitted TF on (u, y) from the first measured outputs (inf if it diverges)."""
+    L = max(res.n, 1)
+    try:
+        with np.errstate(all="ignore"):
+            ys = res.simulate(u, y0=y[:L])
+    except (ValueError, ArithmeticError):
+        return math.inf
+    e = (y - ys)[L:]
+    if not np.all(np.isfinite(e)) or np.max(np.abs(ys - y.mean())) > 100.0 * max(np.ptp(y), 1e-300):
+        return math.inf
+    return float(np.sqrt(np.mean(e**2)))
+
+
 def _fit_row(u: NDArray[np.float64], y: NDArray[np.float64], triad: tuple[int, int, int], kw: dict) -> dict:
     """Fit one triad and summarise it as a table row; failures become flagged rows."""
     n, m, delay = triad
+    kw = dict(kw)
+    val = kw.pop("validate", None)
     row: dict[str, Any] = {"n": n, "m": m, "delay": delay}
     try:
         with warnings.catch_warnings():
@@ -85,6 +104,7 @@ def _fit_row(u: NDArray[np.float64], y: NDArray[np.float64], triad: tuple[int, i
             rt2=math.nan,
             aic=math.nan,
             bic=math.nan,
+            sim=math.nan,
             converged=False,
             stable=False,
             cancellation=False,
@@ -96,15 +116,33 @@ def _fit_row(u: NDArray[np.float64], y: NDArray[np.float64], triad: tuple[int, i
         return row
     finite = all(math.isfinite(v) for v in (res.rt2, res.aic, res.bic)) and not math.isnan(res.yic)
     stable = not res.stabilized
-    ok = bool(res.converged and stable and finite and not res.cancellation)
-    msg = "; ".join(res.warnings)
+    reasons = list(res.warnings)
+    if not res.converged and not any("converge" in w for w in reasons):
+        reasons.append("not converged")
     if not finite:
-        msg = (msg + "; " if msg else "") + "non-finite criteria"
+        reasons.append("non-finite criteria")
+    poles = np.asarray(res.poles, complex)
+    unit_pole = bool(poles.size and np.min(np.abs(poles - 1.0)) < UNIT_TOL)
+    bb = np.trim_zeros(np.asarray(res.b, float))
+    zeros = np.roots(bb) if bb.size > 1 else np.zeros(0)
+    unit_zero = bool(zeros.size and np.min(np.abs(zeros - 1.0)) < UNIT_TOL)
+    if unit_pole:
+        hint = "" if kw.get("offset") else "; a DC level without offset looks like this: use the offset"
+        reasons.append(f"pole at z = 1 (integrator){hint}")
+    if unit_zero:
+        reasons.append("zero at z = 1 (differentiator)")
+    if res.cancellation and not any("cancel" in w for w in reasons):
+        reasons.append("near pole-zero cancellation")
+    ok = bool(res.converged and stable and finite and not res.cancellation and not unit_pole
+              and not unit_zero)
+    msg = "; ".join(reasons)
+    sim = _sim_rms(res, *val) if val is not None else _sim_rms(res, u, y)
     row.update(
         yic=float(res.yic),
         rt2=float(res.rt2),
         aic=float(res.aic),
         bic=float(res.bic),
+        sim=float(sim),
         converged=bool(res.converged),
         stable=stable,
         cancellation=bool(res.cancellation),
@@ -233,6 +271,7 @@ def search(
     criterion: str = "yic",
     n_jobs: int | None = None,
     progress: bool | None = None,
+    validate: tuple[ArrayLike, ArrayLike] | None = None,
     **sriv_kwargs: Any,
 ) -> pd.DataFrame:
     """Fit every triad {n, m, delta} by :func:`~pidplus.ident._sriv` and rank them, best first.
@@ -246,8 +285,13 @@ def search(
         Input and output records (validated once by ``check_io``).
     n, m, delay : int or iterable of int
         Candidate denominator orders, numerator lengths and delays; every combination is fitted.
-    criterion : {"yic", "rt2", "aic", "bic"}, default "yic"
-        Ranking criterion: R_T^2 is sorted descending, the others ascending.
+    criterion : {"yic", "rt2", "aic", "bic", "sim"}, default "yic"
+        Ranking criterion: R_T^2 is sorted descending, the others ascending.  ``"sim"`` is the
+        RMS of the free-run simulation on ``validate`` (on the estimation data without it, where
+        it ranks like R_T^2).  YIC alone favours small models and can under-fit a record with
+        slow dynamics or a large DC level; ``sim`` on a validation record does not.
+    validate : (u_val, y_val), optional
+        Validation record for the ``sim`` column.
     n_jobs : int, optional
         Worker processes; ``None`` uses ``os.cpu_count()``, ``1`` runs serially in this process.
         Results are identical either way.
@@ -261,9 +305,10 @@ def search(
     Returns
     -------
     pandas.DataFrame
-        One row per triad with columns ``n, m, delay, yic, rt2, aic, bic, converged, stable,
+        One row per triad with columns ``n, m, delay, yic, rt2, aic, bic, sim, converged, stable,
         cancellation, ok, n_iter, n_params, message``. Rows with ``ok=True`` (converged, stable
-        denominator, no near pole-zero cancellation, finite criteria) come first, ordered by
+        denominator, no near pole-zero cancellation, no pole or zero at z = 1, finite criteria)
+        come first, ordered by
         ``criterion``; failed, unstable (stabilised), non-converged and pole-zero-cancelling fits
         are kept, flagged by ``ok=False`` with the reason in ``message``, and ranked after them
         (by the same criterion). ``df.attrs`` holds ``criterion`` and ``nobs``.
@@ -283,6 +328,8 @@ def search(
     if criterion not in CRITERIA:
         raise ValueError(f"criterion must be one of {sorted(CRITERIA)}, got {criterion!r}")
     u_arr, y_arr = check_io(u, y)
+    if validate is not None:
+        sriv_kwargs = {**sriv_kwargs, "validate": check_io(*validate)}
     triads = []
     for ni in _ints(n, "n"):
         for mi in _ints(m, "m"):
