@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-import typer
+from pidplus.errors import UsageError
 from typer.testing import CliRunner
 
 from pidplus import SDPModel
@@ -30,7 +30,7 @@ def test_search_writes_the_best_linear_model(tmp_path):
     res = CliRunner().invoke(app, ["identify", str(data), "--u", "u", "--y", "y", "--search",
                                    "n=1:2,m=1:2,delay=1:4", "--out", str(out), "--json"])
     assert res.exit_code == 0, res.output
-    summary = json.loads(res.output)
+    summary = json.loads(res.stdout)
     assert summary["structure"] == [1, 1, 3]
     model = SDPModel.load(out)
     assert (model.n, model.m, model.delay) == (1, 1, 3)
@@ -54,17 +54,17 @@ def test_sdp_writes_a_state_dependent_model(tmp_path):
     a_hi, _ = model.frozen(u=10.0)
     assert a_lo[0] == pytest.approx(0.2836, abs=0.03)
     assert a_hi[0] == pytest.approx(0.2836 - 0.564, abs=0.05)
-    assert json.loads(res.output)["rt2"] > 0.95
+    assert json.loads(res.stdout)["rt2"] > 0.95
 
 
 def test_argument_parsers_reject_bad_input():
     assert parse_search("n=1:2, delay=3")["delay"] == [3]
-    with pytest.raises(typer.BadParameter, match="n=1:3"):
+    with pytest.raises(UsageError, match="n=1:3"):
         parse_search("n=1-3")
     assert parse_assignments("a1=y[k-3],b3=const", "--sdp") == {"a1": "y[k-3]", "b3": "const"}
-    with pytest.raises(typer.BadParameter, match="unknown parameter name"):
+    with pytest.raises(UsageError, match="unknown parameter name"):
         parse_assignments("c1=y[k-1]", "--sdp")
-    with pytest.raises(typer.BadParameter, match="without gaps"):
+    with pytest.raises(UsageError, match="without gaps"):
         structure_from_names(["a2", "b1"])
     assert structure_from_names(["a1", "a2", "b3", "b4"]) == (2, 2, 3)
 
