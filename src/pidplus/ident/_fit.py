@@ -382,12 +382,15 @@ def _linear_start(res: SDPResult) -> dict[str, float] | None:
 
 
 def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0: int, stop: int,
-            starts: list[NDArray], max_nfev: int | None) -> tuple[list[ParamFit], float]:
-    """Least squares on the free-run error over samples k0..stop-1 from each start; the best."""
+            starts: list[NDArray], max_nfev: int | None, skip: tuple[int, int] = (0, 0),
+            ) -> tuple[list[ParamFit], float]:
+    """Least squares on the free-run error over samples k0..stop-1 (without ``skip[0]..skip[1]-1``,
+    a held-out block) from each start; the best."""
     sizes = [len(f.coef) for f in fits]
     ok = np.isfinite(y)
     ok[:k0] = False
     ok[stop:] = False
+    ok[skip[0]: skip[1]] = False
 
     def unpack(x: NDArray) -> list[ParamFit]:
         out, i = [], 0
@@ -424,12 +427,13 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
 
 
 def _holdout_rms(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0: int,
-                 cut: int) -> float:
-    """RMS of the free run over the hold-out samples cut..N-1 (inf when it diverges)."""
+                 block: tuple[int, int]) -> float:
+    """RMS of the free run over the held-out samples block[0]..block[1]-1 (inf when it diverges)."""
     with np.errstate(all="ignore"):
         ys = simulate_fit(specs, fits, u, y, k0)
-    e = (y - ys)[cut:]
-    e = e[np.isfinite(y[cut:])]
+    a, b = block
+    e = (y - ys)[a:b]
+    e = e[np.isfinite(y[a:b])]
     fin = y[np.isfinite(y)]
     if not np.all(np.isfinite(ys)) or np.max(np.abs(ys - fin.mean())) > 100.0 * max(np.ptp(fin), 1e-300):
         return math.inf
@@ -458,6 +462,7 @@ def fit(
     max_nfev: int | None = None,
     select: str = "sim",
     holdout: float = 0.25,
+    folds: int = 1,
     margin: float = LINEAR_MARGIN,
     clip: bool = True,
 ) -> SDPModel:
@@ -493,6 +498,9 @@ def fit(
         fit's BIC of the module docstring (fast, but blind to the response error).
     holdout : float, default 0.25
         Fraction of the estimation record held out for ``select="sim"``.
+    folds : {1, 2}, default 1
+        ``1``: the last ``holdout`` part is held out; ``2``: blocked cross-validation, the last
+        and then the first part held out in turn (the score is the RMS over both).
     margin : float, default 0.02
         With ``select="sim"`` the linear model (all parameters constant, output-error refined
         from SRIV) is kept unless the SDP model's hold-out RMS is smaller by this fraction;
@@ -600,6 +608,9 @@ def fit(
     if auto and select == "sim" and refine:
         cut = int(round(N * (1.0 - holdout)))
         cut = min(max(cut, k0 + 10), N - 10)
+        # blocked cross-validation: the last and the first part of the record held out in turn
+        head = max(int(round(N * holdout)), k0 + 10)
+        blocks = [(cut, N)] if folds == 1 else [(cut, N), (k0, head)]
         scores: dict[str, float] = {}
         for cand in SIM_CANDIDATES:
             form_of = {**forms, **{nm: cand for nm in auto}}
@@ -607,8 +618,12 @@ def fit(
                 f0 = build(form_of)
             except IdentInputError:
                 continue
-            fc, _ = _refine(specs, f0, u, y, k0, cut, starts(f0), max_nfev)
-            scores[cand] = _holdout_rms(specs, fc, u, y, k0, cut) if stable(fc) else math.inf
+            errs = []
+            for blk in blocks:
+                stop, skip = (blk[0], (0, 0)) if blk[1] == N else (N, blk)
+                fc, _ = _refine(specs, f0, u, y, k0, stop, starts(f0), max_nfev, skip)
+                errs.append(_holdout_rms(specs, fc, u, y, k0, blk) if stable(fc) else math.inf)
+            scores[cand] = float(np.sqrt(np.mean(np.square(errs))))
         finite = {k: v for k, v in scores.items() if math.isfinite(v)}
         lin_rms = scores.get("const", math.inf)
         best = min(finite, key=finite.__getitem__) if finite else "const"
@@ -620,7 +635,7 @@ def fit(
                 f"against {lin_rms:.4g} for linear, not better by the {100 * margin:g} % margin"
             )
         chosen = "const" if kept_linear else best
-        selection.update({"holdout_fraction": holdout, "holdout_rms": scores, "chosen": chosen,
+        selection.update({"holdout_fraction": holdout, "folds": len(blocks), "holdout_rms": scores, "chosen": chosen,
                           "linear_rms": lin_rms, "sdp_rms": sdp_rms, "kept_linear": kept_linear,
                           "margin": margin})
         forms = {**forms, **{nm: chosen for nm in auto}}
