@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-from pidplus.errors import UsageError
 from typer.testing import CliRunner
 
 from pidplus import SDPModel
 from pidplus.cli import app
 from pidplus.cli.identify import parse_assignments, parse_search, structure_from_names
+from pidplus.errors import UsageError
 
 
 def _data(tmp_path, model, T=1500, seed=0, noise=0.02):

@@ -11,10 +11,10 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+from signals import random_levels
 from typer.testing import CliRunner
 
 from pidplus.cli import app
-from signals import random_levels
 
 
 def _good(tmp_path, T=400, seed=0):
@@ -61,79 +61,129 @@ def test_empty_file(tmp_path):
 
 def test_header_only(tmp_path):
     p = _csv(tmp_path, "u,y\n")
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]), 1,
-                  "header but no data rows")
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]), 1, "header but no data rows"
+    )
 
 
 def test_text_cell_names_column_and_line(tmp_path):
     rows = "\n".join(f"{i % 7},{i % 5}" for i in range(50))
     p = _csv(tmp_path, "u,y\n" + rows.replace("3,3", "3,abc", 1) + "\n")
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]), 1,
-                  "column 'y' line 5", "'abc' is not a finite number")
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]),
+        1,
+        "column 'y' line 5",
+        "'abc' is not a finite number",
+    )
 
 
 def test_blank_cells_name_the_first_line(tmp_path):
     lines = [f"{i % 7},{i % 5}" for i in range(50)]
     lines[10] = "4,"
     p = _csv(tmp_path, "u,y\n" + "\n".join(lines) + "\n")
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]), 1,
-                  "column 'y'", "blank cell(s), the first on line 12", "--rows")
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]),
+        1,
+        "column 'y'",
+        "blank cell(s), the first on line 12",
+        "--rows",
+    )
 
 
 def test_one_row(tmp_path):
     p = _csv(tmp_path, "u,y\n1,2\n")
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]), 1,
-                  "only 1 row(s) selected")
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]), 1, "only 1 row(s) selected"
+    )
 
 
 def test_same_column_for_u_and_y(tmp_path):
     p = _good(tmp_path)
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "u", "--search", "n=1"]), 2,
-                  "--u and --y are the same column 'u'")
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "u", "--y", "u", "--search", "n=1"]),
+        2,
+        "--u and --y are the same column 'u'",
+    )
 
 
 def test_rows_outside_the_file(tmp_path):
     p = _good(tmp_path)
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1", "--rows", "5000:6000"]),
-                  2, "--rows '5000:6000' selects no rows", "has 400 data rows")
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1", "--rows", "5000:6000"]),
+        2,
+        "--rows '5000:6000' selects no rows",
+        "has 400 data rows",
+    )
 
 
 def test_bad_row_syntax(tmp_path):
     p = _good(tmp_path)
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1", "--rows", "1-100"]),
-                  2, "start:stop")
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1", "--rows", "1-100"]),
+        2,
+        "start:stop",
+    )
 
 
 def test_delay_zero_in_a_search_range(tmp_path):
     p = _good(tmp_path)
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1:2,delay=0:3"]), 2,
-                  "includes delay 0", "delay=1:3")
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1:2,delay=0:3"]),
+        2,
+        "includes delay 0",
+        "delay=1:3",
+    )
 
 
 def test_bad_state_spec(tmp_path):
     p = _good(tmp_path)
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--sdp", "a1=y[k-1,b2=const"]), 2,
-                  "--sdp a1=", "write e.g. a1=y[k-1]")
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--sdp", "a1=y[k],b2=const"]), 2,
-                  "lag 0")
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--sdp", "a1=y[k-1,b2=const"]),
+        2,
+        "--sdp a1=",
+        "write e.g. a1=y[k-1]",
+    )
+    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--sdp", "a1=y[k],b2=const"]), 2, "lag 0")
 
 
 def test_bad_form_name(tmp_path):
     p = _good(tmp_path)
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--sdp", "a1=y[k-1],b2=const", "--form",
-                                   "a1=quadratic"]), 2, "--form a1=quadratic: unknown form", "poly2")
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--sdp", "a1=y[k-1],b2=const", "--form",
-                                   "b2=poly2"]), 2, "--sdp gives b2=const")
+    _assert_error(
+        *_run(
+            tmp_path,
+            [str(p), "--u", "u", "--y", "y", "--sdp", "a1=y[k-1],b2=const", "--form", "a1=quadratic"],
+        ),
+        2,
+        "--form a1=quadratic: unknown form",
+        "poly2",
+    )
+    _assert_error(
+        *_run(
+            tmp_path, [str(p), "--u", "u", "--y", "y", "--sdp", "a1=y[k-1],b2=const", "--form", "b2=poly2"]
+        ),
+        2,
+        "--sdp gives b2=const",
+    )
 
 
 def test_unknown_column_file_and_criterion(tmp_path):
     p = _good(tmp_path)
-    _assert_error(*_run(tmp_path, [str(p), "--u", "q", "--y", "y", "--search", "n=1"]), 2,
-                  "has no column 'q'", "'u', 'y'")
-    _assert_error(*_run(tmp_path, [str(tmp_path / "nope.csv"), "--u", "u", "--y", "y", "--search", "n=1"]),
-                  2, "no such file")
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1", "--criterion", "foo"]),
-                  2, "--criterion 'foo'")
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "q", "--y", "y", "--search", "n=1"]),
+        2,
+        "has no column 'q'",
+        "'u', 'y'",
+    )
+    _assert_error(
+        *_run(tmp_path, [str(tmp_path / "nope.csv"), "--u", "u", "--y", "y", "--search", "n=1"]),
+        2,
+        "no such file",
+    )
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1", "--criterion", "foo"]),
+        2,
+        "--criterion 'foo'",
+    )
     _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y"]), 2, "--search", "--sdp")
 
 
@@ -174,5 +224,6 @@ def test_non_finite_cells(tmp_path, bad):
     lines = [f"{i % 7},{i % 5}" for i in range(50)]
     lines[3] = f"{bad},1"
     p = _csv(tmp_path, "u,y\n" + "\n".join(lines) + "\n")
-    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]), 1,
-                  "column 'u' line 5")
+    _assert_error(
+        *_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]), 1, "column 'u' line 5"
+    )

@@ -15,7 +15,12 @@ import pytest
 from pidplus.ident._fit import fit
 from pidplus.ident._sdp import sdp
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+# ../shared/data from the project root (a worktree one level deeper also finds it)
+_ROOT = Path(__file__).resolve().parents[1]
+DATA = next(
+    (p / "shared" / "data" for p in (_ROOT.parent, _ROOT.parent.parent) if (p / "shared" / "data").is_dir()),
+    _ROOT.parent / "shared" / "data",
+)
 TANKS = DATA / "cascaded_tanks.csv"
 HEATX = DATA / "heat_exchanger.csv"
 
@@ -29,9 +34,9 @@ def _load(path: Path):
     return pd.read_csv(path)
 
 
-def _free_run_rms(model, u, y):
-    L = max(model.lags)
-    ys = model.simulate(u, y0=y[:L])
+def _free_run_rms(model, u, y, y0=None):
+    L = max(model.lags[0], 1) if y0 is None else len(y0)
+    ys = model.simulate(u, y0=y[:L] if y0 is None else y0)
     return float(np.sqrt(np.mean((y[L:] - ys[L:]) ** 2)))
 
 
@@ -68,7 +73,7 @@ def test_cascaded_tanks_sdp_tf_beats_linear_and_pnlss(tanks):
     model = fit(res, forms={"a1": "poly2", "a2": "poly2", "b1": "poly2"}, validate=(uv, yv), dt=4.0)
     ident = model.meta["identification"]
     assert ident["rms_val"] <= 0.39
-    assert _free_run_rms(model, uv, yv) == pytest.approx(ident["rms_val"], rel=1e-9)
+    assert _free_run_rms(model, uv, yv, ident["y0_val"]) == pytest.approx(ident["rms_val"], rel=1e-9)
     linear = _linear_oe_rms(ue, ye, uv, yv, 2, 1, 1)
     assert 0.55 < linear < 0.63  # the published-style linear OE figure, ~0.59 V
     assert ident["rms_val"] < 0.7 * linear
@@ -77,10 +82,17 @@ def test_cascaded_tanks_sdp_tf_beats_linear_and_pnlss(tanks):
 
 def test_cascaded_tanks_cubic_sdps(tanks):
     """The same structure with cubic SDPs: 0.334 V on validation (0.300 V on estimation).  Chosen
-    among a handful of forms; reported as such, not as a pre-registered model."""
+    among a handful of forms; reported as such, not as a pre-registered model.
+
+    The validation level falls to 2.16 V, below the estimation range (2.91 V): the cubic only
+    reaches this figure extrapolating on purpose (``clip=False``); clipped it gives ~1.0 V, and
+    the checks flag it (frozen poles outside the unit circle at low level, gain sign change)."""
     ue, ye, uv, yv = tanks
     res = sdp(ue, ye, (2, 1, 1), states={"a1": "y[k-1]", "a2": "y[k-1]", "b1": "u[k-1]"}, offset=True)
-    model = fit(res, forms={"a1": "poly3", "a2": "poly3", "b1": "poly3"}, validate=(uv, yv), dt=4.0)
+    model = fit(
+        res, forms={"a1": "poly3", "a2": "poly3", "b1": "poly3"}, validate=(uv, yv), dt=4.0, clip=False
+    )
+    assert not model.clip and not model.meta["identification"]["checks"]["stable"]
     assert model.meta["identification"]["rms_val"] <= 0.35
     assert model.meta["identification"]["rms"] <= 0.32
 
@@ -107,7 +119,7 @@ def test_heat_exchanger_flow_dependent_gain_and_time_constant(heatx):
     ident = model.meta["identification"]
     assert ident["rms_val"] <= 0.50
     assert ident["rt2_val"] >= 0.77
-    assert _free_run_rms(model, uv, yv) == pytest.approx(ident["rms_val"], rel=1e-9)
+    assert _free_run_rms(model, uv, yv, ident["y0_val"]) == pytest.approx(ident["rms_val"], rel=1e-9)
     linear = _linear_oe_rms(ue, ye, uv, yv, 2, 1, 1)
     assert 0.65 < linear < 0.74
     assert ident["rms_val"] < 0.75 * linear
@@ -121,3 +133,97 @@ def test_heat_exchanger_flow_dependent_gain_and_time_constant(heatx):
         pole.append(np.max(np.abs(np.roots(np.r_[1.0, a]))))
     assert np.all(np.diff(y_ss) < 0)
     assert np.all(np.diff(pole) < 1e-12) and pole[-1] < pole[0] - 0.05
+
+
+# ------------------------------------------------------------------------------------------------
+# through the command line with its defaults (issue 8 evidence): no --offset, no --form
+# ------------------------------------------------------------------------------------------------
+
+
+def _cli(tmp_path, args):
+    import json
+
+    from typer.testing import CliRunner
+
+    from pidplus.cli import app
+
+    out = tmp_path / "m.toml"
+    res = CliRunner().invoke(app, ["identify", *args, "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.stderr
+    return json.loads(res.stdout), res.stderr, out
+
+
+def test_cli_defaults_cascaded_tanks(tmp_path):
+    _load(TANKS)
+    summary, err, out = _cli(
+        tmp_path,
+        [
+            str(TANKS),
+            "--u",
+            "uEst",
+            "--y",
+            "yEst",
+            "--validate",
+            str(TANKS),
+            "--val-u",
+            "uVal",
+            "--val-y",
+            "yVal",
+            "--dt",
+            "4",
+            "--sdp",
+            "a1=y[k-1],a2=y[k-1],b1=y[k-1]",
+        ],
+    )
+    assert summary["rms_val"] <= 0.40
+    assert summary["offset"]["used"] is True and "chose {n, m, delay} = {2, 1, 1}" in err
+    assert summary["checks"]["stable"] and out.exists()
+    from pidplus import SDPModel
+
+    model = SDPModel.load(out)
+    assert model.clip and model.bounds["y"][1] > model.bounds["y"][0]
+
+
+def test_cli_defaults_heat_exchanger_sdp(tmp_path):
+    """First 2000 rows estimation, last 2000 validation, a1, a2, b1 on the flow.
+
+    The issue asks for <= 0.45; the default route reaches ~0.487 (the hand-chosen 0.488 of the
+    docs, now without hand-tuning); the figure is asserted where it is, not where it was hoped."""
+    _load(HEATX)
+    summary, err, out = _cli(
+        tmp_path,
+        [
+            str(HEATX),
+            "--u",
+            "q",
+            "--y",
+            "th",
+            "--rows",
+            "0:2000",
+            "--validate",
+            str(HEATX),
+            "--val-rows",
+            "2000:4000",
+            "--sdp",
+            "a1=u[k-1],a2=u[k-1],b1=u[k-1]",
+        ],
+    )
+    assert summary["rms_val"] <= 0.50
+    assert summary["selection"]["linear_rms"] > summary["rms_val"]
+    assert summary["checks"]["stable"] and summary["checks"]["gain_sign_constant"]
+    assert "lower bound" in err  # the ML NVRs at their bound are reported
+
+
+def test_cli_readme_search_heat_exchanger(tmp_path):
+    """The README's command: an acceptable model, and the one line that says what was chosen."""
+    _load(HEATX)
+    summary, err, out = _cli(
+        tmp_path, [str(HEATX), "--u", "q", "--y", "th", "--search", "n=1:3,m=1:3,delay=1:6"]
+    )
+    assert summary["checks"]["ok"] and summary["search"][0]["ok"]
+    assert "chose {n, m, delay}" in err and "offset on" in err
+    from pidplus import SDPModel
+
+    a, b = SDPModel.load(out).frozen()
+    poles = np.roots(np.r_[1.0, a])
+    assert np.max(np.abs(poles)) < 0.999  # no pole at z = 1 (the old {2,2,1} with cancelling pole/zero)

@@ -26,18 +26,54 @@ pytestmark = pytest.mark.slow
 
 # name, true model, states, input (lo, hi, hold), noise (fraction of std y), shape identifiable
 SYSTEMS = [
-    ("a1(y) n=1 d=1 5%", SDPModel(a=["-0.6 - 0.03*y[k-1]"], b=[0.5], delay=1),
-     {"a1": "y[k-1]"}, (0.0, 2.0, (5, 30)), 0.05, True),
-    ("b2(u) quadratic n=1 d=2 10%", SDPModel(a=[-0.7], b=["0.2 + 0.3*u[k-2]**2"], delay=2),
-     {"b2": "u[k-2]"}, (0.0, 2.0, (5, 30)), 0.10, True),
-    ("a1(u) n=2 d=1 20%", SDPModel(a=["-1.2 + 0.25*u[k-1]", 0.4], b=[0.3], delay=1),
-     {"a1": "u[k-1]"}, (0.0, 1.0, (10, 40)), 0.20, True),
-    ("a1(y) n=1 d=3 30%", SDPModel(a=["-0.9 + 0.05*y[k-3]"], b=[0.2], delay=3),
-     {"a1": "y[k-3]"}, (0.0, 2.0, (10, 50)), 0.30, True),
-    ("linear n=2 d=2 10%", SDPModel(a=[-1.3, 0.42], b=[0.4], delay=2),
-     {"a1": "u[k-2]"}, (0.0, 1.0, (5, 30)), 0.10, False),
-    ("two-level input, quadratic b1(u)", SDPModel(a=[-0.8], b=["0.5 + 0.4*(u[k-1] - 1)**2"], delay=1),
-     {"b1": "u[k-1]"}, None, 0.05, False),
+    (
+        "a1(y) n=1 d=1 5%",
+        SDPModel(a=["-0.6 - 0.03*y[k-1]"], b=[0.5], delay=1),
+        {"a1": "y[k-1]"},
+        (0.0, 2.0, (5, 30)),
+        0.05,
+        True,
+    ),
+    (
+        "b2(u) quadratic n=1 d=2 10%",
+        SDPModel(a=[-0.7], b=["0.2 + 0.3*u[k-2]**2"], delay=2),
+        {"b2": "u[k-2]"},
+        (0.0, 2.0, (5, 30)),
+        0.10,
+        True,
+    ),
+    (
+        "a1(u) n=2 d=1 20%",
+        SDPModel(a=["-1.2 + 0.25*u[k-1]", 0.4], b=[0.3], delay=1),
+        {"a1": "u[k-1]"},
+        (0.0, 1.0, (10, 40)),
+        0.20,
+        True,
+    ),
+    (
+        "a1(y) n=1 d=3 30%",
+        SDPModel(a=["-0.9 + 0.05*y[k-3]"], b=[0.2], delay=3),
+        {"a1": "y[k-3]"},
+        (0.0, 2.0, (10, 50)),
+        0.30,
+        True,
+    ),
+    (
+        "linear n=2 d=2 10%",
+        SDPModel(a=[-1.3, 0.42], b=[0.4], delay=2),
+        {"a1": "u[k-2]"},
+        (0.0, 1.0, (5, 30)),
+        0.10,
+        False,
+    ),
+    (
+        "two-level input, quadratic b1(u)",
+        SDPModel(a=[-0.8], b=["0.5 + 0.4*(u[k-1] - 1)**2"], delay=1),
+        {"b1": "u[k-1]"},
+        None,
+        0.05,
+        False,
+    ),
 ]
 
 

@@ -172,8 +172,8 @@ def _load(path: Path, u: str, y: str, rows: str | None, option: str) -> tuple[np
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise DataError(
-                f"{path} column {col!r} line {sub.index[i] + 2}: {sub[col].iloc[i]!r} is not a finite number; "
-                "fix or remove that row"
+                f"{path} column {col!r} line {sub.index[i] + 2}: {sub[col].iloc[i]!r} is not a finite "
+                "number; fix or remove that row"
             )
         out.append(vals)
     if out[0].size < 10:
@@ -215,7 +215,8 @@ def _check_states(states: dict[str, str]) -> None:
             )
         if 0 in expr.y_lags or 0 in expr.u_lags:
             raise UsageError(
-                f"--sdp {name}={text!r} uses lag 0 (y[k] or u[k]); an SDP may only depend on past samples, e.g. y[k-1]"
+                f"--sdp {name}={text!r} uses lag 0 (y[k] or u[k]); an SDP may only depend on past "
+                "samples, e.g. y[k-1]"
             )
 
 
@@ -504,7 +505,9 @@ def identify(
     else:
         console.print(model.describe(), markup=False, highlight=False, soft_wrap=True)
         figs = [str(fit_png)] + ([summary["sdp_figure"]] if states is not None else [])
-        console.print(f"model: {path}\nfigures: {', '.join(figs)}", markup=False, highlight=False, soft_wrap=True)
+        console.print(
+            f"model: {path}\nfigures: {', '.join(figs)}", markup=False, highlight=False, soft_wrap=True
+        )
 
 
 def _better(a: Any, b: Any, criterion: str) -> bool:
@@ -541,7 +544,9 @@ def _print_table(table: Any, criterion: str) -> None:
         console.print(
             f"structure search, ranked by {criterion} (acceptable fits first)", markup=False, highlight=False
         )
-        console.print("  ".join(f"{c:>7}" for c in cols) + "  why not ok", markup=False, highlight=False, soft_wrap=True)
+        console.print(
+            "  ".join(f"{c:>7}" for c in cols) + "  why not ok", markup=False, highlight=False, soft_wrap=True
+        )
         for r in rows:
             console.print(
                 "  ".join(f"{v:>7}" for v in r[:-1]) + "  " + r[-1],

@@ -71,7 +71,7 @@ def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 
     for op in points:
         a, b = model.frozen(**op)
         poles = np.roots(np.r_[1.0, a])
-        bb = np.trim_zeros(np.asarray(b[d - 1:], float), "b")
+        bb = np.trim_zeros(np.asarray(b[d - 1 :], float), "b")
         zeros = np.roots(bb) if bb.size > 1 and bb[0] != 0 else np.zeros(0)
         pm = float(np.max(np.abs(poles))) if poles.size else 0.0
         if pm > max_pole:
@@ -108,9 +108,15 @@ def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 
         warnings.append(f"near pole-zero cancellation (distance {worst_cancel:.2g}) at {at(where_cancel)}")
     integrator = near_one < CANCEL_TOL
     if integrator:
+        has_offset = not (model.offset.constant and model.offset.value == 0.0)
         warnings.append(
-            "a pole at z = 1 (an integrator): with a DC level in the data this usually means a "
-            "missing offset; use --offset on (offset=True)"
+            "a pole at z = 1 (an integrator)"
+            + (
+                ""
+                if has_offset
+                else ": with a DC level in the data this usually means a missing "
+                "offset; use --offset on (offset=True)"
+            )
         )
     return {
         "ok": bool(stable and sign_ok and not cancel and not integrator),

@@ -600,45 +600,12 @@ def fit(
     bounds = data_bounds(u, y)
 
     def stable(fs: list[ParamFit]) -> bool:
-        return bool(check_model(_to_model(res, fs, dt, name, bounds, clip), bounds, grid=7)["stable"])
+        """Acceptable candidate: stable frozen models and a gain of one sign over the data range."""
+        c = check_model(_to_model(res, fs, dt, name, bounds, clip), bounds, grid=7)
+        return bool(c["stable"] and c["gain_sign_constant"])
 
     auto = [nm for nm in names if not res.params[nm].constant and
             _parse_form(nm, forms.get(nm, "auto"))[0] == "auto"]
-    selection: dict[str, Any] = {"method": "bic" if (select == "bic" or not auto) else "holdout"}
-    if auto and select == "sim" and refine:
-        cut = int(round(N * (1.0 - holdout)))
-        cut = min(max(cut, k0 + 10), N - 10)
-        # blocked cross-validation: the last and the first part of the record held out in turn
-        head = max(int(round(N * holdout)), k0 + 10)
-        blocks = [(cut, N)] if folds == 1 else [(cut, N), (k0, head)]
-        scores: dict[str, float] = {}
-        for cand in SIM_CANDIDATES:
-            form_of = {**forms, **{nm: cand for nm in auto}}
-            try:
-                f0 = build(form_of)
-            except IdentInputError:
-                continue
-            errs = []
-            for blk in blocks:
-                stop, skip = (blk[0], (0, 0)) if blk[1] == N else (N, blk)
-                fc, _ = _refine(specs, f0, u, y, k0, stop, starts(f0), max_nfev, skip)
-                errs.append(_holdout_rms(specs, fc, u, y, k0, blk) if stable(fc) else math.inf)
-            scores[cand] = float(np.sqrt(np.mean(np.square(errs))))
-        finite = {k: v for k, v in scores.items() if math.isfinite(v)}
-        lin_rms = scores.get("const", math.inf)
-        best = min(finite, key=finite.__getitem__) if finite else "const"
-        sdp_rms = finite.get(best, math.inf)
-        kept_linear = best == "const" or not (sdp_rms < (1.0 - margin) * lin_rms)
-        if kept_linear and best != "const" and math.isfinite(lin_rms):
-            notes.append(
-                f"kept the linear model: the best SDP form ({best}) has hold-out RMS {sdp_rms:.4g} "
-                f"against {lin_rms:.4g} for linear, not better by the {100 * margin:g} % margin"
-            )
-        chosen = "const" if kept_linear else best
-        selection.update({"holdout_fraction": holdout, "folds": len(blocks), "holdout_rms": scores, "chosen": chosen,
-                          "linear_rms": lin_rms, "sdp_rms": sdp_rms, "kept_linear": kept_linear,
-                          "margin": margin})
-        forms = {**forms, **{nm: chosen for nm in auto}}
     def final(form_of: Mapping[str, str]) -> tuple[list[ParamFit], float, bool]:
         fs = build(form_of)
         r2_w, _ = _metrics(y, simulate_fit(specs, fs, u, y, k0), k0)
@@ -650,11 +617,64 @@ def fit(
                 fs, done = cand, True
         return fs, r2_w, done
 
-    fits, r2_wls, refined = final(forms)
-    if selection.get("method") == "holdout" and selection["chosen"] != "const" and not stable(fits):
+    selection: dict[str, Any] = {"method": "bic" if (select == "bic" or not auto) else "holdout"}
+    done_fit = None
+    if auto and select == "sim" and refine:
+        scores: dict[str, float] = {}
+        fitted: dict[str, tuple[list[ParamFit], float, bool]] = {}
+        if val_data is not None:
+            # a validation record is given: each candidate is fitted on the whole estimation
+            # record and scored by its free run on the validation record
+            selection["method"] = "validation"
+            where = "validation"
+            for cand in SIM_CANDIDATES:
+                try:
+                    fr = final({**forms, **{nm: cand for nm in auto}})
+                except IdentInputError:
+                    continue
+                fitted[cand] = fr
+                mdl = _to_model(res, fr[0], dt, name, bounds, clip)
+                scores[cand] = simulate_checked(mdl, *val_data)["rms"] if stable(fr[0]) else math.inf
+        else:
+            where = "hold-out"
+            cut = int(round(N * (1.0 - holdout)))
+            cut = min(max(cut, k0 + 10), N - 10)
+            # blocked cross-validation: the last and the first part of the record held out in turn
+            head = max(int(round(N * holdout)), k0 + 10)
+            blocks = [(cut, N)] if folds == 1 else [(cut, N), (k0, head)]
+            selection.update({"holdout_fraction": holdout, "folds": len(blocks)})
+            for cand in SIM_CANDIDATES:
+                try:
+                    f0 = build({**forms, **{nm: cand for nm in auto}})
+                except IdentInputError:
+                    continue
+                errs = []
+                for blk in blocks:
+                    stop, skip = (blk[0], (0, 0)) if blk[1] == N else (N, blk)
+                    fc, _ = _refine(specs, f0, u, y, k0, stop, starts(f0), max_nfev, skip)
+                    errs.append(_holdout_rms(specs, fc, u, y, k0, blk) if stable(fc) else math.inf)
+                scores[cand] = float(np.sqrt(np.mean(np.square(errs))))
+        finite = {k: v for k, v in scores.items() if math.isfinite(v)}
+        lin_rms = scores.get("const", math.inf)
+        best = min(finite, key=finite.__getitem__) if finite else "const"
+        sdp_rms = finite.get(best, math.inf)
+        kept_linear = best == "const" or not (sdp_rms < (1.0 - margin) * lin_rms)
+        if kept_linear and best != "const" and math.isfinite(lin_rms):
+            notes.append(
+                f"kept the linear model: the best SDP form ({best}) has {where} RMS {sdp_rms:.4g} "
+                f"against {lin_rms:.4g} for linear, not better by the {100 * margin:g} % margin"
+            )
+        chosen = "const" if kept_linear else best
+        selection.update({"scores": scores, "chosen": chosen, "linear_rms": lin_rms, "sdp_rms": sdp_rms,
+                          "kept_linear": kept_linear, "margin": margin})
+        forms = {**forms, **{nm: chosen for nm in auto}}
+        done_fit = fitted.get(chosen)
+
+    fits, r2_wls, refined = done_fit if done_fit is not None else final(forms)
+    if selection.get("chosen", "const") != "const" and not stable(fits):
         # the refit on the whole record went unstable: fall back to the linear model
         notes.append(f"the {selection['chosen']} SDP model refitted on the whole record is unstable "
-                     "over the data range; kept the linear model")
+                     "or changes its gain sign over the data range; kept the linear model")
         selection["kept_linear"] = True
         selection["chosen"] = "const"
         fits, r2_wls, refined = final({**forms, **{nm: "const" for nm in auto}})
