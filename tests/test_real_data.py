@@ -211,7 +211,7 @@ def test_cli_defaults_heat_exchanger_sdp(tmp_path):
     assert summary["rms_val"] <= 0.50
     assert summary["selection"]["linear_rms"] > summary["rms_val"]
     assert summary["checks"]["stable"] and summary["checks"]["gain_sign_constant"]
-    assert "lower bound" in err  # the ML NVRs at their bound are reported
+    assert "at a bound" in err  # the ML NVRs at their bound are reported
 
 
 def test_cli_readme_search_heat_exchanger(tmp_path):

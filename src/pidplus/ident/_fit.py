@@ -65,7 +65,6 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import optimize
 from scipy.special import comb
 
-from pidplus.ident._kalman import NVR_BOUNDS
 from pidplus.ident._sdp import (
     _ST_PRE,
     FORM_POLY,
@@ -405,18 +404,34 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
             e = (simulate_fit(specs, unpack(x), u[:stop], y[:stop], k0) - y[:stop])[ok[:stop]]
         return float(e @ e) if np.all(np.isfinite(e)) else math.inf
 
+    # residuals in units of the output's spread: least_squares' absolute gradient tolerance then
+    # stops at the same point whatever the units of y (issue 8 item 6)
+    fin = y[np.isfinite(y)]
+    sy = float(np.std(fin)) if fin.size else 1.0
+    sy = sy if sy > 0 and math.isfinite(sy) else 1.0
+
     def resid(x: NDArray) -> NDArray:
         with np.errstate(all="ignore"):
-            e = (simulate_fit(specs, unpack(x), u[:stop], y[:stop], k0) - y[:stop])[ok[:stop]]
+            e = (simulate_fit(specs, unpack(x), u[:stop], y[:stop], k0) - y[:stop])[ok[:stop]] / sy
         return np.where(np.isfinite(e), np.clip(e, -1e150, 1e150), 1e150)
+
+    # every coefficient of a parameter shares that parameter's magnitude (the bases use normalised
+    # z): optimise xi = x / typ so that the step tolerances mean the same in any units
+    typ = np.ones(sum(sizes))
+    i = 0
+    for nc in sizes:
+        mags = [float(np.max(np.abs(x0[i: i + nc]))) for x0 in starts]
+        mag = max(mags)
+        typ[i: i + nc] = mag if mag > 0 and math.isfinite(mag) else 1.0
+        i += nc
 
     best_x, best = starts[0], sse(starts[0])
     for x0 in starts:
         cands = [x0]
         try:
-            sol = optimize.least_squares(resid, x0, method="trf", x_scale="jac",
-                                         max_nfev=max_nfev or 100 * len(x0))
-            cands.append(sol.x)
+            sol = optimize.least_squares(lambda xi: resid(xi * typ), x0 / typ, method="trf",
+                                         x_scale="jac", max_nfev=max_nfev or 100 * len(x0))
+            cands.append(sol.x * typ)
         except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - defensive
             pass
         for x in cands:
@@ -563,12 +578,11 @@ def fit(
         val_data = (uv, yv)
 
     notes: list[str] = []
-    lo_nvr = 10.0 ** float(NVR_BOUNDS[0])  # the bounds are on log10 NVR
-    at_bound = [k for k, v in res.nvr.items() if not res.params[k].constant and 0 < v <= lo_nvr * 1.0001]
+    at_bound = [k for k in res.nvr_at_bound if not res.params[k].constant]
     if at_bound:
         notes.append(
-            f"the ML NVRs of {', '.join(at_bound)} are at their lower bound {lo_nvr:g}: the smoothed "
-            "SDPs are nearly constant in the one-step fit, so the forms are chosen by simulation error"
+            f"the ML NVRs of {', '.join(at_bound)} are at a bound of their range (normalised units): "
+            "the one-step fit does not resolve the SDPs, so the forms are chosen by simulation error"
         )
     lin0 = _linear_start(res) if refine else None
 

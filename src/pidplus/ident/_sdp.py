@@ -672,6 +672,8 @@ class SDPResult:
     k0: int
     fitted: NDArray[np.float64]
     specs: list[_Spec] = field(repr=False, default_factory=list)
+    #: parameters whose ML NVR (in normalised units) ended at a bound of ``nvr_bounds``
+    nvr_at_bound: list[str] = field(default_factory=list)
 
     def __getitem__(self, name: str) -> SDPParam:
         return self.params[name]
@@ -1021,6 +1023,7 @@ def sdp(
             mean = float(np.mean(ds[1:])) if ds.size > 1 else 0.0
             steps[i] = ds / mean if mean > 0 else None
     cur_nvr = {nm: 0.0 for nm in names}
+    bound_hit: dict[str, bool] = {}
     results: dict[str, tuple[NDArray, NDArray, NDArray, float]] = {}
 
     def sweep(Th: NDArray, optimise: bool) -> NDArray:
@@ -1039,7 +1042,17 @@ def sdp(
             h = steps[i]
             if optimise:
                 if nvr_fixed[nm] is None:
-                    cur_nvr[nm] = float(dlropt(rs, xs, tvps[nm], bounds=nvr_bounds, spacing=h)[0])
+                    # the NVR is optimised for the regressor in normalised units (RMS 1): a change
+                    # of units of u or y then leaves the ML estimate, and whether it sits at a bound,
+                    # unchanged (NVR = var(param noise) / var(obs noise) scales with 1/scale^2 of
+                    # the regressor; the residual's scale cancels)
+                    fin = xs[np.isfinite(xs)]
+                    sx = float(np.sqrt(np.mean(fin**2))) if fin.size else 1.0
+                    sx = sx if sx > 0 and math.isfinite(sx) else 1.0
+                    nv = float(dlropt(rs, xs / sx, tvps[nm], bounds=nvr_bounds, spacing=h)[0])
+                    lg = math.log10(nv) if nv > 0 else -math.inf
+                    bound_hit[nm] = lg <= nvr_bounds[0] + 1e-6 or lg >= nvr_bounds[1] - 1e-6
+                    cur_nvr[nm] = nv / sx**2
                 else:
                     cur_nvr[nm] = float(nvr_fixed[nm])
             res = dlr(rs, xs, cur_nvr[nm], tvps[nm], spacing=h)
@@ -1135,6 +1148,7 @@ def sdp(
         k0=k0,
         fitted=fitted_full,
         specs=list(specs),
+        nvr_at_bound=[nm for nm, hit in bound_hit.items() if hit],
     )
     if simulate:
         result.rt2_sim = _rt2_sim_nonparametric(result)
