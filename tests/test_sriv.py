@@ -13,7 +13,11 @@ from scipy.signal import lfilter
 from pidplus.ident import IdentificationWarning, IdentInputError, SRIVResult, check_io, sriv
 from pidplus.ident._validate import check_orders, min_samples_for
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+_ROOT = Path(__file__).resolve().parents[1]
+# ../shared/data from the project root (a worktree one level deeper also finds it)
+_CAND = [p / "shared" / "data" for p in (_ROOT.parent, _ROOT.parent.parent)]
+DATA = next((p for p in _CAND if p.is_dir()),
+            _ROOT.parent / "shared" / "data")
 
 
 def _random_system(rng: np.random.Generator, n: int, m: int, delay: int) -> tuple[np.ndarray, np.ndarray]:
@@ -380,3 +384,27 @@ def test_heat_exchanger_validation_rms() -> None:
     sim = res.simulate(uv, y0=yv[: res.n])
     assert _rms(yv - sim) < 0.6  # 0.544 degC
     assert 1 - np.var(yv - sim) / np.var(yv) > 0.8
+
+
+def test_statistics_of_a_non_converged_fit_come_from_its_final_estimates():
+    """Issue 8 item 5: one IV iteration is not converged, but its estimates are within 1 % of the
+    converged ones - so must its standard errors and YIC be (they were 6x too large when taken
+    from the least-squares start's prefilter)."""
+    import warnings
+
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(0)
+    u = np.repeat(rng.choice([-1.0, 1.0], 300), 5)
+    y = lfilter([0, 0.2, 0.1], [1, -1.5, 0.7], u) + 0.3 * rng.standard_normal(u.size)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = sriv(u, y, 2, 2, 1, warn=False)
+        one = sriv(u, y, 2, 2, 1, max_iter=1, warn=False)
+        two = sriv(u, y, 2, 2, 1, max_iter=2, warn=False)
+    assert ref.converged and not one.converged and not two.converged
+    np.testing.assert_allclose(one.params, ref.params, atol=0.02)
+    np.testing.assert_allclose(one.bse, ref.bse, rtol=0.1)
+    assert one.yic == pytest.approx(ref.yic, abs=0.3)
+    # two iterations: the estimates agree to 1e-4, the statistics to 1e-6
+    np.testing.assert_allclose(two.bse, ref.bse, rtol=1e-6)

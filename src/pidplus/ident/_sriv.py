@@ -840,6 +840,18 @@ def sriv(
         fitted[: basis.shape[0]] += basis @ init_state
     resid = y_arr - fitted
 
+    if not converged or stabilized:
+        # statistics from the final estimates (issue 8 item 5): the last iteration's Gram matrix was
+        # built with the prefilter and auxiliary model of the previous estimate, which for a
+        # non-converged (or stabilised) fit can be far from the one returned
+        f_den = np.convolve(den, d_poly)
+        xf = lfilter(c_poly, f_den, x)
+        yf = lfilter(c_poly, f_den, yt)
+        uf = lfilter(c_poly, f_den, ut)
+        wf = lfilter(c_poly, f_den, ones) if offset else None
+        hf, h_len = _transient(c_poly, f_den, n_obs) if n_init else (None, None)
+        g_last = des.gram({"y": yf, "u": uf, "w": wf, "h": hf, "x": xf}, all_cols, h_len)
+
     # --- statistics ----------------------------------------------------------------------------
     n_par = n_theta
     dof = max(n_obs - n_par, 1)
