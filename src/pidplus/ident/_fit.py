@@ -580,9 +580,12 @@ def fit(
     notes: list[str] = []
     at_bound = [k for k in res.nvr_at_bound if not res.params[k].constant]
     if at_bound:
+        auto_any = any(not res.params[k].constant and _parse_form(k, forms.get(k, "auto"))[0] == "auto"
+                       for k in names)
         notes.append(
             f"the ML NVRs of {', '.join(at_bound)} are at a bound of their range (normalised units): "
-            "the one-step fit does not resolve the SDPs, so the forms are chosen by simulation error"
+            "the one-step fit does not resolve the SDPs"
+            + ("; the forms are chosen by simulation error" if auto_any and select == "sim" else "")
         )
     lin0 = _linear_start(res) if refine else None
 
@@ -631,7 +634,9 @@ def fit(
                 fs, done = cand, True
         return fs, r2_w, done
 
-    selection: dict[str, Any] = {"method": "bic" if (select == "bic" or not auto) else "holdout"}
+    selection: dict[str, Any] = {
+        "method": "given" if not auto else ("bic" if select == "bic" or not refine else "holdout")
+    }
     done_fit = None
     if auto and select == "sim" and refine:
         scores: dict[str, float] = {}
