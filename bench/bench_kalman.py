@@ -70,15 +70,15 @@ def main() -> None:
         sigma2 = 0.01
         P0 = np.eye(k) * 1e3
         mod = _RWReg(y, X, nvr, sigma2, P0)
-        dlr(y, X, nvr, sigma2=sigma2, P0=P0)  # compile / load the numba cache
-        loglik(y, X, nvr, P0=P0)
+        dlr(X, y, nvr, sigma2=sigma2, P0=P0)  # compile / load the numba cache
+        loglik(X, y, nvr, P0=P0)
         t_sm = _best(lambda mod=mod: mod.ssm.smooth(), max(2, args.repeat // 2))
-        t_ours = _best(lambda y=y, X=X, nvr=nvr, P0=P0, s2=sigma2: dlr(y, X, nvr, sigma2=s2, P0=P0),
+        t_ours = _best(lambda y=y, X=X, nvr=nvr, P0=P0, s2=sigma2: dlr(X, y, nvr, sigma2=s2, P0=P0),
                        args.repeat)
         t_sm_ll = _best(lambda mod=mod: mod.ssm.loglike(), max(2, args.repeat // 2))
-        t_ll = _best(lambda y=y, X=X, nvr=nvr, P0=P0: loglik(y, X, nvr, P0=P0), args.repeat)
+        t_ll = _best(lambda y=y, X=X, nvr=nvr, P0=P0: loglik(X, y, nvr, P0=P0), args.repeat)
         ref = mod.ssm.smooth()
-        ours = dlr(y, X, nvr, sigma2=sigma2, P0=P0)
+        ours = dlr(X, y, nvr, sigma2=sigma2, P0=P0)
         err = float(np.max(np.abs(ours.states_smoothed - ref.smoothed_state.T)))
         rows.append((k, t_ours, t_sm, t_ll, t_sm_ll, err))
 

@@ -92,10 +92,10 @@ def main() -> None:
     other = fast["b3"].series * u[np.clip(np.arange(u.size) - 3, 0, None)] + fast["offset"].series
     r = (y - other)[order]
     x = -y[order - 1]
-    dlropt(r, x)
+    dlropt(x, r)
     t = time.perf_counter()
     for _ in range(3):
-        nvr = dlropt(r, x)[0]
+        nvr = dlropt(x, r)[0]
     t_ours = (time.perf_counter() - t) / 3
     mod = _RWMLE(r, x)
     t = time.perf_counter()

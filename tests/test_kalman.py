@@ -74,7 +74,7 @@ def test_filter_smoother_match_statsmodels(tvp, gaps):
     a0 = np.linspace(0.5, 1.5, p)
     P0 = np.eye(p) * 10.0 + 0.5  # a full (non-diagonal) prior covariance
     ref = _TVPReg(y, X, nvr, sigma2, a0, P0, tvp=tvp).ssm.smooth()
-    ours = dlr(y, X, nvr, tvp=tvp, sigma2=sigma2, a0=a0, P0=P0)
+    ours = dlr(X, y, nvr, tvp=tvp, sigma2=sigma2, a0=a0, P0=P0)
     np.testing.assert_allclose(ours.states_filtered, ref.filtered_state.T, rtol=0, atol=1e-8)
     np.testing.assert_allclose(ours.states_smoothed, ref.smoothed_state.T, rtol=0, atol=1e-8)
     np.testing.assert_allclose(ours.cov_smoothed, ref.smoothed_state_cov.transpose(2, 0, 1),
@@ -85,7 +85,7 @@ def test_filter_smoother_match_statsmodels(tvp, gaps):
     np.testing.assert_allclose(ours.innovations[obs], ref.forecasts_error[0, obs], atol=1e-8)
     np.testing.assert_allclose(ours.innovation_var[obs], ref.forecasts_error_cov[0, 0, obs], rtol=1e-8)
     assert np.all(np.isnan(ours.innovations[~obs]))
-    assert ours.loglik == pytest.approx(float(ref.llf_obs.sum()), rel=0, abs=1e-8)
+    assert ours.llf == pytest.approx(float(ref.llf_obs.sum()), rel=0, abs=1e-8)
 
 
 def test_concentrated_likelihood_matches_statsmodels_at_sigma2_hat():
@@ -93,21 +93,21 @@ def test_concentrated_likelihood_matches_statsmodels_at_sigma2_hat():
     default prior and the same burn-in."""
     y, X, _ = _data(gaps=True)
     nvr = np.array([0.02, 0.1])
-    ours = dlr(y, X, nvr)  # diffuse prior 1e6/mean(x^2), burn = 2 states
+    ours = dlr(X, y, nvr)  # diffuse prior 1e6/mean(x^2), burn = 2 states
     P0_norm = np.diag(1e6 / np.nanmean(X**2, axis=0))
     ref = _TVPReg(y, X, nvr, ours.sigma2, np.zeros(2), P0_norm, burn=2).ssm.smooth()
-    assert ours.loglik == pytest.approx(float(ref.llf_obs[2:].sum()), abs=1e-7)
-    assert loglik(y, X, nvr) == pytest.approx(ours.loglik, abs=1e-9)
+    assert ours.llf == pytest.approx(float(ref.llf_obs[2:].sum()), abs=1e-7)
+    assert loglik(X, y, nvr) == pytest.approx(ours.llf, abs=1e-9)
     np.testing.assert_allclose(ours.states_smoothed, ref.smoothed_state.T, atol=1e-8)
     # sigma2_hat is the ML estimate: statsmodels' llf is lower at any other sigma2
     for fac in (0.9, 1.1):
         other = _TVPReg(y, X, nvr, ours.sigma2 * fac, np.zeros(2), P0_norm, burn=2).ssm.smooth()
-        assert float(other.llf_obs[2:].sum()) < ours.loglik
+        assert float(other.llf_obs[2:].sum()) < ours.llf
 
 
 def test_missing_samples_get_prediction_only():
     y, X, _ = _data(gaps=True)
-    res = dlr(y, X, [0.05, 0.2])
+    res = dlr(X, y, [0.05, 0.2])
     gap = np.arange(50, 65)
     # RW: the filtered state stays at its last value, its covariance grows by Q each step
     np.testing.assert_allclose(res.states_filtered[gap], np.repeat(res.states_filtered[[49]], 15, 0))
@@ -121,7 +121,7 @@ def test_zero_nvr_is_ordinary_least_squares():
     rng = np.random.default_rng(1)
     y = X @ np.array([0.7, -1.3]) + rng.normal(scale=0.1, size=y.size)
     y[::17] = np.nan
-    res = dlr(y, X, 0.0)
+    res = dlr(X, y, 0.0)
     ok = np.isfinite(y)
     ols = np.linalg.lstsq(X[ok], y[ok], rcond=None)[0]
     np.testing.assert_allclose(res.params_smoothed, np.broadcast_to(ols, res.params_smoothed.shape),
@@ -137,12 +137,12 @@ def test_property_smoother_is_consistent(seed, lognvr, irw):
     the likelihood-only path agrees with the full filter."""
     y, X, _ = _data(N=200, seed=seed, gaps=True)
     tvp = "IRW" if irw else "RW"
-    res = dlr(y, X, 10.0**lognvr, tvp=tvp)
+    res = dlr(X, y, 10.0**lognvr, tvp=tvp)
     v_f = np.diagonal(res.cov_filtered, axis1=1, axis2=2)
     v_s = np.diagonal(res.cov_smoothed, axis1=1, axis2=2)
     assert np.all(v_s <= v_f * (1 + 1e-9) + 1e-12)
     np.testing.assert_allclose(res.states_smoothed[-1], res.states_filtered[-1])
-    assert loglik(y, X, 10.0**lognvr, tvp=tvp) == pytest.approx(res.loglik, rel=1e-9, abs=1e-8)
+    assert loglik(X, y, 10.0**lognvr, tvp=tvp) == pytest.approx(res.llf, rel=1e-9, abs=1e-8)
 
 
 def test_dlropt_recovers_nvr_roughly():
@@ -153,30 +153,30 @@ def test_dlropt_recovers_nvr_roughly():
     nvr_true = 0.01
     theta = np.cumsum(rng.normal(scale=sigma * np.sqrt(nvr_true), size=N))
     y = theta * x + rng.normal(scale=sigma, size=N)
-    nvr = dlropt(y, x)
+    nvr = dlropt(x, y)
     assert 0.3 * nvr_true < nvr[0] < 3 * nvr_true
     # a constant parameter: the ML NVR goes to (near) the lower bound
     y2 = 2.0 * x + rng.normal(scale=sigma, size=N)
-    assert dlropt(y2, x)[0] < 1e-6
+    assert dlropt(x, y2)[0] < 1e-6
     # several free NVRs at once; a fixed one is kept
     X = np.column_stack([x, rng.normal(size=N)])
     y3 = theta * X[:, 0] + 0.5 * X[:, 1] + rng.normal(scale=sigma, size=N)
-    nv = dlropt(y3, X, fixed={1: 0.0})
+    nv = dlropt(X, y3, fixed={1: 0.0})
     assert nv[1] == 0.0 and 0.2 * nvr_true < nv[0] < 5 * nvr_true
-    nv2 = dlropt(y3, X)
+    nv2 = dlropt(X, y3)
     assert 0.2 * nvr_true < nv2[0] < 5 * nvr_true and nv2[1] < 1e-4
 
 
 def test_bad_input_is_rejected():
     y, X, _ = _data()
     with pytest.raises(ValueError, match="shape"):
-        dlr(y[:-1], X, 0.1)
+        dlr(X, y[:-1], 0.1)
     with pytest.raises(ValueError, match="inf"):
-        dlr(np.where(np.arange(y.size) == 3, np.inf, y), X, 0.1)
+        dlr(X, np.where(np.arange(y.size) == 3, np.inf, y), 0.1)
     with pytest.raises(ValueError, match="NVR"):
-        dlr(y, X, -1.0)
+        dlr(X, y, -1.0)
     with pytest.raises(ValueError, match="tvp"):
-        dlr(y, X, 0.1, tvp="AR")
+        dlr(X, y, 0.1, tvp="AR")
 
 
 def test_time_varying_spacing_matches_statsmodels():
@@ -212,13 +212,13 @@ def test_time_varying_spacing_matches_statsmodels():
         mod.ssm["selection"] = np.eye(p)
         mod.ssm["state_cov"] = np.concatenate([Q[:, :, 1:], Q[:, :, -1:]], axis=2) * sigma2
         ref = mod.ssm.smooth()
-        ours = dlr(y, X, nvr, tvp=tvp, sigma2=sigma2, a0=a0, P0=P0, spacing=h)
+        ours = dlr(X, y, nvr, tvp=tvp, sigma2=sigma2, a0=a0, P0=P0, spacing=h)
         np.testing.assert_allclose(ours.states_smoothed, ref.smoothed_state.T, atol=1e-8)
         np.testing.assert_allclose(ours.cov_smoothed, ref.smoothed_state_cov.transpose(2, 0, 1),
                                    rtol=1e-7, atol=1e-11)
-        assert ours.loglik == pytest.approx(float(ref.llf_obs.sum()), abs=1e-8)
+        assert ours.llf == pytest.approx(float(ref.llf_obs.sum()), abs=1e-8)
         frozen = np.flatnonzero(h[1:] == 0.0) + 1
         np.testing.assert_allclose(ours.params_smoothed[frozen], ours.params_smoothed[frozen - 1],
                                    atol=1e-10)
-        assert loglik(y, X, nvr, tvp=tvp, spacing=h) == pytest.approx(dlr(y, X, nvr, tvp=tvp,
-                                                                          spacing=h).loglik, abs=1e-9)
+        assert loglik(X, y, nvr, tvp=tvp, spacing=h) == pytest.approx(dlr(X, y, nvr, tvp=tvp,
+                                                                          spacing=h).llf, abs=1e-9)

@@ -227,3 +227,26 @@ def test_bad_data():
         sdp(u, y, (0, 1, 1))
     with pytest.raises(TypeError):
         sdp(u, y, 3)
+
+
+def test_result_convention_llf_aic_bic_to_dict():
+    """Issue 7 item 4: llf/aic/bic, summary() text, plot() Figure, to_dict() JSON-ready."""
+    import json
+
+    from matplotlib.figure import Figure
+
+    from pidplus.ident import sriv
+
+    rng = np.random.default_rng(0)
+    u = random_levels(800, 0.0, 1.0, (5, 20), rng)
+    y = np.convolve(u, [0.0, 0.5, 0.2])[:800] + 0.01 * rng.standard_normal(800)
+    r = sdp(u, y, (1, 2, 1), states={"a1": "u[k-1]"})
+    d = json.loads(json.dumps(r.to_dict()))
+    assert d["structure"] == [1, 2, 1] and set(d["params"]) == set(r.params)
+    n_obs = int(np.sum(np.isfinite(r.fitted)))
+    # llf is the Gaussian likelihood of the one-step residuals: an identity
+    assert r.llf == pytest.approx(-0.5 * n_obs * (np.log(2 * np.pi * r.sigma2) + 1.0))
+    assert r.bic - r.aic == pytest.approx(sum(p.edf for p in r.params.values()) * (np.log(n_obs) - 2.0))
+    assert isinstance(r.summary(), str) and isinstance(r.plot(), Figure)
+    s = sriv(u, y, 1, 2, 1, warn=False).to_dict()
+    assert json.loads(json.dumps(s))["llf"] == pytest.approx(sriv(u, y, 1, 2, 1, warn=False).llf)

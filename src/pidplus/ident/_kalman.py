@@ -604,8 +604,9 @@ class KFResult:
         Their variances sigma^2 f_t.
     sigma2 : float
         The noise variance used (concentrated ML estimate L1 unless given).
-    loglik : float
-        Log-likelihood (L2) at ``sigma2`` (equal to the concentrated L3 when sigma2 is estimated).
+    llf : float
+        Log-likelihood (L2) at ``sigma2`` (equal to the concentrated L3 when sigma2 is estimated);
+        ``loglik`` is a deprecated alias (the project's result convention is ``llf``, as statsmodels).
     nobs : int
         Observed samples that enter the likelihood (after the burn-in).
     burn : int
@@ -626,7 +627,7 @@ class KFResult:
     states_smoothed: NDArray[np.float64] | None
     innovations: NDArray[np.float64]
     sigma2: float
-    loglik: float
+    llf: float
     nobs: int
     burn: int
     nvr: NDArray[np.float64]
@@ -637,6 +638,11 @@ class KFResult:
     Pn_filtered: NDArray[np.float64]
     Pn_smoothed: NDArray[np.float64] | None
     fn: NDArray[np.float64]
+
+    @property
+    def loglik(self) -> float:
+        """Deprecated alias of :attr:`llf`."""
+        return self.llf
 
     @property
     def _s2(self) -> float:
@@ -707,8 +713,8 @@ def _likelihood(v: NDArray, f: NDArray, burn: int, sigma2: float | None) -> tupl
 
 
 def dlr(
-    y: ArrayLike,
     X: ArrayLike,
+    y: ArrayLike,
     nvr: float | ArrayLike,
     tvp: str | Sequence[str] = "RW",
     *,
@@ -762,7 +768,7 @@ def dlr(
     >>> import numpy as np
     >>> rng = np.random.default_rng(0)
     >>> x = rng.normal(size=500); theta = np.cumsum(rng.normal(scale=0.05, size=500))
-    >>> res = dlr(theta * x + rng.normal(scale=0.1, size=500), x, nvr=0.25)
+    >>> res = dlr(x, theta * x + rng.normal(scale=0.1, size=500), nvr=0.25)
     >>> res.params_smoothed.shape
     (500, 1)
     """
@@ -794,7 +800,7 @@ def dlr(
         states_smoothed=a_sm if smooth else None,
         innovations=v,
         sigma2=float(s2),
-        loglik=ll,
+        llf=ll,
         nobs=n,
         burn=int(burn),
         nvr=nvr_,
@@ -809,8 +815,8 @@ def dlr(
 
 
 def loglik(
-    y: ArrayLike,
     X: ArrayLike,
+    y: ArrayLike,
     nvr: float | ArrayLike,
     tvp: str | Sequence[str] = "RW",
     *,
@@ -844,8 +850,8 @@ def _loglik_prepared(y_: NDArray, X_: NDArray, nvr_: NDArray, tvps: list[str], a
 
 
 def dlropt(
-    y: ArrayLike,
     X: ArrayLike,
+    y: ArrayLike,
     tvp: str | Sequence[str] = "RW",
     *,
     bounds: tuple[float, float] = NVR_BOUNDS,

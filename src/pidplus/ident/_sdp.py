@@ -679,6 +679,45 @@ class SDPResult:
         return self.params[name]
 
     @property
+    def llf(self) -> float:
+        """Gaussian log-likelihood of the one-step residuals (variance ``sigma2``)."""
+        n_obs = int(np.sum(np.isfinite(self.fitted)))
+        return -0.5 * n_obs * (math.log(2.0 * math.pi * max(self.sigma2, np.finfo(float).tiny)) + 1.0)
+
+    @property
+    def aic(self) -> float:
+        """AIC with the smoother's equivalent degrees of freedom as the parameter count."""
+        return -2.0 * self.llf + 2.0 * self._edf_total
+
+    @property
+    def bic(self) -> float:
+        """BIC with the smoother's equivalent degrees of freedom as the parameter count."""
+        n_obs = int(np.sum(np.isfinite(self.fitted)))
+        return -2.0 * self.llf + self._edf_total * math.log(max(n_obs, 1))
+
+    @property
+    def _edf_total(self) -> float:
+        return float(sum(p.edf for p in self.params.values()))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Structure, fit statistics, NVRs and per-parameter summaries as JSON-ready values."""
+        def num(v: float) -> float | None:
+            return float(v) if math.isfinite(float(v)) else None
+
+        params = {}
+        for nm, p in self.params.items():
+            est = p.estimate if p.estimate.size else p.series[np.isfinite(p.series)][:1]
+            params[nm] = {"state": p.state, "tvp": p.tvp, "nvr": num(p.nvr), "edf": num(p.edf),
+                          "min": num(np.min(est)) if est.size else None,
+                          "max": num(np.max(est)) if est.size else None}
+        n, m, d, off = self.structure
+        return {"structure": [n, m, d], "offset": bool(off), "rt2": num(self.rt2),
+                "rt2_sim": num(self.rt2_sim),
+                "llf": num(self.llf), "aic": num(self.aic), "bic": num(self.bic), "sigma2": num(self.sigma2),
+                "passes": int(self.passes), "converged": bool(self.converged),
+                "nvr_at_bound": list(self.nvr_at_bound), "params": params}
+
+    @property
     def names(self) -> list[str]:
         return list(self.params)
 
@@ -1049,13 +1088,13 @@ def sdp(
                     fin = xs[np.isfinite(xs)]
                     sx = float(np.sqrt(np.mean(fin**2))) if fin.size else 1.0
                     sx = sx if sx > 0 and math.isfinite(sx) else 1.0
-                    nv = float(dlropt(rs, xs / sx, tvps[nm], bounds=nvr_bounds, spacing=h)[0])
+                    nv = float(dlropt(xs / sx, rs, tvps[nm], bounds=nvr_bounds, spacing=h)[0])
                     lg = math.log10(nv) if nv > 0 else -math.inf
                     bound_hit[nm] = lg <= nvr_bounds[0] + 1e-6 or lg >= nvr_bounds[1] - 1e-6
                     cur_nvr[nm] = nv / sx**2
                 else:
                     cur_nvr[nm] = float(nvr_fixed[nm])
-            res = dlr(rs, xs, cur_nvr[nm], tvps[nm], spacing=h)
+            res = dlr(xs, rs, cur_nvr[nm], tvps[nm], spacing=h)
             est = res.params_smoothed[:, 0]
             Th[order, i] = est  # unsort
             results[nm] = (S[order, i], est, res.se_smoothed[:, 0], res.edf)

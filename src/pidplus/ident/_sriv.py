@@ -258,6 +258,23 @@ class SRIVResult:
 
     # -- derived quantities -------------------------------------------------------------------
 
+    def to_dict(self) -> dict[str, Any]:
+        """The estimate, its statistics and flags as plain JSON-ready Python values."""
+        def num(v: float) -> float | None:
+            return float(v) if math.isfinite(float(v)) else None
+
+        return {
+            "triad": [int(self.n), int(self.m), int(self.delay)],
+            "method": self.method,
+            "params": {k: num(v) for k, v in zip(self.param_names, self.params, strict=True)},
+            "bse": {k: num(v) for k, v in zip(self.param_names, self.bse, strict=True)},
+            "rt2": num(self.rt2), "yic": num(self.yic), "llf": num(self.llf), "aic": num(self.aic),
+            "bic": num(self.bic), "sigma2": num(self.sigma2), "nobs": int(self.nobs),
+            "n_iter": int(self.n_iter), "converged": bool(self.converged),
+            "stabilized": bool(self.stabilized), "cancellation": bool(self.cancellation),
+            "warnings": list(self.warnings), "dt": float(self.dt),
+        }
+
     @property
     def bse(self) -> FloatArray:
         """Standard errors of ``params``."""
