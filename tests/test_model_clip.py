@@ -1,0 +1,72 @@
+"""SDPModel bounds/clip: the scheduling signals of the SDPs are clipped to the estimation range.
+
+Applied inside each Param's expression (the tree gets ``clip(leaf, lo, hi)``), so the scalar and
+array evaluators, ``frozen()``, ``simulate()`` and whatever reads ``param.expr`` (the controller)
+all inherit it; saved in the model file; ``clip=False`` extrapolates on purpose.
+"""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from pidplus import SDPModel
+from pidplus.model.expr import parse
+
+A = "-0.5 + 0.1*y[k-1]"
+B = "1 + u[k-1]**2"
+BOUNDS = {"y": (0.0, 2.0), "u": (0.0, 1.0)}
+
+
+def _unclipped_at(y: float, u: float) -> tuple[float, float]:
+    """The independent route: the plain expressions evaluated at the clipped point."""
+    yc, uc = min(max(y, 0.0), 2.0), min(max(u, 0.0), 1.0)
+    return parse(A)([0.0, yc], [0.0, uc]), parse(B)([0.0, yc], [0.0, uc])
+
+
+@pytest.mark.parametrize("y,u", [(5.0, 3.0), (-1.0, -2.0), (1.0, 0.5)])
+def test_frozen_scalar_and_array_evaluation_are_clipped(y, u):
+    m = SDPModel(a=[A], b=[B], bounds=BOUNDS)
+    a_ref, b_ref = _unclipped_at(y, u)
+    a, b = m.frozen(y=y, u=u)
+    assert a[0] == pytest.approx(a_ref) and b[0] == pytest.approx(b_ref)
+    pa = m.params["a1"]
+    assert pa.expr.scalar([0.0, y], [0.0, u]) == pytest.approx(a_ref)  # the controller's fast path
+    Y = np.full((2, 4), y)
+    U = np.full((2, 4), u)
+    np.testing.assert_allclose(m.params["b1"].expr.array(Y, U), b_ref)
+
+
+def test_simulation_clips_and_clip_false_extrapolates(tmp_path):
+    u = np.full(30, 3.0)
+    clipped = SDPModel(a=[A], b=[B], bounds=BOUNDS)
+    free = SDPModel(a=[A], b=[B], bounds=BOUNDS, clip=False)
+    plain = SDPModel(a=[A], b=[B])
+    assert free.frozen(y=5.0, u=3.0)[1][0] == pytest.approx(10.0)  # 1 + 3^2: extrapolated
+    np.testing.assert_allclose(free.simulate(u), plain.simulate(u))
+    ys = clipped.simulate(u)
+    # by hand: y_k = -a1(clip y_{k-1}) y_{k-1} + b1(clip u) u
+    ref = [0.0]
+    for _ in range(29):
+        yc = min(max(ref[-1], 0.0), 2.0)
+        ref.append((0.5 - 0.1 * yc) * ref[-1] + 2.0 * 3.0)
+    np.testing.assert_allclose(ys, ref, rtol=1e-12)
+    # the model file keeps bounds and clip; reloading gives the same simulation
+    for mdl in (clipped, free):
+        back = SDPModel.load(mdl.save(tmp_path / f"m{mdl.clip}.toml"))
+        assert back.bounds == BOUNDS and back.clip == mdl.clip
+        np.testing.assert_allclose(back.simulate(u), mdl.simulate(u))
+        assert back.params["a1"].source == A  # the file holds the unclipped text
+        np.testing.assert_allclose(pickle.loads(pickle.dumps(mdl)).simulate(u), mdl.simulate(u))
+
+
+def test_bad_bounds_are_rejected():
+    with pytest.raises(ValueError, match="not a signal"):
+        SDPModel(a=[A], b=[B], bounds={"z": (0, 1)})
+    with pytest.raises(ValueError, match="lo <= hi"):
+        SDPModel(a=[A], b=[B], bounds={"y": (2.0, 1.0)})
+    with pytest.raises(ValueError, match="true or false"):
+        SDPModel.from_dict({"model": {"clip": "yes", "bounds": {"y": [0.0, 1.0]}},
+                            "parameters": {"a1": A, "b1": B}})
