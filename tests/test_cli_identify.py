@@ -75,3 +75,39 @@ def test_missing_column_and_missing_mode(tmp_path):
     assert r.exit_code != 0 and "no column 'q'" in r.output
     r = CliRunner().invoke(app, ["identify", str(data), "--u", "u", "--y", "y"])
     assert r.exit_code != 0 and "--search" in r.output
+
+
+def test_offset_auto_says_what_it_chose(tmp_path):
+    """A zero-mean record: auto leaves the offset off and says why; a record with a DC level gets it."""
+    rng = np.random.default_rng(5)
+    T = 800
+    u = np.repeat(rng.choice([-1.0, 1.0], T // 10 + 1), 10)[:T]
+    y = SDPModel(a=[-0.7], b=[0.5], delay=2).simulate(u) + 0.01 * rng.standard_normal(T)
+    for shift, used, why in ((0.0, False, "no DC level"), (50.0, True, "has a DC level")):
+        path = tmp_path / f"d{shift}.csv"
+        pd.DataFrame({"u": u, "y": y + shift}).to_csv(path, index=False)
+        res = CliRunner().invoke(app, ["identify", str(path), "--u", "u", "--y", "y", "--search",
+                                       "n=1:2,m=1,delay=1:3", "--out", str(tmp_path / f"m{shift}.toml"),
+                                       "--json"])
+        assert res.exit_code == 0, res.stderr
+        summary = json.loads(res.stdout)
+        assert summary["offset"]["used"] is used and why in summary["offset"]["why"]
+        assert summary["structure"] == [1, 1, 2]
+        assert f"offset {'on' if used else 'off'}" in res.stderr
+
+
+def test_dc_level_without_offset_is_flagged_as_an_integrator():
+    """SRIV on a large DC level without the offset: the pole goes to z = 1; the search flags it with
+    the hint to use the offset (issue 8 item 6)."""
+    from pidplus.ident import search
+
+    rng = np.random.default_rng(2)
+    T = 1500
+    u = np.repeat(rng.choice([0.0, 1.0], T // 30 + 1), 30)[:T]
+    y = 1000.0 + SDPModel(a=[-0.9], b=[0.2], delay=1).simulate(u) + 0.05 * rng.standard_normal(T)
+    table = search(u, y, n=1, m=[1, 2], delay=1, n_jobs=1, offset=False)
+    flagged = table[table["message"].str.contains("pole at z = 1", regex=False)]
+    assert not flagged.empty and not flagged["ok"].any()
+    assert flagged["message"].str.contains("use the offset", regex=False).all()
+    with_offset = search(u, y, n=1, m=1, delay=1, n_jobs=1, offset=True)
+    assert bool(with_offset["ok"].iloc[0])

@@ -475,7 +475,7 @@ def identify(
 
     choice = (
         f"chose {{n, m, delay}} = {{{n}, {m}, {d}}}, offset {'on' if use_offset else 'off'} ({why}), "
-        + (f"ranked by {criterion}" if ranges is not None else "structure from --sdp")
+        + (f"ranked by {criterion}" if states is None else "structure from --sdp")
     )
     if states is not None:
         fm = model.meta["identification"].get("forms", {})
