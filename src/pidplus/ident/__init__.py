@@ -7,8 +7,12 @@
 * :func:`fit` - parameterise the SDPs and return an :class:`~pidplus.SDPModel` (Section 2.3).
 * :func:`dlr` / :func:`dlropt` - time-varying-parameter regression KF/FIS and ML NVRs.
 * input checks shared by every estimator: :mod:`pidplus.ident._validate` (``check_io``).
+* model checks before a model is written: :func:`check_model` (frozen poles, gain sign,
+  cancellation over the scheduling range), :func:`simulate_checked` (free run from an estimated
+  initial state, diverged runs reported as such), :func:`data_bounds`.
 """
 
+from pidplus.ident._checks import check_model, data_bounds, simulate_checked
 from pidplus.ident._fit import fit
 from pidplus.ident._kalman import KFResult, dlr, dlropt
 from pidplus.ident._sdp import SDPResult, sdp
@@ -17,6 +21,9 @@ from pidplus.ident._sriv import IdentificationError, IdentificationWarning, SRIV
 from pidplus.ident._validate import IdentInputError, check_io
 
 __all__ = [
+    "check_model",
+    "data_bounds",
+    "simulate_checked",
     "IdentInputError",
     "KFResult",
     "SDPResult",
