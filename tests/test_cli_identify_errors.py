@@ -227,3 +227,21 @@ def test_non_finite_cells(tmp_path, bad):
     _assert_error(
         *_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]), 1, "column 'u' line 5"
     )
+
+
+def test_no_acceptable_candidate_exits_1_with_what_to_try(tmp_path):
+    """A large DC level and --offset off: every candidate is an integrator; exit 1, the reasons
+    counted, the hint to use the offset, nothing written (the README case of issue 8)."""
+    rng = np.random.default_rng(2)
+    T = 1500
+    u = np.repeat(rng.choice([0.0, 1.0], T // 30 + 1), 30)[:T]
+    y = np.zeros(T)
+    for k in range(1, T):
+        y[k] = 0.9 * y[k - 1] + 0.2 * u[k - 1]
+    y += 1000.0 + 0.05 * rng.standard_normal(T)
+    p = tmp_path / "dc.csv"
+    pd.DataFrame({"u": u, "y": y}).to_csv(p, index=False)
+    res, written = _run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1:2,m=1:2,delay=1:2",
+                                   "--offset", "off"])
+    _assert_error(res, written, 1, "no acceptable structure among 8 candidates", "pole at z = 1 (integrator) in",
+                  "try --offset on")

@@ -391,7 +391,7 @@ def identify(
         if not as_json:
             _print_table(table, criterion)
         if ok.empty:
-            reasons = "; ".join(sorted({str(r) for r in table["message"] if r}))[:300]
+            reasons = _reason_counts(table)
             raise DataError(
                 f"no acceptable structure among {len(table)} candidates ({reasons}); try "
                 + ("--offset on, " if not use_offset else "")
@@ -508,6 +508,31 @@ def identify(
         console.print(
             f"model: {path}\nfigures: {', '.join(figs)}", markup=False, highlight=False, soft_wrap=True
         )
+
+
+_REASONS = (
+    ("pole at z = 1", "pole at z = 1 (integrator)"),
+    ("zero at z = 1", "zero at z = 1"),
+    ("cancellation", "near pole-zero cancellation"),
+    ("converge", "not converged"),
+    ("unstable", "unstable denominator"),
+    ("failed", "fit failed"),
+    ("non-finite", "non-finite criteria"),
+)
+
+
+def _reason_counts(table: Any) -> str:
+    """Why the candidates failed, as 'reason in k of N' (one line)."""
+    counts: dict[str, int] = {}
+    for msg, ok in zip(table["message"], table["ok"], strict=True):
+        if ok:
+            continue
+        text = str(msg).lower()
+        hit = [label for key, label in _REASONS if key in text] or ["flagged"]
+        for label in dict.fromkeys(hit):
+            counts[label] = counts.get(label, 0) + 1
+    n = len(table)
+    return ", ".join(f"{label} in {k} of {n}" for label, k in sorted(counts.items(), key=lambda kv: -kv[1]))
 
 
 def _better(a: Any, b: Any, criterion: str) -> bool:
