@@ -243,5 +243,5 @@ def test_no_acceptable_candidate_exits_1_with_what_to_try(tmp_path):
     pd.DataFrame({"u": u, "y": y}).to_csv(p, index=False)
     res, written = _run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1:2,m=1:2,delay=1:2",
                                    "--offset", "off"])
-    _assert_error(res, written, 1, "no acceptable structure among 8 candidates", "pole at z = 1 (integrator) in",
-                  "try --offset on")
+    _assert_error(res, written, 1, "no acceptable structure among 8 candidates",
+                  "pole at z = 1 (integrator) in", "try --offset on")
