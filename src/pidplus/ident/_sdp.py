@@ -361,11 +361,14 @@ def simulate_kernel(
     ntab: NDArray,
     lo: float,
     hi: float,
+    slo: NDArray,
+    shi: NDArray,
 ) -> NDArray:  # pragma: no cover - compiled
     """Free-run simulation of Eq. (3) with parameterised SDPs, y_k for k >= k0 from y_init[:k0].
 
     The states that depend on y are recomputed from the *simulated* output.  The output is held in
-    [lo, hi] so that an unstable candidate model still gives finite residuals.
+    [lo, hi] so that an unstable candidate model still gives finite residuals; each state is
+    clipped to [slo_p, shi_p] (the scheduling range, as ``SDPModel(bounds=)`` does).
     """
     N = u.shape[0]
     P = reg_kind.shape[0]
@@ -388,6 +391,10 @@ def simulate_kernel(
                 s = st_pre[p, k]
             else:
                 s = 0.0
+            if s < slo[p]:
+                s = slo[p]
+            elif s > shi[p]:
+                s = shi[p]
             th = eval_form(
                 form[p],
                 coef[p],
@@ -426,6 +433,8 @@ class SimForms:
     tab_x: NDArray[np.float64]
     tab_f: NDArray[np.float64]
     ntab: NDArray[np.int64]
+    slo: NDArray[np.float64] | None = None
+    shi: NDArray[np.float64] | None = None
 
     @classmethod
     def empty(cls, P: int, nc: int = 1, nk: int = 1, nt: int = 1) -> SimForms:
@@ -441,6 +450,8 @@ class SimForms:
             tab_x=np.zeros((P, max(nt, 1))),
             tab_f=np.zeros((P, max(nt, 1))),
             ntab=np.ones(P, np.int64),
+            slo=np.full(P, -np.inf),
+            shi=np.full(P, np.inf),
         )
 
 
@@ -496,6 +507,8 @@ def simulate_specs(
             f.ntab,
             lo,
             hi,
+            f.slo if f.slo is not None else np.full(P, -np.inf),
+            f.shi if f.shi is not None else np.full(P, np.inf),
         )
     # general y-dependent state expressions: evaluate them step by step from the simulated output
     ys = y0
@@ -519,6 +532,8 @@ def simulate_specs(
                 sv = float(s.expr(Y, U))  # type: ignore[misc]
             else:
                 sv = 0.0
+            if f.slo is not None and f.shi is not None:
+                sv = min(max(sv, float(f.slo[p])), float(f.shi[p]))
             th = eval_form(
                 int(f.form[p]),
                 f.coef[p],
@@ -657,9 +672,50 @@ class SDPResult:
     k0: int
     fitted: NDArray[np.float64]
     specs: list[_Spec] = field(repr=False, default_factory=list)
+    #: parameters whose ML NVR (in normalised units) ended at a bound of ``nvr_bounds``
+    nvr_at_bound: list[str] = field(default_factory=list)
 
     def __getitem__(self, name: str) -> SDPParam:
         return self.params[name]
+
+    @property
+    def llf(self) -> float:
+        """Gaussian log-likelihood of the one-step residuals (variance ``sigma2``)."""
+        n_obs = int(np.sum(np.isfinite(self.fitted)))
+        return -0.5 * n_obs * (math.log(2.0 * math.pi * max(self.sigma2, np.finfo(float).tiny)) + 1.0)
+
+    @property
+    def aic(self) -> float:
+        """AIC with the smoother's equivalent degrees of freedom as the parameter count."""
+        return -2.0 * self.llf + 2.0 * self._edf_total
+
+    @property
+    def bic(self) -> float:
+        """BIC with the smoother's equivalent degrees of freedom as the parameter count."""
+        n_obs = int(np.sum(np.isfinite(self.fitted)))
+        return -2.0 * self.llf + self._edf_total * math.log(max(n_obs, 1))
+
+    @property
+    def _edf_total(self) -> float:
+        return float(sum(p.edf for p in self.params.values()))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Structure, fit statistics, NVRs and per-parameter summaries as JSON-ready values."""
+        def num(v: float) -> float | None:
+            return float(v) if math.isfinite(float(v)) else None
+
+        params = {}
+        for nm, p in self.params.items():
+            est = p.estimate if p.estimate.size else p.series[np.isfinite(p.series)][:1]
+            params[nm] = {"state": p.state, "tvp": p.tvp, "nvr": num(p.nvr), "edf": num(p.edf),
+                          "min": num(np.min(est)) if est.size else None,
+                          "max": num(np.max(est)) if est.size else None}
+        n, m, d, off = self.structure
+        return {"structure": [n, m, d], "offset": bool(off), "rt2": num(self.rt2),
+                "rt2_sim": num(self.rt2_sim),
+                "llf": num(self.llf), "aic": num(self.aic), "bic": num(self.bic), "sigma2": num(self.sigma2),
+                "passes": int(self.passes), "converged": bool(self.converged),
+                "nvr_at_bound": list(self.nvr_at_bound), "params": params}
 
     @property
     def names(self) -> list[str]:
@@ -1006,6 +1062,7 @@ def sdp(
             mean = float(np.mean(ds[1:])) if ds.size > 1 else 0.0
             steps[i] = ds / mean if mean > 0 else None
     cur_nvr = {nm: 0.0 for nm in names}
+    bound_hit: dict[str, bool] = {}
     results: dict[str, tuple[NDArray, NDArray, NDArray, float]] = {}
 
     def sweep(Th: NDArray, optimise: bool) -> NDArray:
@@ -1024,10 +1081,20 @@ def sdp(
             h = steps[i]
             if optimise:
                 if nvr_fixed[nm] is None:
-                    cur_nvr[nm] = float(dlropt(rs, xs, tvps[nm], bounds=nvr_bounds, spacing=h)[0])
+                    # the NVR is optimised for the regressor in normalised units (RMS 1): a change
+                    # of units of u or y then leaves the ML estimate, and whether it sits at a bound,
+                    # unchanged (NVR = var(param noise) / var(obs noise) scales with 1/scale^2 of
+                    # the regressor; the residual's scale cancels)
+                    fin = xs[np.isfinite(xs)]
+                    sx = float(np.sqrt(np.mean(fin**2))) if fin.size else 1.0
+                    sx = sx if sx > 0 and math.isfinite(sx) else 1.0
+                    nv = float(dlropt(xs / sx, rs, tvps[nm], bounds=nvr_bounds, spacing=h)[0])
+                    lg = math.log10(nv) if nv > 0 else -math.inf
+                    bound_hit[nm] = lg <= nvr_bounds[0] + 1e-6 or lg >= nvr_bounds[1] - 1e-6
+                    cur_nvr[nm] = nv / sx**2
                 else:
                     cur_nvr[nm] = float(nvr_fixed[nm])
-            res = dlr(rs, xs, cur_nvr[nm], tvps[nm], spacing=h)
+            res = dlr(xs, rs, cur_nvr[nm], tvps[nm], spacing=h)
             est = res.params_smoothed[:, 0]
             Th[order, i] = est  # unsort
             results[nm] = (S[order, i], est, res.se_smoothed[:, 0], res.edf)
@@ -1120,6 +1187,7 @@ def sdp(
         k0=k0,
         fitted=fitted_full,
         specs=list(specs),
+        nvr_at_bound=[nm for nm, hit in bound_hit.items() if hit],
     )
     if simulate:
         result.rt2_sim = _rt2_sim_nonparametric(result)

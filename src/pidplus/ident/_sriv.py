@@ -49,6 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.signal import lfilter, lfiltic
 
+from pidplus.errors import DataError
 from pidplus.ident._validate import IdentInputError, check_io, check_orders, min_samples_for
 
 __all__ = ["IdentificationError", "IdentificationWarning", "SRIVResult", "sriv"]
@@ -60,8 +61,9 @@ class IdentificationWarning(UserWarning):
     """A fit finished but needs attention (stabilised denominator, no convergence, ...)."""
 
 
-class IdentificationError(RuntimeError):
-    """The estimation broke down numerically (non-finite estimates)."""
+class IdentificationError(DataError, RuntimeError):
+    """The estimation broke down numerically (non-finite estimates): data that cannot be identified
+    (a :class:`pidplus.errors.DataError`, still a ``RuntimeError`` as before)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -255,6 +257,23 @@ class SRIVResult:
     history: FloatArray | None = None
 
     # -- derived quantities -------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        """The estimate, its statistics and flags as plain JSON-ready Python values."""
+        def num(v: float) -> float | None:
+            return float(v) if math.isfinite(float(v)) else None
+
+        return {
+            "triad": [int(self.n), int(self.m), int(self.delay)],
+            "method": self.method,
+            "params": {k: num(v) for k, v in zip(self.param_names, self.params, strict=True)},
+            "bse": {k: num(v) for k, v in zip(self.param_names, self.bse, strict=True)},
+            "rt2": num(self.rt2), "yic": num(self.yic), "llf": num(self.llf), "aic": num(self.aic),
+            "bic": num(self.bic), "sigma2": num(self.sigma2), "nobs": int(self.nobs),
+            "n_iter": int(self.n_iter), "converged": bool(self.converged),
+            "stabilized": bool(self.stabilized), "cancellation": bool(self.cancellation),
+            "warnings": list(self.warnings), "dt": float(self.dt),
+        }
 
     @property
     def bse(self) -> FloatArray:
@@ -837,6 +856,18 @@ def sriv(
         init_state = np.linalg.lstsq(basis, r0, rcond=None)[0]
         fitted[: basis.shape[0]] += basis @ init_state
     resid = y_arr - fitted
+
+    if not converged or stabilized:
+        # statistics from the final estimates (issue 8 item 5): the last iteration's Gram matrix was
+        # built with the prefilter and auxiliary model of the previous estimate, which for a
+        # non-converged (or stabilised) fit can be far from the one returned
+        f_den = np.convolve(den, d_poly)
+        xf = lfilter(c_poly, f_den, x)
+        yf = lfilter(c_poly, f_den, yt)
+        uf = lfilter(c_poly, f_den, ut)
+        wf = lfilter(c_poly, f_den, ones) if offset else None
+        hf, h_len = _transient(c_poly, f_den, n_obs) if n_init else (None, None)
+        g_last = des.gram({"y": yf, "u": uf, "w": wf, "h": hf, "x": xf}, all_cols, h_len)
 
     # --- statistics ----------------------------------------------------------------------------
     n_par = n_theta
