@@ -70,3 +70,20 @@ def test_bad_bounds_are_rejected():
     with pytest.raises(ValueError, match="true or false"):
         SDPModel.from_dict({"model": {"clip": "yes", "bounds": {"y": [0.0, 1.0]}},
                             "parameters": {"a1": A, "b1": B}})
+
+
+def test_clipping_a_long_sum_does_not_recurse_and_survives_pickle():
+    """A 2 000-term sum is a left-deep tree 2 000 levels deep: clipping it is iterative, and a
+    pickled model rebuilds the clipping from the user's text and the bounds (not twice)."""
+    import pickle
+
+    from pidplus.model import SDPModel
+
+    big = " + ".join(f"{i}e-6*y[k-1]" for i in range(2000))
+    m = SDPModel(a=[big], b=[1.0], delay=1, bounds={"y": (0.0, 10.0)})
+    want = sum(i * 1e-6 * 10.0 for i in range(2000))  # y clipped to 10
+    assert abs(m.params["a1"]([100.0, 100.0], [0.0, 0.0]) - want) < 1e-9
+    m2 = pickle.loads(pickle.dumps(m))
+    assert m2.params["a1"].source == big
+    assert m2.params["a1"].expr == m.params["a1"].expr  # clipped once, like the original
+    assert m2.params["a1"]([100.0, 100.0], [0.0, 0.0]) == m.params["a1"]([100.0, 100.0], [0.0, 0.0])

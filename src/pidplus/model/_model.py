@@ -56,7 +56,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pidplus.errors import ModelError
-from pidplus.model.expr import MAX_LAG, Expr, ExprError, parse
+from pidplus.model.expr import MAX_LAG, Expr, ExprError, parse, to_text, walk
 
 __all__ = ["MAX_FILE_BYTES", "MAX_ORDER", "MAX_TOML_DEPTH", "Param", "ParamSpec", "SDPModel"]
 
@@ -90,21 +90,34 @@ def _clip_tree(node: tuple, bounds: Bounds) -> tuple:
     Written here rather than in the expression module because it is a model-level policy (the
     SDPs are only trusted over the scheduling range of the estimation data, Section 2.3); it uses
     the expression language's own ``clip`` so every evaluator (scalar, array, code generators
-    walking the tree) inherits it.
+    walking the tree) inherits it.  Rebuilt bottom-up over :func:`pidplus.model.expr.walk`
+    (iterative: a 5 000-term sum is a left-deep tree thousands of levels deep).
     """
-    tag = node[0]
-    if tag in ("y", "u"):
-        b = bounds.get(tag)
-        if b is None:
-            return node
-        return ("call", "clip", (node, ("num", float(b[0])), ("num", float(b[1]))))
-    if tag == "neg":
-        return ("neg", _clip_tree(node[1], bounds))
-    if tag == "bin":
-        return ("bin", node[1], _clip_tree(node[2], bounds), _clip_tree(node[3], bounds))
-    if tag == "call":
-        return ("call", node[1], tuple(_clip_tree(a, bounds) for a in node[2]))
-    return node
+    built: list[tuple] = []
+    for n in walk(node):
+        tag = n[0]
+        if tag in ("y", "u"):
+            b = bounds.get(tag)
+            if b is None:
+                built.append(n)
+            else:
+                built.append(("call", "clip", (n, ("num", float(b[0])), ("num", float(b[1])))))
+        elif tag == "num":
+            built.append(n)
+        elif tag == "neg":
+            built.append(("neg", built.pop()))
+        elif tag == "bin":
+            right = built.pop()
+            left = built.pop()
+            built.append(("bin", n[1], left, right))
+        elif tag == "call":
+            k = len(n[2])
+            args = tuple(built[len(built) - k:])
+            del built[len(built) - k:]
+            built.append(("call", n[1], args))
+        else:  # pragma: no cover - the tree format is closed
+            raise ModelError(f"unknown expression node {tag!r}")
+    return built[0]
 
 
 def _check_bounds(bounds: Any) -> dict[str, tuple[float, float]]:
@@ -205,7 +218,10 @@ class Param:
             else:
                 if bounds:
                     self.bounds = _check_bounds(bounds)
-                    self.expr = expr = Expr(expr.text, _clip_tree(expr._tree, self.bounds))
+                    clipped = _clip_tree(expr.tree, self.bounds)
+                    # the text of the clipped tree, so that an Expr rebuilt from its text (pickle,
+                    # copies) keeps the clipping; ``source`` keeps the user's unclipped text
+                    self.expr = expr = Expr(to_text(clipped), clipped)
                 self.fn = expr
         elif callable(spec):
             self.kind = "callable"
@@ -1047,7 +1063,7 @@ class SDPModel:
 
     def __reduce__(self) -> tuple:
         def spec(p: Param) -> Any:
-            return p.expr if p.kind == "expression" else p.source
+            return p.source  # the user's unclipped text: the bounds are applied again on rebuild
 
         return (
             _rebuild,
