@@ -269,7 +269,7 @@ def identify(
     y: Annotated[str, typer.Option("--y", help="output column")],
     out: Annotated[Path, typer.Option("--out", "-o", help="model file to write (TOML)")] = Path("model.toml"),
     search_spec: Annotated[str | None, typer.Option("--search", help="e.g. n=1:3,m=1:3,delay=1:6")] = None,
-    sdp_spec: Annotated[str | None, typer.Option("--sdp", help='e.g. "a1=y\\[k-3],b3=const"')] = None,
+    sdp_spec: Annotated[str | None, typer.Option("--sdp", help='e.g. "a1=y[k-3],b3=const"')] = None,
     form_spec: Annotated[str | None, typer.Option("--form", help="e.g. a1=poly2,b3=linear")] = None,
     criterion: Annotated[
         str, typer.Option(help="ranking criterion: yic, rt2, aic, bic or sim (free-run RMS on --validate)")

@@ -207,7 +207,7 @@ class ModbusBackend(Backend):
 
     def __init__(self, cfg: Any) -> None:
         self.cfg = cfg
-        self.client = None
+        self.client: Any = None
         self.tags = tuple(t for t in READ_TAGS if getattr(cfg.tags, t) is not None)
         self._groups: dict[str, tuple[int, int, list[tuple[str, Any]]]] = {}
         for name in self.tags:
@@ -356,7 +356,7 @@ class OpcuaBackend(Backend):
         self.cfg = cfg
         self.tags = tuple(t for t in READ_TAGS if getattr(cfg.tags, t) is not None)
         self._thread: _AsyncThread | None = None
-        self.client = None
+        self.client: Any = None
         self._read_nodes: list[Any] = []
         self._write: dict[str, Any] = {}
         self._variant: dict[str, Any] = {}
@@ -384,7 +384,7 @@ class OpcuaBackend(Backend):
             )
         if cfg.user is not None:
             client.set_user(cfg.user.name)
-            client.set_password(self._password)
+            client.set_password(self._password or "")
         await client.connect()
         self.client = client
         try:
@@ -431,7 +431,7 @@ class OpcuaBackend(Backend):
             raise RuntimeIOError(f"opcua: cannot connect to {self.cfg.url}: {_opcua_reason(exc)}") from None
 
     def read(self) -> dict[str, Any]:
-        if self.client is None:
+        if self.client is None or self._thread is None:
             raise RuntimeIOError("opcua: not connected")
         try:
             values = self._thread.run(self.client.read_values(self._read_nodes), self.cfg.timeout)
@@ -459,6 +459,8 @@ class OpcuaBackend(Backend):
                 value = int(value) % 32768
             nodes.append(self._write[name])
             vals.append(ua.DataValue(ua.Variant(value, vt)))
+        if self.client is None or self._thread is None:
+            raise RuntimeIOError("opcua: not connected")
         try:
             self._thread.run(self.client.write_values(nodes, vals), self.cfg.timeout)
         except Exception as exc:

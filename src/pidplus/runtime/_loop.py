@@ -55,7 +55,7 @@ def _controller(cfg: RunConfig, resolve: Resolver | None) -> Any:
                 f"controller.builtin = {cfg.controller.builtin!r} needs the built-in plants; "
                 "run it through `pidplus run` or pass resolve="
             )
-        ctrl = resolve(cfg.controller.builtin).controller()
+        ctrl = resolve(str(cfg.controller.builtin)).controller()
     dt_model = float(ctrl.dt)
     if abs(dt_model - cfg.loop.dt) > 1e-9 * max(1.0, dt_model):
         raise ConfigError(
@@ -92,6 +92,7 @@ def make_backend(cfg: RunConfig, ctrl: Any, resolve: Resolver | None = None) -> 
     if io.scenario and scen is None:
         raise ConfigError("io.scenario = true needs a built-in plant (io.plant = 'reeling' or 'bitumen')")
     if io.scenario:
+        assert scen is not None  # checked just above
         return SimBackend(
             plant,
             y0=y0,
@@ -305,7 +306,7 @@ def run(
                     tick += 1
                     continue
                 y = float(vals["y"])
-                r = float(vals["setpoint"]) if "setpoint" in vals else float(cfg.loop.setpoint)
+                r = float(vals["setpoint"]) if "setpoint" in vals else float(cfg.loop.setpoint or 0.0)
                 auto = bool(vals.get("auto", True))
                 if auto_prev is not None and auto and not auto_prev and op_manual_latched:
                     op_manual_latched = False

@@ -204,7 +204,9 @@ class _OpcuaIO:
                 await store.load()
                 opts = Opt.TRUSTED_VALIDATION | Opt.PEER_CLIENT
                 server.set_certificate_validator(CertificateValidator(opts, trust_store=store))
-        tokens = [ua.UserNameIdentityToken] if self.users is not None else [ua.AnonymousIdentityToken]
+        tokens: list[type] = (
+            [ua.UserNameIdentityToken] if self.users is not None else [ua.AnonymousIdentityToken]
+        )
         server.set_identity_tokens(tokens)
         idx = await server.register_namespace("urn:pidplus:plant")
         plant = await server.nodes.objects.add_object(idx, "Plant")
@@ -216,7 +218,10 @@ class _OpcuaIO:
                 else (ua.VariantType.Int32 if isinstance(value, int) else ua.VariantType.Double)
             )
             var = await plant.add_variable(
-                ua.NodeId(f"Plant.{name}", idx), f"{idx}:{name}", value, varianttype=vt
+                ua.NodeId(f"Plant.{name}", idx),  # type: ignore[arg-type]  # asyncua's stubs: str/int are accepted
+                f"{idx}:{name}",
+                value,
+                varianttype=vt,
             )
             if name not in ("y", "u_applied", "k"):
                 await var.set_writable()
@@ -277,12 +282,11 @@ class _ModbusIO:
             return bool((await self.server.async_getValues(1, 1, MODBUS_COILS[name], 1))[0])
         addr, typ = MODBUS_MAP[name]
         if typ == "float32":
-            return float(
-                C.convert_from_registers(await self.server.async_getValues(1, 3, addr, 2), C.DATATYPE.FLOAT32)
-            )
-        return int(
-            C.convert_from_registers(await self.server.async_getValues(1, 3, addr, 1), C.DATATYPE.INT16)
-        )
+            regs = await self.server.async_getValues(1, 3, addr, 2)
+            v: Any = C.convert_from_registers(regs, C.DATATYPE.FLOAT32)
+            return float(v)
+        w: Any = C.convert_from_registers(await self.server.async_getValues(1, 3, addr, 1), C.DATATYPE.INT16)
+        return int(w)
 
     async def set(self, name: str, value: Any) -> None:
         from pymodbus.client import ModbusTcpClient as C
@@ -388,7 +392,8 @@ async def _serve(
             if writer is not None:
                 now = time.monotonic() - start
                 writer.writerows([[k, yt, yp, ua, now] for k, yt, yp, ua in sim.rows])
-                fh.flush()
+                if fh is not None:
+                    fh.flush()
             sim.rows.clear()
             j += 1
     finally:
