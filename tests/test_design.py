@@ -275,10 +275,6 @@ def test_rogers_unity_form_poles_and_overshoot_against_python_control():
     assert yf.max() <= 1.0 + 1e-9  # the feedback form: no overshoot
 
 
-@pytest.mark.skipif(
-    "structure" not in __import__("inspect").signature(__import__("pidplus").SDPPIDPlus).parameters,
-    reason="SDPPIDPlus(structure=...) is not in this tree yet (NAME=ctrl); the lead removes this skip",
-)
 def test_rogers_feedback_structure_matches_the_independent_loop():
     from pidplus import Poles, SDPModel, SDPPIDPlus, simulate
 

@@ -240,10 +240,6 @@ def test_root_export_is_lazy():
     assert pidplus.tune is tune
 
 
-@pytest.mark.skipif(
-    "structure" not in __import__("inspect").signature(pidplus.SDPPIDPlus).parameters,
-    reason="SDPPIDPlus(structure=...) is not in this tree yet (NAME=ctrl); the lead removes this skip",
-)
 def test_feedback_structure_population_and_tune():
     d = plants.reeling_machine()
     other = LQ(Q=np.diag([3.0, 1, 10, 1, 1]), frozen=d.design.frozen)
