@@ -235,3 +235,22 @@ def test_nonlinear_scenarios_in_compare(name):
     c = compare(name, controllers=["SDP-PID+", "PID+ (linear)", "CHR setpoint 0%"])
     assert set(c.table.index) == {"SDP-PID+", "PID+ (linear)", "CHR setpoint 0%"}
     assert resolve_target(name).name == name
+
+
+def test_cli_compare_tuned_is_the_fair_comparison():
+    """`pidplus compare --tuned`: every controller tuned to one spec by the same optimiser (issue 12
+    item 3); the reported best meets the spec with the lowest cost of those that do."""
+    from pidplus.cli import app
+
+    res = CliRunner().invoke(app, ["compare", "reeling", "--tuned", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["spec"]["max_overshoot_pct"] is not None  # the default spec is "no overshoot, in band"
+    rows = {r["controller"]: r for r in out["table"]}
+    assert {"SDP-PID+ (tuned)", "PID+ linear (tuned)"} <= set(rows) and len(rows) >= 6, set(rows)
+    meeting = {k: r["cost"] for k, r in rows.items() if r["meets_spec"]}
+    assert meeting and out["best"] == min(meeting, key=meeting.get)
+    for r in rows.values():  # a row that meets the spec respects it
+        assert not r["meets_spec"] or r["overshoot_pct"] <= out["spec"]["max_overshoot_pct"] + 1e-9
+    res = CliRunner().invoke(app, ["compare", "reeling", "--spec", "x.toml"])
+    assert res.exit_code == 2 and "--spec goes with --tuned" in res.stderr

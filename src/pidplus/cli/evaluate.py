@@ -70,10 +70,21 @@ def compare_cmd(
     experiment_noise: Annotated[bool, typer.Option(
         help="run the step/relay tuning experiments with the scenario's noise")] = False,
     reading: Annotated[Reading, typer.Option(help="bitumen: reading of Eq. (37)(ii)")] = Reading.corrected,
+    tuned: Annotated[bool, typer.Option(
+        "--tuned", help="tune SDP-PID+, the linear PID+, a PID and a PI to one spec with the same "
+                        "optimiser (default spec: no overshoot, inside the +/-5 % band after the rise) "
+                        "and score them with the rule-tuned PIDs/PIs")] = False,
+    spec_file: Annotated[Path | None, typer.Option(
+        "--spec", help="with --tuned: the spec TOML (keys of pidplus Spec, see `pidplus tune`)")] = None,
 ) -> None:
     """Compare SDP-PID+, the linear PID+ and ZN/CHR-tuned PIDs on the same scenario."""
     _check_target(target)
     _check_outputs("compare", png=png, html=html)
+    if spec_file is not None and not tuned:
+        raise UsageError("--spec goes with --tuned (the spec the optimiser tunes every controller to)")
+    if tuned:
+        _compare_tuned(target, spec_file, png=png, html=html, as_json=as_json, seed=seed, reading=reading)
+        return
     if noise is not None and not noise >= 0.0:
         raise UsageError(f"--noise {noise:g} is not a standard deviation; give a value >= 0")
     from pidplus.evaluation._comparison import METRIC_LABELS, METRICS, compare
@@ -119,6 +130,33 @@ def compare_cmd(
     for kind, path in (("figure", png), ("report", html)):
         if path is not None:
             console.print(f"{kind}: {path}")
+
+
+def _compare_tuned(target: str, spec_file: Path | None, *, png: Path | None, html: Path | None,
+                   as_json: bool, seed: int, reading: Reading) -> None:
+    """``pidplus compare --tuned``: the fair comparison of issue 12 (every controller tuned to one spec)."""
+    if html is not None:
+        raise UsageError("--html is not available with --tuned; use --png or --json")
+    from pidplus.cli.tune import _spec
+    from pidplus.evaluation._tune import Spec, compare_designs
+
+    spec = Spec.no_overshoot() if spec_file is None else _spec(spec_file, {})
+    try:
+        dc = compare_designs(target, spec, seed=seed, reading=reading.value)
+    except (ValueError, TypeError, OSError) as exc:
+        raise _data_error(target, exc) from exc
+    if png is not None:
+        fig = dc.plot()
+        png.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(png, dpi=110)
+    if as_json:
+        out = dc.to_dict()
+        out["files"] = {"png": None if png is None else str(png)}
+        typer.echo(json.dumps(jsonable(out), indent=2))
+        return
+    console.print(dc.summary(), markup=False, highlight=False, soft_wrap=True)
+    if png is not None:
+        console.print(f"figure: {png}")
 
 
 @app.command("robustness")
