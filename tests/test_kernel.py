@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pidplus import LQ, SDPModel, SDPPIDPlus, metrics, simulate_batch
-from pidplus.model.expr import parse
+from pidplus.model.expr import MAX_TERMS, literals, parse, substitute_literals
 from pidplus.sim import _kernel
 from pidplus.sim.plants import bitumen_tank, reeling_machine
 
@@ -231,7 +231,7 @@ def test_postfix_interpreter_equals_the_expression_evaluator(text):
     with np.errstate(all="ignore"):
         ref = np.broadcast_to(np.asarray(e.array(Y, U), float), (200,))
     prog = _kernel.Program()
-    _kernel.lower(e._tree, prog)
+    _kernel.lower(e.tree, prog)
     prog.end()
     code, iop, fop, K = prog.arrays(1)[:4]
     stack, out = np.empty((code.size + 2, 200)), np.empty((1, 200))
@@ -253,3 +253,213 @@ def test_block_noise_is_the_stream_of_one_draw():
                           keep=np.zeros(0, np.int64), stride=1, metrics=False, band=0.05, settle=0.02, dt=0.5,
                           u_limits=(0.0, 10.0), disturbance_start=150, mask=None, block=block)
         _close(out["ym"], full.ym)
+
+
+# ---------------------------------------------------------------------------------------------
+# the output contract on fault cases (issue 13): kernel == numpy path == SDPPIDPlus.step
+# ---------------------------------------------------------------------------------------------
+def _close_each(a, b, rel=1e-12):
+    """Sample by sample: the same non-finite pattern, finite values within rel x max(1, |b|)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+    np.testing.assert_array_equal(np.isposinf(a), np.isposinf(b))
+    np.testing.assert_array_equal(np.isneginf(a), np.isneginf(b))
+    f = np.isfinite(b)
+    assert np.all(np.abs(a[f] - b[f]) <= rel * np.maximum(1.0, np.abs(b[f])))
+
+
+def _kernel_counters(ctrl, r, Y):
+    """The kernel's controller on recorded readings: u (T, N) and the counters (N, 3)."""
+    T, N = Y.shape
+    kp, why = _kernel.plan(ctrl.model, ctrl, N)
+    assert kp is not None, why
+    out = _kernel.run(kp, np.broadcast_to(np.asarray(r, float), (T,)).copy(), 0.0, 0.0, None, None, 0.0,
+                      None, traced=True, keep=np.zeros(0, np.int64), stride=1, metrics=False, band=0.05,
+                      settle=0.02, dt=1.0, u_limits=None, disturbance_start=None, mask=None,
+                      yext=np.ascontiguousarray(Y))
+    return out["u"], out["counters"]
+
+
+def _fault_readings(rng, T, N, base):
+    """Readings around ``base`` with every fault of issue 13: +/-1e308, +/-inf, NaN, 1.7e308,
+    values just below and at SIGNAL_MAX, and spikes."""
+    Y = base + np.cumsum(rng.normal(0, 0.2, (T, N)), axis=0)
+    faults = np.array([1e308, -1e308, 1.7e308, np.inf, -np.inf, np.nan, 1e150, -1e150, 9.9e149, -9.9e149,
+                       1e9, -1e9, 1e13, 1e100])
+    hit = rng.random((T, N)) < 0.15
+    Y[hit] = rng.choice(faults, int(hit.sum()))
+    Y[20:23, 0] = [1.7e308, 1.7e308, 1.7e308]  # the repro of issue 13, item 1
+    Y[30:32, 1 % N] = [1e308, -1e308]
+    return Y
+
+
+def _contract_replay(ctrl, r, Y):
+    """Kernel, BatchSDPPIDPlus.step and SDPPIDPlus.step on the same readings: u and the counters."""
+    T, N = Y.shape
+    u_k, cnt = _kernel_counters(ctrl, r, Y)
+    batch = ctrl.batch(N)
+    u_b = np.array([batch.step(r[k], Y[k]) for k in range(T)])
+    _close_each(u_k, u_b)
+    np.testing.assert_array_equal(cnt[:, 0], batch.n_nonfinite)
+    np.testing.assert_array_equal(cnt[:, 1], batch.n_uncontrollable)
+    np.testing.assert_array_equal(cnt[:, 2], batch.n_limited)
+    for i in range(N):
+        ctrl.reset()
+        u_s = [ctrl.step(float(r[k]), float(Y[k, i])) for k in range(T)]
+        _close_each(u_k[:, i], u_s)
+        assert (ctrl.n_nonfinite, ctrl.n_uncontrollable, ctrl.n_limited) == tuple(cnt[i])
+    # the contract itself: finite, inside the limits, within the rate limit
+    assert np.isfinite(u_k).all()
+    assert np.all(u_k >= ctrl.u_min) and np.all(u_k <= ctrl.u_max)
+    if ctrl.du_max is not None:
+        du = np.abs(np.diff(np.vstack([np.full(N, ctrl.u0), u_k]), axis=0))
+        assert np.all(du <= ctrl.du_max * (1 + 1e-12))
+    return u_k, cnt
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_replay_fault_readings_follow_the_output_contract(seed):
+    model, ctrl, r, rng = _random_case(200 + seed)
+    T, N = r.size, 4
+    Y = _fault_readings(rng, T, N, 0.5 * r[:, None])
+    _, cnt = _contract_replay(ctrl, r, Y)
+    with np.errstate(invalid="ignore"):
+        unusable = ~(np.abs(Y) < 1e150)
+    assert unusable.sum() > 0.05 * T * N
+    assert np.all(cnt[:, 0] >= unusable.sum(axis=0))  # every unusable reading rejected, counted
+
+
+@pytest.mark.parametrize("which", ["reeling", "bitumen"])
+def test_replay_fault_readings_on_the_demonstrators(which):
+    d = reeling_machine() if which == "reeling" else bitumen_tank()
+    ctrl = d.controller()
+    rng = np.random.default_rng(5)
+    T, N = 120, 3
+    r = d.r[:T]
+    Y = _fault_readings(rng, T, N, np.asarray(r)[:, None])
+    _contract_replay(ctrl, r, Y)
+
+
+def test_replay_huge_parameter_values_hold_the_gain_below_k_max():
+    # a_1 follows the reading: spikes of 1e13 give gains above k_max = 1e12 -> held, counted
+    model = SDPModel(a=["-0.8 + 0.05*y[k-1]"], b=[0.5], delay=2)
+    ctrl = SDPPIDPlus(model, LQ(Q=1.0, R=1.0, frozen={"y": 0.0}), u_min=-5, u_max=5, du_max=0.5)
+    rng = np.random.default_rng(7)
+    Y = rng.normal(0, 0.5, (80, 3))
+    Y[10::9, :] = 1e13
+    Y[14, 1] = 1e149
+    _, cnt = _contract_replay(ctrl, np.ones(80), Y)
+    assert cnt[:, 1].sum() > 0
+
+
+def test_replay_varying_b_with_per_sample_controllability():
+    # m = 1, delay 2, b_2 depends on y: controllability is checked at every sample (|b| > tol b_ref)
+    model = SDPModel(a=[-0.7], b=["0.5 + 0.1*y[k-1]"], delay=2)
+    ctrl = SDPPIDPlus(model, LQ(Q=1.0, R=1.0, frozen={"y": 0.0}), u_min=-3, u_max=3)
+    assert ctrl.schedule.kind == "affine" and ctrl.schedule.check_each
+    rng = np.random.default_rng(8)
+    Y = rng.normal(0, 2.0, (80, 4))
+    Y[5::7, 0] = -5.0  # b = 0: not controllable there
+    Y[9::11, 2] = -5.0 + 1e-12
+    _, cnt = _contract_replay(ctrl, np.ones(80), Y)
+    assert cnt[:, 1].sum() > 0
+
+
+def test_simulate_batch_faults_and_a_diverging_plant_kernel_equals_numpy():
+    """Output disturbances of +/-1e308 and spikes reach the controller's reading; a plant the
+    limited controller cannot hold diverges to inf/NaN: both engines agree sample by sample."""
+    d = reeling_machine()
+    ctrl = d.controller()
+    T, N = d.r.size, 6
+    rng = np.random.default_rng(11)
+    dout = np.zeros((T, N))
+    dout[rng.random((T, N)) < 0.05] = 1e9
+    dout[50, 0], dout[51, 0], dout[52, 0] = 1e308, -1e308, 1.7e308
+    dout[80:83, 1] = 1e150
+    dout[90, 2] = -9.9e149
+    kw = dict(y0=d.y0, u0=d.u0, d_out=dout, noise_std=1.0, seed=3)
+    a = simulate_batch(d.plant, ctrl, d.r, N, engine="kernel", **kw)
+    b = simulate_batch(d.plant, ctrl, d.r, N, engine="numpy", **kw)
+    for key in ("y", "u", "ym"):
+        _close_each(getattr(a, key), getattr(b, key))
+    for key in ("n_nonfinite", "n_uncontrollable", "n_limited"):
+        np.testing.assert_array_equal(a.info[key], b.info[key], err_msg=key)
+    assert a.info["n_nonfinite"][:2].min() > 0 and a.info["n_nonfinite"][2] == 0 and np.isfinite(a.u).all()
+    # an unstable plant (pole 1.3) under a controller designed for a stable model with tight
+    # limits: the output runs away past SIGNAL_MAX to inf and NaN, the input stays at a limit
+    plant = SDPModel(a=["-1.3 + 0.001*tanh(y[k-1])"], b=[0.05], delay=1)
+    model = SDPModel(a=["-0.8 + 0.001*tanh(y[k-1])"], b=[0.5], delay=1)
+    c2 = SDPPIDPlus(model, LQ(Q=1.0, R=1.0, frozen={"y": 0.0}), u_min=-1, u_max=1, du_max=0.3)
+    r = np.r_[np.zeros(5), np.ones(3000)]
+    a = simulate_batch(plant, c2, r, 3, engine="kernel", noise_std=0.01, seed=2)
+    with np.errstate(over="ignore", invalid="ignore"):  # the numpy plant overflows (as it should)
+        b = simulate_batch(plant, c2, r, 3, engine="numpy", noise_std=0.01, seed=2)
+    assert not np.isfinite(b.y[-1]).any() and np.abs(b.y[np.isfinite(b.y)]).max() > 1e300
+    for key in ("y", "u", "ym"):
+        _close_each(getattr(a, key), getattr(b, key))
+    for key in ("n_nonfinite", "n_uncontrollable", "n_limited"):
+        np.testing.assert_array_equal(a.info[key], b.info[key], err_msg=key)
+    assert np.isfinite(a.u).all() and np.all(np.abs(a.u) <= 1.0)
+
+
+def _run_program(prog, Y, U, N):
+    code, iop, fop, K = prog.arrays(N)[:4]
+    stack, out = np.empty((code.size + 2, N)), np.empty((1, N))
+    _kernel._exec(code, iop, fop, K, 0, np.ascontiguousarray(Y), np.ascontiguousarray(U), stack, out)
+    return out[0]
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_lowering_a_3000_term_chain_is_iterative_and_exact(fused):
+    """A left-deep chain of 3 000 operands (MAX_TERMS is 5 000) lowers without recursion -- also
+    called deep inside a caller -- and evaluates like Expr; the Monte Carlo literal replacement
+    follows the order of expr.literals."""
+    import sys
+
+    assert MAX_TERMS >= 3000
+    rng = np.random.default_rng(9)
+    parts = []
+    for i in range(1500):  # 1500 coefficients x 1500 signals = 3000 operands
+        sig = f"{'yu'[i % 2]}[k-{1 + i % 3}]"
+        c = f"{rng.uniform(0.01, 1):.6g}"
+        op = "-" if rng.random() < 0.4 else "+"
+        # fused: c*signal terms (one OP_LIN); not fused: terms the chain cannot take (signal / c)
+        term = f"{c}*{sig}" if fused else f"{sig} / {c}"
+        parts.append(term if i == 0 else f" {op} {term}")
+    e = parse("".join(parts))
+    lits = literals(e.tree)
+    assert len(lits) == 1500
+    N = 50
+    Y, U = rng.normal(0, 1, (4, N)), rng.normal(0, 1, (4, N))
+    ref = np.asarray(e.array(Y, U), float)
+
+    def deep(depth):  # lower 300 frames deep with a recursion limit Python's default leaves
+        if depth:
+            return deep(depth - 1)
+        prog = _kernel.Program()
+        _kernel.lower(e.tree, prog)
+        prog.end()
+        return prog
+
+    old = sys.getrecursionlimit()
+    sys.setrecursionlimit(400)
+    try:
+        prog = deep(300)
+    finally:
+        sys.setrecursionlimit(old)
+    if fused:
+        assert prog.code[0] == _kernel.OP_LIN and prog.iop[0] == 3000 // 2
+    got = _run_program(prog, Y, U, N)
+    np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13 * np.abs(ref).max())
+    # per-run literals: the i-th literal of expr.literals replaced by (N,) values
+    pick = {0: rng.uniform(0, 1, N), 777: rng.uniform(0, 1, N), 1499: rng.uniform(0, 1, N)}
+    prog = _kernel.Program()
+    _kernel.lower(e.tree, prog, pick)
+    prog.end()
+    vals = [pick.get(i, x) for i, x in enumerate(lits)]
+    from pidplus.model.expr import compile_tree
+
+    ref2 = np.asarray(compile_tree(substitute_literals(e.tree, vals))(Y, U), float)
+    got2 = _run_program(prog, Y, U, N)
+    np.testing.assert_allclose(got2, ref2, rtol=1e-13, atol=1e-13 * np.abs(ref2).max())
+    assert not np.allclose(got2, ref)  # the replacement did change the value

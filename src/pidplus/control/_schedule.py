@@ -78,6 +78,16 @@ class GainSchedule:
         LQ designs only: the frozen Riccati solution (Eq. 29) and the weights.
     c0, C : ndarray
         ``affine`` kind only: ``k = c0 + values @ C``.
+    n, nb, N, form : int, int, int, str
+        Model order, numerator length M = m + delta - 1, number of NMSS states, NMSS form.
+    var_idx : ndarray of int
+        Positions of the varying parameters in theta (the order of ``parameters``).
+    check_each : bool
+        Whether controllability can change from sample to sample (checked by :meth:`is_controllable`).
+    interval : (float, float) or None
+        ``affine`` kind with one varying parameter: the values v with every |c0 + v C[0]| <= k_max.
+    tol, b_ref, k_max : float, float or None, float
+        Relative controllability tolerance, max |b| at the design point, gain bound.
     """
 
     def __init__(

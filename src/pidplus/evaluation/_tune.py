@@ -329,7 +329,7 @@ class _Population:
             k0.append(np.asarray(c.k, float))
         self.k = self._per_run(np.array(k0))
         self.vals = None
-        self.P = [None] * N
+        self.P: list[NDArray[np.float64] | None] = [None] * N
         x = self._x(np.zeros(N), self.S[0], self.de)
         kz = self.k[:, 0]
         rest = np.einsum("nj,jn->n", self.k[:, 1:], x[1:])

@@ -6,27 +6,42 @@ an :class:`~pidplus.model._model.SDPModel` (or a per-run perturbed copy of one, 
 :class:`~pidplus.runtime._controller.SDPPIDPlus` with a fixed gain or the affine gain of Eq. (30),
 k = c0 + sum_p theta_p c_p.  Anything else (callable parameters, per-sample Riccati, pole placement,
 the incremental law, manual mode, ``on_nonfinite="raise"``, per-sample controllability checks with
-m >= 2) runs the numpy path: :func:`plan` returns ``(None, reason)``.
+m >= 2, structures other than ``"unity"``, ``y_range``/``dy_max``) runs the numpy path:
+:func:`plan` returns ``(None, reason)``.
 
 Why hand-written (numba): the loop carries a data-dependent recursion per run (the plant output
 feeds the controller, whose output and back-calculated integral state feed the next sample), so it
 cannot be vectorised over time; vectorised over runs (the numpy path) it pays ~70 us of
 interpreter overhead per sample, which dominates below ~10^4 runs.
 
-Parameter expressions are evaluated *inside* the kernel: each expression tree (``Expr._tree``, the
+Parameter expressions are evaluated *inside* the kernel: each expression tree (``Expr.tree``, the
 contract format of ``pidplus.model.expr``) is lowered to a flat postfix program (opcode, integer
 operand and float operand arrays) that :func:`_exec` interprets with a small stack.  This is a
 compiled form of the one interpreter (same node types, same numpy semantics: NaN-propagating
-min/max/clip, IEEE division and powers), not a second parser.  The lowering lives here for now;
-it moves onto the public ``Expr.tree``/``walk`` operations when ``pidplus.model.expr`` has them.
+min/max/clip, IEEE division and powers), not a second parser.  :func:`lower` is a post-order fold
+over the public iterative :func:`pidplus.model.expr.walk` (no recursion: a left-deep chain of
+``MAX_TERMS`` operands lowers in linear time); the Monte Carlo literal index is the order of
+:func:`pidplus.model.expr.literals`.  (``terms`` is not used for the fused chains: it flattens
+``a - (b - c)`` into ``a - b + c``, a different rounding from the tree's.)
 
-The control law is the one of :meth:`SDPPIDPlus.step` / :class:`BatchSDPPIDPlus`: the gains at
-chi_(k+1) (histories Y[i] = y_(k+1-i), U[j] = u_(k+1-j) with u_k replaced by u_(k-1)), the NMSS
-state of Eq. (8), u_raw = -k x (Eq. 24), the actuator guard (:func:`_guard`: rate limit, then the
-limits -- the ONE place for the output contract of issue 13; the integrator back-calculation
-follows it), the hold of the last output on non-finite readings and the hold of the last valid
-gains when the parameters come out non-finite or controllability is lost.  tests/test_kernel.py
-checks it against the numpy path.
+The controller follows the output contract of docs/conventions.md ("Output contract", issue 13)
+step by step, as :meth:`SDPPIDPlus.step` and :class:`BatchSDPPIDPlus` do: a reading or setpoint
+with |value| >= ``SIGNAL_MAX`` (NaN, inf, 1e308) is rejected (the last output held, the state
+untouched, ``n_nonfinite``); the e/y pushes are tentative; the gains at chi_(k+1) (histories Y[i] =
+y_(k+1-i), U[j] = u_(k+1-j) with u_k replaced by u_(k-1)) are used only when the parameters are
+finite, controllable there (m = 1: ``|b_delta| > tol * b_ref``) and every ``|k_i| <= k_max``, else the
+last gain is held (``n_uncontrollable``); u_raw = -(k_0 x_0) - k_1 x_1 - .. (Eq. 24, state order);
+:func:`_guard` (rate limit, then the actuator limits); back-calculation by division; the commit
+check ``isfinite(z' + u_raw)`` before anything is committed.  The controller is read through its
+public configuration, its :class:`~pidplus.control.GainSchedule` and
+:func:`pidplus.runtime.initial_state`.  tests/test_kernel.py checks the kernel against the numpy
+path and :meth:`SDPPIDPlus.step` on fault cases (+/-1e308, inf, NaN, spikes, a diverging plant).
+
+One difference by design: the numpy path first tests the sum over *all* runs of z' + u_raw and
+checks run by run only when that sum is not finite; the kernel checks each run.  They differ only
+if two runs' overflows cancel exactly in the sum, which needs |z'| ~ 1e308: with |signals| <
+SIGNAL_MAX and |k_i| <= k_max, z' stays many orders of magnitude below that for any practical run
+length unless k_z is below ~1e-140 (the tests found no admissible design reaching the commit check).
 
 Layout: the loops run in blocks of up to 2 048 runs side by side (state arrays (rows, runs)); the
 programs are interpreted once per sample for the whole block and the per-run law is a loop over
@@ -41,16 +56,24 @@ needs O(runs) memory whatever the number of samples.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from pidplus.model.expr import walk
+
 try:  # numba is a dependency of the core today; keep the numpy path if it ever becomes optional
     from numba import njit
+
+    HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only without numba
-    njit = None
+    HAVE_NUMBA = False
+
+#: a parse tree in the format of :attr:`pidplus.model.expr.Expr.tree`
+Tree = tuple[Any, ...]
 
 __all__ = ["KernelPlan", "NACC", "lower", "plan", "replay", "run"]
 
@@ -130,139 +153,128 @@ class Program:
                 np.array(self.cslot or [0], np.int64))
 
 
-def _plain_const(node: tuple, lits: dict[int, Any] | None, idx: int) -> float | None:
-    """The value of a literal (or a negated literal) that is not replaced per run, else None."""
-    if lits and idx in lits:
-        return None
-    if node[0] == "num":
-        return float(node[1])
-    if node[0] == "neg" and node[1][0] == "num":
-        return -float(node[1][1])
-    return None
+class _Frag:
+    """The lowering of one sub-tree (see :func:`lower`): its postfix code, or what a parent may fuse.
 
-
-def _term(node: tuple, lits: dict[int, Any] | None, counter: list[int]) -> tuple[int, int, float] | None:
-    """A chain term (kind, lag, coefficient): c, -c, signal, c*signal, signal*c; or None."""
-    c = _plain_const(node, lits, counter[0])
-    if c is not None:
-        counter[0] += 1
-        return (T_CONST, 0, c)
-    if node[0] in ("y", "u"):
-        return (T_Y if node[0] == "y" else T_U, int(node[1]), 1.0)  # 1.0 * x == x exactly
-    if node[0] == "bin" and node[1] == "*":
-        L, R = node[2], node[3]
-        if R[0] in ("y", "u"):
-            c = _plain_const(L, lits, counter[0])
-            sig = R
-        elif L[0] in ("y", "u"):
-            c = _plain_const(R, lits, counter[0])
-            sig = L
-        else:
-            return None
-        if c is None:
-            return None
-        counter[0] += 1
-        return (T_Y if sig[0] == "y" else T_U, int(sig[1]), c)
-    return None
-
-
-def _chain(
-    node: tuple, lits: dict[int, Any] | None, counter: list[int]
-) -> list[tuple[int, int, float]] | None:
-    """Terms of a left-deep +/- chain in evaluation order (subtracted terms coded +3), or None."""
-    if node[0] == "bin" and node[1] in ("+", "-"):
-        left = _chain(node[2], lits, counter)
-        if left is None:
-            return None
-        t = _term(node[3], lits, counter)
-        if t is None:
-            return None
-        return [*left, (t[0] + (3 if node[1] == "-" else 0), t[1], t[2])]
-    t = _term(node, lits, counter)
-    return None if t is None else [t]
-
-
-def lower(
-    node: tuple, prog: Program, lits: dict[int, Any] | None = None, counter: list[int] | None = None
-) -> None:
-    """Append the postfix program of an expression tree (``Expr._tree`` format) to ``prog``.
-
-    ``lits`` maps the index of a numeric literal (text order, as the Monte Carlo literal ranges
-    count them, sign excluded) to per-run values (N,) that replace it.  The operations are those
-    of the tree, in its order (fused forms only merge a constant operand into its operation), so
-    the values agree with ``Expr`` to rounding of the math functions.
+    ``lit``: a literal not replaced per run (its value in ``const``); ``const``: that value, or the
+    negated literal; ``sig``: a signal (``"y"``/``"u"``, lag); ``term``: a chain term (code, lag,
+    coefficient) -- c, -c, signal, c*signal, signal*c; ``chain``: the terms of a left-deep +/- chain.
+    ``code`` is the general form (a list of (op, i, f) built lazily by :func:`_code`).
     """
-    counter = [0] if counter is None else counter
-    kind = node[0]
-    if kind == "bin" and node[1] in ("+", "-"):
-        start = counter[0]
-        terms = _chain(node, lits, counter)
-        if terms is not None:
-            prog.emit(OP_LIN, len(terms))
-            for code, lag, coef in terms:
-                prog.emit(code, lag, coef)
-            return
-        counter[0] = start
-    if kind == "num":
-        i = counter[0]
-        counter[0] += 1
-        if lits and i in lits:
-            prog.emit(OP_PCONST, prog.slot(lits[i]))
-        else:
-            prog.emit(OP_CONST, 0, float(node[1]))
-    elif kind == "y":
-        prog.emit(OP_Y, int(node[1]))
-    elif kind == "u":
-        prog.emit(OP_U, int(node[1]))
-    elif kind == "neg":
-        c = _plain_const(node, lits, counter[0])
-        if c is not None:  # -literal, folded as Expr folds it
-            counter[0] += 1
-            prog.emit(OP_CONST, 0, c)
-        else:
-            lower(node[1], prog, lits, counter)
-            prog.emit(OP_NEG)
-    elif kind == "bin":
-        op, L, R = node[1], node[2], node[3]
-        if op in _RIGHT_C:
-            lc = _plain_const(L, lits, counter[0])
-            if lc is not None:
-                counter[0] += 1
-                if op == "*" and R[0] in ("y", "u"):
-                    prog.emit(OP_CMULY if R[0] == "y" else OP_CMULU, int(R[1]), lc)
-                else:
-                    lower(R, prog, lits, counter)
-                    prog.emit(_LEFT_C[op], 0, lc)
-                return
-            if L[0] in ("y", "u"):
-                rc = _plain_const(R, lits, counter[0])
-                if rc is not None and op == "*":
-                    counter[0] += 1
-                    prog.emit(OP_CMULY if L[0] == "y" else OP_CMULU, int(L[1]), rc)
-                    return
-            lower(L, prog, lits, counter)
-            rc = _plain_const(R, lits, counter[0])
-            if rc is not None:
-                counter[0] += 1
-                prog.emit(_RIGHT_C[op], 0, rc)
-                return
-            lower(R, prog, lits, counter)
-            prog.emit(_BIN[op])
-            return
-        lower(L, prog, lits, counter)
-        lower(R, prog, lits, counter)
-        prog.emit(_BIN[op])
-    elif kind == "call":
-        args = node[2]
-        for a in args:
-            lower(a, prog, lits, counter)
-        op = _CALL[node[1]]
-        if op in (OP_MIN, OP_MAX):
-            prog.emit(op, len(args))
-        else:
-            prog.emit(op)
-    else:  # pragma: no cover - the tree format is a contract
-        raise Unsupported(f"unknown expression node {node!r}")
+
+    __slots__ = ("code", "lit", "const", "sig", "term", "chain")
+
+    def __init__(self, code: list[tuple[int, int, float]] | None = None, *, lit: bool = False,
+                 const: float | None = None, sig: tuple[str, int] | None = None,
+                 term: tuple[int, int, float] | None = None,
+                 chain: list[tuple[int, int, float]] | None = None) -> None:
+        self.code, self.lit, self.const, self.sig, self.term, self.chain = code, lit, const, sig, term, chain
+
+
+def _code(f: _Frag) -> list[tuple[int, int, float]]:
+    """The postfix code of a fragment (the fragment is consumed: its list may be reused)."""
+    if f.code is not None:
+        return f.code
+    if f.chain is not None:
+        return [(OP_LIN, len(f.chain), 0.0), *f.chain]
+    if f.const is not None:
+        return [(OP_CONST, 0, f.const)]
+    if f.sig is not None:
+        return [(OP_Y if f.sig[0] == "y" else OP_U, f.sig[1], 0.0)]
+    raise AssertionError("empty fragment")  # pragma: no cover - every node sets one form
+
+
+def _signal_term(sig: tuple[str, int], c: float) -> tuple[int, int, float]:
+    return (T_Y if sig[0] == "y" else T_U, sig[1], c)
+
+
+def lower(tree: Tree, prog: Program, lits: dict[int, Any] | None = None) -> None:
+    """Append the postfix program of an expression tree (``Expr.tree`` format) to ``prog``.
+
+    ``lits`` maps the index of a numeric literal (the order of :func:`pidplus.model.expr.literals`,
+    text order, sign excluded: what the Monte Carlo literal ranges count) to per-run values (N,)
+    that replace it.  The operations are those of the tree, in its order (fused forms only merge a
+    constant operand into its operation, or run a left-deep +/- chain of simple terms as one
+    instruction), so the values agree with ``Expr`` to rounding of the math functions.
+
+    Iterative: a post-order fold over :func:`pidplus.model.expr.walk` with a stack of fragments, so
+    a left-deep chain of ``MAX_TERMS`` operands lowers without deep recursion.
+    """
+    stack: list[_Frag] = []
+    nlit = 0
+    for node in walk(tree):
+        kind = node[0]
+        if kind == "num":
+            i = nlit
+            nlit += 1
+            if lits and i in lits:
+                stack.append(_Frag([(OP_PCONST, prog.slot(lits[i]), 0.0)]))
+            else:
+                c = float(node[1])
+                stack.append(_Frag(lit=True, const=c, term=(T_CONST, 0, c)))
+        elif kind in ("y", "u"):
+            sig = (kind, int(node[1]))
+            stack.append(_Frag(sig=sig, term=_signal_term(sig, 1.0)))  # 1.0 * x == x exactly
+        elif kind == "neg":
+            x = stack.pop()
+            if x.lit and x.const is not None:  # -literal, folded as Expr folds it
+                c = -x.const
+                stack.append(_Frag(const=c, term=(T_CONST, 0, c)))
+            else:
+                code = _code(x)
+                code.append((OP_NEG, 0, 0.0))
+                stack.append(_Frag(code))
+        elif kind == "bin":
+            op = node[1]
+            R = stack.pop()
+            L = stack.pop()
+            t = R.term
+            if op in ("+", "-") and t is not None and (L.chain is not None or L.term is not None):
+                chain: list[tuple[int, int, float]] = []
+                if L.chain is not None:
+                    chain = L.chain  # extended in place: a long chain lowers in linear time
+                elif L.term is not None:
+                    chain = [L.term]
+                chain.append((t[0] + (3 if op == "-" else 0), t[1], t[2]))
+                stack.append(_Frag(chain=chain))
+                continue
+            if op == "**":
+                code = _code(L)
+                code += _code(R)
+                code.append((OP_POW, 0, 0.0))
+                stack.append(_Frag(code))
+                continue
+            if op == "*" and L.const is not None and R.sig is not None:  # c * signal
+                stack.append(_Frag([(OP_CMULY if R.sig[0] == "y" else OP_CMULU, R.sig[1], L.const)],
+                                   term=_signal_term(R.sig, L.const)))
+            elif L.const is not None:  # c op x
+                code = _code(R)
+                code.append((_LEFT_C[op], 0, L.const))
+                stack.append(_Frag(code))
+            elif op == "*" and L.sig is not None and R.const is not None:  # signal * c
+                stack.append(_Frag([(OP_CMULY if L.sig[0] == "y" else OP_CMULU, L.sig[1], R.const)],
+                                   term=_signal_term(L.sig, R.const)))
+            elif R.const is not None:  # x op c
+                code = _code(L)
+                code.append((_RIGHT_C[op], 0, R.const))
+                stack.append(_Frag(code))
+            else:
+                code = _code(L)
+                code += _code(R)
+                code.append((_BIN[op], 0, 0.0))
+                stack.append(_Frag(code))
+        else:  # call
+            na = len(node[2])
+            args = stack[len(stack) - na:]
+            del stack[len(stack) - na:]
+            code = _code(args[0])
+            for a in args[1:]:
+                code += _code(a)
+            fop = _CALL[node[1]]
+            code.append((fop, na if fop in (OP_MIN, OP_MAX) else 0, 0.0))
+            stack.append(_Frag(code))
+    for op, i, f in _code(stack.pop()):
+        prog.emit(op, i, f)
 
 
 def _lower_param(prog: Program, p: Any, recipe: dict[str, Any] | None = None) -> int:
@@ -282,7 +294,7 @@ def _lower_param(prog: Program, p: Any, recipe: dict[str, Any] | None = None) ->
         if scale is not None:
             v = v * scale
         return prog.constant(slot=prog.slot(v))
-    lower(p.expr._tree, prog, rec.get("lits") or None)
+    lower(p.expr.tree, prog, rec.get("lits") or None)
     if shift is not None:
         prog.emit(OP_PCONST, prog.slot(shift))
         prog.emit(OP_ADD)
@@ -300,14 +312,15 @@ A_IAE, A_ISE, A_TV, A_OV, A_SEGMAX, A_ST, A_LAST, A_NINB, A_NSET, A_NINBSET = ra
 A_FIRST, A_NSAT, A_FINITE, A_MAXABS, A_MASKOK, A_UPREV = range(10, 16)
 NACC = 16
 
-if njit is not None:
-    _jit = njit(cache=True, error_model="numpy", nogil=True)
-    _jit_inline = njit(cache=True, error_model="numpy", nogil=True, inline="always")
-else:  # pragma: no cover
-    def _jit(f):  # type: ignore[no-redef]
-        return f
+def _compiler(**options: Any) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """``numba.njit(**options)`` (the identity without numba: the plan then refuses the kernel)."""
+    if not HAVE_NUMBA:  # pragma: no cover
+        return lambda f: f
+    return njit(**options)
 
-    _jit_inline = _jit
+
+_jit = _compiler(cache=True, error_model="numpy", nogil=True)
+_jit_inline = _compiler(cache=True, error_model="numpy", nogil=True, inline="always")
 
 
 @_jit_inline
@@ -476,29 +489,45 @@ def _exec(code, iop, fop, K, r0, Y, U, stack, out):
 
 
 @_jit_inline
-def _guard(u_raw, u_prev, u_min, u_max, du_max):
-    """The actuator guard of SDPPIDPlus.step / BatchSDPPIDPlus.step: rate limit, then limits.
+def _clip(v, lo, hi):
+    """``clip`` of the output contract: lo if v < lo else (hi if v > hi else v) (NaN stays NaN), as
+    ``numpy.clip`` and the scalar controller's clip do it."""
+    if v < lo:
+        return lo
+    if v > hi:
+        return hi
+    return v
 
-    The one place of the output contract in the kernel (NaN propagates as in the numpy path)."""
-    lo, hi = u_min, u_max
+
+@_jit_inline
+def _guard(u_raw, u_prev, u_min, u_max, du_max):
+    """Step 6 of the output contract (docs/conventions.md), automatic mode: the rate limit around
+    the newest input ``u_prev`` (if ``du_max`` is finite), then the actuator limits, which win.
+
+    The one place of the limits in the kernel, :func:`pidplus.runtime.limit` written for numba."""
+    u = u_raw
     if du_max < math.inf:
-        lo = _nmax(u_prev - du_max, lo)
-        hi = _nmin(u_prev + du_max, hi)
-    return _nmin(_nmax(u_raw, lo), hi)
+        u = _clip(u, u_prev - du_max, u_prev + du_max)
+    return _clip(u, u_min, u_max)
 
 
 @_jit
 def _block(r0, r1, r, dout, din, noise, noise_std,
            pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
-           ccode, ciop, cfop, cK, kind, kfix, negC, last_var, theta_last, check_m1,
+           ccode, ciop, cfop, cK, kind, kfix, c0, C, last_var, bl_min, check_m1, k_max, smax,
            n, nb, nx, has_de, u_min, u_max, du_max,
-           PY, PU, CY, CU, CE, X, V, CNT,
+           PY, PU, CY, CU, CE, ZD, KR, CNT,
            traced, ytr, utr, ymtr,
            acc_on, ACC, seg_c, seg_start, os_on, os_last, step_k, mask, band, settle, dt, sat_lo, sat_hi,
            keep_col, stride, yenv, uenv, yext):
     """Run the loops r0..r1-1 over all samples, the runs side by side (state arrays (rows, R):
-    PY[i] = y_(k-i), PU[j] = u_(k-j) + d_in of the plant; CY, CU, CE, X, V the controller's
-    histories, NMSS state and parameters; ACC the metric accumulators; noise (T, R)).
+    PY[i] = y_(k-i), PU[j] = u_(k-j) + d_in of the plant; CY, CU, CE the controller's histories in
+    its layout (CY[1] = y_k after the push, CU[2] = u_(k-1), CE[i] = e_(k-i)); ZD = [z, de]; KR the
+    gains in force; ACC the metric accumulators; noise (T, R)).
+
+    The controller follows the output contract of docs/conventions.md step by step (measure,
+    tentative state update, schedule, state, law, limits, back-calculation, commit check; a
+    rejected sample holds the last output and leaves the state untouched).
 
     With a non-empty ``yext`` (T, N) the plant is skipped and the controller reads y = yext (replay
     of recorded measurements, NaN allowed: the test route against BatchSDPPIDPlus)."""
@@ -506,7 +535,7 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
     R = r1 - r0
     na = a_lags.shape[0]
     nbt = b_lags.shape[0]
-    npar = V.shape[0]
+    npar = C.shape[0] if kind == 1 else 0
     depth = max(pcode.shape[0], ccode.shape[0]) + 2
     stack = np.empty((depth, R))
     pv = np.empty((pckind.shape[0], R))  # plant parameters at this sample
@@ -514,12 +543,15 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
     yk = np.empty(R)
     ym = np.empty(R)
     ok = np.empty(R, np.bool_)
+    ce_last = np.empty(R)  # the values the tentative pushes drop (restored on a rejected commit)
+    cy_last = np.empty(R)
+    xs = np.empty(nx)
+    kc = np.empty(nx)
     ly = PY.shape[0] - 1
     lu = PU.shape[0] - 1
     lcy = CY.shape[0]
     lcu = CU.shape[0]
     lce = CE.shape[0]
-    nq = negC.shape[0]
     dcol = dout.shape[1] > 1
     icol = din.shape[1] > 1
     has_noise = noise.shape[0] > 0
@@ -557,92 +589,116 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
                 if has_off:
                     acc = acc + pv[na + nbt, j]
                 yk[j] = acc
-        # ---- controller, first half: error, e/y histories (SDPPIDPlus.step up to the schedule)
+        rk = r[k]
+        r_ok = -smax < rk < smax
+        # ---- contract steps 1-2: measure; tentative pushes of e and y (undone if rejected)
         for j in range(R):
             y = yk[j] + dout[k, r0 + j if dcol else 0]
             m_ = y
             if has_noise:
                 m_ = y + noise[k, j] * noise_std
             ym[j] = m_
-            e = r[k] - m_
-            ok[j] = math.isfinite(e)
+            ok[j] = r_ok and -smax < m_ < smax  # NaN, inf and overflowing readings fail
             if ok[j]:
+                e = rk - m_
+                ce_last[j] = CE[lce - 1, j]
                 for i in range(lce - 1, 0, -1):
                     CE[i, j] = CE[i - 1, j]
                 CE[0, j] = e
+                cy_last[j] = CY[lcy - 1, j]
                 for i in range(lcy - 1, 1, -1):
                     CY[i, j] = CY[i - 1, j]
                 CY[1, j] = m_
-        # ---- the parameters at chi_(k+1) (runs with a non-finite reading are discarded below)
+        # ---- step 3: the parameters at chi_(k+1) (values of rejected runs are not used)
         if kind == 1:
             _exec(ccode, ciop, cfop, cK, 0, CY, CU, stack, vnew)
-        # ---- controller, second half: gains, x_k, law, guard, back-calculation; the plant input
+        # ---- steps 3-8 per run: gains, x_k, law, limits, back-calculation, commit check
         for j in range(R):
             run = r0 + j
-            if not ok[j]:  # hold the last output, state untouched
-                CNT[run, 0] += 1
-                u = CU[2, j]
-            else:
+            u_prev = CU[2, j]
+            u = u_prev
+            if ok[j]:
                 e = CE[0, j]
                 if n >= 2:
                     de = e - CE[1, j]
-                elif has_de:
-                    de = 0.5 * (e - CE[1, j] + X[2, j])
+                elif has_de:  # the filtered difference of Eq. (20)
+                    de = 0.5 * (e - CE[1, j] + ZD[1, j])
                 else:
                     de = 0.0
-                if kind == 1:  # the affine gain; the last valid parameters are held
+                new_k = False
+                if kind == 1:  # k = c0 + sum_p v_p c_p; the last valid gain is held
                     good = True
                     for p in range(npar):
                         if not math.isfinite(vnew[p, j]):
                             good = False
-                    if good and check_m1:  # m = 1: controllable iff b_last != 0
-                        bl = vnew[last_var, j] if last_var >= 0 else theta_last
-                        good = bl != 0.0
+                    if good and check_m1:  # m = 1: GainSchedule.is_controllable is |b| > tol b_ref
+                        good = abs(vnew[last_var, j]) > bl_min
                     if good:
-                        for p in range(npar):
-                            V[p, j] = vnew[p, j]
+                        for i in range(nx):
+                            s = 0.0
+                            for p in range(npar):
+                                t = C[p, i] * vnew[p, j]
+                                s = t if p == 0 else s + t
+                            kc[i] = c0[i] + s
+                            if not abs(kc[i]) <= k_max:  # NaN fails too
+                                good = False
+                    if good:
+                        new_k = True
                     else:
                         CNT[run, 1] += 1
-                # x_k of Eq. (8): [z, e, de, e_(k-2)..e_(k-(n-1)), u_(k-1)..u_(k-(nb-1))]
-                X[0, j] += e
-                X[1, j] = e
+                        for i in range(nx):
+                            kc[i] = KR[i, j]
+                else:
+                    for i in range(nx):
+                        kc[i] = kfix[i]
+                # step 4: x_k of Eq. (8): [z', e, de, e_(k-2)..e_(k-(n-1)), u_(k-1)..u_(k-(nb-1))]
+                z = ZD[0, j] + e
+                xs[0] = z
+                xs[1] = e
                 i0 = 2
                 if has_de:
-                    X[2, j] = de
+                    xs[2] = de
                     i0 = 3
                 for i in range(2, n):
-                    X[i0, j] = CE[i, j]
+                    xs[i0] = CE[i, j]
                     i0 += 1
                 for m in range(2, nb + 1):
-                    X[i0, j] = CU[m, j]
+                    xs[i0] = CU[m, j]
                     i0 += 1
-                if kind == 0:
-                    s = 0.0
-                    for i in range(nx):
-                        s += kfix[i] * X[i, j]
-                    u_raw = -s
-                    kz = kfix[0]
-                else:
-                    u_raw = 0.0
-                    kz = -negC[0, 0]
-                    for q in range(nq):
-                        s = 0.0
+                # step 5: u_raw = -(k_0 x_0) - k_1 x_1 - .. in state order (Eq. 24)
+                u_raw = -(kc[0] * xs[0])
+                for i in range(1, nx):
+                    u_raw -= kc[i] * xs[i]
+                # step 6: rate limit, then the actuator limits
+                u = _guard(u_raw, u_prev, u_min, u_max, du_max)
+                lim = u != u_raw
+                # step 7: back-calculation by division (-k x' = u)
+                if lim and kc[0] != 0.0:
+                    z = z + (u_raw - u) / kc[0]
+                # step 8: commit check
+                if math.isfinite(z + u_raw):
+                    if lim:
+                        CNT[run, 2] += 1
+                    ZD[0, j] = z
+                    ZD[1, j] = de
+                    if new_k:
                         for i in range(nx):
-                            s += negC[q, i] * X[i, j]
-                        if q == 0:
-                            u_raw = s
-                        else:
-                            u_raw += V[q - 1, j] * s
-                            kz += -negC[q, 0] * V[q - 1, j]
-                u = _guard(u_raw, CU[2, j], u_min, u_max, du_max)
-                if u != u_raw:
-                    CNT[run, 2] += 1
-                    if kz != 0.0:  # back-calculation: -k x' = u
-                        X[0, j] += (u_raw - u) / kz
-                for m in range(lcu - 1, 2, -1):
-                    CU[m, j] = CU[m - 1, j]
-                CU[2, j] = u
-                CU[1, j] = u
+                            KR[i, j] = kc[i]
+                    for m in range(lcu - 1, 2, -1):
+                        CU[m, j] = CU[m - 1, j]
+                    CU[2, j] = u
+                    CU[1, j] = u
+                else:  # undo the pushes of step 2; rejected like a non-finite reading
+                    for i in range(0, lce - 1):
+                        CE[i, j] = CE[i + 1, j]
+                    CE[lce - 1, j] = ce_last[j]
+                    for i in range(1, lcy - 1):
+                        CY[i, j] = CY[i + 1, j]
+                    CY[lcy - 1, j] = cy_last[j]
+                    ok[j] = False
+            if not ok[j]:  # a rejected sample: the last output held, the state untouched
+                CNT[run, 0] += 1
+                u = u_prev
             # ---- plant histories (PY[i] = y_(k-i), PU[m] = u_(k-m) + d_in)
             y = yk[j] + dout[k, run if dcol else 0]
             for i in range(ly, 1, -1):
@@ -656,10 +712,10 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
                 utr[k, run] = u
                 if has_noise:
                     ymtr[k, run] = ym[j]
-            kc = keep_col[run]
-            if kc >= 0 and k % stride == 0:
-                yenv[k // stride, kc] = y
-                uenv[k // stride, kc] = u
+            kc_ = keep_col[run]
+            if kc_ >= 0 and k % stride == 0:
+                yenv[k // stride, kc_] = y
+                uenv[k // stride, kc_] = u
             if acc_on:  # the figures of sim._simulation.metrics, one sample at a time
                 rk = r[k]
                 er = rk - y
@@ -765,22 +821,24 @@ def plan(plant: Any, controller: Any, n_runs: int) -> tuple[KernelPlan | None, s
 
 
 def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
-    if njit is None:  # pragma: no cover
+    if not HAVE_NUMBA:  # pragma: no cover
         raise Unsupported("numba is not installed")
-    from pidplus.runtime._controller import SDPPIDPlus
+    # the controller is read through its public configuration (as BatchSDPPIDPlus builds itself)
+    # and its GainSchedule; the starting state comes from pidplus.runtime.initial_state
+    from pidplus.runtime import SIGNAL_MAX, SDPPIDPlus, initial_state
 
     if not isinstance(c, SDPPIDPlus):
         raise Unsupported(f"the controller {type(c).__name__} is not an SDPPIDPlus")
-    p = c.plan
+    p = c.schedule
     if c.law != "state":
         raise Unsupported("the incremental law (Eq. 36) runs on the numpy path")
     if c.on_nonfinite != "hold":
         raise Unsupported("on_nonfinite='raise' runs on the numpy path")
-    if c.manual_u is not None:
+    if not c.auto:
         raise Unsupported("manual mode runs on the numpy path")
-    if getattr(c, "structure", "unity") != "unity":
+    if c.structure != "unity":
         raise Unsupported(f"structure {c.structure!r} runs on the numpy path")
-    if getattr(c, "y_range", None) is not None or getattr(c, "dy_max", None) is not None:
+    if c.y_range is not None or c.dy_max is not None:
         raise Unsupported("measurement plausibility checks (y_range, dy_max) run on the numpy path")
     if p.kind not in ("fixed", "affine"):
         raise Unsupported(f"gain kind {p.kind!r} (only fixed and affine gains are compiled)")
@@ -789,39 +847,34 @@ def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
         raise Unsupported("per-sample controllability checks with m >= 2 run on the numpy path")
     pspec, (ly, lu) = _plant_spec(plant, N)
     cprog = Program()
-    if p.kind == "affine":
-        for _, par in p.varying:
-            if par.expr is None:
-                raise Unsupported(f"controller parameter {par.name} is a Python callable")
-            lower(par.expr._tree, cprog)
-            cprog.end()
+    for par in p.parameters if p.kind == "affine" else ():
+        if par.expr is None or par.fn is not par.expr:
+            raise Unsupported(f"controller parameter {par.name} is a Python callable")
+        lower(par.expr.tree, cprog)
+        cprog.end()
     ccode, ciop, cfop, cK = cprog.arrays(1)[:4]  # no per-run constants in the controller
-    npar = len(p.varying) if p.kind == "affine" else 0
+    # history lengths: enough for every lag the parameters read and for the u-states of Eq. (8)
+    mly, mlu = c.model.lags
+    cly, clu = max(int(mly), 1), max(int(mlu), p.nb, 2)
+    st = initial_state(p, float(c.u0), float(c.y0), False, cly, clu)
+    k0 = np.asarray(st["k"], float)
+    last_var, bl_min = -1, 0.0
     if p.kind == "affine":
-        negC = -np.vstack([p.c0, p.C])
-        kfix = np.zeros(p.N)
+        c0, C = np.asarray(p.c0, float), np.ascontiguousarray(p.C, float)
         where = np.flatnonzero(p.var_idx == p.n + p.nb - 1)
-        last_var = int(where[0]) if where.size else -1
+        if p.check_each:  # m = 1: controllable iff |b_delta| > tol * b_ref (see GainSchedule)
+            if not where.size or p.b_ref is None:
+                raise Unsupported("per-sample controllability checks without a varying b_delta")
+            last_var, bl_min = int(where[0]), float(p.tol) * float(p.b_ref)
     else:
-        negC = np.zeros((1, p.N))
-        kfix = np.asarray(p.k_frozen, float).copy()
-        last_var = -1
-    law = dict(kind=1 if p.kind == "affine" else 0, kfix=kfix, negC=np.ascontiguousarray(negC),
-               last_var=last_var, theta_last=float(p.theta0[-1]),
-               check_m1=bool(p.kind == "affine" and p.check_each),
-               n=int(p.n), nb=int(p.nb), nx=int(p.N), has_de=p.form == "pid+", u_min=float(c.u_min),
-               u_max=float(c.u_max), du_max=math.inf if c.du_max is None else float(c.du_max))
-    # the initial controller state: a fresh reset of a copy (as BatchSDPPIDPlus.reset)
-    import copy
-
-    c0 = copy.copy(c)
-    c0.reset()
-    vals0 = np.asarray(c0._param_values(), float) if npar else np.zeros(0)
-    x0 = np.zeros(p.N)
-    x0[0] = c0._z
-    x0[p.N - p.nb + 1:] = c0._u0
-    init = dict(Y=np.asarray(c0._Y, float), U=np.asarray(c0._U, float), E=np.asarray(c0._eh, float),
-                X=x0, V=vals0, ly=ly, lu=lu)
+        c0, C = np.zeros(p.N), np.zeros((1, p.N))
+    law = dict(kind=1 if p.kind == "affine" else 0, kfix=k0, c0=c0, C=C, last_var=last_var, bl_min=bl_min,
+               check_m1=bool(p.kind == "affine" and p.check_each), k_max=float(p.k_max),
+               smax=float(SIGNAL_MAX), n=int(p.n), nb=int(p.nb), nx=int(p.N), has_de=p.form == "pid+",
+               u_min=float(c.u_min), u_max=float(c.u_max),
+               du_max=math.inf if c.du_max is None else float(c.du_max))
+    init = dict(Y=np.asarray(st["Y"], float), U=np.asarray(st["U"], float),
+                E=np.full(p.n + 1, float(st["s0"])), ZD=np.array([float(st["z"]), 0.0]), K=k0, ly=ly, lu=lu)
     return KernelPlan(N=N, plant=pspec, ctrl=(ccode, ciop, cfop, cK), law=law, init=init)
 
 
@@ -838,8 +891,9 @@ def _segments(r: NDArray[np.float64], disturbance_start: int | None, changes: li
     os_last = np.zeros(T, np.bool_)
     step_k = np.zeros(T)
     for c, end in zip(changes, changes[1:] + [T], strict=True):
-        cut = disturbance_start is not None and c < disturbance_start < end
-        end_s = disturbance_start if cut else end
+        end_s = end
+        if disturbance_start is not None and c < disturbance_start < end:
+            end_s = disturbance_start
         seg_c[c:end] = c
         seg_start[c] = True
         os_on[c:end_s] = True
@@ -890,7 +944,7 @@ def run(
     band: float,
     settle: float,
     dt: float,
-    u_limits: tuple[float, float],
+    u_limits: tuple[float, float] | None,
     disturbance_start: int | None,
     mask: NDArray[np.bool_] | None,
     block: int | None = None,
@@ -944,7 +998,7 @@ def run(
         r1 = min(N, r0 + R)
         nr = r1 - r0
         PY, PU = np.full((ly + 1, nr), float(y0)), np.full((lu + 1, nr), float(u0))
-        CY, CU, CE, X, V = (col(ini[key], nr) for key in ("Y", "U", "E", "X", "V"))
+        CY, CU, CE, ZD, KR = (col(ini[key], nr) for key in ("Y", "U", "E", "ZD", "K"))
         ACC = np.zeros((NACC if metrics else 0, nr))
         if metrics:
             ACC[A_FINITE] = 1.0
@@ -952,10 +1006,10 @@ def run(
         noise = np.ascontiguousarray(rng.standard_normal((nr, T)).T) if rng is not None else e0
         _block(r0, r1, r, dout, din, noise, float(noise_std),
                pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
-               ccode, ciop, cfop, cK, L["kind"], L["kfix"], L["negC"], L["last_var"],
-               L["theta_last"], L["check_m1"], L["n"], L["nb"], L["nx"], L["has_de"],
+               ccode, ciop, cfop, cK, L["kind"], L["kfix"], L["c0"], L["C"], L["last_var"],
+               L["bl_min"], L["check_m1"], L["k_max"], L["smax"], L["n"], L["nb"], L["nx"], L["has_de"],
                L["u_min"], L["u_max"], L["du_max"],
-               PY, PU, CY, CU, CE, X, V, CNT,
+               PY, PU, CY, CU, CE, ZD, KR, CNT,
                traced, ytr, utr, ymtr,
                metrics, ACC, *seg, mk, float(band), float(settle), float(dt), sat_lo, sat_hi,
                keep_col, int(stride), yenv, uenv, e0 if yext is None else yext)
