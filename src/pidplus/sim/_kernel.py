@@ -545,8 +545,19 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
     ok = np.empty(R, np.bool_)
     ce_last = np.empty(R)  # the values the tentative pushes drop (restored on a rejected commit)
     cy_last = np.empty(R)
-    xs = np.empty(nx)
-    kc = np.empty(nx)
+    good = np.empty(R, np.bool_)  # the new gain is usable
+    CM = np.empty(R, np.bool_)  # the sample is committed
+    KC = np.empty((nx, R))  # the gains used at this sample
+    if kind == 0:
+        for i in range(nx):
+            for j in range(R):
+                KC[i, j] = kfix[i]
+    UR = np.empty(R)  # u_raw
+    Z = np.empty(R)  # z' (after the back-calculation)
+    DE = np.empty(R)
+    UO = np.empty(R)  # the output
+    SA = np.empty(R)
+    keep_n = yenv.shape[1] if yenv.ndim == 2 else 0
     ly = PY.shape[0] - 1
     lu = PU.shape[0] - 1
     lcy = CY.shape[0]
@@ -563,159 +574,175 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
             elif pckind[q] == 2:
                 pv[q, j] = pK[pcslot[q], r0 + j]
     for k in range(T):
-        # ---- plant: Eq. (3) with the parameters at chi_k
+        # ---- plant: Eq. (3) with the parameters at chi_k (row by row over the runs: SIMD)
         if replay:
             for j in range(R):
                 yk[j] = yext[k, r0 + j]
         else:
             _exec(pcode, piop, pfop, pK, r0, PY, PU, stack, pv)
-            for j in range(R):
-                if order == 0:  # SDPModel.output: (sum b_j u) - (sum a_i y) + offset
-                    sa = 0.0
-                    for i in range(na):
-                        t = pv[i, j] * PY[a_lags[i], j]
-                        sa = t if i == 0 else sa + t
-                    acc = 0.0
-                    for m in range(nbt):
-                        t = pv[na + m, j] * PU[b_lags[m], j]
-                        acc = t if m == 0 else acc + t
-                    acc = acc - sa
-                else:  # PerturbedPlant.output: 0 - a_1 y - .. + b u + ..
-                    acc = 0.0
-                    for i in range(na):
-                        acc = acc - pv[i, j] * PY[a_lags[i], j]
-                    for m in range(nbt):
-                        acc = acc + pv[na + m, j] * PU[b_lags[m], j]
-                if has_off:
-                    acc = acc + pv[na + nbt, j]
-                yk[j] = acc
+            if order == 0:  # SDPModel.output: (sum b_j u) - (sum a_i y) + offset
+                for i in range(na):
+                    li = a_lags[i]
+                    for j in range(R):
+                        t = pv[i, j] * PY[li, j]
+                        SA[j] = t if i == 0 else SA[j] + t
+                for m in range(nbt):
+                    lm = b_lags[m]
+                    for j in range(R):
+                        t = pv[na + m, j] * PU[lm, j]
+                        yk[j] = t if m == 0 else yk[j] + t
+                for j in range(R):
+                    yk[j] = (0.0 if nbt == 0 else yk[j]) - (0.0 if na == 0 else SA[j])
+            else:  # PerturbedPlant.output: 0 - a_1 y - .. + b u + ..
+                for j in range(R):
+                    yk[j] = 0.0
+                for i in range(na):
+                    li = a_lags[i]
+                    for j in range(R):
+                        yk[j] = yk[j] - pv[i, j] * PY[li, j]
+                for m in range(nbt):
+                    lm = b_lags[m]
+                    for j in range(R):
+                        yk[j] = yk[j] + pv[na + m, j] * PU[lm, j]
+            if has_off:
+                for j in range(R):
+                    yk[j] = yk[j] + pv[na + nbt, j]
         rk = r[k]
         r_ok = -smax < rk < smax
         # ---- contract steps 1-2: measure; tentative pushes of e and y (undone if rejected)
         for j in range(R):
-            y = yk[j] + dout[k, r0 + j if dcol else 0]
-            m_ = y
+            m_ = yk[j] + dout[k, r0 + j if dcol else 0]
             if has_noise:
-                m_ = y + noise[k, j] * noise_std
+                m_ = m_ + noise[k, j] * noise_std
             ym[j] = m_
             ok[j] = r_ok and -smax < m_ < smax  # NaN, inf and overflowing readings fail
-            if ok[j]:
-                e = rk - m_
-                ce_last[j] = CE[lce - 1, j]
-                for i in range(lce - 1, 0, -1):
-                    CE[i, j] = CE[i - 1, j]
-                CE[0, j] = e
-                cy_last[j] = CY[lcy - 1, j]
-                for i in range(lcy - 1, 1, -1):
-                    CY[i, j] = CY[i - 1, j]
-                CY[1, j] = m_
-        # ---- step 3: the parameters at chi_(k+1) (values of rejected runs are not used)
+            ce_last[j] = CE[lce - 1, j]
+            cy_last[j] = CY[lcy - 1, j]
+        for i in range(lce - 1, 0, -1):
+            for j in range(R):
+                CE[i, j] = CE[i - 1, j] if ok[j] else CE[i, j]
+        for j in range(R):
+            CE[0, j] = rk - ym[j] if ok[j] else CE[0, j]
+        for i in range(lcy - 1, 1, -1):
+            for j in range(R):
+                CY[i, j] = CY[i - 1, j] if ok[j] else CY[i, j]
+        for j in range(R):
+            CY[1, j] = ym[j] if ok[j] else CY[1, j]
+        # ---- step 3: the gains at chi_(k+1); the last valid gain is held (KC: the gains used)
         if kind == 1:
             _exec(ccode, ciop, cfop, cK, 0, CY, CU, stack, vnew)
-        # ---- steps 3-8 per run: gains, x_k, law, limits, back-calculation, commit check
+            for j in range(R):
+                good[j] = True
+            for p in range(npar):
+                for j in range(R):
+                    good[j] = good[j] and abs(vnew[p, j]) < math.inf  # NaN fails
+            if check_m1:  # m = 1: GainSchedule.is_controllable is |b_delta| > tol b_ref
+                for j in range(R):
+                    good[j] = good[j] and abs(vnew[last_var, j]) > bl_min
+            for i in range(nx):  # k = c0 + sum_p v_p c_p (the sum first, as c0 + C.T @ v)
+                for j in range(R):
+                    KC[i, j] = C[0, i] * vnew[0, j]
+                for p in range(1, npar):
+                    for j in range(R):
+                        KC[i, j] = KC[i, j] + C[p, i] * vnew[p, j]
+                for j in range(R):
+                    KC[i, j] = c0[i] + KC[i, j]
+                    good[j] = good[j] and abs(KC[i, j]) <= k_max  # NaN fails
+            for j in range(R):
+                CNT[r0 + j, 1] += ok[j] and not good[j]
+            for i in range(nx):
+                for j in range(R):
+                    KC[i, j] = KC[i, j] if good[j] else KR[i, j]
+        # ---- step 4-5: x_k of Eq. (8) = [z', e, de, e_(k-2)..e_(k-(n-1)), u_(k-1)..u_(k-(nb-1))]
+        # and u_raw = -(k_0 x_0) - k_1 x_1 - .. in state order (Eq. 24)
         for j in range(R):
-            run = r0 + j
+            e = CE[0, j]
+            if n >= 2:
+                de = e - CE[1, j]
+            elif has_de:  # the filtered difference of Eq. (20)
+                de = 0.5 * (e - CE[1, j] + ZD[1, j])
+            else:
+                de = 0.0
+            z = ZD[0, j] + e
+            acc = -(KC[0, j] * z)
+            acc -= KC[1, j] * e
+            if has_de:
+                acc -= KC[2, j] * de
+            UR[j] = acc
+            Z[j] = z
+            DE[j] = de
+        i0 = 3 if has_de else 2
+        for i in range(2, n):
+            for j in range(R):
+                UR[j] -= KC[i0, j] * CE[i, j]
+            i0 += 1
+        for m in range(2, nb + 1):
+            for j in range(R):
+                UR[j] -= KC[i0, j] * CU[m, j]
+            i0 += 1
+        # ---- steps 6-8: limits, back-calculation by division, commit check
+        undo = False
+        for j in range(R):
             u_prev = CU[2, j]
-            u = u_prev
-            if ok[j]:
-                e = CE[0, j]
-                if n >= 2:
-                    de = e - CE[1, j]
-                elif has_de:  # the filtered difference of Eq. (20)
-                    de = 0.5 * (e - CE[1, j] + ZD[1, j])
-                else:
-                    de = 0.0
-                new_k = False
-                if kind == 1:  # k = c0 + sum_p v_p c_p; the last valid gain is held
-                    good = True
-                    for p in range(npar):
-                        if not math.isfinite(vnew[p, j]):
-                            good = False
-                    if good and check_m1:  # m = 1: GainSchedule.is_controllable is |b| > tol b_ref
-                        good = abs(vnew[last_var, j]) > bl_min
-                    if good:
-                        for i in range(nx):
-                            s = 0.0
-                            for p in range(npar):
-                                t = C[p, i] * vnew[p, j]
-                                s = t if p == 0 else s + t
-                            kc[i] = c0[i] + s
-                            if not abs(kc[i]) <= k_max:  # NaN fails too
-                                good = False
-                    if good:
-                        new_k = True
-                    else:
-                        CNT[run, 1] += 1
-                        for i in range(nx):
-                            kc[i] = KR[i, j]
-                else:
-                    for i in range(nx):
-                        kc[i] = kfix[i]
-                # step 4: x_k of Eq. (8): [z', e, de, e_(k-2)..e_(k-(n-1)), u_(k-1)..u_(k-(nb-1))]
-                z = ZD[0, j] + e
-                xs[0] = z
-                xs[1] = e
-                i0 = 2
-                if has_de:
-                    xs[2] = de
-                    i0 = 3
-                for i in range(2, n):
-                    xs[i0] = CE[i, j]
-                    i0 += 1
-                for m in range(2, nb + 1):
-                    xs[i0] = CU[m, j]
-                    i0 += 1
-                # step 5: u_raw = -(k_0 x_0) - k_1 x_1 - .. in state order (Eq. 24)
-                u_raw = -(kc[0] * xs[0])
-                for i in range(1, nx):
-                    u_raw -= kc[i] * xs[i]
-                # step 6: rate limit, then the actuator limits
-                u = _guard(u_raw, u_prev, u_min, u_max, du_max)
-                lim = u != u_raw
-                # step 7: back-calculation by division (-k x' = u)
-                if lim and kc[0] != 0.0:
-                    z = z + (u_raw - u) / kc[0]
-                # step 8: commit check
-                if math.isfinite(z + u_raw):
-                    if lim:
-                        CNT[run, 2] += 1
-                    ZD[0, j] = z
-                    ZD[1, j] = de
-                    if new_k:
-                        for i in range(nx):
-                            KR[i, j] = kc[i]
-                    for m in range(lcu - 1, 2, -1):
-                        CU[m, j] = CU[m - 1, j]
-                    CU[2, j] = u
-                    CU[1, j] = u
-                else:  # undo the pushes of step 2; rejected like a non-finite reading
+            u_raw = UR[j]
+            u = _guard(u_raw, u_prev, u_min, u_max, du_max)
+            lim = u != u_raw
+            k0 = KC[0, j]
+            z = Z[j]
+            z = z + (u_raw - u) / k0 if (lim and k0 != 0.0) else z
+            fin = abs(z + u_raw) < math.inf
+            cm = ok[j] and fin
+            undo = undo or (ok[j] and not fin)
+            CNT[r0 + j, 0] += not cm  # a rejected sample: the last output held, the state untouched
+            CNT[r0 + j, 2] += cm and lim
+            CM[j] = cm
+            UO[j] = u if cm else u_prev
+            ZD[0, j] = z if cm else ZD[0, j]
+            ZD[1, j] = DE[j] if cm else ZD[1, j]
+        if undo:  # rejected at the commit check: the pushes of step 2 are undone
+            for j in range(R):
+                if ok[j] and not CM[j]:
                     for i in range(0, lce - 1):
                         CE[i, j] = CE[i + 1, j]
                     CE[lce - 1, j] = ce_last[j]
                     for i in range(1, lcy - 1):
                         CY[i, j] = CY[i + 1, j]
                     CY[lcy - 1, j] = cy_last[j]
-                    ok[j] = False
-            if not ok[j]:  # a rejected sample: the last output held, the state untouched
-                CNT[run, 0] += 1
-                u = u_prev
-            # ---- plant histories (PY[i] = y_(k-i), PU[m] = u_(k-m) + d_in)
-            y = yk[j] + dout[k, run if dcol else 0]
-            for i in range(ly, 1, -1):
+        if kind == 1:
+            for i in range(nx):
+                for j in range(R):
+                    KR[i, j] = KC[i, j] if CM[j] else KR[i, j]
+        for m in range(lcu - 1, 2, -1):
+            for j in range(R):
+                CU[m, j] = CU[m - 1, j] if CM[j] else CU[m, j]
+        for j in range(R):
+            CU[2, j] = UO[j]
+            CU[1, j] = UO[j]
+        # ---- plant histories (PY[i] = y_(k-i), PU[m] = u_(k-m) + d_in) and the records
+        for i in range(ly, 1, -1):
+            for j in range(R):
                 PY[i, j] = PY[i - 1, j]
-            PY[1, j] = yk[j]
-            for m in range(lu, 1, -1):
+        for m in range(lu, 1, -1):
+            for j in range(R):
                 PU[m, j] = PU[m - 1, j]
-            PU[1, j] = u + din[k, run if icol else 0]
-            if traced:
-                ytr[k, run] = y
-                utr[k, run] = u
+        for j in range(R):
+            PY[1, j] = yk[j]
+            PU[1, j] = UO[j] + din[k, r0 + j if icol else 0]
+        if traced:
+            for j in range(R):
+                ytr[k, r0 + j] = yk[j] + dout[k, r0 + j if dcol else 0]
+                utr[k, r0 + j] = UO[j]
                 if has_noise:
-                    ymtr[k, run] = ym[j]
-            kc_ = keep_col[run]
-            if kc_ >= 0 and k % stride == 0:
-                yenv[k // stride, kc_] = y
-                uenv[k // stride, kc_] = u
+                    ymtr[k, r0 + j] = ym[j]
+        if keep_n > 0 and k % stride == 0:
+            for j in range(R):
+                kc_ = keep_col[r0 + j]
+                if kc_ >= 0:
+                    yenv[k // stride, kc_] = yk[j] + dout[k, r0 + j if dcol else 0]
+                    uenv[k // stride, kc_] = UO[j]
+        for j in range(R):
+            u = UO[j]
+            y = yk[j] + dout[k, r0 + j if dcol else 0]
             if acc_on:  # the figures of sim._simulation.metrics, one sample at a time
                 rk = r[k]
                 er = rk - y
