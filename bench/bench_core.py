@@ -7,7 +7,9 @@
    traces, compiled kernel metrics-only, numpy path) against python-control's
    ``input_output_response`` of the same loop as a discrete-time ``nlsys`` written with the same
    folded gain (k = c0 + a_1(chi_(k+1)) c_1, Eq. 30; plain floats), one loop per call, and a second
-   python-control peer running all N loops at once (one ``nlsys`` with 7 N states, numpy inside).
+   python-control peer running all N loops at once (one ``nlsys`` with 7 N states, numpy inside),
+   and the floor: a hand-written numba loop of the same reeling plant and law with every constant
+   folded (:func:`reeling_numba_peer`; one run at a time, all state in registers, traces kept).
    Ratios are controller-steps per second.  Every side: one warm-up, then ``--repeat`` interleaved
    rounds (best of), so all sides see the same machine load.
 3. Peak memory of the metrics-only batch (tracemalloc) against 2 x (loops x NMSS states x 8 B).
@@ -26,9 +28,11 @@ import tracemalloc
 
 import control
 import numpy as np
+from numba import njit
 from simple_pid import PID
 
 from pidplus import simulate_batch
+from pidplus.runtime import SIGNAL_MAX, initial_state
 from pidplus.sim.plants import bitumen_tank, reeling_machine
 
 
@@ -159,6 +163,52 @@ def reeling_nlsys_all(ctrl, N: int):
                          name="reeling-all")
 
 
+
+@njit(cache=True, error_model="numpy")
+def _reeling_loops(r, N, y0, u0, z0, k, c0e, c1e, lo, hi, u_min, u_max, smax, yout, uout):  # pragma: no cover
+    """The reeling loop by hand: plant Eq. (40), controller Eq. (42) with k_e = c0_e + a_1 c1_e."""
+    kz, kde, ku1, ku2 = k[0], k[2], k[3], k[4]
+    for j in range(N):
+        yp1, pu1, pu2, pu3 = y0, u0, u0, u0  # plant: y_(k-1), its inputs u_(k-1..k-3)
+        z, e1, de, cu1, cu2, ke = z0, 0.0, 0.0, u0, u0, k[1]
+        for t in range(r.shape[0]):
+            y = (-0.0675 * yp1 + 192.0957) * pu3 - (-0.0564 * pu2 + 0.2836) * yp1
+            u = cu1
+            rk = r[t]
+            if -smax < y < smax and -smax < rk < smax:
+                e = rk - y
+                d = 0.5 * (e - e1 + de)
+                v = 0.0675 * cu2 - 0.0564 * cu1 + 0.2836  # a_1 at chi_(k+1)
+                kk = c0e + v * c1e if lo <= v <= hi else ke
+                zt = z + e
+                u_raw = -(kz * zt) - kk * e - kde * d - ku1 * cu1 - ku2 * cu2
+                u = min(max(u_raw, u_min), u_max)
+                if u != u_raw:
+                    zt += (u_raw - u) / kz
+                if math.isfinite(zt + u_raw):
+                    z, e1, de, ke, cu2, cu1 = zt, e, d, kk, cu1, u
+                else:
+                    u = cu1
+            yout[j, t] = y
+            uout[j, t] = u
+            yp1, pu3, pu2, pu1 = y, pu2, pu1, u
+
+
+def reeling_numba_peer(ctrl, r: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """N reeling loops of the hand-written numba loop (y0 = r[0] = 0, u0 = the controller's): y, u of
+    shape (T, N) (transposed views of run-major arrays: no copy, no strided writes)."""
+    p = ctrl.schedule
+    (e_idx,) = np.flatnonzero(p.C[0])  # only k_e varies for the reeling design
+    assert e_idx == 1 and p.kind == "affine"
+    st = initial_state(p, ctrl.u0, 0.0, False, 1, 3)
+    T = r.size
+    yout, uout = np.empty((N, T)), np.empty((N, T))  # run by run: each run's trace contiguous
+    lo, hi = p.interval
+    _reeling_loops(r, N, 0.0, float(ctrl.u0), float(st["z"]), np.asarray(st["k"], float), float(p.c0[1]),
+                   float(p.C[0, 1]), lo, hi, ctrl.u_min, ctrl.u_max, SIGNAL_MAX, yout, uout)
+    return yout.T, uout.T  # (T, N) views, as simulate_batch returns them
+
+
 def bench_batch(N: int, T: int = 1000, repeat: int = 3, all_loops_peer: bool = True) -> dict[str, float]:
     d = reeling_machine()
     ctrl = d.controller()
@@ -183,6 +233,13 @@ def bench_batch(N: int, T: int = 1000, repeat: int = 3, all_loops_peer: bool = T
         res = simulate_batch(d.plant, ctrl, r, N)
 
     sides["kernel_s"] = kernel
+    hand = None
+
+    def numba_peer() -> None:
+        nonlocal hand
+        hand = reeling_numba_peer(ctrl, r, N)
+
+    sides["hand_s"] = numba_peer
     sides["kernel_metrics_s"] = lambda: simulate_batch(d.plant, ctrl, r, N, traces=False)
     sides["numpy_s"] = lambda: simulate_batch(d.plant, ctrl, r, N, engine="numpy")
     for fn in sides.values():  # the same warm-up for every side
@@ -195,9 +252,10 @@ def bench_batch(N: int, T: int = 1000, repeat: int = 3, all_loops_peer: bool = T
             fn()
             out[k] = min(out[k], time.perf_counter() - t0)
     out["y_diff"] = float(np.max(np.abs(res.y[:, 0] - np.asarray(resp.outputs)[0])))
+    out["hand_diff"] = float(np.max(np.abs(res.y - hand[0])))
     steps = N * T
     out["rate_pc_one"] = T / out["pc_one_s"]
-    for k in ("kernel_s", "kernel_metrics_s", "numpy_s", "pc_all_s"):
+    for k in ("kernel_s", "kernel_metrics_s", "numpy_s", "pc_all_s", "hand_s"):
         if k in out:
             out["rate_" + k[:-2]] = steps / out[k]
     return out
@@ -239,8 +297,9 @@ def main() -> None:
                           f"{s['ratio']:.2f}x | {s['limited_pct']:.0f} % |", flush=True)
     print("\n| loops x samples | python-control nlsys, 1 loop/call | python-control, all loops in one "
           "nlsys | pidplus kernel (traces) | kernel metrics-only | numpy path | kernel vs 1-loop peer | "
-          "kernel vs all-loops peer | kernel vs numpy path | y diff |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "kernel vs all-loops peer | kernel vs numpy path | hand-written numba loop | kernel vs hand loop | "
+          "y diff (pc, hand) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for N in ((1000,) if args.quick else (100, 1000, 10_000)):
         b = bench_batch(N, repeat=args.repeat)
         print(f"| {N} x {b['T']} | {b['pc_one_s']:.3f} s ({b['rate_pc_one']:.3g} steps/s) | "
@@ -250,7 +309,8 @@ def main() -> None:
               f"({b['rate_numpy']:.3g}) | **{b['rate_kernel'] / b['rate_pc_one']:.0f}x** "
               f"(metrics-only {b['rate_kernel_metrics'] / b['rate_pc_one']:.0f}x) | "
               f"{b['rate_kernel'] / b['rate_pc_all']:.1f}x | {b['numpy_s'] / b['kernel_s']:.2f}x | "
-              f"{b['y_diff']:.1e} |", flush=True)
+              f"{b['hand_s']:.3f} s ({b['rate_hand']:.3g}) | {b['hand_s'] / b['kernel_s']:.2f}x | "
+              f"{b['y_diff']:.1e}, {b['hand_diff']:.1e} |", flush=True)
     print("\n| loops | peak memory, metrics only (T = 1000, noise) | per loop | goal 2 x states x 8 B | "
           "traces y, u, ym per loop |")
     print("|---|---|---|---|---|")
