@@ -242,7 +242,7 @@ def _check_forms(forms: dict[str, str], states: dict[str, str]) -> None:
 
 @contextmanager
 def _status(text: str) -> Iterator[None]:
-    """A spinner on stderr while a slow stage runs - on a terminal only."""
+    """Show a spinner on stderr while a slow stage runs (on a terminal only)."""
     if sys.stderr.isatty():
         with err_console.status(text):
             yield
@@ -251,7 +251,7 @@ def _status(text: str) -> Iterator[None]:
 
 
 def _dc_level(y: np.ndarray) -> bool:
-    """Does the output have a DC level (|mean| beyond a fifth of its standard deviation)?"""
+    """Tell whether the output has a DC level (|mean| beyond a fifth of its standard deviation)."""
     return bool(abs(float(np.mean(y))) > 0.2 * float(np.std(y)))
 
 
@@ -554,7 +554,7 @@ def _with_bounds(model: Any, bounds: dict, clip: bool) -> Any:
 
 
 def _print_table(table: Any, criterion: str) -> None:
-    """The ranked candidates; acceptable ones first, the others with the reason."""
+    """Print the ranked candidates: acceptable ones first, the others with the reason."""
     import shutil
 
     cols = ("n", "m", "delay", "yic", "rt2", "aic", "bic", "sim", "ok")

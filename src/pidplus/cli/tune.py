@@ -14,6 +14,8 @@ from pidplus.errors import ConfigError, UsageError
 
 
 class Search(StrEnum):
+    """Gain-search family of ``pidplus tune --search`` (LQ weights or pole positions)."""
+
     lq = "lq"
     lq_grouped = "lq-grouped"
     poles = "poles"
@@ -22,6 +24,8 @@ class Search(StrEnum):
 
 
 class Criterion(StrEnum):
+    """Closed-loop criterion ``pidplus tune`` minimises."""
+
     iae = "iae"
     ise = "ise"
     itae = "itae"
@@ -29,11 +33,15 @@ class Criterion(StrEnum):
 
 
 class Optimizer(StrEnum):
+    """Optimiser of ``pidplus tune`` (CMA-ES or differential evolution)."""
+
     cma = "cma"
     de = "de"
 
 
 class Robust(StrEnum):
+    """How ``pidplus tune`` aggregates the criterion over perturbed plants."""
+
     nominal = "nominal"
     worst = "worst"
     p95 = "p95"

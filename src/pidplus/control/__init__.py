@@ -1,5 +1,8 @@
-"""The control layer: NMSS form (Table 1), controllability, LQ (Section 3.3.1) and pole placement
-(Section 3.3.2), named PID+ gains and the design specifications."""
+"""The control layer: from an SDP-TF model to the SDP-PID+ gains.
+
+NMSS form (Table 1), controllability, LQ (Section 3.3.1) and pole placement (Section 3.3.2),
+named PID+ gains, the design specifications and the gain schedule.
+"""
 
 from pidplus.control._controllability import controllable, sylvester
 from pidplus.control._gains import (

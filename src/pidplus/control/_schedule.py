@@ -131,7 +131,7 @@ class GainSchedule:
 
     # -- parameters -----------------------------------------------------------------------------
     def theta(self, values: Any) -> NDArray[np.float64]:
-        """The full theta from the values of the varying parameters (in ``varying`` order)."""
+        """Return the full theta from the values of the varying parameters (in ``varying`` order)."""
         th = self.theta0.copy()
         if self.varying:
             th[self.var_idx] = values
@@ -237,7 +237,7 @@ class GainSchedule:
         self.b_ref = float(np.max(np.abs(b)))
 
     def _admissible_interval(self, c0: NDArray[np.float64], c1: NDArray[np.float64]) -> tuple[float, float]:
-        """The values v of the single varying parameter for which |c0 + v c1| <= k_max (all gains)."""
+        """Return the interval of v (single varying parameter) with |c0 + v c1| <= k_max for all gains."""
         lo, hi = -math.inf, math.inf
         for a, c in zip(c0.tolist(), c1.tolist(), strict=True):
             if c == 0.0:
@@ -264,7 +264,7 @@ class GainSchedule:
         return controllable(a, b, form=self.form, tol=self.tol)
 
     def admissible(self, k: Any) -> bool:
-        """True when every gain is finite and |k_i| <= ``k_max``."""
+        """Tell whether every gain is finite and |k_i| <= ``k_max``."""
         m = max(map(abs, k)) if len(k) else 0.0
         return m <= self.k_max  # False for NaN
 

@@ -119,7 +119,7 @@ class LQ:
         cls, model: object, *, output: float = 1.0, input: float = 1.0, integral: float = 1.0,
         R: float = 1.0, form: str | None = None, **kwargs: object,
     ) -> LQ:
-        """An LQ design from CAPTAIN-style group weights (see :func:`grouped_weights`).
+        """Build an LQ design from CAPTAIN-style group weights (see :func:`grouped_weights`).
 
         Parameters
         ----------

@@ -118,7 +118,7 @@ def _secant(f: Any, x0: float, what: str) -> float:
 
 
 def steady_state_u(model: Any, y: float, *, guess: float = 0.0) -> float:
-    """The constant input that holds ``model`` at the constant output ``y``.
+    """Return the constant input that holds ``model`` at the constant output ``y``.
 
     Parameters
     ----------
@@ -142,7 +142,7 @@ def steady_state_u(model: Any, y: float, *, guess: float = 0.0) -> float:
 
 
 def steady_state_y(model: Any, u: float, *, guess: float = 0.0) -> float:
-    """The constant output reached with the constant input ``u`` (root near ``guess``).
+    """Return the constant output reached with the constant input ``u`` (root near ``guess``).
 
     Parameters
     ----------
@@ -200,7 +200,7 @@ def auto_scenario(
     noise_std: float | None = None,
     name: str | None = None,
 ) -> Demonstrator:
-    """A test scenario and SDP-PID+ design for an arbitrary model (see the module docstring).
+    """Build a test scenario and SDP-PID+ design for an arbitrary model (see the module docstring).
 
     Parameters
     ----------
@@ -288,8 +288,9 @@ def auto_scenario(
 
 
 def resolve_target(target: Any, *, reading: str = "corrected") -> Demonstrator:
-    """Turn a demonstrator name, a :class:`Demonstrator`, an :class:`SDPModel` or a path into a
-    :class:`Demonstrator` (plant, design and scenario).
+    """Turn a name, a :class:`Demonstrator`, an :class:`SDPModel` or a path into a :class:`Demonstrator`.
+
+    The result holds the plant, the design and the scenario.
 
     Parameters
     ----------
@@ -639,11 +640,11 @@ class Comparison:
         return findings(self)
 
     def figure(self) -> Any:
-        """The comparison figure as a matplotlib ``Figure`` (outputs with setpoint and band; inputs)."""
+        """Draw the comparison as a matplotlib ``Figure`` (outputs with setpoint and band; inputs)."""
         return _figure(self)
 
     def plot(self, path: str | Path | None = None) -> Any:
-        """The comparison figure (outputs with setpoint and band; inputs) as a matplotlib Figure.
+        """Draw the comparison (outputs with setpoint and band; inputs) as a matplotlib Figure.
 
         Parameters
         ----------
@@ -662,7 +663,7 @@ class Comparison:
         return fig
 
     def summary(self) -> str:
-        """The metrics table and the findings as plain text."""
+        """Return the metrics table and the findings as plain text."""
         from pidplus.evaluation._report import fmt
 
         cols = [*METRICS, "status"]
@@ -692,7 +693,6 @@ class Comparison:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: metrics, tunings, SDP gains, findings (NaN as None)."""
-
         metrics = {
             label: {k: row[k] for k in (*METRICS, "status")} for label, row in self.table.iterrows()
         }

@@ -143,7 +143,7 @@ class Range:
     hi: float
 
     def text(self) -> str:
-        """The entry in the string syntax."""
+        """Return the entry in the string syntax."""
         if self.mode == "uniform":
             return f"{self.key}={self.lo:g}:{self.hi:g}"
         if self.mode == "abs":
@@ -588,7 +588,7 @@ class Perturbation:
         return rec
 
     def plant(self, cols: Mapping[str, FloatArray]) -> PerturbedPlant:
-        """The vectorised plant for drawn columns (all of one length N)."""
+        """Build the vectorised plant for drawn columns (all of one length N)."""
         n = {np.asarray(v).shape[0] for v in cols.values()}
         if len(n) != 1:
             raise ValueError("all drawn columns must have the same length")
@@ -689,8 +689,10 @@ class PerturbedPlant:
         return lambda Y, U: (base(Y, U) + shift) * scale
 
     def kernel_recipes(self) -> dict[str, dict[str, Any]]:
-        """The per-parameter recipes (value / literal replacements / shift / scale arrays) from which
-        :mod:`pidplus.sim._kernel` builds the same parameters as :meth:`output` (compiled)."""
+        """Return the per-parameter recipes (value, literal replacements, shift and scale arrays).
+
+        From them :mod:`pidplus.sim._kernel` builds the same parameters as :meth:`output` (compiled).
+        """
         return self.recipes
 
     def output(self, Y: Any, U: Any) -> Any:
@@ -705,7 +707,7 @@ class PerturbedPlant:
         return acc
 
     def model_for(self, i: int) -> SDPModel:
-        """The plant of run ``i`` as an ordinary :class:`SDPModel` (to reproduce one draw)."""
+        """Return the plant of run ``i`` as an ordinary :class:`SDPModel` (to reproduce one draw)."""
         def spec(p: Any) -> Any:
             rec = self.recipes.get(p.name)
             if rec is None:
@@ -811,7 +813,7 @@ class _Job:
 
 
 def _child(seq: np.random.SeedSequence, k: int) -> np.random.SeedSequence:
-    """The k-th child of ``seq`` without mutating it (pure, so a chunk can be re-run)."""
+    """Return the k-th child of ``seq`` without mutating it (pure, so a chunk can be re-run)."""
     return np.random.SeedSequence(entropy=seq.entropy, spawn_key=(*seq.spawn_key, k),
                                   pool_size=seq.pool_size)
 
@@ -920,7 +922,7 @@ class RobustnessResult:
     engine: str = "numpy"
 
     def summary(self) -> str:
-        """The summary as text: perturbation, stable/in-band fractions, a table of the figures.
+        """Return the summary as text: perturbation, stable/in-band fractions, a table of the figures.
 
         Returns
         -------
@@ -986,8 +988,10 @@ class RobustnessResult:
         return out
 
     def figure(self) -> Any:
-        """Envelopes of y and u (5-95 % and 25-75 % bands, median, nominal) and histograms of IAE and
-        overshoot, as a matplotlib ``Figure``."""
+        """Draw the envelopes of y and u and the histograms of IAE and overshoot as a ``Figure``.
+
+        The envelopes show the 5-95 % and 25-75 % bands, the median and the nominal run.
+        """
         import matplotlib
 
         matplotlib.use("Agg")
@@ -1038,7 +1042,7 @@ class RobustnessResult:
         return fig
 
     def plot(self, path: str | Path | None = None) -> Any:
-        """The envelopes and histograms as a matplotlib ``Figure`` (see :meth:`figure`).
+        """Draw the envelopes and histograms as a matplotlib ``Figure`` (see :meth:`figure`).
 
         Parameters
         ----------

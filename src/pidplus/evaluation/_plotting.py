@@ -23,7 +23,7 @@ def save_figure(fig: Any, path: str | Path, dpi: int = 110) -> Path:
 
 
 def time_axis(t: np.ndarray) -> tuple[np.ndarray, str]:
-    """A time axis in s, min or h (whichever reads best for the span) and its label.
+    """Return a time axis in s, min or h (whichever reads best for the span) and its label.
 
     Parameters
     ----------

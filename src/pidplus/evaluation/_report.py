@@ -51,8 +51,10 @@ METRIC_LABELS: dict[str, str] = {
 
 
 def json_clean(v: Any) -> Any:
-    """A value made strict-JSON ready, recursively: NaN/inf -> None, numpy scalars and arrays ->
-    Python floats/ints/lists, tuples -> lists, mapping keys -> str (the one cleaner of the package).
+    """Make a value strict-JSON ready, recursively (the one cleaner of the package).
+
+    NaN/inf -> None, numpy scalars and arrays -> Python floats/ints/lists, tuples -> lists,
+    mapping keys -> str.
 
     Parameters
     ----------
@@ -90,7 +92,7 @@ _PCT = ("overshoot_pct", "saturated_pct", "inside_band_pct")
 
 
 def fmt(v: Any, digits: int = 4) -> str:
-    """A number with ``digits`` significant digits (``"n/a"`` for NaN/None, thousands grouped)."""
+    """Format a number with ``digits`` significant digits (``"n/a"`` for NaN/None, thousands grouped)."""
     if v is None:
         return "n/a"
     try:
@@ -110,7 +112,7 @@ def fmt(v: Any, digits: int = 4) -> str:
 
 
 def _as_good(metric: str, pid: float, ref: float) -> bool:
-    """Is ``pid`` as good as or better than ``ref`` on ``metric`` (within the tolerances)?"""
+    """Tell whether ``pid`` is as good as or better than ``ref`` on ``metric`` (within the tolerances)."""
     if not math.isfinite(pid):
         return False
     if not math.isfinite(ref):
@@ -163,7 +165,6 @@ def findings(c: Any) -> list[str]:
         PID that fails and the measured reason, each PID that does as well or better on some
         metric and at what price, and the metrics on which no PID matches SDP-PID+.
     """
-
     t = c.table
     d = c.demonstrator
     out: list[str] = []
@@ -489,7 +490,7 @@ def render_html(
     robustness: Sequence[Any] = (),
     title: str = "pidplus evaluation report",
 ) -> str:
-    """The report as one HTML string (figures embedded, no external resources).
+    """Render the report as one HTML string (figures embedded, no external resources).
 
     Parameters
     ----------

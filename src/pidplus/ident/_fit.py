@@ -133,7 +133,7 @@ class ParamFit:
         }
 
     def text(self) -> str:
-        """The SDP as an expression string of :mod:`pidplus.model.expr`."""
+        """Return the SDP as an expression string of :mod:`pidplus.model.expr`."""
         s = self.state if re.fullmatch(r"[yu]\[k-\d+\]", self.state) else f"({self.state})"
         if self.kind == FORM_POLY:
             return _poly_text(_poly_raw(self.coef, self.shift, self.scale), s)
@@ -155,9 +155,11 @@ class ParamFit:
 
 
 def _num(x: float) -> str:
-    """A coefficient as the shortest text that reads back to the same double (``repr``): the model
-    file then simulates exactly what was fitted.  Rounding is not harmless here: near-unit-root
-    models such as Eq. (37) depend on 1 + a1, a small difference of large terms."""
+    """Write a coefficient as the shortest text that reads back to the same double (``repr``).
+
+    The model file then simulates exactly what was fitted.  Rounding is not harmless here: near-unit-root
+    models such as Eq. (37) depend on 1 + a1, a small difference of large terms.
+    """
     if not math.isfinite(x):
         raise ValueError(f"non-finite coefficient {x}")
     return repr(float(x))
@@ -383,8 +385,10 @@ def _linear_start(res: SDPResult) -> dict[str, float] | None:
 def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0: int, stop: int,
             starts: list[NDArray], max_nfev: int | None, skip: tuple[int, int] = (0, 0),
             ) -> tuple[list[ParamFit], float]:
-    """Least squares on the free-run error over samples k0..stop-1 (without ``skip[0]..skip[1]-1``,
-    a held-out block) from each start; the best."""
+    """Fit by least squares on the free-run error from each start; return the best.
+
+    The error runs over samples k0..stop-1 without ``skip[0]..skip[1]-1`` (a held-out block).
+    """
     sizes = [len(f.coef) for f in fits]
     ok = np.isfinite(y)
     ok[:k0] = False
@@ -617,7 +621,7 @@ def fit(
     bounds = data_bounds(u, y)
 
     def stable(fs: list[ParamFit]) -> bool:
-        """Acceptable candidate: stable frozen models and a gain of one sign over the data range."""
+        """Tell whether a candidate is acceptable: stable frozen models, a gain of one sign over the data."""
         c = check_model(_to_model(res, fs, dt, name, bounds, clip), bounds, grid=7)
         return bool(c["stable"] and c["gain_sign_constant"])
 

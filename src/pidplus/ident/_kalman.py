@@ -160,8 +160,10 @@ def _kf_fis_scalar(y: NDArray, z: NDArray, T: NDArray, Q: NDArray, QTinvT: NDArr
                    P0: float, smooth: bool, a_pred: NDArray, P_pred: NDArray, a_filt: NDArray,
                    P_filt: NDArray, v: NDArray, f: NDArray, a_sm: NDArray,
                    P_sm: NDArray) -> None:  # pragma: no cover - compiled
-    """:func:`_kf_fis_kernel` for one state (p = 1, every SDP of the back-fitting), the same
-    equations written with scalars (about 6x faster than the general loops)."""
+    """Run :func:`_kf_fis_kernel` for one state (p = 1, every SDP of the back-fitting).
+
+    The same equations written with scalars (about 6x faster than the general loops).
+    """
     N = y.shape[0]
     a = a0
     P = P0
@@ -194,10 +196,12 @@ def _kf_fis_scalar(y: NDArray, z: NDArray, T: NDArray, Q: NDArray, QTinvT: NDArr
         P_sm[t] = A * QTinvT[t + 1] + A * P_sm[t + 1] * A  # (FIS3)
 
 
-def _make_kf_fis(rw: bool):  # noqa: ANN202 - returns a compiled kernel
-    """Compile :func:`_kf_fis_kernel` for random walks only (``rw=True``: T = I, so the prediction
-    is P_t-1 + Q_r) or for general T.  ``rw`` is a compile-time constant of the closure; as a
-    run-time flag the untaken general branch alone made the loop four times slower."""
+def _make_kf_fis(rw: bool):
+    """Compile :func:`_kf_fis_kernel` for random walks only or for a general T.
+
+    With ``rw=True``, T = I and the prediction is P_t-1 + Q_r.  ``rw`` is a compile-time constant
+    of the closure; as a run-time flag the untaken general branch alone made the loop four times slower.
+    """
 
     @njit(cache=True)
     def _kf_fis_kernel(y: NDArray, Z: NDArray, T: NDArray, Q: NDArray, QTinvT: NDArray, a0: NDArray,
@@ -343,8 +347,10 @@ _kf_fis_general = _make_kf_fis(False)
 
 @njit(cache=True)
 def _edf_kernel(Z: NDArray, P_sm: NDArray, v: NDArray) -> float:  # pragma: no cover - compiled
-    """Equivalent degrees of freedom sum_t z_t' P*_t|N z_t over the observed samples (the trace of
-    the smoother's hat matrix: the leverage of y_t on its own smoothed fit)."""
+    """Return the equivalent degrees of freedom sum_t z_t' P*_t|N z_t over the observed samples.
+
+    This is the trace of the smoother's hat matrix: the leverage of y_t on its own smoothed fit.
+    """
     N, p = Z.shape
     tot = 0.0
     for t in range(N):
@@ -356,14 +362,16 @@ def _edf_kernel(Z: NDArray, P_sm: NDArray, v: NDArray) -> float:  # pragma: no c
     return tot
 
 
-def _make_loglik(rw: bool):  # noqa: ANN202 - returns a compiled kernel
+def _make_loglik(rw: bool):
     """Compile :func:`_loglik_kernel` for random walks only or general T (see :func:`_make_kf_fis`)."""
 
     @njit(cache=True)
     def _loglik_kernel(y: NDArray, Z: NDArray, T: NDArray, Q: NDArray, a0: NDArray, P0: NDArray,
                        burn: int) -> tuple[float, float, int]:  # pragma: no cover - compiled
-        """Filter only (KF1-KF5), no storage: returns (sum eps^2/f, sum log f, n) after ``burn``
-        observed samples, for the concentrated likelihood (L1, L3)."""
+        """Filter only (KF1-KF5), no storage, for the concentrated likelihood (L1, L3).
+
+        Returns (sum eps^2/f, sum log f, n) after ``burn`` observed samples.
+        """
         N = y.shape[0]
         p = a0.shape[0]
         ssq = 0.0

@@ -249,7 +249,7 @@ def _history(x: NDArray[np.float64], L: int) -> NDArray[np.float64]:
 def _state_series(
     spec: _Spec, u: NDArray, y: NDArray, Ly: int, Lu: int, cache: dict[str, NDArray]
 ) -> NDArray[np.float64]:
-    """The state s_p,k for every sample k (NaN where unavailable)."""
+    """Return the state s_p,k for every sample k (NaN where unavailable)."""
     N = y.shape[0]
     if spec.state_kind == _ST_CONST:
         return np.zeros(N)
@@ -458,8 +458,10 @@ class SimForms:
 def simulate_specs(
     specs: Sequence[_Spec], forms: SimForms, u: NDArray, y_init: NDArray, k0: int, bound: float | None = None
 ) -> NDArray[np.float64]:
-    """Free-run simulation of the parameterised SDP-TF for ``specs`` (compiled kernel, or a Python
-    loop when a state is a general expression of y)."""
+    """Simulate the parameterised SDP-TF for ``specs`` in free run.
+
+    A compiled kernel, or a Python loop when a state is a general expression of y.
+    """
     N = u.shape[0]
     P = len(specs)
     y0 = np.array(y_init, dtype=np.float64, copy=True)
@@ -554,8 +556,11 @@ def simulate_specs(
 
 
 def rt2(y: ArrayLike, yhat: ArrayLike) -> float:
-    """Coefficient of determination R_T^2 = 1 - var(y - yhat) / var(y) over samples where both are
-    finite (Section 2.2; Young's R_T^2 based on the response error when yhat is simulated)."""
+    """Return the coefficient of determination R_T^2 = 1 - var(y - yhat) / var(y).
+
+    Over the samples where both are finite (Section 2.2; Young's R_T^2 based on the response error
+    when yhat is simulated).
+    """
     y_ = np.asarray(y, dtype=float)
     e = y_ - np.asarray(yhat, dtype=float)
     ok = np.isfinite(e) & np.isfinite(y_)
@@ -722,7 +727,7 @@ class SDPResult:
         return list(self.params)
 
     def summary(self) -> str:
-        """A plain-text table of the estimates."""
+        """Return a plain-text table of the estimates."""
         n, m, d, off = self.structure
         lines = [
             f"SDP estimation (Young's back-fitting), structure n={n}, m={m}, delay={d}"

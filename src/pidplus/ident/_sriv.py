@@ -62,8 +62,11 @@ class IdentificationWarning(UserWarning):
 
 
 class IdentificationError(DataError, RuntimeError):
-    """The estimation broke down numerically (non-finite estimates): data that cannot be identified
-    (a :class:`pidplus.errors.DataError`, still a ``RuntimeError`` as before)."""
+    """The estimation broke down numerically (non-finite estimates).
+
+    Data that cannot be identified: a :class:`pidplus.errors.DataError`, still a ``RuntimeError``
+    as before.
+    """
 
 
 # ----------------------------------------------------------------------------------------------
@@ -96,7 +99,7 @@ CANCEL_TOL = 1e-2
 
 
 def _cancellation(den: FloatArray, b: FloatArray) -> tuple[complex, complex] | None:
-    """The closest pole-zero pair of B/A if closer than ``CANCEL_TOL``, else None."""
+    """Return the closest pole-zero pair of B/A if closer than ``CANCEL_TOL``, else None."""
     nz = np.trim_zeros(np.asarray(b, dtype=np.float64), "b")
     if den.size <= 1 or nz.size <= 1 or nz[0] == 0.0:
         return None
@@ -259,7 +262,7 @@ class SRIVResult:
     # -- derived quantities -------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
-        """The estimate, its statistics and flags as plain JSON-ready Python values."""
+        """Return the estimate, its statistics and flags as plain JSON-ready Python values."""
         def num(v: float) -> float | None:
             return float(v) if math.isfinite(float(v)) else None
 
@@ -427,7 +430,7 @@ class SRIVResult:
         )
 
     def summary(self) -> str:
-        """A readable table of estimates, standard errors and criteria."""
+        """Return a readable table of estimates, standard errors and criteria."""
         w = 72
         title = f"{self.method.upper()} estimation results"
         lines = [title.center(w), "=" * w]

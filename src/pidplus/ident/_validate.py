@@ -37,7 +37,8 @@ class IdentInputError(DataError):
     """Raised when the data or the model orders cannot be used for identification.
 
     A :class:`pidplus.errors.DataError` (hence a ``ValueError``): the command line prints it as
-    one line and exits with code 1."""
+    one line and exits with code 1.
+    """
 
 
 def _as_signal(x: Any, name: str) -> NDArray[np.float64]:

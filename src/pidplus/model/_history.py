@@ -53,7 +53,7 @@ class LagBuffer:
         self.buf[self.start] = np.nan
 
     def view(self) -> NDArray[np.float64]:
-        """The lag-indexed history, shape (depth + 1, n_runs) (depth + 2 with ``dup``)."""
+        """Return the lag-indexed history, shape (depth + 1, n_runs) (depth + 2 with ``dup``)."""
         return self.buf[self.start : self.start + self.rows]
 
     def push(self, row: NDArray[np.float64] | float) -> None:

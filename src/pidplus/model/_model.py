@@ -245,7 +245,7 @@ class Param:
         return self.fn(Y, U)
 
     def text(self) -> str:
-        """The parameter as readable text (number, expression, or callable name)."""
+        """Return the parameter as readable text (number, expression, or callable name)."""
         if self.kind == "number":
             return repr(self.value)
         if self.kind == "expression":
@@ -560,7 +560,7 @@ class SDPModel:
         return ()
 
     def coefficients(self, Y: Any, U: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """The state-dependent coefficients at one sample (Eq. 2 with chi_k = Pi).
+        """Evaluate the state-dependent coefficients at one sample (Eq. 2 with chi_k = Pi).
 
         Parameters
         ----------
@@ -789,7 +789,7 @@ class SDPModel:
 
     # ------------------------------------------------------------------ linear views
     def to_control(self, **operating_point: float) -> Any:
-        """The frozen model as a discrete python-control ``TransferFunction`` (Eq. 4).
+        """Return the frozen model as a discrete python-control ``TransferFunction`` (Eq. 4).
 
         B(z^-1)/A(z^-1) is written in positive powers of z by multiplying numerator and
         denominator by z^N, N = max(n, nb).  The offset (an affine term) is not represented.
@@ -817,7 +817,7 @@ class SDPModel:
 
     # ------------------------------------------------------------------ files
     def to_dict(self) -> dict[str, Any]:
-        """The model as the nested dict of the TOML model-file format (see module docstring).
+        """Return the model as the nested dict of the TOML model-file format (see module docstring).
 
         Raises
         ------
@@ -1030,7 +1030,7 @@ class SDPModel:
         return f"SDPModel({', '.join(parts)})"
 
     def describe(self) -> str:
-        """A readable multi-line description of the difference equation (Eq. 3)."""
+        """Return a readable multi-line description of the difference equation (Eq. 3)."""
         title = f"SDP-TF model {self._name!r}" if self._name else "SDP-TF model"
         lines = [f"{title}: n={self.n}, m={self.m}, delay={self._delay}, dt={self._dt:g} (Eq. 3)"]
         terms = [f"- a{i}*y[k-{i}]" for i in range(1, self.n + 1)]

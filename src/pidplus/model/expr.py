@@ -137,12 +137,12 @@ _SIGNALS = ("y", "u")
 
 
 def _clip(token: str) -> str:
-    """A token for a message: long ones are cut (a message stays one short line)."""
+    """Quote a token for a message, cutting long ones (a message stays one short line)."""
     return token if len(token) <= 24 else token[:20] + "..."
 
 
 def _excerpt(text: str, column: int | None) -> str:
-    """The text, or for long texts about 60 characters around ``column`` (messages stay one line)."""
+    """Return the text, or about 60 characters around ``column`` of a long one (messages stay one line)."""
     if len(text) <= 80:
         return text
     c = (column or 1) - 1
@@ -538,7 +538,7 @@ _Item = tuple[Any, ...]  # a compiled item
 
 
 def _kids(node: Any) -> tuple[Any, ...]:
-    """The sub-trees of ``node`` in text order; ExprError for something that is not a node."""
+    """Return the sub-trees of ``node`` in text order; ExprError for something that is not a node."""
     try:
         kind = node[0]
         if kind in _LEAVES:
@@ -597,7 +597,7 @@ def walk(tree: Tree) -> Iterator[Tree]:
 
 
 def _rebuild(tree: Tree, leaf: Callable[[Tree], Tree]) -> Tree:
-    """A copy of ``tree`` with every leaf replaced by ``leaf(node)``, built iteratively."""
+    """Copy ``tree`` with every leaf replaced by ``leaf(node)``, built iteratively."""
     out: list[Tree] = []
     for node in walk(tree):
         kind = node[0]
@@ -617,7 +617,7 @@ def _rebuild(tree: Tree, leaf: Callable[[Tree], Tree]) -> Tree:
 
 
 def literals(tree: Tree) -> list[Any]:
-    """The numeric literals of ``tree`` in text (left-to-right) order.
+    """Return the numeric literals of ``tree`` in text (left-to-right) order.
 
     ``literals(parse("1e-5*y[k-3]**2 - 0.00135*y[k-3] - 0.995").tree)`` is
     ``[1e-05, 2.0, 0.00135, 0.995]`` (the exponent is a literal too).  Signs are operators, not
@@ -656,12 +656,12 @@ def substitute_literals(tree: Tree, values: Sequence[Any]) -> Tree:
 
 
 def has_signal(tree: Tree) -> bool:
-    """True when ``tree`` references ``y[k-i]`` or ``u[k-j]``."""
+    """Tell whether ``tree`` references ``y[k-i]`` or ``u[k-j]``."""
     return any(node[0] in _SIGNALS for node in walk(tree))
 
 
 def terms(tree: Tree) -> list[tuple[float, Tree]]:
-    """The top-level additive terms of ``tree`` as ``(sign, node)`` pairs in text order.
+    """Return the top-level additive terms of ``tree`` as ``(sign, node)`` pairs in text order.
 
     ``+``, ``-`` and unary minus at the top are flattened: ``a - (b - c)`` gives
     ``[(1, a), (-1, b), (1, c)]``, and ``tree`` equals the signed sum of the terms.
@@ -681,7 +681,7 @@ def terms(tree: Tree) -> list[tuple[float, Tree]]:
 
 
 def constant_term(tree: Tree) -> float | None:
-    """The sum of the signal-free top-level terms of ``tree`` (None if there is none).
+    """Return the sum of the signal-free top-level terms of ``tree`` (None if there is none).
 
     ``constant_term(parse("0.0675*u[k-3] - 0.0564*u[k-2] + 0.2836").tree) == 0.2836``; the
     terms are evaluated in text order with IEEE semantics.
@@ -908,7 +908,7 @@ def _fn(item: tuple[Any, ...]) -> Fn:
     return v  # type: ignore[no-any-return]
 
 
-def _binary(op: str, L: tuple[Any, ...], R: tuple[Any, ...], scalar: bool) -> Fn:  # noqa: C901 - a dispatch table
+def _binary(op: str, L: tuple[Any, ...], R: tuple[Any, ...], scalar: bool) -> Fn:
     lk, lv = L
     rk, rv = R
     if op == "**":
@@ -1196,7 +1196,7 @@ _SCALAR_FAILURES = (TypeError, ValueError, OverflowError, ZeroDivisionError)
 
 
 def _key(tree: Tree) -> tuple[Any, ...]:
-    """A flat, hashable description of ``tree`` (post-order; equal iff the trees are equal)."""
+    """Return a flat, hashable description of ``tree`` (post-order; equal iff the trees are equal)."""
     out: list[tuple[Any, ...]] = []
     for node in walk(tree):
         kind = node[0]
@@ -1269,8 +1269,11 @@ class Expr:
 
     @property
     def array(self) -> Fn:
-        """The compiled numpy evaluator ``f(Y, U)`` for (L, N) arrays, without dispatch or shape
-        handling (a signal-free part may come back as a scalar; broadcast it yourself)."""
+        """The compiled numpy evaluator ``f(Y, U)`` for (L, N) arrays.
+
+        Without dispatch or shape handling: a signal-free part may come back as a scalar; broadcast
+        it yourself.
+        """
         if self._array is None:
             self._array = _fn(_compile(self._tree, scalar=False))
         return self._array

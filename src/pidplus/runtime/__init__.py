@@ -1,5 +1,8 @@
-"""The runtime layer: the per-sample SDP-PID+ controller (scalar and batch), the controller file,
-and ``pidplus run`` (configuration, fixed-rate loop, plant I/O, safety, historian)."""
+"""The runtime layer: the per-sample SDP-PID+ controller, the controller file and ``pidplus run``.
+
+The controller comes scalar and batch; ``pidplus run`` has the configuration, the fixed-rate loop,
+plant I/O, safety and the historian.
+"""
 
 from pidplus.runtime._config import RunConfig, load_config, parse_config
 from pidplus.runtime._controller import (

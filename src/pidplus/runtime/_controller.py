@@ -66,8 +66,11 @@ GainPlan = GainSchedule
 
 # -- the law, written once on floats and arrays ---------------------------------------------------
 def difference(s: Any, s1: Any, de1: Any, filtered: bool) -> Any:
-    """The difference state: ``s_k - s_(k-1)`` (Eq. 11) or the filtered ``(s_k - s_(k-1) + de_(k-1)) / 2``
-    of the n = 1 PID+ form (Eq. 20).  ``s`` is the error e (unity structure) or -y (feedback)."""
+    """Return the difference state ``s_k - s_(k-1)`` (Eq. 11), or its filtered form (Eq. 20).
+
+    The filtered form ``(s_k - s_(k-1) + de_(k-1)) / 2`` is that of the n = 1 PID+ form.  ``s`` is
+    the error e (unity structure) or -y (feedback).
+    """
     return 0.5 * (s - s1 + de1) if filtered else s - s1
 
 
@@ -82,8 +85,11 @@ def state_vector(
 
 
 def law(k: Sequence[Any], x: Sequence[Any]) -> Any:
-    """u = -k x (Eq. 24): an explicit dot product in state order, k and x sequences of floats or of
-    arrays: ``u = -k_0 x_0 - k_1 x_1 - ...`` (on arrays the accumulation is in place)."""
+    """Return u = -k x (Eq. 24) as an explicit dot product in state order.
+
+    k and x are sequences of floats or of arrays: ``u = -k_0 x_0 - k_1 x_1 - ...`` (on arrays the
+    accumulation is in place).
+    """
     acc = -(k[0] * x[0])
     for i in range(1, len(x)):
         acc -= k[i] * x[i]
@@ -108,7 +114,8 @@ def limit(u: Any, u_prev: Any, u_min: Any, u_max: Any, du_max: float | None, cli
 def back_calculate(z: Any, u_raw: Any, u: Any, kz: Any) -> Any:
     """Integrator back-calculation: z' = z + (u_raw - u) / k_z, so that -k x' = u exactly.
 
-    ``kz`` is the integral gain k_z, or inf where k_z = 0 (no integral state to correct: z' = z)."""
+    ``kz`` is the integral gain k_z, or inf where k_z = 0 (no integral state to correct: z' = z).
+    """
     return z + (u_raw - u) / kz
 
 
@@ -258,11 +265,11 @@ class SDPPIDPlus:
 
     @staticmethod
     def _aff1_possible(p: GainSchedule) -> bool:
-        """True for the affine kind when the single-parameter fast path does not apply."""
+        """Tell whether the kind is affine and the single-parameter fast path does not apply."""
         return p.kind == "affine" and not (p.interval is not None and not p.check_each)
 
     def _setup_fast(self) -> None:
-        """The float evaluators of the varying parameters and the single-parameter affine path.
+        """Build the float evaluators of the varying parameters and the single-parameter affine path.
 
         A parameter is evaluated through ``Param.fn`` (what the model itself evaluates, so any input
         handling ``Param`` adds is inherited); when ``fn`` is the parameter's own expression, its
@@ -365,12 +372,12 @@ class SDPPIDPlus:
         return self.manual_u is None
 
     def named_gains(self) -> dict[str, float]:
-        """The current gains by name (Eq. 25, positive-PID sign convention)."""
+        """Return the current gains by name (Eq. 25, positive-PID sign convention)."""
         return named_gains(self.k, self.states)
 
     # -- one sample -----------------------------------------------------------------------------
     def _values(self) -> list[Any]:
-        """The varying parameters at chi_(k+1), through the public ``Param`` callables."""
+        """Evaluate the varying parameters at chi_(k+1), through the public ``Param`` callables."""
         Y, U = self._Y, self._U
         try:
             return [f(Y, U) for f in self._evals]
@@ -431,7 +438,7 @@ class SDPPIDPlus:
                 self.n_nonfinite += 1
 
     def _reject(self, r: Any, y: Any, implausible: bool) -> float:
-        """A sample whose reading, setpoint or would-be state is unusable (see ``on_nonfinite``)."""
+        """Handle a sample whose reading, setpoint or would-be state is unusable (see ``on_nonfinite``)."""
         if implausible:
             self.n_implausible += 1
         else:
@@ -609,9 +616,12 @@ class SDPPIDPlus:
 
     @property
     def components(self) -> dict[str, float]:
-        """The last sample's terms of u = -k x, before the limits: ``I`` (integral), ``P`` (the
-        error/-y state and its lags), ``D`` (difference state), ``compensator`` (past inputs);
-        their sum ``u_raw``, the applied ``u`` and ``back_calculation`` = u - u_raw."""
+        """The last sample's terms of u = -k x (Eq. 24), before the limits.
+
+        ``I`` (integral), ``P`` (the error/-y state and its lags), ``D`` (difference state),
+        ``compensator`` (past inputs); their sum ``u_raw``, the applied ``u`` and
+        ``back_calculation`` = u - u_raw.
+        """
         k, x = self._k, list(self._x_list)
         u = self._U[2]
         x[0] = back_calculate(x[0], u, self._u_raw, _kz(k[0]))  # z before the back-calculation
@@ -664,14 +674,14 @@ class SDPPIDPlus:
         return self.schedule
 
     def batch(self, n_runs: int) -> BatchSDPPIDPlus:
-        """A vectorised controller running ``n_runs`` independent loops at once (same design)."""
+        """Return a vectorised controller running ``n_runs`` independent loops at once (same design)."""
         return BatchSDPPIDPlus(self, n_runs)
 
 
 def initial_state(
     schedule: GainSchedule, u0: float, y0: float, feedback: bool, ly: int, lu: int
 ) -> dict[str, Any]:
-    """The controller state at the operating point (u0, y0) with zero error, checked finite.
+    """Build the controller state at the operating point (u0, y0) with zero error, checked finite.
 
     One implementation for the scalar and the batch controller: the histories in the layout of
     the parameters at chi_(k+1), the varying parameter values, the gain (admissible), the integral
@@ -844,7 +854,7 @@ class BatchSDPPIDPlus:
         return self._kf if self.schedule.kind == "fixed" else self.k_rows
 
     def _kz(self, k: Any) -> Any:
-        """The integral gains for :func:`back_calculate` (inf where k_z = 0)."""
+        """Return the integral gains for :func:`back_calculate` (inf where k_z = 0)."""
         kz = k[0]
         if type(kz) is float:  # an integral gain that does not vary: one number for all runs
             return _kz(kz)
@@ -852,7 +862,7 @@ class BatchSDPPIDPlus:
         return np.where(kz != 0.0, kz, np.inf)
 
     def _values(self) -> NDArray[np.float64]:
-        """The varying parameters at chi_(k+1), shape (n_varying, n_runs) (see ``_evals``)."""
+        """Evaluate the varying parameters at chi_(k+1), shape (n_varying, n_runs) (see ``_evals``)."""
         Y, U, N = self._Y.view(), self._U.view(), self.N
         if self._evals is None:  # built lazily (not pickled): Param.fn, or expr.array when fn is expr
             self._evals = [par.expr.array if par.expr is not None and par.fn is par.expr else par.fn

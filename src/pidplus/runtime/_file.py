@@ -189,7 +189,7 @@ def _toml(value: Any) -> Any:
 
 
 def controller_to_dict(ctrl: SDPPIDPlus) -> dict[str, Any]:
-    """The controller as the nested dict of the controller-file layout (module docstring)."""
+    """Return the controller as the nested dict of the controller-file layout (module docstring)."""
     d = ctrl.design
     if isinstance(d, LQ):
         Q = d.Q

@@ -183,7 +183,7 @@ class CsvBackend(Backend):
 
 
 def read_secret(env: str | None, file: str | None, what: str) -> str:
-    """A password from an environment variable or a file (never from the command line)."""
+    """Read a password from an environment variable or a file (never from the command line)."""
     if env is not None:
         value = os.environ.get(env)
         if value is None:
@@ -480,7 +480,7 @@ class OpcuaBackend(Backend):
 
 
 def _certificate_uri(path: str) -> str | None:
-    """The application URI in a certificate's subject-alternative names (OPC UA checks it)."""
+    """Return the application URI in a certificate's subject-alternative names (OPC UA checks it)."""
     from cryptography import x509
 
     try:

@@ -117,7 +117,7 @@ class EventLog:
 
 
 def read_log(path: str | Path):
-    """The sample log as a pandas DataFrame (a Parquet directory or file, or a CSV file)."""
+    """Read the sample log as a pandas DataFrame (a Parquet directory or file, or a CSV file)."""
     import pandas as pd
 
     path = Path(path)
@@ -132,6 +132,6 @@ def read_log(path: str | Path):
 
 
 def read_events(path: str | Path) -> list[dict[str, Any]]:
-    """The events of a JSON-lines event log."""
+    """Read the events of a JSON-lines event log."""
     with Path(path).open(encoding="utf-8") as fh:
         return [json.loads(line) for line in fh if line.strip()]

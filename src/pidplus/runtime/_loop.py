@@ -66,7 +66,7 @@ def _controller(cfg: RunConfig, resolve: Resolver | None) -> Any:
 
 
 def make_backend(cfg: RunConfig, ctrl: Any, resolve: Resolver | None = None) -> Backend:
-    """The backend named by ``cfg.io``."""
+    """Build the backend named by ``cfg.io``."""
     io = cfg.io
     if isinstance(io, ModbusIO):
         return ModbusBackend(io)

@@ -74,7 +74,7 @@ class Safety:
     _last_raw: float | None = field(default=None, repr=False)
 
     def validate(self, y: float) -> int:
-        """Flags of the reading y_k (0 = valid). Updates the frozen/spike history."""
+        """Return the flags of the reading y_k (0 = valid) and update the frozen/spike history."""
         if not math.isfinite(y):
             self._same = 0
             self._last_raw = None
@@ -108,7 +108,7 @@ class Safety:
         return beyond
 
     def reset_trip(self, y: float) -> bool:
-        """The operator's reset: unlatch if the measurement is back inside the trip limits."""
+        """Reset by the operator: unlatch if the measurement is back inside the trip limits."""
         if not self.tripped or not math.isfinite(y):
             return False
         inside = (self.trip_high is None or y < self.trip_high) and (

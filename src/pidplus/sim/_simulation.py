@@ -52,8 +52,9 @@ def metrics(
     disturbance_start: int | None = None,
     u_limits: tuple[float, float] | None = None,
 ) -> dict[str, Any]:
-    """Closed-loop performance figures of one run (``y``, ``u`` of shape (T,): floats) or of N runs
-    at once (shape (T, N): arrays of shape (N,)).
+    """Compute the closed-loop performance figures of one run or of N runs at once.
+
+    ``y``, ``u`` of shape (T,) give floats; of shape (T, N), arrays of shape (N,).
 
     Returns
     -------
@@ -136,7 +137,7 @@ class SimResult:
     info: dict[str, Any] = field(default_factory=dict)
 
     def metrics(self, band: float = 0.05, settle: float = 0.02) -> dict[str, float]:
-        """Performance figures, see :func:`metrics`."""
+        """Return the performance figures, see :func:`metrics`."""
         starts = [s for s in (_first_change(self.d_out), _first_change(self.d_in)) if s is not None]
         return metrics(
             self.t, self.r, self.y, self.u, band=band, settle=settle,
@@ -144,7 +145,7 @@ class SimResult:
         )
 
     def to_frame(self):
-        """A pandas DataFrame with columns t, r, y, ym, u, d_out, d_in."""
+        """Return a pandas DataFrame with columns t, r, y, ym, u, d_out, d_in."""
         import pandas as pd
 
         return pd.DataFrame(
@@ -247,8 +248,10 @@ def simulate(
 
 @dataclass
 class BatchResult:
-    """Many closed loops at once: arrays of shape (T, n_runs), or (T', n_kept) for a traced
-    subsample (``runs`` says which runs, ``stride`` the time thinning), or none.
+    """Many closed loops at once: arrays of shape (T, n_runs), a traced subsample, or none.
+
+    A traced subsample has shape (T', n_kept): ``runs`` says which runs, ``stride`` the time
+    thinning.
 
     When the metrics were accumulated during the simulation (``simulate_batch(traces=False)`` or
     ``traces=<int>``), :meth:`metrics` returns them (for the ``band``/``settle`` they were computed
@@ -440,7 +443,7 @@ def _simulate_batch_numpy(
     d_out_a: NDArray[np.float64] | None, d_in_a: NDArray[np.float64] | None, noise_std: float,
     seed: int | None, t: NDArray[np.float64], lim: tuple[float, float], dstart: int | None,
 ) -> BatchResult:
-    """The general path: the controller's batch copy and ``plant.output`` vectorised over runs."""
+    """Simulate on the general path: the controller's batch copy and ``plant.output`` vectorised."""
     ctrl = controller.batch(N) if hasattr(controller, "batch") else controller
     if hasattr(ctrl, "reset"):
         ctrl.reset()

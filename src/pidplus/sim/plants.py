@@ -67,10 +67,11 @@ class Demonstrator:
 
     @property
     def dt(self) -> float:
+        """Sampling interval of the plant (s)."""
         return self.plant.dt
 
     def controller(self, **kwargs) -> SDPPIDPlus:
-        """The paper's SDP-PID+/LQ controller for this demonstrator (keyword overrides allowed)."""
+        """Build the paper's SDP-PID+/LQ controller for this demonstrator (keyword overrides allowed)."""
         opts: dict[str, Any] = {"u_min": self.u_min, "u_max": self.u_max, "u0": self.u0, "y0": self.y0}
         opts.update(kwargs)
         design = opts.pop("design", self.design)
@@ -210,7 +211,7 @@ DEMONSTRATORS: dict[str, Callable[..., Demonstrator]] = {
 
 
 def demonstrator(name: str, *, reading: str = "corrected") -> Demonstrator:
-    """A demonstrator by name: one of :data:`DEMONSTRATORS` (``_`` and ``-`` are interchangeable).
+    """Return a demonstrator by name: one of :data:`DEMONSTRATORS` (``-`` and ``_`` interchangeable).
 
     Parameters
     ----------

@@ -1,5 +1,6 @@
-"""Conventional PID baselines: the controller, its classical tuning rules, and the plant
-experiments (open-loop step test, relay test) an engineer runs on site to tune it.
+"""Conventional PID baselines: the controller, its classical tuning rules, and plant experiments.
+
+The experiments (open-loop step test, relay test) are those an engineer runs on site to tune it.
 
 See ``docs/baselines.md``.
 """

@@ -90,7 +90,7 @@ class Tuning(NamedTuple):
     Td: float
 
     def pid(self, dt: float, **kwargs: Any) -> PID:
-        """The corresponding :class:`PID` (``PID.from_standard(K, Ti, Td, dt, **kwargs)``)."""
+        """Build the corresponding :class:`PID` (``PID.from_standard(K, Ti, Td, dt, **kwargs)``)."""
         return PID.from_standard(self.K, self.Ti, self.Td, dt, **kwargs)
 
 
