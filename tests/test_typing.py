@@ -19,6 +19,8 @@ STRICT = [
     "src/pidplus/control/_gains.py",
     "src/pidplus/control/_lq.py",
     "src/pidplus/control/_place.py",
+    "src/pidplus/control/_schedule.py",
+    "src/pidplus/model/expr.py",
 ]
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("mypy") is None,

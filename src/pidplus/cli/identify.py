@@ -59,7 +59,9 @@ def parse_search(text: str) -> dict[str, list[int]]:
 
 def _split_top(text: str) -> list[str]:
     """Split on commas outside brackets and parentheses."""
-    parts, depth, cur = [], 0, []
+    parts: list[str] = []
+    cur: list[str] = []
+    depth = 0
     for ch in text:
         if ch in "([":
             depth += 1
@@ -379,7 +381,8 @@ def identify(
             with _status(
                 f"SRIV structure search ({len(ranges['n']) * len(ranges['m']) * len(ranges['delay'])} fits)"
             ):
-                return search(uu, yy, criterion=criterion, offset=off, dt=dt, validate=val, **ranges)
+                return search(uu, yy, criterion=criterion, offset=off, dt=dt, validate=val,
+                              n=ranges["n"], m=ranges["m"], delay=ranges["delay"])
 
         table = run_search(use_offset)
         if offset == "auto" and not use_offset:

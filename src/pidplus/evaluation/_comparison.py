@@ -40,7 +40,7 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
@@ -49,9 +49,17 @@ from pidplus.control._gains import named_gains
 from pidplus.control._specs import LQ
 from pidplus.evaluation._plotting import time_axis as _time_axis  # old name kept for _montecarlo
 from pidplus.evaluation._report import LINEAR, METRIC_LABELS, METRICS, SDP, json_clean
-from pidplus.evaluation.baselines import RULES, RelayTestError, relay_test, tune, zn_ultimate
+from pidplus.evaluation.baselines import (
+    RULES,
+    RelayTest,
+    RelayTestError,
+    TuneResult,
+    relay_test,
+    tune,
+    zn_ultimate,
+)
 from pidplus.evaluation.baselines._pid import PID
-from pidplus.evaluation.baselines._tuning import Tuning
+from pidplus.evaluation.baselines._tuning import Controller, Rule, Tuning
 from pidplus.model._model import SDPModel
 from pidplus.runtime._controller import SDPPIDPlus
 from pidplus.sim._simulation import SimResult, simulate
@@ -510,6 +518,7 @@ def tune_pids(
         if rule not in RULE_LABELS:
             raise ValueError(f"unknown rule {rule!r}; choose from {', '.join(RULES)}")
         label = RULE_LABELS[rule] + ("" if controller_type == "PID" else f" {controller_type}")
+        rule_, ctype = cast(Rule, rule), cast(Controller, controller_type)  # checked above / by tune
         amp = relay_amp * sign if rule == "zn-ultimate" else du
         rec = TunedPID(label, rule, controller_type, y_op, u_op, float(amp))
         with warnings.catch_warnings(record=True) as caught:
@@ -517,8 +526,9 @@ def tune_pids(
             try:
                 if rule == "zn-ultimate":
                     try:
-                        res = tune(d.plant, rule, controller_type, u0=u_op, du=amp, y0=y0, n_settle=20,
+                        res = tune(d.plant, rule_, ctype, u0=u_op, du=amp, y0=y0, n_settle=20,
                                    hysteresis=3.0 * noise, noise_std=noise, seed=seed, full_output=True)
+                        assert isinstance(res, TuneResult) and isinstance(res.experiment, RelayTest)
                         rt = res.experiment
                         tuning = res.tuning
                     except RelayTestError as exc:
@@ -526,7 +536,7 @@ def tune_pids(
                             raise
                         rt = relay_test(d.plant, u_op, amp, hysteresis=3.0 * noise, y0=y0, n_settle=20,
                                         noise_std=noise, seed=seed, min_samples_per_period=MIN_RELAY_SAMPLES)
-                        tuning = zn_ultimate(rt.Ku, rt.Pu, controller_type)  # type: ignore[arg-type]
+                        tuning = zn_ultimate(rt.Ku, rt.Pu, ctype)
                         rec.notes.append(
                             f"relay limit cycle of {rt.Pu / d.dt:.1f} samples per period refused by "
                             f"baselines.tune (minimum 8); accepted here (phase crossover of a "
@@ -535,8 +545,9 @@ def tune_pids(
                     rec.experiment = {"Ku": float(rt.Ku), "Pu": float(rt.Pu),
                                       "samples_per_period": float(rt.Pu / d.dt), "amplitude": float(rt.a)}
                 else:
-                    res = tune(d.plant, rule, controller_type, u0=u_op, du=du, y0=y0, noise_std=noise,
+                    res = tune(d.plant, rule_, ctype, u0=u_op, du=du, y0=y0, noise_std=noise,
                                seed=seed, full_output=True)
+                    assert isinstance(res, TuneResult) and res.model is not None  # a step-test rule
                     tuning = res.tuning
                     m = res.model
                     rec.experiment = {"K": float(m.K), "T": float(m.T), "L": float(m.L), "tau": float(m.tau),
@@ -822,19 +833,20 @@ def compare(
     for label in order:
         if label in (SDP, LINEAR):
             continue
-        tp = tunings.get(label)
-        if tp is None:
+        tuned = tunings.get(label)
+        if tuned is None:
             continue
-        if tp.pid is None:
+        if tuned.pid is None:
             status[label] = "not tuned"
             continue
-        results[label] = run(tp.pid)
+        results[label] = run(tuned.pid)
     for label, ctrl in custom.items():
         results[label] = run(ctrl)
         order.append(label)
 
     rows = []
     for label in order:
+        row: dict[str, float | str]
         if label in results:
             res = results[label]
             m = res.metrics(band=d.band)
@@ -855,8 +867,8 @@ def compare(
     for label, tp in tunings.items():
         if label not in table.index or tp.tuning is None or tp.tuning.Td <= 0:
             continue
-        row = table.loc[label]
-        if row["status"] == "ok" and not math.isfinite(row["settling_time"]) and row["tv_u"] > 5 * ref_tv:
+        trow = table.loc[label]
+        if trow["status"] == "ok" and not math.isfinite(trow["settling_time"]) and trow["tv_u"] > 5 * ref_tv:
             pi = PID.from_standard(tp.tuning.K, tp.tuning.Ti, 0.0, d.dt, u_min=d.u_min, u_max=d.u_max,
                                    u0=d.u0)
             m = run(pi).metrics(band=d.band)

@@ -72,7 +72,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from pidplus.model._model import SDPModel
+from pidplus.model._model import Param, SDPModel
 from pidplus.model.expr import compile_tree, constant_term, literals, substitute_literals, to_text
 from pidplus.sim._simulation import SimResult, metrics, setpoint_changes, simulate, simulate_batch
 
@@ -343,12 +343,18 @@ class Covariance:
         return cls(names, mu, cs, factor, source)
 
 
+def _const(p: Param) -> float:
+    """Return the value of a constant parameter (the callers have checked ``p.constant``)."""
+    assert p.value is not None  # constant means value is not None (Param.constant)
+    return float(p.value)
+
+
 def _a_sum(model: SDPModel) -> float:
     """A(1) = 1 + sum a_i of a model whose a parameters are constants."""
     if not all(p.constant for p in model.a_params):
         raise RangeError("a covariance row 'offset' (output offset c) needs constant a parameters: "
                          "the model constant is c (1 + a_1 + .. + a_n)")
-    return 1.0 + sum(float(p.value) for p in model.a_params)
+    return 1.0 + sum(_const(p) for p in model.a_params)
 
 
 def _nominal_value(model: SDPModel, name: str, where: str) -> float:
@@ -360,7 +366,7 @@ def _nominal_value(model: SDPModel, name: str, where: str) -> float:
         a1 = _a_sum(model)
         if a1 == 0.0:
             raise RangeError(f"{where}: A(1) = 0 (integrating model): no output offset c")
-        return float(off.value) / a1
+        return _const(off) / a1
     p = _param(model, name)
     if not p.constant:
         raise RangeError(f"{where}: {name} is an expression; give its nominal value in params")
@@ -559,9 +565,9 @@ class Perturbation:
                 else:
                     add(e, "shift", np.asarray(cols[name], float) - cv.mean[i], "+")
             if "offset" in cv.names:  # output offset c -> equation constant c A(1) of this draw
-                a1 = 1.0
+                a1: FloatArray | float = 1.0
                 for p in self.model.a_params:
-                    a1 = a1 + (np.asarray(cols[p.name], float) if p.name in cols else float(p.value))
+                    a1 = a1 + (np.asarray(cols[p.name], float) if p.name in cols else _const(p))
                 entry("offset")["value"] = np.asarray(cols["offset"], float) * a1
             return rec
         for r in self.ranges:
@@ -1087,11 +1093,11 @@ def _single_threaded_children() -> Iterator[None]:
     try:
         yield
     finally:
-        for k, v in old.items():
-            if v is None:
+        for k, prev in old.items():
+            if prev is None:
                 os.environ.pop(k, None)
             else:
-                os.environ[k] = v
+                os.environ[k] = prev
 
 
 def _mp_context() -> Any:
@@ -1282,11 +1288,11 @@ def robustness(
             # hash=False: a fresh key per call (a content-hashed key would collide with the previous
             # call's scattered job while the scheduler is still releasing it)
             job_f = client.scatter(job, broadcast=True, hash=False)
-            futs = [client.submit(_run_chunk, job_f, sizes[i], seqs[i], pure=False) for i in range(n_chunks)]
-            index = {f.key: i for i, f in enumerate(futs)}
-            for f in das_completed(futs):
-                i = index[f.key]
-                results[i] = f.result()
+            dfuts = [client.submit(_run_chunk, job_f, sizes[i], seqs[i], pure=False) for i in range(n_chunks)]
+            index = {df.key: i for i, df in enumerate(dfuts)}
+            for df in das_completed(dfuts):
+                i = index[df.key]
+                results[i] = df.result()
                 bar.update(sizes[i])
             mode = "dask"
     finally:
@@ -1307,7 +1313,7 @@ def robustness(
     offsets = np.cumsum([0, *sizes[:-1]])
     env_draws = np.concatenate([o + np.arange(len(p["y"])) for o, p in zip(offsets, parts, strict=True)])
     engines = {p.get("engine", "numpy") for p in parts}
-    t = np.arange(T) * d.dt
+    t = np.arange(T, dtype=np.float64) * d.dt
     nominal_ctrl = job.controller()
     nominal = simulate(plant, nominal_ctrl, r, y0=d.y0, u0=d.u0, d_out=d_out, d_in=d_in, noise_std=noise,
                        seed=seed)

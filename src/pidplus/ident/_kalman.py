@@ -479,7 +479,7 @@ def _nvr_array(nvr: float | ArrayLike, k: int) -> NDArray[np.float64]:
 
 def state_space(
     X: NDArray[np.float64], nvr: NDArray[np.float64], tvps: list[str],
-    spacing: NDArray[np.float64] | None = None,
+    spacing: ArrayLike | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], list[int]]:
     """Build ``Z`` (N, p), ``T`` (N, p, p) and ``Q_r`` (N, p, p) for the RW/IRW model (M1-M2).
 

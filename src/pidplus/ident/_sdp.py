@@ -1019,7 +1019,7 @@ def sdp(
         tvps[k] = str(v).upper()
     nvr_fixed = _per_param(nvr, names, "nvr", None)
     for k, v in nvr_fixed.items():
-        if v is not None and (not isinstance(v, numbers.Real) or not v >= 0 or not math.isfinite(v)):
+        if v is not None and (not isinstance(v, numbers.Real) or not float(v) >= 0 or not math.isfinite(v)):
             raise IdentInputError(f"nvr[{k!r}] = {v!r}: an NVR must be a finite number >= 0")
 
     # regressors and states over the estimation rows k >= k0
@@ -1100,6 +1100,7 @@ def sdp(
                 else:
                     cur_nvr[nm] = float(nvr_fixed[nm])
             res = dlr(xs, rs, cur_nvr[nm], tvps[nm], spacing=h)
+            assert res.params_smoothed is not None and res.se_smoothed is not None  # dlr smooths
             est = res.params_smoothed[:, 0]
             Th[order, i] = est  # unsort
             results[nm] = (S[order, i], est, res.se_smoothed[:, 0], res.edf)

@@ -117,7 +117,9 @@ def _max_root(poly: FloatArray) -> float:
     return float(np.max(np.abs(np.roots(poly))))
 
 
-def _gram_solve(g: FloatArray, rhs: FloatArray, scale: FloatArray | None = None) -> tuple[FloatArray, bool]:
+def _gram_solve(
+    g: FloatArray, rhs: FloatArray, scale: tuple[FloatArray, FloatArray] | None = None
+) -> tuple[FloatArray, bool]:
     """Solve g x = rhs; fall back to least squares when g is singular. Returns (x, singular).
 
     ``scale`` = (row scales, column scales), e.g. the norms of the instrument and regressor
@@ -310,8 +312,8 @@ class SRIVResult:
         return (self.n, self.m, self.delay)
 
     @property
-    def poles(self) -> NDArray[np.complex128]:
-        """Roots of A in the z-plane."""
+    def poles(self) -> NDArray[np.inexact[Any]]:
+        """Roots of A in the z-plane (real dtype when all roots are real)."""
         return np.roots(self.den) if self.n else np.zeros(0, dtype=complex)
 
     @property
@@ -783,7 +785,7 @@ def sriv(
             raise IdentificationError(
                 f"SRIV iteration {it} produced non-finite estimates for n={n}, m={m}, delay={delay}"
             )
-        change = float(np.linalg.norm(new - theta) / max(np.linalg.norm(theta), 1e-300))
+        change = float(np.linalg.norm(new - theta)) / max(float(np.linalg.norm(theta)), 1e-300)
         theta = new
         history.append(theta.copy())
         if change < tol:
@@ -847,7 +849,7 @@ def sriv(
         )
     # the record need not start in the state assumed by the simulation: fit the free response
     # from an unknown initial state (L = max(n, delta+m-1) shifted impulse responses of 1/A)
-    init_state = np.zeros(0)
+    init_state: FloatArray = np.zeros(0)
     if lag and n:
         h, h_len = _transient(np.ones(1), den, n_obs)
         h_len = max(h_len, lag + 1)
@@ -856,7 +858,7 @@ def sriv(
             seg = h[: basis.shape[0] - j]
             basis[j:, j] = seg
         r0 = (y_arr - fitted)[: basis.shape[0]]
-        init_state = np.linalg.lstsq(basis, r0, rcond=None)[0]
+        init_state = np.asarray(np.linalg.lstsq(basis, r0, rcond=None)[0], dtype=np.float64)
         fitted[: basis.shape[0]] += basis @ init_state
     resid = y_arr - fitted
 

@@ -17,6 +17,7 @@ Contract (used by colleagues' modules, keep it stable)
 
 from __future__ import annotations
 
+import math
 import numbers
 from typing import Any
 
@@ -158,7 +159,7 @@ def check_orders(n: Any, m: Any, delay: Any) -> tuple[int, int, int]:
     for name, val, lo in (("n", n, 0), ("m", m, 1), ("delay", delay, 0)):
         if isinstance(val, bool) or not isinstance(val, numbers.Integral):
             if isinstance(val, numbers.Real) and float(val).is_integer():
-                val = int(val)
+                val = math.trunc(val)  # = int(val); typeshed's numbers.Real has no __int__
             else:
                 raise TypeError(f"{name} must be an integer, got {val!r}")
         val = int(val)

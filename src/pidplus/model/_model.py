@@ -425,7 +425,8 @@ class SDPModel:
         self._b_fns = tuple((delay + j, p.fn) for j, p in enumerate(self._b))
 
         def arr(p: Param) -> Any:  # the numpy evaluator of a signal-dependent expression
-            return p.expr.array if p.kind == "expression" and not p.constant else p.fn
+            e = p.expr
+            return e.array if e is not None and p.kind == "expression" and not p.constant else p.fn
 
         self._a_arr = tuple((i, arr(p)) for i, p in enumerate(self._a, 1))
         self._b_arr = tuple((delay + j, arr(p)) for j, p in enumerate(self._b))
@@ -699,8 +700,8 @@ class SDPModel:
             )
         ly, lu = self._lags
         nan = math.nan
-        Y = [nan if (v := val("y", i)) is None else v for i in range(ly + 1)]
-        U = [nan if (v := val("u", j)) is None else v for j in range(lu + 1)]
+        Y = [nan if (w := val("y", i)) is None else w for i in range(ly + 1)]
+        U = [nan if (w := val("u", j)) is None else w for j in range(lu + 1)]
         a, b = self.coefficients(Y, U)
         bad = [
             p.name
@@ -746,7 +747,7 @@ class SDPModel:
         ly, lu = self._lags
         batch = ua.ndim == 2
         if y0 is None:
-            y0a = np.zeros(ly)
+            y0a: NDArray[np.float64] = np.zeros(ly)
         else:
             y0a = np.asarray(y0, dtype=float)
             if y0a.ndim == 0:

@@ -89,8 +89,9 @@ def metrics(
         ov, st = np.zeros(N), np.zeros(N)
         changes = setpoint_changes(r)
         for c, end in zip(changes, changes[1:] + [T], strict=True):
-            cut = disturbance_start is not None and c < disturbance_start < end
-            end_s = disturbance_start if cut else end
+            end_s = end
+            if disturbance_start is not None and c < disturbance_start < end:
+                end_s = disturbance_start
             step = r[c] - r[c - 1]
             dev = np.sign(step) * (y[c:end_s] - r[c:end_s, None])
             ov = np.maximum(ov, np.max(dev, axis=0, initial=0.0) / abs(step) * 100.0)
@@ -167,8 +168,10 @@ def _series(x: ArrayLike | None, T: int, name: str, shape: tuple[int, ...] = ())
     return np.broadcast_to(a.reshape(a.shape + (1,) * (1 + len(shape) - a.ndim)), (T, *shape)).copy()
 
 
-def _setup(plant: Any, r: ArrayLike, y0: float | None, u0: float | None, controller: Any):
-    r = np.asarray(r, dtype=float)
+def _setup(
+    plant: Any, r_in: ArrayLike, y0: float | None, u0: float | None, controller: Any
+) -> tuple[NDArray[np.float64], int, float, float]:
+    r = np.asarray(r_in, dtype=float)
     if r.ndim != 1 or r.size < 2:
         raise ValueError("r must be a 1-D setpoint sequence with at least two samples")
     if not np.all(np.isfinite(r)):
@@ -217,8 +220,8 @@ def simulate(
     """
     if reset and hasattr(controller, "reset"):
         controller.reset()
-    r, L, y0, u0 = _setup(plant, r, y0, u0, controller)
-    T = r.size
+    ra, L, y0, u0 = _setup(plant, r, y0, u0, controller)
+    T = ra.size
     d_out_a, d_in_a = _series(d_out, T, "d_out"), _series(d_in, T, "d_in")
     noise = np.random.default_rng(seed).normal(0.0, 1.0, T) * float(noise_std)
     ly, lu = plant.lags
@@ -235,13 +238,14 @@ def simulate(
                 break
             y[k] = yp[i] + d_out_a[k]
             ym[k] = y[k] + noise[k]
-            u[k] = controller.step(r[k], ym[k])
+            u[k] = controller.step(ra[k], ym[k])
             up[i] = u[k] + d_in_a[k]
     dt = float(getattr(controller, "dt", getattr(plant, "dt", 1.0)))
     lim = (getattr(controller, "u_min", -np.inf), getattr(controller, "u_max", np.inf))
     counters = {c: int(getattr(controller, c)) for c in COUNTERS if hasattr(controller, c)}
     return SimResult(
-        t=np.arange(T) * dt, r=r, y=y, u=u, ym=ym, d_out=d_out_a, d_in=d_in_a, u_limits=lim,
+        t=np.arange(T, dtype=np.float64) * dt, r=ra, y=y, u=u, ym=ym, d_out=d_out_a, d_in=d_in_a,
+        u_limits=lim,
         info={"noise_std": noise_std, "seed": seed, "diverged_at": diverged, **counters},
     )
 
@@ -381,8 +385,8 @@ def simulate_batch(
         if kp is None and engine == "kernel":
             raise ValueError(f"the compiled kernel cannot run this case: {why}; use engine='auto' or "
                              "'numpy'")
-    r, L, y0, u0 = _setup(plant, r, y0, u0, controller)
-    T, N = r.size, int(n_runs)
+    ra, L, y0, u0 = _setup(plant, r, y0, u0, controller)
+    T, N = ra.size, int(n_runs)
     d_out_a = _disturbance(d_out, T, N, "d_out")
     d_in_a = _disturbance(d_in, T, N, "d_in")
     mask = None
@@ -392,32 +396,32 @@ def simulate_batch(
             raise ValueError(f"band_mask must have shape ({T},), got {mask.shape}")
     dt = float(getattr(controller, "dt", getattr(plant, "dt", 1.0)))
     lim = (getattr(controller, "u_min", -np.inf), getattr(controller, "u_max", np.inf))
-    starts = [_first_change(d) for d in (d_out_a, d_in_a) if d is not None]
-    starts = [s for s in starts if s is not None]
+    found = [_first_change(d) for d in (d_out_a, d_in_a) if d is not None]
+    starts = [s for s in found if s is not None]
     dstart = min(starts) if starts else None
     keep = np.arange(min(n_keep, N), dtype=np.int64)
-    t = np.arange(T) * dt
+    t = np.arange(T, dtype=np.float64) * dt
     if kp is not None:
         from pidplus.sim._kernel import run
 
-        out = run(kp, r, y0, u0, d_out_a, d_in_a, float(noise_std), seed, traced=keep_all,
+        out = run(kp, ra, y0, u0, d_out_a, d_in_a, float(noise_std), seed, traced=keep_all,
                   keep=keep, stride=stride, metrics=not keep_all, band=band, settle=settle, dt=dt,
-                  u_limits=lim, disturbance_start=dstart, mask=mask, changes=setpoint_changes(r))
+                  u_limits=lim, disturbance_start=dstart, mask=mask, changes=setpoint_changes(ra))
         cnt = out["counters"]
         info: dict[str, Any] = {"engine": "kernel", "n_nonfinite": cnt[:, 0], "n_uncontrollable": cnt[:, 1],
                                 "n_limited": cnt[:, 2]}
         if keep_all:
-            return BatchResult(t=t, r=r, y=out["y"], u=out["u"], ym=out["ym"], u_limits=lim,
+            return BatchResult(t=t, r=ra, y=out["y"], u=out["u"], ym=out["ym"], u_limits=lim,
                                disturbance_start=dstart, info=info)
         info.update(max_abs_y=out["max_abs_y"])
         if mask is not None:
             info["mask_in_band"] = out["mask_in_band"]
         ye = out.get("y_env", np.empty((-(-T // stride), 0)))
         ue = out.get("u_env", np.empty((-(-T // stride), 0)))
-        return BatchResult(t=t, r=r, y=ye, u=ue, ym=ye, u_limits=lim, disturbance_start=dstart, runs=keep,
+        return BatchResult(t=t, r=ra, y=ye, u=ue, ym=ye, u_limits=lim, disturbance_start=dstart, runs=keep,
                            stride=stride, n_loops=N, info=info, _metrics=out["metrics"],
                            _metrics_opts=(band, settle))
-    res = _simulate_batch_numpy(plant, controller, r, N, L, y0, u0, d_out_a, d_in_a, noise_std, seed, t, lim,
+    res = _simulate_batch_numpy(plant, controller, ra, N, L, y0, u0, d_out_a, d_in_a, noise_std, seed, t, lim,
                                 dstart)
     res.info["engine"] = "numpy"
     res.info["why_not_kernel"] = why
@@ -430,10 +434,10 @@ def simulate_batch(
         info = dict(res.info, max_abs_y=np.where(finite, np.max(np.abs(np.where(finite, res.y, 0.0)), axis=0),
                                                  np.nan))
         if mask is not None:
-            info["mask_in_band"] = np.all(np.abs(res.y[mask] - r[mask, None]) <= band * np.abs(r[mask, None]),
-                                          axis=0)
+            rm = ra[mask, None]
+            info["mask_in_band"] = np.all(np.abs(res.y[mask] - rm) <= band * np.abs(rm), axis=0)
     sl = slice(None, None, stride)
-    return BatchResult(t=t, r=r, y=res.y[sl, keep].copy(), u=res.u[sl, keep].copy(),
+    return BatchResult(t=t, r=ra, y=res.y[sl, keep].copy(), u=res.u[sl, keep].copy(),
                        ym=res.ym[sl, keep].copy(), u_limits=lim, disturbance_start=dstart, runs=keep,
                        stride=stride, n_loops=N, info=info, _metrics=m, _metrics_opts=(band, settle))
 
@@ -462,7 +466,7 @@ def _simulate_batch_numpy(
         yk = yp[i] = plant.output(yp[i : i - ly - 1 : -1], up[i : i - lu - 1 : -1])
         if d_out_a is not None:
             yk = yk + d_out_a[k]
-        if noise is not None:
+        if noise is not None and ym is not None:  # ym exists exactly when there is noise
             yk = np.add(yk, noise[k], out=ym[k])
         u[k] = ctrl.step(r[k], yk)
         if d_in_a is not None:

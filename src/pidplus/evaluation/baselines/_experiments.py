@@ -56,7 +56,8 @@ _LEVEL_63 = 1.0 - math.exp(-1.0)  # 0.6321
 class Plant(Protocol):
     """What the experiments need from a plant (satisfied by ``pidplus.model._model.SDPModel``)."""
 
-    dt: float
+    @property
+    def dt(self) -> float: ...  # pragma: no cover
 
     @property
     def lags(self) -> tuple[int, int]: ...  # pragma: no cover
@@ -101,7 +102,7 @@ class StepTest:
     y_raw: FloatArray
     y_reference: FloatArray
 
-    def fopdt(self, method: str = "tangent", **kwargs) -> FOPDT:
+    def fopdt(self, method: Literal["tangent", "two-point", "lsq"] = "tangent", **kwargs) -> FOPDT:
         """Fit a FOPDT model to this reaction curve (see :func:`fopdt_from_step`)."""
         return fopdt_from_step(self.t, self.y, self.du, method=method, **kwargs)
 
@@ -218,7 +219,7 @@ def step_test(
     dy = y_step - y_ref
     if not np.any(dy != 0.0):
         raise ValueError("the plant output did not respond to the step")
-    t = (np.arange(dy.size) - n_pre) * dt
+    t = (np.arange(dy.size, dtype=np.float64) - n_pre) * dt
     return StepTest(t=t, y=dy, u0=u0, du=du, dt=dt, n_pre=int(n_pre), u_raw=u, y_raw=y_step,
                     y_reference=y_ref)
 
@@ -736,7 +737,7 @@ def relay_test(
         return u0 + d * ctx["s"]
 
     def finish(ys: FloatArray, us: FloatArray) -> RelayTest | str:
-        t = np.arange(ys.size) * dt
+        t = np.arange(ys.size, dtype=np.float64) * dt
         ym = np.asarray(ym_list)
         res = _analyse_relay(t, ym, np.asarray(sw_list), n_settle, n_periods, tol, dt,
                              min_samples_per_period)

@@ -379,7 +379,9 @@ class PID:
         umin, umax = p["u_min"], p["u_max"]
 
         if self._manual:
-            u = np.broadcast_to(self._u_man, np.broadcast(pd, self._u_man).shape).astype(float)
+            u_man = self._u_man
+            assert u_man is not None  # set_manual() sets it with the mode
+            u = np.broadcast_to(u_man, np.broadcast(pd, u_man).shape).astype(float)
             i_new = u - pd  # integral tracks the manual output
         else:
             i_try = self._i + p["ki"] * dt * e
