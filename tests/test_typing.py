@@ -1,5 +1,5 @@
 """mypy stays clean: ``mypy --strict`` on the core files, and the project's configuration (strict on
-the same files, the default elsewhere, temporary ``ignore_errors`` entries listed in pyproject.toml)."""
+the same files, the default elsewhere, no per-module ``ignore_errors``)."""
 
 from __future__ import annotations
 
