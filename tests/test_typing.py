@@ -1,5 +1,5 @@
 """mypy stays clean: ``mypy --strict`` on the core files, and the project's configuration (strict on
-the same files, the default elsewhere, temporary ``ignore_errors`` entries listed in pyproject.toml)."""
+the same files, the default elsewhere, no per-module ``ignore_errors``)."""
 
 from __future__ import annotations
 
@@ -19,6 +19,8 @@ STRICT = [
     "src/pidplus/control/_gains.py",
     "src/pidplus/control/_lq.py",
     "src/pidplus/control/_place.py",
+    "src/pidplus/control/_schedule.py",
+    "src/pidplus/model/expr.py",
 ]
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("mypy") is None,

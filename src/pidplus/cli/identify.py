@@ -59,7 +59,9 @@ def parse_search(text: str) -> dict[str, list[int]]:
 
 def _split_top(text: str) -> list[str]:
     """Split on commas outside brackets and parentheses."""
-    parts, depth, cur = [], 0, []
+    parts: list[str] = []
+    cur: list[str] = []
+    depth = 0
     for ch in text:
         if ch in "([":
             depth += 1
@@ -242,7 +244,7 @@ def _check_forms(forms: dict[str, str], states: dict[str, str]) -> None:
 
 @contextmanager
 def _status(text: str) -> Iterator[None]:
-    """A spinner on stderr while a slow stage runs - on a terminal only."""
+    """Show a spinner on stderr while a slow stage runs (on a terminal only)."""
     if sys.stderr.isatty():
         with err_console.status(text):
             yield
@@ -251,7 +253,7 @@ def _status(text: str) -> Iterator[None]:
 
 
 def _dc_level(y: np.ndarray) -> bool:
-    """Does the output have a DC level (|mean| beyond a fifth of its standard deviation)?"""
+    """Tell whether the output has a DC level (|mean| beyond a fifth of its standard deviation)."""
     return bool(abs(float(np.mean(y))) > 0.2 * float(np.std(y)))
 
 
@@ -379,7 +381,8 @@ def identify(
             with _status(
                 f"SRIV structure search ({len(ranges['n']) * len(ranges['m']) * len(ranges['delay'])} fits)"
             ):
-                return search(uu, yy, criterion=criterion, offset=off, dt=dt, validate=val, **ranges)
+                return search(uu, yy, criterion=criterion, offset=off, dt=dt, validate=val,
+                              n=ranges["n"], m=ranges["m"], delay=ranges["delay"])
 
         table = run_search(use_offset)
         if offset == "auto" and not use_offset:
@@ -554,7 +557,7 @@ def _with_bounds(model: Any, bounds: dict, clip: bool) -> Any:
 
 
 def _print_table(table: Any, criterion: str) -> None:
-    """The ranked candidates; acceptable ones first, the others with the reason."""
+    """Print the ranked candidates: acceptable ones first, the others with the reason."""
     import shutil
 
     cols = ("n", "m", "delay", "yic", "rt2", "aic", "bic", "sim", "ok")

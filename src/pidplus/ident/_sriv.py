@@ -62,8 +62,11 @@ class IdentificationWarning(UserWarning):
 
 
 class IdentificationError(DataError, RuntimeError):
-    """The estimation broke down numerically (non-finite estimates): data that cannot be identified
-    (a :class:`pidplus.errors.DataError`, still a ``RuntimeError`` as before)."""
+    """The estimation broke down numerically (non-finite estimates).
+
+    Data that cannot be identified: a :class:`pidplus.errors.DataError`, still a ``RuntimeError``
+    as before.
+    """
 
 
 # ----------------------------------------------------------------------------------------------
@@ -96,7 +99,7 @@ CANCEL_TOL = 1e-2
 
 
 def _cancellation(den: FloatArray, b: FloatArray) -> tuple[complex, complex] | None:
-    """The closest pole-zero pair of B/A if closer than ``CANCEL_TOL``, else None."""
+    """Return the closest pole-zero pair of B/A if closer than ``CANCEL_TOL``, else None."""
     nz = np.trim_zeros(np.asarray(b, dtype=np.float64), "b")
     if den.size <= 1 or nz.size <= 1 or nz[0] == 0.0:
         return None
@@ -114,7 +117,9 @@ def _max_root(poly: FloatArray) -> float:
     return float(np.max(np.abs(np.roots(poly))))
 
 
-def _gram_solve(g: FloatArray, rhs: FloatArray, scale: FloatArray | None = None) -> tuple[FloatArray, bool]:
+def _gram_solve(
+    g: FloatArray, rhs: FloatArray, scale: tuple[FloatArray, FloatArray] | None = None
+) -> tuple[FloatArray, bool]:
     """Solve g x = rhs; fall back to least squares when g is singular. Returns (x, singular).
 
     ``scale`` = (row scales, column scales), e.g. the norms of the instrument and regressor
@@ -259,7 +264,7 @@ class SRIVResult:
     # -- derived quantities -------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
-        """The estimate, its statistics and flags as plain JSON-ready Python values."""
+        """Return the estimate, its statistics and flags as plain JSON-ready Python values."""
         def num(v: float) -> float | None:
             return float(v) if math.isfinite(float(v)) else None
 
@@ -307,8 +312,8 @@ class SRIVResult:
         return (self.n, self.m, self.delay)
 
     @property
-    def poles(self) -> NDArray[np.complex128]:
-        """Roots of A in the z-plane."""
+    def poles(self) -> NDArray[np.inexact[Any]]:
+        """Roots of A in the z-plane (real dtype when all roots are real)."""
         return np.roots(self.den) if self.n else np.zeros(0, dtype=complex)
 
     @property
@@ -427,7 +432,7 @@ class SRIVResult:
         )
 
     def summary(self) -> str:
-        """A readable table of estimates, standard errors and criteria."""
+        """Return a readable table of estimates, standard errors and criteria."""
         w = 72
         title = f"{self.method.upper()} estimation results"
         lines = [title.center(w), "=" * w]
@@ -780,7 +785,7 @@ def sriv(
             raise IdentificationError(
                 f"SRIV iteration {it} produced non-finite estimates for n={n}, m={m}, delay={delay}"
             )
-        change = float(np.linalg.norm(new - theta) / max(np.linalg.norm(theta), 1e-300))
+        change = float(np.linalg.norm(new - theta)) / max(float(np.linalg.norm(theta)), 1e-300)
         theta = new
         history.append(theta.copy())
         if change < tol:
@@ -844,7 +849,7 @@ def sriv(
         )
     # the record need not start in the state assumed by the simulation: fit the free response
     # from an unknown initial state (L = max(n, delta+m-1) shifted impulse responses of 1/A)
-    init_state = np.zeros(0)
+    init_state: FloatArray = np.zeros(0)
     if lag and n:
         h, h_len = _transient(np.ones(1), den, n_obs)
         h_len = max(h_len, lag + 1)
@@ -853,7 +858,7 @@ def sriv(
             seg = h[: basis.shape[0] - j]
             basis[j:, j] = seg
         r0 = (y_arr - fitted)[: basis.shape[0]]
-        init_state = np.linalg.lstsq(basis, r0, rcond=None)[0]
+        init_state = np.asarray(np.linalg.lstsq(basis, r0, rcond=None)[0], dtype=np.float64)
         fitted[: basis.shape[0]] += basis @ init_state
     resid = y_arr - fitted
 

@@ -245,7 +245,7 @@ class Param:
         return self.fn(Y, U)
 
     def text(self) -> str:
-        """The parameter as readable text (number, expression, or callable name)."""
+        """Return the parameter as readable text (number, expression, or callable name)."""
         if self.kind == "number":
             return repr(self.value)
         if self.kind == "expression":
@@ -425,7 +425,8 @@ class SDPModel:
         self._b_fns = tuple((delay + j, p.fn) for j, p in enumerate(self._b))
 
         def arr(p: Param) -> Any:  # the numpy evaluator of a signal-dependent expression
-            return p.expr.array if p.kind == "expression" and not p.constant else p.fn
+            e = p.expr
+            return e.array if e is not None and p.kind == "expression" and not p.constant else p.fn
 
         self._a_arr = tuple((i, arr(p)) for i, p in enumerate(self._a, 1))
         self._b_arr = tuple((delay + j, arr(p)) for j, p in enumerate(self._b))
@@ -560,7 +561,7 @@ class SDPModel:
         return ()
 
     def coefficients(self, Y: Any, U: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """The state-dependent coefficients at one sample (Eq. 2 with chi_k = Pi).
+        """Evaluate the state-dependent coefficients at one sample (Eq. 2 with chi_k = Pi).
 
         Parameters
         ----------
@@ -699,8 +700,8 @@ class SDPModel:
             )
         ly, lu = self._lags
         nan = math.nan
-        Y = [nan if (v := val("y", i)) is None else v for i in range(ly + 1)]
-        U = [nan if (v := val("u", j)) is None else v for j in range(lu + 1)]
+        Y = [nan if (w := val("y", i)) is None else w for i in range(ly + 1)]
+        U = [nan if (w := val("u", j)) is None else w for j in range(lu + 1)]
         a, b = self.coefficients(Y, U)
         bad = [
             p.name
@@ -746,7 +747,7 @@ class SDPModel:
         ly, lu = self._lags
         batch = ua.ndim == 2
         if y0 is None:
-            y0a = np.zeros(ly)
+            y0a: NDArray[np.float64] = np.zeros(ly)
         else:
             y0a = np.asarray(y0, dtype=float)
             if y0a.ndim == 0:
@@ -789,7 +790,7 @@ class SDPModel:
 
     # ------------------------------------------------------------------ linear views
     def to_control(self, **operating_point: float) -> Any:
-        """The frozen model as a discrete python-control ``TransferFunction`` (Eq. 4).
+        """Return the frozen model as a discrete python-control ``TransferFunction`` (Eq. 4).
 
         B(z^-1)/A(z^-1) is written in positive powers of z by multiplying numerator and
         denominator by z^N, N = max(n, nb).  The offset (an affine term) is not represented.
@@ -817,7 +818,7 @@ class SDPModel:
 
     # ------------------------------------------------------------------ files
     def to_dict(self) -> dict[str, Any]:
-        """The model as the nested dict of the TOML model-file format (see module docstring).
+        """Return the model as the nested dict of the TOML model-file format (see module docstring).
 
         Raises
         ------
@@ -1030,7 +1031,7 @@ class SDPModel:
         return f"SDPModel({', '.join(parts)})"
 
     def describe(self) -> str:
-        """A readable multi-line description of the difference equation (Eq. 3)."""
+        """Return a readable multi-line description of the difference equation (Eq. 3)."""
         title = f"SDP-TF model {self._name!r}" if self._name else "SDP-TF model"
         lines = [f"{title}: n={self.n}, m={self.m}, delay={self._delay}, dt={self._dt:g} (Eq. 3)"]
         terms = [f"- a{i}*y[k-{i}]" for i in range(1, self.n + 1)]
