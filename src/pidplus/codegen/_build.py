@@ -56,7 +56,7 @@ class CController:
             ("init", ctypes.c_int, [ctypes.c_void_p, t, t]),
             ("reset", ctypes.c_int, [ctypes.c_void_p]),
             ("step", t, [ctypes.c_void_p, t, t]),
-            ("set_manual", ctypes.c_int, [ctypes.c_void_p, t]),
+            ("set_manual", ctypes.c_int, [ctypes.c_void_p, t, ctypes.c_int]),
             ("set_auto", None, [ctypes.c_void_p]),
             ("gain", t, [ctypes.c_void_p, ctypes.c_int]),
             ("x", t, [ctypes.c_void_p, ctypes.c_int]),
@@ -80,9 +80,9 @@ class CController:
     def step(self, r: float, y: float) -> float:
         return float(self._step(self._s, r, y))
 
-    def set_manual(self, u: float) -> None:
-        if self._set_manual(self._s, u) != 0:
-            raise ValueError("the manual output must be finite")
+    def set_manual(self, u: float, *, bypass_rate: bool = False) -> None:
+        if self._set_manual(self._s, u, int(bool(bypass_rate))) != 0:
+            raise ValueError(f"the manual output must be finite (|u| < 1e150), got {u!r}")
 
     def set_auto(self) -> None:
         self._set_auto(self._s)

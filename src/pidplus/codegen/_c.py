@@ -29,9 +29,12 @@ from __future__ import annotations
 import math
 
 from pidplus.codegen._emit import C_DOUBLE, C_FLOAT, emit
-from pidplus.codegen._spec import Spec
+from pidplus.codegen._spec import SIGNAL_MAX, Spec
 
 __all__ = ["generate_c"]
+
+#: the output contract's bound on usable signals, as a double literal (tests run in double)
+SMAX = float(SIGNAL_MAX).hex()
 
 
 class _W:
@@ -85,6 +88,8 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     i_u = sp.i_u
     riccati = sp.kind == "riccati"
     exprs = [emit(tree, dialect) for _, tree in sp.varying]
+    vi = [idx for idx, _ in sp.varying]
+    feedback = sp.feedback
     uses = " ".join(exprs)
     need_min = P + "min2(" in uses
     need_max = P + "max2(" in uses
@@ -106,16 +111,16 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     h("")
     h(f"#define {U_}_N {N}        /* NMSS states */")
     h(f"#define {U_}_OK 0")
-    h(f"#define {U_}_NONFINITE 1  /* step: non-finite r or y, output held, state untouched */")
+    h(f"#define {U_}_NONFINITE 1  /* step: r or y NaN, inf or |.| >= 1e150, or a state would overflow: sample rejected */")
     h(f"#define {U_}_UNCONTROLLABLE (-1)  /* reset: NMSS not controllable at the start point */")
     h(f"#define {U_}_GAIN_FAILED (-2)     /* reset: the gain could not be computed */")
-    h(f"#define {U_}_BAD_VALUE (-3)       /* set_manual: non-finite manual output */")
+    h(f"#define {U_}_BAD_VALUE (-3)       /* set_manual: manual output NaN, inf or |u| >= 1e150 */")
     h("")
     h("typedef struct {")
     h.ind += 1
     h(f"{nm}_real Y[{LY}];   /* Y[i] = y_(k+1-i) after a step (Y[0] unused) */")
     h(f"{nm}_real U[{LU}];   /* U[j] = u_(k+1-j); U[1] = U[2] = u_k after a step */")
-    h(f"{nm}_real eh[{n + 1}];  /* eh[i] = e_(k-i) */")
+    h(f"{nm}_real eh[{n + 1}];  /* eh[i] = s_(k-i), s = {'-y' if sp.feedback else 'e = r - y'} */")
     h(f"{nm}_real de;       /* difference state (Eq. 11, or the filtered Eq. 20 for n = 1) */")
     h(f"{nm}_real z;        /* integral-of-error state (Eq. 10) */")
     h(f"{nm}_real k[{N}];    /* gains in use (u = -k x, Eq. 24) */")
@@ -125,7 +130,7 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     h(f"{nm}_real u0, y0;   /* operating point of reset */")
     h(f"{nm}_real u_min, u_max, du_max;  /* actuator limits, rate limit (HUGE_VAL: none) */")
     h(f"{nm}_real manual_u; /* manual output (valid when manual != 0) */")
-    h("int manual;")
+    h("int manual, bypass_rate;  /* manual mode; manual value applied without the rate limit */")
     h("int status;          /* last step: OK or NONFINITE */")
     h("long n_uncontrollable, n_nonfinite, n_limited;")
     h.ind -= 1
@@ -134,7 +139,7 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     h(f"int {nm}_init({nm}_state *s, {nm}_real u0, {nm}_real y0);  /* limits from the design, then reset */")
     h(f"int {nm}_reset({nm}_state *s);")
     h(f"{nm}_real {nm}_step({nm}_state *s, {nm}_real r, {nm}_real y);")
-    h(f"int {nm}_set_manual({nm}_state *s, {nm}_real u);")
+    h(f"int {nm}_set_manual({nm}_state *s, {nm}_real u, int bypass_rate);")
     h(f"void {nm}_set_auto({nm}_state *s);")
     h(f"unsigned long {nm}_state_size(void);")
     h(f"{nm}_real {nm}_gain(const {nm}_state *s, int i);")
@@ -151,10 +156,10 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     c("")
     c(f"typedef {nm}_real real_t;")
     c("")
-    c("/* Python's two-argument max/min (builtins): the first argument wins unless the second is")
-    c("   strictly larger/smaller, so a NaN first argument propagates. */")
-    c(f"static real_t {P}pymax(real_t a, real_t b) {{ return b > a ? b : a; }}")
-    c(f"static real_t {P}pymin(real_t a, real_t b) {{ return b < a ? b : a; }}")
+    if riccati:
+        c("/* Python's two-argument max (builtin): the first argument wins unless the second is")
+        c("   strictly larger, so a NaN first argument propagates. */")
+        c(f"static real_t {P}pymax(real_t a, real_t b) {{ return b > a ? b : a; }}")
     if need_min:
         c("/* min/max of the expression grammar: NaN-propagating like numpy.minimum/maximum */")
         c(f"static real_t {P}min2(real_t a, real_t b) {{ if (a <= b) return a; if (b < a) return b; return (real_t)NAN; }}")
@@ -208,6 +213,10 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     if sp.check_each:
         c("/* Per-sample controllability (Section 3.2) */")
         c(f"static int {P}controllable(const real_t *th) {{")
+        if sp.b_ref is not None:  # GainSchedule.is_controllable: |b| must not vanish relative to the design point
+            c(f"    {{ double mb = 0; int ib; for (ib = 0; ib < {npar}; ++ib) if (!isfinite(th[ib])) return 0;")
+            c(f"      for (ib = 0; ib < {nb}; ++ib) if (fabs((double)th[{n} + ib]) > mb) mb = fabs((double)th[{n} + ib]);")
+            c(f"      if (!(mb > {_dlit(sp.ctrl_tol)} * {_dlit(sp.b_ref)})) return 0; }}")
         if sp.m == 1:
             c("    int i;")
             c(f"    real_t bd = th[{npar - 1}];")
@@ -271,7 +280,7 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
         c(f"static void {P}matrices(const real_t *th, real_t F[{N}][{N}], real_t *g) {{")
         for i in range(N):
             for j in range(N):
-                terms = [(p, sp.Fp[p][i][j]) for p in range(npar) if sp.Fp[p][i][j] != 0.0]
+                terms = [(vi[q], sp.Fp[q][i][j]) for q in range(nv) if sp.Fp[q][i][j] != 0.0]
                 base = _lit(sp.F0[i][j], real)
                 if terms:
                     ssum = " + ".join(f"th[{p}] * {_lit(v, real)}" for p, v in terms)
@@ -279,15 +288,15 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
                 else:
                     c(f"    F[{i}][{j}] = {base};")
         for i in range(N):
-            terms = [(p, sp.gp[p][i]) for p in range(npar) if sp.gp[p][i] != 0.0]
+            terms = [(vi[q], sp.gp[q][i]) for q in range(nv) if sp.gp[q][i] != 0.0]
             base = _lit(sp.g0[i], real)
             if terms:
                 ssum = " + ".join(f"th[{p}] * {_lit(v, real)}" for p, v in terms)
                 c(f"    g[{i}] = {base} + ({ssum});")
             else:
                 c(f"    g[{i}] = {base};")
-        if not any(sp.Fp[p][i][j] for p in range(npar) for i in range(N) for j in range(N)) and not any(
-            sp.gp[p][i] for p in range(npar) for i in range(N)
+        if not any(sp.Fp[q][i][j] for q in range(nv) for i in range(N) for j in range(N)) and not any(
+            sp.gp[q][i] for q in range(nv) for i in range(N)
         ):
             c("    (void)th;")
         c("}")
@@ -442,18 +451,28 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     c("")
 
     # ------------------------------------------------------------ reset / init / manual
+    c("/* Python's max(map(abs, k)) <= k_max (GainSchedule.admissible): a NaN first gain fails,")
+    c("   like Python's max the later ones are compared with > */")
+    c(f"static int {P}admissible(const real_t *k) {{")
+    c(f"    real_t mx = fabs{fs}(k[0]); int i;")
+    c(f"    for (i = 1; i < {N}; ++i) if (fabs{fs}(k[i]) > mx) mx = fabs{fs}(k[i]);")
+    c(f"    return mx <= {_lit(sp.k_max, real)};")
+    c("}")
+    c("")
     c(f"int {nm}_reset({nm}_state *s) {{")
     c.ind += 1
-    c(f"real_t v[{max(nv, 1)}], th[{npar}], rest; int i;")
+    c(f"real_t v[{max(nv, 1)}], th[{npar}], rest, s0; int i;")
     c("s->Y[0] = (real_t)NAN;")
     c(f"for (i = 1; i < {LY}; ++i) s->Y[i] = s->y0;")
     c("s->U[0] = (real_t)NAN;")
     c(f"for (i = 1; i < {LU}; ++i) s->U[i] = s->u0;")
-    c(f"for (i = 0; i <= {n}; ++i) s->eh[i] = 0;")
-    c("s->de = 0; s->manual = 0; s->manual_u = s->u0; s->status = 0;")
+    c(f"s0 = {'-s->y0' if feedback else '0'};  /* the error-like states at the start */")
+    c(f"for (i = 0; i <= {n}; ++i) s->eh[i] = s0;")
+    c("s->de = 0; s->manual = 0; s->bypass_rate = 0; s->manual_u = s->u0; s->status = 0;")
     c("s->n_uncontrollable = 0; s->n_nonfinite = 0; s->n_limited = 0;")
     if nv:
         c(f"{P}params(s, v);")
+        c(f"for (i = 0; i < {nv}; ++i) if (!isfinite(v[i])) return {U_}_GAIN_FAILED;")
     else:
         c("v[0] = 0;")
     c(f"{P}theta(v, th);")
@@ -464,12 +483,20 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
         c(f"if (!{P}gain_of(th, Pf, s->P, s->k)) return {U_}_GAIN_FAILED;")
     else:
         c(f"if (!{P}gain_of(th, 0, 0, s->k)) return {U_}_GAIN_FAILED;")
-    c("/* bumpless start: z such that -k x = u0 at zero error */")
+    c(f"for (i = 0; i < {N}; ++i) if (!isfinite(s->k[i])) return {U_}_GAIN_FAILED;")
+    c(f"if (!{P}admissible(s->k)) return {U_}_GAIN_FAILED;")
+    c("/* bumpless start: z such that -k x = u0 at x = [z, s0, 0, s0.., u0..] */")
     c(f"rest = 0; for (i = {i_u}; i < {N}; ++i) rest += s->k[i];")
     c("rest = rest * s->u0;")
+    if feedback:
+        c(f"{{ real_t kl = 0; for (i = {i_elag}; i < {i_u}; ++i) kl += s->k[i];")
+        c("  if (s0 != 0) rest += s0 * (s->k[1] + kl); }")
     c("s->z = s->k[0] != 0 ? -(s->u0 + rest) / s->k[0] : 0;")
-    c(f"for (i = 0; i < {N}; ++i) s->x[i] = 0;")
+    c(f"if (!isfinite(s->z)) return {U_}_GAIN_FAILED;")
+    c(f"for (i = 0; i < {N}; ++i) s->x[i] = s0;")
     c("s->x[0] = s->z;")
+    if has_de:
+        c("s->x[2] = 0;")
     c(f"for (i = {i_u}; i < {N}; ++i) s->x[i] = s->u0;")
     c(f"return {U_}_OK;")
     c.ind -= 1
@@ -480,6 +507,8 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     c(f"    s->u_max = {_lit(sp.u_max, real)};")
     c(f"    s->du_max = {_lit(sp.du_max if sp.du_max is not None else math.inf, real)};")
     c("    s->u0 = u0; s->y0 = y0;")
+    c(f"    if (!(fabs((double)u0) < {SMAX} && fabs((double)y0) < {SMAX})) return {U_}_BAD_VALUE;")
+    c(f"    if (!(s->u_min <= u0 && u0 <= s->u_max)) return {U_}_BAD_VALUE;")
     c(f"    return {nm}_reset(s);")
     c("}")
     c("")
@@ -493,50 +522,89 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
 
     # ======================================================= GUARD / LIMITS / MANUAL (one place)
     c("/* ==================================================================================")
-    c(" * GUARD, MANUAL AND LIMITS -- the only place with output-contract logic (mirror of")
-    c(" * SDPPIDPlus.set_manual/set_auto and the end of SDPPIDPlus.step; issue 13 changes it).")
-    c(" *   manual: the manual value is applied as it is (clipped to the limits at set_manual);")
-    c(" *   auto:   rate limit |u - u_(k-1)| <= du_max, then the actuator limits;")
-    c(" *   whenever the applied u differs from the law's u_raw the integral state is")
-    c(" *   back-calculated, z += (u_raw - u) / k_z, so -k x reproduces u (anti-windup and")
-    c(" *   bumpless transfer, _controller module docstring).")
-    c(" * The NaN guard (non-finite r - y: output held, state untouched, counted) is")
-    c(f" * {nm}_input_ok below, called first in {nm}_step.")
+    c(" * GUARD, MANUAL AND LIMITS -- the only place with output-contract logic: a mirror of the")
+    c(" * \"Output contract\" of docs/conventions.md (SDPPIDPlus.set_manual/set_auto/step/_reject).")
+    c(" *   input_ok:     r and y usable: |.| < SIGNAL_MAX = 1e150 (NaN and inf fail), tested in")
+    c(" *                 double so the float variant needs no out-of-range constant;")
+    c(" *   output_stage: auto: rate limit around U[2] (if du_max), then the actuator limits;")
+    c(" *                 manual: the same on the manual value (no rate limit after bypass_rate);")
+    c(" *                 u != u_raw: z += (u_raw - u) / k_z (a division: bit-exact with Python);")
+    c(" *   reject:       a rejected sample (bad r/y, or a state that would overflow): auto holds")
+    c(" *                 clip(U[2], u_min, u_max); manual applies the manual value on the held")
+    c(" *                 error states, z back-calculated so that -k x = u.")
     c(" * ================================================================================== */")
-    c(f"int {nm}_set_manual({nm}_state *s, real_t u) {{")
-    c(f"    if (!isfinite(u)) return {U_}_BAD_VALUE;")
-    c(f"    s->manual_u = {P}pymin({P}pymax(u, s->u_min), s->u_max);")
+    c(f"static real_t {P}clip(real_t v, real_t lo, real_t hi) {{ return v < lo ? lo : (v > hi ? hi : v); }}")
+    c(f"static real_t {P}kz(real_t k0) {{ return k0 != 0 ? k0 : (real_t)HUGE_VAL; }}  /* bc by inf: z + 0 */")
+    c("")
+    c(f"int {nm}_set_manual({nm}_state *s, real_t u, int bypass_rate) {{")
+    c(f"    if (!(fabs((double)u) < {SMAX})) return {U_}_BAD_VALUE;")
+    c(f"    s->manual_u = {P}clip(u, s->u_min, s->u_max);")
     c("    s->manual = 1;")
+    c("    s->bypass_rate = bypass_rate != 0;")
     c(f"    return {U_}_OK;")
     c("}")
     c("")
-    c(f"void {nm}_set_auto({nm}_state *s) {{ s->manual = 0; }}")
+    c(f"void {nm}_set_auto({nm}_state *s) {{ s->manual = 0; s->bypass_rate = 0; }}")
     c("")
-    c(f"static int {nm}_input_ok({nm}_state *s, real_t e) {{")
-    c("    if (!isfinite(e)) {  /* NaN or inf in r or y: hold the last output */")
-    c("        s->n_nonfinite++;")
-    c(f"        s->status = {U_}_NONFINITE;")
-    c("        return 0;")
-    c("    }")
+    c(f"static int {nm}_input_ok({nm}_state *s, real_t r, real_t y) {{")
     c(f"    s->status = {U_}_OK;")
-    c("    return 1;")
+    c(f"    return fabs((double)y) < {SMAX} && fabs((double)r) < {SMAX};")
     c("}")
     c("")
-    c(f"static real_t {nm}_output_stage({nm}_state *s, real_t u_raw, real_t *z) {{")
+    c(f"static real_t {P}manual_value(const {nm}_state *s) {{")
+    c("    real_t u = s->manual_u;")
+    c("    if (!s->bypass_rate && s->du_max < (real_t)HUGE_VAL)")
+    c(f"        u = {P}clip(u, s->U[2] - s->du_max, s->U[2] + s->du_max);")
+    c(f"    return {P}clip(u, s->u_min, s->u_max);")
+    c("}")
+    c("")
+    c(f"static real_t {nm}_output_stage({nm}_state *s, real_t u_raw, real_t *z, real_t k0) {{")
     c("    real_t u;")
     c("    if (s->manual) {")
-    c("        u = s->manual_u;")
+    c(f"        u = {P}manual_value(s);")
+    c("    } else if (!(s->du_max < (real_t)HUGE_VAL) && s->u_min <= u_raw && u_raw <= s->u_max) {")
+    c("        u = u_raw;")
     c("    } else {")
     c("        u = u_raw;")
     c("        if (s->du_max < (real_t)HUGE_VAL)")
-    c(f"            u = {P}pymin({P}pymax(u, s->U[2] - s->du_max), s->U[2] + s->du_max);")
-    c("        if (u > s->u_max) u = s->u_max;")
-    c("        else if (u < s->u_min) u = s->u_min;")
+    c(f"            u = {P}clip(u, s->U[2] - s->du_max, s->U[2] + s->du_max);")
+    c(f"        u = {P}clip(u, s->u_min, s->u_max);")
     c("    }")
     c("    if (u != u_raw) {")
     c("        if (!s->manual) s->n_limited++;")
-    c("        if (s->k[0] != 0) *z += (u_raw - u) / s->k[0];  /* back-calculation: -k x' = u */")
+    c("        if (k0 != 0) *z = *z + (u_raw - u) / k0;  /* back-calculation: -k x' = u */")
     c("    }")
+    c("    return u;")
+    c("}")
+    c("")
+    c(f"static real_t {P}reject({nm}_state *s) {{")
+    c(f"    real_t u, zb, u_raw, xh[{N}]; int i;")
+    c("    s->n_nonfinite++;")
+    c(f"    s->status = {U_}_NONFINITE;")
+    c("    if (!s->manual) {  /* hold: the last output, clipped into the limits in force */")
+    c(f"        u = {P}clip(s->U[2], s->u_min, s->u_max);")
+    c("        if (u != s->U[2]) {")
+    c(f"            s->z = s->z + (s->U[2] - u) / {P}kz(s->k[0]);")
+    c("            s->U[1] = s->U[2] = u;")
+    c("        }")
+    c("        return u;")
+    c("    }")
+    c(f"    u = {P}manual_value(s);  /* manual wins whatever the reading; error states held */")
+    c("    xh[0] = s->z; xh[1] = s->eh[0];")
+    if has_de:
+        c("    xh[2] = s->de;")
+    for j in range(n - 2):
+        c(f"    xh[{i_elag + j}] = s->eh[{2 + j}];")
+    for j in range(nb - 1):
+        c(f"    xh[{i_u + j}] = s->U[{2 + j}];")
+    c(f"    u_raw = -{P}sum(s->k, xh, {N});")
+    c(f"    zb = s->z + (u_raw - u) / {P}kz(s->k[0]);")
+    c("    if (isfinite(zb)) {")
+    c("        s->z = zb; xh[0] = zb;")
+    c(f"        for (i = 0; i < {N}; ++i) s->x[i] = xh[i];")
+    c("    }")
+    c(f"    for (i = {LU - 1}; i > 1; --i) s->U[i] = s->U[i - 1];")
+    c("    s->U[1] = u; s->U[2] = u;")
     c("    return u;")
     c("}")
     c("/* ============================== end of the guard/limits block ============================ */")
@@ -545,49 +613,55 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     # ------------------------------------------------------------------ step
     c(f"real_t {nm}_step({nm}_state *s, real_t r, real_t y) {{")
     c.ind += 1
-    decl = ["real_t e, de, z, u_raw, u", f"x[{N}]"]
+    decl = ["real_t e, sg, de, z, u_raw, u, y_last, s_last", f"x[{N}]", f"kn[{N}]"]
     if sp.kind != "fixed":
         decl.append(f"v[{max(nv, 1)}]")
-    if sp.kind not in ("fixed", "affine") or (sp.kind == "affine" and not sp.affine1):
-        decl.append(f"kn[{N}]")
+    if sp.kind not in ("fixed", "affine") or (sp.kind == "affine" and sp.aff1 is None):
+        decl.append(f"kt[{N}]")
     if sp.kind in gain_kinds or (sp.kind == "affine" and sp.check_each):
         decl.append(f"th[{npar}]")
     if riccati:
         decl.append(f"Pn[{N * N}]")
     c(", ".join(decl) + ";")
     c("int i;" if sp.kind == "fixed" else "int i, ok;")
+    c(f"if (!{nm}_input_ok(s, r, y)) return {P}reject(s);")
     c("e = r - y;")
-    c(f"if (!{nm}_input_ok(s, e)) return s->U[2];")
+    c(f"sg = {'-y' if feedback else 'e'};  /* the error-like signal s */")
     if n >= 2:
-        c("de = e - s->eh[0];                      /* Eq. (11) */")
+        c("de = sg - s->eh[0];                      /* Eq. (11) */")
     else:
-        c(f"de = {_lit(0.5, real)} * (e - s->eh[0] + s->de);  /* Eq. (20) (unused by PI+) */")
+        c(f"de = {_lit(0.5, real)} * (sg - s->eh[0] + s->de);  /* Eq. (20) (unused by PI+) */")
+    c(f"y_last = s->Y[{LY - 1}]; s_last = s->eh[{n}];  /* to undo the pushes of a rejected sample */")
     c(f"for (i = {n}; i > 0; --i) s->eh[i] = s->eh[i - 1];")
-    c("s->eh[0] = e;")
+    c("s->eh[0] = sg;")
     c(f"for (i = {LY - 1}; i > 1; --i) s->Y[i] = s->Y[i - 1];")
     c("s->Y[1] = y;")
-    c("/* gain at chi_(k+1); the last valid gain is held when it cannot be used */")
+    c("/* gain at chi_(k+1) into kn; the last valid gain is held when it cannot be used */")
+    c(f"for (i = 0; i < {N}; ++i) kn[i] = s->k[i];")
     if sp.kind != "fixed":
         c("ok = 1;")
-    if sp.kind == "affine" and sp.affine1:
-        c(_table("c0", sp.c0, real))
-        c(_table("c1", sp.C[0], real))
+    if sp.kind == "affine" and sp.aff1 is not None:
+        assert sp.interval is not None and sp.c0 is not None and sp.C is not None
+        c("/* one varying parameter: finite and every |k_i| <= k_max iff lo <= v <= hi */")
         c(f"{P}params(s, v);")
-        c("if (v[0] - v[0] == 0) {")
-        c(f"    for (i = 0; i < {N}; ++i) s->k[i] = c0[i] + v[0] * c1[i];")
+        c(f"if ({_lit(sp.interval[0], real)} <= v[0] && v[0] <= {_lit(sp.interval[1], real)}) {{")
+        for j in sp.aff1:
+            c(f"    kn[{j}] = {_lit(sp.c0[j], real)} + v[0] * {_lit(sp.C[0][j], real)};")
         c("} else ok = 0;")
     elif sp.kind == "affine":
+        assert sp.c0 is not None and sp.C is not None
         c(_table("c0", sp.c0, real))
         c(_table("C", [v for row in sp.C for v in row], real))
         c("{")
         c("    int p;")
         c(f"    {P}params(s, v);")
-        c(f"    for (i = 0; i < {N}; ++i) kn[i] = c0[i];")
-        c(f"    for (p = 0; p < {nv}; ++p) for (i = 0; i < {N}; ++i) kn[i] = kn[i] + v[p] * C[p * {N} + i];")
         c(f"    for (p = 0; p < {nv}; ++p) if (!isfinite(v[p])) ok = 0;")
+        c(f"    for (i = 0; i < {N}; ++i) kt[i] = c0[i];")
+        c(f"    for (p = 0; p < {nv}; ++p) for (i = 0; i < {N}; ++i) kt[i] = kt[i] + v[p] * C[p * {N} + i];")
+        c(f"    if (ok) ok = {P}admissible(kt);")
         if sp.check_each:
             c(f"    if (ok) {{ {P}theta(v, th); ok = {P}controllable(th); }}")
-        c(f"    if (ok) for (i = 0; i < {N}; ++i) s->k[i] = kn[i];")
+        c(f"    if (ok) for (i = 0; i < {N}; ++i) kn[i] = kt[i];")
         c("}")
     elif sp.kind in gain_kinds:
         if nv:
@@ -595,20 +669,17 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
         else:
             c("v[0] = 0;")
         c(f"{P}theta(v, th);")
+        c(f"for (i = 0; i < {npar}; ++i) if (!isfinite(th[i])) ok = 0;")
         if sp.check_each:
-            c(f"ok = {P}controllable(th);")
-        c(f"if (ok) ok = {P}gain_of(th, {'s->P' if riccati else '0'}, {'Pn' if riccati else '0'}, kn);")
-        c(f"if (ok) for (i = 0; i < {N}; ++i) if (!isfinite(kn[i])) ok = 0;")
-        c("if (ok) {")
-        c(f"    for (i = 0; i < {N}; ++i) s->k[i] = kn[i];")
-        if riccati:
-            c(f"    for (i = 0; i < {N * N}; ++i) s->P[i] = Pn[i];")
-        c("}")
+            c(f"if (ok) ok = {P}controllable(th);")
+        c(f"if (ok) ok = {P}gain_of(th, {'s->P' if riccati else '0'}, {'Pn' if riccati else '0'}, kt);")
+        c(f"if (ok) ok = {P}admissible(kt);")
+        c(f"if (ok) for (i = 0; i < {N}; ++i) kn[i] = kt[i];")
     if sp.kind != "fixed":
         c("if (!ok) s->n_uncontrollable++;")
-    c("z = s->z + e;")
-    c("/* x_k of Eq. (8): [z, e, de, e_(k-2)..e_(k-(n-1)), u_(k-1)..u_(k-(M-1))] */")
-    c("x[0] = z; x[1] = e;")
+    c("z = s->z + e;  /* the integral of r - y in every structure */")
+    c("/* x_k of Eq. (8): [z, s, de, s_(k-2)..s_(k-(n-1)), u_(k-1)..u_(k-(M-1))] */")
+    c("x[0] = z; x[1] = sg;")
     if has_de:
         c("x[2] = de;")
     for j in range(n - 2):
@@ -616,19 +687,19 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     for j in range(nb - 1):
         c(f"x[{i_u + j}] = s->U[{2 + j}];")
     if sp.law == "state":
-        c(f"u_raw = -{P}sum(s->k, x, {N});   /* Eq. (24) */")
+        c(f"u_raw = -{P}sum(kn, x, {N});   /* Eq. (24) */")
     else:
         c("{   /* incremental law, Eq. (36) with the coefficients of Eq. (34) */")
         c.ind += 1
         c(f"real_t kp[{n + 1}], ek[{n + 1}], ku[{max(nb - 1, 1)}], du[{max(nb - 1, 1)}], kI, kP1, kD, s2;")
         if n >= 2:
             c(f"real_t kPn[{n + 1}];")
-        c("kI = -s->k[0]; kP1 = -s->k[1];")
-        c(f"kD = {'-s->k[2]' if has_de else '0'};")
+        c("kI = -kn[0]; kP1 = -kn[1];")
+        c(f"kD = {'-kn[2]' if has_de else '0'};")
         if n >= 2:
             c(f"for (i = 0; i <= {n}; ++i) kPn[i] = 0;")
         for r in range(2, n):
-            c(f"kPn[{r}] = -s->k[{i_elag + r - 2}];")
+            c(f"kPn[{r}] = -kn[{i_elag + r - 2}];")
         c("kp[0] = kP1 + kI + kD;")
         c(f"kp[1] = -(kP1 + {_lit(2.0, real)} * kD);")
         if n >= 2:
@@ -640,19 +711,30 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
         c(f"u_raw = s->U[2] + {P}sum(kp, ek, {nk});")
         if nb > 1:
             for j in range(1, nb):
-                c(f"ku[{j - 1}] = s->k[{i_u + j - 1}]; du[{j - 1}] = s->U[{j + 1}] - s->U[{j + 2}];")
+                c(f"ku[{j - 1}] = kn[{i_u + j - 1}]; du[{j - 1}] = s->U[{j + 1}] - s->U[{j + 2}];")
             c(f"s2 = {P}sum(ku, du, {nb - 1});")
             c("u_raw -= s2;")
         else:
             c("(void)ku; (void)du; (void)s2;")
         c.ind -= 1
         c("}")
-    c(f"u = {nm}_output_stage(s, u_raw, &z);")
+    c(f"u = {nm}_output_stage(s, u_raw, &z, kn[0]);")
+    c("if (!isfinite(z + u_raw)) {  /* check before commit: undo the pushes, reject the sample */")
+    c(f"    for (i = 0; i < {n}; ++i) s->eh[i] = s->eh[i + 1];")
+    c(f"    s->eh[{n}] = s_last;")
+    c(f"    for (i = 1; i < {LY - 1}; ++i) s->Y[i] = s->Y[i + 1];")
+    c(f"    s->Y[{LY - 1}] = y_last;")
+    c("    if (!s->manual && u != u_raw) s->n_limited--;")
+    c(f"    return {P}reject(s);")
+    c("}")
     c("x[0] = z;")
+    c(f"for (i = 0; i < {N}; ++i) s->k[i] = kn[i];")
+    if riccati:
+        c("if (ok)")
+        c(f"    for (i = 0; i < {N * N}; ++i) s->P[i] = Pn[i];")
     c("s->z = z; s->de = de;")
-    c("s->U[1] = u;")
     c(f"for (i = {LU - 1}; i > 1; --i) s->U[i] = s->U[i - 1];")
-    c("s->U[1] = u;")
+    c("s->U[1] = u; s->U[2] = u;")
     c(f"for (i = 0; i < {N}; ++i) s->x[i] = x[i];")
     c("return u;")
     c.ind -= 1

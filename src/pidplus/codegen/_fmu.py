@@ -181,7 +181,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSet
     (void)t; (void)h; (void)noSet;
     if (!m->ready) return fmi2Error;
     if (m->manual) {
-        if (@NAME@_set_manual(&m->s, m->u_manual) != 0) return fmi2Warning;
+        if (@NAME@_set_manual(&m->s, m->u_manual, 0) != 0) return fmi2Warning;
     } else if (m->was_manual) {
         @NAME@_set_auto(&m->s);
     }

@@ -1,7 +1,10 @@
 """What a generator needs from an :class:`~pidplus.runtime.SDPPIDPlus`: plain numbers and trees.
 
-Everything the per-sample law uses is read from the controller's :class:`GainPlan` here, once, so
-every target (C, ST, fixed point, Verilog) embeds the same constants the Python controller uses.
+Everything the per-sample law uses is read here, once, through the public attributes of the
+controller (:class:`~pidplus.runtime.SDPPIDPlus`) and of its :class:`~pidplus.control.GainSchedule`
+(``ctrl.schedule``), so every target (C, ST, fixed point, Verilog) embeds the same constants the
+Python controller uses.  Options no target implements yet are refused here with one line naming
+the option (``structure="forward"``, ``y_range``, ``dy_max``).
 """
 
 from __future__ import annotations
@@ -12,12 +15,16 @@ from typing import Any
 
 import numpy as np
 
+from pidplus.control import K_MAX, LQ, GainSchedule
 from pidplus.control._controllability import DEFAULT_TOL
 from pidplus.control._place import desired_polynomial
 from pidplus.errors import ConfigError
-from pidplus.runtime._controller import SDPPIDPlus
+from pidplus.runtime import SIGNAL_MAX, SDPPIDPlus
 
-__all__ = ["Spec", "spec_of"]
+__all__ = ["Spec", "spec_of", "SIGNAL_MAX"]
+
+#: structures the generators implement (the others are refused by :func:`spec_of`)
+STRUCTURES = ("unity", "feedback")
 
 
 @dataclass
@@ -43,18 +50,22 @@ class Spec:
     dt: float
     on_nonfinite: str
     theta0: list[float]            # constant parts of theta = [a_1..a_n, b_1..b_nb]
-    varying: list[tuple[int, tuple]]  # (theta index, expression tree) of the varying parameters
+    varying: list[tuple[int, tuple[Any, ...]]]  # (theta index, expression tree), varying params
     check_each: bool
-    affine1: bool
+    structure: str = "unity"       # unity | feedback (the error-like states act on e or on -y)
+    k_max: float = K_MAX           # admissible |k_i| (GainSchedule.k_max)
+    b_ref: float | None = None     # |b| at the design point (vanishing-numerator test)
+    aff1: list[int] | None = None  # single-parameter affine path: the gains with c1_i != 0
+    interval: tuple[float, float] | None = None  # ... and its admissible interval lo <= v <= hi
     k_frozen: list[float] | None = None
     c0: list[float] | None = None
     C: list[list[float]] | None = None
     P: list[list[float]] | None = None
     Q: list[list[float]] | None = None
     R: float = 1.0
-    F0: list[list[float]] | None = None
+    F0: list[list[float]] | None = None      # F, g with the constant parameters folded in
     g0: list[float] | None = None
-    Fp: list[list[list[float]]] | None = None
+    Fp: list[list[list[float]]] | None = None  # d F / d theta_p for the varying parameters only
     gp: list[list[float]] | None = None
     riccati_iter: int = 0
     riccati_tol: float = 0.0
@@ -67,16 +78,21 @@ class Spec:
         """Index of the first past-input state u[k-1] in x."""
         return self.N - self.nb + 1
 
+    @property
+    def feedback(self) -> bool:
+        """True when the error-like states act on -y (``structure="feedback"``)."""
+        return self.structure == "feedback"
 
-def _tree(par: Any, name: str) -> tuple:
+
+def _tree(par: Any, name: str) -> tuple[Any, ...]:
     expr = getattr(par, "expr", None)
-    if expr is None:
+    if expr is None or par.fn is not expr:
         raise ConfigError(
             f"parameter {name} is a Python callable: code generation needs an expression string "
             "(the whitelist grammar of pidplus.model.expr); rewrite it as an expression"
         )
-    tree = getattr(expr, "tree", None)
-    return tree if isinstance(tree, tuple) else expr._tree
+    tree: tuple[Any, ...] = expr.tree
+    return tree
 
 
 def spec_of(ctrl: SDPPIDPlus, name: str = "pidplus", *, riccati_iter: int | None = None) -> Spec:
@@ -98,39 +114,57 @@ def spec_of(ctrl: SDPPIDPlus, name: str = "pidplus", *, riccati_iter: int | None
         raise ConfigError(f"generate needs a pidplus.SDPPIDPlus controller, got {type(ctrl).__name__}")
     if not name.isidentifier() or not name.isascii():
         raise ConfigError(f"name {name!r} is not a valid C/ST identifier; use letters, digits and _")
-    p = ctrl.plan
+    if ctrl.structure not in STRUCTURES:
+        raise ConfigError(
+            f"structure={ctrl.structure!r} is not supported by the code generator yet; use "
+            f"structure='unity' or 'feedback' (or run the Python controller)"
+        )
+    for opt in ("y_range", "dy_max"):
+        if getattr(ctrl, opt) is not None:
+            raise ConfigError(
+                f"{opt}={getattr(ctrl, opt)!r} (plausibility check) is not supported by the code "
+                f"generator yet; check the reading before the generated step, or drop {opt}"
+            )
+    p: GainSchedule = ctrl.schedule
     varying = [(int(i), _tree(par, par.name)) for i, par in p.varying]
     m = p.nb - int(p.model.delay) + 1
+    ly, lu = p.model.lags  # the controller's history lengths (SDPPIDPlus: max(ly, 1), max(lu, nb, 2))
     sp = Spec(
         name=name, kind=p.kind, form=p.form, law=ctrl.law, n=p.n, nb=p.nb, m=m, N=p.N,
-        states=tuple(p.states), ly=ctrl._ly, lu=ctrl._lu, u0=ctrl.u0, y0=ctrl.y0,
+        states=tuple(p.states), ly=max(int(ly), 1), lu=max(int(lu), p.nb, 2), u0=ctrl.u0, y0=ctrl.y0,
         u_min=ctrl.u_min, u_max=ctrl.u_max,
         du_max=None if ctrl.du_max is None else float(ctrl.du_max), dt=ctrl.dt,
         on_nonfinite=ctrl.on_nonfinite, theta0=p.theta0.tolist(), varying=varying,
-        check_each=bool(p.check_each), affine1=p.affine1 is not None,
+        check_each=bool(p.check_each), structure=ctrl.structure, k_max=float(p.k_max),
+        b_ref=None if p.b_ref is None else float(p.b_ref), ctrl_tol=float(p.tol),
     )
     if p.kind == "fixed":
-        sp.k_frozen = np.asarray(p.k_frozen, float).tolist()
+        sp.k_frozen = np.asarray(p.k_design, float).tolist()
     elif p.kind == "affine":
-        sp.c0, sp.C = list(p._c0_list), [list(r) for r in p._C_list]
+        sp.c0, sp.C = p.c0.tolist(), p.C.tolist()
+        if p.interval is not None and not p.check_each:  # SDPPIDPlus's single-parameter path
+            sp.interval = (float(p.interval[0]), float(p.interval[1]))
+            sp.aff1 = [j for j, c in enumerate(sp.C[0]) if c != 0.0]
     else:
-        sp.F0, sp.g0 = p.F0.tolist(), p.g0.tolist()
-        sp.Fp, sp.gp = p.Fp.tolist(), p.gp.tolist()
+        sp.F0, sp.g0 = p.Fc.tolist(), p.gc.tolist()
+        sp.Fp, sp.gp = p.Fv.tolist(), p.gv.tolist()
         if p.kind in ("lq", "riccati"):
             sp.P, sp.R = p.P.tolist(), float(p.R)
         if p.kind == "riccati":
+            d = p.design
+            assert isinstance(d, LQ)
             sp.Q = p.Q.tolist()
-            it = int(p.design.max_iter) if riccati_iter is None else int(riccati_iter)
+            it = int(d.max_iter) if riccati_iter is None else int(riccati_iter)
             if it < 1 or it > 10000:
                 raise ConfigError(
                     f"riccati_iter = {it}: the per-sample Riccati loop needs 1..10000 iterations"
                 )
-            if riccati_iter is not None and riccati_iter < p.design.max_iter:
+            if riccati_iter is not None and riccati_iter < d.max_iter:
                 raise ConfigError(
-                    f"riccati_iter = {riccati_iter} is below the design's max_iter = {p.design.max_iter}: "
+                    f"riccati_iter = {riccati_iter} is below the design's max_iter = {d.max_iter}: "
                     "the target would stop earlier than SDPPIDPlus.step; set LQ(max_iter=...) instead"
                 )
-            sp.riccati_iter, sp.riccati_tol = it, float(p.design.tol)
+            sp.riccati_iter, sp.riccati_tol = it, float(d.tol)
         if p.kind == "place":
             sp.desired = desired_polynomial(p.poles).tolist()
     return sp
