@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_codegen_cases import all_cases, closed_loop, demo_cases
+from test_codegen_cases import N_FAULTS, all_cases, closed_loop, demo_cases
 
 from pidplus.codegen._build import CController, build_shared, compiler
 from pidplus.codegen._c import generate_c
@@ -67,7 +67,7 @@ def test_double_equals_python(lib_double, i):
     np.testing.assert_allclose(cc.k, py.k, rtol=1e-12, atol=1e-12 * np.max(np.abs(py.k)))
     assert (cc.n_limited, cc.n_nonfinite, cc.n_uncontrollable) == (py.n_limited, py.n_nonfinite,
                                                                    py.n_uncontrollable)
-    assert py.n_nonfinite == 4  # the scenario reached the NaN guard
+    assert py.n_nonfinite == N_FAULTS  # the scenario reached every guard
 
 
 @pytest.mark.parametrize("i", range(len(FLOAT_CASES)), ids=[c.name for c in FLOAT_CASES])

@@ -17,7 +17,8 @@ import pytest
 from pidplus import LQ, Poles, SDPModel, SDPPIDPlus
 from pidplus.sim.plants import bitumen_tank, reeling_machine
 
-KINDS = ("fixed", "affine", "affine_b", "lq", "riccati", "place", "incremental", "pi+", "functions")
+KINDS = ("fixed", "affine", "affine_b", "lq", "riccati", "place", "incremental", "pi+", "functions",
+         "feedback")
 
 
 @dataclass
@@ -80,8 +81,13 @@ def make_case(seed: int, n: int, m: int, delay: int, kind: str) -> Case:
     r[50:] = -1.5
     u_lim = 0.8 * 2.0 / abs(dc)  # the steady input for r = 2 is 1/0.8 of the limit: saturation
     du = 0.4 * u_lim if seed % 2 else None
-    ctrl = SDPPIDPlus(model, design, u_min=-u_lim, u_max=u_lim, du_max=du, form=form, law=law)
-    return Case(f"{kind}-n{n}m{m}d{delay}", ctrl, model, r, 0.0, 0.0)
+    structure = "feedback" if kind == "feedback" else "unity"
+    # the feedback structure starts away from zero so that s0 = -y0 enters the bumpless start
+    y0 = 0.5 if kind == "feedback" else 0.0
+    u0 = y0 / dc if kind == "feedback" else None
+    ctrl = SDPPIDPlus(model, design, u_min=-u_lim, u_max=u_lim, du_max=du, form=form, law=law,
+                      structure=structure, u0=u0, y0=y0)
+    return Case(f"{kind}-n{n}m{m}d{delay}", ctrl, model, r, y0, 0.0 if u0 is None else u0)
 
 
 def _grid(kind: str, k: int) -> list[tuple[int, int, int]]:
@@ -105,6 +111,8 @@ def all_cases() -> list[Case]:
             combos = [(1, m, d) for m, d in ((1, 1), (2, 3), (3, 2), (1, 4))]
         if kind == "incremental":
             combos = [(1, 1, 2), (2, 2, 1), (3, 1, 3), (4, 3, 4), (2, 3, 2)]
+        if kind == "feedback":
+            combos = [(1, 1, 1), (2, 2, 1), (3, 1, 2), (4, 2, 3)]
         for ci, (n, m, d) in enumerate(combos):
             cases.append(make_case(1000 * ki + ci, n, m, d, kind))
     return cases
@@ -123,11 +131,15 @@ def scenario(case: Case, seed: int = 0) -> tuple[np.ndarray, np.ndarray, dict[in
     {sample: manual value or "auto"} for a closed-loop run."""
     T = case.r.size
     noise = np.random.default_rng(seed).normal(0.0, 0.01 * max(1.0, float(np.max(np.abs(case.r)))), T)
-    faults = {T // 5: math.nan, T // 5 + 1: math.nan, 2 * T // 3: math.inf, 2 * T // 3 + 3: -math.inf}
+    # issue 13: NaN, inf, overflowing readings (|y| >= SIGNAL_MAX), also while in manual mode
+    faults = {T // 5: math.nan, T // 5 + 1: math.nan, 2 * T // 3: math.inf, 2 * T // 3 + 3: -math.inf,
+              T // 2: 1e308, T // 2 + 1: -1e308, T // 3 + 2: math.nan, 3 * T // 4 + 1: 1e200}
     c = case.ctrl
     u_mid = 0.5 * (max(c.u_min, -1e6) + min(c.u_max, 1e6))
+    # manual values move at most du_max per sample (rate-limited) unless bypass_rate
     events: dict[int, object] = {T // 3: u_mid, T // 3 + 6: "auto", 3 * T // 4: c.u_max + 1.0,
-                                 3 * T // 4 + 2: "auto"}
+                                 3 * T // 4 + 3: "auto", 5 * T // 6: ("bypass", c.u_max),
+                                 5 * T // 6 + 2: "auto"}
     return case.r, noise, faults, events
 
 
@@ -151,11 +163,17 @@ def closed_loop(case: Case, ctrl, seed: int = 0) -> tuple[np.ndarray, np.ndarray
         ev = events.get(k)
         if ev == "auto":
             ctrl.set_auto()
+        elif isinstance(ev, tuple):
+            ctrl.set_manual(ev[1], bypass_rate=True)
         elif ev is not None:
             ctrl.set_manual(ev)
         u[k] = ctrl.step(r[k], ym)
         up[i] = u[k]
     return y, u
+
+
+#: rejected samples of the scenario (every fault of :func:`scenario`)
+N_FAULTS = 8
 
 
 def law_scale(ctrl: SDPPIDPlus) -> float:
@@ -173,6 +191,7 @@ def test_cases_cover_table1():
     assert ns == {1, 2, 3, 4} and ms == {1, 2, 3} and ds == {1, 2, 3, 4}
     assert {c.ctrl.form for c in cases} == {"pid+", "pi+"}
     assert {c.ctrl.law for c in cases} == {"state", "incremental"}
+    assert {c.ctrl.structure for c in cases} == {"unity", "feedback"}
     assert any(c.ctrl.plan.check_each for c in cases) and any(c.ctrl.du_max for c in cases)
 
 
@@ -180,10 +199,23 @@ def test_scenarios_exercise_faults_manual_and_limits():
     case = all_cases()[10]
     y, u = closed_loop(case, case.ctrl)
     c = case.ctrl
-    assert np.all(np.isfinite(u)) and c.n_nonfinite == 4 and c.n_limited > 0
+    assert np.all(np.isfinite(u)) and c.n_nonfinite == N_FAULTS and c.n_limited > 0
     T = u.size
+    assert c.du_max is None  # (case 10): the manual value is applied at once
     assert u[T // 3] == pytest.approx(0.5 * (c.u_min + c.u_max))  # the manual value is applied
-    assert u[3 * T // 4] == c.u_max  # a manual value beyond the limit is clipped
+    assert u[T // 3 + 2] == u[T // 3]  # ... also at a NaN reading
+    assert u[3 * T // 4] == u[3 * T // 4 + 1] == c.u_max  # beyond the limit: clipped (also at 1e200)
+    assert u[5 * T // 6] == c.u_max
+
+
+def test_manual_value_is_rate_limited_unless_bypassed():
+    case = next(cs for cs in all_cases() if cs.ctrl.du_max is not None)
+    y, u = closed_loop(case, case.ctrl)
+    c, T = case.ctrl, u.size
+    du = np.abs(np.diff(u))
+    k = 3 * T // 4
+    assert np.all(du[k - 1 : k + 2] <= c.du_max * (1 + 1e-12))  # manual, rate-limited (NaN at k + 1)
+    assert u[5 * T // 6] == c.u_max and du[5 * T // 6 - 1] > c.du_max  # bypass_rate=True
 
 
 if __name__ == "__main__":  # pragma: no cover
