@@ -61,13 +61,18 @@ class _CFixed:
         self.s = ctypes.cast(self.buf, ctypes.c_void_p)
         lib[f"{name}_step"].restype = ctypes.c_int32
         lib[f"{name}_step"].argtypes = [ctypes.c_void_p, ctypes.c_int32, ctypes.c_int32]
-        lib[f"{name}_set_manual"].argtypes = [ctypes.c_void_p, ctypes.c_int32]
+        lib[f"{name}_set_manual"].argtypes = [ctypes.c_void_p, ctypes.c_int32, ctypes.c_int]
+        lib[f"{name}_reject"].restype = ctypes.c_int32
+        lib[f"{name}_reject"].argtypes = [ctypes.c_void_p]
         for f in ("init", "set_auto"):
             lib[f"{name}_{f}"].argtypes = [ctypes.c_void_p]
         lib[f"{name}_init"](self.s)
 
     def step_q(self, r, y):
         return int(self.lib[f"{self.name}_step"](self.s, r, y))
+
+    def reject_q(self):
+        return int(self.lib[f"{self.name}_reject"](self.s))
 
 
 @pytest.mark.skipif(compiler() is None, reason="no C compiler (cc/gcc) on this machine")
@@ -92,17 +97,23 @@ def test_generated_fixed_c_is_bit_identical_to_the_model(envelopes, tmp_path):
         T = ym.size
         out_py, out_c = [], []
         for k in range(T):
-            if k == T // 3:  # manual (beyond the limit: clipped), then back to auto
-                uq = fx.q(demo.controller().u_max * 1.5, fx.f["u"])
-                fx.set_manual_q(uq)
-                lib[f"{ident}_set_manual"](cf.s, uq)
-            elif k == T // 3 + 5:
+            if k in (T // 3, T // 2):  # manual (beyond the limit: clipped; rate-limited or not)
+                ctl = demo.controller()
+                uq = fx.q(ctl.u_max * 1.5 if k == T // 3 else ctl.u_min, fx.f["u"])
+                fx.set_manual_q(uq, k == T // 2)
+                lib[f"{ident}_set_manual"](cf.s, uq, int(k == T // 2))
+            elif k in (T // 3 + 5, T // 2 + 4):
                 fx.set_auto()
                 lib[f"{ident}_set_auto"](cf.s)
+            if k in (T // 4, T // 3 + 2, T // 2 + 1):  # unusable readings (auto, manual): rejected
+                out_py.append(fx.reject_q())
+                out_c.append(cf.reject_q())
+                continue
             rq, yq = fx.q(demo.r[k], fy), fx.q(ym[k], fy)
             out_py.append(fx.step_q(rq, yq))
             out_c.append(cf.step_q(rq, yq))
         assert out_c == out_py, ident
+        assert fx.n_nonfinite == 3
         assert fx.n_limited > 0 and len(set(out_py)) > 10
 
 

@@ -17,8 +17,15 @@ Arithmetic (documented, identical in the model and the C):
   in Python), a left shift saturates;
 * u_raw = -sum k_i x_i accumulates the exact products aligned to f_u + 8 guard bits in int64;
 * the back-calculation z += (u_raw - u) / k_z divides in int64 truncating toward zero (C99 ``/``);
-* inputs arrive quantised (``quantize``: round half up, saturate); a non-finite float reading is
-  held by the float wrapper (there is no NaN in integers).
+* inputs arrive quantised (``quantize``: round half up, saturate); there is no NaN in integers:
+  a reading that is unusable by the output contract (NaN, inf, |.| >= SIGNAL_MAX = 1e150) is
+  rejected by the float wrapper, which calls ``reject_q`` (C: ``<name>_reject``) instead of the
+  step: in automatic mode the last output is held, in manual mode the manual value is applied
+  (rate-limited unless ``bypass_rate``) on the held error states with the integral
+  back-calculated, as ``SDPPIDPlus.step`` does.  Saturating integers cannot overflow, so the
+  "check before commit" of the contract never fires here;
+* the single-parameter gain is held when the parameter leaves the admissible interval of the
+  schedule (|k_i| <= k_max), quantised to the parameter's format.
 
 ``FixedController.step_q`` is the bit-true model on integers; ``generate_c_fixed`` writes the same
 operations as C99 with ``<stdint.h>``; the tests check them bit-identical over closed-loop runs.
@@ -33,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from pidplus.codegen._emit import fold_constants
-from pidplus.codegen._spec import spec_of
+from pidplus.codegen._spec import SIGNAL_MAX, spec_of
 from pidplus.errors import ConfigError
 
 __all__ = ["FixedController", "fixed_formats", "generate_c_fixed", "smallest_word_length"]
@@ -165,10 +172,15 @@ class FixedController:
         if not 8 <= int(W) <= 32:
             raise ConfigError(f"word length W = {W}: use 8..32 bits (int32 containers)")
         sp = spec_of(ctrl, "fx")
-        if sp.law != "state" or sp.kind not in ("fixed", "affine") or (sp.kind == "affine" and not sp.affine1):
+        if sp.law != "state" or sp.kind not in ("fixed", "affine") or (sp.kind == "affine" and sp.aff1 is None):
             raise ConfigError(
                 "the fixed-point target supports the fixed and the affine (one varying parameter, "
                 f"no per-sample check) gain kinds with the state law; this design is {sp.kind}/{sp.law}"
+            )
+        if sp.structure != "unity":
+            raise ConfigError(
+                f"structure={sp.structure!r} is not supported by the fixed-point target; use "
+                "structure='unity' (or the floating-point C target)"
             )
         self.sp, self.W = sp, int(W)
         self.lo, self.hi = -(1 << (self.W - 1)), (1 << (self.W - 1)) - 1
@@ -192,6 +204,8 @@ class FixedController:
             self.fc1 = [W1 - _intbits(abs(v)) for v in sp.C[0]]
             self.c1 = [self.q(v, fc) for v, fc in zip(sp.C[0], self.fc1, strict=True)]
             self.ops = self._program()
+            assert sp.interval is not None
+            self.v_lo, self.v_hi = self.q(sp.interval[0], self.fv), self.q(sp.interval[1], self.fv)
         else:
             self.kq = [self.q(v, fk) for v, fk in zip(sp.k_frozen, self.fk, strict=True)]
         self.fu = f["u"]
@@ -268,10 +282,13 @@ class FixedController:
             R.append(v)
         return R[-1]
 
-    def _gain(self) -> list[int]:
+    def _gain(self) -> list[int] | None:
+        """The gain at chi_(k+1), or None when the parameter is outside the admissible interval."""
         if self.sp.kind == "fixed":
             return list(self.kq)
         v = self._run_program()
+        if not self.v_lo <= v <= self.v_hi:
+            return None
         return [self.sat(_sat64(c0 + _shift(v * c1, fk - self.fv - fc)))
                 for c0, c1, fk, fc in zip(self.c0, self.c1, self.fk, self.fc1, strict=True)]
 
@@ -284,8 +301,12 @@ class FixedController:
         self.eh = [0] * (sp.n + 1)
         self.de = 0
         self.manual: int | None = None
-        self.n_limited = self.n_nonfinite = 0
-        self.k = self._gain()
+        self.bypass_rate = False
+        self.n_limited = self.n_nonfinite = self.n_uncontrollable = 0
+        k = self._gain()
+        if k is None:
+            raise ConfigError("the fixed-point gain is not admissible at the starting point")
+        self.k = k
         # bumpless start: z = -(u0 + sum_j k_uj u0) / k_z
         acc = _shift(u0, self.facc - f["u"])
         for i in range(sp.i_u, sp.N):
@@ -301,11 +322,64 @@ class FixedController:
         qt = abs(n) // abs(d)
         return self.sat(qt if (n >= 0) == (d > 0) else -qt)
 
-    def set_manual_q(self, u_q: int) -> None:
+    def set_manual_q(self, u_q: int, bypass_rate: bool = False) -> None:
         self.manual = min(max(int(u_q), self.u_min_q), self.u_max_q)
+        self.bypass_rate = bool(bypass_rate)
 
     def set_auto(self) -> None:
         self.manual = None
+        self.bypass_rate = False
+
+    def _law(self, z: int, e: int, de: int) -> tuple[int, int]:
+        """u_raw = -k x (Eq. 24) at x = [z, e, de, eh[2..n-1], U[2..nb]]: (accumulator, u_raw)."""
+        sp, f = self.sp, self.f
+        x = [(z, f["z"]), (e, f["e"])]
+        if sp.form == "pid+":
+            x.append((de, f["de"]))
+        x += [(self.eh[i], f["e"]) for i in range(2, sp.n)]
+        x += [(self.U[j], f["u"]) for j in range(2, sp.nb + 1)]
+        acc = 0
+        for (xi, fx), ki, fk in zip(x, self.k, self.fk, strict=True):
+            acc = _sat64(acc + _shift(ki * xi, self.facc - fk - fx))
+        u_raw_acc = -acc
+        return u_raw_acc, self.sat(_shift(u_raw_acc, f["u"] - self.facc))
+
+    # ---- GUARD / MANUAL / LIMITS (mirror of the output contract, docs/conventions.md) ----------
+    def _clip(self, u: int, lo: int, hi: int) -> int:
+        return lo if u < lo else (hi if u > hi else u)
+
+    def _manual_value(self) -> int:
+        assert self.manual is not None
+        u = self.manual
+        if self.du_q is not None and not self.bypass_rate:
+            u = self._clip(u, self.U[2] - self.du_q, self.U[2] + self.du_q)
+        return self._clip(u, self.u_min_q, self.u_max_q)
+
+    def _output_stage(self, u_raw_acc: int, u_raw: int, z: int) -> tuple[int, int]:
+        """(u, z'): manual value or rate limit, then the actuator limits; back-calculation."""
+        if self.manual is not None:
+            u = self._manual_value()
+        else:
+            u = u_raw
+            if self.du_q is not None:
+                u = self._clip(u, self.U[2] - self.du_q, self.U[2] + self.du_q)
+            u = self._clip(u, self.u_min_q, self.u_max_q)
+        if u != u_raw:
+            self.n_limited += self.manual is None
+            if self.k[0] != 0:
+                z = self.sat(z + self._div(_sat64(u_raw_acc - _shift(u, self.facc - self.f["u"])), self.facc))
+        return u, z
+
+    def reject_q(self) -> int:
+        """A rejected sample (unusable reading): hold the output (auto) or apply the manual value
+        on the held error states, the integral back-calculated (manual)."""
+        self.n_nonfinite += 1
+        if self.manual is None:
+            return self._clip(self.U[2], self.u_min_q, self.u_max_q)  # limits fixed: U[2] itself
+        u_raw_acc, u_raw = self._law(self.z, self.eh[0], self.de)
+        u, self.z = self._output_stage(u_raw_acc, u_raw, self.z)
+        self.U = [0, u, u] + self.U[2:-1]
+        return u
 
     def step_q(self, r_q: int, y_q: int) -> int:
         """One sample on quantised inputs (f_y fractional bits); returns u in f_u bits."""
@@ -318,44 +392,29 @@ class FixedController:
             de = self.sat(_shift(_sat64(_shift(self.sat(e - self.eh[0]), f["de"] - f["e"]) + self.de), -1))
         self.eh = [e] + self.eh[:-1]
         self.Y = [0, y_q] + self.Y[1:-1]
-        self.k = self._gain()
-        z = self.sat(_sat64(self.z + _shift(e, f["z"] - f["e"])))
-        x = [(z, f["z"]), (e, f["e"])]
-        if sp.form == "pid+":
-            x.append((de, f["de"]))
-        x += [(self.eh[i], f["e"]) for i in range(2, sp.n)]
-        x += [(self.U[j], f["u"]) for j in range(2, sp.nb + 1)]
-        acc = 0
-        for (xi, fx), ki, fk in zip(x, self.k, self.fk, strict=True):
-            acc = _sat64(acc + _shift(ki * xi, self.facc - fk - fx))
-        u_raw_acc = -acc
-        u_raw = self.sat(_shift(u_raw_acc, f["u"] - self.facc))
-        # ---- GUARD / MANUAL / LIMITS (mirror of SDPPIDPlus.step's output stage) ----
-        if self.manual is not None:
-            u = self.manual
+        k = self._gain()
+        if k is None:
+            self.n_uncontrollable += 1  # the last valid gain is held
         else:
-            u = u_raw
-            if self.du_q is not None:
-                u = min(max(u, self.U[2] - self.du_q), self.U[2] + self.du_q)
-            u = min(max(u, self.u_min_q), self.u_max_q)
-        if u != u_raw:
-            self.n_limited += self.manual is None
-            if self.k[0] != 0:
-                z = self.sat(z + self._div(_sat64(u_raw_acc - _shift(u, self.facc - f["u"])), self.facc))
+            self.k = k
+        z = self.sat(_sat64(self.z + _shift(e, f["z"] - f["e"])))
+        u_raw_acc, u_raw = self._law(z, e, de)
+        u, z = self._output_stage(u_raw_acc, u_raw, z)
         self.z, self.de = z, de
         self.U = [0, u, u] + self.U[2:-1]
         return u
 
     # -- float wrapper (closed loops with a float plant) ------------------------------------------
     def step(self, r: float, y: float) -> float:
-        if not (math.isfinite(r) and math.isfinite(y)):
-            self.n_nonfinite += 1
-            return self.U[2] / 2.0 ** self.f["u"]
+        if not (abs(r) < SIGNAL_MAX and abs(y) < SIGNAL_MAX):  # NaN fails too
+            return self.reject_q() / 2.0 ** self.f["u"]
         fy = self.f["y"]
         return self.step_q(self.q(r, fy), self.q(y, fy)) / 2.0 ** self.f["u"]
 
-    def set_manual(self, u: float) -> None:
-        self.set_manual_q(self.q(u, self.f["u"]))
+    def set_manual(self, u: float, *, bypass_rate: bool = False) -> None:
+        if not abs(u) < SIGNAL_MAX:
+            raise ValueError(f"the manual output must be finite (|u| < 1e150), got {u!r}")
+        self.set_manual_q(self.q(u, self.f["u"]), bypass_rate)
 
 
 def envelope_of(ctrl: Any, runs: list[tuple[Any, Any]]) -> dict[str, Any]:
@@ -377,11 +436,13 @@ def envelope_of(ctrl: Any, runs: list[tuple[Any, Any]]) -> dict[str, Any]:
         ctrl.reset()
         for rk, yk in zip(r, ym, strict=True):
             if tree is not None:  # the histories at chi_(k+1) as the step will see them
-                Y = [0.0, yk] + ctrl._Y[1:-1]
-                vals = np.abs(_eval_float(tree, Y, ctrl._U))
+                yh, uh = ctrl.y_history, ctrl.u_history  # newest first (public views)
+                Y = [0.0, yk] + yh[:-1]
+                U = [0.0, uh[0]] + uh  # U[1]: the stand-in for u_k (conventions.md)
+                vals = np.abs(_eval_float(tree, Y, U))
                 nodes = vals if nodes is None else np.maximum(nodes, vals)
             u = ctrl.step(rk, yk)
-            x = ctrl._x_list
+            x = ctrl.x
             env["z"] = max(env["z"], abs(x[0]))
             env["e"] = max(env["e"], abs(x[1]))
             if sp.form == "pid+":
@@ -424,11 +485,13 @@ def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
          f"#define {U_}_FY {f['y']}", f"#define {U_}_FU {f['u']}",
          "typedef struct {",
          f"    int32_t Y[{LY}], U[{LU}], eh[{n + 1}], k[{N}];",
-         "    int32_t z, de, manual_u; int manual; long n_limited;",
+         "    int32_t z, de, manual_u; int manual, bypass_rate; long n_limited, n_nonfinite, n_uncontrollable;",
          f"}} {name}_state;",
          f"void {name}_init({name}_state *s);",
          f"int32_t {name}_step({name}_state *s, int32_t r_q, int32_t y_q);",
-         f"void {name}_set_manual({name}_state *s, int32_t u_q);",
+         f"void {name}_set_manual({name}_state *s, int32_t u_q, int bypass_rate);",
+         f"/* call instead of {name}_step when the reading is unusable (NaN, inf, |.| >= 1e150): */",
+         f"int32_t {name}_reject({name}_state *s);",
          f"void {name}_set_auto({name}_state *s);",
          f"unsigned long {name}_state_size(void);",
          f"#endif /* {U_}_H */", ""]
@@ -459,7 +522,7 @@ def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
     w(f"    return {name}_sat(nn / (int64_t)s->k[0]);  /* C99: truncation toward zero */")
     w("}")
     # gain
-    w(f"static void {name}_gain({name}_state *s) {{")
+    w(f"static int {name}_gain({name}_state *s) {{  /* 0: parameter outside the admissible interval, gain held */")
     if sp.kind == "fixed":
         w(f"    static const int32_t kq[{N}] = {{{', '.join(map(str, fx.kq))}}};")
         w("    int i;")
@@ -482,8 +545,12 @@ def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
                 b = b if sign == "+" else f"-{b}"
                 w(f"    R[{i}] = {name}_sat({name}_sat64({name}_sh(R[{op.a}], {op.sa}), {b}));")
         v = f"R[{len(fx.ops) - 1}]"
+        tests = ([f"{fx.v_lo} <= {v}"] if fx.v_lo > fx.lo else []) + ([f"{v} <= {fx.v_hi}"] if fx.v_hi < fx.hi else [])
+        if tests:  # the admissible interval, where narrower than the W-bit range
+            w(f"    if (!({' && '.join(tests)})) return 0;")
         for i in range(N):
             w(f"    s->k[{i}] = {name}_sat({name}_sat64({fx.c0[i]}, {name}_sh((int64_t){v} * {fx.c1[i]}, {fx.fk[i] - fx.fv - fx.fc1[i]})));")
+    w("    return 1;")
     w("}")
     w(f"unsigned long {name}_state_size(void) {{ return (unsigned long)sizeof({name}_state); }}")
     # init
@@ -495,8 +562,9 @@ def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
     w("    s->U[0] = 0;")
     w(f"    for (i = 1; i < {LU}; ++i) s->U[i] = {u0};")
     w(f"    for (i = 0; i <= {n}; ++i) s->eh[i] = 0;")
-    w("    s->de = 0; s->manual = 0; s->manual_u = 0; s->n_limited = 0;")
-    w(f"    {name}_gain(s);")
+    w("    s->de = 0; s->manual = 0; s->bypass_rate = 0; s->manual_u = 0;")
+    w("    s->n_limited = 0; s->n_nonfinite = 0; s->n_uncontrollable = 0;")
+    w(f"    (void){name}_gain(s);  /* admissible at the start: checked by the generator */")
     w(f"    acc = {name}_sh({u0}, {fx.facc - f['u']});")
     w(f"    for (i = {sp.i_u}; i < {N}; ++i) {{")
     fk_list = "{" + ", ".join(map(str, fx.fk)) + "}"
@@ -505,11 +573,59 @@ def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
     w("    }")
     w(f"    s->z = s->k[0] != 0 ? {name}_div(s, -acc) : 0;")
     w("}")
-    w(f"void {name}_set_manual({name}_state *s, int32_t u_q) {{")
+    w(f"void {name}_set_manual({name}_state *s, int32_t u_q, int bypass_rate) {{")
     w(f"    s->manual_u = u_q < {fx.u_min_q} ? {fx.u_min_q} : (u_q > {fx.u_max_q} ? {fx.u_max_q} : u_q);")
-    w("    s->manual = 1;")
+    w("    s->manual = 1; s->bypass_rate = bypass_rate != 0;")
     w("}")
-    w(f"void {name}_set_auto({name}_state *s) {{ s->manual = 0; }}")
+    w(f"void {name}_set_auto({name}_state *s) {{ s->manual = 0; s->bypass_rate = 0; }}")
+    terms = [("z", f["z"]), ("e", f["e"])]
+    if sp.form == "pid+":
+        terms.append(("de", f["de"]))
+    terms += [(f"s->eh[{i}]", f["e"]) for i in range(2, n)]
+    terms += [(f"s->U[{j}]", f["u"]) for j in range(2, nb + 1)]
+
+    def law(zv: str, ev: str, dv: str) -> None:
+        """u_raw_acc, u_raw = -k x at x = [zv, ev, dv, eh[2..], U[2..]]"""
+        w("    acc = 0;")
+        for i, (xe, fxx) in enumerate(terms):
+            xe = {"z": zv, "e": ev, "de": dv}.get(xe, xe)
+            w(f"    acc = {name}_sat64(acc, {name}_sh((int64_t)s->k[{i}] * {xe}, {fx.facc - fx.fk[i] - fxx}));")
+        w("    u_raw_acc = -acc;")
+        w(f"    u_raw = {name}_sat({name}_sh(u_raw_acc, {f['u'] - fx.facc}));")
+
+    # ==== GUARD / MANUAL / LIMITS: one block (mirror of FixedController._output_stage) ====
+    w("/* ==== GUARD / MANUAL / LIMITS (mirror of the output contract, docs/conventions.md) ==== */")
+    w(f"static int64_t {name}_clip(int64_t u, int64_t lo, int64_t hi) {{ return u < lo ? lo : (u > hi ? hi : u); }}")
+    w(f"static int64_t {name}_output_stage({name}_state *s, int64_t u_raw_acc, int32_t u_raw, int32_t *z) {{")
+    w("    int64_t u = u_raw;")
+    w("    if (s->manual) {")
+    w("        u = s->manual_u;")
+    if fx.du_q is not None:
+        w(f"        if (!s->bypass_rate) u = {name}_clip(u, (int64_t)s->U[2] - {fx.du_q}, (int64_t)s->U[2] + {fx.du_q});")
+    w("    } else {")
+    if fx.du_q is not None:
+        w(f"        u = {name}_clip(u, (int64_t)s->U[2] - {fx.du_q}, (int64_t)s->U[2] + {fx.du_q});")
+    w("    }")
+    w(f"    u = {name}_clip(u, {fx.u_min_q}, {fx.u_max_q});")
+    w("    if (u != u_raw) {")
+    w("        if (!s->manual) s->n_limited++;")
+    w(f"        if (s->k[0] != 0) *z = {name}_sat((int64_t)*z + {name}_div(s, {name}_sat64(u_raw_acc, -{name}_sh(u, {fx.facc - f['u']}))));")
+    w("    }")
+    w("    return u;")
+    w("}")
+    w(f"int32_t {name}_reject({name}_state *s) {{  /* a rejected sample: hold (auto) or manual on the held states */")
+    w("    int64_t acc, u_raw_acc, u; int32_t u_raw, z; int i;")
+    w("    s->n_nonfinite++;")
+    w(f"    if (!s->manual) return (int32_t){name}_clip(s->U[2], {fx.u_min_q}, {fx.u_max_q});")
+    law("s->z", "s->eh[0]", "s->de")
+    w("    z = s->z;")
+    w(f"    u = {name}_output_stage(s, u_raw_acc, u_raw, &z);")
+    w("    s->z = z;")
+    w(f"    for (i = {LU - 1}; i > 2; --i) s->U[i] = s->U[i - 1];")
+    w("    s->U[2] = (int32_t)u; s->U[1] = (int32_t)u;")
+    w("    return (int32_t)u;")
+    w("}")
+    w("/* ==== end of the guard/limits block ==== */")
     # step
     w(f"int32_t {name}_step({name}_state *s, int32_t r_q, int32_t y_q) {{")
     w("    int32_t e, de, z, u_raw; int64_t acc, u_raw_acc, u; int i;")
@@ -522,36 +638,12 @@ def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
     w("    s->eh[0] = e;")
     w(f"    for (i = {LY - 1}; i > 1; --i) s->Y[i] = s->Y[i - 1];")
     w("    s->Y[1] = y_q;")
-    w(f"    {name}_gain(s);")
+    w(f"    if (!{name}_gain(s)) s->n_uncontrollable++;")
     w(f"    z = {name}_sat({name}_sat64(s->z, {name}_sh(e, {f['z'] - f['e']})));")
-    w("    acc = 0;")
-    terms = [("z", f["z"]), ("e", f["e"])]
-    if sp.form == "pid+":
-        terms.append(("de", f["de"]))
-    terms += [(f"s->eh[{i}]", f["e"]) for i in range(2, n)]
-    terms += [(f"s->U[{j}]", f["u"]) for j in range(2, nb + 1)]
-    for i, (xe, fxx) in enumerate(terms):
-        w(f"    acc = {name}_sat64(acc, {name}_sh((int64_t)s->k[{i}] * {xe}, {fx.facc - fx.fk[i] - fxx}));")
-    w("    u_raw_acc = -acc;")
-    w(f"    u_raw = {name}_sat({name}_sh(u_raw_acc, {f['u'] - fx.facc}));")
-    w("    /* ==== GUARD / MANUAL / LIMITS (mirror of SDPPIDPlus.step's output stage) ==== */")
-    w("    if (s->manual) {")
-    w("        u = s->manual_u;")
-    w("    } else {")
-    w("        u = u_raw;")
-    if fx.du_q is not None:
-        w(f"        if (u < (int64_t)s->U[2] - {fx.du_q}) u = (int64_t)s->U[2] - {fx.du_q};")
-        w(f"        if (u > (int64_t)s->U[2] + {fx.du_q}) u = (int64_t)s->U[2] + {fx.du_q};")
-    w(f"        if (u < {fx.u_min_q}) u = {fx.u_min_q};")
-    w(f"        if (u > {fx.u_max_q}) u = {fx.u_max_q};")
-    w("    }")
-    w("    if (u != u_raw) {")
-    w("        if (!s->manual) s->n_limited++;")
-    w(f"        if (s->k[0] != 0) z = {name}_sat((int64_t)z + {name}_div(s, {name}_sat64(u_raw_acc, -{name}_sh(u, {fx.facc - f['u']}))));")
-    w("    }")
-    w("    /* ==== end of the guard/limits block ==== */")
+    law("z", "e", "de")
+    w(f"    u = {name}_output_stage(s, u_raw_acc, u_raw, &z);")
     w("    s->z = z; s->de = de;")
-    w(f"    for (i = {LU - 1}; i > 2; --i) s->U[i] = s->U[i - 2 + 1];")
+    w(f"    for (i = {LU - 1}; i > 2; --i) s->U[i] = s->U[i - 1];")
     w("    s->U[2] = (int32_t)u; s->U[1] = (int32_t)u;")
     w("    return (int32_t)u;")
     w("}")
