@@ -12,7 +12,11 @@ the bumpless integral state (with the divider).  Arithmetic: signed 64-bit inter
 saturated to W bits, round half up on right shifts -- exactly the model's.
 
 ``manual`` is a level input: while high, ``manual_u`` (clipped to the limits) is applied and
-tracked; on low the law resumes bumplessly.
+tracked, moving at most du_max per sample unless ``bypass_rate`` is high; on low the law resumes
+bumplessly.  ``bad`` marks the sample's reading as unusable (the output contract's NaN/inf/
+|y| >= 1e150 test is done where the float arrives, before quantisation): in automatic mode the
+last output is returned and no state changes; in manual mode the manual value is applied on the
+held error states (no gain update) and the integral back-calculated -- ``FixedController.reject_q``.
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w(f"module {name} (")
     w("    input wire clk, input wire rst, input wire start,")
     w("    input wire signed [31:0] r_q, input wire signed [31:0] y_q,")
-    w("    input wire manual, input wire signed [31:0] manual_u,")
+    w("    input wire manual, input wire signed [31:0] manual_u, input wire bypass_rate, input wire bad,")
     w("    output reg signed [31:0] u_q, output reg done, output reg ready")
     w(");")
     w(f"    localparam signed [63:0] HI = {_c(fx.hi)};")
@@ -67,7 +71,7 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w(f"    reg signed [31:0] R [0:{nops - 1}];")
     w("    reg signed [31:0] z, de, e, den, zn, u_raw, uu, manual_q, qs;")
     w("    reg signed [63:0] acc, uacc, num, nn, q;")
-    w("    reg [64:0] drem; reg [63:0] dn, dq; reg [31:0] dd; reg dneg, init, is_manual; reg [6:0] dcnt;")
+    w("    reg [64:0] drem; reg [63:0] dn, dq; reg [31:0] dd; reg dneg, init, is_manual, is_bypass, kok; reg [6:0] dcnt;")
     w("    reg [7:0] st;")
     w("    integer i;")
     w("")
@@ -99,7 +103,7 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w(f"            for (i = 1; i < {LY}; i = i + 1) Y[i] = {_c(y0)};")
     w(f"            for (i = 1; i < {LU}; i = i + 1) U[i] = {_c(u0)};")
     w(f"            for (i = 0; i <= {n}; i = i + 1) EH[i] = 32'sd0;")
-    w("            de = 32'sd0; z = 32'sd0; is_manual = 1'b0; manual_q = 32'sd0;")
+    w("            de = 32'sd0; z = 32'sd0; is_manual = 1'b0; manual_q = 32'sd0; is_bypass = 1'b0; kok = 1'b1;")
     w(f"            init = 1'b1; ready = 1'b0; done = 1'b0; u_q = {_c(u0)}; st = {first_gain_state};")
     w("        end else begin")
     w("            case (st)")
@@ -112,6 +116,13 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w(f"                        manual_q = (manual_u < {_c(fx.u_min_q)}) ? {_c(fx.u_min_q)} : ((manual_u > {_c(fx.u_max_q)}) ? {_c(fx.u_max_q)} : manual_u);")
     w("                        is_manual = 1'b1;")
     w("                    end else is_manual = 1'b0;")
+    w("                    is_bypass = bypass_rate;")
+    w("                    if (bad && !manual) begin  // rejected, auto: hold the last output, no state change")
+    w(f"                        u_q = (U[2] < {_c(fx.u_min_q)}) ? {_c(fx.u_min_q)} : ((U[2] > {_c(fx.u_max_q)}) ? {_c(fx.u_max_q)} : U[2]);")
+    w("                        done = 1'b1;")
+    w("                    end else if (bad) begin  // rejected, manual: the held error states, no gain update")
+    w("                        e = EH[0]; den = de; zn = z; acc = 64'sd0; st = S_ACC0;")
+    w("                    end else begin")
     w("                    e = satw(sh({{32{r_q[31]}}, r_q} - {{32{y_q[31]}}, y_q}, 0));")
     w(f"                    e = satw(sh(e, {f['e'] - f['y']}));")
     if n >= 2:
@@ -123,6 +134,7 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w(f"                    for (i = {LY - 1}; i > 1; i = i - 1) Y[i] = Y[i - 1];")
     w("                    Y[1] = y_q;")
     w(f"                    st = {first_gain_state};")
+    w("                    end")
     w("                end")
     w("            end")
     # parameter program
@@ -140,6 +152,12 @@ def generate_verilog(fx: FixedController, name: str) -> str:
             b = f"sh(R[{op.b}], {op.sb})"
             expr = f"satw(add64(sh(R[{op.a}], {op.sa}), {b if op.kind == 'add' else '-' + b}))"
         nxt = f"S_OP{k + 1}" if k + 1 < len(ops) else "S_GAIN0"
+        if k + 1 == len(ops):  # the admissible interval of the parameter (gain held outside)
+            tests = ([f"R[{i}] >= {_c(fx.v_lo)}"] if fx.v_lo > fx.lo else []) + (
+                [f"R[{i}] <= {_c(fx.v_hi)}"] if fx.v_hi < fx.hi else [])
+            flag = f" kok = {' && '.join(tests)};" if tests else " kok = 1'b1;"
+            w(f"            S_OP{k}: begin R[{i}] = {expr};{flag} st = {nxt}; end")
+            continue
         w(f"            S_OP{k}: begin R[{i}] = {expr}; st = {nxt}; end")
     for i in range(N):
         if sp.kind == "affine":
@@ -148,7 +166,7 @@ def generate_verilog(fx: FixedController, name: str) -> str:
         else:
             expr = _c(fx.kq[i])
         nxt = f"S_GAIN{i + 1}" if i + 1 < N else "(init ? S_INITZ : S_Z)"
-        w(f"            S_GAIN{i}: begin K[{i}] = {expr}; st = {nxt}; end")
+        w(f"            S_GAIN{i}: begin if (kok) K[{i}] = {expr}; st = {nxt}; end")
     # initial z: -(u0 + sum k_uj u0) / k_z
     w("            S_INITZ: begin")
     w(f"                acc = sh({_c(u0)}, {facc - f['u']});")
@@ -170,15 +188,14 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w("                uacc = -acc;")
     w(f"                u_raw = satw(sh(uacc, {f['u'] - facc}));")
     w("                // ==== GUARD / MANUAL / LIMITS (mirror of SDPPIDPlus.step's output stage) ====")
-    w("                if (is_manual) uu = manual_q;")
-    w("                else begin")
-    w("                    uu = u_raw;")
-    if fx.du_q is not None:
+    w("                uu = is_manual ? manual_q : u_raw;")
+    if fx.du_q is not None:  # rate limit: auto, and manual unless bypass_rate
+        w("                if (!is_manual || !is_bypass) begin")
         w(f"                    if (uu < U[2] - {_c(fx.du_q)}) uu = U[2] - {_c(fx.du_q)};")
-        w(f"                    if (uu > U[2] + {_c(fx.du_q)}) uu = U[2] + {_c(fx.du_q)};")
-    w(f"                    if (uu < {_c(fx.u_min_q)}) uu = {_c(fx.u_min_q)};")
-    w(f"                    if (uu > {_c(fx.u_max_q)}) uu = {_c(fx.u_max_q)};")
-    w("                end")
+        w(f"                    else if (uu > U[2] + {_c(fx.du_q)}) uu = U[2] + {_c(fx.du_q)};")
+        w("                end")
+    w(f"                if (uu < {_c(fx.u_min_q)}) uu = {_c(fx.u_min_q)};")
+    w(f"                else if (uu > {_c(fx.u_max_q)}) uu = {_c(fx.u_max_q)};")
     w(f"                if (uu != u_raw && K[0] != 0) begin num = add64(uacc, -sh(uu, {facc - f['u']})); st = S_DIV0; end")
     w("                else st = S_COMMIT;")
     w("            end")
@@ -221,24 +238,24 @@ def cycles_per_sample(fx: FixedController) -> tuple[int, int]:
 
 
 def generate_testbench(name: str, n_samples: int) -> str:
-    """An Icarus testbench: reads ``vectors.txt`` (r_q y_q manual manual_u per line), writes
+    """An Icarus testbench: reads ``vectors.txt`` (r_q y_q manual manual_u bypass_rate bad per line), writes
     ``out.txt`` (u_q and the cycles of each sample)."""
     return f"""`timescale 1ns/1ps
 module tb;
-    reg clk = 0, rst = 1, start = 0, manual = 0;
+    reg clk = 0, rst = 1, start = 0, manual = 0, bypass_rate = 0, bad = 0;
     reg signed [31:0] r_q = 0, y_q = 0, manual_u = 0;
     wire signed [31:0] u_q; wire done, ready;
-    integer fin, fout, k, cyc, rr, yy, mm, mu, code;
+    integer fin, fout, k, cyc, rr, yy, mm, mu, bp, bd, code;
     {name} dut(.clk(clk), .rst(rst), .start(start), .r_q(r_q), .y_q(y_q), .manual(manual),
-        .manual_u(manual_u), .u_q(u_q), .done(done), .ready(ready));
+        .manual_u(manual_u), .bypass_rate(bypass_rate), .bad(bad), .u_q(u_q), .done(done), .ready(ready));
     always #5 clk = ~clk;
     initial begin
         fin = $fopen("vectors.txt", "r"); fout = $fopen("out.txt", "w");
         @(posedge clk); #1 rst = 0;
         cyc = 0; while (!ready && cyc < 10000) begin @(posedge clk); #1 cyc = cyc + 1; end
         for (k = 0; k < {n_samples}; k = k + 1) begin
-            code = $fscanf(fin, "%d %d %d %d\\n", rr, yy, mm, mu);
-            r_q = rr; y_q = yy; manual = mm; manual_u = mu;
+            code = $fscanf(fin, "%d %d %d %d %d %d\\n", rr, yy, mm, mu, bp, bd);
+            r_q = rr; y_q = yy; manual = mm; manual_u = mu; bypass_rate = bp; bad = bd;
             start = 1; @(posedge clk); #1 start = 0; cyc = 1;
             while (!done && cyc < 10000) begin @(posedge clk); #1 cyc = cyc + 1; end
             $fwrite(fout, "%0d %0d\\n", u_q, cyc);
