@@ -21,7 +21,7 @@ CASES = all_cases() + demo_cases()
 
 
 def _supported(case) -> bool:
-    p = case.ctrl.plan
+    p = case.ctrl.schedule
     m = p.nb - case.ctrl.model.delay + 1
     return p.kind not in ("riccati", "place") and not (p.check_each and m >= 2)
 
@@ -41,9 +41,10 @@ def _representatives() -> list:
     other cases differ only in sizes and constants; they are all generated in the test below)."""
     seen, out = set(), []
     for c in CASES:
-        p = c.ctrl.plan
-        key = (p.kind, c.ctrl.form, c.ctrl.law, p.check_each, c.name.startswith("functions"))
-        if _supported(c) and (key not in seen or c.name in ("reeling", "bitumen")):
+        p = c.ctrl.schedule
+        key = (p.kind, c.ctrl.form, c.ctrl.law, p.check_each, c.name.startswith("functions"),
+               c.ctrl.structure)
+        if _supported(c) and (key not in seen or c.name == "reeling"):
             seen.add(key)
             out.append(c)
     return out
@@ -69,7 +70,7 @@ def test_every_supported_case_generates():
 
 def test_unsupported_kinds_are_refused_with_the_c_target_named(tmp_path):
     refused = [c for c in CASES if not _supported(c)]
-    assert {c.ctrl.plan.kind for c in refused} >= {"riccati", "place"}
+    assert {c.ctrl.schedule.kind for c in refused} >= {"riccati", "place"}
     for case in refused:
         with pytest.raises(ConfigError, match="--target c"):
             generate(case.ctrl, "st", tmp_path / case.name)

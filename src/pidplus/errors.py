@@ -70,6 +70,7 @@ EXTRAS: dict[str, str] = {
     "cma": "tune",
     "threadpoolctl": "tune",
     "control": "control",
+    "fmpy": "codegen",
 }
 
 
@@ -86,7 +87,7 @@ def require(module: str, extra: str, purpose: str = "") -> ModuleType:
         Dotted module name, e.g. ``"matplotlib.pyplot"``.
     extra : str
         The ``pidplus`` extra that installs it (``ident``, ``plot``, ``cli``, ``dask``, ``io``,
-        ``tune``, ``control``), as declared in ``pyproject.toml``.
+        ``tune``, ``control``, ``codegen``), as declared in ``pyproject.toml``.
     purpose : str, optional
         What needs it, for the message (e.g. ``"SDPModel.to_control()"``).
 

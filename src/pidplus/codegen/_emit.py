@@ -1,97 +1,76 @@
 """Expression trees -> target code (C99 double/float, IEC 61131-3 Structured Text).
 
-Written against the tuple format of ``Expr._tree`` (``docs/architecture.md``, PREAMBLE):
-``("num", v)``, ``("y", lag)``, ``("u", lag)``, ``("neg", x)``, ``("bin", op, L, R)`` with op in
-``+ - * / **``, ``("call", name, (args...))``.  The walk is iterative (an explicit stack), so a
-deeply nested expression cannot exhaust the Python stack.  This is a private emitter until the shared
-``pidplus.model.expr.emit`` helper lands; the lead switches the generators to it at merge.
+The shared emitter :func:`pidplus.model.expr.emit` (``docs/expressions.md``) writes the text; this
+module only supplies each target's spelling (:class:`Dialect`) and the constant folding.
 
-Constant folding mirrors :func:`pidplus.model.expr._compile`: every signal-free subtree is folded
-*in Python* (numpy float64 semantics, exactly what the Python controller evaluates) and emitted as
-an exact literal, so the target never folds with a different libm or rounding.
+Constant folding mirrors the Python evaluator: every maximal signal-free subtree is folded *in
+Python* with :func:`pidplus.model.expr.compile_tree` (numpy float64 semantics, exactly what the
+controller evaluates) and emitted as an exact literal (C99 hexadecimal floating constants), so the
+target never folds with a different libm or rounding.  Both passes are iterative
+(:func:`pidplus.model.expr.walk`), so a deeply nested expression cannot exhaust the Python stack.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
+from pidplus.model.expr import FUNCTIONS, compile_tree, walk
+from pidplus.model.expr import emit as emit_tree
+
 __all__ = ["emit", "fold_constants", "Dialect", "C_DOUBLE", "C_FLOAT", "ST_LREAL", "ST_REAL"]
 
-_FUNCS = ("sqrt", "exp", "log", "abs", "tanh", "min", "max", "clip")
+Tree = tuple[Any, ...]
 
 
-def _tree_of(expr: object) -> tuple:
+def _tree_of(expr: object) -> Tree:
     tree = getattr(expr, "tree", None)
-    if tree is None:
-        tree = getattr(expr, "_tree", None)
     if not isinstance(tree, tuple):
         raise TypeError(f"expected a pidplus Expr (with a tuple tree), got {type(expr).__name__}")
     return tree
 
 
-def _fold_num(kind: str, op: str | None, vals: list[float]) -> float:
-    """One folding step with the numpy float64 semantics of ``expr._fold`` / ``_ARRAY_FUNCS``."""
-    v = [np.float64(x) for x in vals]
+def _value(node: Tree) -> Tree:
+    """A signal-free subtree as one literal, evaluated like the Python controller (numpy)."""
+    if node[0] == "num":
+        return ("num", float(node[1]))
     with np.errstate(all="ignore"):
-        if kind == "neg":
-            return float(-v[0])
-        if kind == "bin":
-            a, b = v
-            return float({"+": np.add, "-": np.subtract, "*": np.multiply, "/": np.divide,
-                          "**": np.power}[op](a, b))
-        f = {"sqrt": np.sqrt, "exp": np.exp, "log": np.log, "abs": np.abs, "tanh": np.tanh}
-        if op in f:
-            return float(f[op](v[0]))
-        if op == "min":
-            r = v[0]
-            for x in v[1:]:
-                r = np.minimum(r, x)
-            return float(r)
-        if op == "max":
-            r = v[0]
-            for x in v[1:]:
-                r = np.maximum(r, x)
-            return float(r)
-        if op == "clip":
-            return float(np.minimum(np.maximum(v[0], v[1]), v[2]))
-    raise ValueError(f"unknown expression node {kind} {op}")
+        return ("num", float(compile_tree(node)(None, None)))
 
 
-def fold_constants(tree: tuple) -> tuple:
-    """The tree with every signal-free subtree replaced by ``("num", value)`` (iterative)."""
-    # post-order: stack of (node, visited); results on a value stack
-    out: list[tuple] = []
-    stack: list[tuple[tuple, bool]] = [(tree, False)]
-    while stack:
-        node, seen = stack.pop()
+def fold_constants(tree: Tree) -> Tree:
+    """The tree with every maximal signal-free subtree replaced by ``("num", value)``."""
+    # post-order over the original tree; each entry: (original node, rebuilt node or None if
+    # the subtree is signal-free -- folded only when its parent is not, i.e. once per subtree)
+    out: list[tuple[Tree, Tree | None]] = []
+    for node in walk(tree):
         kind = node[0]
-        if kind in ("num", "y", "u"):
-            out.append(node if kind != "num" else ("num", float(node[1])))
+        if kind == "num":
+            out.append((node, None))
             continue
-        kids = [node[1]] if kind == "neg" else [node[2], node[3]] if kind == "bin" else list(node[2])
-        if not seen:
-            stack.append((node, True))
-            for kid in reversed(kids):
-                stack.append((kid, False))
+        if kind in ("y", "u"):
+            out.append((node, node))
             continue
-        args = out[len(out) - len(kids):]
-        del out[len(out) - len(kids):]
-        if all(a[0] == "num" for a in args):
-            op = None if kind == "neg" else node[1]
-            out.append(("num", _fold_num(kind, op, [a[1] for a in args])))
-        elif kind == "neg":
-            out.append(("neg", args[0]))
+        nk = 1 if kind == "neg" else 2 if kind == "bin" else len(node[2])
+        kids = out[len(out) - nk:]
+        del out[len(out) - nk:]
+        if all(r is None for _, r in kids):
+            out.append((node, None))
+            continue
+        if kind == "call" and node[1] not in FUNCTIONS:  # walk() validates; kept for clarity
+            raise ValueError(f"function {node[1]!r} is not in the expression whitelist")
+        args = [_value(o) if r is None else r for o, r in kids]
+        if kind == "neg":
+            out.append((node, ("neg", args[0])))
         elif kind == "bin":
-            out.append(("bin", node[1], args[0], args[1]))
+            out.append((node, ("bin", node[1], args[0], args[1])))
         else:
-            if node[1] not in _FUNCS:
-                raise ValueError(f"function {node[1]!r} is not in the expression whitelist")
-            out.append(("call", node[1], tuple(args)))
-    (result,) = out
-    return result
+            out.append((node, ("call", node[1], tuple(args))))
+    ((orig, rebuilt),) = out
+    return _value(orig) if rebuilt is None else rebuilt
 
 
 class Dialect:
@@ -158,48 +137,30 @@ def emit(expr: object, dialect: Dialect) -> str:
 
     Signals ``y[k-i]``, ``u[k-j]`` become the dialect's history reads (``Y[i]``, ``U[j]`` in the
     controller's layout at chi_(k+1)); ``min``/``max`` reduce left to right and ``clip(x, lo, hi)``
-    is ``min(max(x, lo), hi)``, NaN-propagating like the Python evaluator.
+    is ``min(max(x, lo), hi)``, NaN-propagating like the Python evaluator.  Every operation is
+    bracketed by the callbacks, so the target's own precedence never matters.
     """
     tree = expr if isinstance(expr, tuple) else _tree_of(expr)
-    tree = fold_constants(tree)
-    out: list[str] = []
-    stack: list[tuple[tuple, bool]] = [(tree, False)]
-    while stack:
-        node, seen = stack.pop()
-        kind = node[0]
-        if kind == "num":
-            out.append(dialect.literal(node[1]))
-            continue
-        if kind in ("y", "u"):
-            out.append(dialect.signal(kind, int(node[1])))
-            continue
-        kids = [node[1]] if kind == "neg" else [node[2], node[3]] if kind == "bin" else list(node[2])
-        if not seen:
-            stack.append((node, True))
-            for kid in reversed(kids):
-                stack.append((kid, False))
-            continue
-        args = out[len(out) - len(kids):]
-        del out[len(out) - len(kids):]
-        if kind == "neg":
-            out.append(dialect.neg.format(args[0]))
-        elif kind == "bin":
-            op = node[1]
-            if op == "**":
-                out.append(f"{dialect.power}({args[0]}, {args[1]})")
-            else:
-                out.append(f"({args[0]} {op} {args[1]})")
-        else:
-            name = node[1]
-            if name in ("min", "max"):
-                f = dialect.funcs[name]
-                acc = args[0]
-                for a in args[1:]:
-                    acc = f"{f}({acc}, {a})"
-                out.append(acc)
-            elif name == "clip":
-                out.append(f"{dialect.funcs['min']}({dialect.funcs['max']}({args[0]}, {args[1]}), {args[2]})")
-            else:
-                out.append(f"{dialect.funcs[name]}({args[0]})")
-    (text,) = out
-    return text
+    funcs = dialect.funcs
+
+    def binop(op: str, a: str, b: str) -> str:
+        return f"{dialect.power}({a}, {b})" if op == "**" else f"({a} {op} {b})"
+
+    def call(name: str, args: list[str]) -> str:
+        if name in ("min", "max"):
+            acc = args[0]
+            for a in args[1:]:
+                acc = f"{funcs[name]}({acc}, {a})"
+            return acc
+        if name == "clip":
+            return f"{funcs['min']}({funcs['max']}({args[0]}, {args[1]}), {args[2]})"
+        return f"{funcs[name]}({args[0]})"
+
+    return emit_tree(
+        fold_constants(tree),
+        num=lambda v: dialect.literal(float(v)),
+        var=lambda sig, lag: dialect.signal(sig, int(lag)),
+        neg=dialect.neg.format,
+        binop=binop,
+        call=call,
+    )

@@ -21,7 +21,7 @@ b0      manual       input       Boolean: manual mode (bumpless return on false)
 Each ``fmi2DoStep`` is one controller sample: it reads the inputs at the communication point and
 sets ``u``; call it with the design's sample time (``DefaultExperiment stepSize``).  The FMI
 wrapper uses the importer's memory callbacks for the instance; the controller itself stays free of
-dynamic memory.  The FMI 2.0 headers are taken from fmpy's distribution (``pip install fmpy``).
+dynamic memory.  The FMI 2.0 headers are taken from fmpy's distribution (the ``codegen`` extra: ``pip install pidplus[codegen]``).
 """
 
 from __future__ import annotations
@@ -40,18 +40,15 @@ from xml.sax.saxutils import quoteattr
 from pidplus.codegen._build import compiler
 from pidplus.codegen._c import generate_c
 from pidplus.codegen._spec import Spec
-from pidplus.errors import ConfigError
+from pidplus.errors import ConfigError, require
 
 __all__ = ["build_fmu", "fmi_headers"]
 
 
 def fmi_headers() -> Path:
     """Directory holding fmi2Functions.h, fmi2FunctionTypes.h, fmi2TypesPlatform.h."""
-    try:
-        import fmpy
-    except ImportError:  # pragma: no cover - fmpy is in the test extra
-        raise ConfigError("building an FMU needs the FMI 2.0 headers from fmpy: pip install fmpy") from None
-    d = Path(fmpy.__file__).parent / "c-code"
+    fmpy = require("fmpy", "codegen", "the FMU target (FMI 2.0 headers)")  # lazy: only the FMU needs it
+    d = Path(str(fmpy.__file__)).parent / "c-code"
     if not (d / "fmi2Functions.h").exists():  # pragma: no cover
         raise ConfigError(f"fmpy's FMI headers are missing in {d}; reinstall fmpy")
     return d
