@@ -11,6 +11,7 @@ import ctypes
 import shutil
 import subprocess
 from pathlib import Path
+from typing import Any
 
 from pidplus.errors import ConfigError
 
@@ -52,19 +53,20 @@ class CController:
         L[f"{name}_state_size"].restype = ctypes.c_ulong
         self._buf = ctypes.create_string_buffer(int(L[f"{name}_state_size"]()) + 16)
         self._s = ctypes.cast(self._buf, ctypes.c_void_p)
-        for fn, res, args in (
-            ("init", ctypes.c_int, [ctypes.c_void_p, t, t]),
-            ("reset", ctypes.c_int, [ctypes.c_void_p]),
-            ("step", t, [ctypes.c_void_p, t, t]),
-            ("set_manual", ctypes.c_int, [ctypes.c_void_p, t, ctypes.c_int]),
-            ("set_auto", None, [ctypes.c_void_p]),
-            ("gain", t, [ctypes.c_void_p, ctypes.c_int]),
-            ("x", t, [ctypes.c_void_p, ctypes.c_int]),
-            ("counter", ctypes.c_long, [ctypes.c_void_p, ctypes.c_int]),
-        ):
-            f = L[f"{name}_{fn}"]
+        def fn(fname: str, res: Any, args: list[Any]) -> Any:
+            f = L[f"{name}_{fname}"]
             f.restype, f.argtypes = res, args
-            setattr(self, f"_{fn}", f)
+            return f
+
+        vp, ci = ctypes.c_void_p, ctypes.c_int
+        self._init = fn("init", ci, [vp, t, t])
+        self._reset = fn("reset", ci, [vp])
+        self._step = fn("step", t, [vp, t, t])
+        self._set_manual = fn("set_manual", ci, [vp, t, ci])
+        self._set_auto = fn("set_auto", None, [vp])
+        self._gain = fn("gain", t, [vp, ci])
+        self._x = fn("x", t, [vp, ci])
+        self._counter = fn("counter", ctypes.c_long, [vp, ci])
         self.N = 0
         rc = self._init(self._s, u0, y0)
         if rc != 0:

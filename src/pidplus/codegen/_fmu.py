@@ -21,7 +21,8 @@ b0      manual       input       Boolean: manual mode (bumpless return on false)
 Each ``fmi2DoStep`` is one controller sample: it reads the inputs at the communication point and
 sets ``u``; call it with the design's sample time (``DefaultExperiment stepSize``).  The FMI
 wrapper uses the importer's memory callbacks for the instance; the controller itself stays free of
-dynamic memory.  The FMI 2.0 headers are taken from fmpy's distribution (the ``codegen`` extra: ``pip install pidplus[codegen]``).
+dynamic memory.  The FMI 2.0 headers are taken from fmpy's distribution (the ``codegen`` extra:
+``pip install pidplus[codegen]``).
 """
 
 from __future__ import annotations

@@ -52,6 +52,7 @@ def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplu
         raise ConfigError(f"real must be 'double' or 'float', got {real!r}")
     sp = spec_of(ctrl, name, riccati_iter=riccati_iter)
     out = Path(out_dir)
+    files: dict[str, str | bytes]
     if target == "verilog" or word_length is not None:
         from pidplus.codegen._fixed import FixedController, envelope_of, generate_c_fixed
 
@@ -70,7 +71,7 @@ def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplu
         else:
             raise ConfigError(f"word_length applies to the c and verilog targets, not {target!r}")
     elif target == "c":
-        files: dict[str, str | bytes] = dict(generate_c(sp, real))
+        files = dict(generate_c(sp, real))
     elif target == "st":
         from pidplus.codegen._st import generate_st
 

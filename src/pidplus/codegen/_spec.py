@@ -29,7 +29,7 @@ STRUCTURES = ("unity", "feedback")
 
 @dataclass
 class Spec:
-    """The controller as numbers (see :func:`spec_of`)."""
+    """The controller as numbers (see :func:`spec_of`); the tables of the other gain kinds are empty."""
 
     name: str
     kind: str                      # fixed | affine | lq | riccati | place
@@ -57,19 +57,19 @@ class Spec:
     b_ref: float | None = None     # |b| at the design point (vanishing-numerator test)
     aff1: list[int] | None = None  # single-parameter affine path: the gains with c1_i != 0
     interval: tuple[float, float] | None = None  # ... and its admissible interval lo <= v <= hi
-    k_frozen: list[float] | None = None
-    c0: list[float] | None = None
-    C: list[list[float]] | None = None
-    P: list[list[float]] | None = None
-    Q: list[list[float]] | None = None
+    k_frozen: list[float] = field(default_factory=list)
+    c0: list[float] = field(default_factory=list)
+    C: list[list[float]] = field(default_factory=list)
+    P: list[list[float]] = field(default_factory=list)
+    Q: list[list[float]] = field(default_factory=list)
     R: float = 1.0
-    F0: list[list[float]] | None = None      # F, g with the constant parameters folded in
-    g0: list[float] | None = None
-    Fp: list[list[list[float]]] | None = None  # d F / d theta_p for the varying parameters only
-    gp: list[list[float]] | None = None
+    F0: list[list[float]] = field(default_factory=list)      # F, g with the constant parameters folded in
+    g0: list[float] = field(default_factory=list)
+    Fp: list[list[list[float]]] = field(default_factory=list)  # d F / d theta_p, varying params only
+    gp: list[list[float]] = field(default_factory=list)
     riccati_iter: int = 0
     riccati_tol: float = 0.0
-    desired: list[float] | None = None  # prod(1 - p_i w), ascending in w (pole placement)
+    desired: list[float] = field(default_factory=list)  # prod(1 - p_i w), ascending in w (pole placement)
     ctrl_tol: float = DEFAULT_TOL
     neumaier: bool = field(default_factory=lambda: sys.version_info >= (3, 12))
 
