@@ -41,12 +41,12 @@ class FMUController:
         self.t = 0.0
         self.fmu.setBoolean([0], [False])
 
-    def set_manual(self, u):
+    def set_manual(self, u, *, bypass_rate=False):
         self.fmu.setReal([self.vr["u_manual"]], [u])
-        self.fmu.setBoolean([0], [True])
+        self.fmu.setBoolean([self.vr["manual"], self.vr["bypass_rate"]], [True, bypass_rate])
 
     def set_auto(self):
-        self.fmu.setBoolean([0], [False])
+        self.fmu.setBoolean([self.vr["manual"], self.vr["bypass_rate"]], [False, False])
 
     def step(self, r, y):
         self.fmu.setReal([self.vr["r"], self.vr["y"]], [r, y])

@@ -16,6 +16,7 @@ vr      name         causality   meaning
 6       u_max        parameter   upper actuator limit (tunable)
 7       u_manual     input       manual output, applied while ``manual`` is true
 b0      manual       input       Boolean: manual mode (bumpless return on false)
+b1      bypass_rate  input       Boolean: the manual value skips the rate limit
 ======  ===========  ==========  ===============================================
 
 Each ``fmi2DoStep`` is one controller sample: it reads the inputs at the communication point and
@@ -76,7 +77,7 @@ _WRAPPER = r"""/* FMI 2.0 co-simulation wrapper around the generated controller 
 typedef struct {
     @NAME@_state s;
     fmi2Real r, y, u, u_manual, u0, y0, u_min, u_max;
-    fmi2Boolean manual, was_manual;
+    fmi2Boolean manual, was_manual, bypass;
     int ready;
     fmi2CallbackFunctions cb;
 } Comp;
@@ -90,7 +91,7 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean l, size_t n, const f
 static void defaults(Comp *c) {
     c->r = @R0@; c->y = @Y0@; c->u0 = @U0@; c->y0 = @Y0@; c->u = @U0@;
     c->u_min = @UMIN@; c->u_max = @UMAX@; c->u_manual = @U0@; c->manual = fmi2False;
-    c->was_manual = fmi2False; c->ready = 0;
+    c->was_manual = fmi2False; c->bypass = fmi2False; c->ready = 0;
 }
 
 fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid, fmi2String loc,
@@ -152,12 +153,18 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n,
 }
 fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Boolean v[]) {
     size_t i;
-    for (i = 0; i < n; ++i) { if (vr[i] != 0) return fmi2Error; v[i] = ((Comp *)c)->manual; }
+    for (i = 0; i < n; ++i) {
+        if (vr[i] > 1) return fmi2Error;
+        v[i] = vr[i] == 0 ? ((Comp *)c)->manual : ((Comp *)c)->bypass;
+    }
     return fmi2OK;
 }
 fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Boolean v[]) {
     size_t i;
-    for (i = 0; i < n; ++i) { if (vr[i] != 0) return fmi2Error; ((Comp *)c)->manual = v[i]; }
+    for (i = 0; i < n; ++i) {
+        if (vr[i] > 1) return fmi2Error;
+        if (vr[i] == 0) ((Comp *)c)->manual = v[i]; else ((Comp *)c)->bypass = v[i];
+    }
     return fmi2OK;
 }
 fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Integer v[]) {
@@ -179,7 +186,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSet
     (void)t; (void)h; (void)noSet;
     if (!m->ready) return fmi2Error;
     if (m->manual) {
-        if (@NAME@_set_manual(&m->s, m->u_manual, 0) != 0) return fmi2Warning;
+        if (@NAME@_set_manual(&m->s, m->u_manual, m->bypass) != 0) return fmi2Warning;
     } else if (m->was_manual) {
         @NAME@_set_auto(&m->s);
     }
@@ -271,6 +278,8 @@ def _model_description(sp: Spec, guid: str) -> str:
         real(7, "u_manual", "input", "discrete", "manual output (while manual)", sp.u0),
         ('    <ScalarVariable name="manual" valueReference="0" causality="input" variability="discrete" '
          'description="manual mode">\n      <Boolean start="false"/>\n    </ScalarVariable>'),
+        ('    <ScalarVariable name="bypass_rate" valueReference="1" causality="input" variability="discrete" '
+         'description="manual value without the rate limit">\n      <Boolean start="false"/>\n    </ScalarVariable>'),
     ]
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="2.0" modelName="{sp.name}" guid="{guid}"
