@@ -78,6 +78,25 @@ class GainSchedule:
         LQ designs only: the frozen Riccati solution (Eq. 29) and the weights.
     c0, C : ndarray
         ``affine`` kind only: ``k = c0 + values @ C``.
+    interval : (float, float) or None
+        ``affine`` kind with one varying parameter: the values v with every ``|c0 + v C[0]| <=
+        k_max`` (the controllers' one-comparison admissibility test).
+    Fc, gc : ndarray
+        F and g (Eq. 7) with the constant parameters folded in (zeros at the varying positions).
+    Fv, gv : ndarray
+        d F / d theta_p and d g / d theta_p of the varying parameters (``varying`` order), so
+        ``F = Fc + sum_q values[q] Fv[q]`` (:meth:`matrices`).
+    check_each : bool
+        Whether controllability can change from sample to sample (tested per sample then).
+    b_ref : float or None
+        max |b| at the design point (the vanishing-numerator test of :meth:`is_controllable`).
+    poles : ndarray
+        Pole-placement designs only: the requested closed-loop poles.
+    n, nb, N, form, k_max, tol, design, model
+        The model orders, the number of states, the NMSS form and the construction arguments.
+
+    These attributes are read-only by contract (the code generators of ``pidplus.codegen`` embed
+    them); the schedule is immutable after construction.
     """
 
     def __init__(
