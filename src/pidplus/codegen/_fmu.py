@@ -279,7 +279,8 @@ def _model_description(sp: Spec, guid: str) -> str:
         ('    <ScalarVariable name="manual" valueReference="0" causality="input" variability="discrete" '
          'description="manual mode">\n      <Boolean start="false"/>\n    </ScalarVariable>'),
         ('    <ScalarVariable name="bypass_rate" valueReference="1" causality="input" variability="discrete" '
-         'description="manual value without the rate limit">\n      <Boolean start="false"/>\n    </ScalarVariable>'),
+         'description="manual value without the rate limit">\n      <Boolean start="false"/>\n'
+         '    </ScalarVariable>'),
     ]
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="2.0" modelName="{sp.name}" guid="{guid}"
