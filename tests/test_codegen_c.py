@@ -113,3 +113,40 @@ def test_manual_and_nan_semantics_match(lib_double):
     py.set_auto()
     cc.set_auto()
     assert cc.step(600.0, 320.0) == py.step(600.0, 320.0)
+
+
+@pytest.mark.parametrize(("kw", "word"), [({"structure": "forward"}, "structure='forward'"),
+                                          ({"y_range": (-10.0, 10.0)}, "y_range"),
+                                          ({"dy_max": 1.0}, "dy_max")])
+def test_unsupported_options_are_refused_naming_the_option(kw, word, tmp_path):
+    from pidplus import LQ, SDPModel, SDPPIDPlus
+    from pidplus.codegen import generate
+    from pidplus.errors import ConfigError
+
+    m = SDPModel(a=["-0.5 + 0.1*tanh(y[k-1])"], b=[1.0], delay=1)
+    c = SDPPIDPlus(m, LQ(Q=1.0, R=1.0, frozen={"y": 0.0}), u_min=-1, u_max=1, **kw)
+    with pytest.raises(ConfigError, match=word.replace("(", r"\(")) as exc:
+        generate(c, "c", tmp_path / "out")
+    assert "\n" not in str(exc.value) and not (tmp_path / "out").exists()
+
+
+def test_folding_keeps_the_python_values():
+    """fold_constants (maximal signal-free subtrees through compile_tree) evaluates exactly like
+    the controller's compiled expression, domain edges (log of 0, 0/0, overflow) included."""
+    from pidplus.codegen._emit import fold_constants
+    from pidplus.model.expr import compile_tree, parse, walk
+
+    texts = ["2*3*y[k-1] + sqrt(2)*exp(-1) - u[k-2]/7", "log(0)*0 + y[k-1]", "(1e308*10)*y[k-1]",
+             "clip(y[k-1], -sqrt(3), 2**0.5) + max(1, 2, 3)*tanh(u[k-1]) - (0/0)*0",
+             "-(-(2.5))*y[k-2]**2 - min(4, abs(-3))"]
+    rng = np.random.default_rng(0)
+    for t in texts:
+        tree = parse(t).tree
+        folded = fold_constants(tree)
+        assert sum(n[0] == "num" for n in walk(folded)) < sum(n[0] == "num" for n in walk(tree))
+        f0, f1 = compile_tree(tree), compile_tree(folded)
+        for _ in range(20):
+            Y, U = [0.0, *rng.normal(0, 3, 3)], [0.0, *rng.normal(0, 3, 3)]
+            with np.errstate(all="ignore"):
+                a, b = float(f0(Y, U)), float(f1(Y, U))
+            assert a == b or (a != a and b != b), t
