@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 from enum import StrEnum
 from pathlib import Path
@@ -40,13 +41,13 @@ def load(controller: str) -> Any:
             f"controller {controller!r} is neither a built-in ({', '.join(BUILTIN)}) nor an existing file; "
             "give a demonstrator name or the path of a controller file"
         )
-    try:
-        from pidplus.runtime import load_controller  # type: ignore[attr-defined]
-    except ImportError:
+    # looked up by name, so this module type-checks with and without the loader (no ignore needed)
+    load_controller = getattr(importlib.import_module("pidplus.runtime"), "load_controller", None)
+    if load_controller is None:
         raise UsageError(
             f"reading controller files needs pidplus.runtime.load_controller, which this installation "
             f"does not have yet; use a built-in controller ({', '.join(BUILTIN)}) for now"
-        ) from None
+        )
     return load_controller(path)
 
 
