@@ -486,3 +486,90 @@ def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):
     np.testing.assert_allclose(
         server.u_applied.to_numpy()[bad_tick + 2 : bad_tick + 5], u[nan[0] - 1], rtol=1e-6
     )
+
+
+@pytest.mark.parametrize(
+    "proto, time_scale, samples, fault",
+    [("modbus", 20.0, 200, "disconnect@60+40"), ("opcua", 5.0, 120, "disconnect@40+20")],
+)
+def test_server_disconnect_fault_reconnects_with_back_off_bumplessly(
+    tmp_path, proto, time_scale, samples, fault
+):
+    """`--fault disconnect@k+n`: the server closes its socket for n plant samples while the plant runs on.
+
+    The documented reaction: a ``disconnected`` event, no write (so no heartbeat) while down, reconnect
+    attempts with exponential back-off (``connect_failed`` events, each ``retry_in`` twice the last up
+    to ``reconnect_max``), then ``connected`` and a bumpless return to auto; the log holds every sample
+    once, outage included.
+    """
+    port = free_port()
+    url = f"opc.tcp://127.0.0.1:{port}" if proto == "opcua" else f"127.0.0.1:{port}"
+    srv = Proc(
+        "serve-plant",
+        "reeling",
+        f"--{proto}",
+        url,
+        "--time-scale",
+        str(time_scale),
+        "--y0",
+        "600",
+        "--u0",
+        "4.6",
+        "--wait-client",
+        "--fault",
+        fault,
+        "--log",
+        "server.csv",
+        cwd=tmp_path,
+    )
+    try:
+        srv.wait_for("ready", timeout=60)
+        if proto == "modbus":
+            io = f'[io]\nbackend = "modbus"\nhost = "127.0.0.1"\nport = {port}\n'
+        else:
+            io = f'[io]\nbackend = "opcua"\nurl = "{url}"\ntimeout = 2.0\n'
+        io += "reconnect_min = 0.05\nreconnect_max = 0.4\n"
+        io += modbus_tags() if proto == "modbus" else opcua_tags()
+        cfg = write_config(tmp_path, plant="reeling", io=io, samples=samples, time_scale=time_scale)
+        (tmp_path / "run.toml").write_text(
+            cfg.read_text()
+            .replace("[loop]\n", "[loop]\nsetpoint = 600.0\n")
+            .replace('setpoint = { table = "holding", address = 6 }\n', "")
+            .replace('setpoint = { path = "0:Objects/2:Plant/2:setpoint" }\n', "")
+        )
+        code, out = Proc("run", str(cfg), "--json", cwd=tmp_path).finish(timeout=120)
+        assert code == 0, out
+    finally:
+        assert srv.stop() == 0
+    log = read_log(tmp_path / "run.parquet")
+    np.testing.assert_array_equal(log.k.to_numpy(), np.arange(samples))  # every sample once, outage included
+    events = read_events(tmp_path / "run.events.jsonl")
+    names = [e["event"] for e in events]
+    assert names.count("disconnected") == 1 and names.count("connected") == 2, names
+    i_down, i_up = names.index("disconnected"), len(names) - 1 - names[::-1].index("connected")
+    retries = [e["retry_in"] for e in events[i_down:i_up] if e["event"] == "connect_failed"]
+    assert len(retries) >= 2, names  # the outage outlasts the first attempts
+    assert retries[0] == 0.05
+    assert all(b == min(2 * a, 0.4) for a, b in zip(retries, retries[1:], strict=False)), retries
+    mode, u, flags = log["mode"].to_numpy(), log.u.to_numpy(), log["flags"].to_numpy()
+    hb = log["heartbeat"].to_numpy()
+    # the outage: from the failed request (a read, or a write if the server went down between the two:
+    # that row keeps its mode) to the sample before the reconnection
+    first, last = events[i_down]["k"], events[i_up]["k"] - 1
+    down = np.arange(first, last + 1)
+    assert down.size >= 10, down  # of the order of n plant samples
+    assert np.flatnonzero(mode == "disconnected").tolist() in (down.tolist(), down[1:].tolist())
+    assert np.isnan(u[down]).all() and np.all(flags[down] & 32)  # nothing written while down
+    assert np.all(hb[down] == hb[first - 1]), "the heartbeat stops while nothing can be written"
+    written = ~np.isnan(u)
+    assert written.sum() == samples - down.size and not written[down].any()
+    assert np.all(np.diff(hb[written]) == 1), "one heartbeat per written sample: none repeated or skipped"
+    assert u[last + 1] == u[first - 1], "bumpless: the first output after reconnecting is the last written"
+    assert any(e["event"] == "resumed_auto" and e["k"] == last + 1 for e in events)
+    assert (mode[last + 1 :] == "auto").all()
+    server = pd.read_csv(tmp_path / "server.csv")
+    start, length = (int(x) for x in fault.split("@")[1].split("+"))
+    np.testing.assert_array_equal(server.k.to_numpy(), np.arange(len(server)))  # the plant kept running
+    outage = server.iloc[start + 1 : start + length]  # ticks the controller cannot have reached
+    assert (outage.heartbeat == outage.heartbeat.iloc[0]).all(), "the plant saw no heartbeat while down"
+    np.testing.assert_allclose(outage.u_applied, u[first - 1], rtol=1e-6)  # on the last u written

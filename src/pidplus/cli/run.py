@@ -189,8 +189,19 @@ def serve_plant(
         bool, typer.Option("--scenario", help="built-in plant: serve its setpoint and disturbance scenario")
     ] = False,
     fault: Annotated[
-        list[str] | None, typer.Option("--fault", help="kind@sample+samples, e.g. nan@40+5")
+        list[str] | None,
+        typer.Option(
+            "--fault",
+            help="kind@sample+samples, e.g. nan@40+5 or disconnect@100+20 (kinds: nan frozen spike "
+            "range stuck disconnect)",
+        ),
     ] = None,
+    disconnect_samples: Annotated[
+        int,
+        typer.Option(
+            "--disconnect-samples", help="plant samples a disconnect set through the fault tag (6) lasts"
+        ),
+    ] = 10,
     spike: Annotated[
         float | None, typer.Option("--spike", help="size of a spike fault (default 10 x max(1, |y0|))")
     ] = None,
@@ -229,6 +240,8 @@ def serve_plant(
         raise UsageError("give exactly one of --opcua opc.tcp://127.0.0.1:4840 or --modbus 127.0.0.1:5020")
     if not time_scale > 0:
         raise UsageError(f"--time-scale must be positive, got {time_scale}")
+    if disconnect_samples < 1:
+        raise UsageError(f"--disconnect-samples must be at least 1, got {disconnect_samples}")
     host = _host(opcua, modbus)
     if host not in ("127.0.0.1", "localhost", "::1"):
         if not allow_remote:
@@ -305,6 +318,7 @@ def serve_plant(
             ready=ready,
             wait_client=wait_client,
             lockstep=lockstep,
+            disconnect_samples=disconnect_samples,
         )
     except OSError as exc:
         from pidplus.errors import RuntimeIOError

@@ -13,7 +13,8 @@ tag           Modbus                      meaning
 y             holding 0-1 (float32, big)  measurement (noise and faults applied)
 u             holding 2-3 (float32)       actuator value (written by the controller)
 heartbeat     holding 4 (int16)           the controller's heartbeat counter (right after u: one write)
-fault         holding 5 (int16)           fault code (0 none, 1 nan, 2 frozen, 3 spike, 4 range, 5 stuck)
+fault         holding 5 (int16)           fault code (0 none, 1 nan, 2 frozen, 3 spike, 4 range, 5 stuck,
+                                          6 disconnect)
 setpoint      holding 6-7 (float32)       operator setpoint (follows the scenario with --scenario)
 manual_u      holding 8-9 (float32)       operator manual output
 u_applied     holding 10-11 (float32)     the value the actuator really applied (read back)
@@ -23,7 +24,11 @@ trip_reset    coil 1                      operator trip reset
 ============  ==========================  =====================================================
 
 Faults are set through the ``fault`` tag or scheduled with ``--fault kind@sample+samples``.
-A server log (``--log server.csv``) records k, the true output, the published y and the u applied.
+``disconnect`` closes the server's listening socket and its connections for that many plant samples
+while the plant keeps running on the last u written (set through the tag, code 6, it lasts
+``disconnect_samples`` and the tag returns to 0: nobody can write it while the server is down).
+A server log (``--log server.csv``) records k, the true output, the published y, the u applied and
+the heartbeat register.
 """
 
 from __future__ import annotations
@@ -44,7 +49,7 @@ from pidplus.runtime._io import PlantCore
 
 __all__ = ["FAULTS", "Fault", "parse_fault", "PlantSim", "serve", "MODBUS_MAP"]
 
-FAULTS = {"none": 0, "nan": 1, "frozen": 2, "spike": 3, "range": 4, "stuck": 5}
+FAULTS = {"none": 0, "nan": 1, "frozen": 2, "spike": 3, "range": 4, "stuck": 5, "disconnect": 6}
 
 #: Modbus holding-register map (address, type) and coils
 MODBUS_MAP = {
@@ -68,7 +73,7 @@ class Fault:
 
 
 def parse_fault(text: str) -> Fault:
-    """``kind@start+length`` (samples), e.g. ``nan@40+5``; kinds: nan frozen spike range stuck."""
+    """``kind@start+length`` (samples), e.g. ``nan@40+5``; kinds: nan frozen spike range stuck disconnect."""
     m = re.fullmatch(r"(\w+)@(\d+)(?:\+(\d+))?", text.strip())
     if m is None or m.group(1) not in FAULTS or m.group(1) == "none":
         raise ValueError(
@@ -151,6 +156,7 @@ class PlantSim:
 class _OpcuaIO:
     def __init__(self, url: str, security: dict[str, Any] | None, users: dict[str, str] | None) -> None:
         self.url, self.security, self.users = url, security, users
+        self.down = False
 
     async def start(self, initial: dict[str, Any]) -> None:
         import hmac
@@ -235,21 +241,41 @@ class _OpcuaIO:
     async def set(self, name: str, value: Any) -> None:
         await self.vars[name].write_value(value)
 
+    async def pause(self) -> None:
+        """The disconnect fault: the binary (TCP) server closes its socket and sessions' transports; the
+        address space (the tags) stays."""
+        assert self.server.bserver is not None
+        self.down = True
+        await self.server.bserver.stop()
+
+    async def resume(self) -> None:
+        assert self.server.bserver is not None
+        await self.server.bserver.start()
+        self.down = False
+
     async def stop(self) -> None:
+        if self.down:
+            await self.resume()  # Server.stop() expects a listening binary server
         await self.server.stop()
 
 
 class _ModbusIO:
     def __init__(self, host: str, port: int) -> None:
         self.host, self.port = host, port
+        self.down = False
 
     async def start(self, initial: dict[str, Any]) -> None:
         import logging
 
+        logging.getLogger("pymodbus").setLevel(logging.ERROR)
+        await self._listen()
+        for name, value in initial.items():
+            await self.set(name, value)
+
+    async def _listen(self) -> None:
         from pymodbus.server import ModbusTcpServer
         from pymodbus.simulator import DataType, SimData, SimDevice
 
-        logging.getLogger("pymodbus").setLevel(logging.ERROR)
         bits = [SimData(0, count=8, values=False, datatype=DataType.BITS)]
         regs = [SimData(0, count=32, values=0, datatype=DataType.REGISTERS)]
         dev = SimDevice(
@@ -272,8 +298,22 @@ class _ModbusIO:
                 await asyncio.sleep(0.05)
         else:
             raise OSError(f"the Modbus server did not start listening on {self.host}:{self.port}")
-        for name, value in initial.items():
-            await self.set(name, value)
+
+    async def pause(self) -> None:
+        """The disconnect fault: close the listening socket and every connection; the registers stay."""
+        self.down = True
+        await self.server.shutdown()
+        self._task.cancel()
+
+    async def resume(self) -> None:
+        """Listen again (a new server object: pymodbus does not restart one) with the same registers."""
+        old = self.server
+        regs = await old.async_getValues(1, 3, 0, 32)
+        coils = await old.async_getValues(1, 1, 0, 8)
+        await self._listen()
+        await self.server.async_setValues(1, 16, 0, regs)
+        await self.server.async_setValues(1, 15, 0, coils)
+        self.down = False
 
     async def get(self, name: str) -> Any:
         from pymodbus.client import ModbusTcpClient as C
@@ -301,8 +341,9 @@ class _ModbusIO:
         )
 
     async def stop(self) -> None:
-        await self.server.shutdown()
-        self._task.cancel()
+        if not self.down:
+            await self.server.shutdown()
+            self._task.cancel()
 
 
 async def _serve(
@@ -317,6 +358,7 @@ async def _serve(
     ready: Any = None,
     wait_client: bool = False,
     lockstep: bool = False,
+    disconnect_samples: int = 10,
 ) -> int:
     initial: dict[str, Any] = {
         "y": float(sim.core._y[0]),
@@ -360,11 +402,13 @@ async def _serve(
     if log is not None:
         fh = open(log, "w", newline="", encoding="utf-8")
         writer = csv.writer(fh)
-        writer.writerow(["k", "y_true", "y_published", "u_applied", "wall"])
+        writer.writerow(["k", "y_true", "y_published", "u_applied", "wall", "heartbeat"])
     try:
         hb_last = int(await io.get("heartbeat"))
         while samples is None or j < samples:
-            if lockstep:  # one plant sample per controller write (a new heartbeat), bounded waits
+            if lockstep and io.down:  # no controller can write: the plant runs on its own clock
+                delay = period
+            elif lockstep:  # one plant sample per controller write (a new heartbeat), bounded waits
                 while not stop.is_set():
                     hb = int(await io.get("heartbeat"))
                     if hb != hb_last:
@@ -386,12 +430,20 @@ async def _serve(
                 break
             u = await io.get("u")
             code = int(await io.get("fault"))
+            if code == FAULTS["disconnect"]:  # one-shot through the tag: it cannot be cleared while down
+                sim.faults.append(Fault("disconnect", sim.core.k + 1, disconnect_samples))
+                await io.set("fault", 0)
+                code = 0
             out = sim.tick(u if u is None or math.isfinite(u) else None, code)
             for name, value in out.items():
                 await io.set(name, value)
+            # the disconnect fault: down from this tick until the first tick outside its samples
+            if (sim.active(sim.core.k, code) == "disconnect") != io.down:
+                await (io.resume() if io.down else io.pause())
             if writer is not None:
                 now = time.monotonic() - start
-                writer.writerows([[k, yt, yp, ua, now] for k, yt, yp, ua in sim.rows])
+                hb = int(await io.get("heartbeat"))
+                writer.writerows([[k, yt, yp, ua, now, hb] for k, yt, yp, ua in sim.rows])
                 if fh is not None:
                     fh.flush()
             sim.rows.clear()
@@ -418,6 +470,7 @@ def serve(
     ready: Any = None,
     wait_client: bool = False,
     lockstep: bool = False,
+    disconnect_samples: int = 10,
 ) -> int:
     """Serve ``sim`` until SIGINT/SIGTERM (or ``samples`` ticks); returns the number of ticks."""
     if (opcua is None) == (modbus is None):
@@ -435,5 +488,6 @@ def serve(
             ready=ready,
             wait_client=wait_client,
             lockstep=lockstep,
+            disconnect_samples=disconnect_samples,
         )
     )
