@@ -438,8 +438,16 @@ def test_readme_run_against_a_plant_commands_work(tmp_path):
 
 
 def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):
-    """`--fault nan@60+5 --fault spike@120`: the run holds the last output while the reading is bad; the
-    plant receives exactly that (server log), and the log holds every sample."""
+    """`--fault nan@60+5 --fault spike@120+2`: the run holds the last output while the reading is bad;
+    the plant receives exactly that (server log), and the log holds every sample.
+
+    Robust to scheduling jitter: the plant advances one tick per controller write (``--lockstep``),
+    and which plant tick each sample read is found in the server log (the noisy published values
+    identify their ticks), so the samples that saw the faults are located exactly, not by the clock.
+    The only timing slack left is how many samples read a faulty tick: one per tick, plus one for
+    each time the server was descheduled for a whole controller period (the controller re-reads the
+    previous tick), minus one if the server ticked between a sample's read and its write.
+    """
     port = free_port()
     srv = Proc(
         "serve-plant",
@@ -449,7 +457,7 @@ def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):
         "--time-scale",
         "20",
         "--scenario",
-        "--wait-client",
+        "--lockstep",
         "--fault",
         "nan@60+5",
         "--fault",
@@ -472,16 +480,33 @@ def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):
         srv.stop()
     log = read_log(tmp_path / "run.parquet")
     np.testing.assert_array_equal(log.k.to_numpy(), np.arange(160))
-    u, flags, mode = log.u.to_numpy(), log["flags"].to_numpy(), log["mode"].to_numpy()
-    # the controller's samples fall between the plant's (a late sample may shift them by one)
+    y, u, flags, mode = log.y.to_numpy(), log.u.to_numpy(), log["flags"].to_numpy(), log["mode"].to_numpy()
+    server = pd.read_csv(tmp_path / "server.csv")
+    np.testing.assert_array_equal(server.k.to_numpy(), np.arange(len(server)))
+    # the plant tick each sample read: its published value (float32 on the wire); -1 if NaN or ambiguous
+    pub = server.y_published.to_numpy().astype(np.float32).astype(float)
+    vals, counts = np.unique(pub[np.isfinite(pub)], return_counts=True)
+    unique = set(vals[counts == 1].tolist())
+    tick_of = {v: j for j, v in enumerate(pub) if v in unique}
+    read = np.array([tick_of.get(v, -1) if np.isfinite(v) else -1 for v in y])
+    known = read >= 0
+    assert known.mean() > 0.9 and np.all(np.diff(read[known]) >= 0), "samples read the ticks in order"
     nan = np.flatnonzero(flags & 1)
-    assert 4 <= nan.size <= 6 and np.all(np.diff(nan) == 1) and abs(nan[0] - 60) <= 2
+    assert np.array_equal(nan, np.flatnonzero(np.isnan(y))) and np.all(np.diff(nan) == 1)
+    k = np.arange(160)
+    # the NaN block is exactly the readings of the NaN ticks 60..64: before it every sample read an
+    # earlier tick, after it a later one
+    assert read[known & (k < nan[0])].max() < 60 and read[known & (k > nan[-1])].min() > 64
+    assert 4 <= nan.size <= 7, nan  # 5 ticks (see the docstring for the slack)
     assert np.all(u[nan] == u[nan[0] - 1]) and (mode[nan] == "hold").all()
     spike = np.flatnonzero(flags & 8)
-    assert 1 <= spike.size <= 3 and abs(spike[0] - 120) <= 2 and np.all(u[spike] == u[spike[0] - 1])
+    assert np.all(np.diff(spike) == 1) and 1 <= spike.size <= 4, spike  # 2 ticks
+    assert set(read[spike]) <= {120, 121} and np.all(u[spike] == u[spike[0] - 1])
+    # exactly the spiking ticks were flagged
+    assert read[known & (k < spike[0])].max() < 120 and read[known & (k > spike[-1])].min() > 121
     assert ((mode == "auto") | (mode == "hold")).all() and (mode == "hold").sum() == nan.size + spike.size
-    server = pd.read_csv(tmp_path / "server.csv")
     bad_tick = int(server.k[server.y_published.isna()].iloc[0])
+    assert bad_tick == 60
     # while the plant publishes NaN, it receives the held output (float32 on the wire)
     np.testing.assert_allclose(
         server.u_applied.to_numpy()[bad_tick + 2 : bad_tick + 5], u[nan[0] - 1], rtol=1e-6
