@@ -392,3 +392,96 @@ def test_deadlines_are_kept_at_a_5_ms_period(tmp_path):
     period = 0.5 / 100.0
     assert np.all(wall >= log.tick.to_numpy() * period - 1e-3)
     assert wall[-1] <= (n + res.missed) * period + 1.0
+
+
+class _FakeModbusSocket:
+    """A Modbus TCP server in a socket's clothes: answers FC 1-4 and 16 from ``regs``/``bits`` and
+    hands responses back a few bytes per ``recv`` (responses split over segments)."""
+
+    def __init__(self, regs: dict[int, int], bits: dict[int, bool], refuse: bool = False) -> None:
+        self.regs, self.bits, self.refuse = regs, bits, refuse
+        self.out = b""
+        self.written: list[tuple[int, list[int]]] = []
+
+    def sendall(self, frame: bytes) -> None:
+        import struct
+
+        tid, proto, length, unit = struct.unpack(">HHHB", frame[:7])
+        assert proto == 0 and length == len(frame) - 6
+        pdu = frame[7:]
+        fc = pdu[0]
+        if self.refuse:
+            body = bytes([fc | 0x80, 2])
+        elif fc in (1, 2):
+            addr, count = struct.unpack(">HH", pdu[1:5])
+            data = bytearray((count + 7) // 8)
+            for i in range(count):
+                data[i // 8] |= int(self.bits.get(addr + i, False)) << (i % 8)
+            body = bytes([fc, len(data)]) + bytes(data)
+        elif fc in (3, 4):
+            addr, count = struct.unpack(">HH", pdu[1:5])
+            data = b"".join(struct.pack(">H", self.regs.get(addr + i, 0)) for i in range(count))
+            body = bytes([fc, len(data)]) + data
+        else:
+            assert fc == 16
+            addr, count, nbytes = struct.unpack(">HHB", pdu[1:6])
+            self.written.append((addr, list(struct.unpack(f">{count}H", pdu[6 : 6 + nbytes]))))
+            body = pdu[:5]
+        self.out += struct.pack(">HHHB", tid, 0, len(body) + 1, unit) + body
+
+    def recv(self, n: int) -> bytes:
+        chunk, self.out = self.out[: min(n, 5)], self.out[min(n, 5) :]
+        return chunk
+
+
+def test_modbus_frames_and_conversions_match_pymodbus():
+    """The hand-built frames and conversions of ModbusBackend's per-sample path against pymodbus's own
+    register encoders (the independent route): int16/uint16/float32, both word orders, scale and
+    offset, coils/discrete bits, the u + heartbeat write, a refused request."""
+    from types import SimpleNamespace
+
+    from pymodbus.client import ModbusTcpClient as C
+
+    from pidplus.errors import RuntimeIOError
+    from pidplus.runtime import ModbusBackend
+    from pidplus.runtime._config import ModbusTag, ModbusTags
+
+    tags = ModbusTags(
+        y=ModbusTag(table="input", address=3, word_order="little", scale=2.0, offset=-1.0),
+        setpoint=ModbusTag(table="input", address=0, type="int16", scale=0.1),
+        manual_u=ModbusTag(table="input", address=1, type="uint16", offset=5.0),
+        u_applied=ModbusTag(table="holding", address=20),
+        auto=ModbusTag(table="discrete", address=9),
+        trip_reset=ModbusTag(table="discrete", address=2),
+        u=ModbusTag(table="holding", address=10, word_order="little", scale=0.5),
+        heartbeat=ModbusTag(table="holding", address=12, type="int16"),
+    )
+    regs: dict[int, int] = {}
+    for addr, value, typ, order in (
+        (3, 123.456, C.DATATYPE.FLOAT32, "little"),
+        (0, -1234, C.DATATYPE.INT16, "big"),
+        (1, 54321, C.DATATYPE.UINT16, "big"),
+        (20, -7.5e-3, C.DATATYPE.FLOAT32, "big"),
+    ):
+        for i, r in enumerate(C.convert_to_registers(value, typ, word_order=order)):
+            regs[addr + i] = r
+    b = ModbusBackend(SimpleNamespace(tags=tags, host="127.0.0.1", port=1, timeout=1.0, device_id=7))
+    b._sock = fake = _FakeModbusSocket(regs, {9: True, 2: False})
+    out = b.read()
+    f32 = float(np.float32(123.456))
+    assert out == {
+        "y": f32 * 2.0 - 1.0,
+        "setpoint": -1234 * 0.1,
+        "auto": True,
+        "manual_u": 54321 + 5.0,
+        "trip_reset": False,
+        "u_applied": float(np.float32(-7.5e-3)),
+    }
+    b.write(-3.25, 40000)  # adjacent u (float32) and heartbeat: one request; heartbeat mod 32768
+    expect = C.convert_to_registers(-3.25 / 0.5, C.DATATYPE.FLOAT32, word_order="little")
+    expect += C.convert_to_registers(40000 % 32768, C.DATATYPE.INT16)
+    assert fake.written == [(10, expect)]
+    b._sock = _FakeModbusSocket(regs, {}, refuse=True)
+    with pytest.raises(RuntimeIOError, match="refused the request"):
+        b.read()
+    assert b._sock is not None  # a refused request is not a lost connection

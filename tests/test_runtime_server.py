@@ -58,10 +58,22 @@ def test_fault_code_tag_overrides():
     assert not math.isnan(sim.tick(1.0, code=0)["y"])
 
 
-@pytest.mark.parametrize("bad", ["nan", "melt@3", "nan@x", "disconnect@4+2"])
+@pytest.mark.parametrize("bad", ["nan", "melt@3", "nan@x", "disconnect@+2", "none@4"])
 def test_bad_fault_spec(bad):
     with pytest.raises(ValueError, match="kind@start"):
         parse_fault(bad)
+
+
+def test_disconnect_fault_is_scheduled_and_leaves_the_measurement_alone():
+    d = plants.reeling_machine()
+    f = parse_fault("disconnect@4+3")
+    assert (f.kind, f.start, f.length) == ("disconnect", 4, 3)
+    sim = PlantSim(d.plant, y0=d.y0, u0=d.u0, faults=[f])
+    ref = PlantSim(d.plant, y0=d.y0, u0=d.u0)
+    kinds = [sim.active(k, 0) for k in range(9)]
+    assert kinds == ["none"] * 4 + ["disconnect"] * 3 + ["none"] * 2
+    for k in range(9):  # the plant keeps running, publishing its true (noisy) output
+        assert sim.tick(float(k)) == ref.tick(float(k))
 
 
 def test_serve_plant_option_errors():
@@ -74,3 +86,7 @@ def test_serve_plant_option_errors():
     assert res.exit_code == 2 and "opc.tcp://host:port" in res.output
     res = runner.invoke(app, ["serve-plant", "reeling", "--modbus", "127.0.0.1:5020", "--fault", "boom@1"])
     assert res.exit_code == 2 and "kind@start" in res.output
+    res = runner.invoke(
+        app, ["serve-plant", "reeling", "--modbus", "127.0.0.1:5020", "--disconnect-samples", "0"]
+    )
+    assert res.exit_code == 2 and "--disconnect-samples" in res.output

@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import math
 import os
+import struct
 import threading
 from pathlib import Path
 from typing import Any
@@ -205,9 +206,19 @@ class ModbusBackend(Backend):
     spanning them (one request per table per sample), the two writes are one request each.
     """
 
+    # The per-sample path exchanges pre-built Modbus TCP frames on the socket pymodbus connected,
+    # written by hand because pymodbus's sync client costs ~0.15 ms of Python per request on this
+    # machine (transaction manager, select loop, PDU objects; bench/README.md), more than the server
+    # takes to answer; connect, close and the request semantics stay pymodbus's.  The frames and
+    # the value conversions are built once in __init__; tests/test_runtime_loop.py checks them
+    # against pymodbus's own encoders.
+    _FC = {"coil": 1, "discrete": 2, "holding": 3, "input": 4}
+
     def __init__(self, cfg: Any) -> None:
         self.cfg = cfg
         self.client: Any = None
+        self._sock: Any = None
+        self._tid = 0
         self.tags = tuple(t for t in READ_TAGS if getattr(cfg.tags, t) is not None)
         self._groups: dict[str, tuple[int, int, list[tuple[str, Any]]]] = {}
         for name in self.tags:
@@ -220,8 +231,27 @@ class ModbusBackend(Backend):
             tag = getattr(cfg.tags, name)
             if tag is not None and tag.table not in ("holding", "coil"):
                 raise ConfigError(f"io.tags.{name}: table = {tag.table!r} is read-only; use 'holding'")
+        # one read request per table: (PDU after the unit id, fc, decoders (name, index, fmt, swap,
+        # scale, offset, as_bool)) -- fmt None for bits
+        self._reads: list[tuple[bytes, int, int, list[_Decoder]]] = []
+        for table, (lo, hi, members) in self._groups.items():
+            fc = self._FC[table]
+            dec = []
+            for name, tag in members:
+                fmt = None if table in ("coil", "discrete") else _REG_FMT[tag.type]
+                swap = tag.type == "float32" and tag.word_order == "little"
+                dec.append((name, tag.address - lo, fmt, swap, tag.scale, tag.offset, name in BOOL_TAGS))
+            self._reads.append((struct.pack(">BHH", fc, lo, hi - lo), fc, hi - lo, dec))
+        tu, th = cfg.tags.u, cfg.tags.heartbeat
+        self._pair = (
+            th is not None
+            and tu.table == th.table == "holding"
+            and th.address == tu.address + (2 if tu.type == "float32" else 1)
+        )
 
     def connect(self) -> None:
+        import socket
+
         from pymodbus.client import ModbusTcpClient
 
         self.close()
@@ -234,93 +264,115 @@ class ModbusBackend(Backend):
                 f"modbus: cannot connect to {self.cfg.host}:{self.cfg.port}; is the server "
                 "running and the port right?"
             )
+        self._sock = self.client.socket
+        self._sock.setblocking(True)
+        self._sock.settimeout(self.cfg.timeout)
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
-    def _dt(self, tag: Any) -> Any:
-        from pymodbus.client import ModbusTcpClient
+    def _lost(self, why: object) -> RuntimeIOError:
+        self.close()
+        return RuntimeIOError(f"modbus: connection to {self.cfg.host}:{self.cfg.port} lost: {why}")
 
-        return {
-            "int16": ModbusTcpClient.DATATYPE.INT16,
-            "uint16": ModbusTcpClient.DATATYPE.UINT16,
-            "float32": ModbusTcpClient.DATATYPE.FLOAT32,
-        }[tag.type]
-
-    def _call(self, fn: Any, *args: Any, **kw: Any) -> Any:
-        from pymodbus.exceptions import ModbusException
-
-        if self.client is None:
+    def _exchange(self, pdu: bytes) -> bytes:
+        """One request/response (Modbus TCP, MBAP header); returns the response PDU."""
+        sock = self._sock
+        if sock is None:
             raise RuntimeIOError("modbus: not connected")
+        self._tid = tid = (self._tid + 1) & 0xFFFF
+        unit = self.cfg.device_id
         try:
-            rr = fn(*args, device_id=self.cfg.device_id, **kw)
-        except (ModbusException, OSError) as exc:
-            self.close()
+            sock.sendall(_MBAP.pack(tid, 0, len(pdu) + 1, unit) + pdu)
+            head = self._recv(7)
+            rtid, proto, length, runit = _MBAP.unpack(head)
+            if proto != 0 or length < 2 or length > 254:
+                raise self._lost(f"malformed response header {head.hex()}")
+            body = self._recv(length - 1)
+        except OSError as exc:  # a timeout (socket.timeout is an OSError) or a reset connection
+            raise self._lost(exc) from None
+        if rtid != tid or runit != unit:
+            raise self._lost(f"response for transaction {rtid} / device {runit}, expected {tid} / {unit}")
+        if body[0] & 0x80:
+            code = body[1] if len(body) > 1 else -1
             raise RuntimeIOError(
-                f"modbus: connection to {self.cfg.host}:{self.cfg.port} lost: {exc}"
-            ) from None
-        if rr.isError():
-            raise RuntimeIOError(f"modbus: the server refused the request: {rr}")
-        return rr
+                f"modbus: the server refused the request (function code {body[0] & 0x7F}, "
+                f"exception code {code})"
+            )
+        if body[0] != pdu[0]:
+            raise self._lost(f"response function code {body[0]}, expected {pdu[0]}")
+        return body
+
+    def _recv(self, n: int) -> bytes:
+        data = b""
+        while len(data) < n:  # usually one call; a response may be split over segments
+            more = self._sock.recv(n - len(data))
+            if not more:
+                raise ConnectionResetError("the server closed the connection")
+            data += more
+        return data
 
     def read(self) -> dict[str, Any]:
-        c = self.client
-        if c is None:
+        if self._sock is None:
             raise RuntimeIOError("modbus: not connected")
         out: dict[str, Any] = {}
-        fns = {
-            "holding": c.read_holding_registers,
-            "input": c.read_input_registers,
-            "coil": c.read_coils,
-            "discrete": c.read_discrete_inputs,
-        }
-        for table, (lo, hi, members) in self._groups.items():
-            rr = self._call(fns[table], lo, count=hi - lo)
-            for name, tag in members:
-                if table in ("coil", "discrete"):
-                    raw = float(bool(rr.bits[tag.address - lo]))
+        for pdu, fc, count, dec in self._reads:
+            body = self._exchange(pdu)
+            data = body[2:]
+            if len(data) != body[1] or len(data) < (count * 2 if fc >= 3 else (count + 7) // 8):
+                raise self._lost(f"short response ({len(data)} bytes) to function code {fc}")
+            for name, idx, fmt, swap, scale, offset, as_bool in dec:
+                if fmt is None:
+                    raw = float((data[idx >> 3] >> (idx & 7)) & 1)
+                elif swap:  # float32, low word first
+                    raw = _F32.unpack(data[2 * idx + 2 : 2 * idx + 4] + data[2 * idx : 2 * idx + 2])[0]
                 else:
-                    width = 2 if tag.type == "float32" else 1
-                    regs = rr.registers[tag.address - lo : tag.address - lo + width]
-                    raw = float(c.convert_from_registers(regs, self._dt(tag), word_order=tag.word_order))
-                value = raw * tag.scale + tag.offset
-                out[name] = bool(value) if name in BOOL_TAGS else value
+                    raw = float(struct.unpack_from(fmt, data, 2 * idx)[0])
+                value = raw * scale + offset
+                out[name] = bool(value) if as_bool else value
         return out
 
-    def _regs(self, tag: Any, value: float) -> list[int]:
+    @staticmethod
+    def _regs(tag: Any, value: float) -> bytes:
+        """The registers of ``value`` (engineering units) as big-endian bytes."""
         raw = (value - tag.offset) / tag.scale
         if tag.type != "float32":
             raw = int(round(raw))
             lo, hi = (-32768, 32767) if tag.type == "int16" else (0, 65535)
-            raw = min(max(raw, lo), hi)
-        return self.client.convert_to_registers(raw, self._dt(tag), word_order=tag.word_order)
+            return struct.pack(_REG_FMT[tag.type], min(max(raw, lo), hi))
+        b = _F32.pack(raw)
+        return b[2:] + b[:2] if tag.word_order == "little" else b
+
+    def _write_regs(self, address: int, regs: bytes) -> None:
+        n = len(regs) // 2
+        self._exchange(struct.pack(">BHHB", 16, address, n, 2 * n) + regs)
 
     def write(self, u: float, heartbeat: int) -> None:
-        c = self.client
-        if c is None:
+        if self._sock is None:
             raise RuntimeIOError("modbus: not connected")
         tu, th = self.cfg.tags.u, self.cfg.tags.heartbeat
-        if (
-            th is not None
-            and tu.table == th.table == "holding"
-            and th.address == tu.address + (2 if tu.type == "float32" else 1)
-        ):
-            # u and the heartbeat in adjacent registers: one request for both
-            regs = self._regs(tu, float(u)) + self._regs(th, float(heartbeat % 32768))
-            self._call(c.write_registers, tu.address, regs)
+        if self._pair:  # u and the heartbeat in adjacent registers: one request for both
+            self._write_regs(tu.address, self._regs(tu, float(u)) + self._regs(th, float(heartbeat % 32768)))
             return
-        for name, value in (("u", u), ("heartbeat", heartbeat % 32768)):
-            tag = getattr(self.cfg.tags, name)
+        for tag, value in ((tu, u), (th, heartbeat % 32768)):
             if tag is None:
                 continue
             if tag.table == "coil":
-                self._call(c.write_coil, tag.address, bool(value))
+                self._exchange(struct.pack(">BHH", 5, tag.address, 0xFF00 if value else 0))
             else:
-                self._call(c.write_registers, tag.address, self._regs(tag, float(value)))
+                self._write_regs(tag.address, self._regs(tag, float(value)))
 
     def close(self) -> None:
+        self._sock = None
         if self.client is not None:
             try:
                 self.client.close()
             finally:
                 self.client = None
+
+
+_MBAP = struct.Struct(">HHHB")  # transaction id, protocol 0, length (unit id + PDU), unit id
+_F32 = struct.Struct(">f")
+_REG_FMT = {"int16": ">h", "uint16": ">H", "float32": ">f"}
+_Decoder = tuple[str, int, "str | None", bool, float, float, bool]
 
 
 # ---------------------------------------------------------------------------------------- OPC UA
