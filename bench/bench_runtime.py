@@ -3,7 +3,9 @@
 For each backend the full loop (read -> validate -> step -> write, with the Parquet historian) runs
 as fast as it can (``time_scale`` so large that every deadline is already due) against a
 ``pidplus serve-plant reeling`` process on 127.0.0.1; samples per second = samples / wall time.
-The peer in the same run is the bare controller step of the same reeling controller.
+The peer in the same run is the bare controller step of the same reeling controller; for Modbus
+also the backend's per-sample path through pymodbus's sync client calls (``PymodbusPath``, the
+implementation before the pre-built frames), measured interleaved with it against the same server.
 Goals: OPC UA >= 200 samples/s, Modbus TCP >= 1000 samples/s.
 
 Run: ``python bench/bench_runtime.py`` (``--quick`` for fewer samples).
@@ -22,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pidplus.runtime import SimBackend, parse_config, run
+from pidplus.runtime import ModbusBackend, SimBackend, parse_config, run
 from pidplus.sim.plants import reeling_machine
 
 SRC = Path(__file__).resolve().parents[1] / "src"
@@ -45,6 +47,40 @@ def bare_step(n: int = 5000) -> float:
             ctrl.step(600.0, y)
 
     return min(timeit.repeat(go, number=1, repeat=5)) / n
+
+
+class PymodbusPath(ModbusBackend):
+    """The same requests through pymodbus's sync client calls and register converters (the peer)."""
+
+    def read(self) -> dict:
+        c = self.client
+        fns = {
+            "holding": c.read_holding_registers,
+            "input": c.read_input_registers,
+            "coil": c.read_coils,
+            "discrete": c.read_discrete_inputs,
+        }
+        out = {}
+        for table, (lo, hi, members) in self._groups.items():
+            rr = fns[table](lo, count=hi - lo, device_id=self.cfg.device_id)
+            for name, tag in members:
+                if table in ("coil", "discrete"):
+                    raw = float(bool(rr.bits[tag.address - lo]))
+                else:
+                    width = 2 if tag.type == "float32" else 1
+                    regs = rr.registers[tag.address - lo : tag.address - lo + width]
+                    dt = getattr(c.DATATYPE, tag.type.upper())
+                    raw = float(c.convert_from_registers(regs, dt, word_order=tag.word_order))
+                value = raw * tag.scale + tag.offset
+                out[name] = bool(value) if name in ("auto", "trip_reset") else value
+        return out
+
+    def write(self, u: float, heartbeat: int) -> None:
+        c = self.client
+        tu = self.cfg.tags.u  # u and the heartbeat adjacent (the bench's tags): one request
+        regs = c.convert_to_registers(float(u), c.DATATYPE.FLOAT32, word_order=tu.word_order)
+        regs += c.convert_to_registers(int(heartbeat % 32768), c.DATATYPE.INT16)
+        c.write_registers(tu.address, regs, device_id=self.cfg.device_id)
 
 
 def base_cfg(tmp: Path, name: str, samples: int, io: dict) -> dict:
@@ -71,7 +107,7 @@ def timed(cfg: dict, backend=None) -> float:
     return (time.perf_counter() - t0) / res.samples
 
 
-def served(kind: str, tmp: Path, samples: int) -> float:
+def served(kind: str, tmp: Path, samples: int) -> dict[str, float]:
     port = free_port()
     url = f"opc.tcp://127.0.0.1:{port}" if kind == "opcua" else f"127.0.0.1:{port}"
     srv = subprocess.Popen(
@@ -99,7 +135,15 @@ def served(kind: str, tmp: Path, samples: int) -> float:
                 "auto": {"table": "coil", "address": 0},
             }
             io = {"backend": "modbus", "host": "127.0.0.1", "port": port, "tags": tags}
-        return min(timed(base_cfg(tmp, f"{kind}{i}", samples, io)) for i in range(3))
+        if kind == "opcua":
+            return {"opcua": min(timed(base_cfg(tmp, f"{kind}{i}", samples, io)) for i in range(3))}
+        times: dict[str, list[float]] = {"modbus": [], "modbus, pymodbus calls (peer)": []}
+        for i in range(3):  # interleaved: the machine's load changes between runs
+            cfg = parse_config(base_cfg(tmp, f"m{i}", samples, io))
+            times["modbus"].append(timed(base_cfg(tmp, f"{kind}{i}", samples, io)))
+            peer = PymodbusPath(cfg.io)
+            times["modbus, pymodbus calls (peer)"].append(timed(base_cfg(tmp, f"p{i}", samples, io), peer))
+        return {k: min(v) for k, v in times.items()}
     finally:
         srv.terminate()
         srv.wait(20)
@@ -122,14 +166,14 @@ def main() -> None:
         )
         per = {
             "in-process plant": per_sim,
-            "modbus": served("modbus", tmp, n),
-            "opcua": served("opcua", tmp, n),
+            **served("modbus", tmp, n),
+            **served("opcua", tmp, n),
         }
     print(f"load: {os.getloadavg()}")
     print(f"bare SDPPIDPlus.step: {step * 1e6:.1f} us")
     for name, t in per.items():
         print(
-            f"{name:>18}: {t * 1e6:8.0f} us/sample = {1 / t:7.0f} samples/s = {t / step:6.0f}x the bare step"
+            f"{name:>30}: {t * 1e6:8.0f} us/sample = {1 / t:7.0f} samples/s = {t / step:6.0f}x the bare step"
         )
 
 
