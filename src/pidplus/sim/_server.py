@@ -268,11 +268,16 @@ class _ModbusIO:
         import logging
 
         logging.getLogger("pymodbus").setLevel(logging.ERROR)
-        await self._listen()
-        for name, value in initial.items():
-            await self.set(name, value)
 
-    async def _listen(self) -> None:
+        async def fill() -> None:
+            for name, value in initial.items():
+                await self.set(name, value)
+
+        await self._listen(fill)
+
+    async def _listen(self, fill: Any) -> None:
+        """A new server whose registers ``fill`` sets *before* it accepts its first client (a client
+        connecting at once never reads zeros: auto off, y = 0)."""
         from pymodbus.server import ModbusTcpServer
         from pymodbus.simulator import DataType, SimData, SimDevice
 
@@ -288,6 +293,7 @@ class _ModbusIO:
             ),
         )
         self.server = ModbusTcpServer(dev, address=(self.host, self.port))
+        await fill()
         self._task = asyncio.create_task(self.server.serve_forever())
         for _ in range(200):  # "ready" only once the port accepts connections (bounded: 10 s)
             try:
@@ -310,9 +316,12 @@ class _ModbusIO:
         old = self.server
         regs = await old.async_getValues(1, 3, 0, 32)
         coils = await old.async_getValues(1, 1, 0, 8)
-        await self._listen()
-        await self.server.async_setValues(1, 16, 0, regs)
-        await self.server.async_setValues(1, 15, 0, coils)
+
+        async def fill() -> None:
+            await self.server.async_setValues(1, 16, 0, regs)
+            await self.server.async_setValues(1, 15, 0, coils)
+
+        await self._listen(fill)
         self.down = False
 
     async def get(self, name: str) -> Any:
