@@ -438,8 +438,16 @@ def test_readme_run_against_a_plant_commands_work(tmp_path):
 
 
 def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):
-    """`--fault nan@60+5 --fault spike@120`: the run holds the last output while the reading is bad; the
-    plant receives exactly that (server log), and the log holds every sample."""
+    """`--fault nan@60+5 --fault spike@120+2`: the run holds the last output while the reading is bad;
+    the plant receives exactly that (server log), and the log holds every sample.
+
+    Robust to scheduling jitter: the plant advances one tick per controller write (``--lockstep``),
+    and which plant tick each sample read is found in the server log (the noisy published values
+    identify their ticks), so the samples that saw the faults are located exactly, not by the clock.
+    The only timing slack left is how many samples read a faulty tick: one per tick, plus one for
+    each time the server was descheduled for a whole controller period (the controller re-reads the
+    previous tick), minus one if the server ticked between a sample's read and its write.
+    """
     port = free_port()
     srv = Proc(
         "serve-plant",
@@ -449,7 +457,7 @@ def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):
         "--time-scale",
         "20",
         "--scenario",
-        "--wait-client",
+        "--lockstep",
         "--fault",
         "nan@60+5",
         "--fault",
@@ -472,17 +480,121 @@ def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):
         srv.stop()
     log = read_log(tmp_path / "run.parquet")
     np.testing.assert_array_equal(log.k.to_numpy(), np.arange(160))
-    u, flags, mode = log.u.to_numpy(), log["flags"].to_numpy(), log["mode"].to_numpy()
-    # the controller's samples fall between the plant's (a late sample may shift them by one)
+    y, u, flags, mode = log.y.to_numpy(), log.u.to_numpy(), log["flags"].to_numpy(), log["mode"].to_numpy()
+    server = pd.read_csv(tmp_path / "server.csv")
+    np.testing.assert_array_equal(server.k.to_numpy(), np.arange(len(server)))
+    # the plant tick each sample read: its published value (float32 on the wire); -1 if NaN or ambiguous
+    pub = server.y_published.to_numpy().astype(np.float32).astype(float)
+    vals, counts = np.unique(pub[np.isfinite(pub)], return_counts=True)
+    unique = set(vals[counts == 1].tolist())
+    tick_of = {v: j for j, v in enumerate(pub) if v in unique}
+    read = np.array([tick_of.get(v, -1) if np.isfinite(v) else -1 for v in y])
+    known = read >= 0
+    assert known.mean() > 0.9 and np.all(np.diff(read[known]) >= 0), "samples read the ticks in order"
     nan = np.flatnonzero(flags & 1)
-    assert 4 <= nan.size <= 6 and np.all(np.diff(nan) == 1) and abs(nan[0] - 60) <= 2
+    assert np.array_equal(nan, np.flatnonzero(np.isnan(y))) and np.all(np.diff(nan) == 1)
+    k = np.arange(160)
+    # the NaN block is exactly the readings of the NaN ticks 60..64: before it every sample read an
+    # earlier tick, after it a later one
+    assert read[known & (k < nan[0])].max() < 60 and read[known & (k > nan[-1])].min() > 64
+    assert 4 <= nan.size <= 7, nan  # 5 ticks (see the docstring for the slack)
     assert np.all(u[nan] == u[nan[0] - 1]) and (mode[nan] == "hold").all()
     spike = np.flatnonzero(flags & 8)
-    assert 1 <= spike.size <= 3 and abs(spike[0] - 120) <= 2 and np.all(u[spike] == u[spike[0] - 1])
+    assert np.all(np.diff(spike) == 1) and 1 <= spike.size <= 4, spike  # 2 ticks
+    assert set(read[spike]) <= {120, 121} and np.all(u[spike] == u[spike[0] - 1])
+    # exactly the spiking ticks were flagged
+    assert read[known & (k < spike[0])].max() < 120 and read[known & (k > spike[-1])].min() > 121
     assert ((mode == "auto") | (mode == "hold")).all() and (mode == "hold").sum() == nan.size + spike.size
-    server = pd.read_csv(tmp_path / "server.csv")
     bad_tick = int(server.k[server.y_published.isna()].iloc[0])
+    assert bad_tick == 60
     # while the plant publishes NaN, it receives the held output (float32 on the wire)
     np.testing.assert_allclose(
         server.u_applied.to_numpy()[bad_tick + 2 : bad_tick + 5], u[nan[0] - 1], rtol=1e-6
     )
+
+
+@pytest.mark.parametrize(
+    "proto, time_scale, samples, fault",
+    [("modbus", 20.0, 200, "disconnect@60+40"), ("opcua", 5.0, 120, "disconnect@40+20")],
+)
+def test_server_disconnect_fault_reconnects_with_back_off_bumplessly(
+    tmp_path, proto, time_scale, samples, fault
+):
+    """`--fault disconnect@k+n`: the server closes its socket for n plant samples while the plant runs on.
+
+    The documented reaction: a ``disconnected`` event, no write (so no heartbeat) while down, reconnect
+    attempts with exponential back-off (``connect_failed`` events, each ``retry_in`` twice the last up
+    to ``reconnect_max``), then ``connected`` and a bumpless return to auto; the log holds every sample
+    once, outage included.
+    """
+    port = free_port()
+    url = f"opc.tcp://127.0.0.1:{port}" if proto == "opcua" else f"127.0.0.1:{port}"
+    srv = Proc(
+        "serve-plant",
+        "reeling",
+        f"--{proto}",
+        url,
+        "--time-scale",
+        str(time_scale),
+        "--y0",
+        "600",
+        "--u0",
+        "4.6",
+        "--wait-client",
+        "--fault",
+        fault,
+        "--log",
+        "server.csv",
+        cwd=tmp_path,
+    )
+    try:
+        srv.wait_for("ready", timeout=60)
+        if proto == "modbus":
+            io = f'[io]\nbackend = "modbus"\nhost = "127.0.0.1"\nport = {port}\n'
+        else:
+            io = f'[io]\nbackend = "opcua"\nurl = "{url}"\ntimeout = 2.0\n'
+        io += "reconnect_min = 0.05\nreconnect_max = 0.4\n"
+        io += modbus_tags() if proto == "modbus" else opcua_tags()
+        cfg = write_config(tmp_path, plant="reeling", io=io, samples=samples, time_scale=time_scale)
+        (tmp_path / "run.toml").write_text(
+            cfg.read_text()
+            .replace("[loop]\n", "[loop]\nsetpoint = 600.0\n")
+            .replace('setpoint = { table = "holding", address = 6 }\n', "")
+            .replace('setpoint = { path = "0:Objects/2:Plant/2:setpoint" }\n', "")
+        )
+        code, out = Proc("run", str(cfg), "--json", cwd=tmp_path).finish(timeout=120)
+        assert code == 0, out
+    finally:
+        assert srv.stop() == 0
+    log = read_log(tmp_path / "run.parquet")
+    np.testing.assert_array_equal(log.k.to_numpy(), np.arange(samples))  # every sample once, outage included
+    events = read_events(tmp_path / "run.events.jsonl")
+    names = [e["event"] for e in events]
+    assert names.count("disconnected") == 1 and names.count("connected") == 2, names
+    i_down, i_up = names.index("disconnected"), len(names) - 1 - names[::-1].index("connected")
+    retries = [e["retry_in"] for e in events[i_down:i_up] if e["event"] == "connect_failed"]
+    assert len(retries) >= 2, names  # the outage outlasts the first attempts
+    assert retries[0] == 0.05
+    assert all(b == min(2 * a, 0.4) for a, b in zip(retries, retries[1:], strict=False)), retries
+    mode, u, flags = log["mode"].to_numpy(), log.u.to_numpy(), log["flags"].to_numpy()
+    hb = log["heartbeat"].to_numpy()
+    # the outage: from the failed request (a read, or a write if the server went down between the two:
+    # that row keeps its mode) to the sample before the reconnection
+    first, last = events[i_down]["k"], events[i_up]["k"] - 1
+    down = np.arange(first, last + 1)
+    assert down.size >= 10, down  # of the order of n plant samples
+    assert np.flatnonzero(mode == "disconnected").tolist() in (down.tolist(), down[1:].tolist())
+    assert np.isnan(u[down]).all() and np.all(flags[down] & 32)  # nothing written while down
+    assert np.all(hb[down] == hb[first - 1]), "the heartbeat stops while nothing can be written"
+    written = ~np.isnan(u)
+    assert written.sum() == samples - down.size and not written[down].any()
+    assert np.all(np.diff(hb[written]) == 1), "one heartbeat per written sample: none repeated or skipped"
+    assert u[last + 1] == u[first - 1], "bumpless: the first output after reconnecting is the last written"
+    assert any(e["event"] == "resumed_auto" and e["k"] == last + 1 for e in events)
+    assert (mode[last + 1 :] == "auto").all()
+    server = pd.read_csv(tmp_path / "server.csv")
+    start, length = (int(x) for x in fault.split("@")[1].split("+"))
+    np.testing.assert_array_equal(server.k.to_numpy(), np.arange(len(server)))  # the plant kept running
+    outage = server.iloc[start + 1 : start + length]  # ticks the controller cannot have reached
+    assert (outage.heartbeat == outage.heartbeat.iloc[0]).all(), "the plant saw no heartbeat while down"
+    np.testing.assert_allclose(outage.u_applied, u[first - 1], rtol=1e-6)  # on the last u written
