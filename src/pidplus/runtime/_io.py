@@ -332,7 +332,7 @@ class ModbusBackend(Backend):
 
     @staticmethod
     def _regs(tag: Any, value: float) -> bytes:
-        """The registers of ``value`` (engineering units) as big-endian bytes."""
+        """Encode ``value`` (engineering units) as the tag's registers, big-endian bytes."""
         raw = (value - tag.offset) / tag.scale
         if tag.type != "float32":
             raw = int(round(raw))

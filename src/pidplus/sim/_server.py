@@ -242,8 +242,10 @@ class _OpcuaIO:
         await self.vars[name].write_value(value)
 
     async def pause(self) -> None:
-        """The disconnect fault: the binary (TCP) server closes its socket and sessions' transports; the
-        address space (the tags) stays."""
+        """Start the disconnect fault: close the binary (TCP) server's socket and sessions' transports.
+
+        The address space (the tags) stays.
+        """
         assert self.server.bserver is not None
         self.down = True
         await self.server.bserver.stop()
@@ -276,8 +278,10 @@ class _ModbusIO:
         await self._listen(fill)
 
     async def _listen(self, fill: Any) -> None:
-        """A new server whose registers ``fill`` sets *before* it accepts its first client (a client
-        connecting at once never reads zeros: auto off, y = 0)."""
+        """Start a new server whose registers ``fill`` sets *before* it accepts its first client.
+
+        A client connecting at once never reads zeros (auto off, y = 0).
+        """
         from pymodbus.server import ModbusTcpServer
         from pymodbus.simulator import DataType, SimData, SimDevice
 
@@ -306,7 +310,7 @@ class _ModbusIO:
             raise OSError(f"the Modbus server did not start listening on {self.host}:{self.port}")
 
     async def pause(self) -> None:
-        """The disconnect fault: close the listening socket and every connection; the registers stay."""
+        """Start the disconnect fault: close the listening socket and every connection; registers stay."""
         self.down = True
         await self.server.shutdown()
         self._task.cancel()
