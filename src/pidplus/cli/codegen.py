@@ -17,6 +17,8 @@ BUILTIN = ("reeling", "bitumen")
 
 
 class Target(StrEnum):
+    """The code-generation target of ``--target``: C99, Structured Text, an FMI 2.0 FMU or Verilog."""
+
     c = "c"
     st = "st"
     fmu = "fmu"
@@ -24,13 +26,34 @@ class Target(StrEnum):
 
 
 class Real(StrEnum):
+    """The scalar type of ``--real``: double (ST ``LREAL``) or float (ST ``REAL``)."""
+
     double = "double"
     float = "float"
 
 
 def load(controller: str) -> Any:
-    """A built-in demonstrator's controller by name, or a controller file via
-    ``pidplus.runtime.load_controller`` (imported lazily: it is added by another change)."""
+    """Load a built-in demonstrator's controller by name, or a controller file.
+
+    A controller file is read via ``pidplus.runtime.load_controller`` (imported lazily: it is added by
+    another change).
+
+    Parameters
+    ----------
+    controller : str
+        A built-in demonstrator name (``"reeling"`` or ``"bitumen"``) or the path of a controller file.
+
+    Returns
+    -------
+    Any
+        The demonstrator's controller, or the controller that ``load_controller`` reads from the file.
+
+    Raises
+    ------
+    UsageError
+        When ``controller`` is neither a built-in name nor an existing file, or when the installation has
+        no ``pidplus.runtime.load_controller`` to read the file with.
+    """
     if controller in BUILTIN:
         from pidplus.sim.plants import bitumen_tank, reeling_machine
 
@@ -63,8 +86,11 @@ def codegen(
         "--word-length", "-w", help="fixed point (c, verilog): word length 8..32 (verilog: 24)")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the written files as JSON")] = False,
 ) -> None:
-    """Generate the whole per-sample SDP-PID+ law as C99 (double, float or fixed point),
-    Structured Text, an FMI 2.0 FMU or a fixed-point Verilog datapath."""
+    """Generate the whole per-sample SDP-PID+ law for an embedded target.
+
+    The targets are C99 (double, float or fixed point), Structured Text, an FMI 2.0 FMU or a
+    fixed-point Verilog datapath.
+    """
     from pidplus.codegen import generate
 
     fixed = target is Target.verilog or word_length is not None

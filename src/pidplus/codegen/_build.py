@@ -21,7 +21,7 @@ CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", "-fPIC"
 
 
 def compiler() -> str | None:
-    """The system C compiler (``cc`` or ``gcc``), or None."""
+    """Return the system C compiler (``cc`` or ``gcc``), or None."""
     return shutil.which("cc") or shutil.which("gcc")
 
 

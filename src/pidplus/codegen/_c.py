@@ -63,7 +63,7 @@ def _lit(v: float, real: str) -> str:
 
 
 def _dlit(v: float) -> str:
-    """A double literal (the Sylvester test always runs in double)."""
+    """Format ``v`` as a double literal (the Sylvester test always runs in double)."""
     return _lit(v, "double")
 
 

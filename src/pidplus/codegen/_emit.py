@@ -34,7 +34,7 @@ def _tree_of(expr: object) -> Tree:
 
 
 def _value(node: Tree) -> Tree:
-    """A signal-free subtree as one literal, evaluated like the Python controller (numpy)."""
+    """Evaluate a signal-free subtree into one literal, like the Python controller does (numpy)."""
     if node[0] == "num":
         return ("num", float(node[1]))
     with np.errstate(all="ignore"):
@@ -42,7 +42,7 @@ def _value(node: Tree) -> Tree:
 
 
 def fold_constants(tree: Tree) -> Tree:
-    """The tree with every maximal signal-free subtree replaced by ``("num", value)``."""
+    """Return the tree with every maximal signal-free subtree replaced by ``("num", value)``."""
     # post-order over the original tree; each entry: (original node, rebuilt node or None if
     # the subtree is signal-free -- folded only when its parent is not, i.e. once per subtree)
     out: list[tuple[Tree, Tree | None]] = []

@@ -55,7 +55,7 @@ def _sat64(x: int) -> int:
 
 
 def _shift(x: int, s: int) -> int:
-    """x * 2^s with round half up for s < 0 (int64 semantics, saturating left shift)."""
+    """Return x * 2^s with round half up for s < 0 (int64 semantics, saturating left shift)."""
     if s >= 0:
         return _sat64(x << s) if s < 63 or x == 0 else (I64 if x > 0 else -I64)
     if s <= -63:
@@ -82,7 +82,10 @@ class _Op:
 
 
 def _poly_tree(tree: tuple) -> tuple:
-    """The folded tree with integer powers expanded into products; refuses non-polynomial nodes."""
+    """Fold the tree's constants and expand its integer powers into products.
+
+    Refuses (ConfigError) non-polynomial nodes.
+    """
     t = fold_constants(tree)
     stack = [t]
     while stack:
@@ -283,7 +286,7 @@ class FixedController:
         return R[-1]
 
     def _gain(self) -> list[int] | None:
-        """The gain at chi_(k+1), or None when the parameter is outside the admissible interval."""
+        """Return the gain at chi_(k+1), or None when the parameter is outside the admissible interval."""
         if self.sp.kind == "fixed":
             return list(self.kq)
         v = self._run_program()
@@ -315,7 +318,7 @@ class FixedController:
         self.u_last = u0
 
     def _div(self, num: int, fnum: int) -> int:
-        """num / k_z in the z format (num has fnum fractional bits); C99 truncation."""
+        """Return num / k_z in the z format (num has fnum fractional bits); C99 truncation."""
         s = self.f["z"] + self.fk[0] - fnum
         n = _shift(num, s)
         d = self.k[0]
@@ -371,8 +374,11 @@ class FixedController:
         return u, z
 
     def reject_q(self) -> int:
-        """A rejected sample (unusable reading): hold the output (auto) or apply the manual value
-        on the held error states, the integral back-calculated (manual)."""
+        """Handle a rejected sample (unusable reading): hold the output or apply the manual value.
+
+        In auto the output is held; in manual the manual value is applied on the held error states,
+        the integral back-calculated.
+        """
         self.n_nonfinite += 1
         if self.manual is None:
             return self._clip(self.U[2], self.u_min_q, self.u_max_q)  # limits fixed: U[2] itself
@@ -473,8 +479,11 @@ def smallest_word_length(ok: Any, lo: int = 8, hi: int = 32) -> int | None:
 
 
 def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
-    """C99 (``<stdint.h>`` only) of the bit-true model ``fx``: ``<name>_init``, ``_step(r_q, y_q)``,
-    ``_set_manual(u_q)``, ``_set_auto``; integers in the formats of :func:`fixed_formats`."""
+    """Generate C99 (``<stdint.h>`` only) of the bit-true model ``fx``.
+
+    The functions are ``<name>_init``, ``_step(r_q, y_q)``, ``_set_manual(u_q)``, ``_set_auto``;
+    integers in the formats of :func:`fixed_formats`.
+    """
     sp, f = fx.sp, fx.f
     N, n, nb = sp.N, sp.n, sp.nb
     LY, LU = sp.ly + 2, sp.lu + 3
@@ -585,7 +594,7 @@ def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
     terms += [(f"s->U[{j}]", f["u"]) for j in range(2, nb + 1)]
 
     def law(zv: str, ev: str, dv: str) -> None:
-        """u_raw_acc, u_raw = -k x at x = [zv, ev, dv, eh[2..], U[2..]]"""
+        """Emit the C lines of u_raw_acc, u_raw = -k x at x = [zv, ev, dv, eh[2..], U[2..]]."""
         w("    acc = 0;")
         for i, (xe, fxx) in enumerate(terms):
             xe = {"z": zv, "e": ev, "de": dv}.get(xe, xe)

@@ -305,7 +305,7 @@ def _model_description(sp: Spec, guid: str) -> str:
 
 
 def build_fmu(sp: Spec, ctrl: Any = None) -> bytes:
-    """The FMU archive (bytes) for the controller spec ``sp``; compiled for this platform."""
+    """Build the FMU archive (bytes) for the controller spec ``sp``; compiled for this platform."""
     del ctrl
     cc = compiler()
     if cc is None:

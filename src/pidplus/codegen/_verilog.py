@@ -1,6 +1,7 @@
 # ruff: noqa: E501  (lines of generated Verilog are kept whole so the template reads like the output)
-"""Verilog (synthesisable subset) of the fixed-point SDP-PID+ datapath, bit-true to
-:class:`pidplus.codegen._fixed.FixedController`.
+"""Verilog (synthesisable subset) of the fixed-point SDP-PID+ datapath, bit-true to the Python model.
+
+The model is :class:`pidplus.codegen._fixed.FixedController`.
 
 A sample-triggered state machine: ``start`` latches ``r_q``, ``y_q`` (and the manual request);
 the machine then runs one operation per clock (the parameter polynomial, the N gains k = c0 + v c1
@@ -33,7 +34,7 @@ def _c(v: int) -> str:
 
 
 def generate_verilog(fx: FixedController, name: str) -> str:
-    """The Verilog module ``name`` for the fixed-point controller ``fx``."""
+    """Generate the Verilog module ``name`` for the fixed-point controller ``fx``."""
     sp, f = fx.sp, fx.f
     if sp.kind not in ("affine", "fixed"):  # FixedController already refuses the others
         raise ValueError(sp.kind)
@@ -238,8 +239,11 @@ def cycles_per_sample(fx: FixedController) -> tuple[int, int]:
 
 
 def generate_testbench(name: str, n_samples: int) -> str:
-    """An Icarus testbench: reads ``vectors.txt`` (r_q y_q manual manual_u bypass_rate bad per line), writes
-    ``out.txt`` (u_q and the cycles of each sample)."""
+    """Generate an Icarus testbench for the module ``name``, run on ``n_samples`` samples.
+
+    It reads ``vectors.txt`` (r_q y_q manual manual_u bypass_rate bad per line) and writes ``out.txt``
+    (u_q and the cycles of each sample).
+    """
     return f"""`timescale 1ns/1ps
 module tb;
     reg clk = 0, rst = 1, start = 0, manual = 0, bypass_rate = 0, bad = 0;

@@ -123,7 +123,7 @@ class Spec(BaseModel):
 
     @classmethod
     def no_overshoot(cls, overshoot_pct: float = 0.5, **kw: Any) -> Spec:
-        """The issue's spec: "no overshoot, inside the +/-5 % band after the rise".
+        """Return the issue's spec: "no overshoot, inside the +/-5 % band after the rise".
 
         ``overshoot_pct`` is the tolerance that stands for "no overshoot" (default 0.5 % of the move:
         the paper's reeling design, overshoot-free without noise, shows 0.49 % with its 2 rpm noise).
@@ -142,8 +142,10 @@ class Spec(BaseModel):
         return cls(**data.get("spec", data))
 
     def constraints(self) -> list[tuple[str, str, float]]:
-        """The active constraints as ``(field, figure, limit)``; ``figure`` is a key of
-        :func:`spec_metrics` (a ``min_`` field is a lower limit)."""
+        """Return the active constraints as ``(field, figure, limit)``.
+
+        ``figure`` is a key of :func:`spec_metrics` (a ``min_`` field is a lower limit).
+        """
         table = (
             ("max_overshoot_pct", "overshoot_pct"), ("max_settling_time", "settling_time"),
             ("min_band_after_rise_pct", "band_after_rise_pct"), ("max_tv_u", "tv_u"),
@@ -172,7 +174,7 @@ def spec_metrics(
     *, band: float = 0.05, settle: float = 0.02, disturbance_start: int | None = None,
     u_limits: tuple[float, float] | None = None, tv_weight: float = 0.0,
 ) -> dict[str, NDArray[np.float64]]:
-    """The figures a :class:`Spec` reads, for runs ``y``, ``u`` of shape (T, N).
+    """Compute the figures a :class:`Spec` reads, for runs ``y``, ``u`` of shape (T, N).
 
     Like :func:`pidplus.sim.metrics` (whose ``iae``, ``ise``, ``tv_u``, ``saturated_pct`` these are)
     but a setpoint ramp is one move from its start level to its end level: ``overshoot_pct`` is the
@@ -737,7 +739,7 @@ class DesignResult:
         return self.n_evals / self.elapsed_s if self.elapsed_s > 0 else math.nan
 
     def summary(self) -> str:
-        """The best design, its cost, the constraint margins and the search statistics as text."""
+        """Describe the best design, its cost, the constraint margins and the search statistics as text."""
         lines = [f"{self.search} design on {self.scenario} ({self.optimizer}, seed {self.seed}): "
                  f"{'meets the spec' if self.feasible else 'INFEASIBLE'}"]
         for k, v in self.params.items():
@@ -764,7 +766,7 @@ class DesignResult:
         })
 
     def simulate(self) -> Any:
-        """The best design re-simulated on the nominal scenario (:func:`pidplus.sim.simulate`)."""
+        """Re-simulate the best design on the nominal scenario (:func:`pidplus.sim.simulate`)."""
         if self.demonstrator is None:
             raise ValueError("this result carries no scenario")
         return _run(self.demonstrator, self.controller, self.seed)
@@ -806,8 +808,10 @@ def _fmt_param(v: Any) -> str:
 
 
 class InfeasibleSpecError(DesignError):
-    """No design met the specification; ``result`` holds the closest one (``binding`` names the
-    constraint that binds)."""
+    """No design met the specification; ``result`` holds the closest one.
+
+    ``result.binding`` names the constraint that binds.
+    """
 
     def __init__(self, message: str, result: DesignResult) -> None:
         super().__init__(message)
@@ -842,8 +846,11 @@ def _resolve(model: Any, scenario: Any, reading: str) -> Demonstrator:
 
 
 def _blas_single_thread() -> Any:
-    """Single-threaded BLAS for the search: thousands of 5 x 5 Riccati solves and small products run
-    ~10 x slower with a threaded BLAS on a loaded machine (measured: 42 ms vs 3.9 ms per DARE)."""
+    """Return a context that limits BLAS to one thread for the search.
+
+    Thousands of 5 x 5 Riccati solves and small products run ~10 x slower with a threaded BLAS on a
+    loaded machine (measured: 42 ms vs 3.9 ms per DARE).
+    """
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:  # optional (the "tune" extra): the search is then just slower
@@ -1071,8 +1078,12 @@ def tune_pid(
     target : Demonstrator, str, SDPModel or Path
         As ``model`` of :func:`tune` (the plant is the scenario's).
     structure : {"pid", "pi"}
-    Other parameters
-        As :func:`tune`.
+        A PID or a PI.
+
+    Other Parameters
+    ----------------
+    spec, scenario, optimizer, popsize, max_iter, seed, x0, verbose, progress, raise_infeasible, reading
+        As :func:`tune` (``x0`` defaults to the best of the rule tunings, as above).
 
     Returns
     -------
@@ -1129,7 +1140,7 @@ class DesignComparison:
     demonstrator: Demonstrator
 
     def summary(self) -> str:
-        """The table and the verdict as text."""
+        """Format the table and the verdict as text."""
         cols = ["cost", "overshoot_pct", "band_after_rise_pct", "settling_time", "tv_u", "saturated_pct"]
         head = ["controller", self.spec.criterion.upper(), "OS %", "band %", "Ts (s)", "TV(u)", "sat %",
                 "spec"]
@@ -1166,7 +1177,7 @@ class DesignComparison:
                            "searches": {k: v.to_dict() for k, v in self.results.items()}})
 
     def plot(self) -> Any:
-        """Outputs and inputs of every controller (a matplotlib Figure)."""
+        """Plot the outputs and inputs of every controller (a matplotlib Figure)."""
         import matplotlib
 
         matplotlib.use("Agg")
@@ -1215,8 +1226,9 @@ def compare_designs(
     verbose: bool = False,
     reading: str = "corrected",
 ) -> DesignComparison:
-    """Tune SDP-PID+, the linear PID+, a PID and a PI to one spec and score them with the rule-tuned
-    PIDs and PIs on one scenario.
+    """Tune SDP-PID+, the linear PID+, a PID and a PI to one spec; score them with rule-tuned PIDs.
+
+    The four tuned controllers are scored with the rule-tuned PIDs and PIs on one scenario.
 
     Every controller is simulated with :func:`pidplus.sim.simulate` on the scenario's plant, with the
     same noise sequence, and scored with :func:`spec_metrics`.  The linear PID+ is the same search

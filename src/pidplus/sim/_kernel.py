@@ -137,7 +137,7 @@ class Program:
         return q
 
     def constant(self, value: float | None = None, slot: int | None = None) -> int:
-        """A constant parameter (``value``) or a per-run one (``slot``); returns its index."""
+        """Add a constant parameter (``value``) or a per-run one (``slot``); returns its index."""
         q = len(self.ckind)
         self.ckind.append(1 if slot is None else 2)
         self.cval.append(0.0 if value is None else float(value))
@@ -172,7 +172,7 @@ class _Frag:
 
 
 def _code(f: _Frag) -> list[tuple[int, int, float]]:
-    """The postfix code of a fragment (the fragment is consumed: its list may be reused)."""
+    """Return the postfix code of a fragment (the fragment is consumed: its list may be reused)."""
     if f.code is not None:
         return f.code
     if f.chain is not None:
@@ -278,8 +278,10 @@ def lower(tree: Tree, prog: Program, lits: dict[int, Any] | None = None) -> None
 
 
 def _lower_param(prog: Program, p: Any, recipe: dict[str, Any] | None = None) -> int:
-    """One plant/controller parameter: a constant, an expression, or a Monte Carlo recipe
-    (``value``/``lits``/``shift``/``scale`` as in PerturbedPlant: (base + shift) * scale)."""
+    """Lower one plant/controller parameter: a constant, an expression, or a Monte Carlo recipe.
+
+    A recipe has ``value``/``lits``/``shift``/``scale`` as in PerturbedPlant: (base + shift) * scale.
+    """
     if p.kind == "callable":
         raise Unsupported(f"parameter {p.name} is a Python callable")
     rec = recipe or {}
@@ -343,10 +345,13 @@ def _nmax(a, b):
 
 @_jit
 def _exec(code, iop, fop, K, r0, Y, U, stack, out):
-    """Interpret the postfix programs ``code`` for R runs at once (columns of the (lag, R)
-    histories Y, U; per-run constants ``K[:, r0 + j]``); each ``OP_STORE q`` writes one parameter
-    to ``out[q]``.  Every operation loops over the runs: the dispatch costs once per sample, and the
-    runs, independent of each other, fill the pipeline (SIMD where the loop allows)."""
+    """Interpret the postfix programs ``code`` for R runs at once.
+
+    The runs are the columns of the (lag, R) histories Y, U; per-run constants are
+    ``K[:, r0 + j]``.  Each ``OP_STORE q`` writes one parameter to ``out[q]``.  Every operation
+    loops over the runs: the dispatch costs once per sample, and the runs, independent of each
+    other, fill the pipeline (SIMD where the loop allows).
+    """
     R = Y.shape[1]
     sp = 0
     pc = 0
@@ -490,8 +495,10 @@ def _exec(code, iop, fop, K, r0, Y, U, stack, out):
 
 @_jit_inline
 def _clip(v, lo, hi):
-    """``clip`` of the output contract: lo if v < lo else (hi if v > hi else v) (NaN stays NaN), as
-    ``numpy.clip`` and the scalar controller's clip do it."""
+    """Clip ``v`` as the output contract does: lo if v < lo else (hi if v > hi else v).
+
+    NaN stays NaN, as ``numpy.clip`` and the scalar controller's clip do it.
+    """
     if v < lo:
         return lo
     if v > hi:
@@ -501,10 +508,13 @@ def _clip(v, lo, hi):
 
 @_jit_inline
 def _guard(u_raw, u_prev, u_min, u_max, du_max):
-    """Step 6 of the output contract (docs/conventions.md), automatic mode: the rate limit around
-    the newest input ``u_prev`` (if ``du_max`` is finite), then the actuator limits, which win.
+    """Apply step 6 of the output contract (docs/conventions.md), automatic mode, to ``u_raw``.
 
-    The one place of the limits in the kernel, :func:`pidplus.runtime.limit` written for numba."""
+    First the rate limit around the newest input ``u_prev`` (if ``du_max`` is finite), then the
+    actuator limits, which win.
+
+    The one place of the limits in the kernel, :func:`pidplus.runtime.limit` written for numba.
+    """
     u = u_raw
     if du_max < math.inf:
         u = _clip(u, u_prev - du_max, u_prev + du_max)
@@ -520,17 +530,19 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
            traced, ytr, utr, ymtr,
            acc_on, ACC, seg_c, seg_start, os_on, os_last, step_k, mask, band, settle, dt, sat_lo, sat_hi,
            keep_col, stride, yenv, uenv, yext):
-    """Run the loops r0..r1-1 over all samples, the runs side by side (state arrays (rows, R):
-    PY[i] = y_(k-i), PU[j] = u_(k-j) + d_in of the plant; CY, CU, CE the controller's histories in
-    its layout (CY[1] = y_k after the push, CU[2] = u_(k-1), CE[i] = e_(k-i)); ZD = [z, de]; KR the
-    gains in force; ACC the metric accumulators; noise (T, R)).
+    """Run the loops r0..r1-1 over all samples, the runs side by side.
+
+    The state arrays are (rows, R): PY[i] = y_(k-i), PU[j] = u_(k-j) + d_in of the plant; CY, CU, CE
+    the controller's histories in its layout (CY[1] = y_k after the push, CU[2] = u_(k-1),
+    CE[i] = e_(k-i)); ZD = [z, de]; KR the gains in force; ACC the metric accumulators; noise (T, R).
 
     The controller follows the output contract of docs/conventions.md step by step (measure,
     tentative state update, schedule, state, law, limits, back-calculation, commit check; a
     rejected sample holds the last output and leaves the state untouched).
 
     With a non-empty ``yext`` (T, N) the plant is skipped and the controller reads y = yext (replay
-    of recorded measurements, NaN allowed: the test route against BatchSDPPIDPlus)."""
+    of recorded measurements, NaN allowed: the test route against BatchSDPPIDPlus).
+    """
     T = r.shape[0]
     R = r1 - r0
     na = a_lags.shape[0]
@@ -840,7 +852,7 @@ def _plant_spec(plant: Any, N: int) -> tuple:
 
 
 def plan(plant: Any, controller: Any, n_runs: int) -> tuple[KernelPlan | None, str]:
-    """A kernel plan for this plant and controller, or ``(None, why not)``."""
+    """Plan the kernel for this plant and controller: ``(plan, "")`` or ``(None, why not)``."""
     try:
         return _plan(plant, controller, int(n_runs)), ""
     except Unsupported as exc:
@@ -909,8 +921,10 @@ def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
 # the driver
 # ---------------------------------------------------------------------------------------------
 def _segments(r: NDArray[np.float64], disturbance_start: int | None, changes: list[int]) -> tuple:
-    """Per-sample segment tables for the in-loop metrics (as sim._simulation.metrics splits r at
-    the setpoint changes ``changes``)."""
+    """Build the per-sample segment tables for the in-loop metrics.
+
+    The segments are as sim._simulation.metrics splits r at the setpoint changes ``changes``.
+    """
     T = r.size
     seg_c = np.full(T, -1, np.int64)
     seg_start = np.zeros(T, np.bool_)
@@ -932,7 +946,7 @@ def _segments(r: NDArray[np.float64], disturbance_start: int | None, changes: li
 def finish_metrics(
     ACC: NDArray[np.float64], T: int, dt: float, u_limits: tuple[float, float] | None
 ) -> dict[str, Any]:
-    """The dict of :func:`pidplus.sim._simulation.metrics` from the in-loop accumulators (NACC, N)."""
+    """Return the dict of :func:`pidplus.sim._simulation.metrics` from the in-loop accumulators (NACC, N)."""
     finite = ACC[A_FINITE] != 0.0
     n_set = ACC[A_NSET]
     with np.errstate(all="ignore"):
@@ -978,8 +992,11 @@ def run(
     yext: NDArray[np.float64] | None = None,
     changes: list[int] | None = None,
 ) -> dict[str, Any]:
-    """Run the kernel over all loops in blocks of runs; the noise of run i is row i of
-    ``default_rng(seed).standard_normal((N, T))`` (drawn block by block: the same numbers)."""
+    """Run the kernel over all loops in blocks of runs.
+
+    The noise of run i is row i of ``default_rng(seed).standard_normal((N, T))`` (drawn block by
+    block: the same numbers).
+    """
     N, T = kp.N, r.size
     (pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order) = kp.plant
     ccode, ciop, cfop, cK = kp.ctrl
@@ -1062,7 +1079,7 @@ def run(
 
 
 def replay(controller: Any, r: ArrayLike, y: ArrayLike) -> NDArray[np.float64]:
-    """The kernel's controller alone on recorded measurements ``y`` (T, N) (NaN allowed): u (T, N).
+    """Run the kernel's controller alone on recorded measurements ``y`` (T, N) (NaN allowed): u (T, N).
 
     The same law and guard as in :func:`run`; for checks against :class:`BatchSDPPIDPlus`.
     """
