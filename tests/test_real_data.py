@@ -212,6 +212,44 @@ def test_cli_defaults_heat_exchanger_sdp(tmp_path):
     assert summary["selection"]["linear_rms"] > summary["rms_val"]
     assert summary["checks"]["stable"] and summary["checks"]["gain_sign_constant"]
     assert "at a bound" in err  # the ML NVRs at their bound are reported
+    # an independent route to the best of this model class: a1, a2, b1 polynomials (degree 1-3)
+    # in u[k-1] plus an offset, the free-run error minimised directly on the estimation record
+    # (scipy least_squares from the ARX fit). Its validation error bounds what any form can give:
+    # the 0.45 is out of reach of (2, 1, 1) on u[k-1]; the default route is at the bound.
+    best = min(_heatx_class_optimum(deg) for deg in (1, 2, 3))
+    assert best > 0.45
+    assert summary["rms_val"] <= 1.03 * best
+
+
+def _heatx_class_optimum(deg: int) -> float:
+    from scipy.optimize import least_squares
+
+    d = _load(HEATX)
+    q, th = d["q"].to_numpy(float), d["th"].to_numpy(float)
+    ue, ye, uv, yv = q[:2000], th[:2000], q[2000:], th[2000:]
+    mu, sd = ue.mean(), ue.std()
+
+    def free_run(p, u, y0):
+        coef = np.vander((u - mu) / sd, deg + 1, increasing=True) @ p[:-1].reshape(3, deg + 1).T
+        ys = np.empty(len(u))
+        ys[:2] = y0
+        for k in range(2, len(u)):
+            a1, a2, b1 = coef[k - 1]
+            ys[k] = -a1 * ys[k - 1] - a2 * ys[k - 2] + b1 * u[k - 1] + p[-1]
+        return ys
+
+    def resid(p):
+        with np.errstate(all="ignore"):
+            r = (free_run(p, ue, ye[:2]) - ye)[5:]
+        return np.where(np.isfinite(r), r, 1e3)
+
+    X = np.c_[-ye[1:-1], -ye[:-2], ue[1:-1], np.ones(len(ye) - 2)]
+    arx = np.linalg.lstsq(X, ye[2:], rcond=None)[0]
+    p0 = np.zeros(3 * (deg + 1) + 1)
+    p0[[0, deg + 1, 2 * (deg + 1), -1]] = arx
+    sol = least_squares(resid, p0, method="lm", max_nfev=4000)
+    yvs = free_run(sol.x, uv, yv[:2])
+    return float(np.sqrt(np.mean((yvs[20:] - yv[20:]) ** 2)))
 
 
 def test_cli_readme_search_heat_exchanger(tmp_path):

@@ -362,6 +362,42 @@ def _edf_kernel(Z: NDArray, P_sm: NDArray, v: NDArray) -> float:  # pragma: no c
     return tot
 
 
+@njit(cache=True)
+def _loglik_scalar(y: NDArray, z: NDArray, T: NDArray, Q: NDArray, a0: float, P0: float,
+                   burn: int) -> tuple[float, float, int]:  # pragma: no cover - compiled
+    """Run :func:`_loglik_kernel` for one state (p = 1: the NVR optimisation of every SDP).
+
+    The scalar recursion of :func:`_kf_fis_scalar` without storage.  Called directly from Python
+    for p = 1, so that a first SDP estimation compiles neither general kernel (the cold-start cost
+    of ``pidplus identify --sdp``, bench/README.md).
+    """
+    N = y.shape[0]
+    ssq = 0.0
+    slogf = 0.0
+    n = 0
+    seen = 0
+    a = a0
+    P = P0
+    for t in range(N):
+        if t > 0:
+            a = T[t] * a  # (KF1)
+            P = T[t] * P * T[t] + Q[t]  # (KF2)
+        zt = z[t]
+        if np.isnan(y[t]) or np.isnan(zt):
+            continue
+        eps = y[t] - zt * a  # (KF3)
+        ft = 1.0 + zt * P * zt
+        g = P * zt / ft  # (KF4)
+        a += g * eps
+        P -= g * zt * P  # (KF5)
+        seen += 1
+        if seen > burn:
+            ssq += eps * eps / ft
+            slogf += np.log(ft)
+            n += 1
+    return ssq, slogf, n
+
+
 def _make_loglik(rw: bool):
     """Compile :func:`_loglik_kernel` for random walks only or general T (see :func:`_make_kf_fis`)."""
 
@@ -378,27 +414,8 @@ def _make_loglik(rw: bool):
         slogf = 0.0
         n = 0
         seen = 0
-        if p == 1:  # scalar recursion (the NVR optimisation of every SDP)
-            a = a0[0]
-            P = P0[0, 0]
-            for t in range(N):
-                if t > 0:
-                    a = T[t, 0, 0] * a  # (KF1)
-                    P = T[t, 0, 0] * P * T[t, 0, 0] + Q[t, 0, 0]  # (KF2)
-                zt = Z[t, 0]
-                if np.isnan(y[t]) or np.isnan(zt):
-                    continue
-                eps = y[t] - zt * a  # (KF3)
-                ft = 1.0 + zt * P * zt
-                g = P * zt / ft  # (KF4)
-                a += g * eps
-                P -= g * zt * P  # (KF5)
-                seen += 1
-                if seen > burn:
-                    ssq += eps * eps / ft
-                    slogf += np.log(ft)
-                    n += 1
-            return ssq, slogf, n
+        if p == 1:
+            return _loglik_scalar(y, Z[:, 0], T[:, 0, 0], Q[:, 0, 0], a0[0], P0[0, 0], burn)
         tmp = np.empty((p, p))
         Pz = np.empty(p)
         a = a0.copy()
@@ -799,8 +816,14 @@ def dlr(
     a_sm = np.empty((N, p)) if smooth else np.empty((1, p))
     P_sm = np.empty((N, p, p)) if smooth else np.empty((1, p, p))
     QTinvT = _q_tinv_t(T, Q)
-    kernel = _kf_fis_rw if all(t == "RW" for t in tvps) else _kf_fis_general
-    kernel(y_, Z, T, Q, QTinvT, a0_, P0_, smooth, a_pred, P_pred, a_filt, P_filt, v, f, a_sm, P_sm)
+    if p == 1:  # the scalar kernel alone (no general kernel compiled on a first SDP run)
+        _kf_fis_scalar(y_, Z[:, 0], T[:, 0, 0], Q[:, 0, 0], QTinvT[:, 0, 0], float(a0_[0]),
+                       float(P0_[0, 0]), smooth, a_pred[:, 0], P_pred[:, 0, 0], a_filt[:, 0],
+                       P_filt[:, 0, 0], v, f, a_sm[:, 0], P_sm[:, 0, 0])
+    else:
+        kernel = _kf_fis_rw if all(t == "RW" for t in tvps) else _kf_fis_general
+        kernel(y_, Z, T, Q, QTinvT, a0_, P0_, smooth, a_pred, P_pred, a_filt, P_filt, v, f, a_sm,
+               P_sm)
     s2, ll, n = _likelihood(v, f, burn, sigma2)
     return KFResult(
         states_predicted=a_pred,
@@ -849,8 +872,12 @@ def _loglik_prepared(y_: NDArray, X_: NDArray, nvr_: NDArray, tvps: list[str], a
     a0_, P0_ = _prior(X_, tvps, p, a0, P0)
     if burn is None:
         burn = p if P0 is None else 0
-    kernel = _loglik_rw if all(t == "RW" for t in tvps) else _loglik_general
-    ssq, slogf, n = kernel(y_, Z, T, Q, a0_, P0_, int(burn))
+    if p == 1:  # the scalar recursion alone (no general kernel compiled on a first SDP run)
+        ssq, slogf, n = _loglik_scalar(y_, Z[:, 0], T[:, 0, 0], Q[:, 0, 0], float(a0_[0]),
+                                       float(P0_[0, 0]), int(burn))
+    else:
+        kernel = _loglik_rw if all(t == "RW" for t in tvps) else _loglik_general
+        ssq, slogf, n = kernel(y_, Z, T, Q, a0_, P0_, int(burn))
     if n == 0 or ssq <= 0:
         return float("-inf")
     s2 = ssq / n  # (L1)
