@@ -91,68 +91,98 @@ _TVP_CODES = {"RW": 0, "IRW": 1}
 
 
 @njit(cache=True, inline="always")
-def _predict(a: NDArray, P: NDArray, T: NDArray, Q: NDArray, t: int, a_out: NDArray, P_out: NDArray,
-             tmp: NDArray, rw: bool) -> None:  # pragma: no cover - compiled
-    """(KF1)-(KF2) for the step t-1 -> t: a_out[t] = T[t] a[t-1], P_out[t] = T[t] P[t-1] T[t]' + Q[t].
+def _predict(a: NDArray, P: NDArray, i: int, T: NDArray, Q: NDArray, t: int, a_out: NDArray,
+             P_out: NDArray, o: int, tmp: NDArray, rw: bool) -> None:  # pragma: no cover - compiled
+    """(KF1)-(KF2) for the step t-1 -> t: a_out[o] = T[t] a[i], P_out[o] = T[t] P[i] T[t]' + Q[t].
 
-    Indexes the (N, ...) arrays directly (no per-step array views); ``tmp`` is a p x p work array.
-    ``rw``: T = I (random walks only), so that (KF1-KF2) reduce to a_t|t-1 = a_t-1 and
+    Rows ``i``/``o`` of (rows, p) and (rows, p, p) arrays, indexed directly (no per-step array
+    views): the smoother passes its (N, ...) histories (i = t - 1, o = t), the likelihood its
+    one-row work arrays (i = o = 0), so that both run this one implementation.  ``tmp`` is a p x p
+    work array.  ``rw``: T = I (random walks only), so that (KF1-KF2) reduce to a_t|t-1 = a_t-1 and
     P_t|t-1 = P_t-1 + Q_r.
     """
     p = a.shape[1]
     if rw:
-        for i in range(p):
-            a_out[t, i] = a[t - 1, i]
-            for j in range(p):
-                P_out[t, i, j] = P[t - 1, i, j] + Q[t, i, j]
+        for r in range(p):
+            a_out[o, r] = a[i, r]
+            for c in range(p):
+                P_out[o, r, c] = P[i, r, c] + Q[t, r, c]
         return
-    for i in range(p):
+    for r in range(p):
         s = 0.0
-        for j in range(p):
-            s += T[t, i, j] * a[t - 1, j]
-        a_out[t, i] = s
-    for i in range(p):  # tmp = T P
-        for j in range(p):
+        for c in range(p):
+            s += T[t, r, c] * a[i, c]
+        a_out[o, r] = s
+    for r in range(p):  # tmp = T P
+        for c in range(p):
             s = 0.0
             for l in range(p):
-                s += T[t, i, l] * P[t - 1, l, j]
-            tmp[i, j] = s
-    for i in range(p):  # P_out = tmp T' + Q
-        for j in range(p):
-            s = Q[t, i, j]
+                s += T[t, r, l] * P[i, l, c]
+            tmp[r, c] = s
+    for r in range(p):  # P_out = tmp T' + Q
+        for c in range(p):
+            s = Q[t, r, c]
             for l in range(p):
-                s += tmp[i, l] * T[t, j, l]
-            P_out[t, i, j] = s
+                s += tmp[r, l] * T[t, c, l]
+            P_out[o, r, c] = s
 
 
 @njit(cache=True, inline="always")
-def _predict_1(a: NDArray, P: NDArray, T: NDArray, Q: NDArray, t: int, a_out: NDArray, P_out: NDArray,
-               tmp: NDArray, rw: bool) -> None:  # pragma: no cover - compiled
-    """(KF1)-(KF2) as :func:`_predict` for single-sample work arrays a (p,), P (p, p)."""
-    p = a.shape[0]
-    if rw:
-        for i in range(p):
-            a_out[i] = a[i]
-            for j in range(p):
-                P_out[i, j] = P[i, j] + Q[t, i, j]
-        return
-    for i in range(p):
+def _correct(a: NDArray, P: NDArray, i: int, y_t: float, Z: NDArray, t: int, a_out: NDArray,
+             P_out: NDArray, o: int, Pz: NDArray, p: int) -> tuple[float, float]:  # pragma: no cover
+    """(KF3)-(KF5): a_out[o], P_out[o] from the prediction a[i], P[i] and the sample (y_t, Z[t]).
+
+    Returns (eps_t, f_t), or (NaN, NaN) with the prediction copied when y_t or a regressor is
+    missing.  Rows as in :func:`_predict`; ``Pz`` is a p work array, ``p`` the number of states
+    (passed in: the caller's loop bound).
+    """
+    missing = np.isnan(y_t)
+    for r in range(p):
+        if np.isnan(Z[t, r]):
+            missing = True
+    if missing:
+        for r in range(p):
+            a_out[o, r] = a[i, r]
+            for c in range(p):
+                P_out[o, r, c] = P[i, r, c]
+        return np.nan, np.nan
+    eps = y_t  # (KF3) eps_t = y_t - z_t' a_t|t-1
+    for r in range(p):
+        eps -= Z[t, r] * a[i, r]
+    ft = 1.0  # (KF3) f_t = 1 + z_t' P_t|t-1 z_t
+    for r in range(p):
         s = 0.0
-        for j in range(p):
-            s += T[t, i, j] * a[j]
-        a_out[i] = s
-    for i in range(p):
-        for j in range(p):
-            s = 0.0
-            for l in range(p):
-                s += T[t, i, l] * P[l, j]
-            tmp[i, j] = s
-    for i in range(p):
-        for j in range(p):
-            s = Q[t, i, j]
-            for l in range(p):
-                s += tmp[i, l] * T[t, j, l]
-            P_out[i, j] = s
+        for c in range(p):
+            s += P[i, r, c] * Z[t, c]
+        Pz[r] = s
+        ft += Z[t, r] * s
+    for r in range(p):  # (KF4) g_t = P_t|t-1 z_t / f_t ; a_t = a_t|t-1 + g_t eps_t
+        a_out[o, r] = a[i, r] + Pz[r] / ft * eps
+    for r in range(p):  # (KF5) P_t = P_t|t-1 - g_t (P_t|t-1 z_t)'   (kept symmetric)
+        for c in range(r + 1):
+            s = P[i, r, c] - Pz[r] / ft * Pz[c]
+            P_out[o, r, c] = s
+            P_out[o, c, r] = s
+    return eps, ft
+
+
+@njit(cache=True, inline="always")
+def _step_scalar(a: float, P: float, T_t: float, Q_t: float, y_t: float, z_t: float,
+                 predict: bool) -> tuple[float, float, float, float, float, float]:  # pragma: no cover
+    """(KF1)-(KF5) for one state (p = 1) in scalars: the sample step of both scalar kernels.
+
+    Returns (a_t|t-1, P_t|t-1, a_t, P_t, eps_t, f_t); eps_t = f_t = NaN and a_t, P_t = the
+    prediction when the sample is missing.  ``predict=False`` at t = 0 (the prior is a_0|-1).
+    """
+    if predict:
+        a = T_t * a  # (KF1)
+        P = T_t * P * T_t + Q_t  # (KF2)
+    if np.isnan(y_t) or np.isnan(z_t):
+        return a, P, a, P, np.nan, np.nan
+    eps = y_t - z_t * a  # (KF3)
+    ft = 1.0 + z_t * P * z_t
+    g = P * z_t / ft  # (KF4)
+    return a, P, a + g * eps, P - g * z_t * P, eps, ft  # (KF5)
 
 
 @njit(cache=True)
@@ -168,22 +198,7 @@ def _kf_fis_scalar(y: NDArray, z: NDArray, T: NDArray, Q: NDArray, QTinvT: NDArr
     a = a0
     P = P0
     for t in range(N):
-        if t > 0:
-            a = T[t] * a  # (KF1)
-            P = T[t] * P * T[t] + Q[t]  # (KF2)
-        a_pred[t] = a
-        P_pred[t] = P
-        if np.isnan(y[t]) or np.isnan(z[t]):
-            v[t] = np.nan
-            f[t] = np.nan
-        else:
-            eps = y[t] - z[t] * a  # (KF3)
-            ft = 1.0 + z[t] * P * z[t]
-            g = P * z[t] / ft  # (KF4)
-            a = a + g * eps
-            P = P - g * z[t] * P  # (KF5)
-            v[t] = eps
-            f[t] = ft
+        a_pred[t], P_pred[t], a, P, v[t], f[t] = _step_scalar(a, P, T[t], Q[t], y[t], z[t], t > 0)
         a_filt[t] = a
         P_filt[t] = P
     if not smooth:
@@ -234,39 +249,9 @@ def _make_kf_fis(rw: bool):
                     for j in range(p):
                         P_pred[0, i, j] = P0[i, j]
             else:
-                _predict(a_filt, P_filt, T, Q, t, a_pred, P_pred, tmp, rw)
+                _predict(a_filt, P_filt, t - 1, T, Q, t, a_pred, P_pred, t, tmp, rw)
             # --- correction (KF3-KF5) unless the sample is missing
-            missing = np.isnan(y[t])
-            for i in range(p):
-                if np.isnan(Z[t, i]):
-                    missing = True
-            if missing:
-                v[t] = np.nan
-                f[t] = np.nan
-                for i in range(p):
-                    a_filt[t, i] = a_pred[t, i]
-                    for j in range(p):
-                        P_filt[t, i, j] = P_pred[t, i, j]
-                continue
-            eps = y[t]  # (KF3) eps_t = y_t - z_t' a_t|t-1
-            for i in range(p):
-                eps -= Z[t, i] * a_pred[t, i]
-            ft = 1.0  # (KF3) f_t = 1 + z_t' P_t|t-1 z_t
-            for i in range(p):
-                s = 0.0
-                for j in range(p):
-                    s += P_pred[t, i, j] * Z[t, j]
-                Pz[i] = s
-                ft += Z[t, i] * s
-            v[t] = eps
-            f[t] = ft
-            for i in range(p):  # (KF4) g_t = P_t|t-1 z_t / f_t ; a_t = a_t|t-1 + g_t eps_t
-                a_filt[t, i] = a_pred[t, i] + Pz[i] / ft * eps
-            for i in range(p):  # (KF5) P_t = P_t|t-1 - g_t (P_t|t-1 z_t)'   (kept symmetric)
-                for j in range(i + 1):
-                    s = P_pred[t, i, j] - Pz[i] / ft * Pz[j]
-                    P_filt[t, i, j] = s
-                    P_filt[t, j, i] = s
+            v[t], f[t] = _correct(a_pred, P_pred, t, y[t], Z, t, a_filt, P_filt, t, Pz, p)
         if not smooth:
             return
         # --- fixed-interval smoother (FIS1-FIS3), backwards
@@ -379,17 +364,9 @@ def _loglik_scalar(y: NDArray, z: NDArray, T: NDArray, Q: NDArray, a0: float, P0
     a = a0
     P = P0
     for t in range(N):
-        if t > 0:
-            a = T[t] * a  # (KF1)
-            P = T[t] * P * T[t] + Q[t]  # (KF2)
-        zt = z[t]
-        if np.isnan(y[t]) or np.isnan(zt):
+        _, _, a, P, eps, ft = _step_scalar(a, P, T[t], Q[t], y[t], z[t], t > 0)
+        if np.isnan(eps):
             continue
-        eps = y[t] - zt * a  # (KF3)
-        ft = 1.0 + zt * P * zt
-        g = P * zt / ft  # (KF4)
-        a += g * eps
-        P -= g * zt * P  # (KF5)
         seen += 1
         if seen > burn:
             ssq += eps * eps / ft
@@ -418,40 +395,16 @@ def _make_loglik(rw: bool):
             return _loglik_scalar(y, Z[:, 0], T[:, 0, 0], Q[:, 0, 0], a0[0], P0[0, 0], burn)
         tmp = np.empty((p, p))
         Pz = np.empty(p)
-        a = a0.copy()
-        P = P0.copy()
-        ap = a0.copy()
-        Pp = P0.copy()
+        a = a0.copy().reshape(1, p)  # one-row work arrays: the filtered and the predicted state
+        P = P0.copy().reshape(1, p, p)
+        ap = a0.copy().reshape(1, p)
+        Pp = P0.copy().reshape(1, p, p)
         for t in range(N):
             if t > 0:
-                _predict_1(a, P, T, Q, t, ap, Pp, tmp, rw)
-            missing = np.isnan(y[t])
-            for i in range(p):
-                if np.isnan(Z[t, i]):
-                    missing = True
-            if missing:
-                for i in range(p):
-                    a[i] = ap[i]
-                    for j in range(p):
-                        P[i, j] = Pp[i, j]
+                _predict(a, P, 0, T, Q, t, ap, Pp, 0, tmp, rw)
+            eps, ft = _correct(ap, Pp, 0, y[t], Z, t, a, P, 0, Pz, p)
+            if np.isnan(eps):
                 continue
-            eps = y[t]
-            for i in range(p):
-                eps -= Z[t, i] * ap[i]
-            ft = 1.0
-            for i in range(p):
-                s = 0.0
-                for j in range(p):
-                    s += Pp[i, j] * Z[t, j]
-                Pz[i] = s
-                ft += Z[t, i] * s
-            for i in range(p):
-                a[i] = ap[i] + Pz[i] / ft * eps
-            for i in range(p):
-                for j in range(i + 1):
-                    s = Pp[i, j] - Pz[i] / ft * Pz[j]
-                    P[i, j] = s
-                    P[j, i] = s
             seen += 1
             if seen > burn:
                 ssq += eps * eps / ft
