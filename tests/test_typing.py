@@ -14,13 +14,26 @@ ROOT = Path(__file__).resolve().parents[1]
 #: the strictly typed core (pyproject.toml [[tool.mypy.overrides]] lists the same modules)
 STRICT = [
     "src/pidplus/errors.py",
-    "src/pidplus/control/_nmss.py",
+    "src/pidplus/model/__init__.py",
+    "src/pidplus/model/_history.py",
+    "src/pidplus/model/_model.py",
+    "src/pidplus/model/expr.py",
+    "src/pidplus/control/__init__.py",
     "src/pidplus/control/_controllability.py",
     "src/pidplus/control/_gains.py",
     "src/pidplus/control/_lq.py",
+    "src/pidplus/control/_nmss.py",
     "src/pidplus/control/_place.py",
     "src/pidplus/control/_schedule.py",
-    "src/pidplus/model/expr.py",
+    "src/pidplus/control/_specs.py",
+    "src/pidplus/runtime/__init__.py",
+    "src/pidplus/runtime/_config.py",
+    "src/pidplus/runtime/_controller.py",
+    "src/pidplus/runtime/_file.py",
+    "src/pidplus/runtime/_io.py",
+    "src/pidplus/runtime/_log.py",
+    "src/pidplus/runtime/_loop.py",
+    "src/pidplus/runtime/_safety.py",
 ]
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("mypy") is None,
@@ -46,5 +59,6 @@ def test_strict_list_matches_the_configuration():
 
     cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["mypy"]["overrides"]
     strict = next(o["module"] for o in cfg if o.get("disallow_untyped_defs"))
-    as_modules = [p.removeprefix("src/").removesuffix(".py").replace("/", ".") for p in STRICT]
+    as_modules = [p.removeprefix("src/").removesuffix(".py").removesuffix("/__init__").replace("/", ".")
+                  for p in STRICT]
     assert strict == as_modules

@@ -84,7 +84,7 @@ def _is_number(x: Any) -> bool:
 Bounds = Mapping[str, tuple[float, float]]
 
 
-def _clip_tree(node: tuple, bounds: Bounds) -> tuple:
+def _clip_tree(node: tuple[Any, ...], bounds: Bounds) -> tuple[Any, ...]:
     """``node`` with every signal leaf ``y[k-i]``/``u[k-j]`` replaced by ``clip(leaf, lo, hi)``.
 
     Written here rather than in the expression module because it is a model-level policy (the
@@ -93,7 +93,7 @@ def _clip_tree(node: tuple, bounds: Bounds) -> tuple:
     walking the tree) inherits it.  Rebuilt bottom-up over :func:`pidplus.model.expr.walk`
     (iterative: a 5 000-term sum is a left-deep tree thousands of levels deep).
     """
-    built: list[tuple] = []
+    built: list[tuple[Any, ...]] = []
     for n in walk(node):
         tag = n[0]
         if tag in ("y", "u"):
@@ -255,7 +255,7 @@ class Param:
     def __repr__(self) -> str:
         return f"Param({self.name!r}, {self.source!r})"
 
-    def __reduce__(self) -> tuple:
+    def __reduce__(self) -> tuple[Any, ...]:
         spec = self.source if self.kind == "expression" else self.source
         return (Param, (self.name, spec, self.bounds))
 
@@ -557,7 +557,8 @@ class SDPModel:
     def _batch_shape(Y: Any, U: Any) -> tuple[int, ...]:
         for arr in (Y, U):
             if type(arr) is _ndarray and arr.ndim > 1:
-                return arr.shape[1:]
+                shape: tuple[int, ...] = arr.shape[1:]
+                return shape
         return ()
 
     def coefficients(self, Y: Any, U: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -952,7 +953,7 @@ class SDPModel:
                 dt=dt,
                 offset=offset,
                 name=name,
-                lags=tuple(lags) if lags is not None else None,  # type: ignore[arg-type]
+                lags=tuple(lags) if lags is not None else None,
                 meta=meta,
                 bounds=mdl.get("bounds"),
                 clip=_file_bool(mdl.get("clip", True), "clip", source),
@@ -1062,7 +1063,7 @@ class SDPModel:
         lines.append(f"  {kind}; needs {ly} past output(s) and {lu} past input(s)")
         return "\n".join(lines)
 
-    def __reduce__(self) -> tuple:
+    def __reduce__(self) -> tuple[Any, ...]:
         def spec(p: Param) -> Any:
             return p.source  # the user's unclipped text: the bounds are applied again on rebuild
 

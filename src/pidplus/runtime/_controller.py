@@ -321,7 +321,8 @@ class SDPPIDPlus:
         # _Y = [nan, y_k, y_(k-1), ..] and _U = [nan, u_k (stand-in for u_(k+1)), u_k, u_(k-1), ..].
         Y, U, kl, P, z, s0 = st["Y"], st["U"], st["k"], st["P"], st["z"], st["s0"]
         # commit
-        self._Y, self._U = Y, U
+        self._Y: list[float] = Y
+        self._U: list[float] = U
         self._Yh = list(Y) if self._forward else []  # the internal model's outputs, as Y
         self._eh = [s0] * (p.n + 1)  # _eh[i] = s_(k-i)
         self._de = 0.0
@@ -450,7 +451,7 @@ class SDPPIDPlus:
             if self.on_nonfinite == "raise":
                 what = "implausible" if implausible else "non-finite or overflowing"
                 raise ValueError(f"{what} measurement or setpoint (r={r}, y={y}); state unchanged")
-            u = _clip_float(U[2], self.u_min, self.u_max)
+            u: float = _clip_float(U[2], self.u_min, self.u_max)
             if u != U[2]:  # the limits moved past the held output: it moves with them (tracked)
                 self._z = back_calculate(self._z, U[2], u, _kz(self._k[0]))
                 U[1] = U[2] = u
@@ -530,7 +531,7 @@ class SDPPIDPlus:
         x = state_vector(z, s, de, eh[2:n], U[2 : nb + 1], has_de)
         # -- law: u = -k x (Eq. 24) or the incremental law (Eq. 36) ------------------------------
         if state_law:
-            u_raw = law(k, x)
+            u_raw: float = law(k, x)
         else:
             u_raw = incremental_u(incremental_coefficients(k, self.states, n), eh, U[1:], n, nb)
         # -- limits: manual value or rate limit, then the actuator limits ----------------------
@@ -652,7 +653,7 @@ class SDPPIDPlus:
             new._P = np.array(self._P)
         return new
 
-    def __deepcopy__(self, memo: dict) -> SDPPIDPlus:
+    def __deepcopy__(self, memo: dict[int, Any]) -> SDPPIDPlus:
         return self.__copy__()
 
     def __getstate__(self) -> dict[str, Any]:
@@ -1024,7 +1025,7 @@ class BatchSDPPIDPlus:
         x = state_vector(z, s, de, s_lags, u_lags, self._has_de)
         with np.errstate(all="ignore"):
             # -- law ------------------------------------------------------------------------------
-            u_raw = law(k, x)
+            u_raw: NDArray[np.float64] = law(k, x)
             # -- limits ---------------------------------------------------------------------------
             if manual is None:
                 if (self.du_max is None and self.u_min <= float(np.minimum.reduce(u_raw))
@@ -1121,7 +1122,7 @@ class BatchSDPPIDPlus:
                 new.__dict__[key] = copy.deepcopy(v)
         return new
 
-    def __deepcopy__(self, memo: dict) -> BatchSDPPIDPlus:
+    def __deepcopy__(self, memo: dict[int, Any]) -> BatchSDPPIDPlus:
         return self.__copy__()
 
     def __getstate__(self) -> dict[str, Any]:

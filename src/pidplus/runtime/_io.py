@@ -416,7 +416,8 @@ class OpcuaBackend(Backend):
     async def _connect(self) -> None:
         import logging
 
-        from asyncua import Client, ua
+        from asyncua import ua
+        from asyncua.client.client import Client
 
         logging.getLogger("asyncua").setLevel(logging.ERROR)
         cfg = self.cfg

@@ -14,7 +14,10 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # pandas is optional (the cli/ident extras); only the annotation needs it here
+    import pandas as pd
 
 __all__ = ["Historian", "EventLog", "read_log", "read_events"]
 
@@ -116,7 +119,7 @@ class EventLog:
             self._fh = None
 
 
-def read_log(path: str | Path):
+def read_log(path: str | Path) -> pd.DataFrame:
     """Read the sample log as a pandas DataFrame (a Parquet directory or file, or a CSV file)."""
     import pandas as pd
 
