@@ -254,3 +254,67 @@ def test_cli_compare_tuned_is_the_fair_comparison():
         assert not r["meets_spec"] or r["overshoot_pct"] <= out["spec"]["max_overshoot_pct"] + 1e-9
     res = CliRunner().invoke(app, ["compare", "reeling", "--spec", "x.toml"])
     assert res.exit_code == 2 and "--spec goes with --tuned" in res.stderr
+
+
+def test_compare_reads_a_controller_file(tmp_path):
+    """`run`, `compare` and codegen read one artefact: a controller file's design, limits and
+    options are what compare simulates (not a default design of its model)."""
+    from pidplus import LQ
+    from pidplus.runtime import SDPPIDPlus, load_controller, save_controller
+    from pidplus.sim.plants import reeling_machine
+
+    d0 = reeling_machine()
+    ctrl = SDPPIDPlus(d0.model, LQ(Q=[2.0, 1.0, 0.1, 0.5, 0.5], R=5.0, frozen=d0.design.frozen),
+                      u_min=0.0, u_max=8.0,
+                      du_max=0.4, u0=d0.u0, y0=d0.y0)
+    path = save_controller(ctrl, tmp_path / "ctl.toml")
+    d = resolve_target(str(path))
+    assert (d.u_min, d.u_max) == (0.0, 8.0)
+    built = d.controller()
+    assert built.du_max == 0.4 and built.design.R == 5.0
+    # the file's design: the same gain at the design point (the start gain follows the scenario's
+    # operating point, since the gain is scheduled)
+    np.testing.assert_array_equal(built.schedule.k_design, load_controller(path).schedule.k_design)
+    c = compare(str(path), controllers=["SDP-PID+", "PID+ (linear)"])
+    ref = d.run(seed=c.seed).metrics(band=d.band)
+    assert c.table.loc["SDP-PID+", "iae"] == pytest.approx(ref["iae"], rel=1e-12)
+    assert c.results["SDP-PID+"].u.max() <= 8.0
+    assert np.max(np.abs(np.diff(c.results["SDP-PID+"].u))) <= 0.4 + 1e-12  # the file's rate limit
+    runner = CliRunner()
+    from pidplus.cli import app
+
+    res = runner.invoke(app, ["compare", str(path), "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["metrics"]["SDP-PID+"]["iae"] == pytest.approx(ref["iae"], rel=1e-9)
+
+
+def test_linear_pid_plus_of_a_pole_placement_controller_file(tmp_path):
+    """A Poles design's linear PID+: the same poles placed once on the frozen model (held gain)."""
+    from pidplus import Poles
+    from pidplus.evaluation._comparison import linear_controller
+    from pidplus.runtime import SDPPIDPlus, save_controller
+    from pidplus.sim.plants import reeling_machine
+
+    d0 = reeling_machine()
+    frozen = dict(d0.design.frozen)
+    ctrl = SDPPIDPlus(d0.model, Poles(poles=[0.5, 0.55, 0.6, 0.3, 0.2], frozen=frozen), u_min=0.0,
+                      u_max=10.0, u0=d0.u0, y0=d0.y0)
+    d = resolve_target(str(save_controller(ctrl, tmp_path / "poles.toml")))
+    lin = linear_controller(d)
+    a0, b0 = d.model.frozen(**frozen)
+    a1, b1 = lin.model.frozen()
+    np.testing.assert_array_equal(a1, a0)
+    np.testing.assert_array_equal(b1, b0)
+    assert lin.schedule.kind == "fixed"
+    # its closed-loop poles at the frozen point are the requested ones (python-control-free check:
+    # the eigenvalues of F - g k of the NMSS at that point)
+    from pidplus.control import nmss
+
+    ss = nmss(a0, b0)
+    F, g = ss.F, ss.g
+    eig = np.sort_complex(np.linalg.eigvals(F - np.outer(g, lin.schedule.k_design)))
+    np.testing.assert_allclose(eig, np.sort_complex(np.array([0.5, 0.55, 0.6, 0.3, 0.2], complex)),
+                               atol=1e-8)
+    c = compare(str(tmp_path / "poles.toml"), controllers=["SDP-PID+", "PID+ (linear)"])
+    assert set(c.results) == {"SDP-PID+", "PID+ (linear)"}
+    assert (c.table["status"] == "ok").all()

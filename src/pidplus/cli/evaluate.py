@@ -20,7 +20,8 @@ class LoopController(StrEnum):
     linear = "linear"
 
 
-_TARGET_HELP = "reeling, bitumen, or a model file (TOML) from `pidplus identify`"
+_TARGET_HELP = ("reeling, bitumen, a model file (TOML) from `pidplus identify`, or a controller file "
+                "from `pidplus design`")
 _DEMONSTRATORS = ("reeling", "reeling_machine", "reeling-machine", "bitumen", "bitumen_tank", "bitumen-tank")
 #: short column headers for the terminal
 _SHORT = {"iae": "IAE", "ise": "ISE", "overshoot_pct": "OS %", "settling_time": "Ts (s)",
@@ -34,7 +35,8 @@ def _check_target(target: str) -> None:
     path = Path(target)
     if not path.exists():
         raise UsageError(f"{target!r} is neither a demonstrator ('reeling', 'bitumen') nor an existing "
-                         "model file; give one of those, or write a model with `pidplus identify`")
+                         "model or controller file; give one of those, or write a model with "
+                         "`pidplus identify`")
     if path.is_dir():
         raise UsageError(f"{target!r} is a directory; give a model file (TOML) from `pidplus identify`")
 

@@ -46,7 +46,7 @@ import numpy as np
 import pandas as pd
 
 from pidplus.control._gains import named_gains
-from pidplus.control._specs import LQ
+from pidplus.control._specs import LQ, Poles
 from pidplus.evaluation._plotting import time_axis as _time_axis  # old name kept for _montecarlo
 from pidplus.evaluation._report import LINEAR, METRIC_LABELS, METRICS, SDP, json_clean
 from pidplus.evaluation.baselines import (
@@ -62,6 +62,7 @@ from pidplus.evaluation.baselines._pid import PID
 from pidplus.evaluation.baselines._tuning import Controller, Rule, Tuning
 from pidplus.model._model import SDPModel
 from pidplus.runtime._controller import SDPPIDPlus
+from pidplus.runtime._file import load_controller
 from pidplus.sim._simulation import SimResult, simulate
 from pidplus.sim.plants import DEMONSTRATORS, Demonstrator, demonstrator
 
@@ -305,8 +306,9 @@ def resolve_target(target: Any, *, reading: str = "corrected") -> Demonstrator:
     target : str, Path, Demonstrator or SDPModel
         ``"reeling"``, ``"bitumen"`` (the paper's demonstrators), ``"bitumen-heatup"``,
         ``"reeling-fullrange"`` (their scenarios where the state dependence matters), a model file written by
-        ``pidplus identify`` / :meth:`SDPModel.save`, or a model.  An object with ``to_model()``
-        (an identification result) is converted first.
+        ``pidplus identify`` / :meth:`SDPModel.save`, a controller file written by ``pidplus design``
+        (its model, design, limits and options; see :func:`controller_scenario`), or a model.  An
+        object with ``to_model()`` (an identification result) is converted first.
     reading : str
         Bitumen tank: the reading of Eq. (37)(ii) (see :func:`pidplus.sim.plants.bitumen_tank`).
 
@@ -325,6 +327,8 @@ def resolve_target(target: Any, *, reading: str = "corrected") -> Demonstrator:
                 f"{target!r} is neither a demonstrator ({', '.join(DEMONSTRATORS)}) nor an existing "
                 "model file"
             )
+        if _is_controller_file(path):
+            return controller_scenario(load_controller(path), name=path.stem)
         model = SDPModel.load(path)
         return auto_scenario(model, name=model.name or path.stem)
     if isinstance(target, SDPModel):
@@ -335,6 +339,59 @@ def resolve_target(target: Any, *, reading: str = "corrected") -> Demonstrator:
         f"target must be 'reeling', 'bitumen', a Demonstrator, an SDPModel or a model file path, "
         f"got {type(target).__name__}"
     )
+
+
+def linear_controller(d: Demonstrator) -> SDPPIDPlus:
+    """Build the linear PID+ of a demonstrator's design: the same design with the gain held.
+
+    LQ: ``scheduled=False`` (the gain of the frozen point, Eq. 29, for every sample).  Pole
+    placement: the same poles placed once on the model frozen at the design's operating point
+    (``SDPModel.frozen``), so the gain is constant too.  The plant stays the SDP model.
+    """
+    design = d.design
+    if isinstance(design, LQ):
+        return d.controller(design=dataclasses.replace(design, scheduled=False))
+    if not isinstance(design, Poles):
+        raise TypeError(f"the linear PID+ needs an LQ or Poles design, got {type(design).__name__}")
+    m = d.model
+    if not m.offset.constant:
+        raise ValueError("the linear PID+ of a pole-placement design is not defined for a "
+                         "state-dependent offset; use an LQ design, or leave 'PID+ (linear)' out")
+    a, b = m.frozen(**dict(design.frozen or {}))
+    lin = SDPModel(a.tolist(), b[m.delay - 1:].tolist(), delay=m.delay, dt=m.dt,
+                   offset=float(m.offset.value or 0.0), name=f"{m.name or 'model'} (frozen)")
+    return d.controller(model=lin, design=Poles(poles=design.poles))
+
+
+def _is_controller_file(path: Path) -> bool:
+    """Whether a TOML file is a controller file (``format = 1`` at the top), not a model file."""
+    import tomllib
+
+    try:
+        head = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return False  # SDPModel.load reports what is wrong with the file
+    return "format" in head and "controller" in head
+
+
+def controller_scenario(ctrl: SDPPIDPlus, *, name: str | None = None) -> Demonstrator:
+    """Build the automatic scenario of a controller's model, run with that controller's design.
+
+    The design (LQ weights or poles, frozen point), the actuator limits and the controller options
+    (rate limit, form, law, structure, plausibility checks) are the controller's; the setpoints,
+    disturbances and the starting point come from :func:`auto_scenario` of its model, so the
+    controller starts bumplessly at the scenario's operating point (its file's u0/y0 are where a
+    plant run starts, not a simulated one).
+    """
+    d = auto_scenario(ctrl.model, name=name or ctrl.model.name or "controller",
+                      u_limits=(float(ctrl.u_min), float(ctrl.u_max)))
+    opts: dict[str, Any] = {"du_max": ctrl.du_max, "form": ctrl.form, "law": ctrl.law,
+                            "on_nonfinite": ctrl.on_nonfinite}
+    for key in ("structure", "y_range", "dy_max"):
+        value = getattr(ctrl, key, None)
+        if value is not None:
+            opts[key] = value
+    return dataclasses.replace(d, design=ctrl.design, controller_options=opts)
 
 
 _SCENARIO_KEYS = ("r", "y0", "u0", "d_out", "d_in", "noise_std", "band", "u_min", "u_max")
@@ -809,7 +866,7 @@ def compare(
     else:
         sdp_gains = _gain_summary(_GainRecorder(sdp_ctrl), sdp_ctrl)
     if LINEAR in names:
-        lin = d.controller(design=dataclasses.replace(d.design, scheduled=False))
+        lin = linear_controller(d)
         results[LINEAR] = run(lin)
         lin.reset()
         linear_gains = {k: float(v) for k, v in lin.named_gains().items()}

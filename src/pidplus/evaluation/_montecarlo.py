@@ -55,7 +55,6 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import copy
-import dataclasses
 import math
 import multiprocessing
 import os
@@ -1166,7 +1165,7 @@ def robustness(
     -------
     RobustnessResult
     """
-    from pidplus.evaluation._comparison import resolve_target
+    from pidplus.evaluation._comparison import linear_controller, resolve_target
 
     t0 = time.perf_counter()
     if not (isinstance(draws, int | np.integer) and draws >= 1):
@@ -1196,15 +1195,17 @@ def robustness(
         r, d_out, d_in = (_stretch(x, int(samples)) for x in (r, d_out, d_in))
     T = r.size
     noise = d.noise_std if noise_std is None else float(noise_std)
-    ykw = {"u_min": d.u_min, "u_max": d.u_max, "u0": d.u0, "y0": d.y0}
+    ykw = {"u_min": d.u_min, "u_max": d.u_max, "u0": d.u0, "y0": d.y0, **d.controller_options}
     custom = None
     design = d.design
+    ctrl_model = d.model
     if isinstance(controller, str):
         if controller in ("SDP-PID+", "sdp", "sdp-pid+"):
             ctrl_name = "SDP-PID+"
         elif controller in ("PID+ (linear)", "linear", "pid+"):
             ctrl_name = "PID+ (linear)"
-            design = dataclasses.replace(d.design, scheduled=False)
+            lin = linear_controller(d)
+            design, ctrl_model = lin.design, lin.model
         else:
             raise ValueError(
                 f"controller must be 'SDP-PID+', 'PID+ (linear)' or a controller object, got {controller!r}"
@@ -1212,7 +1213,7 @@ def robustness(
     else:
         custom, ctrl_name = controller, type(controller).__name__
     scale = max(float(np.max(np.abs(r))), abs(d.y0), float(np.ptp(r)), 1e-9)
-    job = _Job(plant=plant, perturbation=pert, ctrl_model=d.model, ctrl_design=design, ctrl_kwargs=ykw,
+    job = _Job(plant=plant, perturbation=pert, ctrl_model=ctrl_model, ctrl_design=design, ctrl_kwargs=ykw,
                custom=custom, r=r, y0=d.y0, u0=d.u0, d_out=d_out, d_in=d_in, noise_std=noise, band=d.band,
                bound=10.0 * scale, stride=max(1, math.ceil(T / ENVELOPE_POINTS)))
 

@@ -460,6 +460,11 @@ class SRIVResult:
         lines.append("-" * w)
         poles = ", ".join(f"{z:.4g}" for z in self.poles) if self.n else "none"
         lines.append(f"poles: {poles}    steady-state gain: {self.dcgain:.6g}")
+        if self.has_offset:  # two offsets appear in the console output: say which is which
+            lines.append(
+                f"offset: the output level c of y = B/A u + c; the model's difference-equation "
+                f"constant is A(1) c = {self.offset * np.sum(self.den):.6g}"
+            )
         if self.warnings:
             lines.append("Warnings:")
             lines.extend(f"  * {msg}" for msg in self.warnings)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from pidplus.control._specs import LQ
+from pidplus.control._specs import LQ, Poles
 from pidplus.model._model import SDPModel
 from pidplus.runtime._controller import SDPPIDPlus
 from pidplus.sim._simulation import SimResult, simulate
@@ -48,7 +48,7 @@ class Demonstrator:
     name: str
     plant: SDPModel
     model: SDPModel
-    design: LQ
+    design: LQ | Poles
     u_min: float
     u_max: float
     y_label: str
@@ -64,6 +64,9 @@ class Demonstrator:
     notes: str = ""
     #: output level at which on-site PID tuning experiments run (None: middle of the setpoint range)
     tune_at: float | None = None
+    #: further SDPPIDPlus options of the designed controller (du_max, form, law, structure,
+    #: y_range, dy_max...), e.g. those of a controller file; :meth:`controller` passes them on
+    controller_options: dict[str, Any] = field(default_factory=dict)
 
     @property
     def dt(self) -> float:
@@ -71,11 +74,16 @@ class Demonstrator:
         return self.plant.dt
 
     def controller(self, **kwargs) -> SDPPIDPlus:
-        """Build the paper's SDP-PID+/LQ controller for this demonstrator (keyword overrides allowed)."""
+        """Build the SDP-PID+ of this demonstrator (its design and options; keyword overrides, ``model=``).
+
+        The paper's SDP-PID+/LQ for the built-in plants; for a controller file's scenario, that file's.
+        """
         opts: dict[str, Any] = {"u_min": self.u_min, "u_max": self.u_max, "u0": self.u0, "y0": self.y0}
+        opts.update(self.controller_options)
         opts.update(kwargs)
         design = opts.pop("design", self.design)
-        return SDPPIDPlus(self.model, design, **opts)
+        model = opts.pop("model", self.model)
+        return SDPPIDPlus(model, design, **opts)
 
     def run(self, controller=None, *, seed: int | None = 0, noise_std: float | None = None) -> SimResult:
         """Simulate the scenario with ``controller`` (default: the paper's SDP-PID+)."""
