@@ -190,3 +190,20 @@ def test_cli_design_errors_are_one_line(tmp_path):
     res = runner.invoke(app, ["design", "reeling", "--out", str(tmp_path / "c.toml"), "--poles", "0.5,0.5"])
     assert res.exit_code == 1 and "need 5 poles" in res.output
     assert not (tmp_path / "c.toml").exists()
+    res = runner.invoke(app, ["design", "reeling", "--out", str(tmp_path / "c.toml"), "--poles",
+                              "0.5,0.5,0.5,0.5,0.5", "--fixed"])
+    assert res.exit_code == 2 and "--fixed goes with an LQ design" in res.output
+    assert not (tmp_path / "c.toml").exists()
+
+
+def test_cli_design_says_when_the_start_is_not_a_steady_state(tmp_path):
+    """A model with an offset designed at the default (u0, y0) = (0, 0): the note names the steady
+    state; at a steady state there is no note."""
+    model = SDPModel(a=[-0.8], b=[0.5], delay=1, offset=1.0)  # y_ss = (0.5 u + 1) / 0.2
+    model.save(tmp_path / "m.toml")
+    base = ["design", str(tmp_path / "m.toml"), "--u-min", "0", "--u-max", "10", "--lq"]
+    res = runner.invoke(app, [*base, "--out", str(tmp_path / "c.toml")])
+    assert res.exit_code == 0, res.output
+    assert "not a steady state" in res.stderr and "--y0 5" in res.stderr  # y_ss(0) = 5
+    res = runner.invoke(app, [*base, "--out", str(tmp_path / "c2.toml"), "--u0", "2", "--y0", "10"])
+    assert res.exit_code == 0 and "steady state" not in res.stderr  # y_ss(2) = 10

@@ -87,6 +87,9 @@ def design(
 
     if lq and poles is not None:
         raise UsageError("give either --lq (with --q/--r) or --poles, not both")
+    if fixed and poles is not None:
+        raise UsageError("--fixed goes with an LQ design (the frozen point's gain held); pole placement "
+                         "on an SDP model is placed per sample: use --lq --fixed for a held gain")
     demo = _builtin(model) if model in BUILTIN else None
     if demo is None:
         try:
@@ -123,6 +126,8 @@ def design(
         from pidplus.errors import DesignError
 
         raise DesignError(f"the design cannot be computed: {exc}") from None
+    if demo is None:
+        _warn_off_steady_state(mdl, kw["u0"], kw["y0"], given=(u0 is not None, y0 is not None))
     save_controller(ctrl, out)
     gains = {k: float(v) for k, v in ctrl.named_gains().items()}
     if as_json:
@@ -134,6 +139,26 @@ def design(
     else:
         console.print(f"controller file: {out}")
         console.print("gains at the start: " + ", ".join(f"{k}={v:.4g}" for k, v in gains.items()))
+
+
+def _warn_off_steady_state(model: Any, u0: float, y0: float, given: tuple[bool, bool]) -> None:
+    """Say so when (u0, y0) is not a steady state of the model (no bumpless start from there)."""
+    from pidplus.cli._app import err_console
+    from pidplus.evaluation._comparison import steady_state_y
+
+    try:
+        y_ss = steady_state_y(model, u0, guess=y0)
+    except (ValueError, ArithmeticError):
+        return  # no steady state near y0 to compare with; the design itself was checked
+    if abs(y_ss - y0) <= 1e-6 * max(1.0, abs(y_ss)):
+        return
+    which = " and ".join(o for o, g in zip(("--u0", "--y0"), given, strict=True) if not g) or "--u0/--y0"
+    err_console.print(
+        f"note: (u0, y0) = ({u0:g}, {y0:g}) is not a steady state of the model (at u = {u0:g} it "
+        f"settles at y = {y_ss:.6g}); the controller starts bumplessly only from one: give {which} "
+        f"(e.g. --u0 {u0:g} --y0 {y_ss:.6g})",
+        soft_wrap=True,  # one line, whatever the terminal width (a note can be grepped)
+    )
 
 
 @app.command()
