@@ -212,11 +212,11 @@ def test_cli_defaults_heat_exchanger_sdp(tmp_path):
     assert summary["selection"]["linear_rms"] > summary["rms_val"]
     assert summary["checks"]["stable"] and summary["checks"]["gain_sign_constant"]
     assert "at a bound" in err  # the ML NVRs at their bound are reported
-    # an independent route to the best of this model class: a1, a2, b1 polynomials (degree 1-3)
+    # an independent route to the best of this model class: a1, a2, b1 polynomials (degree 1-5)
     # in u[k-1] plus an offset, the free-run error minimised directly on the estimation record
     # (scipy least_squares from the ARX fit). Its validation error bounds what any form can give:
     # the 0.45 is out of reach of (2, 1, 1) on u[k-1]; the default route is at the bound.
-    best = min(_heatx_class_optimum(deg) for deg in (1, 2, 3))
+    best = min(_heatx_class_optimum(deg) for deg in (1, 2, 3, 4, 5))
     assert best > 0.45
     assert summary["rms_val"] <= 1.03 * best
 

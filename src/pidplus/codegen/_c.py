@@ -590,13 +590,8 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
     c("        return u;")
     c("    }")
     c(f"    u = {P}manual_value(s);  /* manual wins whatever the reading; error states held */")
-    c("    xh[0] = s->z; xh[1] = s->eh[0];")
-    if has_de:
-        c("    xh[2] = s->de;")
-    for j in range(n - 2):
-        c(f"    xh[{i_elag + j}] = s->eh[{2 + j}];")
-    for j in range(nb - 1):
-        c(f"    xh[{i_u + j}] = s->U[{2 + j}];")
+    for i, src in sp.state_terms("s->z", "s->eh[0]", "s->de", lambda j: f"s->eh[{j}]", lambda j: f"s->U[{j}]"):
+        c(f"    xh[{i}] = {src};")
     c(f"    u_raw = -{P}sum(s->k, xh, {N});")
     c(f"    zb = s->z + (u_raw - u) / {P}kz(s->k[0]);")
     c("    if (isfinite(zb)) {")
@@ -679,13 +674,8 @@ def generate_c(sp: Spec, real: str = "double") -> dict[str, str]:
         c("if (!ok) s->n_uncontrollable++;")
     c("z = s->z + e;  /* the integral of r - y in every structure */")
     c("/* x_k of Eq. (8): [z, s, de, s_(k-2)..s_(k-(n-1)), u_(k-1)..u_(k-(M-1))] */")
-    c("x[0] = z; x[1] = sg;")
-    if has_de:
-        c("x[2] = de;")
-    for j in range(n - 2):
-        c(f"x[{i_elag + j}] = s->eh[{2 + j}];")
-    for j in range(nb - 1):
-        c(f"x[{i_u + j}] = s->U[{2 + j}];")
+    for i, src in sp.state_terms("z", "sg", "de", lambda j: f"s->eh[{j}]", lambda j: f"s->U[{j}]"):
+        c(f"x[{i}] = {src};")
     if sp.law == "state":
         c(f"u_raw = -{P}sum(kn, x, {N});   /* Eq. (24) */")
     else:

@@ -10,6 +10,7 @@ the option (``structure="forward"``, ``y_range``, ``dy_max``).
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -77,6 +78,23 @@ class Spec:
     def i_u(self) -> int:
         """Index of the first past-input state u[k-1] in x."""
         return self.N - self.nb + 1
+
+    def state_terms(self, z: str, s: str, de: str, s_lag: Callable[[int], str],
+                    u_lag: Callable[[int], str]) -> list[tuple[int, str]]:
+        """Return x_k of Eq. (8) as (index, target expression) pairs, in state order.
+
+        ``[z, s, de, s_(k-2)..s_(k-(n-1)), u_(k-1)..u_(k-(M-1))]`` (no de for PI+); ``s_lag(j)`` and
+        ``u_lag(j)`` name history slot j (``eh[j]``, ``U[j]``) in the target language.  The one place
+        the generators take the state layout from (the controller's ``state_vector``).
+        """
+        terms = [(0, z), (1, s)]
+        i_elag = 2
+        if self.form == "pid+":
+            terms.append((2, de))
+            i_elag = 3
+        terms += [(i_elag + j, s_lag(2 + j)) for j in range(self.n - 2)]
+        terms += [(self.i_u + j, u_lag(2 + j)) for j in range(self.nb - 1)]
+        return terms
 
     @property
     def feedback(self) -> bool:

@@ -318,13 +318,8 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
             w(f"IF OK THEN FOR I := 0 TO {N - 1} DO KN[I] := KT[I]; END_FOR; END_IF;")
         w("IF NOT OK THEN n_uncontrollable := n_uncontrollable + 1; END_IF;")
     w("ZN := Z + E;  (* the integral of r - y in every structure *)")
-    w("X[0] := ZN; X[1] := SG;")
-    if has_de:
-        w("X[2] := DEN;")
-    for j in range(n - 2):
-        w(f"X[{i_elag + j}] := EH[{2 + j}];")
-    for j in range(nb - 1):
-        w(f"X[{i_u + j}] := UH[{2 + j}];")
+    for i, src in sp.state_terms("ZN", "SG", "DEN", lambda j: f"EH[{j}]", lambda j: f"UH[{j}]"):
+        w(f"X[{i}] := {src};")
     if sp.law == "state":
         w(f"ACC := -(KN[0] * X[0]); FOR I := 1 TO {N - 1} DO ACC := ACC - KN[I] * X[I]; END_FOR;")
         w("U_RAW := ACC;                              (* Eq. (24) *)")
@@ -409,13 +404,8 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
     w("ELSE")
     start2 = len(L)
     manual_value()
-    w("XH[0] := Z; XH[1] := EH[0];")
-    if has_de:
-        w("XH[2] := DE;")
-    for j in range(n - 2):
-        w(f"XH[{i_elag + j}] := EH[{2 + j}];")
-    for j in range(nb - 1):
-        w(f"XH[{i_u + j}] := UH[{2 + j}];")
+    for i, src in sp.state_terms("Z", "EH[0]", "DE", lambda j: f"EH[{j}]", lambda j: f"UH[{j}]"):
+        w(f"XH[{i}] := {src};")
     w(f"ACC := -(K[0] * XH[0]); FOR I := 1 TO {N - 1} DO ACC := ACC - K[I] * XH[I]; END_FOR;")
     w("IF K[0] <> 0.0 THEN ZN := Z + (ACC - UU) / K[0]; ELSE ZN := Z; END_IF;")
     w("IF (ZN - ZN) = 0.0 THEN")

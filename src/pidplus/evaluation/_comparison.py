@@ -62,7 +62,7 @@ from pidplus.evaluation.baselines._pid import PID
 from pidplus.evaluation.baselines._tuning import Controller, Rule, Tuning
 from pidplus.model._model import SDPModel
 from pidplus.runtime._controller import SDPPIDPlus
-from pidplus.runtime._file import load_controller
+from pidplus.runtime._file import controller_from_dict
 from pidplus.sim._simulation import SimResult, simulate
 from pidplus.sim.plants import DEMONSTRATORS, Demonstrator, demonstrator
 
@@ -327,8 +327,9 @@ def resolve_target(target: Any, *, reading: str = "corrected") -> Demonstrator:
                 f"{target!r} is neither a demonstrator ({', '.join(DEMONSTRATORS)}) nor an existing "
                 "model file"
             )
-        if _is_controller_file(path):
-            return controller_scenario(load_controller(path), name=path.stem)
+        data = _controller_data(path)
+        if data is not None:
+            return controller_scenario(controller_from_dict(data, source=str(path)), name=path.stem)
         model = SDPModel.load(path)
         return auto_scenario(model, name=model.name or path.stem)
     if isinstance(target, SDPModel):
@@ -363,15 +364,15 @@ def linear_controller(d: Demonstrator) -> SDPPIDPlus:
     return d.controller(model=lin, design=Poles(poles=design.poles))
 
 
-def _is_controller_file(path: Path) -> bool:
-    """Whether a TOML file is a controller file (``format = 1`` at the top), not a model file."""
+def _controller_data(path: Path) -> dict[str, Any] | None:
+    """Return the parsed TOML if ``path`` is a controller file (``format = 1``, [controller]), else None."""
     import tomllib
 
     try:
-        head = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-        return False  # SDPModel.load reports what is wrong with the file
-    return "format" in head and "controller" in head
+        return None  # SDPModel.load reports what is wrong with the file
+    return data if "format" in data and "controller" in data else None
 
 
 def controller_scenario(ctrl: SDPPIDPlus, *, name: str | None = None) -> Demonstrator:

@@ -129,13 +129,13 @@ def _predict(a: NDArray, P: NDArray, i: int, T: NDArray, Q: NDArray, t: int, a_o
 
 @njit(cache=True, inline="always")
 def _correct(a: NDArray, P: NDArray, i: int, y_t: float, Z: NDArray, t: int, a_out: NDArray,
-             P_out: NDArray, o: int, Pz: NDArray, p: int) -> tuple[float, float]:  # pragma: no cover
+             P_out: NDArray, o: int, Pz: NDArray) -> tuple[float, float]:  # pragma: no cover
     """(KF3)-(KF5): a_out[o], P_out[o] from the prediction a[i], P[i] and the sample (y_t, Z[t]).
 
     Returns (eps_t, f_t), or (NaN, NaN) with the prediction copied when y_t or a regressor is
-    missing.  Rows as in :func:`_predict`; ``Pz`` is a p work array, ``p`` the number of states
-    (passed in: the caller's loop bound).
+    missing.  Rows as in :func:`_predict`; ``Pz`` is a p work array.
     """
+    p = a.shape[1]
     missing = np.isnan(y_t)
     for r in range(p):
         if np.isnan(Z[t, r]):
@@ -192,7 +192,9 @@ def _kf_fis_scalar(y: NDArray, z: NDArray, T: NDArray, Q: NDArray, QTinvT: NDArr
                    P_sm: NDArray) -> None:  # pragma: no cover - compiled
     """Run :func:`_kf_fis_kernel` for one state (p = 1, every SDP of the back-fitting).
 
-    The same equations written with scalars (about 6x faster than the general loops).
+    The same equations written with scalars (about 6x faster than the general loops).  :func:`dlr`
+    calls it directly for p = 1, so a first SDP estimation compiles neither general kernel (the
+    cold-start cost of ``pidplus identify --sdp``, bench/README.md).
     """
     N = y.shape[0]
     a = a0
@@ -234,11 +236,6 @@ def _make_kf_fis(rw: bool):
         """
         N = y.shape[0]
         p = a0.shape[0]
-        if p == 1:
-            _kf_fis_scalar(y, Z[:, 0], T[:, 0, 0], Q[:, 0, 0], QTinvT[:, 0, 0], a0[0], P0[0, 0], smooth,
-                           a_pred[:, 0], P_pred[:, 0, 0], a_filt[:, 0], P_filt[:, 0, 0], v, f, a_sm[:, 0],
-                           P_sm[:, 0, 0])
-            return
         tmp = np.empty((p, p))
         Pz = np.empty(p)
         for t in range(N):
@@ -251,7 +248,7 @@ def _make_kf_fis(rw: bool):
             else:
                 _predict(a_filt, P_filt, t - 1, T, Q, t, a_pred, P_pred, t, tmp, rw)
             # --- correction (KF3-KF5) unless the sample is missing
-            v[t], f[t] = _correct(a_pred, P_pred, t, y[t], Z, t, a_filt, P_filt, t, Pz, p)
+            v[t], f[t] = _correct(a_pred, P_pred, t, y[t], Z, t, a_filt, P_filt, t, Pz)
         if not smooth:
             return
         # --- fixed-interval smoother (FIS1-FIS3), backwards
@@ -347,14 +344,25 @@ def _edf_kernel(Z: NDArray, P_sm: NDArray, v: NDArray) -> float:  # pragma: no c
     return tot
 
 
+@njit(cache=True, inline="always")
+def _lik_add(eps: float, ft: float, burn: int, seen: int, ssq: float, slogf: float,
+             n: int) -> tuple[int, float, float, int]:  # pragma: no cover - compiled
+    """Add one prediction error to the sums of (L1)-(L3): skipped if missing (NaN), counted after ``burn``."""
+    if np.isnan(eps):
+        return seen, ssq, slogf, n
+    seen += 1
+    if seen > burn:
+        return seen, ssq + eps * eps / ft, slogf + np.log(ft), n + 1
+    return seen, ssq, slogf, n
+
+
 @njit(cache=True)
 def _loglik_scalar(y: NDArray, z: NDArray, T: NDArray, Q: NDArray, a0: float, P0: float,
                    burn: int) -> tuple[float, float, int]:  # pragma: no cover - compiled
     """Run :func:`_loglik_kernel` for one state (p = 1: the NVR optimisation of every SDP).
 
-    The scalar recursion of :func:`_kf_fis_scalar` without storage.  Called directly from Python
-    for p = 1, so that a first SDP estimation compiles neither general kernel (the cold-start cost
-    of ``pidplus identify --sdp``, bench/README.md).
+    The scalar recursion of :func:`_kf_fis_scalar` without storage; called by :func:`loglik` for
+    p = 1 (as :func:`dlr` calls :func:`_kf_fis_scalar`).
     """
     N = y.shape[0]
     ssq = 0.0
@@ -365,13 +373,7 @@ def _loglik_scalar(y: NDArray, z: NDArray, T: NDArray, Q: NDArray, a0: float, P0
     P = P0
     for t in range(N):
         _, _, a, P, eps, ft = _step_scalar(a, P, T[t], Q[t], y[t], z[t], t > 0)
-        if np.isnan(eps):
-            continue
-        seen += 1
-        if seen > burn:
-            ssq += eps * eps / ft
-            slogf += np.log(ft)
-            n += 1
+        seen, ssq, slogf, n = _lik_add(eps, ft, burn, seen, ssq, slogf, n)
     return ssq, slogf, n
 
 
@@ -391,8 +393,6 @@ def _make_loglik(rw: bool):
         slogf = 0.0
         n = 0
         seen = 0
-        if p == 1:
-            return _loglik_scalar(y, Z[:, 0], T[:, 0, 0], Q[:, 0, 0], a0[0], P0[0, 0], burn)
         tmp = np.empty((p, p))
         Pz = np.empty(p)
         a = a0.copy().reshape(1, p)  # one-row work arrays: the filtered and the predicted state
@@ -402,14 +402,8 @@ def _make_loglik(rw: bool):
         for t in range(N):
             if t > 0:
                 _predict(a, P, 0, T, Q, t, ap, Pp, 0, tmp, rw)
-            eps, ft = _correct(ap, Pp, 0, y[t], Z, t, a, P, 0, Pz, p)
-            if np.isnan(eps):
-                continue
-            seen += 1
-            if seen > burn:
-                ssq += eps * eps / ft
-                slogf += np.log(ft)
-                n += 1
+            eps, ft = _correct(ap, Pp, 0, y[t], Z, t, a, P, 0, Pz)
+            seen, ssq, slogf, n = _lik_add(eps, ft, burn, seen, ssq, slogf, n)
         return ssq, slogf, n
 
     return _loglik_kernel
@@ -671,13 +665,7 @@ def _lik_sums(v: NDArray, f: NDArray, burn: int) -> tuple[float, float, int]:  #
     n = 0
     seen = 0
     for t in range(v.shape[0]):
-        if np.isnan(v[t]):
-            continue
-        seen += 1
-        if seen > burn:
-            ssq += v[t] * v[t] / f[t]
-            slogf += np.log(f[t])
-            n += 1
+        seen, ssq, slogf, n = _lik_add(v[t], f[t], burn, seen, ssq, slogf, n)
     return ssq, slogf, n
 
 

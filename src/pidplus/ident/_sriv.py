@@ -322,6 +322,11 @@ class SRIVResult:
         return bool(np.all(np.abs(self.poles) < 1.0))
 
     @property
+    def equation_offset(self) -> float:
+        """The difference-equation constant A(1) c of the output offset c (Eq. 3; 0 without offset)."""
+        return float(self.offset * np.sum(self.den)) if self.has_offset else 0.0
+
+    @property
     def dcgain(self) -> float:
         """Steady-state gain B(1)/A(1)."""
         a1 = float(np.sum(self.den))
@@ -410,7 +415,7 @@ class SRIVResult:
             SDPModel,  # local: pidplus.model._model is a sibling (no import cycle)
         )
 
-        off = float(self.offset * np.sum(self.den)) if self.has_offset else 0.0
+        off = self.equation_offset
         meta = {
             "identification": {
                 "method": self.method,
@@ -463,7 +468,7 @@ class SRIVResult:
         if self.has_offset:  # two offsets appear in the console output: say which is which
             lines.append(
                 f"offset: the output level c of y = B/A u + c; the model's difference-equation "
-                f"constant is A(1) c = {self.offset * np.sum(self.den):.6g}"
+                f"constant is A(1) c = {self.equation_offset:.6g}"
             )
         if self.warnings:
             lines.append("Warnings:")
