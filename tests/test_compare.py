@@ -318,3 +318,21 @@ def test_linear_pid_plus_of_a_pole_placement_controller_file(tmp_path):
     c = compare(str(tmp_path / "poles.toml"), controllers=["SDP-PID+", "PID+ (linear)"])
     assert set(c.results) == {"SDP-PID+", "PID+ (linear)"}
     assert (c.table["status"] == "ok").all()
+
+
+def test_linear_pid_plus_of_a_per_sample_placement_freezes_at_the_scenario(tmp_path):
+    """A Poles design without a frozen point (per-sample placement): the linear PID+ and the tune
+    searches freeze the model at the scenario's operating point instead of failing."""
+    from pidplus import Poles
+    from pidplus.evaluation._comparison import linear_controller, operating_point
+    from pidplus.runtime import SDPPIDPlus, save_controller
+    from pidplus.sim.plants import reeling_machine
+
+    d0 = reeling_machine()
+    ctrl = SDPPIDPlus(d0.model, Poles(poles=[0.5, 0.55, 0.6, 0.3, 0.2]), u_min=0.0, u_max=10.0,
+                      u0=d0.u0, y0=d0.y0)
+    d = resolve_target(str(save_controller(ctrl, tmp_path / "p.toml")))
+    assert operating_point(d) == {"y": d.y0, "u": d.u0}
+    lin = linear_controller(d)
+    np.testing.assert_array_equal(lin.model.frozen()[0], d.model.frozen(y=d.y0, u=d.u0)[0])
+    assert lin.schedule.kind == "fixed" and d.controller().schedule.kind != "fixed"

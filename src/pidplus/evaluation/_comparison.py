@@ -342,23 +342,35 @@ def resolve_target(target: Any, *, reading: str = "corrected") -> Demonstrator:
     )
 
 
+def operating_point(d: Demonstrator) -> dict[str, float]:
+    """Return the design's frozen point, or without one the scenario's point ``{y: y0, u: u0}``.
+
+    The point at which the linear PID+ and the searches of ``pidplus tune`` freeze the model (a
+    per-sample pole placement, for instance, is designed without a frozen point).
+    """
+    frozen = getattr(d.design, "frozen", None)
+    return dict(frozen) if frozen else {"y": float(d.y0), "u": float(d.u0)}
+
+
 def linear_controller(d: Demonstrator) -> SDPPIDPlus:
     """Build the linear PID+ of a demonstrator's design: the same design with the gain held.
 
     LQ: ``scheduled=False`` (the gain of the frozen point, Eq. 29, for every sample).  Pole
     placement: the same poles placed once on the model frozen at the design's operating point
-    (``SDPModel.frozen``), so the gain is constant too.  The plant stays the SDP model.
+    (``SDPModel.frozen``), so the gain is constant too.  Both freeze at :func:`operating_point`.
+    The plant stays the SDP model.
     """
     design = d.design
+    point = operating_point(d)
     if isinstance(design, LQ):
-        return d.controller(design=dataclasses.replace(design, scheduled=False))
+        return d.controller(design=dataclasses.replace(design, scheduled=False, frozen=point))
     if not isinstance(design, Poles):
         raise TypeError(f"the linear PID+ needs an LQ or Poles design, got {type(design).__name__}")
     m = d.model
     if not m.offset.constant:
         raise ValueError("the linear PID+ of a pole-placement design is not defined for a "
                          "state-dependent offset; use an LQ design, or leave 'PID+ (linear)' out")
-    a, b = m.frozen(**dict(design.frozen or {}))
+    a, b = m.frozen(**point)
     lin = SDPModel(a.tolist(), b[m.delay - 1:].tolist(), delay=m.delay, dt=m.dt,
                    offset=float(m.offset.value or 0.0), name=f"{m.name or 'model'} (frozen)")
     return d.controller(model=lin, design=Poles(poles=design.poles))

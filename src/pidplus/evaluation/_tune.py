@@ -462,7 +462,9 @@ class _Space:
 
 
 def _frozen_of(d: Demonstrator) -> Mapping[str, float] | None:
-    return getattr(d.design, "frozen", None)
+    from pidplus.evaluation._comparison import operating_point
+
+    return operating_point(d)
 
 
 def _sdp_space(d: Demonstrator, search: str, scheduled: bool, form: str | None,
