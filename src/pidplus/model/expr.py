@@ -895,6 +895,8 @@ _ARRAY_FUNCS: dict[str, Callable[..., Any]] = {
 }
 
 # compiled item: ("c", value) constant | ("y", lag) | ("u", lag) | ("f", closure)
+#   | ("t", (c, on_u, lag)) the scaled sample c*y[k-lag] | ("p", (on_u, lag, e)) y[k-lag]**e, e integral
+#   | ("q", (c, on_u, lag, e)) c*y[k-lag]**e
 
 
 def _fn(item: tuple[Any, ...]) -> Fn:
@@ -905,7 +907,86 @@ def _fn(item: tuple[Any, ...]) -> Fn:
         return lambda Y, U: Y[v]
     if kind == "u":
         return lambda Y, U: U[v]
+    if kind == "t":
+        c, on_u, i = v
+        if on_u:
+            return lambda Y, U: c * U[i]
+        return lambda Y, U: c * Y[i]
+    if kind == "p":
+        on_u, i, e = v
+        if on_u:
+            return lambda Y, U: U[i] ** e
+        return lambda Y, U: Y[i] ** e
+    if kind == "q":
+        c, on_u, i, e = v
+        if on_u:
+            return lambda Y, U: c * U[i] ** e
+        return lambda Y, U: c * Y[i] ** e
     return v  # type: ignore[no-any-return]
+
+
+def _fused_sum(minus: bool, L: tuple[Any, ...], R: tuple[Any, ...]) -> Fn | None:
+    """One closure for ``L +/- R`` where a side is a scaled sample ``c*y[k-i]`` (a "t" or "q" item).
+
+    The common SDP shapes (``a*u[k-3] - b*u[k-2] + c``, ``a*y[k-3]**2 - b*y[k-3] - c``) then cost
+    one Python call per sum instead of three: hand-written fused shapes, because a closure can
+    only be specialised by enumerating them (no code generation, see the module docstring), and
+    this evaluation is on the controller's per-sample path (issue 11).  Same operations in the
+    same order as the unfused closures (``x*c`` is ``c*x`` exactly), so the results are identical.
+    """
+    lk, lv = L
+    rk, rv = R
+    if lk == "q" and rk == "t":  # a*y[k-i]**e +- b*y[k-j], the quadratic SDP's shape
+        (a, au, i, e), (b, bu, j) = lv, rv
+        if minus:
+            if au:
+                if bu:
+                    return lambda Y, U: a * U[i] ** e - b * U[j]
+                return lambda Y, U: a * U[i] ** e - b * Y[j]
+            return (lambda Y, U: a * Y[i] ** e - b * U[j]) if bu else (lambda Y, U: a * Y[i] ** e - b * Y[j])
+        if au:
+            if bu:
+                return lambda Y, U: a * U[i] ** e + b * U[j]
+            return lambda Y, U: a * U[i] ** e + b * Y[j]
+        return (lambda Y, U: a * Y[i] ** e + b * U[j]) if bu else (lambda Y, U: a * Y[i] ** e + b * Y[j])
+    if lk == "q":
+        L = ("f", _fn(L))
+        lk, lv = L
+    if rk == "q":
+        R = ("f", _fn(R))
+        rk, rv = R
+    if lk == "t" and rk == "t":
+        (a, au, i), (b, bu, j) = lv, rv
+        if minus:
+            if au:
+                return (lambda Y, U: a * U[i] - b * U[j]) if bu else (lambda Y, U: a * U[i] - b * Y[j])
+            return (lambda Y, U: a * Y[i] - b * U[j]) if bu else (lambda Y, U: a * Y[i] - b * Y[j])
+        if au:
+            return (lambda Y, U: a * U[i] + b * U[j]) if bu else (lambda Y, U: a * U[i] + b * Y[j])
+        return (lambda Y, U: a * Y[i] + b * U[j]) if bu else (lambda Y, U: a * Y[i] + b * Y[j])
+    if lk == "t" and rk in ("c", "f"):
+        a, au, i = lv
+        if rk == "c":
+            c = rv
+            if minus:
+                return (lambda Y, U: a * U[i] - c) if au else (lambda Y, U: a * Y[i] - c)
+            return (lambda Y, U: a * U[i] + c) if au else (lambda Y, U: a * Y[i] + c)
+        g = rv
+        if minus:
+            return (lambda Y, U: a * U[i] - g(Y, U)) if au else (lambda Y, U: a * Y[i] - g(Y, U))
+        return (lambda Y, U: a * U[i] + g(Y, U)) if au else (lambda Y, U: a * Y[i] + g(Y, U))
+    if rk == "t" and lk in ("c", "f"):
+        b, bu, j = rv
+        if lk == "c":
+            c = lv
+            if minus:
+                return (lambda Y, U: c - b * U[j]) if bu else (lambda Y, U: c - b * Y[j])
+            return (lambda Y, U: c + b * U[j]) if bu else (lambda Y, U: c + b * Y[j])
+        f = lv
+        if minus:
+            return (lambda Y, U: f(Y, U) - b * U[j]) if bu else (lambda Y, U: f(Y, U) - b * Y[j])
+        return (lambda Y, U: f(Y, U) + b * U[j]) if bu else (lambda Y, U: f(Y, U) + b * Y[j])
+    return None
 
 
 def _binary(op: str, L: tuple[Any, ...], R: tuple[Any, ...], scalar: bool) -> Fn:
@@ -927,6 +1008,10 @@ def _binary(op: str, L: tuple[Any, ...], R: tuple[Any, ...], scalar: bool) -> Fn
             return lambda Y, U: pw(f(Y, U), g(Y, U))
         return lambda Y, U: f(Y, U) ** g(Y, U)
 
+    if op in _ADD and (lk in ("t", "q") or rk in ("t", "q")):
+        fused = _fused_sum(op == "-", L, R)
+        if fused is not None:
+            return fused
     # + - * / : specialise the common shapes (constant (x) leaf, leaf (x) constant)
     if lk == "c" and rk in ("y", "u"):
         c, i = lv, rv
@@ -1082,13 +1167,23 @@ def _build(node: Tree, ops: list[str] | None, items: list[tuple[Any, ...]], scal
         if inner[0] == "u":
             i = inner[1]
             return ("f", lambda Y, U: -U[i])
-        f = inner[1]
+        f = _fn(inner)
         return ("f", lambda Y, U: -f(Y, U))
     if kind == "bin":
         op = node[1]
         L, R = items
         if L[0] == "c" and R[0] == "c":
             return ("c", _fold(_binary(op, ("c", _const(L[1])), ("c", _const(R[1])), False)))
+        # scaled samples and integral powers of samples become items the sums above fuse
+        if op == "*" and L[0] == "c" and R[0] in ("y", "u"):
+            return ("t", (L[1], R[0] == "u", R[1]))
+        if op == "*" and R[0] == "c" and L[0] in ("y", "u"):
+            return ("t", (R[1], L[0] == "u", L[1]))  # x*c is c*x exactly
+        if op == "*" and L[0] == "c" and R[0] == "p":
+            return ("q", (L[1], *R[1]))
+        if (op == "**" and L[0] in ("y", "u") and R[0] == "c" and isinstance(R[1], float | int)
+                and float(R[1]).is_integer()):
+            return ("p", (L[0] == "u", L[1], R[1]))
         return ("f", _binary(op, L, R, scalar))
     # call
     name = node[1]

@@ -52,6 +52,7 @@ __all__ = [
 #: A setpoint, reading or applied input with |value| >= SIGNAL_MAX is treated like a non-finite one:
 #: with |k_i| <= k_max and a few thousand states no sum or product of such signals can overflow.
 SIGNAL_MAX = 1e150
+_NEG_SIGNAL_MAX = -SIGNAL_MAX
 
 #: "unity": the paper's form (Fig. 3): every error state uses e = r - y.  "feedback": CAPTAIN's PIP
 #: feedback form: the setpoint enters through the integral of error only; the proportional,
@@ -131,6 +132,15 @@ def _start_z(k: Sequence[float], s0: float, u0: float, has_de: bool, n: int, nb:
     if s0 != 0.0:  # feedback structure: the error-like states hold -y0
         rest += s0 * (k[1] + sum(k[(3 if has_de else 2) : N - nb + 1]))
     return -(u0 + rest) / k[0] if k[0] != 0.0 else 0.0
+
+
+def _value_numpy(par: Any, Y: Any, U: Any) -> float:
+    """Evaluate a parameter whose float evaluator raised: numpy value (inf/nan), nan if it fails."""
+    try:
+        with np.errstate(all="ignore"):
+            return float(par(Y, U))
+    except (ArithmeticError, ValueError):
+        return math.nan
 
 
 def _check_limits(u_min: float, u_max: float, du_max: float | None) -> tuple[float, float, float | None]:
@@ -285,6 +295,29 @@ class SDPPIDPlus:
             c0, c1 = p.c0.tolist(), p.C[0].tolist()
             idx = [j for j, c in enumerate(c1) if c != 0.0]  # only these gains vary (issue 11)
             self._aff1 = (self._evals[0], p.parameters[0], p.interval[0], p.interval[1], idx, c0, c1)
+        # the flat automatic sample of step(): the state law on a fixed or single-parameter affine gain
+        self._lean_cfg: tuple[Any, ...] | None = None
+        self._lean: tuple[Any, ...] | None = None  # the configuration and the state lists (_bind)
+        if (self._state_law and not self._forward and not self._plaus
+                and (p.kind == "fixed" or self._aff1 is not None)):
+            aff = None
+            if self._aff1 is not None:
+                f, _, lo, hi, idx, c0, c1 = self._aff1
+                vary = [(j, c0[j], c1[j]) for j in idx] or [(0, c0[0], 0.0)]  # (a constant parameter)
+                aff = (f, lo, hi, *vary[0], tuple(vary[1:]))
+            off = 3 if self._has_de else 2
+            s_lags = tuple((off + t, 1 + t) for t in range(max(p.n - 2, 0)))  # s_(k-2).. from eh[1..]
+            iu, nu = off + len(s_lags), p.nb - 1  # u_(k-1).. from U[2..]
+            u_lags = tuple((iu + t, 2 + t) for t in range(nu))
+            # the law's tail: 2 = exactly u_(k-1), u_(k-2) (one expression), else the two loops
+            tail: Any = 2 if (nu == 2 and not s_lags) else (s_lags, u_lags)
+            self._lean_cfg = (self._feedback, self._filtered, self._has_de, aff, tail, iu)
+
+    def _bind(self) -> None:
+        """Bind the flat sample of :meth:`step` to the state lists (after reset, copy, unpickling)."""
+        cfg = self._lean_cfg
+        self._lean = None if cfg is None else (*cfg, self._eh, self._U, self._Y, self._k)
+        self._fast = self._lean if self._manual is None else None
 
     # -- state ----------------------------------------------------------------------------------
     def _check_point(self, u0: Any, y0: Any) -> tuple[float, float]:
@@ -328,14 +361,15 @@ class SDPPIDPlus:
         self._de = 0.0
         self._z = z
         self._k, self._P = kl, P
-        self._kb = list(kl)  # the spare gain list of the single-parameter affine path
-        self._x_list = state_vector(z, s0, 0.0, self._eh[2 : p.n], U[2 : p.nb + 1], self._has_de)
+        self._x_list: list[float] | None = state_vector(z, s0, 0.0, self._eh[2 : p.n], U[2 : p.nb + 1],
+                                                      self._has_de)
         self._u_raw = self._u0
         self._y_ref: float | None = None  # last accepted reading (dy_max)
         self._dy_n = 1  # samples since then
-        self.manual_u: float | None = None
+        self._manual: float | None = None
         self._bypass = False
         self.n_uncontrollable = self.n_nonfinite = self.n_implausible = self.n_limited = 0
+        self._bind()
 
     def set_manual(self, u: float, *, bypass_rate: bool = False) -> None:
         """Switch to manual: ``step`` applies ``u`` (clipped into the limits) whatever the reading.
@@ -364,13 +398,23 @@ class SDPPIDPlus:
         hi = self.u_max if u_max is None else u_max
         du = self.du_max if du_max == "keep" else du_max
         self.u_min, self.u_max, self.du_max = _check_limits(lo, hi, du)  # type: ignore[arg-type]
-        if self.manual_u is not None:
-            self.manual_u = _clip_float(self.manual_u, self.u_min, self.u_max)
+        if self._manual is not None:
+            self.manual_u = _clip_float(self._manual, self.u_min, self.u_max)
 
     @property
     def auto(self) -> bool:
         """True in automatic mode."""
-        return self.manual_u is None
+        return self._manual is None
+
+    @property
+    def manual_u(self) -> float | None:
+        """The manual output (``None`` in automatic mode); set it with :meth:`set_manual`."""
+        return self._manual
+
+    @manual_u.setter
+    def manual_u(self, u: float | None) -> None:
+        self._manual = u
+        self._fast = self._lean if u is None else None  # step() runs its flat sample in auto only
 
     def named_gains(self) -> dict[str, float]:
         """Return the current gains by name (Eq. 25, positive-PID sign convention)."""
@@ -420,8 +464,21 @@ class SDPPIDPlus:
             return None
         return kl, P
 
+    def _x_now(self) -> list[float]:
+        """Return x_k of the last sample (kept, or built after a flat sample of :meth:`step`).
+
+        The committed state holds z_k, s_k, de_k and the lags the law read (U shifted by one).
+        """
+        x = self._x_list
+        if x is None:
+            n, nb = self._n, self._nb
+            eh = self._eh
+            x = state_vector(self._z, eh[0], self._de, eh[2:n], self._U[3 : nb + 2], self._has_de)
+        return x
+
     def _track(self, u_applied: Any) -> None:
         """Tracking (external reset feedback): the actuator applied ``u_applied`` at the last sample."""
+        self._x_list = self._x_now()  # before the integral state and the history change
         try:
             ua = float(u_applied)
         except (TypeError, ValueError):
@@ -440,13 +497,14 @@ class SDPPIDPlus:
 
     def _reject(self, r: Any, y: Any, implausible: bool) -> float:
         """Handle a sample whose reading, setpoint or would-be state is unusable (see ``on_nonfinite``)."""
+        self._x_list = self._x_now()  # before the integral state and the history change
         if implausible:
             self.n_implausible += 1
         else:
             self.n_nonfinite += 1
         self._dy_n += 1
         U = self._U
-        manual = self.manual_u
+        manual = self._manual
         if manual is None:
             if self.on_nonfinite == "raise":
                 what = "implausible" if implausible else "non-finite or overflowing"
@@ -478,14 +536,96 @@ class SDPPIDPlus:
         (a position read-back, or the value an override or a lower actuator limit let through); it
         replaces the newest input of the history and the integral state is back-calculated to it.
         The phases below follow the output contract of ``docs/conventions.md``.
+
+        The automatic sample of the state law with a fixed or single-parameter affine gain (the
+        demonstrators' case) runs here as flat float code (issue 11); every other configuration
+        (manual mode, the forward structure, the incremental law, per-sample designs, plausibility
+        checks) runs :meth:`_step_general`.  Both perform the same floating-point operations in the same order
+        as :func:`difference`, :func:`law`, :func:`limit` and :func:`back_calculate` (bit-identical
+        outputs, tests/test_controller.py).
         """
-        # -- measure: setpoint and reading usable (finite, |.| < SIGNAL_MAX, plausible) ----------
+        # -- measure: setpoint and reading usable (finite, |.| < SIGNAL_MAX) ----------------------
         if u_applied is not None:
             self._track(u_applied)
-        if not (-SIGNAL_MAX < y < SIGNAL_MAX and -SIGNAL_MAX < r < SIGNAL_MAX):
+        if not (_NEG_SIGNAL_MAX < y < SIGNAL_MAX and _NEG_SIGNAL_MAX < r < SIGNAL_MAX):
             return self._reject(r, y, False)
+        fast = self._fast  # None in manual mode and for the configurations listed above
+        if fast is None:
+            return self._step_general(r, y)
+        feedback, filtered, has_de, aff, tail, iu, eh, U, Y, k = fast
+        e = r - y
+        s = -y if feedback else e
+        de = 0.5 * (s - eh[0] + self._de) if filtered else s - eh[0]  # Eq. (20) or Eq. (11)
+        Y.insert(1, y)
+        y_last = Y.pop()  # to undo the push if the sample is rejected below
+        # -- schedule: the gain at chi_(k+1), only the varying gains (last valid gain held) ------
+        if aff is not None:
+            f, lo, hi, j, c0j, c1j, more = aff
+            try:
+                v = f(Y, U)
+            except (ArithmeticError, ValueError):  # a domain error: numpy semantics, or a failed callable
+                v = _value_numpy(self.schedule.parameters[0], Y, U)
+            if lo <= v <= hi:  # finite and every |k_i| <= k_max
+                k_old = k[j] if not more else list(k)  # restored if the sample is rejected below
+                k[j] = c0j + v * c1j
+                if more:
+                    for i, c0i, c1i in more:
+                        k[i] = c0i + v * c1i
+            else:
+                k_old = None
+                self.n_uncontrollable += 1
+        # -- law: u = -k x (Eq. 24) over x_k of Eq. (8), in state order, without building x -----
+        z = self._z + e  # the integral of the error r - y
+        u_raw = -(k[0] * z) - k[1] * s - k[2] * de if has_de else -(k[0] * z) - k[1] * s
+        if tail == 2:  # u_(k-1), u_(k-2) (U[j] = u_(k+1-j)): the demonstrators' layout
+            u_raw = u_raw - k[iu] * U[2] - k[iu + 1] * U[3]
+        else:
+            s_lags, u_lags = tail
+            for i, j in s_lags:  # s_(k-2).. (n >= 3; eh before its push: eh[j] = s_(k-1-j))
+                u_raw -= k[i] * eh[j]
+            for i, j in u_lags:  # u_(k-1)..
+                u_raw -= k[i] * U[j]
+        # -- limits: rate limit, then the actuator limits ---------------------------------------
+        u_min, u_max, du = self.u_min, self.u_max, self.du_max
+        u: float
+        if du is not None:
+            u = limit(u_raw, U[2], u_min, u_max, du, _clip_float)
+        else:  # limit() without the calls
+            u = u_max if u_raw > u_max else (u_min if u_raw < u_min else u_raw)
+        # -- back-calculation: -k x' = u (anti-windup) ------------------------------------------
+        if u != u_raw:
+            self.n_limited += 1
+            if k[0] != 0.0:
+                z = z + (u_raw - u) / k[0]  # back_calculate()
+        # -- commit: only finite states (check before commit), else reject the sample ----------
+        if (z + u_raw) * 0.0 != 0.0:  # z + u_raw is inf or nan (x * 0.0 is +-0.0 for finite x)
+            Y.pop(1)
+            Y.append(y_last)
+            if aff is not None and k_old is not None:
+                if more:
+                    k[:] = k_old
+                else:
+                    k[j] = k_old
+            self.n_limited -= u != u_raw
+            return self._reject(r, y, False)
+        self._z, self._de = z, de
+        eh.insert(0, s)
+        eh.pop()
+        U[1] = u
+        U.insert(1, u)
+        U.pop()
+        self._x_list, self._u_raw = None, u_raw  # x_k is built when read (:meth:`_x_now`)
+        return u
+
+    def _step_general(self, r: float, y: float) -> float:
+        """Run the sample after the measure phase, for every configuration (see :meth:`step`).
+
+        The forward structure, the incremental law, the general schedules, plausibility checks and
+        manual mode; :meth:`step` runs the common automatic case itself.
+        """
         if self._plaus and not self._plausible(y):
             return self._reject(r, y, True)
+        self._x_list = self._x_now()  # before the histories change
         n, nb, has_de, filtered, feedback, forward, general, state_law = self._cfg
         eh, U, Y = self._eh, self._U, self._Y  # before the update U[2 + j] = u_(k-1-j)
         e = r - y
@@ -503,19 +643,16 @@ class SDPPIDPlus:
         Y.pop()
         # -- schedule: the gain at chi_(k+1) (last valid gain held when not usable) --------------
         k, P = self._k, self._P
+        k_old = None
         aff = self._aff1
         if aff is not None:  # one varying parameter, affine gain: only the varying gains change
             f, par, lo, hi, idx, c0, c1 = aff
             try:
                 v = f(Y, U)
             except (ArithmeticError, ValueError):  # a domain error: numpy semantics, or a failed callable
-                try:
-                    with np.errstate(all="ignore"):
-                        v = float(par(Y, U))
-                except (ArithmeticError, ValueError):
-                    v = math.nan
+                v = _value_numpy(par, Y, U)
             if lo <= v <= hi:  # finite and every |k_i| <= k_max
-                k = self._kb
+                k_old = list(k)  # restored if the sample is rejected below
                 for j in idx:
                     k[j] = c0[j] + v * c1[j]
             else:
@@ -535,7 +672,7 @@ class SDPPIDPlus:
         else:
             u_raw = incremental_u(incremental_coefficients(k, self.states, n), eh, U[1:], n, nb)
         # -- limits: manual value or rate limit, then the actuator limits ----------------------
-        manual = self.manual_u
+        manual = self._manual
         if manual is None:
             du = self.du_max
             if du is None and self.u_min <= u_raw <= self.u_max:
@@ -557,14 +694,15 @@ class SDPPIDPlus:
             eh.append(s_last)
             Y.pop(1)
             Y.append(y_last)
+            if k_old is not None:
+                k[:] = k_old
             if manual is None:
                 self.n_limited -= u != u_raw
             return self._reject(r, y, False)
-        if k is not self._k:
-            if k is self._kb:  # swap the gain lists: the old one is the next spare
-                self._kb = self._k
+        if k is not self._k:  # a new gain from the general schedules
             self._k = k
             self._P = P
+            self._bind()
         self._z, self._de = z, de
         if forward:
             Yh.insert(1, yh)
@@ -613,7 +751,7 @@ class SDPPIDPlus:
     @property
     def x(self) -> NDArray[np.float64]:
         """The NMSS state x_k at the last sample (after any back-calculation)."""
-        return np.array(self._x_list)
+        return np.array(self._x_now())
 
     @property
     def components(self) -> dict[str, float]:
@@ -623,7 +761,7 @@ class SDPPIDPlus:
         ``compensator`` (past inputs); their sum ``u_raw``, the applied ``u`` and
         ``back_calculation`` = u - u_raw.
         """
-        k, x = self._k, list(self._x_list)
+        k, x = self._k, list(self._x_now())
         u = self._U[2]
         x[0] = back_calculate(x[0], u, self._u_raw, _kz(k[0]))  # z before the back-calculation
         terms = {"I": 0.0, "P": 0.0, "D": 0.0, "compensator": 0.0}
@@ -636,21 +774,23 @@ class SDPPIDPlus:
         return terms
 
     def __repr__(self) -> str:
-        mode = "auto" if self.manual_u is None else f"manual {self.manual_u!r}"
+        mode = "auto" if self._manual is None else f"manual {self._manual!r}"
         return (f"SDPPIDPlus(kind={self.schedule.kind!r}, states={list(self.states)}, "
                 f"structure={self.structure!r}, law={self.law!r}, u=[{self.u_min}, {self.u_max}], "
                 f"du_max={self.du_max}, {mode}, u_last={self._U[2]!r})")
 
     # -- copies and pickling: the design is shared (immutable), the run-time state is copied ------
-    _STATE = ("_Y", "_U", "_Yh", "_eh", "_k", "_kb", "_x_list")
+    _STATE = ("_Y", "_U", "_Yh", "_eh", "_k", "_x_list")
 
     def __copy__(self) -> SDPPIDPlus:
         new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)
         for name in self._STATE:
-            setattr(new, name, list(getattr(self, name)))
+            v = getattr(self, name)
+            setattr(new, name, v if v is None else list(v))
         if self._P is not None:
             new._P = np.array(self._P)
+        new._bind()
         return new
 
     def __deepcopy__(self, memo: dict[int, Any]) -> SDPPIDPlus:
@@ -658,7 +798,7 @@ class SDPPIDPlus:
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
-        for name in ("schedule", "_aff1", "_evals"):  # rebuilt from model and design (callables)
+        for name in ("schedule", "_aff1", "_evals", "_lean_cfg", "_lean", "_fast"):  # rebuilt (callables)
             state.pop(name, None)
         state["_form_arg"] = self.form
         return state
@@ -668,6 +808,7 @@ class SDPPIDPlus:
         self.__dict__.update(state)
         self.schedule = GainSchedule(self.model, self.design, form, k_max=self.k_max)
         self._setup_fast()
+        self._bind()
 
     @property
     def plan(self) -> GainSchedule:
