@@ -43,9 +43,12 @@ if two runs' overflows cancel exactly in the sum, which needs |z'| ~ 1e308: with
 SIGNAL_MAX and |k_i| <= k_max, z' stays many orders of magnitude below that for any practical run
 length unless k_z is below ~1e-140 (the tests found no admissible design reaching the commit check).
 
-Layout: the loops run in blocks of up to 2 048 runs side by side (state arrays (rows, runs)); the
+Layout: the loops run in blocks of up to 1 024 runs side by side (state arrays (rows, runs)); the
 programs are interpreted once per sample for the whole block and the per-run law is a loop over
-the block's runs, which are independent, so the CPU overlaps them.
+the block's runs, which are independent, so the CPU overlaps them.  The blocks run on a pool of
+threads (the kernel releases the GIL; ``PIDPLUS_THREADS`` or ``workers=`` sets their number), with
+the same results whatever the number.  Only the gains a parameter moves (a non-zero column of C)
+are recomputed, selected and committed per sample; the others are c0 throughout.
 
 Memory: the state of a block is reused for the next one; traces are written only when
 asked for (all runs, a subsample, or none) and the closed-loop metrics of
@@ -56,7 +59,9 @@ needs O(runs) memory whatever the number of samples.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -524,17 +529,18 @@ def _guard(u_raw, u_prev, u_min, u_max, du_max):
 @_jit
 def _block(r0, r1, r, dout, din, noise, noise_std,
            pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
-           ccode, ciop, cfop, cK, kind, kfix, c0, C, last_var, bl_min, check_m1, k_max, smax,
+           ccode, ciop, cfop, cK, kind, kfix, c0, C, vrows, last_var, bl_min, check_m1, k_max, smax,
            n, nb, nx, has_de, u_min, u_max, du_max,
            PY, PU, CY, CU, CE, ZD, KR, CNT,
            traced, ytr, utr, ymtr,
            acc_on, ACC, seg_c, seg_start, os_on, os_last, step_k, mask, band, settle, dt, sat_lo, sat_hi,
-           keep_col, stride, yenv, uenv, yext):
+           n_keep, stride, yenv, uenv, yext):
     """Run the loops r0..r1-1 over all samples, the runs side by side.
 
     The state arrays are (rows, R): PY[i] = y_(k-i), PU[j] = u_(k-j) + d_in of the plant; CY, CU, CE
     the controller's histories in its layout (CY[1] = y_k after the push, CU[2] = u_(k-1),
-    CE[i] = e_(k-i)); ZD = [z, de]; KR the gains in force; ACC the metric accumulators; noise (T, R).
+    CE[i] = e_(k-i)); ZD = [z, de]; KR the gains in force; ACC (R, NACC) the metric accumulators,
+    run-major; noise (T, R).
 
     The controller follows the output contract of docs/conventions.md step by step (measure,
     tentative state update, schedule, state, law, limits, back-calculation, commit check; a
@@ -564,12 +570,15 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
         for i in range(nx):
             for j in range(R):
                 KC[i, j] = kfix[i]
+    else:  # the gains no parameter moves (C[:, i] = 0) are c0_i at every sample: set once
+        for i in range(nx):
+            for j in range(R):
+                KC[i, j] = c0[i]
     UR = np.empty(R)  # u_raw
     Z = np.empty(R)  # z' (after the back-calculation)
     DE = np.empty(R)
     UO = np.empty(R)  # the output
     SA = np.empty(R)
-    keep_n = yenv.shape[1] if yenv.ndim == 2 else 0
     ly = PY.shape[0] - 1
     lu = PU.shape[0] - 1
     lcy = CY.shape[0]
@@ -651,7 +660,7 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
             if check_m1:  # m = 1: GainSchedule.is_controllable is |b_delta| > tol b_ref
                 for j in range(R):
                     good[j] = good[j] and abs(vnew[last_var, j]) > bl_min
-            for i in range(nx):  # k = c0 + sum_p v_p c_p (the sum first, as c0 + C.T @ v)
+            for i in vrows:  # k = c0 + sum_p v_p c_p (the sum first, as c0 + C.T @ v)
                 for j in range(R):
                     KC[i, j] = C[0, i] * vnew[0, j]
                 for p in range(1, npar):
@@ -662,7 +671,7 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
                     good[j] = good[j] and abs(KC[i, j]) <= k_max  # NaN fails
             for j in range(R):
                 CNT[r0 + j, 1] += ok[j] and not good[j]
-            for i in range(nx):
+            for i in vrows:
                 for j in range(R):
                     KC[i, j] = KC[i, j] if good[j] else KR[i, j]
         # ---- step 4-5: x_k of Eq. (8) = [z', e, de, e_(k-2)..e_(k-(n-1)), u_(k-1)..u_(k-(nb-1))]
@@ -721,7 +730,7 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
                         CY[i, j] = CY[i + 1, j]
                     CY[lcy - 1, j] = cy_last[j]
         if kind == 1:
-            for i in range(nx):
+            for i in vrows:
                 for j in range(R):
                     KR[i, j] = KC[i, j] if CM[j] else KR[i, j]
         for m in range(lcu - 1, 2, -1):
@@ -746,12 +755,10 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
                 utr[k, r0 + j] = UO[j]
                 if has_noise:
                     ymtr[k, r0 + j] = ym[j]
-        if keep_n > 0 and k % stride == 0:
-            for j in range(R):
-                kc_ = keep_col[r0 + j]
-                if kc_ >= 0:
-                    yenv[k // stride, kc_] = yk[j] + dout[k, r0 + j if dcol else 0]
-                    uenv[k // stride, kc_] = UO[j]
+        if n_keep > r0 and k % stride == 0:  # the envelope traces of runs 0 .. n_keep-1
+            for j in range(min(R, n_keep - r0)):
+                yenv[k // stride, r0 + j] = yk[j] + dout[k, r0 + j if dcol else 0]
+                uenv[k // stride, r0 + j] = UO[j]
         for j in range(R):
             u = UO[j]
             y = yk[j] + dout[k, r0 + j if dcol else 0]
@@ -760,51 +767,51 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
                 er = rk - y
                 ae = abs(er)
                 if not math.isfinite(y):
-                    ACC[A_FINITE, j] = 0.0
+                    ACC[j, A_FINITE] = 0.0
                 else:
-                    ACC[A_MAXABS, j] = max(ACC[A_MAXABS, j], abs(y))
-                ACC[A_IAE, j] += ae
-                ACC[A_ISE, j] += er * er
+                    ACC[j, A_MAXABS] = max(ACC[j, A_MAXABS], abs(y))
+                ACC[j, A_IAE] += ae
+                ACC[j, A_ISE] += er * er
                 if k > 0:
-                    ACC[A_TV, j] += abs(u - ACC[A_UPREV, j])
-                ACC[A_UPREV, j] = u
+                    ACC[j, A_TV] += abs(u - ACC[j, A_UPREV])
+                ACC[j, A_UPREV] = u
                 inb = ae <= band * abs(rk)
                 if seg_start[k]:
-                    ACC[A_SEGMAX, j] = 0.0
-                    ACC[A_LAST, j] = -1.0
-                    ACC[A_FIRST, j] = 0.0
+                    ACC[j, A_SEGMAX] = 0.0
+                    ACC[j, A_LAST] = -1.0
+                    ACC[j, A_FIRST] = 0.0
                 if seg_c[k] < 0:
                     settled = True
                 else:
-                    if ACC[A_FIRST, j] == 0.0 and inb:
-                        ACC[A_FIRST, j] = 1.0
-                    settled = ACC[A_FIRST, j] != 0.0
+                    if ACC[j, A_FIRST] == 0.0 and inb:
+                        ACC[j, A_FIRST] = 1.0
+                    settled = ACC[j, A_FIRST] != 0.0
                 if inb:
-                    ACC[A_NINB, j] += 1.0
+                    ACC[j, A_NINB] += 1.0
                 if settled:
-                    ACC[A_NSET, j] += 1.0
+                    ACC[j, A_NSET] += 1.0
                     if inb:
-                        ACC[A_NINBSET, j] += 1.0
+                        ACC[j, A_NINBSET] += 1.0
                 if mask[k] and not inb:
-                    ACC[A_MASKOK, j] = 0.0
+                    ACC[j, A_MASKOK] = 0.0
                 if os_on[k]:
                     st = step_k[k]
                     dev = np.sign(st) * (y - rk)
-                    ACC[A_SEGMAX, j] = _nmax(ACC[A_SEGMAX, j], dev)
+                    ACC[j, A_SEGMAX] = _nmax(ACC[j, A_SEGMAX], dev)
                     if ae > settle * abs(st):
-                        ACC[A_LAST, j] = k - seg_c[k]
+                        ACC[j, A_LAST] = k - seg_c[k]
                     if os_last[k]:
-                        ACC[A_OV, j] = _nmax(ACC[A_OV, j], ACC[A_SEGMAX, j] / abs(st) * 100.0)
-                        last = ACC[A_LAST, j]
+                        ACC[j, A_OV] = _nmax(ACC[j, A_OV], ACC[j, A_SEGMAX] / abs(st) * 100.0)
+                        last = ACC[j, A_LAST]
                         if last < 0.0:
                             ts = 0.0
                         elif last == k - seg_c[k]:
                             ts = math.nan
                         else:
                             ts = (last + 1.0) * dt
-                        ACC[A_ST, j] = _nmax(ACC[A_ST, j], ts)
+                        ACC[j, A_ST] = _nmax(ACC[j, A_ST], ts)
                 if u <= sat_lo or u >= sat_hi:
-                    ACC[A_NSAT, j] += 1.0
+                    ACC[j, A_NSAT] += 1.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -908,6 +915,7 @@ def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
     else:
         c0, C = np.zeros(p.N), np.zeros((1, p.N))
     law = dict(kind=1 if p.kind == "affine" else 0, kfix=k0, c0=c0, C=C, last_var=last_var, bl_min=bl_min,
+               vrows=np.flatnonzero(np.any(C != 0.0, axis=0)).astype(np.int64),
                check_m1=bool(p.kind == "affine" and p.check_each), k_max=float(p.k_max),
                smax=float(SIGNAL_MAX), n=int(p.n), nb=int(p.nb), nx=int(p.N), has_de=p.form == "pid+",
                u_min=float(c.u_min), u_max=float(c.u_max),
@@ -968,6 +976,20 @@ def finish_metrics(
     return out
 
 
+def default_workers() -> int:
+    """Threads for the kernel's blocks: ``PIDPLUS_THREADS`` if set, else the CPUs this process may use."""
+    env = os.environ.get("PIDPLUS_THREADS", "").strip()
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise ValueError(f"PIDPLUS_THREADS={env!r} is not a whole number; set e.g. 1 or 4") from None
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def run(
     kp: KernelPlan,
     r: NDArray[np.float64],
@@ -991,11 +1013,13 @@ def run(
     block: int | None = None,
     yext: NDArray[np.float64] | None = None,
     changes: list[int] | None = None,
+    workers: int | None = None,
 ) -> dict[str, Any]:
-    """Run the kernel over all loops in blocks of runs.
+    """Run the kernel over all loops in blocks of runs, on up to ``workers`` threads.
 
     The noise of run i is row i of ``default_rng(seed).standard_normal((N, T))`` (drawn block by
-    block: the same numbers).
+    block: the same numbers).  ``workers`` defaults to :func:`default_workers`; the results do not
+    depend on it.
     """
     N, T = kp.N, r.size
     (pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order) = kp.plant
@@ -1006,7 +1030,13 @@ def run(
     # loops run in blocks of R runs side by side: the state, noise and accumulator arrays of a
     # block are (rows, R), O(1) memory beyond the outputs; the noise of run i is row i of
     # standard_normal((N, T)), drawn block by block
-    R = int(block) if block is not None else min(max(256, (1 << 21) // max(T, 1)), 2048)
+    nw = max(1, int(workers) if workers is not None else default_workers())
+    if block is not None:
+        R = int(block)
+    else:  # ~16 KB rows; with threads, at least two blocks per thread (balance)
+        R = min(max(256, (1 << 21) // max(T, 1)), 1024)
+        if nw > 1:
+            R = min(R, max(128, -(-N // (2 * nw))))
     R = max(1, min(R, N))
 
     def col(v: NDArray[np.float64], nr: int) -> NDArray[np.float64]:
@@ -1020,8 +1050,8 @@ def run(
     utr = np.empty((T, N)) if traced else e0
     noisy = bool(noise_std)
     ymtr = np.empty((T, N)) if traced and noisy else e0
-    keep_col = np.full(N, -1, np.int64)
-    keep_col[keep] = np.arange(keep.size)
+    if not np.array_equal(keep, np.arange(keep.size)):
+        raise ValueError("keep must be the first runs, np.arange(m)")
     Te = (T + stride - 1) // stride
     yenv = np.empty((Te, keep.size)) if keep.size else e0
     uenv = np.empty((Te, keep.size)) if keep.size else e0
@@ -1038,34 +1068,61 @@ def run(
     sat_lo, sat_hi = lo + 1e-9 * span, hi - 1e-9 * span
     rng = np.random.default_rng(seed) if noisy else None
     r = np.ascontiguousarray(r, float)
-    for r0 in range(0, N, R):
+
+    def one(r0: int, noise: NDArray[np.float64]) -> None:
         r1 = min(N, r0 + R)
         nr = r1 - r0
         PY, PU = np.full((ly + 1, nr), float(y0)), np.full((lu + 1, nr), float(u0))
         CY, CU, CE, ZD, KR = (col(ini[key], nr) for key in ("Y", "U", "E", "ZD", "K"))
-        ACC = np.zeros((NACC if metrics else 0, nr))
+        ACC = np.zeros((nr, NACC if metrics else 0))  # run-major: one run's accumulators together
         if metrics:
-            ACC[A_FINITE] = 1.0
-            ACC[A_MASKOK] = 1.0
-        noise = np.ascontiguousarray(rng.standard_normal((nr, T)).T) if rng is not None else e0
+            ACC[:, A_FINITE] = 1.0
+            ACC[:, A_MASKOK] = 1.0
         _block(r0, r1, r, dout, din, noise, float(noise_std),
                pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
-               ccode, ciop, cfop, cK, L["kind"], L["kfix"], L["c0"], L["C"], L["last_var"],
+               ccode, ciop, cfop, cK, L["kind"], L["kfix"], L["c0"], L["C"], L["vrows"], L["last_var"],
                L["bl_min"], L["check_m1"], L["k_max"], L["smax"], L["n"], L["nb"], L["nx"], L["has_de"],
                L["u_min"], L["u_max"], L["du_max"],
                PY, PU, CY, CU, CE, ZD, KR, CNT,
                traced, ytr, utr, ymtr,
                metrics, ACC, *seg, mk, float(band), float(settle), float(dt), sat_lo, sat_hi,
-               keep_col, int(stride), yenv, uenv, e0 if yext is None else yext)
+               int(keep.size), int(stride), yenv, uenv, e0 if yext is None else yext)
         if metrics:  # finish this block's figures into the (N,) outputs
-            blk = ACC
-            fig = finish_metrics(blk, T, dt, u_limits)
-            fig["max_abs_y"] = np.where(blk[A_FINITE] != 0.0, blk[A_MAXABS], np.nan)
-            fig["mask_in_band"] = blk[A_MASKOK] != 0.0
+            acc = ACC.T
+            fig = finish_metrics(acc, T, dt, u_limits)
+            fig["max_abs_y"] = np.where(acc[A_FINITE] != 0.0, acc[A_MAXABS], np.nan)
+            fig["mask_in_band"] = acc[A_MASKOK] != 0.0
             for key, val in fig.items():
-                if key not in res:
-                    res[key] = np.empty(N, dtype=val.dtype)
                 res[key][r0:r1] = val
+
+    if metrics:  # the (N,) outputs, typed from a one-run finish
+        with np.errstate(all="ignore"):
+            typed = finish_metrics(np.zeros((NACC, 1)), T, dt, u_limits)
+        for key, val in typed.items():
+            res[key] = np.empty(N, dtype=val.dtype)
+        res["max_abs_y"] = np.empty(N)
+        res["mask_in_band"] = np.empty(N, dtype=np.bool_)
+    # The blocks are independent and _block releases the GIL: they run on up to `workers` threads.
+    # The noise is drawn here, block by block in order (the same numbers whatever the threads),
+    # and at most `workers` blocks are in flight, so the memory stays O(block).
+    nw = min(nw, (N + R - 1) // R)
+
+    def draw(r0: int) -> NDArray[np.float64]:
+        nr = min(N, r0 + R) - r0
+        return np.ascontiguousarray(rng.standard_normal((nr, T)).T) if rng is not None else e0
+
+    if nw == 1:
+        for r0 in range(0, N, R):
+            one(r0, draw(r0))
+    else:
+        with ThreadPoolExecutor(max_workers=nw) as pool:
+            pending: list[Future[None]] = []
+            for r0 in range(0, N, R):
+                if len(pending) >= nw:
+                    pending.pop(0).result()
+                pending.append(pool.submit(one, r0, draw(r0)))
+            for fut in pending:
+                fut.result()
     out: dict[str, Any] = {"counters": CNT}
     if traced:
         out.update(y=ytr, u=utr, ym=ymtr if noisy else ytr)
