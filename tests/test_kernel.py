@@ -463,3 +463,31 @@ def test_lowering_a_3000_term_chain_is_iterative_and_exact(fused):
     got2 = _run_program(prog, Y, U, N)
     np.testing.assert_allclose(got2, ref2, rtol=1e-13, atol=1e-13 * np.abs(ref2).max())
     assert not np.allclose(got2, ref)  # the replacement did change the value
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_results_do_not_depend_on_the_number_of_threads(seed, monkeypatch):
+    """Blocks on 1, 2 or 3 threads (and blocks of other sizes): bit-identical traces and metrics."""
+    model, ctrl, r, rng = _random_case(seed)
+    N = 700
+    kw = dict(noise_std=0.05, seed=seed, d_in=rng.normal(0, 0.2, (r.size, N)))
+    ref = simulate_batch(model, ctrl, r, N, **kw)
+    ref_m = simulate_batch(model, ctrl, r, N, traces=3, **kw)
+    for threads in ("1", "2", "3"):
+        monkeypatch.setenv("PIDPLUS_THREADS", threads)
+        got = simulate_batch(model, ctrl, r, N, **kw)
+        assert got.info["engine"] == "kernel"
+        for name in ("y", "u", "ym"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(ref, name))
+        for key in ("n_nonfinite", "n_uncontrollable", "n_limited"):
+            np.testing.assert_array_equal(got.info[key], ref.info[key])
+        got_m = simulate_batch(model, ctrl, r, N, traces=3, **kw)
+        for key, val in ref_m.metrics().items():
+            np.testing.assert_array_equal(got_m.metrics()[key], val)
+        np.testing.assert_array_equal(got_m.y, ref_m.y)
+
+
+def test_bad_thread_setting_is_a_clear_error(monkeypatch):
+    monkeypatch.setenv("PIDPLUS_THREADS", "two")
+    with pytest.raises(ValueError, match="PIDPLUS_THREADS='two' is not a whole number"):
+        _kernel.default_workers()

@@ -670,7 +670,7 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
                     KC[i, j] = c0[i] + KC[i, j]
                     good[j] = good[j] and abs(KC[i, j]) <= k_max  # NaN fails
             for j in range(R):
-                CNT[r0 + j, 1] += ok[j] and not good[j]
+                CNT[1, r0 + j] += ok[j] and not good[j]
             for i in vrows:
                 for j in range(R):
                     KC[i, j] = KC[i, j] if good[j] else KR[i, j]
@@ -714,8 +714,8 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
             fin = abs(z + u_raw) < math.inf
             cm = ok[j] and fin
             undo = undo or (ok[j] and not fin)
-            CNT[r0 + j, 0] += not cm  # a rejected sample: the last output held, the state untouched
-            CNT[r0 + j, 2] += cm and lim
+            CNT[0, r0 + j] += not cm  # a rejected sample: the last output held, the state untouched
+            CNT[2, r0 + j] += cm and lim
             CM[j] = cm
             UO[j] = u if cm else u_prev
             ZD[0, j] = z if cm else ZD[0, j]
@@ -759,11 +759,24 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
             for j in range(min(R, n_keep - r0)):
                 yenv[k // stride, r0 + j] = yk[j] + dout[k, r0 + j if dcol else 0]
                 uenv[k // stride, r0 + j] = UO[j]
-        for j in range(R):
-            u = UO[j]
-            y = yk[j] + dout[k, r0 + j if dcol else 0]
-            if acc_on:  # the figures of sim._simulation.metrics, one sample at a time
-                rk = r[k]
+        if acc_on:  # the figures of sim._simulation.metrics, one sample at a time
+            # the sample's flags and constants, read once (the stores to ACC below could alias them)
+            rk = r[k]
+            bnd = band * abs(rk)
+            first_k = k > 0
+            start_k = seg_start[k]
+            free_k = seg_c[k] < 0
+            mask_k = mask[k]
+            os_k = os_on[k]
+            last_k = os_last[k]
+            st = step_k[k]
+            sgn = np.sign(st)
+            ast = abs(st)
+            lim_k = settle * ast
+            rel_k = float(k - seg_c[k])
+            for j in range(R):
+                u = UO[j]
+                y = yk[j] + dout[k, r0 + j if dcol else 0]
                 er = rk - y
                 ae = abs(er)
                 if not math.isfinite(y):
@@ -772,15 +785,15 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
                     ACC[j, A_MAXABS] = max(ACC[j, A_MAXABS], abs(y))
                 ACC[j, A_IAE] += ae
                 ACC[j, A_ISE] += er * er
-                if k > 0:
+                if first_k:
                     ACC[j, A_TV] += abs(u - ACC[j, A_UPREV])
                 ACC[j, A_UPREV] = u
-                inb = ae <= band * abs(rk)
-                if seg_start[k]:
+                inb = ae <= bnd
+                if start_k:
                     ACC[j, A_SEGMAX] = 0.0
                     ACC[j, A_LAST] = -1.0
                     ACC[j, A_FIRST] = 0.0
-                if seg_c[k] < 0:
+                if free_k:
                     settled = True
                 else:
                     if ACC[j, A_FIRST] == 0.0 and inb:
@@ -792,20 +805,19 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
                     ACC[j, A_NSET] += 1.0
                     if inb:
                         ACC[j, A_NINBSET] += 1.0
-                if mask[k] and not inb:
+                if mask_k and not inb:
                     ACC[j, A_MASKOK] = 0.0
-                if os_on[k]:
-                    st = step_k[k]
-                    dev = np.sign(st) * (y - rk)
+                if os_k:
+                    dev = sgn * (y - rk)
                     ACC[j, A_SEGMAX] = _nmax(ACC[j, A_SEGMAX], dev)
-                    if ae > settle * abs(st):
-                        ACC[j, A_LAST] = k - seg_c[k]
-                    if os_last[k]:
-                        ACC[j, A_OV] = _nmax(ACC[j, A_OV], ACC[j, A_SEGMAX] / abs(st) * 100.0)
+                    if ae > lim_k:
+                        ACC[j, A_LAST] = rel_k
+                    if last_k:
+                        ACC[j, A_OV] = _nmax(ACC[j, A_OV], ACC[j, A_SEGMAX] / ast * 100.0)
                         last = ACC[j, A_LAST]
                         if last < 0.0:
                             ts = 0.0
-                        elif last == k - seg_c[k]:
+                        elif last == rel_k:
                             ts = math.nan
                         else:
                             ts = (last + 1.0) * dt
@@ -1042,7 +1054,7 @@ def run(
     def col(v: NDArray[np.float64], nr: int) -> NDArray[np.float64]:
         return np.repeat(np.asarray(v, float).reshape(-1, 1), nr, axis=1)
 
-    CNT = np.zeros((N, 3), np.int32)
+    CNT = np.zeros((3, N), np.int32)  # counter-major: each counter's runs contiguous (SIMD)
     dout = np.zeros((T, 1)) if d_out is None else np.ascontiguousarray(d_out, float).reshape(T, -1)
     din = np.zeros((T, 1)) if d_in is None else np.ascontiguousarray(d_in, float).reshape(T, -1)
     e0 = np.empty((0, 0))
@@ -1123,7 +1135,7 @@ def run(
                 pending.append(pool.submit(one, r0, draw(r0)))
             for fut in pending:
                 fut.result()
-    out: dict[str, Any] = {"counters": CNT}
+    out: dict[str, Any] = {"counters": CNT.T}  # (N, 3)
     if traced:
         out.update(y=ytr, u=utr, ym=ymtr if noisy else ytr)
     if keep.size:
