@@ -123,8 +123,10 @@ def main() -> None:
         from dask.distributed import Client, LocalCluster
 
         t0 = time.perf_counter()
-        with LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address=None) as cluster, Client(cluster) as client:
+        with _single_threaded_children():  # as robustness(scheduler="dask") starts its workers
+            cluster = LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address=None)
+        with cluster, Client(cluster) as client:
             client.run(_warm, 0)
             t_start = time.perf_counter() - t0
             print(f"  Dask LocalCluster start-up (workers warmed): {t_start:.2f} s", flush=True)

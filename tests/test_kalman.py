@@ -222,3 +222,28 @@ def test_time_varying_spacing_matches_statsmodels():
                                    atol=1e-10)
         assert loglik(X, y, nvr, tvp=tvp, spacing=h) == pytest.approx(dlr(X, y, nvr, tvp=tvp,
                                                                           spacing=h).llf, abs=1e-9)
+
+
+@pytest.mark.parametrize("tvp", ["RW", "IRW", ["RW", "IRW"]])
+def test_smoother_equals_dlr_bit_for_bit(tvp):
+    """The set-up-once smoother of the inner back-fitting sweeps gives dlr's smoothed parameters."""
+    from pidplus.ident._kalman import Smoother
+
+    rng = np.random.default_rng(7)
+    k = 2 if isinstance(tvp, list) else 1
+    N = 800
+    X = rng.normal(size=(N, k)).squeeze()
+    h = np.abs(rng.normal(size=N))
+    h[::5] = 0.0
+    for spacing in (None, h):
+        sm = Smoother(X, 0.02, tvp, spacing=spacing)
+        for _ in range(3):  # the same object on new observations
+            y = rng.normal(size=N)
+            y[rng.random(N) < 0.05] = np.nan
+            ref = dlr(X, y, 0.02, tvp, spacing=spacing).params_smoothed
+            np.testing.assert_array_equal(sm.params(y), ref)
+            np.testing.assert_array_equal(sm.params(y, check=False), ref)
+    with pytest.raises(ValueError, match="inf"):
+        sm.params(np.r_[np.inf, np.zeros(N - 1)])
+    with pytest.raises(ValueError, match="shape"):
+        sm.params(np.zeros(N + 1))

@@ -250,3 +250,19 @@ def test_result_convention_llf_aic_bic_to_dict():
     assert isinstance(r.summary(), str) and isinstance(r.plot(), Figure)
     s = sriv(u, y, 1, 2, 1, warn=False).to_dict()
     assert json.loads(json.dumps(s))["llf"] == pytest.approx(sriv(u, y, 1, 2, 1, warn=False).llf)
+
+
+@pytest.mark.parametrize("P", [1, 2, 3, 5, 7, 8, 11])
+def test_row_sums_are_numpys_bit_for_bit(P):
+    """The column-wise sums of the back-fitting equal np.sum(axis=1) (with a zeroed column)."""
+    from pidplus.ident._sdp import _row_sum, _row_sum_without
+
+    rng = np.random.default_rng(P)
+    A = rng.normal(size=(3000, P)) * rng.uniform(1e-3, 1e3, P)
+    A[rng.random(A.shape) < 0.01] = np.nan
+    A[::17, 0] = -0.0
+    np.testing.assert_array_equal(_row_sum(A), np.sum(A, axis=1))
+    for i in range(P):
+        Z = A.copy()
+        Z[:, i] = 0.0
+        np.testing.assert_array_equal(_row_sum_without(A, i), np.sum(Z, axis=1))

@@ -1078,9 +1078,11 @@ def _is_client(obj: Any) -> bool:
     return hasattr(obj, "submit") and hasattr(obj, "gather") and hasattr(obj, "scheduler_info")
 
 
-#: set for local worker processes (as Dask's nanny does): one BLAS/OpenMP thread per process, so
-#: that N workers do not oversubscribe the CPUs with N x (threads per BLAS) busy threads
-_SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+#: set for local worker processes (as Dask's nanny does): one BLAS/OpenMP thread and one kernel
+#: thread (``PIDPLUS_THREADS``) per process, so that N workers do not oversubscribe the CPUs with
+#: N x (threads per process) busy threads
+_SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                      "PIDPLUS_THREADS": "1"}
 
 
 @contextmanager
@@ -1279,8 +1281,9 @@ def robustness(
             cluster = None
             if client is None:
                 if scheduler == "dask":
-                    cluster = LocalCluster(n_workers=nworkers, threads_per_worker=1, processes=True,
-                                           dashboard_address=None)
+                    with _single_threaded_children():  # the worker processes start here
+                        cluster = LocalCluster(n_workers=nworkers, threads_per_worker=1, processes=True,
+                                               dashboard_address=None)
                     client = Client(cluster)
                 else:
                     client = Client(scheduler)

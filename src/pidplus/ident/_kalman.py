@@ -786,6 +786,55 @@ def dlr(
     )
 
 
+class Smoother:
+    """The filter-smoother of :func:`dlr` with the regressors, NVRs, tvp and spacing fixed.
+
+    Built once, run on new observations many times: the inner back-fitting sweeps of
+    :func:`pidplus.ident._sdp.sdp` (issue 11) change only the partial residual, so the state
+    space, the prior and the buffers are set up once per parameter and NVR, and a run returns only
+    the smoothed parameters -- no likelihood, standard errors or result object.  The same kernels
+    on the same arrays as :func:`dlr`: ``Smoother(X, nvr).params(y)`` equals
+    ``dlr(X, y, nvr).params_smoothed`` bit for bit (tests/test_kalman.py).
+    """
+
+    def __init__(self, X: ArrayLike, nvr: float | ArrayLike, tvp: str | Sequence[str] = "RW", *,
+                 spacing: ArrayLike | None = None) -> None:
+        _, X_ = _prepare(np.zeros(np.shape(X)[0]), X)
+        k = X_.shape[1]
+        self.tvps = _tvp_list(tvp, k)
+        self.nvr = _nvr_array(nvr, k)
+        Z, T, Q, level = state_space(X_, self.nvr, self.tvps, spacing)
+        p = Z.shape[1]
+        a0, P0 = _prior(X_, self.tvps, p, None, None)
+        N = X_.shape[0]
+        self._level = list(level)
+        self._args = (Z, T, Q, _q_tinv_t(T, Q), a0, P0)
+        self._buf = (np.empty((N, p)), np.empty((N, p, p)), np.empty((N, p)), np.empty((N, p, p)),
+                     np.empty(N), np.empty(N), np.empty((N, p)), np.empty((N, p, p)))
+
+    def params(self, y: ArrayLike, *, check: bool = True) -> NDArray[np.float64]:
+        """Smoothed parameters (N, k) for the observations ``y`` (NaN: missing).
+
+        ``check=False`` skips the +-inf scan of ``y`` (a caller whose data cannot hold inf, such
+        as the inner sweeps of ``sdp``, whose outer passes run :func:`dlr` with the check).
+        """
+        y_ = np.ascontiguousarray(np.asarray(y, dtype=np.float64))
+        Z, T, Q, QTinvT, a0, P0 = self._args
+        if y_.shape != (Z.shape[0],):
+            raise ValueError(f"y must have shape ({Z.shape[0]},), got {y_.shape}")
+        if check and np.any(np.isinf(y_)):
+            raise ValueError("y must not contain +-inf (NaN marks a missing sample)")
+        a_pred, P_pred, a_filt, P_filt, v, f, a_sm, P_sm = self._buf
+        if Z.shape[1] == 1:  # exactly dlr's calls, so the same compiled kernels and numbers
+            _kf_fis_scalar(y_, Z[:, 0], T[:, 0, 0], Q[:, 0, 0], QTinvT[:, 0, 0], float(a0[0]),
+                           float(P0[0, 0]), True, a_pred[:, 0], P_pred[:, 0, 0], a_filt[:, 0],
+                           P_filt[:, 0, 0], v, f, a_sm[:, 0], P_sm[:, 0, 0])
+        else:
+            kernel = _kf_fis_rw if all(t == "RW" for t in self.tvps) else _kf_fis_general
+            kernel(y_, Z, T, Q, QTinvT, a0, P0, True, a_pred, P_pred, a_filt, P_filt, v, f, a_sm, P_sm)
+        return a_sm[:, self._level]  # (a copy: list indexing)
+
+
 def loglik(
     X: ArrayLike,
     y: ArrayLike,

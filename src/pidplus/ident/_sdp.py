@@ -40,7 +40,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from pidplus.ident._kalman import NVR_BOUNDS, dlr, dlropt
+from pidplus.ident._kalman import NVR_BOUNDS, Smoother, dlr, dlropt
 from pidplus.ident._validate import IdentInputError, check_io, check_orders
 from pidplus.model.expr import Expr, ExprError, parse
 
@@ -837,6 +837,35 @@ def _sriv_init(u: NDArray, y: NDArray, n: int, m: int, d: int, off: bool) -> NDA
     return np.asarray(theta, dtype=float)
 
 
+def _row_sum(A: NDArray) -> NDArray:
+    """``np.sum(A, axis=1)`` of an (N, P) array, column by column when P < 8 (issue 11).
+
+    numpy sums a short last axis left to right (pairwise from 8 terms on), so for P < 8 the column
+    loop gives the same numbers -- vectorised over the N rows instead of N strided 3-term sums
+    (tests/test_sdp.py checks the two agree bit for bit).
+    """
+    P = A.shape[1]
+    if P >= 8 or P == 0:
+        return np.sum(A, axis=1)
+    acc = A[:, 0].copy()
+    for j in range(1, P):
+        acc += A[:, j]
+    return acc
+
+
+def _row_sum_without(C: NDArray, i: int) -> NDArray:
+    """``_row_sum`` of C with column i replaced by zeros, without a copy of C (same numbers)."""
+    P = C.shape[1]
+    if P >= 8:
+        tmp = C.copy()
+        tmp[:, i] = 0.0
+        return np.sum(tmp, axis=1)
+    acc = np.zeros(C.shape[0]) if i == 0 else C[:, 0].copy()
+    for j in range(1, P):
+        acc += 0.0 if j == i else C[:, j]  # + 0.0: what the zero column adds (signed zeros too)
+    return acc
+
+
 def _anderson(
     G: Any, Theta: NDArray, X: NDArray, ystd: float, memory: int = 6, maxit: int = 300, rtol: float = 1e-7
 ) -> tuple[NDArray, int]:
@@ -855,27 +884,30 @@ def _anderson(
     w = np.sqrt(np.nanmean(X**2, axis=0))
     w[~np.isfinite(w) | (w == 0)] = 1.0
     mask = np.isfinite(Theta)
+    full = bool(mask.all())  # no missing rows: reshapes instead of masked copies (same numbers)
     scale = ystd if ystd > 0 else 1.0
 
     def to_vec(Th: NDArray) -> NDArray:
-        return (Th * w)[mask]
+        return (Th * w).ravel() if full else (Th * w)[mask]
 
     def from_vec(v: NDArray) -> NDArray:
+        if full:
+            return v.reshape(Theta.shape) / w
         Th = np.full_like(Theta, np.nan)
         Th[mask] = v
         return Th / w
 
     x = to_vec(Theta)
-    gx = to_vec(G(Theta))
+    gx = to_vec(G(Theta.copy()))  # (G works in place)
     f = gx - x
     n = x.size
-    dX = np.empty((memory, n))  # history of differences (rows), newest last
-    dF = np.empty((memory, n))
+    dF = np.empty((memory, n))  # history of residual differences (rows), newest last
+    dS = np.empty((memory, n))  # and of dX + dF (the differences of G), kept instead of dX
     h = 0  # rows in use
-    best = (np.sqrt(np.mean(f * f)), gx)
+    fn = np.sqrt(np.mean(f * f))  # the rms of f, kept with f
+    best = (fn, gx)
     it = 1
     while it < maxit:
-        fn = np.sqrt(np.mean(f * f))
         if not np.isfinite(fn):
             break
         if fn < rtol * scale:
@@ -887,7 +919,7 @@ def _anderson(
             gram = Fm @ Fm.T
             gram[np.diag_indices(h)] += 1e-12 * np.trace(gram) + 1e-300
             gam = np.linalg.solve(gram, Fm @ f)
-            x_new = gx - gam @ (dX[:h] + Fm)
+            x_new = gx - gam @ dS[:h]
         else:
             x_new = gx
         g_new = to_vec(G(from_vec(x_new)))
@@ -898,16 +930,17 @@ def _anderson(
             h = 0  # restart from the best iterate with a plain pass
             x, gx = best[1], to_vec(G(from_vec(best[1])))
             f = gx - x
+            fn = np.sqrt(np.mean(f * f))
             it += 1
             continue
         if h == memory:
-            dX[:-1] = dX[1:]
+            dS[:-1] = dS[1:]
             dF[:-1] = dF[1:]
             h -= 1
-        dX[h] = x_new - x
-        dF[h] = f_new - f
+        np.subtract(f_new, f, out=dF[h])
+        np.add(x_new - x, dF[h], out=dS[h])
         h += 1
-        x, gx, f = x_new, g_new, f_new
+        x, gx, f, fn = x_new, g_new, f_new, fn_new
         if fn_new < best[0]:
             best = (fn_new, gx)
     return from_vec(gx), it
@@ -1052,13 +1085,14 @@ def sdp(
     sdp_idx = [i for i, s in enumerate(specs) if not s.constant]
 
     def fit_rt2() -> tuple[float, NDArray]:
-        fit = np.sum(Theta * X, axis=1)
+        fit = _row_sum(Theta * X)
         return rt2(yk, fit), fit
 
     orders = {}  # rows with a finite state, sorted by the state (ties in time order)
     for i in sdp_idx:
         fin = np.flatnonzero(np.isfinite(S[:, i]))
         orders[i] = fin[np.argsort(S[fin, i], kind="stable")]
+    xsorted = {i: X[orders[i], i] for i in sdp_idx}  # the regressors in sort order
     steps: dict[int, NDArray | None] = {}  # filter step sizes in sort order
     for i in sdp_idx:
         steps[i] = None
@@ -1069,19 +1103,22 @@ def sdp(
     cur_nvr = {nm: 0.0 for nm in names}
     bound_hit: dict[str, bool] = {}
     results: dict[str, tuple[NDArray, NDArray, NDArray, float]] = {}
+    smoothers: dict[str, Smoother] = {}
+    last: dict[str, tuple[NDArray, NDArray] | None] = {}
 
     def sweep(Th: NDArray, optimise: bool) -> NDArray:
-        """One back-fitting pass (Gauss-Seidel over the parameters), returns the new Theta."""
-        Th = Th.copy()
+        """One back-fitting pass (Gauss-Seidel over the parameters) on ``Th`` in place, returned.
+
+        The callers pass an array they do not keep (a copy, or the output of ``from_vec``).
+        """
         if const_idx:
-            others = np.sum(Th[:, sdp_idx] * X[:, sdp_idx], axis=1) if sdp_idx else 0.0
+            others = _row_sum(Th[:, sdp_idx] * X[:, sdp_idx]) if sdp_idx else 0.0
             Th[:, const_idx] = _ols(yk - others, X[:, const_idx])
+        contrib = Th * X  # theta_p,k x_p,k; column i is updated when theta_i is
         for i in sdp_idx:
-            contrib = Th * X
-            contrib[:, i] = 0.0
-            r = yk - np.sum(contrib, axis=1)  # partial residual (NaN if any term is missing)
+            r = yk - _row_sum_without(contrib, i)  # partial residual (NaN if any term is missing)
             order = orders[i]
-            rs, xs = r[order], X[order, i]  # sorted by the state: the filter's "time"
+            rs, xs = r[order], xsorted[i]  # sorted by the state: the filter's "time"
             nm = names[i]
             h = steps[i]
             if optimise:
@@ -1099,12 +1136,34 @@ def sdp(
                     cur_nvr[nm] = nv / sx**2
                 else:
                     cur_nvr[nm] = float(nvr_fixed[nm])
-            res = dlr(xs, rs, cur_nvr[nm], tvps[nm], spacing=h)
-            assert res.params_smoothed is not None and res.se_smoothed is not None  # dlr smooths
-            est = res.params_smoothed[:, 0]
+            if optimise:
+                res = dlr(xs, rs, cur_nvr[nm], tvps[nm], spacing=h)
+                assert res.params_smoothed is not None and res.se_smoothed is not None  # dlr smooths
+                est = res.params_smoothed[:, 0]
+                results[nm] = (S[order, i], est, res.se_smoothed[:, 0], res.edf)
+                last[nm] = None
+            else:  # the inner sweeps: the lean smoother, set up once per parameter and NVR
+                lean = smoothers.get(nm)
+                if lean is None or lean.nvr[0] != cur_nvr[nm]:
+                    lean = smoothers[nm] = Smoother(xs, cur_nvr[nm], tvps[nm], spacing=h)
+                est = lean.params(rs, check=False)[:, 0]  # (the outer passes' dlr checks for inf)
+                last[nm] = (rs, est)  # standard errors and edf: from the last sweep's data, at the end
             Th[order, i] = est  # unsort
-            results[nm] = (S[order, i], est, res.se_smoothed[:, 0], res.edf)
+            contrib[:, i] = Th[:, i] * X[:, i]
         return Th
+
+    def finish_results() -> None:
+        """Set the last sweep's standard errors and edf (dlr on the data the lean smoother last saw)."""
+        for i in sdp_idx:
+            nm = names[i]
+            seen = last.get(nm)
+            if seen is None:
+                continue
+            rs, est = seen
+            order = orders[i]
+            res = dlr(X[order, i], rs, cur_nvr[nm], tvps[nm], spacing=steps[i])
+            assert res.se_smoothed is not None
+            results[nm] = (S[order, i], est, res.se_smoothed[:, 0], res.edf)
 
     r2, fitted = fit_rt2()
     history = [r2]
@@ -1113,7 +1172,7 @@ def sdp(
     inner_total = 0
     for _ in range(max_passes):
         passes += 1
-        Theta = sweep(Theta, optimise=True)
+        Theta = sweep(Theta.copy(), optimise=True)
         if accelerate and sdp_idx:
             Theta, n_inner = _anderson(lambda Th: sweep(Th, optimise=False), Theta, X, float(np.nanstd(yk)))
             inner_total += n_inner
@@ -1125,10 +1184,11 @@ def sdp(
             break
         r2 = r2_new
 
+    finish_results()
     # standard errors of the constant parameters (joint OLS on the final partial residual)
     const_se = {}
     if const_idx:
-        others = np.sum(Theta[:, sdp_idx] * X[:, sdp_idx], axis=1) if sdp_idx else 0.0
+        others = _row_sum(Theta[:, sdp_idx] * X[:, sdp_idx]) if sdp_idx else 0.0
         r = yk - others
         Xc = X[:, const_idx]
         ok = np.isfinite(r) & np.all(np.isfinite(Xc), axis=1)
