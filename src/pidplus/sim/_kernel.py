@@ -1081,7 +1081,8 @@ def run(
     rng = np.random.default_rng(seed) if noisy else None
     r = np.ascontiguousarray(r, float)
 
-    def one(r0: int, noise: NDArray[np.float64]) -> None:
+    def one(r0: int, drawn: NDArray[np.float64]) -> None:
+        noise = np.ascontiguousarray(drawn.T) if drawn.size else e0  # (T, R): in the worker thread
         r1 = min(N, r0 + R)
         nr = r1 - r0
         PY, PU = np.full((ly + 1, nr), float(y0)), np.full((lu + 1, nr), float(u0))
@@ -1121,7 +1122,7 @@ def run(
 
     def draw(r0: int) -> NDArray[np.float64]:
         nr = min(N, r0 + R) - r0
-        return np.ascontiguousarray(rng.standard_normal((nr, T)).T) if rng is not None else e0
+        return rng.standard_normal((nr, T)) if rng is not None else e0
 
     if nw == 1:
         for r0 in range(0, N, R):
