@@ -233,13 +233,15 @@ def test_smoother_equals_dlr_bit_for_bit(tvp):
     k = 2 if isinstance(tvp, list) else 1
     N = 800
     X = rng.normal(size=(N, k)).squeeze()
+    X[[3, 400]] = np.nan  # a missing regressor is a missing sample too
     h = np.abs(rng.normal(size=N))
     h[::5] = 0.0
     for spacing in (None, h):
         sm = Smoother(X, 0.02, tvp, spacing=spacing)
-        for _ in range(3):  # the same object on new observations
+        gap = rng.random(N) < 0.05
+        for i in range(6):  # the same object on new observations: new and repeated missing samples
             y = rng.normal(size=N)
-            y[rng.random(N) < 0.05] = np.nan
+            y[gap if i % 3 else rng.random(N) < 0.05] = np.nan
             ref = dlr(X, y, 0.02, tvp, spacing=spacing).params_smoothed
             np.testing.assert_array_equal(sm.params(y), ref)
             np.testing.assert_array_equal(sm.params(y, check=False), ref)

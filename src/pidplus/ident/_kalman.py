@@ -213,6 +213,30 @@ def _kf_fis_scalar(y: NDArray, z: NDArray, T: NDArray, Q: NDArray, QTinvT: NDArr
         P_sm[t] = A * QTinvT[t + 1] + A * P_sm[t + 1] * A  # (FIS3)
 
 
+@njit(cache=True)
+def _means_scalar(y: NDArray, z: NDArray, T: NDArray, g: NDArray, A: NDArray, a0: float,
+                  a_pred: NDArray, a_filt: NDArray, a_sm: NDArray) -> None:  # pragma: no cover
+    """The state means of :func:`_kf_fis_scalar` for given gains (issue 11).
+
+    The covariances of the one-state filter and smoother do not depend on y, only on z, T, Q, the
+    prior and which samples are missing; with the filter gains g_t = P_t|t-1 z_t / f_t (NaN where
+    missing) and the smoother gains A_t of (FIS1) from one full run, the means are these two
+    recursions: the same operations in the same order as :func:`_step_scalar` and (FIS2).
+    """
+    N = y.shape[0]
+    a = a0
+    for t in range(N):
+        if t > 0:
+            a = T[t] * a  # (KF1)
+        a_pred[t] = a
+        if not np.isnan(g[t]):
+            a = a + g[t] * (y[t] - z[t] * a)  # (KF3, KF4)
+        a_filt[t] = a
+    a_sm[N - 1] = a_filt[N - 1]
+    for t in range(N - 2, -1, -1):
+        a_sm[t] = a_filt[t] + A[t] * (a_sm[t + 1] - a_pred[t + 1])  # (FIS2)
+
+
 def _make_kf_fis(rw: bool):
     """Compile :func:`_kf_fis_kernel` for random walks only or for a general T.
 
@@ -811,6 +835,7 @@ class Smoother:
         self._args = (Z, T, Q, _q_tinv_t(T, Q), a0, P0)
         self._buf = (np.empty((N, p)), np.empty((N, p, p)), np.empty((N, p)), np.empty((N, p, p)),
                      np.empty(N), np.empty(N), np.empty((N, p)), np.empty((N, p, p)))
+        self._gains: tuple[NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64]] | None = None
 
     def params(self, y: ArrayLike, *, check: bool = True) -> NDArray[np.float64]:
         """Smoothed parameters (N, k) for the observations ``y`` (NaN: missing).
@@ -825,10 +850,22 @@ class Smoother:
         if check and np.any(np.isinf(y_)):
             raise ValueError("y must not contain +-inf (NaN marks a missing sample)")
         a_pred, P_pred, a_filt, P_filt, v, f, a_sm, P_sm = self._buf
-        if Z.shape[1] == 1:  # exactly dlr's calls, so the same compiled kernels and numbers
+        if Z.shape[1] == 1:
+            missing = np.isnan(y_)
+            gains = self._gains
+            if gains is not None and np.array_equal(missing, gains[0]):  # the same missing samples
+                _means_scalar(y_, Z[:, 0], T[:, 0, 0], gains[1], gains[2], float(a0[0]), a_pred[:, 0],
+                              a_filt[:, 0], a_sm[:, 0])
+                return a_sm[:, self._level]
+            # exactly dlr's call (the same compiled kernel and numbers), and the gains of its run
             _kf_fis_scalar(y_, Z[:, 0], T[:, 0, 0], Q[:, 0, 0], QTinvT[:, 0, 0], float(a0[0]),
                            float(P0[0, 0]), True, a_pred[:, 0], P_pred[:, 0, 0], a_filt[:, 0],
                            P_filt[:, 0, 0], v, f, a_sm[:, 0], P_sm[:, 0, 0])
+            Pp, Pf, Tt = P_pred[:, 0, 0], P_filt[:, 0, 0], T[:, 0, 0]
+            g = Pp * Z[:, 0] / f  # P_t|t-1 z_t / f_t as _step_scalar computes it; NaN where missing
+            A = np.empty_like(g)
+            A[:-1] = Pf[:-1] * Tt[1:] / Pp[1:]  # (FIS1)
+            self._gains = (missing, g, A)  # (a NaN regressor is a fixed missing sample: in g)
         else:
             kernel = _kf_fis_rw if all(t == "RW" for t in self.tvps) else _kf_fis_general
             kernel(y_, Z, T, Q, QTinvT, a0, P0, True, a_pred, P_pred, a_filt, P_filt, v, f, a_sm, P_sm)
