@@ -364,6 +364,8 @@ def simulate_batch(
         plant is an SDP-TF model and the controller an :class:`~pidplus.SDPPIDPlus` with a fixed or
         affine gain, else the numpy path; ``"kernel"`` raises ``ValueError`` when the kernel cannot
         run the case; ``"numpy"`` forces the vectorised numpy path.  ``info["engine"]`` says which ran.
+        The kernel runs blocks of loops on ``PIDPLUS_THREADS`` threads (environment variable;
+        default: the CPUs this process may use); the results do not depend on the number.
     """
     if engine not in ("auto", "kernel", "numpy"):
         raise ValueError(f"engine must be 'auto', 'kernel' or 'numpy', got {engine!r}")
