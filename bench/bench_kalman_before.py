@@ -12,9 +12,7 @@ RW/IRW, k = 1-3, 1 % missing samples and unequal spacing; then best of 5 interle
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -22,19 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _before import load_module
 
 
 def load_old(rev: str, folder: str):
-    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:src/pidplus/ident/_kalman.py"],
-                         capture_output=True, text=True, check=True).stdout
-    path = Path(folder) / "kalman_before.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("kalman_before", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["kalman_before"] = mod  # dataclasses look the module up
-    spec.loader.exec_module(mod)
-    return mod
+    return load_module(rev, "src/pidplus/ident/_kalman.py", "kalman_before", folder)
 
 
 def main() -> None:

@@ -14,9 +14,7 @@ difference is printed; the goal is 1e-8), then best of 5 interleaved repeats aft
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -24,24 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
-
-from bench_sdp import reeling  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _before import load_module
+from bench_sdp import reeling
 
 STATES = {"a1": "u[k-2]", "b3": "y[k-1]", "offset": "y[k-1]"}
 
 
 def load_old(rev: str, folder: str):
-    src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:src/pidplus/ident/_sdp.py"],
-                         capture_output=True, text=True, check=True).stdout
-    path = Path(folder) / "sdp_before.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("sdp_before", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["sdp_before"] = mod  # dataclasses look the module up
-    spec.loader.exec_module(mod)
-    return mod
+    return load_module(rev, "src/pidplus/ident/_sdp.py", "sdp_before", folder)
 
 
 def largest_difference(a, b) -> float:

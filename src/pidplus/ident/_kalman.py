@@ -216,7 +216,7 @@ def _kf_fis_scalar(y: NDArray, z: NDArray, T: NDArray, Q: NDArray, QTinvT: NDArr
 @njit(cache=True)
 def _means_scalar(y: NDArray, z: NDArray, T: NDArray, g: NDArray, A: NDArray, a0: float,
                   a_pred: NDArray, a_filt: NDArray, a_sm: NDArray) -> None:  # pragma: no cover
-    """The state means of :func:`_kf_fis_scalar` for given gains (issue 11).
+    """Run the state means of :func:`_kf_fis_scalar` for given gains (issue 11).
 
     The covariances of the one-state filter and smoother do not depend on y, only on z, T, Q, the
     prior and which samples are missing; with the filter gains g_t = P_t|t-1 z_t / f_t (NaN where
