@@ -120,19 +120,44 @@ def test_demonstrators_flat_sample_equals_the_general_path(demo, saturating):
     assert ctrl.n_limited == general.n_limited
 
 
-def test_rejected_sample_after_the_schedule_restores_the_gain():
-    """A sample whose state would not be finite is held, and the gain written by the schedule undone."""
-    d = reeling_machine()
-    ctrl = d.controller()
+def _case(which) -> SDPPIDPlus:
+    if which == "reeling":
+        return reeling_machine().controller()
+    if which == "a2":  # a2 state-dependent: two gains vary (k_e, de)
+        model = SDPModel(a=[-1.2, "0.35 + 0.01*y[k-1]"], b=[0.4], delay=1)
+        return SDPPIDPlus(model, LQ(Q=1.0, R=1.0, frozen={"y": 0.0, "u": 0.0}), u_min=-5.0, u_max=5.0)
+    if which == "a3":  # n = 3: the law's looped tail
+        model = SDPModel(a=[-0.7, 0.1, "0.05 + 0.01*y[k-1]"], b=[0.4], delay=2)
+        return SDPPIDPlus(model, LQ(Q=1.0, R=1.0, frozen={"y": 0.0, "u": 0.0}))
+    return _random_controller(int(which))
+
+
+@pytest.mark.parametrize("which", ["reeling", "a2", "a3", *range(6)])
+def test_rejected_sample_after_the_schedule_restores_the_gain(which):
+    """A sample whose state would not be finite is held, and the gain written by the schedule undone
+    (one and several varying gains, the unrolled and the looped law)."""
+    ctrl = _case(which)
+    assert ctrl._fast is not None
     general = _general(ctrl)
+    r = 600.0 if which == "reeling" else 1.0
     for c in (ctrl, general):
-        c.step(600.0, 10.0)
+        c.step(r, 0.1 * r)
+        c.step(r, 0.2 * r)
         k = c.k.tolist()
         c._z = math.inf  # (a state step() never commits) so that z + u_raw is not finite
-        u = c.step(600.0, 12.0)
+        u = c.step(r, 0.3 * r)
         assert u == c.u_history[0] and c.n_nonfinite == 1
         assert c.k.tolist() == k
+        c._z = 0.0
+        c.step(r, 0.3 * r)
+        assert c.k.tolist() != k  # the schedule does move these gains
     assert ctrl.k.tolist() == general.k.tolist()
+
+
+def test_restore_cases_are_covered():
+    """The cases of the test above include several varying gains and the looped law."""
+    assert _case("a2")._fast[3][6]  # more than one varying gain
+    assert _case("a3")._fast[4] != 2  # the law's looped tail
 
 
 def test_copies_and_pickles_keep_their_own_flat_sample():

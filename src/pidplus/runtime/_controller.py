@@ -299,11 +299,11 @@ class SDPPIDPlus:
         self._lean_cfg: tuple[Any, ...] | None = None
         self._lean: tuple[Any, ...] | None = None  # the configuration and the state lists (_bind)
         if (self._state_law and not self._forward and not self._plaus
-                and (p.kind == "fixed" or self._aff1 is not None)):
+                and (p.kind == "fixed" or (self._aff1 is not None and self._aff1[4]))):
             aff = None
-            if self._aff1 is not None:
+            if self._aff1 is not None:  # (with at least one varying gain)
                 f, _, lo, hi, idx, c0, c1 = self._aff1
-                vary = [(j, c0[j], c1[j]) for j in idx] or [(0, c0[0], 0.0)]  # (a constant parameter)
+                vary = [(j, c0[j], c1[j]) for j in idx]
                 aff = (f, lo, hi, *vary[0], tuple(vary[1:]))
             off = 3 if self._has_de else 2
             s_lags = tuple((off + t, 1 + t) for t in range(max(p.n - 2, 0)))  # s_(k-2).. from eh[1..]
@@ -540,9 +540,9 @@ class SDPPIDPlus:
         The automatic sample of the state law with a fixed or single-parameter affine gain (the
         demonstrators' case) runs here as flat float code (issue 11); every other configuration
         (manual mode, the forward structure, the incremental law, per-sample designs, plausibility
-        checks) runs :meth:`_step_general`.  Both perform the same floating-point operations in the same order
-        as :func:`difference`, :func:`law`, :func:`limit` and :func:`back_calculate` (bit-identical
-        outputs, tests/test_controller.py).
+        checks) runs :meth:`_step_general`.  Both perform the same floating-point operations in the
+        same order as :func:`difference`, :func:`law`, :func:`limit` and :func:`back_calculate`
+        (bit-identical outputs, tests/test_step_fast.py).
         """
         # -- measure: setpoint and reading usable (finite, |.| < SIGNAL_MAX) ----------------------
         if u_applied is not None:
@@ -569,8 +569,8 @@ class SDPPIDPlus:
                 k_old = k[j] if not more else list(k)  # restored if the sample is rejected below
                 k[j] = c0j + v * c1j
                 if more:
-                    for i, c0i, c1i in more:
-                        k[i] = c0i + v * c1i
+                    for ik, c0i, c1i in more:
+                        k[ik] = c0i + v * c1i
             else:
                 k_old = None
                 self.n_uncontrollable += 1
@@ -581,10 +581,10 @@ class SDPPIDPlus:
             u_raw = u_raw - k[iu] * U[2] - k[iu + 1] * U[3]
         else:
             s_lags, u_lags = tail
-            for i, j in s_lags:  # s_(k-2).. (n >= 3; eh before its push: eh[j] = s_(k-1-j))
-                u_raw -= k[i] * eh[j]
-            for i, j in u_lags:  # u_(k-1)..
-                u_raw -= k[i] * U[j]
+            for ik, ih in s_lags:  # s_(k-2).. (n >= 3; eh before its push: eh[ih] = s_(k-1-ih))
+                u_raw -= k[ik] * eh[ih]
+            for ik, ih in u_lags:  # u_(k-1)..
+                u_raw -= k[ik] * U[ih]
         # -- limits: rate limit, then the actuator limits ---------------------------------------
         u_min, u_max, du = self.u_min, self.u_max, self.du_max
         u: float
