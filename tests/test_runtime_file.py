@@ -207,3 +207,21 @@ def test_cli_design_says_when_the_start_is_not_a_steady_state(tmp_path):
     assert "not a steady state" in res.stderr and "--y0 5" in res.stderr  # y_ss(0) = 5
     res = runner.invoke(app, [*base, "--out", str(tmp_path / "c2.toml"), "--u0", "2", "--y0", "10"])
     assert res.exit_code == 0 and "steady state" not in res.stderr  # y_ss(2) = 10
+
+
+def test_cli_run_says_when_the_controller_file_does_not_start_at_a_steady_state(tmp_path):
+    """`pidplus run` repeats design's note for the controller file it runs (then runs as before)."""
+    model = SDPModel(a=[-0.8], b=[0.5], delay=1, offset=1.0, dt=1.0)  # y_ss = (0.5 u + 1) / 0.2
+    model.save(tmp_path / "m.toml")
+    base = ["design", str(tmp_path / "m.toml"), "--u-min", "0", "--u-max", "10", "--lq"]
+    for name, extra in (("off.toml", []), ("on.toml", ["--u0", "2", "--y0", "10"])):
+        assert runner.invoke(app, [*base, "--out", str(tmp_path / name), *extra]).exit_code == 0
+        (tmp_path / f"run-{name}").write_text(
+            f'[controller]\nfile = "{name}"\n[loop]\ndt = 1.0\nsafe_output = 0.0\nsetpoint = 8.0\n'
+            'samples = 3\ntime_scale = 1e6\nstatus = false\n[io]\nbackend = "sim"\nplant = "m.toml"\n'
+            '[safety]\ny_range = [-100.0, 100.0]\nreaction = "hold"\n'
+        )
+        res = runner.invoke(app, ["run", str(tmp_path / f"run-{name}")])
+        assert res.exit_code == 0, res.output
+        assert ("not a steady state" in res.stderr) == (name == "off.toml"), res.stderr
+    assert "to pidplus design --out" in runner.invoke(app, ["run", str(tmp_path / "run-off.toml")]).stderr

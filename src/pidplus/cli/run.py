@@ -141,8 +141,12 @@ def design(
         console.print("gains at the start: " + ", ".join(f"{k}={v:.4g}" for k, v in gains.items()))
 
 
-def _warn_off_steady_state(model: Any, u0: float, y0: float, given: tuple[bool, bool]) -> None:
-    """Say so when (u0, y0) is not a steady state of the model (no bumpless start from there)."""
+def _warn_off_steady_state(model: Any, u0: float, y0: float, given: tuple[bool, bool],
+                           where: str = "") -> None:
+    """Say so when (u0, y0) is not a steady state of the model (no bumpless start from there).
+
+    ``where``: words after the suggested flags (``pidplus run`` points at ``pidplus design``).
+    """
     from pidplus.cli._app import err_console
     from pidplus.evaluation._comparison import steady_state_y
 
@@ -156,7 +160,7 @@ def _warn_off_steady_state(model: Any, u0: float, y0: float, given: tuple[bool, 
     err_console.print(
         f"note: (u0, y0) = ({u0:g}, {y0:g}) is not a steady state of the model (at u = {u0:g} it "
         f"settles at y = {y_ss:.6g}); the controller starts bumplessly only from one: give {which} "
-        f"(e.g. --u0 {u0:g} --y0 {y_ss:.6g})",
+        f"(e.g. --u0 {u0:g} --y0 {y_ss:.6g}){where}",
         soft_wrap=True,  # one line, whatever the terminal width (a note can be grepped)
     )
 
@@ -176,6 +180,12 @@ def run(
     from pidplus.runtime import run as run_fn
 
     cfg = load_config(config)
+    if cfg.controller.file is not None:  # the first sample starts from the file's (u0, y0)
+        from pidplus.runtime import load_controller
+
+        ctrl = load_controller(cfg.controller.file)
+        _warn_off_steady_state(ctrl.model, ctrl.u0, ctrl.y0, given=(False, False),
+                               where=f" to pidplus design --out {cfg.controller.file}")
     if check:
         info = check_fn(cfg, resolve=_builtin)
         if as_json:
