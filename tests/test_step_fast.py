@@ -154,6 +154,14 @@ def test_rejected_sample_after_the_schedule_restores_the_gain(which):
     assert ctrl.k.tolist() == general.k.tolist()
 
 
+@pytest.mark.parametrize("which", ["a2", "a3"])
+def test_several_varying_gains_and_the_looped_law_equal_the_general_path(which):
+    ctrl = _case(which)
+    general = _general(ctrl)  # (before ctrl is driven)
+    assert ctrl._fast is not None and general._fast is None
+    _same(_drive(ctrl, 3), _drive(general, 3))
+
+
 def test_restore_cases_are_covered():
     """The cases of the test above include several varying gains and the looped law."""
     assert _case("a2")._fast[3][6]  # more than one varying gain
