@@ -602,7 +602,9 @@ def _plot_fit(model: Any, u: np.ndarray, y: np.ndarray, val: tuple | None, path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    sets = [("estimation", u, y)] + ([("validation", *val)] if val is not None else [])
+    sets: list[tuple[str, np.ndarray, np.ndarray]] = [("estimation", u, y)]
+    if val is not None:
+        sets.append(("validation", val[0], val[1]))
     fig, axes = plt.subplots(len(sets), 1, figsize=(9, 3.2 * len(sets)), squeeze=False)
     L = max(model.lags[0], 1)
     for ax, (label, uu, yy) in zip(axes[:, 0], sets, strict=True):

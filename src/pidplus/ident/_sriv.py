@@ -840,7 +840,7 @@ def sriv(
         if offset:
             cols.append(np.full(n_obs, 1.0 / float(np.sum(den))))
         sol = np.linalg.lstsq(np.column_stack(cols), yt, rcond=None)[0]
-        b = sol[:m].copy()
+        b = sol[:m].astype(np.float64)  # a copy, typed float64 as _unpack returns b
         d = float(sol[m]) if offset else 0.0
         theta = np.concatenate((a, b, [d] if offset else []))
         msgs.append(

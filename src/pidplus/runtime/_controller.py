@@ -516,7 +516,7 @@ class SDPPIDPlus:
             return u
         # manual wins: apply the manual value; the error states are held, the integral tracks u
         du = None if self._bypass else self.du_max
-        u = limit(manual, U[2], self.u_min, self.u_max, du, _clip_float)
+        u = cast(float, limit(manual, U[2], self.u_min, self.u_max, du, _clip_float))
         p = self.schedule
         x = state_vector(self._z, self._eh[0], self._de, self._eh[2 : p.n], U[2 : p.nb + 1], self._has_de)
         u_raw = law(self._k, x)
