@@ -1002,6 +1002,26 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+#: batches of at least this many loop-samples run the kernel specialised to the plan's structure
+#: (:mod:`pidplus.sim._kernel_src`): its first compilation for a new structure takes a few seconds
+#: (then numba's disk cache), which the generic kernel's speed repays from about here
+SPECIALISE_MIN_STEPS = 1_000_000
+
+
+def use_specialised(steps: int) -> bool:
+    """Whether a batch of ``steps`` loop-samples runs the specialised kernel.
+
+    ``PIDPLUS_KERNEL``: ``auto`` (default: from :data:`SPECIALISE_MIN_STEPS` steps on),
+    ``generic`` (always :func:`_block`) or ``specialised`` (always).
+    """
+    mode = os.environ.get("PIDPLUS_KERNEL", "").strip().lower() or "auto"
+    if mode == "auto":
+        return steps >= SPECIALISE_MIN_STEPS
+    if mode in ("generic", "specialised"):
+        return mode == "specialised"
+    raise ValueError(f"PIDPLUS_KERNEL={mode!r} is not a kernel choice; set auto, generic or specialised")
+
+
 def run(
     kp: KernelPlan,
     r: NDArray[np.float64],
@@ -1026,12 +1046,15 @@ def run(
     yext: NDArray[np.float64] | None = None,
     changes: list[int] | None = None,
     workers: int | None = None,
+    specialised: bool | None = None,
 ) -> dict[str, Any]:
     """Run the kernel over all loops in blocks of runs, on up to ``workers`` threads.
 
     The noise of run i is row i of ``default_rng(seed).standard_normal((N, T))`` (drawn block by
     block: the same numbers).  ``workers`` defaults to :func:`default_workers`; the results do not
-    depend on it.
+    depend on it.  ``specialised`` chooses the kernel written for this plan's structure
+    (:mod:`pidplus.sim._kernel_src`, bit-identical results) over the generic :func:`_block`;
+    default :func:`use_specialised`.
     """
     N, T = kp.N, r.size
     (pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order) = kp.plant
@@ -1058,10 +1081,22 @@ def run(
     dout = np.zeros((T, 1)) if d_out is None else np.ascontiguousarray(d_out, float).reshape(T, -1)
     din = np.zeros((T, 1)) if d_in is None else np.ascontiguousarray(d_in, float).reshape(T, -1)
     e0 = np.empty((0, 0))
-    ytr = np.empty((T, N)) if traced else e0
-    utr = np.empty((T, N)) if traced else e0
     noisy = bool(noise_std)
-    ymtr = np.empty((T, N)) if traced and noisy else e0
+    gen = None
+    if specialised is None:
+        specialised = use_specialised(N * T)
+    if specialised:
+        from pidplus.sim import _kernel_src
+
+        src = _kernel_src.source(kp, traced=traced, metrics=metrics, noisy=noisy, replay=yext is not None,
+                                 envelope=bool(keep.size), dcol=dout.shape[1] > 1, icol=din.shape[1] > 1)
+        gen = _kernel_src.compiled(src)
+    # traces: (T, N) for _block (a sample's runs side by side), run-major (N, T) for the specialised
+    # kernel (one run's samples together), returned as (T, N) views
+    shape = (N, T) if gen is not None else (T, N)
+    ytr = np.empty(shape) if traced else e0
+    utr = np.empty(shape) if traced else e0
+    ymtr = np.empty(shape) if traced and noisy else e0
     if not np.array_equal(keep, np.arange(keep.size)):
         raise ValueError("keep must be the first runs, np.arange(m)")
     Te = (T + stride - 1) // stride
@@ -1080,17 +1115,36 @@ def run(
     sat_lo, sat_hi = lo + 1e-9 * span, hi - 1e-9 * span
     rng = np.random.default_rng(seed) if noisy else None
     r = np.ascontiguousarray(r, float)
+    yx = e0 if yext is None else yext
 
     def one(r0: int, drawn: NDArray[np.float64]) -> None:
-        noise = np.ascontiguousarray(drawn.T) if drawn.size else e0  # (T, R): in the worker thread
         r1 = min(N, r0 + R)
         nr = r1 - r0
-        PY, PU = np.full((ly + 1, nr), float(y0)), np.full((lu + 1, nr), float(u0))
-        CY, CU, CE, ZD, KR = (col(ini[key], nr) for key in ("Y", "U", "E", "ZD", "K"))
         ACC = np.zeros((nr, NACC if metrics else 0))  # run-major: one run's accumulators together
         if metrics:
             ACC[:, A_FINITE] = 1.0
             ACC[:, A_MASKOK] = 1.0
+        if gen is not None:
+            gen(r0, r1, r, dout, din, drawn if drawn.size else np.empty((0, 0)), float(noise_std), pfop, pK,
+                pcval, cfop, L["kfix"], L["c0"], L["C"], L["bl_min"], L["k_max"], L["smax"], L["u_min"],
+                L["u_max"], L["du_max"], float(y0), float(u0), *(np.asarray(ini[key], float)
+                                                                 for key in ("Y", "U", "E", "ZD", "K")),
+                CNT, ytr, utr, ymtr, ACC, *seg, mk, float(band), float(settle), float(dt), sat_lo, sat_hi,
+                int(keep.size), int(stride), yenv, uenv, yx)
+        else:
+            _one_block(r0, r1, nr, drawn, ACC)
+        if metrics:  # finish this block's figures into the (N,) outputs
+            acc = ACC.T
+            fig = finish_metrics(acc, T, dt, u_limits)
+            fig["max_abs_y"] = np.where(acc[A_FINITE] != 0.0, acc[A_MAXABS], np.nan)
+            fig["mask_in_band"] = acc[A_MASKOK] != 0.0
+            for key, val in fig.items():
+                res[key][r0:r1] = val
+
+    def _one_block(r0: int, r1: int, nr: int, drawn: NDArray[np.float64], ACC: NDArray[np.float64]) -> None:
+        noise = np.ascontiguousarray(drawn.T) if drawn.size else e0  # (T, R): in the worker thread
+        PY, PU = np.full((ly + 1, nr), float(y0)), np.full((lu + 1, nr), float(u0))
+        CY, CU, CE, ZD, KR = (col(ini[key], nr) for key in ("Y", "U", "E", "ZD", "K"))
         _block(r0, r1, r, dout, din, noise, float(noise_std),
                pcode, piop, pfop, pK, pckind, pcval, pcslot, a_lags, b_lags, has_off, order,
                ccode, ciop, cfop, cK, L["kind"], L["kfix"], L["c0"], L["C"], L["vrows"], L["last_var"],
@@ -1099,14 +1153,7 @@ def run(
                PY, PU, CY, CU, CE, ZD, KR, CNT,
                traced, ytr, utr, ymtr,
                metrics, ACC, *seg, mk, float(band), float(settle), float(dt), sat_lo, sat_hi,
-               int(keep.size), int(stride), yenv, uenv, e0 if yext is None else yext)
-        if metrics:  # finish this block's figures into the (N,) outputs
-            acc = ACC.T
-            fig = finish_metrics(acc, T, dt, u_limits)
-            fig["max_abs_y"] = np.where(acc[A_FINITE] != 0.0, acc[A_MAXABS], np.nan)
-            fig["mask_in_band"] = acc[A_MASKOK] != 0.0
-            for key, val in fig.items():
-                res[key][r0:r1] = val
+               int(keep.size), int(stride), yenv, uenv, yx)
 
     if metrics:  # the (N,) outputs, typed from a one-run finish
         with np.errstate(all="ignore"):
@@ -1138,6 +1185,8 @@ def run(
                 fut.result()
     out: dict[str, Any] = {"counters": CNT.T}  # (N, 3)
     if traced:
+        if gen is not None:
+            ytr, utr, ymtr = ytr.T, utr.T, ymtr.T
         out.update(y=ytr, u=utr, ym=ymtr if noisy else ytr)
     if keep.size:
         out.update(y_env=yenv, u_env=uenv)
