@@ -280,12 +280,15 @@ def test_compile_tree_equals_an_independent_evaluator(t):
 def test_terms_sum_to_the_tree_and_constant_term_is_their_signal_free_part(t):
     with warnings.catch_warnings(), np.errstate(all="ignore"):
         warnings.simplefilter("ignore")
-        total = sum(s * np.broadcast_to(reference(n, Y, U), (2,)) for s, n in terms(t))
+        parts = [s * np.broadcast_to(reference(n, Y, U), (2,)) for s, n in terms(t)]
+        total = sum(parts)
         whole = np.broadcast_to(reference(t, Y, U), (2,))
         free = [s * float(reference(n, None, None)) for s, n in terms(t) if not has_signal(n)]
-    np.testing.assert_allclose(total, whole, rtol=1e-9, atol=1e-9, equal_nan=True) if np.all(
-        np.isfinite(whole)
-    ) else None
+        # summed in another order: the rounding is bounded by the terms' magnitudes, not the result's
+        # (0 - 9007198254740994 + (1 + 9007199254740992) is 999999998 or 999999999)
+        scale = np.sum(np.abs(parts), axis=0) if parts else 0.0
+    if np.all(np.isfinite(whole)) and np.all(np.isfinite(scale)):
+        np.testing.assert_allclose(total, whole, rtol=1e-9, atol=1e-9 + 1e-12 * np.max(scale), equal_nan=True)
     c = constant_term(t)
     assert (c is None) == (not free)
     if free and np.isfinite(sum(free)):
