@@ -266,7 +266,9 @@ def bench_memory(N: int, T: int = 1000) -> dict[str, float]:
     d = reeling_machine()
     ctrl = d.controller()
     r = np.r_[np.zeros(10), 700.0 * np.ones(T - 10)]
-    simulate_batch(d.plant, ctrl, r, 10, traces=False, noise_std=2.0, seed=0)  # warm
+    # warm with the same N: the same kernel (the specialised one from 10^6 loop-samples on) is
+    # compiled or loaded before the measurement, so its compiler's memory is not counted
+    simulate_batch(d.plant, ctrl, r, N, traces=False, noise_std=2.0, seed=0)
     tracemalloc.start()
     simulate_batch(d.plant, ctrl, r, N, traces=False, noise_std=2.0, seed=0)
     _, peak = tracemalloc.get_traced_memory()

@@ -62,7 +62,10 @@ def _best(fn, repeat: int):
 
 
 def _warm(_: int) -> int:
-    robustness("reeling", draws=4, chunk=4, samples=50, ranges=RANGES, scheduler="serial", progress=False)
+    # 1 000 draws x 1 000 samples: the chunks of the timed studies run the kernel specialised to this
+    # loop (from 10^6 loop-samples on), so the warm-up compiles or loads that one
+    robustness("reeling", draws=1000, chunk=1000, samples=1000, ranges=RANGES, scheduler="serial",
+               progress=False)
     return os.getpid()
 
 
@@ -96,6 +99,7 @@ def main() -> None:
         return simulate_batch(plant, ctrl, r, args.draws, y0=d.y0, u0=d.u0, d_out=d_out, d_in=d_in,
                               noise_std=d.noise_std, seed=1, traces=False)
 
+    batch()  # its warm-up: the specialised kernel of this call (metrics only, no envelope)
     t_batch, bres = _best(batch, args.repeat)
     print(f"  batch kernel ({bres.info['engine']}): {t_batch:.2f} s", flush=True)
     rows = [("batch kernel, one simulate_batch, metrics only", 1, 0.0, t_batch, None)]

@@ -50,6 +50,13 @@ threads (the kernel releases the GIL; ``PIDPLUS_THREADS`` or ``workers=`` sets t
 the same results whatever the number.  Only the gains a parameter moves (a non-zero column of C)
 are recomputed, selected and committed per sample; the others are c0 throughout.
 
+Batches of :data:`SPECIALISE_MIN_STEPS` loop-samples or more run the same steps as a kernel
+written for the plan's structure (:mod:`pidplus.sim._kernel_src`): one run at a time with every
+state in a local, the programs as straight-line arithmetic, traces run-major.  Its results are
+bit-identical to :func:`_block`'s (tests/test_kernel_src.py); it compiles once per structure (a
+few seconds, then numba's disk cache) and runs ~2x faster.  ``PIDPLUS_KERNEL`` chooses
+(``auto``, ``generic``, ``specialised``).
+
 Memory: the state of a block is reused for the next one; traces are written only when
 asked for (all runs, a subsample, or none) and the closed-loop metrics of
 :func:`pidplus.sim._simulation.metrics` can be accumulated inside the loop, so a metrics-only run
