@@ -135,6 +135,20 @@ def test_compiled_kernels_are_cached_under_the_hash_of_their_source(tmp_path, mo
     assert _kernel_src.compiled(src) is fn
 
 
+def test_the_cache_keeps_the_newest_kernels(tmp_path):
+    import os
+
+    pyc = tmp_path / "__pycache__"
+    pyc.mkdir()
+    for i in range(5):
+        (tmp_path / f"pidplus_kernel_{i}.py").write_text("")
+        (pyc / f"pidplus_kernel_{i}.kernel-8.py311.nbi").write_text("")
+        os.utime(tmp_path / f"pidplus_kernel_{i}.py", (1000 + i, 1000 + i))
+    _kernel_src._prune(tmp_path, keep=2)
+    assert sorted(f.name for f in tmp_path.glob("*.py")) == ["pidplus_kernel_3.py", "pidplus_kernel_4.py"]
+    assert sorted(f.name.split(".")[0] for f in pyc.iterdir()) == ["pidplus_kernel_3", "pidplus_kernel_4"]
+
+
 def test_selection_rule_and_bad_setting(monkeypatch):
     monkeypatch.delenv("PIDPLUS_KERNEL", raising=False)
     assert not _kernel.use_specialised(_kernel.SPECIALISE_MIN_STEPS - 1)

@@ -432,6 +432,23 @@ def _writable(d: Path) -> Path:
         return t
 
 
+#: kernels kept in the cache directory (oldest written first out; ~150 KB each with numba's files)
+MAX_KERNELS = 256
+
+
+def _prune(d: Path, keep: int | None = None) -> None:
+    """Delete the oldest generated kernels (and numba's files of them) beyond ``keep``.
+
+    By the time a file was written, not by use: touching a source would invalidate numba's cache
+    of it.  A process that imported a deleted kernel keeps running it; the next one recompiles.
+    """
+    keep = MAX_KERNELS if keep is None else keep
+    files = sorted(d.glob("pidplus_kernel_*.py"), key=lambda f: f.stat().st_mtime)
+    for old in files[: max(len(files) - keep, 0)]:
+        for f in (old, *(d / "__pycache__").glob(old.stem + ".*")):
+            f.unlink(missing_ok=True)
+
+
 def compiled(src: str) -> Callable[..., Any]:
     """Import (and compile, or load from numba's cache) the kernel of this source."""
     key = hashlib.sha256(src.encode()).hexdigest()[:20]
@@ -445,6 +462,7 @@ def compiled(src: str) -> Callable[..., Any]:
         with os.fdopen(fd, "w") as fh:
             fh.write(src)
         os.replace(tmp, path)  # atomic: another process sees the old file or the whole new one
+        _prune(d)
     name = f"pidplus_kernel_{key}"
     spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
