@@ -897,10 +897,14 @@ _ARRAY_FUNCS: dict[str, Callable[..., Any]] = {
 # compiled item: ("c", value) constant | ("y", lag) | ("u", lag) | ("f", closure)
 #   | ("t", (c, on_u, lag)) the scaled sample c*y[k-lag] | ("p", (on_u, lag, e)) y[k-lag]**e, e integral
 #   | ("q", (c, on_u, lag, e)) c*y[k-lag]**e
+#   | ("s", (g, a, on_u, i, e, minus, b, j)) g = the fused closure of a*x[k-i](**e) -/+ b*x[k-j], one
+#     signal x on both sides (e None: no power); a following +/- constant fuses into it
 
 
 def _fn(item: tuple[Any, ...]) -> Fn:
     kind, v = item
+    if kind == "s":
+        return v[0]  # type: ignore[no-any-return]
     if kind == "c":
         return lambda Y, U: v
     if kind == "y":
@@ -936,6 +940,14 @@ def _fused_sum(minus: bool, L: tuple[Any, ...], R: tuple[Any, ...]) -> Fn | None
     """
     lk, lv = L
     rk, rv = R
+    if lk == "s" and rk == "c":
+        return _fused_sum3(lv, minus, rv)
+    if lk == "s":
+        L = ("f", lv[0])
+        lk, lv = L
+    if rk == "s":
+        R = ("f", rv[0])
+        rk, rv = R
     if lk == "q" and rk == "t":  # a*y[k-i]**e +- b*y[k-j], the quadratic SDP's shape
         (a, au, i, e), (b, bu, j) = lv, rv
         if minus:
@@ -989,6 +1001,39 @@ def _fused_sum(minus: bool, L: tuple[Any, ...], R: tuple[Any, ...]) -> Fn | None
     return None
 
 
+def _fused_sum3(sv: tuple[Any, ...], minus: bool, c: Any) -> Fn:
+    """One closure for ``a*x[k-i](**e) -/+ b*x[k-j] -/+ c`` (an "s" item and a constant).
+
+    The affine SDP of the demonstrators (``0.0675*u[k-3] - 0.0564*u[k-2] + 0.2836``) and the
+    quadratic one (``1e-5*y[k-3]**2 - 0.00135*y[k-3] - 0.995``): one call instead of two, the same
+    operations in the same order (the two-term sum first, then the constant).
+    """
+    _g, a, on_u, i, e, m1, b, j = sv
+    if e is None:
+        if on_u:
+            if m1:
+                return ((lambda Y, U: a * U[i] - b * U[j] - c) if minus
+                        else (lambda Y, U: a * U[i] - b * U[j] + c))
+            return ((lambda Y, U: a * U[i] + b * U[j] - c) if minus
+                    else (lambda Y, U: a * U[i] + b * U[j] + c))
+        if m1:
+            return ((lambda Y, U: a * Y[i] - b * Y[j] - c) if minus
+                    else (lambda Y, U: a * Y[i] - b * Y[j] + c))
+        return ((lambda Y, U: a * Y[i] + b * Y[j] - c) if minus
+                else (lambda Y, U: a * Y[i] + b * Y[j] + c))
+    if on_u:
+        if m1:
+            return ((lambda Y, U: a * U[i] ** e - b * U[j] - c) if minus
+                    else (lambda Y, U: a * U[i] ** e - b * U[j] + c))
+        return ((lambda Y, U: a * U[i] ** e + b * U[j] - c) if minus
+                else (lambda Y, U: a * U[i] ** e + b * U[j] + c))
+    if m1:
+        return ((lambda Y, U: a * Y[i] ** e - b * Y[j] - c) if minus
+                else (lambda Y, U: a * Y[i] ** e - b * Y[j] + c))
+    return ((lambda Y, U: a * Y[i] ** e + b * Y[j] - c) if minus
+            else (lambda Y, U: a * Y[i] ** e + b * Y[j] + c))
+
+
 def _binary(op: str, L: tuple[Any, ...], R: tuple[Any, ...], scalar: bool) -> Fn:
     lk, lv = L
     rk, rv = R
@@ -1008,7 +1053,7 @@ def _binary(op: str, L: tuple[Any, ...], R: tuple[Any, ...], scalar: bool) -> Fn
             return lambda Y, U: pw(f(Y, U), g(Y, U))
         return lambda Y, U: f(Y, U) ** g(Y, U)
 
-    if op in _ADD and (lk in ("t", "q") or rk in ("t", "q")):
+    if op in _ADD and (lk in ("t", "q", "s") or rk in ("t", "q", "s")):
         fused = _fused_sum(op == "-", L, R)
         if fused is not None:
             return fused
@@ -1184,6 +1229,12 @@ def _build(node: Tree, ops: list[str] | None, items: list[tuple[Any, ...]], scal
         if (op == "**" and L[0] in ("y", "u") and R[0] == "c" and isinstance(R[1], float | int)
                 and float(R[1]).is_integer()):
             return ("p", (L[0] == "u", L[1], R[1]))
+        if op in _ADD and L[0] in ("t", "q") and R[0] == "t" and L[1][1] == R[1][1]:  # one signal
+            g = _binary(op, L, R, scalar)
+            a, on_u, i = L[1][:3]
+            e = L[1][3] if L[0] == "q" else None
+            b, _bu, j = R[1]
+            return ("s", (g, a, on_u, i, e, op == "-", b, j))
         return ("f", _binary(op, L, R, scalar))
     # call
     name = node[1]
