@@ -241,6 +241,19 @@ def bench_batch(N: int, T: int = 1000, repeat: int = 3, all_loops_peer: bool = T
 
     sides["hand_s"] = numba_peer
     sides["kernel_metrics_s"] = lambda: simulate_batch(d.plant, ctrl, r, N, traces=False)
+
+    def generic() -> None:  # the generic kernel (_block) on the same call, for the specialised one's gain
+        old = os.environ.get("PIDPLUS_KERNEL")
+        os.environ["PIDPLUS_KERNEL"] = "generic"
+        try:
+            simulate_batch(d.plant, ctrl, r, N)
+        finally:
+            if old is None:
+                os.environ.pop("PIDPLUS_KERNEL")
+            else:
+                os.environ["PIDPLUS_KERNEL"] = old
+
+    sides["generic_s"] = generic
     sides["numpy_s"] = lambda: simulate_batch(d.plant, ctrl, r, N, engine="numpy")
     for fn in sides.values():  # the same warm-up for every side
         fn()
@@ -255,7 +268,7 @@ def bench_batch(N: int, T: int = 1000, repeat: int = 3, all_loops_peer: bool = T
     out["hand_diff"] = float(np.max(np.abs(res.y - hand[0])))
     steps = N * T
     out["rate_pc_one"] = T / out["pc_one_s"]
-    for k in ("kernel_s", "kernel_metrics_s", "numpy_s", "pc_all_s", "hand_s"):
+    for k in ("kernel_s", "kernel_metrics_s", "numpy_s", "pc_all_s", "hand_s", "generic_s"):
         if k in out:
             out["rate_" + k[:-2]] = steps / out[k]
     return out
@@ -300,8 +313,8 @@ def main() -> None:
     print("\n| loops x samples | python-control nlsys, 1 loop/call | python-control, all loops in one "
           "nlsys | pidplus kernel (traces) | kernel metrics-only | numpy path | kernel vs 1-loop peer | "
           "kernel vs all-loops peer | kernel vs numpy path | hand-written numba loop | kernel vs hand loop | "
-          "y diff (pc, hand) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "generic kernel (traces) | kernel vs generic | y diff (pc, hand) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for N in ((1000,) if args.quick else (100, 1000, 10_000)):
         b = bench_batch(N, repeat=args.repeat)
         print(f"| {N} x {b['T']} | {b['pc_one_s']:.3f} s ({b['rate_pc_one']:.3g} steps/s) | "
@@ -312,6 +325,7 @@ def main() -> None:
               f"(metrics-only {b['rate_kernel_metrics'] / b['rate_pc_one']:.0f}x) | "
               f"{b['rate_kernel'] / b['rate_pc_all']:.1f}x | {b['numpy_s'] / b['kernel_s']:.2f}x | "
               f"{b['hand_s']:.3f} s ({b['rate_hand']:.3g}) | {b['hand_s'] / b['kernel_s']:.2f}x | "
+              f"{b['generic_s']:.3f} s ({b['rate_generic']:.3g}) | {b['generic_s'] / b['kernel_s']:.2f}x | "
               f"{b['y_diff']:.1e}, {b['hand_diff']:.1e} |", flush=True)
     print("\n| loops | peak memory, metrics only (T = 1000, noise) | per loop | goal 2 x states x 8 B | "
           "traces y, u, ym per loop |")

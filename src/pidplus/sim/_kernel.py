@@ -1123,6 +1123,7 @@ def run(
     rng = np.random.default_rng(seed) if noisy else None
     r = np.ascontiguousarray(r, float)
     yx = e0 if yext is None else yext
+    starts = tuple(np.asarray(ini[key], float) for key in ("Y", "U", "E", "ZD", "K"))  # per-run start state
 
     def one(r0: int, drawn: NDArray[np.float64]) -> None:
         r1 = min(N, r0 + R)
@@ -1132,12 +1133,10 @@ def run(
             ACC[:, A_FINITE] = 1.0
             ACC[:, A_MASKOK] = 1.0
         if gen is not None:
-            gen(r0, r1, r, dout, din, drawn if drawn.size else np.empty((0, 0)), float(noise_std), pfop, pK,
-                pcval, cfop, L["kfix"], L["c0"], L["C"], L["bl_min"], L["k_max"], L["smax"], L["u_min"],
-                L["u_max"], L["du_max"], float(y0), float(u0), *(np.asarray(ini[key], float)
-                                                                 for key in ("Y", "U", "E", "ZD", "K")),
-                CNT, ytr, utr, ymtr, ACC, *seg, mk, float(band), float(settle), float(dt), sat_lo, sat_hi,
-                int(keep.size), int(stride), yenv, uenv, yx)
+            gen(r0, r1, r, dout, din, drawn, float(noise_std), pfop, pK, pcval, cfop, L["kfix"], L["c0"],
+                L["C"], L["bl_min"], L["k_max"], L["smax"], L["u_min"], L["u_max"], L["du_max"], float(y0),
+                float(u0), *starts, CNT, ytr, utr, ymtr, ACC, *seg, mk, float(band), float(settle), float(dt),
+                sat_lo, sat_hi, int(keep.size), int(stride), yenv, uenv, yx)
         else:
             _one_block(r0, r1, nr, drawn, ACC)
         if metrics:  # finish this block's figures into the (N,) outputs

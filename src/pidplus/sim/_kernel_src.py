@@ -24,6 +24,7 @@ atomic (a temporary file renamed), so concurrent processes never import a half-w
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import os
@@ -167,8 +168,7 @@ def source(kp: K.KernelPlan, *, traced: bool, metrics: bool, noisy: bool, replay
       " smax, u_min, u_max, du_max, y0, u0, iY, iU, iE, iZD, iK, CNT, ytr, utr, ymtr, ACC, seg_c, seg_start,"
       " os_on, os_last, step_k, mask, band, settle, dt, sat_lo, sat_hi, n_keep, stride, yenv, uenv, yext):")
     i1, i2, i3, i4 = "    ", "        ", "            ", "                "
-    T_ = "r.shape[0]"
-    w(f"{i1}T = {T_}")
+    w(f"{i1}T = r.shape[0]")
     # float operands of the programs, once
     for pc in range(pcode.shape[0]):
         w(f"{i1}pf{pc} = pfop[{pc}]")
@@ -401,14 +401,9 @@ def _metrics(w: Callable[[str], None], ind: str) -> None:
         w(ind + line)
 
 
+@functools.cache
 def _helpers_hash() -> str:
-    h = _HELPERS.get("sha")
-    if h is None:
-        h = _HELPERS["sha"] = hashlib.sha256(Path(K.__file__).read_bytes()).hexdigest()[:16]
-    return h
-
-
-_HELPERS: dict[str, str] = {}
+    return hashlib.sha256(Path(K.__file__).read_bytes()).hexdigest()[:16]
 
 
 def _cache_dir() -> Path:

@@ -367,7 +367,7 @@ def simulate_batch(
         The kernel runs blocks of loops on ``PIDPLUS_THREADS`` threads (environment variable;
         default: the CPUs this process may use); the results do not depend on the number.  From
         10^6 loop-samples on it runs as code written for the plan's structure (compiled once per
-        structure, ~3 s, then cached under ``PIDPLUS_CACHE`` or ``~/.cache/pidplus``; bit-identical
+        structure, 3-4 s, then cached under ``PIDPLUS_CACHE`` or ``~/.cache/pidplus``; bit-identical
         results; ``PIDPLUS_KERNEL=generic`` or ``specialised`` overrides), and the traces are then
         (T, N) views of run-major arrays.
     """
