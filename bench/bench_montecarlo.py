@@ -8,8 +8,9 @@ and in the same run:
   of all the draws at once -- the floor the serial Monte Carlo is compared with (goal: serial
   <= 2x this time);
 * **serial**, **local processes** (``ProcessPoolExecutor``, forkserver) and a **Dask LocalCluster**
-  (127.0.0.1), each with its pool start-up measured separately (start the pool, run one tiny
-  study on every worker so that the imports and the numba cache are loaded) and stated in its row:
+  (127.0.0.1), each with its pool start-up measured separately (start the pool, run one study of
+  1 000 draws x 1 000 samples on every worker so that the imports and the kernel the timed chunks
+  run are loaded from numba's cache) and stated in its row:
   "compute" is the study on the warm pool, "total" adds the start-up.
 
 The summaries of all backends are checked to be identical.  Every timed side runs ``--repeat``
