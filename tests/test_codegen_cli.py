@@ -63,3 +63,58 @@ def test_codegen_controller_file(tmp_path):
         assert res.exit_code == 2 and "load_controller" in res.output
     else:  # the loader exists: a placeholder file is not a controller, one-line error
         assert res.exit_code in (1, 2) and "Traceback" not in res.output
+
+
+@pytest.mark.skipif(compiler() is None, reason="no C compiler (cc/gcc) on this machine")
+def test_codegen_fixed_point_from_a_designed_controller_file(tmp_path):
+    """Issue 19 item 6: `pidplus codegen controller.toml --target c -w 16` on a user's design; the
+    formats come from the model's identified bounds and the controller's limits, the generated C is
+    bit-identical to FixedController and within the quantisation bound of the Python law."""
+    import ctypes
+
+    import numpy as np
+    import tomli_w
+
+    from pidplus.codegen._build import build_shared
+    from pidplus.codegen._fixed import FixedController, quant_bound, with_y_range
+    from pidplus.runtime import load_controller
+    from pidplus.sim.plants import bitumen_tank
+
+    demo = bitumen_tank()
+    data = demo.controller().model.to_dict()
+    data["model"]["bounds"] = {"y": [125.0, 165.0], "u": [0.0, 100.0]}  # as identified from data
+    (tmp_path / "model.toml").write_text(tomli_w.dumps(data))
+    ctl = tmp_path / "controller.toml"
+    res = runner.invoke(app, ["design", str(tmp_path / "model.toml"), "--lq", "--frozen", "y=140",
+                              "--u-min", "0", "--u-max", "100", "--u0", "26.67", "--y0", "140",
+                              "--out", str(ctl)])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["codegen", str(ctl), "--target", "c", "-w", "16", "-o", str(tmp_path / "fx")])
+    assert res.exit_code == 0, res.output
+    assert "outside [125, 165] are rejected" in " ".join(res.output.split())
+    lib = ctypes.CDLL(str(build_shared([tmp_path / "fx" / "controller.c"], tmp_path / "libfx.so")))
+    lib.controller_state_size.restype = ctypes.c_ulong
+    buf = ctypes.create_string_buffer(int(lib.controller_state_size()))
+    s = ctypes.cast(buf, ctypes.c_void_p)
+    lib.controller_init.argtypes = [ctypes.c_void_p]
+    lib.controller_step.restype = ctypes.c_int32
+    lib.controller_step.argtypes = [ctypes.c_void_p, ctypes.c_int32, ctypes.c_int32]
+    lib.controller_init(s)
+    c = load_controller(ctl)
+    fx = FixedController(c, 16)
+    assert fx.y_range == (125.0, 165.0) and fx.f["u"] == 16 - 1 - 7  # |u| <= 100 < 2^7
+    py = with_y_range(c, fx.y_range)
+    ym = demo.run(py, seed=3, noise_std=0.1).ym.copy()
+    py.reset()
+    ym[100] = 5780.0  # a wild reading: rejected by all three
+    fy = fx.f["y"]
+    u_c, u_fx, u_py = [], [], []
+    for rk, yk in zip(demo.r, ym, strict=True):
+        rq, yq = fx.q(rk, fy), fx.q(yk, fy)
+        u_c.append(int(lib.controller_step(s, rq, yq)))
+        u_fx.append(fx.step_q(rq, yq))
+        u_py.append(py.step(rk, yk))
+    assert u_c == u_fx
+    assert fx.n_implausible == py.n_implausible == 1
+    assert np.max(np.abs(np.array(u_fx) / 2.0 ** fx.f["u"] - np.array(u_py))) <= quant_bound(fx)
+    assert len(set(u_fx)) > 20

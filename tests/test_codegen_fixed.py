@@ -37,7 +37,7 @@ def _claims(name, demo, fx) -> bool:
 
 
 #: smallest word lengths keeping the claims (docs/codegen.md); recomputed live below
-SMALLEST = {"reeling": 10, "bitumen": 16}
+SMALLEST = {"reeling": 10, "bitumen": 8}
 
 
 @pytest.mark.parametrize("name", list(DEMOS))

@@ -96,14 +96,9 @@ def codegen(
     fixed = target is Target.verilog or word_length is not None
     if fixed and target not in (Target.c, Target.verilog):
         raise UsageError(f"--word-length applies to --target c or verilog, not {target.value}")
-    if fixed and controller not in BUILTIN:
-        raise UsageError(
-            "fixed point takes its formats from the design scenario's operating envelope, which a "
-            f"controller file does not carry yet; use a built-in ({', '.join(BUILTIN)})"
-        )
     ctrl = load(controller)
     runs = None
-    if fixed:
+    if fixed and controller in BUILTIN:  # a controller file: the formats from its accepted box
         from pidplus.sim.plants import bitumen_tank, reeling_machine
 
         demo = reeling_machine() if controller == "reeling" else bitumen_tank()
@@ -113,6 +108,17 @@ def codegen(
     ident = name or (controller if controller in BUILTIN else Path(controller).stem.replace("-", "_"))
     files = generate(ctrl, target.value, out, name=ident, real=real.value,
                      word_length=(word_length or 24) if fixed else None, runs=runs)
+    if fixed:
+        from pidplus.codegen._fixed import FixedController, envelope_of
+
+        fx = FixedController(ctrl, word_length or 24, envelope_of(ctrl, runs) if runs else None)
+        lo, hi = fx.y_range
+        note = (f"fixed point: readings and setpoints outside [{lo:.6g}, {hi:.6g}] are rejected "
+                "(held output); formats (fractional bits) " + ", ".join(f"{k} {v}" for k, v in fx.f.items()))
+        if ctrl.y_range is None:
+            note += (f"; the Python controller gives the same answer with y_range = [{lo!r}, {hi!r}] "
+                     "(controller file: [controller] y_range)")
+        err_console.print(note)
     if as_json:
         typer.echo(json.dumps({"target": target.value, "files": [str(f) for f in files]}, indent=2))
     else:

@@ -108,3 +108,7 @@ class CController:
     @property
     def n_limited(self) -> int:
         return int(self._counter(self._s, 2))
+
+    @property
+    def n_implausible(self) -> int:
+        return int(self._counter(self._s, 3))

@@ -42,8 +42,10 @@ import numpy as np
 from pidplus.codegen._emit import fold_constants
 from pidplus.codegen._spec import SIGNAL_MAX, spec_of
 from pidplus.errors import ConfigError
+from pidplus.model.expr import to_text, walk
 
-__all__ = ["FixedController", "fixed_formats", "generate_c_fixed", "smallest_word_length"]
+__all__ = ["FixedController", "accepted_range", "box_bounds", "fixed_formats", "generate_c_fixed",
+           "quant_bound", "smallest_word_length", "with_y_range"]
 
 GUARD = 8  # extra fractional bits of the u_raw accumulator
 I64 = (1 << 63) - 1
@@ -81,17 +83,58 @@ class _Op:
     sb: int = 0
 
 
-def _poly_tree(tree: tuple) -> tuple:
+def _strip_clips(tree: tuple, box: dict[str, tuple[float, float]] | None) -> tuple:
+    """Replace ``clip(y[k-i], lo, hi)`` (the model's scheduling bounds) by the leaf where the box is inside.
+
+    The model's bounds clip every signal leaf of an SDP (``SDPModel(bounds=...)``); with the readings
+    restricted to ``box["y"]`` (the accepted range) and the inputs to the actuator limits
+    ``box["u"]``, such a clip is the identity when the box lies inside ``[lo, hi]``.  Any other clip is
+    left in place (and refused by :func:`_poly_tree`).
+    """
+    if box is None:
+        return tree
+    built: list[tuple] = []
+    for nd in walk(tree):
+        tag = nd[0]
+        if tag in ("y", "u", "num"):
+            built.append(nd)
+        elif tag == "neg":
+            built.append(("neg", built.pop()))
+        elif tag == "bin":
+            rt = built.pop()
+            built.append(("bin", nd[1], built.pop(), rt))
+        else:
+            k = len(nd[2])
+            args = tuple(built[len(built) - k:])
+            del built[len(built) - k:]
+            leaf, lo, hi = (args + (None, None, None))[:3]
+            if (nd[1] == "clip" and k == 3 and leaf is not None and leaf[0] in box and lo is not None
+                    and hi is not None and lo[0] == "num" and hi[0] == "num"
+                    and float(lo[1]) <= box[leaf[0]][0] and box[leaf[0]][1] <= float(hi[1])):
+                built.append(leaf)
+            else:
+                built.append(("call", nd[1], args))
+    return built[0]
+
+
+def _poly_tree(tree: tuple, box: dict[str, tuple[float, float]] | None = None) -> tuple:
     """Fold the tree's constants and expand its integer powers into products.
 
-    Refuses (ConfigError) non-polynomial nodes.
+    Refuses (ConfigError) non-polynomial nodes; a scheduling-bounds clip whose range contains the
+    accepted ``box`` is the identity and dropped first (:func:`_strip_clips`).
     """
-    t = fold_constants(tree)
+    t = fold_constants(_strip_clips(tree, box))
     stack = [t]
     while stack:
         node = stack.pop()
         k = node[0]
         if k == "call":
+            if node[1] == "clip":
+                raise ConfigError(
+                    "the fixed-point target drops the model's scheduling clip only where the accepted "
+                    "reading range y_range and the actuator limits lie inside the model's bounds; "
+                    f"narrow y_range or the limits to the bounds (clip {to_text(node)})"
+                )
             raise ConfigError(f"the fixed-point target supports polynomial parameters only; {node[1]}() is not")
         if k == "bin":
             if node[1] == "/":
@@ -129,6 +172,175 @@ def _poly_tree(tree: tuple) -> tuple:
         return out[0]
 
     return expand(t)
+
+
+#: the default accepted range widens the envelope's reading range by this fraction of its span on
+#: each side (readings beyond it are implausible: rejected by the fixed point and, with the same
+#: ``y_range``, by ``SDPPIDPlus``)
+RANGE_MARGIN = 0.25
+
+#: a box that every clip contains: the envelope's analysis drops every scheduling clip (its nodes
+#: are then those of the tree FixedController runs wherever it accepts the clip as the identity)
+_BOX_ALL = {"y": (math.inf, -math.inf), "u": (math.inf, -math.inf)}
+
+
+def accepted_range(ctrl: Any, envelope: dict[str, Any] | None,
+                   y_range: tuple[float, float] | None = None) -> tuple[float, float]:
+    """Return the reading (and setpoint) range the fixed-point law accepts; see docs/codegen.md.
+
+    In this order: ``y_range`` given; the controller's own ``y_range``; the model's identified
+    scheduling bounds of y (``SDPModel.bounds["y"]``); the envelope's readings and setpoints widened
+    by :data:`RANGE_MARGIN` of their span on each side.  The operating point y0 must lie inside.
+    """
+    src = "y_range"
+    rng = y_range if y_range is not None else getattr(ctrl, "y_range", None)
+    if rng is None:
+        b = getattr(ctrl.model, "bounds", None) or {}
+        if "y" in b:
+            rng, src = b["y"], "the model's bounds of y"
+    if rng is None and envelope is not None and "y_lo" in envelope:
+        lo, hi = float(envelope["y_lo"]), float(envelope["y_hi"])
+        pad = RANGE_MARGIN * max(hi - lo, abs(hi), abs(lo), 1e-12) if hi - lo <= 0 else RANGE_MARGIN * (hi - lo)
+        rng, src = (lo - pad, hi + pad), "the envelope"
+    if rng is None:
+        raise ConfigError(
+            "fixed point needs the accepted reading range: set y_range = [lo, hi] on the controller "
+            "(controller file: [controller] y_range), or identify the model with bounds of y"
+        )
+    lo, hi = float(rng[0]), float(rng[1])
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ConfigError(f"accepted reading range {rng!r} ({src}) must be finite with lo < hi")
+    y0 = float(ctrl.y0)
+    if not lo <= y0 <= hi:
+        raise ConfigError(
+            f"the operating point y0 = {y0:g} is outside the accepted reading range [{lo:g}, {hi:g}] "
+            f"({src}); widen y_range or start inside it"
+        )
+    return lo, hi
+
+
+def _interval_nodes(tree: tuple, box: dict[str, tuple[float, float]]) -> list[tuple[float, float]]:
+    """Interval of every node in post-order (the op program's order) with the signals in ``box``."""
+    out: list[tuple[float, float]] = []
+    res: list[tuple[float, float]] = []
+    st: list[tuple[tuple, bool]] = [(tree, False)]
+    while st:
+        nd, seen = st.pop()
+        k = nd[0]
+        if k in ("num", "y", "u"):
+            iv = (float(nd[1]), float(nd[1])) if k == "num" else box[k]
+            res.append(iv)
+            out.append(iv)
+            continue
+        kids = [nd[1]] if k == "neg" else [nd[2], nd[3]]
+        if not seen:
+            st.append((nd, True))
+            st.extend((kd, False) for kd in reversed(kids))
+            continue
+        args = res[len(res) - len(kids):]
+        del res[len(res) - len(kids):]
+        if k == "neg":
+            iv = (-args[0][1], -args[0][0])
+        elif nd[1] == "+":
+            iv = (args[0][0] + args[1][0], args[0][1] + args[1][1])
+        elif nd[1] == "-":
+            iv = (args[0][0] - args[1][1], args[0][1] - args[1][0])
+        else:
+            pr = [a * b for a in args[0] for b in args[1]]
+            iv = (min(pr), max(pr))
+        res.append(iv)
+        out.append(iv)
+    return out
+
+
+def box_bounds(sp: Any, tree: tuple | None, box: dict[str, tuple[float, float]]) -> dict[str, Any]:
+    """Worst-case magnitudes of the law's signals over the accepted box, for any input sequence.
+
+    With y, r in ``box["y"] = [a, b]`` and u in the limits ``box["u"]`` (U_max = max |limit|),
+    D = b - a: |y| <= max(|a|, |b|), |e| <= D, |de| <= 2 D (Eq. 11; the filtered Eq. 20 keeps it),
+    every node of the parameter polynomial by interval arithmetic, |k_i| over the parameter's
+    interval (intersected with the admissible one), and the integral state from -k x = u (the law
+    is either unlimited, -k x = u_raw in the limits, or back-calculated to -k x = u):
+    |z| <= (U_max + sum_(i>=1) K_i X_i) / min |k_z|, doubled plus D for the intermediate z + e and
+    the back-calculation's quotient.
+    """
+    a, b = box["y"]
+    ulo, uhi = box["u"]
+    if not (math.isfinite(ulo) and math.isfinite(uhi)):
+        raise ConfigError(
+            f"fixed point needs finite actuator limits, got [{ulo:g}, {uhi:g}]: set u_min and u_max "
+            "(the output format covers them)"
+        )
+    D = b - a
+    Umax = max(abs(ulo), abs(uhi))
+    out: dict[str, Any] = {"y": max(abs(a), abs(b)), "u": Umax, "e": D, "de": 2.0 * D, "nodes": []}
+    if sp.kind == "affine":
+        assert tree is not None
+        ivs = _interval_nodes(tree, box)
+        out["nodes"] = [max(abs(lo), abs(hi)) for lo, hi in ivs]
+        vlo, vhi = ivs[-1]
+        if sp.interval is not None:
+            vlo, vhi = max(vlo, sp.interval[0]), min(vhi, sp.interval[1])
+        kiv = [(min(c0 + vlo * c1, c0 + vhi * c1), max(c0 + vlo * c1, c0 + vhi * c1))
+               for c0, c1 in zip(sp.c0, sp.C[0], strict=True)]
+    else:
+        kiv = [(v, v) for v in sp.k_frozen]
+    out["k"] = [max(abs(lo), abs(hi)) for lo, hi in kiv]
+    kz_lo, kz_hi = kiv[0]
+    kz_min = 0.0 if kz_lo <= 0.0 <= kz_hi else min(abs(kz_lo), abs(kz_hi))
+    if not kz_min > 0.0:
+        raise ConfigError(
+            "the integral gain k_z can vanish over the accepted reading range: the integral state has "
+            "no bound to size its format; narrow y_range"
+        )
+    X = [D] + ([2.0 * D] if sp.form == "pid+" else []) + [D] * max(sp.n - 2, 0) + [Umax] * (sp.nb - 1)
+    rest = sum(kb * xb for kb, xb in zip(out["k"][1:], X, strict=True))
+    out["z"] = 2.0 * (Umax + rest) / kz_min + D
+    return out
+
+
+def _cover(bounds: dict[str, Any], envelope: dict[str, Any] | None) -> dict[str, Any]:
+    """Integer bits per signal: the box bound (with 1/1000 head-room), and twice the envelope if given."""
+
+    def bits(v: float) -> int:
+        return -8 if not v > 0 else max(-16, math.ceil(math.log2(1.001 * v)))
+
+    out: dict[str, Any] = {s: bits(bounds[s]) for s in ("y", "u", "e", "de", "z")}
+    out["k"] = [bits(v) for v in bounds["k"]]
+    out["nodes"] = [bits(v) for v in bounds["nodes"]]
+    if envelope is not None:
+        for s in ("u", "e", "de", "z"):
+            out[s] = max(out[s], _intbits(envelope[s]))
+        out["y"] = max(out["y"], _intbits(envelope["y"]), _intbits(envelope["r"]))
+        out["k"] = [max(o, _intbits(m)) for o, m in zip(out["k"], envelope["k"], strict=True)]
+        if envelope.get("nodes"):
+            out["nodes"] = [max(o, _intbits(m)) for o, m in zip(out["nodes"], envelope["nodes"], strict=True)]
+    return out
+
+
+def quant_bound(fx: FixedController) -> float:
+    """Return the stated quantisation bound of the fixed-point law against Python: 256 output LSBs.
+
+    ``|u_fixed - u_python| <= 2^(8 - f_u)`` on every sample when both run the same law (the same
+    ``y_range``) on the same readings.  Not a proven bound (the integral accumulates the readings'
+    quantisation between back-calculations): measured at most 93 LSBs on the bitumen and 15 on the
+    reeling wild-reading runs at W = 12..32 (docs/codegen.md); tests/test_codegen_envelope.py checks it
+    for C fixed (W = 16, 24, 32) and Verilog (W = 16, 24).
+    """
+    return float(2.0 ** (GUARD - fx.f["u"]))
+
+
+def with_y_range(ctrl: Any, y_range: tuple[float, float]) -> Any:
+    """Return the same controller with ``y_range`` set: the Python law of the fixed-point targets.
+
+    Built through the controller file's dict form (``controller_to_dict`` / ``controller_from_dict``),
+    so every setting the file carries is kept.
+    """
+    from pidplus.runtime import controller_from_dict, controller_to_dict
+
+    data = controller_to_dict(ctrl)
+    data["controller"] = {**data["controller"], "y_range": [float(y_range[0]), float(y_range[1])]}
+    return controller_from_dict(data, source="with_y_range")
 
 
 def _eval_float(tree: tuple, Y: Any, U: Any) -> list[float]:
@@ -171,7 +383,8 @@ class FixedController:
         scenario given by ``run``; pass it to share one analysis between word lengths).
     """
 
-    def __init__(self, ctrl: Any, W: int, envelope: dict[str, Any]) -> None:
+    def __init__(self, ctrl: Any, W: int, envelope: dict[str, Any] | None = None, *,
+                 y_range: tuple[float, float] | None = None) -> None:
         if not 8 <= int(W) <= 32:
             raise ConfigError(f"word length W = {W}: use 8..32 bits (int32 containers)")
         sp = spec_of(ctrl, "fx")
@@ -187,21 +400,24 @@ class FixedController:
             )
         self.sp, self.W = sp, int(W)
         self.lo, self.hi = -(1 << (self.W - 1)), (1 << (self.W - 1)) - 1
-        env = envelope
+        if sp.kind == "affine":  # non-polynomial parameters are refused before the range is needed
+            _poly_tree(sp.varying[0][1], _BOX_ALL)
+        self.y_range = accepted_range(ctrl, envelope, y_range)
+        box = {"y": self.y_range, "u": (float(sp.u_min), float(sp.u_max))}
+        self.tree = _poly_tree(sp.varying[0][1], box) if sp.kind == "affine" else None
+        #: worst-case magnitude of every signal over the accepted box (y, r in y_range, u in the
+        #: limits, any sequence): the formats cover it, so no signal of the law saturates there
+        self.bounds = box_bounds(sp, self.tree, box)
+        cover = _cover(self.bounds, envelope)
         W1 = self.W - 1
-        f = {}
-        for s in ("y", "u", "e", "de", "z"):
-            f[s] = W1 - _intbits(env[s])
-        f["y"] = min(f["y"], W1 - _intbits(env["r"]))
+        f = {s: W1 - cover[s] for s in ("y", "u", "e", "de", "z")}
         self.f = f
         N = sp.N
-        self.fk = [W1 - _intbits(m) for m in env["k"]]
+        self.fk = [W1 - b for b in cover["k"]]
         self.facc = f["u"] + GUARD
         # gain program: k_i = c0_i + v * c1_i (affine) or embedded constants (fixed)
         if sp.kind == "affine":
-            self.tree = _poly_tree(sp.varying[0][1])
-            node_max = env["nodes"]
-            self.f_nodes = [W1 - _intbits(m) for m in node_max]
+            self.f_nodes = [W1 - b for b in cover["nodes"]]
             self.fv = self.f_nodes[-1]
             self.c0 = [self.q(v, fk) for v, fk in zip(sp.c0, self.fk, strict=True)]
             self.fc1 = [W1 - _intbits(abs(v)) for v in sp.C[0]]
@@ -215,6 +431,8 @@ class FixedController:
         self.u_min_q = self.q(max(sp.u_min, -1e300), self.fu)
         self.u_max_q = self.q(min(sp.u_max, 1e300), self.fu)
         self.du_q = None if sp.du_max is None else self.q(sp.du_max, self.fu)
+        # the accepted range in the y format (q is monotone: a float inside gives a q inside)
+        self.y_lo_q, self.y_hi_q = self.q(self.y_range[0], f["y"]), self.q(self.y_range[1], f["y"])
         self.N = N
         self.reset()
 
@@ -231,6 +449,7 @@ class FixedController:
     def _program(self) -> list[_Op]:
         ops: list[_Op] = []
         fmt: list[int] = []
+        assert self.tree is not None
         st: list[tuple[tuple, bool]] = [(self.tree, False)]
         res: list[int] = []
         while st:
@@ -305,7 +524,7 @@ class FixedController:
         self.de = 0
         self.manual: int | None = None
         self.bypass_rate = False
-        self.n_limited = self.n_nonfinite = self.n_uncontrollable = 0
+        self.n_limited = self.n_nonfinite = self.n_uncontrollable = self.n_implausible = 0
         k = self._gain()
         if k is None:
             raise ConfigError("the fixed-point gain is not admissible at the starting point")
@@ -373,13 +592,17 @@ class FixedController:
                 z = self.sat(z + self._div(_sat64(u_raw_acc - _shift(u, self.facc - self.f["u"])), self.facc))
         return u, z
 
-    def reject_q(self) -> int:
+    def reject_q(self, implausible: bool = False) -> int:
         """Handle a rejected sample (unusable reading): hold the output or apply the manual value.
 
         In auto the output is held; in manual the manual value is applied on the held error states,
-        the integral back-calculated.
+        the integral back-calculated.  ``implausible``: the reading was outside ``y_range``
+        (counted in ``n_implausible``, as ``SDPPIDPlus`` does), else unusable (``n_nonfinite``).
         """
-        self.n_nonfinite += 1
+        if implausible:
+            self.n_implausible += 1
+        else:
+            self.n_nonfinite += 1
         if self.manual is None:
             return self._clip(self.U[2], self.u_min_q, self.u_max_q)  # limits fixed: U[2] itself
         u_raw_acc, u_raw = self._law(self.z, self.eh[0], self.de)
@@ -388,7 +611,13 @@ class FixedController:
         return u
 
     def step_q(self, r_q: int, y_q: int) -> int:
-        """One sample on quantised inputs (f_y fractional bits); returns u in f_u bits."""
+        """One sample on quantised inputs (f_y fractional bits); returns u in f_u bits.
+
+        A reading or setpoint outside the accepted range ``[y_lo_q, y_hi_q]`` is rejected
+        (:meth:`reject_q`, implausible): inside it no signal of the law can saturate.
+        """
+        if not (self.y_lo_q <= y_q <= self.y_hi_q and self.y_lo_q <= r_q <= self.y_hi_q):
+            return self.reject_q(True)
         sp, f = self.sp, self.f
         # ---- the law: e, de, z, histories, gain at chi_(k+1) ----
         e = self.sat(_shift(self.sat(r_q - y_q), f["e"] - f["y"]))
@@ -412,8 +641,18 @@ class FixedController:
 
     # -- float wrapper (closed loops with a float plant) ------------------------------------------
     def step(self, r: float, y: float) -> float:
+        """One sample on floats: the contract's usable test, then the accepted range, then :meth:`step_q`.
+
+        The same order and the same tests as ``SDPPIDPlus(..., y_range=self.y_range).step``: a
+        NaN/inf/|.| >= 1e150 reading is non-finite, a reading outside ``y_range`` implausible (both
+        rejected); a setpoint outside ``y_range`` is rejected too (the Python controller does not
+        check the setpoint: keep it inside the range).
+        """
         if not (abs(r) < SIGNAL_MAX and abs(y) < SIGNAL_MAX):  # NaN fails too
             return self.reject_q() / 2.0 ** self.f["u"]
+        lo, hi = self.y_range
+        if not (lo <= y <= hi and lo <= r <= hi):
+            return self.reject_q(True) / 2.0 ** self.f["u"]
         fy = self.f["y"]
         return self.step_q(self.q(r, fy), self.q(y, fy)) / 2.0 ** self.f["u"]
 
@@ -433,11 +672,12 @@ def envelope_of(ctrl: Any, runs: list[tuple[Any, Any]]) -> dict[str, Any]:
     sp = spec_of(ctrl, "fx")
     env: dict[str, Any] = {s: 0.0 for s in ("y", "u", "e", "de", "z", "r")}
     kmax = np.zeros(sp.N)
-    tree = _poly_tree(sp.varying[0][1]) if sp.kind == "affine" else None
+    tree = _poly_tree(sp.varying[0][1], _BOX_ALL) if sp.kind == "affine" else None
     nodes = None
     env["u"] = max(abs(ctrl.u_min) if math.isfinite(ctrl.u_min) else 0.0,
                    abs(ctrl.u_max) if math.isfinite(ctrl.u_max) else 0.0, abs(ctrl.u0))
     env["y"] = abs(ctrl.y0)
+    env["y_lo"] = env["y_hi"] = float(ctrl.y0)
     for r, ym in runs:
         ctrl.reset()
         for rk, yk in zip(r, ym, strict=True):
@@ -455,6 +695,9 @@ def envelope_of(ctrl: Any, runs: list[tuple[Any, Any]]) -> dict[str, Any]:
                 env["de"] = max(env["de"], abs(x[2]))
             env["y"] = max(env["y"], abs(yk))
             env["r"] = max(env["r"], abs(rk))
+            if abs(yk) < SIGNAL_MAX and abs(rk) < SIGNAL_MAX:
+                env["y_lo"] = min(env["y_lo"], float(yk), float(rk))
+                env["y_hi"] = max(env["y_hi"], float(yk), float(rk))
             env["u"] = max(env["u"], abs(u))
             kmax = np.maximum(kmax, np.abs(ctrl.k))
     env["k"] = kmax.tolist()
@@ -492,9 +735,12 @@ def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
          f"#ifndef {U_}_H", f"#define {U_}_H", "#include <stdint.h>",
          f"/* formats (fractional bits): y, r: {f['y']}; u: {f['u']}; e: {f['e']}; de: {f['de']}; z: {f['z']} */",
          f"#define {U_}_FY {f['y']}", f"#define {U_}_FU {f['u']}",
+         f"/* accepted reading and setpoint range y_range = [{fx.y_range[0]!r}, {fx.y_range[1]!r}]: outside it",
+         f"   {name}_step rejects the sample (n_implausible), as SDPPIDPlus(y_range=...) does */",
+         f"#define {U_}_Y_LO_Q {fx.y_lo_q}", f"#define {U_}_Y_HI_Q {fx.y_hi_q}",
          "typedef struct {",
          f"    int32_t Y[{LY}], U[{LU}], eh[{n + 1}], k[{N}];",
-         "    int32_t z, de, manual_u; int manual, bypass_rate; long n_limited, n_nonfinite, n_uncontrollable;",
+         "    int32_t z, de, manual_u; int manual, bypass_rate; long n_limited, n_nonfinite, n_uncontrollable, n_implausible;",
          f"}} {name}_state;",
          f"void {name}_init({name}_state *s);",
          f"int32_t {name}_step({name}_state *s, int32_t r_q, int32_t y_q);",
@@ -572,7 +818,7 @@ def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
     w(f"    for (i = 1; i < {LU}; ++i) s->U[i] = {u0};")
     w(f"    for (i = 0; i <= {n}; ++i) s->eh[i] = 0;")
     w("    s->de = 0; s->manual = 0; s->bypass_rate = 0; s->manual_u = 0;")
-    w("    s->n_limited = 0; s->n_nonfinite = 0; s->n_uncontrollable = 0;")
+    w("    s->n_limited = 0; s->n_nonfinite = 0; s->n_uncontrollable = 0; s->n_implausible = 0;")
     w(f"    (void){name}_gain(s);  /* admissible at the start: checked by the generator */")
     w(f"    acc = {name}_sh({u0}, {fx.facc - f['u']});")
     w(f"    for (i = {sp.i_u}; i < {N}; ++i) {{")
@@ -622,9 +868,9 @@ def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
     w("    }")
     w("    return u;")
     w("}")
-    w(f"int32_t {name}_reject({name}_state *s) {{  /* a rejected sample: hold (auto) or manual on the held states */")
+    w(f"static int32_t {name}_reject_as({name}_state *s, int implausible) {{  /* a rejected sample: hold (auto) or manual on the held states */")
     w("    int64_t acc, u_raw_acc, u; int32_t u_raw, z; int i;")
-    w("    s->n_nonfinite++;")
+    w("    if (implausible) s->n_implausible++; else s->n_nonfinite++;")
     w(f"    if (!s->manual) return (int32_t){name}_clip(s->U[2], {fx.u_min_q}, {fx.u_max_q});")
     law("s->z", "s->eh[0]", "s->de")
     w("    z = s->z;")
@@ -634,10 +880,12 @@ def generate_c_fixed(fx: FixedController, name: str) -> dict[str, str]:
     w("    s->U[2] = (int32_t)u; s->U[1] = (int32_t)u;")
     w("    return (int32_t)u;")
     w("}")
+    w(f"int32_t {name}_reject({name}_state *s) {{ return {name}_reject_as(s, 0); }}")
     w("/* ==== end of the guard/limits block ==== */")
     # step
     w(f"int32_t {name}_step({name}_state *s, int32_t r_q, int32_t y_q) {{")
     w("    int32_t e, de, z, u_raw; int64_t acc, u_raw_acc, u; int i;")
+    w(f"    if (y_q < {fx.y_lo_q} || y_q > {fx.y_hi_q} || r_q < {fx.y_lo_q} || r_q > {fx.y_hi_q}) return {name}_reject_as(s, 1);  /* outside y_range */")
     w(f"    e = {name}_sat({name}_sh({name}_sat((int64_t)r_q - y_q), {f['e'] - f['y']}));")
     if n >= 2:
         w(f"    de = {name}_sat({name}_sh({name}_sat((int64_t)e - s->eh[0]), {f['de'] - f['e']}));")

@@ -16,7 +16,7 @@ TARGETS = ("c", "st", "fmu", "verilog")
 
 def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplus",
              real: str = "double", riccati_iter: int | None = None, word_length: int | None = None,
-             runs: list | None = None) -> list[Path]:
+             runs: list | None = None, y_range: tuple[float, float] | None = None) -> list[Path]:
     """Generate code for the controller ``ctrl`` and write it into ``out_dir``.
 
     Parameters
@@ -39,7 +39,12 @@ def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplu
         for ``"verilog"`` (default 24 there).
     runs : list of (r, y_measured), optional
         Closed-loop records of the operating envelope for the word-length analysis (fixed point
-        and Verilog); see :func:`pidplus.codegen._fixed.envelope_of`.
+        and Verilog; see :func:`pidplus.codegen._fixed.envelope_of`): the formats then also cover
+        twice the envelope.  Without runs the formats come from the accepted box alone.
+    y_range : (lo, hi), optional
+        Fixed point and Verilog: the accepted reading/setpoint range (default: the controller's
+        ``y_range``, else the model's bounds of y, else the envelope of ``runs`` widened); readings
+        outside it are rejected, as ``SDPPIDPlus(y_range=...)`` does (docs/codegen.md).
 
     Returns
     -------
@@ -56,12 +61,8 @@ def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplu
     if target == "verilog" or word_length is not None:
         from pidplus.codegen._fixed import FixedController, envelope_of, generate_c_fixed
 
-        if not runs:
-            raise ConfigError(
-                "fixed point needs the operating envelope for its word-length analysis: pass "
-                "runs=[(r, y_measured), ...] (closed-loop records of the design scenario)"
-            )
-        fx = FixedController(ctrl, int(word_length or 24), envelope_of(ctrl, runs))
+        fx = FixedController(ctrl, int(word_length or 24), envelope_of(ctrl, runs) if runs else None,
+                             y_range=y_range)
         if target == "verilog":
             from pidplus.codegen._verilog import generate_verilog
 

@@ -4,7 +4,7 @@ Everything the per-sample law uses is read here, once, through the public attrib
 controller (:class:`~pidplus.runtime.SDPPIDPlus`) and of its :class:`~pidplus.control.GainSchedule`
 (``ctrl.schedule``), so every target (C, ST, fixed point, Verilog) embeds the same constants the
 Python controller uses.  Options no target implements yet are refused here with one line naming
-the option (``structure="forward"``, ``y_range``, ``dy_max``).
+the option (``structure="forward"``, ``dy_max``).
 """
 
 from __future__ import annotations
@@ -73,6 +73,7 @@ class Spec:
     desired: list[float] = field(default_factory=list)  # prod(1 - p_i w), ascending in w (pole placement)
     ctrl_tol: float = DEFAULT_TOL
     neumaier: bool = field(default_factory=lambda: sys.version_info >= (3, 12))
+    y_range: tuple[float, float] | None = None  # accepted readings (SDPPIDPlus.y_range), else None
 
     @property
     def i_u(self) -> int:
@@ -137,12 +138,11 @@ def spec_of(ctrl: SDPPIDPlus, name: str = "pidplus", *, riccati_iter: int | None
             f"structure={ctrl.structure!r} is not supported by the code generator yet; use "
             f"structure='unity' or 'feedback' (or run the Python controller)"
         )
-    for opt in ("y_range", "dy_max"):
-        if getattr(ctrl, opt) is not None:
-            raise ConfigError(
-                f"{opt}={getattr(ctrl, opt)!r} (plausibility check) is not supported by the code "
-                f"generator yet; check the reading before the generated step, or drop {opt}"
-            )
+    if ctrl.dy_max is not None:
+        raise ConfigError(
+            f"dy_max={ctrl.dy_max!r} (plausibility check) is not supported by the code generator "
+            "yet; check the reading before the generated step, or drop dy_max (y_range is supported)"
+        )
     p: GainSchedule = ctrl.schedule
     varying = [(int(i), _tree(par, par.name)) for i, par in p.varying]
     m = p.nb - int(p.model.delay) + 1
@@ -155,6 +155,7 @@ def spec_of(ctrl: SDPPIDPlus, name: str = "pidplus", *, riccati_iter: int | None
         on_nonfinite=ctrl.on_nonfinite, theta0=p.theta0.tolist(), varying=varying,
         check_each=bool(p.check_each), structure=ctrl.structure, k_max=float(p.k_max),
         b_ref=None if p.b_ref is None else float(p.b_ref), ctrl_tol=float(p.tol),
+        y_range=None if ctrl.y_range is None else (float(ctrl.y_range[0]), float(ctrl.y_range[1])),
     )
     if p.kind == "fixed":
         sp.k_frozen = np.asarray(p.k_design, float).tolist()

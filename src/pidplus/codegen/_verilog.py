@@ -33,6 +33,10 @@ def _c(v: int) -> str:
     return f"64'sd{v}" if v >= 0 else f"-64'sd{-v}"
 
 
+def _c32(v: int) -> str:
+    return f"32'sd{v}" if v >= 0 else f"-32'sd{-v}"
+
+
 def generate_verilog(fx: FixedController, name: str) -> str:
     """Generate the Verilog module ``name`` for the fixed-point controller ``fx``."""
     sp, f = fx.sp, fx.f
@@ -75,6 +79,9 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w("    reg [64:0] drem; reg [63:0] dn, dq; reg [31:0] dd; reg dneg, init, is_manual, is_bypass, kok; reg [6:0] dcnt;")
     w("    reg [7:0] st;")
     w("    integer i;")
+    w(f"    // accepted reading/setpoint range y_range = [{fx.y_range[0]!r}, {fx.y_range[1]!r}] in the y format:")
+    w("    // outside it the sample is rejected like `bad` (SDPPIDPlus(y_range=...): implausible)")
+    w(f"    wire rej = bad || (y_q < {_c32(fx.y_lo_q)}) || (y_q > {_c32(fx.y_hi_q)}) || (r_q < {_c32(fx.y_lo_q)}) || (r_q > {_c32(fx.y_hi_q)});")
     w("")
     w("    function signed [31:0] satw(input signed [63:0] x);")
     w("        satw = (x > HI) ? HI[31:0] : ((x < LO) ? LO[31:0] : x[31:0]);")
@@ -118,10 +125,10 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w("                        is_manual = 1'b1;")
     w("                    end else is_manual = 1'b0;")
     w("                    is_bypass = bypass_rate;")
-    w("                    if (bad && !manual) begin  // rejected, auto: hold the last output, no state change")
+    w("                    if (rej && !manual) begin  // rejected, auto: hold the last output, no state change")
     w(f"                        u_q = (U[2] < {_c(fx.u_min_q)}) ? {_c(fx.u_min_q)} : ((U[2] > {_c(fx.u_max_q)}) ? {_c(fx.u_max_q)} : U[2]);")
     w("                        done = 1'b1;")
-    w("                    end else if (bad) begin  // rejected, manual: the held error states, no gain update")
+    w("                    end else if (rej) begin  // rejected, manual: the held error states, no gain update")
     w("                        e = EH[0]; den = de; zn = z; acc = 64'sd0; st = S_ACC0;")
     w("                    end else begin")
     w("                    e = satw(sh({{32{r_q[31]}}, r_q} - {{32{y_q[31]}}, y_q}, 0));")
