@@ -21,6 +21,7 @@ class Target(StrEnum):
 
     c = "c"
     st = "st"
+    plcopen = "plcopen"
     fmu = "fmu"
     verilog = "verilog"
 
@@ -78,7 +79,7 @@ def load(controller: str) -> Any:
 @command
 def codegen(
     controller: Annotated[str, typer.Argument(help="built-in name (reeling, bitumen) or a controller file")],
-    target: Annotated[Target, typer.Option("--target", "-t", help="c, st, fmu or verilog")],
+    target: Annotated[Target, typer.Option("--target", "-t", help="c, st, plcopen, fmu or verilog")],
     out: Annotated[Path, typer.Option("--out", "-o", help="output directory (created)")],
     name: Annotated[str | None, typer.Option(help="identifier prefix (default: the controller name)")] = None,
     real: Annotated[Real, typer.Option(help="scalar type: double (LREAL) or float (REAL)")] = Real.double,

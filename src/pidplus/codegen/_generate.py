@@ -11,7 +11,7 @@ from pidplus.errors import ConfigError
 
 __all__ = ["generate", "TARGETS"]
 
-TARGETS = ("c", "st", "fmu", "verilog")
+TARGETS = ("c", "st", "plcopen", "fmu", "verilog")
 
 
 def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplus",
@@ -23,8 +23,9 @@ def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplu
     ----------
     ctrl : SDPPIDPlus
         The controller; its model, design, limits, rate limit and operating point are embedded.
-    target : {"c", "st", "fmu", "verilog"}
-        C99 header + source, a Structured Text FUNCTION_BLOCK, an FMI 2.0 co-simulation FMU
+    target : {"c", "st", "plcopen", "fmu", "verilog"}
+        C99 header + source, a Structured Text FUNCTION_BLOCK, the same POUs as PLCopen TC6 XML
+        v2.01 (TwinCAT / CODESYS / OpenPLC project exchange), an FMI 2.0 co-simulation FMU
         (built with the system C compiler), or the fixed-point Verilog datapath.
     out_dir : path
         Created if missing; files are written only after every file was generated.
@@ -77,6 +78,10 @@ def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplu
         from pidplus.codegen._st import generate_st
 
         files = dict(generate_st(sp, real))
+    elif target == "plcopen":
+        from pidplus.codegen._plcopen import generate_plcopen
+
+        files = dict(generate_plcopen(sp, real))
     elif target == "fmu":
         from pidplus.codegen._fmu import build_fmu
 
