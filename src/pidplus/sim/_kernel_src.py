@@ -163,7 +163,10 @@ def source(kp: K.KernelPlan, *, traced: bool, metrics: bool, noisy: bool, replay
     w("from pidplus.sim._kernel import _nmin, _nmax, _guard")
     w("")
     w("")
-    w("@njit(cache=True, error_model='numpy', nogil=True)")
+    # PIDPLUS_BOUNDSCHECK=1, a debug mode (the tests set it): numba checks every index and raises
+    # IndexError past an array's end; the option is part of the text, so it compiles and caches apart
+    bc = ", boundscheck=True" if os.environ.get("PIDPLUS_BOUNDSCHECK", "").strip() == "1" else ""
+    w(f"@njit(cache=True, error_model='numpy', nogil=True{bc})")
     w("def kernel(r0, r1, r, dout, din, noise, noise_std, pfop, pK, pcval, cfop, kfix, c0, C, bl_min, k_max,"
       " smax, u_min, u_max, du_max, y0, u0, iY, iU, iE, iZD, iK, CNT, ytr, utr, ymtr, ACC, seg_c, seg_start,"
       " os_on, os_last, step_k, mask, band, settle, dt, sat_lo, sat_hi, n_keep, stride, yenv, uenv, yext):")
