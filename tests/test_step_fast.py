@@ -208,7 +208,8 @@ def test_fused_sums_equal_left_to_right_float_arithmetic(a, b, c, s1, s2, ops, p
     t1 = f"{a!r}*{src1}[k-{l1}]" + (f"**{power}" if power else "")
     t2 = f"{src2}[k-{l2}]*{b!r}" if order else f"{b!r}*{src2}[k-{l2}]"
     text = f"{t1} {ops[0]} {t2} {ops[1]} {c!r}"
-    p1 = a * x1 ** float(power) if power else a * x1
+    # integer powers are products, left to right (the integer-power rule of pidplus.model.expr)
+    p1 = a * ((x1 * x1) if power == 2 else (x1 * x1) * x1) if power else a * x1
     p2 = x2 * b if order else b * x2
     ref = p1 + p2 if ops[0] == "+" else p1 - p2
     ref = ref + c if ops[1] == "+" else ref - c

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from pidplus.model.expr import FUNCTIONS, compile_tree, walk
+from pidplus.model.expr import FUNCTIONS, compile_tree, expand_powi, walk
 from pidplus.model.expr import emit as emit_tree
 
 __all__ = ["emit", "fold_constants", "Dialect", "C_DOUBLE", "C_FLOAT", "ST_LREAL", "ST_REAL"]
@@ -137,8 +137,10 @@ def emit(expr: object, dialect: Dialect) -> str:
 
     Signals ``y[k-i]``, ``u[k-j]`` become the dialect's history reads (``Y[i]``, ``U[j]`` in the
     controller's layout at chi_(k+1)); ``min``/``max`` reduce left to right and ``clip(x, lo, hi)``
-    is ``min(max(x, lo), hi)``, NaN-propagating like the Python evaluator.  Every operation is
-    bracketed by the callbacks, so the target's own precedence never matters.
+    is ``min(max(x, lo), hi)``, NaN-propagating like the Python evaluator; integer powers (the
+    rule of :func:`pidplus.model.expr.powi`) are written as their products, other powers as the
+    dialect's pow.  Every operation is bracketed by the callbacks, so the target's own precedence
+    never matters.
     """
     tree = expr if isinstance(expr, tuple) else _tree_of(expr)
     funcs = dialect.funcs
@@ -157,7 +159,7 @@ def emit(expr: object, dialect: Dialect) -> str:
         return f"{funcs[name]}({args[0]})"
 
     return emit_tree(
-        fold_constants(tree),
+        expand_powi(fold_constants(tree)),  # integer powers: the products of the Python evaluators
         num=lambda v: dialect.literal(float(v)),
         var=lambda sig, lag: dialect.signal(sig, int(lag)),
         neg=dialect.neg.format,

@@ -93,15 +93,19 @@ __all__ = [
     "MAX_LAG",
     "MAX_LENGTH",
     "MAX_TERMS",
+    "POWI_MAX",
     "PRECEDENCE",
     "Expr",
     "ExprError",
     "compile_tree",
     "constant_term",
     "emit",
+    "expand_powi",
     "has_signal",
     "literals",
     "parse",
+    "powi",
+    "powi_exponent",
     "substitute_literals",
     "terms",
     "to_text",
@@ -655,6 +659,63 @@ def substitute_literals(tree: Tree, values: Sequence[Any]) -> Tree:
     return _rebuild(tree, lambda node: ("num", next(it)) if node[0] == "num" else node)
 
 
+#: most nodes :func:`expand_powi` writes (a nested power multiplies its base's copies)
+MAX_EXPANDED = 4 * MAX_TERMS
+
+
+def expand_powi(tree: Tree) -> Tree:
+    """``tree`` with every ``x**n`` under the integer-power rule written as its products.
+
+    The rule (see :func:`powi`): a constant integer exponent n (a literal; fold the constants
+    first) with ``|n| <= POWI_MAX`` is ``((x*x)*x)...`` left to right, ``1.0 / (...)`` for n < 0,
+    ``1.0`` for n = 0.  For the code generators: a target that evaluates the tree as written
+    (no reassociation, no contraction) then computes exactly what the Python evaluators compute.
+    The base is repeated (a common subexpression for a C compiler).  Other powers stay ``**``.
+
+    >>> expand_powi(parse("2*y[k-1]**3").tree)
+    ('bin', '*', ('num', 2.0), ('bin', '*', ('bin', '*', ('y', 1), ('y', 1)), ('y', 1)))
+
+    Raises
+    ------
+    ExprError
+        If the expansion would exceed :data:`MAX_EXPANDED` nodes (deeply nested powers).
+    """
+    out: list[tuple[Tree, int]] = []  # (rebuilt node, its number of nodes)
+    for node in walk(tree):
+        kind = node[0]
+        if kind in _LEAVES:
+            out.append((node, 1))
+            continue
+        nk = 1 if kind == "neg" else 2 if kind == "bin" else len(node[2])
+        kids = out[len(out) - nk:]
+        del out[len(out) - nk:]
+        size = 1 + sum(k[1] for k in kids)
+        if kind == "neg":
+            rebuilt: Tree = ("neg", kids[0][0])
+        elif kind == "call":
+            rebuilt = ("call", node[1], tuple(k[0] for k in kids))
+        else:
+            (base, nb), (ex, _) = kids
+            n = powi_exponent(ex[1]) if node[1] == "**" and ex[0] == "num" else None
+            if n is None:
+                rebuilt = ("bin", node[1], base, ex)
+            elif n == 0:
+                rebuilt, size = ("num", 1.0), 1
+            else:
+                rebuilt, size = base, nb
+                for _ in range(abs(n) - 1):
+                    rebuilt, size = ("bin", "*", rebuilt, base), size + nb + 1
+                if n < 0:
+                    rebuilt, size = ("bin", "/", ("num", 1.0), rebuilt), size + 2
+        if size > MAX_EXPANDED:
+            raise ExprError(
+                f"the integer powers of this expression expand to more than {MAX_EXPANDED} operations "
+                "(nested powers); write the power as a product or lower its nesting"
+            )
+        out.append((rebuilt, size))
+    return out[0][0]
+
+
 def has_signal(tree: Tree) -> bool:
     """Tell whether ``tree`` references ``y[k-i]`` or ``u[k-j]``."""
     return any(node[0] in _SIGNALS for node in walk(tree))
@@ -825,6 +886,62 @@ def to_text(tree: Tree) -> str:
 # --------------------------------------------------------------------------------------------
 
 Fn = Callable[[Any, Any], Any]
+
+# --------------------------------------------------------------------------------------------
+# The integer-power rule (one rule for every evaluator: these closures, the numpy evaluator, the
+# numba kernels of pidplus.sim and the C / Structured Text / fixed-point code generators):
+#
+#   x**n, n a constant integer (a literal or a signal-free subexpression, folded) with
+#   |n| <= POWI_MAX, is the product ((x*x)*x)*...*x of |n| factors, |n| - 1 IEEE multiplications
+#   left to right; n < 0 is 1.0 / (that product); n = 0 is 1.0 (also for x = nan, as pow).
+#
+# Every other power (a non-integer exponent, |n| > POWI_MAX, an exponent that depends on a signal
+# or is a per-run Monte Carlo literal) is pow: libm's in the scalar path, numba and C, numpy's
+# power in the array path; those agree to rounding only, and no evaluator claims bit identity for
+# them.  Why not pow for integers too: libm's pow and numpy's power differ in the last bit
+# (846.111328125**3: ...6.4181659 vs ...6.418166), and each C library rounds pow its own way,
+# while an IEEE product is the same everywhere.  Relative error of the product: <= (|n|-1) u
+# (u = 2**-53), against pow's < 1 ulp; hence the bound on |n|.
+# --------------------------------------------------------------------------------------------
+
+#: largest |n| of an integer exponent computed as a product (the integer-power rule above)
+POWI_MAX = 16
+
+
+def powi_exponent(e: Any) -> int | None:
+    """Return the integer n of a constant exponent ``e`` the integer-power rule applies to, else None.
+
+    >>> powi_exponent(3.0), powi_exponent(-2), powi_exponent(0.5), powi_exponent(17.0)
+    (3, -2, None, None)
+    """
+    if isinstance(e, bool) or not isinstance(e, int | float | np.floating | np.integer):
+        return None
+    v = float(e)
+    if not v.is_integer() or abs(v) > POWI_MAX:
+        return None
+    return int(v)
+
+
+def powi(x: Any, n: int) -> Any:
+    """``x**n`` by the integer-power rule: ``((x*x)*x)...`` left to right; ``1.0/`` that for n < 0.
+
+    ``x`` is a float, a numpy scalar or an array (elementwise, the same IEEE operations), so the
+    scalar and the numpy evaluators agree bit for bit.
+
+    >>> powi(846.111328125, 3) == 846.111328125 * 846.111328125 * 846.111328125
+    True
+    >>> powi(2.0, -2), powi(float("nan"), 0)
+    (0.25, 1.0)
+    """
+    m = -n if n < 0 else n
+    if m == 0:
+        return 1.0
+    r = x
+    for _ in range(m - 1):
+        r = r * x
+    return 1.0 / r if n < 0 else r
+
+
 _CHAIN = 2
 _ADD = ("+", "-")
 _MUL = ("*", "/")
@@ -916,16 +1033,18 @@ def _fn(item: tuple[Any, ...]) -> Fn:
         if on_u:
             return lambda Y, U: c * U[i]
         return lambda Y, U: c * Y[i]
-    if kind == "p":
+    if kind == "p":  # the integer-power rule (powi), written out for the common squares and cubes
         on_u, i, e = v
-        if on_u:
-            return lambda Y, U: U[i] ** e
-        return lambda Y, U: Y[i] ** e
+        if e == 2:
+            return (lambda Y, U: U[i] * U[i]) if on_u else (lambda Y, U: Y[i] * Y[i])
+        if e == 3:
+            return (lambda Y, U: U[i] * U[i] * U[i]) if on_u else (lambda Y, U: Y[i] * Y[i] * Y[i])
+        return (lambda Y, U: powi(U[i], e)) if on_u else (lambda Y, U: powi(Y[i], e))
     if kind == "q":
         c, on_u, i, e = v
-        if on_u:
-            return lambda Y, U: c * U[i] ** e
-        return lambda Y, U: c * Y[i] ** e
+        if e == 2:
+            return (lambda Y, U: c * (U[i] * U[i])) if on_u else (lambda Y, U: c * (Y[i] * Y[i]))
+        return (lambda Y, U: c * powi(U[i], e)) if on_u else (lambda Y, U: c * powi(Y[i], e))
     return v  # type: ignore[no-any-return]
 
 
@@ -948,19 +1067,23 @@ def _fused_sum(minus: bool, L: tuple[Any, ...], R: tuple[Any, ...]) -> Fn | None
     if rk == "s":
         R = ("f", rv[0])
         rk, rv = R
-    if lk == "q" and rk == "t":  # a*y[k-i]**e +- b*y[k-j], the quadratic SDP's shape
-        (a, au, i, e), (b, bu, j) = lv, rv
+    if lk == "q" and rk == "t" and lv[3] == 2:  # a*y[k-i]**2 +- b*y[k-j], the quadratic SDP's shape
+        (a, au, i, _e), (b, bu, j) = lv, rv
         if minus:
             if au:
                 if bu:
-                    return lambda Y, U: a * U[i] ** e - b * U[j]
-                return lambda Y, U: a * U[i] ** e - b * Y[j]
-            return (lambda Y, U: a * Y[i] ** e - b * U[j]) if bu else (lambda Y, U: a * Y[i] ** e - b * Y[j])
+                    return lambda Y, U: a * (U[i] * U[i]) - b * U[j]
+                return lambda Y, U: a * (U[i] * U[i]) - b * Y[j]
+            if bu:
+                return lambda Y, U: a * (Y[i] * Y[i]) - b * U[j]
+            return lambda Y, U: a * (Y[i] * Y[i]) - b * Y[j]
         if au:
             if bu:
-                return lambda Y, U: a * U[i] ** e + b * U[j]
-            return lambda Y, U: a * U[i] ** e + b * Y[j]
-        return (lambda Y, U: a * Y[i] ** e + b * U[j]) if bu else (lambda Y, U: a * Y[i] ** e + b * Y[j])
+                return lambda Y, U: a * (U[i] * U[i]) + b * U[j]
+            return lambda Y, U: a * (U[i] * U[i]) + b * Y[j]
+        if bu:
+            return lambda Y, U: a * (Y[i] * Y[i]) + b * U[j]
+        return lambda Y, U: a * (Y[i] * Y[i]) + b * Y[j]
     if lk == "q":
         L = ("f", _fn(L))
         lk, lv = L
@@ -1023,28 +1146,37 @@ def _fused_sum3(sv: tuple[Any, ...], minus: bool, c: Any) -> Fn:
                 else (lambda Y, U: a * Y[i] + b * Y[j] + c))
     if on_u:
         if m1:
-            return ((lambda Y, U: a * U[i] ** e - b * U[j] - c) if minus
-                    else (lambda Y, U: a * U[i] ** e - b * U[j] + c))
-        return ((lambda Y, U: a * U[i] ** e + b * U[j] - c) if minus
-                else (lambda Y, U: a * U[i] ** e + b * U[j] + c))
+            return ((lambda Y, U: a * (U[i] * U[i]) - b * U[j] - c) if minus
+                    else (lambda Y, U: a * (U[i] * U[i]) - b * U[j] + c))
+        return ((lambda Y, U: a * (U[i] * U[i]) + b * U[j] - c) if minus
+                else (lambda Y, U: a * (U[i] * U[i]) + b * U[j] + c))
     if m1:
-        return ((lambda Y, U: a * Y[i] ** e - b * Y[j] - c) if minus
-                else (lambda Y, U: a * Y[i] ** e - b * Y[j] + c))
-    return ((lambda Y, U: a * Y[i] ** e + b * Y[j] - c) if minus
-            else (lambda Y, U: a * Y[i] ** e + b * Y[j] + c))
+        return ((lambda Y, U: a * (Y[i] * Y[i]) - b * Y[j] - c) if minus
+                else (lambda Y, U: a * (Y[i] * Y[i]) - b * Y[j] + c))
+    return ((lambda Y, U: a * (Y[i] * Y[i]) + b * Y[j] - c) if minus
+            else (lambda Y, U: a * (Y[i] * Y[i]) + b * Y[j] + c))
 
 
 def _binary(op: str, L: tuple[Any, ...], R: tuple[Any, ...], scalar: bool) -> Fn:
     lk, lv = L
     rk, rv = R
     if op == "**":
+        n = powi_exponent(rv) if rk == "c" else None
+        if n is not None:  # the integer-power rule: products, the same in every evaluator
+            if lk == "y":
+                return lambda Y, U: powi(Y[lv], n)
+            if lk == "u":
+                return lambda Y, U: powi(U[lv], n)
+            f = _fn(L)
+            if n == 2:
+                def sq(Y: Any, U: Any) -> Any:
+                    x = f(Y, U)
+                    return x * x
+                return sq
+            return lambda Y, U: powi(f(Y, U), n)
         integral = rk == "c" and isinstance(rv, float | int) and float(rv).is_integer()
         if integral:
-            # x ** integer never produces a complex number; use the fast operator
-            if lk == "y":
-                return lambda Y, U: Y[lv] ** rv
-            if lk == "u":
-                return lambda Y, U: U[lv] ** rv
+            # x ** integer never produces a complex number; use the fast operator (pow)
             f = _fn(L)
             return lambda Y, U: f(Y, U) ** rv
         f, g = _fn(L), _fn(R)
@@ -1226,10 +1358,10 @@ def _build(node: Tree, ops: list[str] | None, items: list[tuple[Any, ...]], scal
             return ("t", (R[1], L[0] == "u", L[1]))  # x*c is c*x exactly
         if op == "*" and L[0] == "c" and R[0] == "p":
             return ("q", (L[1], *R[1]))
-        if (op == "**" and L[0] in ("y", "u") and R[0] == "c" and isinstance(R[1], float | int)
-                and float(R[1]).is_integer()):
-            return ("p", (L[0] == "u", L[1], R[1]))
-        if op in _ADD and L[0] in ("t", "q") and R[0] == "t" and L[1][1] == R[1][1]:  # one signal
+        if op == "**" and L[0] in ("y", "u") and R[0] == "c" and powi_exponent(R[1]) is not None:
+            return ("p", (L[0] == "u", L[1], powi_exponent(R[1])))
+        if (op in _ADD and (L[0] == "t" or (L[0] == "q" and L[1][3] == 2)) and R[0] == "t"
+                and L[1][1] == R[1][1]):  # one signal; the power fused is a square
             g = _binary(op, L, R, scalar)
             a, on_u, i = L[1][:3]
             e = L[1][3] if L[0] == "q" else None

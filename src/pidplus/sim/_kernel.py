@@ -75,7 +75,42 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from pidplus.model.expr import walk
+from pidplus.model.expr import compile_tree, has_signal, literals, powi_exponent, walk
+from pidplus.sim._kernel_ops import (
+    OP_ABS,
+    OP_ADD,
+    OP_ADDC,
+    OP_CLIP,
+    OP_CMULU,
+    OP_CMULY,
+    OP_CONST,
+    OP_DIV,
+    OP_DIVC,
+    OP_EXP,
+    OP_LIN,
+    OP_LOG,
+    OP_MAX,
+    OP_MIN,
+    OP_MUL,
+    OP_MULC,
+    OP_NEG,
+    OP_PCONST,
+    OP_POW,
+    OP_POWI,
+    OP_RDIVC,
+    OP_RSUBC,
+    OP_SQRT,
+    OP_STORE,
+    OP_SUB,
+    OP_SUBC,
+    OP_TANH,
+    OP_U,
+    OP_Y,
+    T_CONST,
+    T_U,
+    T_Y,
+    KernelPlan,
+)
 
 try:  # numba is a dependency of the core today; keep the numpy path if it ever becomes optional
     from numba import njit
@@ -92,17 +127,7 @@ __all__ = ["KernelPlan", "NACC", "lower", "plan", "replay", "run"]
 # ---------------------------------------------------------------------------------------------
 # lowering: expression tree -> postfix program
 # ---------------------------------------------------------------------------------------------
-OP_CONST, OP_PCONST, OP_Y, OP_U, OP_NEG = 0, 1, 2, 3, 4
-OP_ADD, OP_SUB, OP_MUL, OP_DIV, OP_POW = 5, 6, 7, 8, 9
-OP_SQRT, OP_EXP, OP_LOG, OP_ABS, OP_TANH, OP_MIN, OP_MAX, OP_CLIP = 10, 11, 12, 13, 14, 15, 16, 17
-# fused forms of the commonest shapes (same IEEE operations, fewer dispatches): store a result,
-# c * signal, and a binary operation with a constant right (x op c) or left (c op x) operand
-OP_STORE, OP_CMULY, OP_CMULU = 18, 19, 20
-OP_ADDC, OP_SUBC, OP_MULC, OP_DIVC, OP_RSUBC, OP_RDIVC = 21, 22, 23, 24, 25, 26
-# a left-deep chain t1 +- t2 +- .. of terms c, c*signal, signal (the usual affine SDP parameter):
-# OP_LIN (iop = number of terms) followed by one entry per term (the same operations, in order)
-OP_LIN = 27
-T_CONST, T_Y, T_U = 100, 101, 102  # term entries; +3: subtracted
+# the opcodes (and KernelPlan) live in pidplus.sim._kernel_ops, which _kernel_src reads too
 _BIN = {"+": OP_ADD, "-": OP_SUB, "*": OP_MUL, "/": OP_DIV, "**": OP_POW}
 _RIGHT_C = {"+": OP_ADDC, "-": OP_SUBC, "*": OP_MULC, "/": OP_DIVC}
 _LEFT_C = {"+": OP_ADDC, "-": OP_RSUBC, "*": OP_MULC, "/": OP_RDIVC}  # + and * commute exactly
@@ -200,6 +225,24 @@ def _signal_term(sig: tuple[str, int], c: float) -> tuple[int, int, float]:
     return (T_Y if sig[0] == "y" else T_U, sig[1], c)
 
 
+def _powi_of(exponent: Tree, R: _Frag, nlit: int, lits: dict[int, Any] | None) -> int | None:
+    """Return n when ``x**exponent`` follows the integer-power rule, as :class:`Expr` decides it.
+
+    The exponent is constant when it is signal-free and none of its literals (the last ones
+    counted, ``nlit`` so far) is a per-run Monte Carlo value; its value is folded as ``Expr``
+    folds it (``compile_tree``, numpy float64).
+    """
+    if R.const is not None:
+        return powi_exponent(R.const)
+    if has_signal(exponent):
+        return None
+    m = len(literals(exponent))
+    if lits and any(i in lits for i in range(nlit - m, nlit)):
+        return None
+    with np.errstate(all="ignore"):
+        return powi_exponent(float(compile_tree(exponent)(None, None)))
+
+
 def lower(tree: Tree, prog: Program, lits: dict[int, Any] | None = None) -> None:
     """Append the postfix program of an expression tree (``Expr.tree`` format) to ``prog``.
 
@@ -251,9 +294,13 @@ def lower(tree: Tree, prog: Program, lits: dict[int, Any] | None = None) -> None
                 stack.append(_Frag(chain=chain))
                 continue
             if op == "**":
+                n = _powi_of(node[3], R, nlit, lits)
                 code = _code(L)
-                code += _code(R)
-                code.append((OP_POW, 0, 0.0))
+                if n is not None:  # the integer-power rule (pidplus.model.expr.powi): products
+                    code.append((OP_POWI, n, 0.0))
+                else:
+                    code += _code(R)
+                    code.append((OP_POW, 0, 0.0))
                 stack.append(_Frag(code))
                 continue
             if op == "*" and L.const is not None and R.sig is not None:  # c * signal
@@ -353,6 +400,20 @@ def _nmax(a, b):
     if b > a:
         return b
     return math.nan
+
+
+@_jit_inline
+def _powi(x, n):
+    """``x**n`` by the integer-power rule (:func:`pidplus.model.expr.powi`): the same products."""
+    m = -n if n < 0 else n
+    if m == 0:
+        return 1.0
+    r = x
+    for _ in range(m - 1):
+        r = r * x
+    if n < 0:
+        return 1.0 / r
+    return r
 
 
 @_jit
@@ -497,6 +558,11 @@ def _exec(code, iop, fop, K, r0, Y, U, stack, out):
                     else:
                         stack[base, j] = _nmax(stack[base, j], stack[m, j])
             sp = base + 1
+        elif op == 28:  # x**n, the integer-power rule
+            n = iop[pc]
+            i = sp - 1
+            for j in range(R):
+                stack[i, j] = _powi(stack[i, j], n)
         else:  # 17: clip(x, lo, hi) = minimum(maximum(x, lo), hi)
             x = sp - 3
             for j in range(R):
@@ -836,18 +902,6 @@ def _block(r0, r1, r, dout, din, noise, noise_std,
 # ---------------------------------------------------------------------------------------------
 # planning
 # ---------------------------------------------------------------------------------------------
-@dataclass
-class KernelPlan:
-    """Everything the kernel needs, prepared once per batch (arrays of the plant and the law)."""
-
-    N: int
-    plant: tuple
-    ctrl: tuple
-    law: dict[str, Any]
-    init: dict[str, Any]
-    why_not: str = ""
-
-
 def _plant_spec(plant: Any, N: int) -> tuple:
     """Programs of a_1..a_n, b_delta.., offset of an SDPModel or a PerturbedPlant."""
     from pidplus.model._model import SDPModel
@@ -1093,7 +1147,7 @@ def run(
     if specialised is None:
         specialised = use_specialised(N * T)
     if specialised:
-        from pidplus.sim import _kernel_src
+        from pidplus.sim import _kernel_src  # one direction only: _kernel_src reads _kernel_ops
 
         src = _kernel_src.source(kp, traced=traced, metrics=metrics, noisy=noisy, replay=yext is not None,
                                  envelope=bool(keep.size), dcol=dout.shape[1] > 1, icol=din.shape[1] > 1)

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from pidplus.sim import _kernel as K
+from pidplus.sim import _kernel_ops as K
 
 __all__ = ["compiled", "source"]
 
@@ -112,6 +112,8 @@ def _expr_code(code: np.ndarray, iop: np.ndarray, Y: str, U: str, F: str, KS: st
             form = {K.OP_ADD: f"{a} + {b}", K.OP_SUB: f"{a} - {b}", K.OP_MUL: f"{a} * {b}",
                     K.OP_DIV: f"{a} / {b}", K.OP_POW: f"np.power({a}, {b})"}[op]
             stack.append(new(form))
+        elif op == K.OP_POWI:  # the integer-power rule: the products of _kernel._powi
+            stack.append(new(f"_powi({stack.pop()}, {int(iop[pc])})"))
         elif K.OP_SQRT <= op <= K.OP_TANH:
             x = stack.pop()
             fn = {K.OP_SQRT: "np.sqrt", K.OP_EXP: "np.exp", K.OP_LOG: "np.log", K.OP_ABS: "abs",
@@ -160,7 +162,7 @@ def source(kp: K.KernelPlan, *, traced: bool, metrics: bool, noisy: bool, replay
     w("import math")
     w("import numpy as np")
     w("from numba import njit")
-    w("from pidplus.sim._kernel import _nmin, _nmax, _guard")
+    w("from pidplus.sim._kernel import _nmin, _nmax, _guard, _powi")
     w("")
     w("")
     w("@njit(cache=True, error_model='numpy', nogil=True)")
@@ -403,7 +405,9 @@ def _metrics(w: Callable[[str], None], ind: str) -> None:
 
 @functools.cache
 def _helpers_hash() -> str:
-    return hashlib.sha256(Path(K.__file__).read_bytes()).hexdigest()[:16]
+    # the helpers are numba functions of _kernel.py, read as a file: importing _kernel here would
+    # close an import cycle (_kernel imports this module to specialise a plan)
+    return hashlib.sha256(Path(__file__).with_name("_kernel.py").read_bytes()).hexdigest()[:16]
 
 
 def _cache_dir() -> Path:
