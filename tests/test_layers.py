@@ -27,10 +27,10 @@ def _layer(module: str) -> int | None:
     return LAYERS.index(head) if head in LAYERS else None
 
 
-def _modules() -> list[tuple[str, Path]]:
+def _modules(src: Path = SRC) -> list[tuple[str, Path]]:
     out = []
-    for path in sorted(SRC.rglob("*.py")):
-        rel = path.relative_to(SRC.parent).with_suffix("")
+    for path in sorted(src.rglob("*.py")):
+        rel = path.relative_to(src.parent).with_suffix("")
         parts = list(rel.parts)
         if parts[-1] == "__init__":
             parts = parts[:-1]
@@ -39,6 +39,11 @@ def _modules() -> list[tuple[str, Path]]:
 
 
 def _imports(module: str, path: Path) -> list[tuple[str, int]]:
+    """Every import of the module (module level and inside functions alike) as (target, line).
+
+    ``from a.b import c`` yields ``a.b`` and ``a.b.c`` (``c`` may be a module: the graph keeps the
+    names that are modules), so ``from pidplus.sim import _kernel`` is an edge to that module.
+    """
     tree = ast.parse(path.read_text(), filename=str(path))
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     found = []
@@ -53,9 +58,56 @@ def _imports(module: str, path: Path) -> list[tuple[str, int]]:
             else:
                 target = node.module or ""
             found.append((target, node.lineno))
-            if target in ("pidplus",):  # `from pidplus import x`: x is a subpackage
-                found += [(f"pidplus.{a.name}", node.lineno) for a in node.names]
+            found += [(f"{target}.{a.name}", node.lineno) for a in node.names if a.name != "*"]
     return found
+
+
+def _graph(modules: list[tuple[str, Path]]) -> dict[str, set[str]]:
+    """Module -> the modules (and packages) it imports, function-level imports included."""
+    names = {m for m, _ in modules}
+    graph: dict[str, set[str]] = {}
+    for module, path in modules:
+        deps = set()
+        for target, _ in _imports(module, path):
+            while target and target not in names:  # `from pkg import name`: the nearest module
+                target = target.rpartition(".")[0]
+            if target and target != module:
+                deps.add(target)
+        graph[module] = deps
+    return graph
+
+
+def _find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """A cycle of the import graph (its modules, the first repeated at the end), or None.
+
+    Edges between a package and its own subtree are skipped: a package's ``__init__`` re-exporting
+    its modules, and a module importing its own package, are the usual re-export pattern.
+    Iterative depth-first search (white/grey/black).
+    """
+    state: dict[str, int] = {}
+    for root in sorted(graph):
+        if root in state:
+            continue
+        state[root] = 1
+        path = [root]
+        its = [iter(sorted(graph.get(root, ())))]
+        while its:
+            n = path[-1]
+            for d in its[-1]:
+                if n.startswith(d + ".") or d.startswith(n + "."):
+                    continue
+                if state.get(d) == 1:
+                    return path[path.index(d):] + [d]
+                if d not in state:
+                    state[d] = 1
+                    path.append(d)
+                    its.append(iter(sorted(graph.get(d, ()))))
+                    break
+            else:
+                state[n] = 2
+                path.pop()
+                its.pop()
+    return None
 
 
 def test_every_module_has_a_layer():
@@ -77,36 +129,46 @@ def test_imports_point_down(module, path):
 
 
 def test_no_cycles_between_modules():
-    graph: dict[str, set[str]] = {}
-    names = {m for m, _ in _modules()}
-    for module, path in _modules():
-        deps = set()
-        for target, _ in _imports(module, path):
-            while target and target not in names:
-                target = target.rpartition(".")[0]
-            if target and target != module and not module.startswith(target + "."):
-                # a package's __init__ re-exporting its own modules is not a cycle
-                deps.add(target)
-        graph[module] = deps
-    # packages depend on what they re-export; a module importing its own package's __init__ is the
-    # usual re-export pattern, so only module -> module edges outside a package's own tree count
-    state: dict[str, int] = {}
-    stack: list[str] = []
+    cycle = _find_cycle(_graph(_modules()))
+    assert cycle is None, f"import cycle: {' -> '.join(cycle or [])}"
 
-    def visit(n: str) -> None:
-        state[n] = 1
-        stack.append(n)
-        for d in graph.get(n, ()):
-            if n.startswith(d + ".") or d.startswith(n + "."):
-                continue
-            if state.get(d) == 1:
-                cycle = stack[stack.index(d):] + [d]
-                raise AssertionError(f"import cycle: {' -> '.join(cycle)}")
-            if d not in state:
-                visit(d)
-        stack.pop()
-        state[n] = 2
 
-    for n in sorted(graph):
-        if n not in state:
-            visit(n)
+def _package(root: Path, files: dict[str, str]) -> list[tuple[str, Path]]:
+    pkg = root / "pidplus"
+    for rel, text in files.items():
+        f = pkg / rel
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_text(text)
+    return _modules(pkg)
+
+
+@pytest.mark.parametrize("a_imports_b", [
+    "from pidplus.sim import _b\n",  # the form of the _kernel <-> _kernel_src cycle
+    "def f():\n    from pidplus.sim import _b\n    return _b\n",  # inside a function
+    "def f():\n    import pidplus.sim._b\n",
+    "from . import _b\n",  # relative
+    "from ._b import g\n",
+])
+def test_the_cycle_check_finds_a_cycle_in_a_package_written_to_tmp_path(tmp_path, a_imports_b):
+    mods = _package(tmp_path, {
+        "__init__.py": "", "sim/__init__.py": "from pidplus.sim._a import f\n",
+        "sim/_a.py": a_imports_b, "sim/_b.py": "from pidplus.sim import _a as K\ng = 1\n",
+        "model/__init__.py": "", "model/m.py": "import math\n",
+    })
+    cycle = _find_cycle(_graph(mods))
+    assert cycle is not None and set(cycle) == {"pidplus.sim._a", "pidplus.sim._b"}, cycle
+
+
+def test_the_cycle_check_passes_an_acyclic_package_with_re_exports(tmp_path):
+    mods = _package(tmp_path, {
+        "__init__.py": "from pidplus.sim import f\n",
+        "sim/__init__.py": "from pidplus.sim._a import f\nfrom pidplus.sim._b import g\n",
+        "sim/_a.py": "from pidplus.sim import _ops\ndef f():\n    from pidplus.sim import _b\n",
+        "sim/_b.py": "from pidplus.sim._ops import OP\nfrom pidplus.model.m import h\ng = 1\n",
+        "sim/_ops.py": "OP = 1\n", "model/__init__.py": "", "model/m.py": "def h():\n    pass\n",
+    })
+    assert _find_cycle(_graph(mods)) is None
+    # and a longer cycle across packages, through a function-level import
+    (tmp_path / "pidplus" / "model" / "m.py").write_text("def h():\n    from pidplus.sim import _a\n")
+    cycle = _find_cycle(_graph(_modules(tmp_path / "pidplus")))
+    assert cycle is not None and "pidplus.model.m" in cycle, cycle
