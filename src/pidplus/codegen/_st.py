@@ -45,7 +45,7 @@ _NUM = re.compile(r"(?<![\w.])(\d+\.\d*(?:E[+-]?\d+)?|\d+E[+-]?\d+)")
 
 
 def _lit(v: float, real: str = "double") -> str:
-    """An ST literal of ``v``: 17 significant digits (LREAL) or 9 (REAL, round-trips float32)."""
+    """Return the ST literal of ``v``: 17 significant digits (LREAL), 10 (REAL: round-trips float32)."""
     if math.isinf(v):
         v = math.copysign(_BIG if real == "double" else FLT_MAX, v)
     if math.isnan(v):
