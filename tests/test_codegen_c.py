@@ -116,7 +116,6 @@ def test_manual_and_nan_semantics_match(lib_double):
 
 
 @pytest.mark.parametrize(("kw", "word"), [({"structure": "forward"}, "structure='forward'"),
-                                          ({"y_range": (-10.0, 10.0)}, "y_range"),
                                           ({"dy_max": 1.0}, "dy_max")])
 def test_unsupported_options_are_refused_naming_the_option(kw, word, tmp_path):
     from pidplus import LQ, SDPModel, SDPPIDPlus
@@ -125,8 +124,8 @@ def test_unsupported_options_are_refused_naming_the_option(kw, word, tmp_path):
 
     m = SDPModel(a=["-0.5 + 0.1*tanh(y[k-1])"], b=[1.0], delay=1)
     c = SDPPIDPlus(m, LQ(Q=1.0, R=1.0, frozen={"y": 0.0}), u_min=-1, u_max=1, **kw)
-    with pytest.raises(ConfigError, match=word.replace("(", r"\(")) as exc:  # C has y_range, ST not yet
-        generate(c, "st" if "y_range" in kw else "c", tmp_path / "out")
+    with pytest.raises(ConfigError, match=word.replace("(", r"\(")) as exc:  # y_range: generated
+        generate(c, "c", tmp_path / "out")
     assert "\n" not in str(exc.value) and not (tmp_path / "out").exists()
 
 
