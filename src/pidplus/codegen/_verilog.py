@@ -325,7 +325,8 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w("    wire signed [31:0] mxb = (src == 3'd1) ? imm[31:0] : rf[rd];")
     w("    wire signed [63:0] shl = XS <<< amt;")
     w("    wire signed [63:0] sra = XS >>> amt;")
-    w("    wire signed [63:0] back = SH1 >>> amt;")
+    w("    wire [63:0] topm = ~(64'h7FFFFFFFFFFFFFFF >> amt);  // the top amt + 1 bits")
+    w("    wire [63:0] topx = XS & topm;")
     w("    wire signed [63:0] acc_in = clr ? 64'sd0 : T;")
     w("    wire signed [31:0] cand = (UL < UMIN) ? UMIN32 : ((UL > UMAX) ? UMAX32 : UL[31:0]);")
     w("    wire signed [63:0] u2 = sx(rf[R_U2]);")
@@ -380,7 +381,7 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w(f"                3'd1: begin SH1 <= (shm == 3'd{SH_LEFT}) ? shl : ((shm == 3'd{SH_RIGHT}) ? sra : XS); ph <= 3'd2; end")
     w("                3'd2: begin")
     w("                    case (shm)")
-    w(f"                    3'd{SH_LEFT}: SHV <= ((back == XS) && (SH1 != MIN64)) ? SH1 : ((XS > 64'sd0) ? M64 : -M64);")
+    w(f"                    3'd{SH_LEFT}: SHV <= ((topx == 64'd0 || topx == topm) && (SH1 != MIN64)) ? SH1 : ((XS > 64'sd0) ? M64 : -M64);")
     w(f"                    3'd{SH_RIGHT}: SHV <= (SH1 >>> 1) + $signed({{63'd0, SH1[0]}});")
     w(f"                    3'd{SH_RFLOOR}: SHV <= XS[63] ? -64'sd1 : 64'sd0;")
     w(f"                    3'd{SH_LSAT}: SHV <= (XS > 64'sd0) ? M64 : ((XS < 64'sd0) ? -M64 : 64'sd0);")
@@ -470,10 +471,35 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w("    end")
     w("endmodule")
     # register index parameters
-    out = "\n".join(L) + "\n"
+    out = _narrow_rf("\n".join(L) + "\n", fx.W)
     idx = [f"    localparam integer R_{k} = {v};" for k, v in R.items() if re.search(rf"\bR_{k}\b", out)]
     head, sep, rest = out.partition("    // register file")
     return head + "\n".join(idx) + "\n" + sep + rest
+
+
+def _narrow_rf(text: str, W: int) -> str:
+    """Store the register file in W bits (its values are W-bit saturated): reads sign-extend to 32.
+
+    Applied to the generated text: every ``rf[..] <= v`` becomes ``rf[..] <= wb(v)`` and every read
+    ``rf[..]`` becomes ``r32(rf[..])``; the sign bit ``rf[..][31]`` is ``rf[..][W-1]``.
+    """
+    if W == 32:
+        return text
+    text = text.replace("reg signed [31:0] rf [", f"reg signed [{W - 1}:0] rf [")
+    text = re.sub(r"rf\[([^\]]*)\]\[31\]", rf"rf[\1][{W - 1}]", text)
+    text = re.sub(r"rf\[([^\]]*)\](?!\s*<=)(?!\[)", r"r32(rf[\1])", text)
+    text = re.sub(r"rf\[([^\]]*)\]\s*<=\s*([^;]*);", r"rf[\1] <= wb(\2);", text)
+    helpers = (f"    function signed [{W - 1}:0] wb(input signed [31:0] v);  // a W-bit saturated value: its low W bits\n"
+               "        reg unused_sign_copies;  // the upper bits repeat the sign (verilator's unused idiom)\n"
+               "        begin\n"
+               f"            unused_sign_copies = ^v[31:{W}];\n"
+               f"            wb = v[{W - 1}:0];\n"
+               "        end\n"
+               "    endfunction\n"
+               f"    function signed [31:0] r32(input signed [{W - 1}:0] v);\n"
+               f"        r32 = {{{{{32 - W}{{v[{W - 1}]}}}}, v}};\n"
+               "    endfunction\n")
+    return text.replace("    function signed [31:0] satw(", helpers + "    function signed [31:0] satw(", 1)
 
 
 def _prologue(fx: FixedController, P: _Prog) -> list[str]:
