@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+from pathlib import Path
 
 import pytest
 
@@ -62,3 +63,54 @@ def test_verilog_bit_identical_to_the_fixed_point_model(make, W, tmp_path):
     fast, slow = cycles_per_sample(fx)
     cycles = {cyc for (_, cyc), ok in zip(out, normal, strict=True) if ok}
     assert cycles == {fast, slow}  # both paths taken, as documented
+
+
+def _gate_tools() -> str | None:
+    for tool in ("yosys", "iverilog", "vvp"):
+        if shutil.which(tool) is None:
+            return f"{tool} is not installed (Debian: apt-get install -y yosys iverilog)"
+    if not Path("/usr/share/yosys/simcells.v").exists():
+        return "yosys's simcells.v is not at /usr/share/yosys"
+    return None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(_gate_tools() is not None, reason=str(_gate_tools()))
+def test_gate_level_netlist_equals_the_rtl(tmp_path):
+    """yosys ``synth -flatten`` gate netlist (simcells.v / simlib.v models) simulated with Icarus on
+    40 reeling samples (W = 12: a manual phase beyond the limit, one with bypass_rate, an unusable
+    reading and one outside y_range): every output equal to the RTL's and to FixedController's."""
+    demo = reeling_machine()
+    c = demo.controller()
+    runs = [(r.r, r.ym) for r in (demo.run(c, seed=s, noise_std=demo.noise_std or 0.1) for s in range(3))]
+    fx = FixedController(c, 12, envelope_of(c, runs))
+    ym = demo.run(fx, seed=4, noise_std=demo.noise_std or 0.1).ym[:40]
+    fx.reset()
+    fy = fx.f["y"]
+    mu = fx.q(c.u_max * 1.5, fx.f["u"])
+    vec, expected = [], []
+    for k, yk in enumerate(ym):
+        manual, bypass = 10 <= k < 15, 13 <= k < 15
+        fx.set_manual_q(mu, bypass) if manual else fx.set_auto()
+        rq, yq = fx.q(demo.r[k], fy), fx.q(yk, fy)
+        if k == 25:
+            yq = fx.y_hi_q + 1  # outside y_range: rejected in the hardware
+        bad = k == 20
+        vec.append(f"{rq} {yq} {int(manual)} {mu} {int(bypass)} {int(bad)}")
+        expected.append(fx.reject_q() if bad else fx.step_q(rq, yq))
+    (tmp_path / "vectors.txt").write_text("\n".join(vec) + "\n")
+    (tmp_path / "ctl.v").write_text(generate_verilog(fx, "ctl"))
+    (tmp_path / "tb.v").write_text(generate_testbench("ctl", len(vec)))
+    script = "read_verilog ctl.v; synth -flatten -top ctl; write_verilog -noattr net.v"
+    subprocess.run(["yosys", "-q", "-p", script], cwd=tmp_path, check=True, capture_output=True, timeout=1800)
+    outs = {}
+    for label, srcs in (("rtl", ["ctl.v"]), ("gates", ["net.v", "/usr/share/yosys/simcells.v",
+                                                       "/usr/share/yosys/simlib.v"])):
+        subprocess.run(["iverilog", "-g2005", "-o", f"sim_{label}", "tb.v", *srcs], cwd=tmp_path, check=True,
+                       capture_output=True, timeout=300)
+        subprocess.run(["vvp", "-n", f"sim_{label}"], cwd=tmp_path, check=True, capture_output=True,
+                       timeout=1800)
+        outs[label] = (tmp_path / "out.txt").read_text().split("\n")
+    assert outs["gates"] == outs["rtl"]
+    assert [int(ln.split()[0]) for ln in outs["rtl"] if ln] == expected
+    assert fx.n_implausible == 1 and fx.n_nonfinite == 1

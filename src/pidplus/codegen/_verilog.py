@@ -261,7 +261,7 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w("    // register file (W-bit values in 32-bit words); index map:")
     w("    //   " + ", ".join(f"{k}={v}" for k, v in R.items()))
     w(f"    reg signed [31:0] rf [0:{NR - 1}];")
-    w("    reg signed [63:0] T, P, UACC, Q, XS, SH1, SHV, SN, UL, TMPW, TMP64;")
+    w("    reg signed [63:0] T, P, UACC, Q, XS, SH1, SHV, SN;  // the prologue and the limits reuse XS, SH1, SHV")
     w("    reg signed [64:0] SUM;")
     w("    reg [63:0] ma, acm, dn, dq; reg [31:0] mb, dd, drem; reg mneg, dneg;")
     w("    reg [6:0] cnt; reg [2:0] ph; reg busy, init, kok, is_manual, pro, satlo, sathi;")
@@ -472,6 +472,10 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w("endmodule")
     # register index parameters
     out = _narrow_rf("\n".join(L) + "\n", fx.W)
+    # the prologue (TMPW, TMP64) and the limit chain (UL) never overlap the shift-accumulate unit:
+    # they share its stage registers (fewer flip-flops)
+    for a, b in (("TMPW", "XS"), ("TMP64", "SH1"), ("UL", "SHV")):
+        out = re.sub(rf"\b{a}\b", b, out)
     idx = [f"    localparam integer R_{k} = {v};" for k, v in R.items() if re.search(rf"\bR_{k}\b", out)]
     head, sep, rest = out.partition("    // register file")
     return head + "\n".join(idx) + "\n" + sep + rest
