@@ -114,3 +114,19 @@ def test_gate_level_netlist_equals_the_rtl(tmp_path):
     assert outs["gates"] == outs["rtl"]
     assert [int(ln.split()[0]) for ln in outs["rtl"] if ln] == expected
     assert fx.n_implausible == 1 and fx.n_nonfinite == 1
+
+
+@pytest.mark.skipif(shutil.which("verilator") is None,
+                    reason="verilator is not installed: apt-get install -y verilator")
+@pytest.mark.parametrize("W", [16, 24, 32])
+def test_verilator_lint_is_clean_for_both_demonstrators(W, tmp_path):
+    for make, name in ((reeling_machine, "reeling"), (bitumen_tank, "bitumen")):
+        demo = make()
+        c = demo.controller()
+        runs = [(r.r, r.ym) for r in (demo.run(c, seed=s, noise_std=demo.noise_std or 0.1) for s in range(2))]
+        v = tmp_path / f"{name}.v"
+        v.write_text(generate_verilog(FixedController(c, W, envelope_of(c, runs)), name))
+        res = subprocess.run(["verilator", "--lint-only", "-Wall", str(v)], capture_output=True, text=True,
+                             timeout=120)
+        assert res.returncode == 0 and "%Warning" not in res.stderr, res.stderr[:2000]
+        assert "lint_off" not in v.read_text()  # clean without suppressions
