@@ -5,7 +5,9 @@ small harness that times ``reeling_step`` in a C loop (``clock_gettime``, no cty
 loop) over the same measurement sequence that the Python controller steps through.  Goal:
 <= 100 ns per step.  The two outputs are compared, so the timed code is the verified code.
 
-Run: ``python bench/bench_codegen.py``.
+Run: ``python bench/bench_codegen.py`` (``--kinds``: also the per-kind table -- the generated C step
+of one case of each gain kind of tests/test_codegen_cases.py, n = 2, m = 1 or 2, timed the same way
+in a C loop over one closed-loop reading sequence; ``--write`` records it in bench/README.md).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 
 from pidplus.codegen import generate
 from pidplus.codegen._build import CFLAGS, compiler
-from pidplus.sim.plants import reeling_machine
+from pidplus.sim.plants import bitumen_tank, reeling_machine
 
 HARNESS = r"""
 #define _POSIX_C_SOURCE 199309L
@@ -91,7 +93,93 @@ def main(n: int = 200_000, repeat: int = 7) -> dict[str, float]:
     return {"c_ns": c_ns, "python_ns": py_ns, "ratio": py_ns / c_ns}
 
 
+KIND_HARNESS = HARNESS.replace("reeling", "NAME").replace("600.0", "0.5")
+
+#: one case per gain kind (tests/test_codegen_cases.py): (label, make_case arguments)
+KIND_CASES = [
+    ("fixed (frozen P)", (11, 2, 1, 1, "fixed")),
+    ("affine, one polynomial parameter (Eq. 30 fast path): the reeling demonstrator", "reeling"),
+    ("affine, one polynomial parameter: the bitumen demonstrator", "bitumen"),
+    ("affine, two tanh parameters", (12, 2, 1, 1, "affine")),
+    ("lq (Eq. 30, g varies)", (13, 2, 1, 1, "lq")),
+    ("riccati (per-sample Eq. 28)", (14, 2, 1, 1, "riccati")),
+    ("place (Eqs. 31-35, per sample)", (15, 2, 1, 1, "place")),
+    ("affine, m = 2 (per-sample Sylvester check)", (16, 2, 2, 1, "affine")),
+]
+BEGIN, END = "<!-- bench_codegen_kinds:begin -->", "<!-- bench_codegen_kinds:end -->"
+
+
+def per_kind(n: int = 50_000, repeat: int = 5) -> list[dict]:
+    """Generated double C step per gain kind, ns (best of ``repeat`` x ``n`` steps)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from test_codegen_cases import make_case
+
+    cc = compiler()
+    if cc is None:
+        sys.exit("no C compiler")
+    rows = []
+    k = np.arange(n)
+    ys = 0.5 + 0.3 * np.sin(k / 37.0) + 0.05 * np.sin(k * 1.3)  # a moving reading: the gains move
+    for label, args in KIND_CASES:
+        if isinstance(args, str):  # a demonstrator: its own operating range for the readings
+            demo = reeling_machine() if args == "reeling" else bitumen_tank()
+            ctrl, cname = demo.controller(), args
+            lo, hi = (0.0, 900.0) if args == "reeling" else (140.0, 150.0)
+            yk = lo + (hi - lo) * (0.5 + 0.4 * np.sin(k / 37.0))
+        else:
+            case = make_case(*args)
+            ctrl, cname, yk = case.ctrl, case.name, ys
+        with tempfile.TemporaryDirectory() as tmp:
+            d = Path(tmp)
+            generate(ctrl, "c", d, name="kc")
+            (d / "main.c").write_text(KIND_HARNESS.replace("NAME", "kc"))
+            yk.tofile(d / "y.bin")
+            obj, exe = d / "kc.o", d / "bench"
+            subprocess.run([cc, *[f for f in CFLAGS if f != "-fPIC"], "-c", "-o", str(obj), str(d / "kc.c")],
+                           check=True)
+            subprocess.run([cc, "-O2", "-o", str(exe), str(d / "main.c"), str(obj), "-I", str(d), "-lm"],
+                           check=True)
+            out = subprocess.run([str(exe), str(n), str(repeat), str(d / "y.bin")], check=True,
+                                 capture_output=True, text=True).stdout.split()
+        ctrl.reset(0.0, 0.0)
+        for y in yk.tolist():
+            last = ctrl.step(0.5, y)
+        c_last = float(out[1])
+        rel = abs(last - c_last) / max(abs(last), 1e-300)
+        assert rel <= 1e-9, (label, last, c_last)  # the timed C computes what Python computes
+        rows.append({"kind": label, "plan": ctrl.schedule.kind, "case": cname, "c_ns": float(out[0]),
+                     "n_uncontrollable": ctrl.n_uncontrollable})
+    return rows
+
+
+def kinds_table(rows: list[dict]) -> str:
+    load = os.getloadavg()
+    lines = [BEGIN, "", f"Per gain kind (one case each of tests/test_codegen_cases.py, n = 2; {len(rows)} "
+             f"builds, best of 5 x 50 000 steps; load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f} "
+             "on 2 cores):", "",
+             "| gain kind | case | generated C step |", "|---|---|---:|"]
+    for r in rows:
+        ns = r["c_ns"]
+        lines.append(f"| {r['kind']} | {r['case']} | {ns:,.0f} ns |" if ns >= 100 else
+                     f"| {r['kind']} | {r['case']} | {ns:.1f} ns |")
+    lines += ["", END]
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
+    if "--kinds" in sys.argv:
+        text = kinds_table(per_kind())
+        print(text)
+        if "--write" in sys.argv:
+            readme = Path(__file__).with_name("README.md")
+            s = readme.read_text()
+            if BEGIN in s:
+                s = s[:s.index(BEGIN)] + text + s[s.index(END) + len(END):]
+            else:
+                anchor = "### Verilog datapath"
+                s = s.replace(anchor, text + "\n\n" + anchor, 1)
+            readme.write_text(s)
+        sys.exit(0)
     res = main()
     load = os.getloadavg()
     print(f"generated C step: {res['c_ns']:.1f} ns; SDPPIDPlus.step: {res['python_ns']:.0f} ns; "
