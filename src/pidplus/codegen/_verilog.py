@@ -134,6 +134,21 @@ def _program(fx: FixedController) -> _Prog:
     sp, f = fx.sp, fx.f
     P = _Prog(fx)
     facc = fx.facc
+    # -- the step (entry "STEP"): e, de and the pushes, then falls through into the gains --
+    P.acc(SRC_RF, 0, ra="RQ", clear=True, label="STEP")
+    P.acc(SRC_RF, 0, ra="YQ", post=True)
+    P.sat("TMP")                                   # sat(r - y)
+    P.acc(SRC_RF, f["e"] - f["y"], ra="TMP", clear=True)
+    P.sat("E")                                     # e = sat(sh(sat(r - y), f_e - f_y))
+    P.acc(SRC_RF, 0, ra="E", clear=True)
+    P.acc(SRC_RF, 0, ra="EH0", post=True)
+    P.sat("TMP")                                   # sat(e - e_(k-1))
+    P.acc(SRC_RF, f["de"] - f["e"], ra="TMP", clear=True)
+    if sp.n == 1:                                  # Eq. (20): (sh(.) + de) / 2, round half up
+        P.acc(SRC_RF, 0, ra="DE")
+        P.acc(SRC_T, -1, clear=True)
+    P.sat("DEN")
+    P.emit(_Uop(OP_PUSH))                          # e and y into their histories
     # -- gains at chi_(k+1) (entry "GAIN"; the reset runs it too) --
     first = True
     if sp.kind == "affine":
@@ -257,14 +272,14 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w(f"    localparam [{PCW - 1}:0] PC1 = {PCW}'d1;")
     w(f"    localparam [{PCW - 1}:0] PC_GAIN = {PCW}'d{labels['GAIN']};")
     w(f"    localparam [{PCW - 1}:0] PC_LAW = {PCW}'d{labels['LAW']};")
-    w(f"    localparam [{PCW - 1}:0] PC_STEP = {PCW}'d{len(P.code)};  // the step's prologue (below the ROM)")
+    w(f"    localparam [{PCW - 1}:0] PC_STEP = {PCW}'d{labels['STEP']};")
     w("    // register file (W-bit values in 32-bit words); index map:")
     w("    //   " + ", ".join(f"{k}={v}" for k, v in R.items()))
     w(f"    reg signed [31:0] rf [0:{NR - 1}];")
-    w("    reg signed [63:0] T, P, UACC, Q, XS, SH1, SHV, SN;  // the prologue and the limits reuse XS, SH1, SHV")
+    w("    reg signed [63:0] T, P, UACC, Q, XS, SH1, SHV, SN, UL;")
     w("    reg signed [64:0] SUM;")
     w("    reg [63:0] ma, acm, dn, dq; reg [31:0] mb, dd, drem; reg mneg, dneg;")
-    w("    reg [6:0] cnt; reg [2:0] ph; reg busy, init, kok, is_manual, pro, satlo, sathi;")
+    w("    reg [6:0] cnt; reg [2:0] ph; reg busy, init, kok, is_manual, satlo, sathi;")
     if fx.du_q is not None:
         w("    reg is_bypass;")
     else:  # no rate limit: bypass_rate has no effect (the port stays for one interface); verilator's idiom
@@ -341,7 +356,7 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w("            T <= 64'sd0; P <= 64'sd0; UACC <= 64'sd0; Q <= 64'sd0; XS <= 64'sd0; SH1 <= 64'sd0; SHV <= 64'sd0; SN <= 64'sd0; SUM <= 65'sd0;")
     w("            ma <= 64'd0; acm <= 64'd0; dn <= 64'd0; dq <= 64'd0; mb <= 32'd0; dd <= 32'd0; drem <= 32'd0; mneg <= 1'b0; dneg <= 1'b0;")
     w("            cnt <= 7'd0; ph <= 3'd0; kok <= 1'b1; is_manual <= 1'b0; satlo <= 1'b0; sathi <= 1'b0;" + (" is_bypass <= 1'b0;" if fx.du_q is not None else ""))
-    w("            init <= 1'b1; busy <= 1'b1; pro <= 1'b0; ready <= 1'b0; done <= 1'b0; u_q <= U0Q; pc <= PC_GAIN;")
+    w("            init <= 1'b1; busy <= 1'b1; ready <= 1'b0; done <= 1'b0; u_q <= U0Q; pc <= PC_GAIN;")
     w("        end else if (!busy) begin")
     w("            done <= 1'b0;")
     w("            if (start) begin")
@@ -360,18 +375,9 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w("                    busy <= 1'b1; pc <= PC_LAW; ph <= 3'd0;")
     w("                end else begin")
     w("                    rf[R_RQ] <= r_q; rf[R_YQ] <= y_q;")
-    w("                    busy <= 1'b1; pro <= 1'b1; pc <= PC_STEP; ph <= 3'd0;")
+    w("                    busy <= 1'b1; pc <= PC_STEP; ph <= 3'd0;")
     w("                end")
     w("            end")
-    w("        end else if (pro) begin")
-    # prologue as a small fixed sequence using the same units: implemented in-line as phases over pc >= len(code)
-    w("            // the step's prologue: e, de, the pushes (a fixed sequence of shift-accumulate steps)")
-    pro = _prologue(fx, P)
-    w("            case (ph)")
-    for k, stmt in enumerate(pro):
-        w(f"            3'd{k}: begin {stmt} end")
-    w("            default: ;")
-    w("            endcase")
     w("        end else begin")
     w("            case (op)")
     # ACC
@@ -456,6 +462,12 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w("                pc <= pc + PC1;")
     w("            end")
     w(f"            4'd{OP_SETK}: begin rf[rd] <= imm[31:0]; pc <= pc + PC1; end")
+    w(f"            4'd{OP_PUSH}: begin  // e and y into their histories")
+    w(f"                for (i = {sp.n}; i > 0; i = i - 1) rf[R_EH0 + i] <= rf[R_EH0 + i - 1];")
+    w("                rf[R_EH0] <= rf[R_E];")
+    w(f"                for (i = {LY - 1}; i > 1; i = i - 1) rf[R_Y0 + i] <= rf[R_Y0 + i - 1];")
+    w("                rf[R_Y0 + 1] <= rf[R_YQ]; pc <= pc + PC1;")
+    w("            end")
     w(f"            4'd{OP_BR}: begin")
     w("                case (cond)")
     w(f"                3'd{BR_ALWAYS}: pc <= tgt;")
@@ -480,10 +492,6 @@ def generate_verilog(fx: FixedController, name: str) -> str:
     w("endmodule")
     # register index parameters
     out = _narrow_rf("\n".join(L) + "\n", fx.W)
-    # the prologue (TMPW, TMP64) and the limit chain (UL) never overlap the shift-accumulate unit:
-    # they share its stage registers (fewer flip-flops)
-    for a, b in (("TMPW", "XS"), ("TMP64", "SH1"), ("UL", "SHV")):
-        out = re.sub(rf"\b{a}\b", b, out)
     idx = [f"    localparam integer R_{k} = {v};" for k, v in R.items() if re.search(rf"\bR_{k}\b", out)]
     head, sep, rest = out.partition("    // register file")
     return head + "\n".join(idx) + "\n" + sep + rest
@@ -514,49 +522,10 @@ def _narrow_rf(text: str, W: int) -> str:
     return text.replace("    function signed [31:0] satw(", helpers + "    function signed [31:0] satw(", 1)
 
 
-def _prologue(fx: FixedController, P: _Prog) -> list[str]:
-    """Return the step's first phases (e, de and the pushes) as statements over the latched r_q, y_q.
-
-    Short 32/64-bit operations with constant shifts (wiring), one per clock; the values are those of
-    FixedController.step_q: e = sat(sh(sat(r - y), f_e - f_y)), de (Eq. 11 or the filtered Eq. 20).
-    """
-    sp, f = fx.sp, fx.f
-    n, LY = sp.n, sp.ly + 2
-    sat = "satw"
-    st = [
-        f"TMPW <= sx({sat}(sx(rf[R_RQ]) - sx(rf[R_YQ]))); ph <= 3'd1;",
-        f"rf[R_E] <= {sat}({_shc('TMPW', f['e'] - f['y'])}); ph <= 3'd2;",
-        f"TMPW <= sx({sat}(sx(rf[R_E]) - sx(rf[R_EH0]))); ph <= 3'd3;",
-    ]
-    if n >= 2:
-        st.append(f"rf[R_DEN] <= {sat}({_shc('TMPW', f['de'] - f['e'])}); ph <= 3'd4;")
-    else:
-        st.append(f"TMP64 <= {_shc('TMPW', f['de'] - f['e'])} + sx(rf[R_DE]); ph <= 3'd4;")
-    push = (f"for (i = {n}; i > 0; i = i - 1) rf[R_EH0 + i] <= rf[R_EH0 + i - 1]; rf[R_EH0] <= rf[R_E]; "
-            f"for (i = {LY - 1}; i > 1; i = i - 1) rf[R_Y0 + i] <= rf[R_Y0 + i - 1]; rf[R_Y0 + 1] <= rf[R_YQ]; ")
-    if n >= 2:
-        st.append(push + "pro <= 1'b0; pc <= PC_GAIN; ph <= 3'd0;")
-    else:
-        st.append(f"rf[R_DEN] <= {sat}((TMP64 >>> 1) + $signed({{63'd0, TMP64[0]}})); " + push
-                  + "pro <= 1'b0; pc <= PC_GAIN; ph <= 3'd0;")
-    return st
-
-
-def _shc(x: str, s: int) -> str:
-    """Return x * 2^s for a constant s on a 64-bit value that cannot overflow (|x| < 2^33, s small): wiring."""
-    if s == 0:
-        return x
-    if s > 0:
-        return f"({x} <<< {s})"
-    t = -s
-    return f"(({x} >>> {t}) + $signed({{63'd0, {x}[{t - 1}]}}))"
-
-
 def cycles_per_sample(fx: FixedController) -> tuple[int, int]:
     """(cycles without, with) the back-calculation, start pulse to done (from the micro-program)."""
     P = _program(fx)
     labels = P.resolve()
-    pro = len(_prologue(fx, P))
 
     def run(start: int, stop_op: int) -> int:
         c, pc = 0, start
@@ -569,10 +538,10 @@ def cycles_per_sample(fx: FixedController) -> tuple[int, int]:
                 pc += 1
         return c + CYCLES[stop_op]
 
-    gain_to_lim = run(labels["GAIN"], OP_BR)  # the gains up to the BR_INIT branch (not taken)
+    gain_to_lim = run(labels["STEP"], OP_BR)  # e, de, pushes and the gains up to BR_INIT (not taken)
     law = run(labels["LAWZ"], OP_BR)  # the integral and the law up to BR_LIMITED
     bc = run(labels["BC"], OP_BR) + run(labels["BC"] + len(_bc_head(P, labels)), OP_COMMIT)
-    base = 1 + pro + gain_to_lim + law + 1  # IDLE, prologue, gains, law, COMMIT
+    base = 1 + gain_to_lim + law + 1  # IDLE, step and gains, law, COMMIT
     return base, base + bc - 1
 
 
