@@ -2,6 +2,12 @@ site_name: pidplus
 site_description: SDP-PID+ control on a non-minimal state space, from data to a running controller
 strict: true
 
+# docs/_hooks.py: Sphinx roles of the numpydoc docstrings rendered as code
+hooks:
+  - docs/_hooks.py
+exclude_docs: |
+  _hooks.py
+
 theme:
   name: material
   features:
@@ -19,6 +25,7 @@ nav:
       - Baseline PIDs: baselines.md
       - Evaluation: evaluation.md
       - The bitumen reading: bitumen-reading.md
+      - Running against a plant: runtime.md
       - Code generation: codegen.md
       - Paper errata: paper-errata.md
   - API reference:
