@@ -9,6 +9,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 from pidplus.errors import EXTRAS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,3 +60,51 @@ def test_the_command_line_without_the_cli_extra_says_so():
     assert res.stderr.strip().splitlines()[-1] == (
         "pidplus.errors.MissingDependencyError: the pidplus command line needs typer, which is not "
         "installed: pip install 'pidplus[cli]'")
+
+
+def _readme_extras_table() -> dict[str, set[str]]:
+    """The README's "to use | install" table: the row's text -> the extras it names."""
+    rows = {}
+    for line in (ROOT / "README.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 2 and cells[1].startswith("`.[") or cells[-1] == "`pip install -e .`":
+            extras = re.findall(r"\.\[([a-z,]+)\]", cells[1])
+            rows[cells[0]] = set(extras[0].split(",")) if extras else set()
+    return rows
+
+
+def test_readme_extras_table_names_real_extras():
+    import tomllib
+
+    declared = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"])
+    table = _readme_extras_table()
+    assert len(table) >= 8
+    assert {e for extras in table.values() for e in extras} <= declared
+
+
+def _run_with_only(extras: set[str], argv: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    """``pidplus argv`` in a process where only the packages of ``extras`` (and the core) import."""
+    hidden = sorted(name for name, extra in EXTRAS.items() if extra not in extras)
+    block = BLOCK.replace(repr(sorted(EXTRAS)), repr(hidden))
+    code = block + f"import sys\nsys.argv = ['pidplus', *{argv!r}]\nfrom pidplus.cli import app\napp()\n"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, cwd=cwd)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("row", "argv"), [
+    ("`pidplus demo`, `--png` and identification figures", ["demo", "reeling", "--json"]),
+    ("`pidplus compare`, `robustness` (`--png`, `--html` add `plot`)", ["compare", "reeling", "--json"]),
+    ("`pidplus codegen --target fmu` (the other targets need no extra)",
+     ["codegen", "reeling", "--target", "fmu", "--out", "gen"]),
+    ("the `pidplus` command", ["codegen", "reeling", "--target", "c", "--out", "gen"]),
+])
+def test_each_command_runs_with_the_extras_the_readme_names(row, argv, tmp_path):
+    extras = _readme_extras_table()[row]
+    res = _run_with_only(extras, argv, tmp_path)
+    assert res.returncode == 0, res.stderr[-1500:]
+    # and it does need them: without the row's last extra it says which one to install
+    if len(extras) > 1 or argv[0] != "codegen" or "fmu" in argv:
+        need = sorted(extras - {"cli"})[-1] if extras - {"cli"} else None
+        if need:
+            res = _run_with_only(extras - {need}, argv, tmp_path)
+            assert res.returncode != 0 and f"pidplus[{need}]" in res.stderr, res.stderr[-800:]
