@@ -200,3 +200,11 @@ def test_every_optional_import_is_an_extra():
     for extra in EXTRAS.values():
         assert extra in extras["all"][0], extra
     assert "pidplus[all,docs]" in extras["test"]
+
+
+@pytest.mark.parametrize(("var", "value"), [("PIDPLUS_KERNEL", "fast"), ("PIDPLUS_THREADS", "two")])
+def test_environment_variable_mistakes_are_usage_errors(var, value, monkeypatch):
+    # the kernel reads them when a batch runs: a wrong setting exits 2 like a wrong option
+    monkeypatch.setenv(var, value)
+    line = _one_line_error(runner.invoke(app, ["robustness", "reeling", "--draws", "20"]), 2)
+    assert f"{var}={value!r}" in line

@@ -75,6 +75,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from pidplus.errors import UsageError
 from pidplus.model.expr import walk
 
 try:  # numba is a dependency of the core today; keep the numpy path if it ever becomes optional
@@ -1002,7 +1003,7 @@ def default_workers() -> int:
         try:
             return max(1, int(env))
         except ValueError:
-            raise ValueError(f"PIDPLUS_THREADS={env!r} is not a whole number; set e.g. 1 or 4") from None
+            raise UsageError(f"PIDPLUS_THREADS={env!r} is not a whole number; set e.g. 1 or 4") from None
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not on Linux
@@ -1026,7 +1027,8 @@ def use_specialised(steps: int) -> bool:
         return steps >= SPECIALISE_MIN_STEPS
     if mode in ("generic", "specialised"):
         return mode == "specialised"
-    raise ValueError(f"PIDPLUS_KERNEL={mode!r} is not a kernel choice; set auto, generic or specialised")
+    # a UsageError (a ValueError too): the CLI exits with the usage code 2, as for a wrong option
+    raise UsageError(f"PIDPLUS_KERNEL={mode!r} is not a kernel choice; set auto, generic or specialised")
 
 
 def run(
