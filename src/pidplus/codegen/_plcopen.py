@@ -15,6 +15,7 @@ anything else raises ``ConfigError`` (a generator bug, never user input).
 from __future__ import annotations
 
 import datetime as _dt
+import importlib.metadata
 import re
 import xml.etree.ElementTree as ET
 
@@ -139,8 +140,12 @@ def generate_plcopen(sp: Spec, real: str = "double", *, when: _dt.datetime | Non
     when : datetime, optional
         The file header's ``creationDateTime`` (default: now, UTC).
     """
-    from pidplus import __version__
     from pidplus.codegen._st import generate_st
+
+    try:  # the installed distribution's version (the package root is above this layer)
+        version = importlib.metadata.version("pidplus")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a source tree without install
+        version = "unknown"
 
     st = generate_st(sp, real)[f"{sp.name}.st"]
     ET.register_namespace("", NS)
@@ -148,7 +153,7 @@ def generate_plcopen(sp: Spec, real: str = "double", *, when: _dt.datetime | Non
     stamp = (when or _dt.datetime.now(_dt.UTC)).replace(microsecond=0).isoformat()
     proj = ET.Element(_q("project"))
     _sub(proj, "fileHeader", companyName="pidplus", productName="pidplus.codegen",
-         productVersion=str(__version__), creationDateTime=stamp,
+         productVersion=version, creationDateTime=stamp,
          contentDescription=f"SDP-PID+ controller {sp.name} (docs/codegen.md)")
     ch = _sub(proj, "contentHeader", name=sp.name, modificationDateTime=stamp)
     ci = _sub(ch, "coordinateInfo")
