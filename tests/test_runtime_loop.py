@@ -403,6 +403,9 @@ class _FakeModbusSocket:
         self.out = b""
         self.written: list[tuple[int, list[int]]] = []
 
+    def settimeout(self, timeout: float) -> None:
+        assert 0 < timeout <= 1.0  # what is left of io.timeout = 1.0 for this request
+
     def sendall(self, frame: bytes) -> None:
         import struct
 

@@ -17,6 +17,7 @@ import math
 import os
 import struct
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,16 @@ import numpy as np
 
 from pidplus.errors import ConfigError, RuntimeIOError
 
-__all__ = ["Backend", "PlantCore", "SimBackend", "CsvBackend", "ModbusBackend", "OpcuaBackend", "read_secret"]
+__all__ = [
+    "Backend",
+    "PlantCore",
+    "SimBackend",
+    "CsvBackend",
+    "ModbusBackend",
+    "OpcuaBackend",
+    "NoAnswer",
+    "read_secret",
+]
 
 READ_TAGS = ("y", "setpoint", "auto", "manual_u", "trip_reset", "u_applied")
 BOOL_TAGS = ("auto", "trip_reset")
@@ -52,6 +62,11 @@ class Backend:
     def finished(self) -> bool:
         """True when a finite source (CSV replay) has no more samples."""
         return False
+
+    @property
+    def connected(self) -> bool:
+        """True while the connection can carry a request (after a failed one: still usable)."""
+        return True
 
 
 class PlantCore:
@@ -271,40 +286,56 @@ class ModbusBackend(Backend):
 
     def _lost(self, why: object) -> RuntimeIOError:
         self.close()
-        return RuntimeIOError(f"modbus: connection to {self.cfg.host}:{self.cfg.port} lost: {why}")
+        return NoAnswer(f"modbus: connection to {self.cfg.host}:{self.cfg.port} lost: {why}", in_sync=False)
+
+    @property
+    def connected(self) -> bool:
+        return self._sock is not None
 
     def _exchange(self, pdu: bytes) -> bytes:
-        """One request/response (Modbus TCP, MBAP header); returns the response PDU."""
+        """One request/response (Modbus TCP, MBAP header); returns the checked response PDU.
+
+        The whole answer must arrive within ``io.timeout`` of the request (a deadline over every
+        ``recv``, so a reply trickling in byte by byte is no answer either).  A reply that is late,
+        short, oversized, for another transaction or device, or with a bad header leaves the
+        stream out of step: the connection is dropped (:class:`NoAnswer` with ``in_sync=False``).
+        A complete frame whose PDU is wrong (function code, byte count, echo) or an exception
+        response is ``NoAnswer(in_sync=True)``: the connection stays usable.
+        """
         sock = self._sock
         if sock is None:
             raise RuntimeIOError("modbus: not connected")
-        self._tid = tid = (self._tid + 1) & 0xFFFF
+        self._tid = tid = self._tid % 0xFFFF + 1  # 1..65535
         unit = self.cfg.device_id
+        timeout = self.cfg.timeout
+        deadline = time.monotonic() + timeout
         try:
+            sock.settimeout(timeout)
             sock.sendall(_MBAP.pack(tid, 0, len(pdu) + 1, unit) + pdu)
-            head = self._recv(7)
-            rtid, proto, length, runit = _MBAP.unpack(head)
-            if proto != 0 or length < 2 or length > 254:
-                raise self._lost(f"malformed response header {head.hex()}")
-            body = self._recv(length - 1)
+            head = self._recv(7, deadline)
+            length = reply_length(head)
+            body = self._recv(length - 1, deadline)
+            return check_reply(head, body, tid, unit, pdu)
+        except NoAnswer as exc:
+            if not exc.in_sync:
+                self.close()
+            raise NoAnswer(f"modbus: {self.cfg.host}:{self.cfg.port}: {exc}", in_sync=exc.in_sync) from None
         except OSError as exc:  # a timeout (socket.timeout is an OSError) or a reset connection
-            raise self._lost(exc) from None
-        if rtid != tid or runit != unit:
-            raise self._lost(f"response for transaction {rtid} / device {runit}, expected {tid} / {unit}")
-        if body[0] & 0x80:
-            code = body[1] if len(body) > 1 else -1
-            raise RuntimeIOError(
-                f"modbus: the server refused the request (function code {body[0] & 0x7F}, "
-                f"exception code {code})"
-            )
-        if body[0] != pdu[0]:
-            raise self._lost(f"response function code {body[0]}, expected {pdu[0]}")
-        return body
+            raise self._lost(str(exc) or type(exc).__name__) from None
 
-    def _recv(self, n: int) -> bytes:
+    def _recv(self, n: int, deadline: float) -> bytes:
         data = b""
         while len(data) < n:  # usually one call; a response may be split over segments
-            more = self._sock.recv(n - len(data))
+            left = deadline - time.monotonic()
+            try:
+                if left <= 0:
+                    raise TimeoutError
+                self._sock.settimeout(left)
+                more = self._sock.recv(n - len(data))
+            except TimeoutError:
+                raise TimeoutError(
+                    f"no complete answer within io.timeout = {self.cfg.timeout:g} s of the request"
+                ) from None
             if not more:
                 raise ConnectionResetError("the server closed the connection")
             data += more
@@ -314,20 +345,8 @@ class ModbusBackend(Backend):
         if self._sock is None:
             raise RuntimeIOError("modbus: not connected")
         out: dict[str, Any] = {}
-        for pdu, fc, count, dec in self._reads:
-            body = self._exchange(pdu)
-            data = body[2:]
-            if len(data) != body[1] or len(data) < (count * 2 if fc >= 3 else (count + 7) // 8):
-                raise self._lost(f"short response ({len(data)} bytes) to function code {fc}")
-            for name, idx, fmt, swap, scale, offset, as_bool in dec:
-                if fmt is None:
-                    raw = float((data[idx >> 3] >> (idx & 7)) & 1)
-                elif swap:  # float32, low word first
-                    raw = _F32.unpack(data[2 * idx + 2 : 2 * idx + 4] + data[2 * idx : 2 * idx + 2])[0]
-                else:
-                    raw = float(struct.unpack_from(fmt, data, 2 * idx)[0])
-                value = raw * scale + offset
-                out[name] = bool(value) if as_bool else value
+        for pdu, _fc, _count, dec in self._reads:
+            decode_values(self._exchange(pdu), dec, out)
         return out
 
     @staticmethod
@@ -373,6 +392,88 @@ _MBAP = struct.Struct(">HHHB")  # transaction id, protocol 0, length (unit id + 
 _F32 = struct.Struct(">f")
 _REG_FMT = {"int16": ">h", "uint16": ">H", "float32": ">f"}
 _Decoder = tuple[str, int, "str | None", bool, float, float, bool]
+
+
+class NoAnswer(RuntimeIOError):
+    """A request got no valid answer within ``io.timeout`` (the loop's "no answer").
+
+    ``in_sync`` tells whether the connection can carry the next request (a complete but wrong
+    frame, an exception response) or was dropped (timeout, reset, a frame out of step).
+    """
+
+    def __init__(self, message: str, *, in_sync: bool) -> None:
+        super().__init__(message)
+        self.in_sync = in_sync
+
+
+def reply_length(head: bytes) -> int:
+    """Return the MBAP length field of a 7-byte reply header (unit id + PDU), checked: 2..254."""
+    if len(head) != 7:
+        raise NoAnswer(f"short response header ({len(head)} of 7 bytes)", in_sync=False)
+    _tid, proto, length, _unit = _MBAP.unpack(head)
+    if proto != 0 or not 2 <= length <= 254:  # a PDU is 1..253 bytes
+        raise NoAnswer(f"malformed response header {head.hex(' ')}", in_sync=False)
+    return int(length)
+
+
+def check_reply(head: bytes, body: bytes, tid: int, unit: int, request: bytes) -> bytes:
+    """Check a reply PDU ``body`` (after the header ``head``) against its ``request`` PDU.
+
+    Returns ``body`` when it is exactly the answer the request asks for: same transaction and
+    device, same function code, the byte count the request implies (function codes 1-4) or the
+    echo of address and quantity (5, 6, 15, 16).  Anything else raises :class:`NoAnswer`.
+    """
+    rtid, _proto, _length, runit = _MBAP.unpack(head)
+    if rtid != tid or runit != unit:
+        raise NoAnswer(
+            f"response for transaction {rtid} / device {runit}, expected {tid} / {unit}", in_sync=False
+        )
+    fc = request[0]
+    if body[0] & 0x80:
+        if len(body) == 2 and body[0] & 0x7F == fc:
+            raise NoAnswer(
+                f"the server refused the request (function code {fc}, exception code {body[1]})",
+                in_sync=True,
+            )
+        raise NoAnswer(f"malformed exception response {body.hex(' ')} to function code {fc}", in_sync=True)
+    if body[0] != fc:
+        raise NoAnswer(f"response function code {body[0]}, expected {fc}", in_sync=True)
+    if fc <= 4:
+        count = int.from_bytes(request[3:5], "big")
+        want = 2 * count if fc >= 3 else (count + 7) // 8
+        if len(body) != want + 2 or body[1] != want:
+            got = body[1] if len(body) > 1 else "no"
+            raise NoAnswer(
+                f"malformed response to function code {fc}: byte count {got}, "
+                f"{max(len(body) - 2, 0)} data bytes, expected {want}",
+                in_sync=True,
+            )
+    elif body != request[:5]:
+        raise NoAnswer(f"response {body.hex(' ')} does not echo the write request", in_sync=True)
+    return body
+
+
+def parse_reply(frame: bytes, tid: int, unit: int, request: bytes) -> bytes:
+    """Check a whole Modbus TCP reply ``frame`` as :meth:`ModbusBackend._exchange` reads it."""
+    length = reply_length(frame[:7])
+    if len(frame) != 6 + length:
+        raise NoAnswer(f"frame of {len(frame)} bytes, its header says {6 + length}", in_sync=False)
+    return check_reply(frame[:7], frame[7:], tid, unit, request)
+
+
+def decode_values(body: bytes, dec: list[_Decoder], out: dict[str, Any]) -> dict[str, Any]:
+    """Engineering values of a checked read response (:func:`check_reply`) into ``out``."""
+    data = body[2:]
+    for name, idx, fmt, swap, scale, offset, as_bool in dec:
+        if fmt is None:
+            raw = float((data[idx >> 3] >> (idx & 7)) & 1)
+        elif swap:  # float32, low word first
+            raw = _F32.unpack(data[2 * idx + 2 : 2 * idx + 4] + data[2 * idx : 2 * idx + 2])[0]
+        else:
+            raw = float(struct.unpack_from(fmt, data, 2 * idx)[0])
+        value = raw * scale + offset
+        out[name] = bool(value) if as_bool else value
+    return out
 
 
 # ---------------------------------------------------------------------------------------- OPC UA
@@ -482,6 +583,10 @@ class OpcuaBackend(Backend):
         except Exception as exc:
             self.close()
             raise RuntimeIOError(f"opcua: cannot connect to {self.cfg.url}: {_opcua_reason(exc)}") from None
+
+    @property
+    def connected(self) -> bool:
+        return self.client is not None
 
     def read(self) -> dict[str, Any]:
         if self.client is None or self._thread is None:

@@ -228,6 +228,7 @@ def run(
     auto_prev: bool | None = None
     prev_bad = 0
     reset_prev = False
+    r_last: float | None = None
     k = 0
     tick = 0
     with _Stop() as sig:
@@ -271,6 +272,7 @@ def run(
                             backoff = min(backoff * 2.0, backoff_max)
                 # -- read ------------------------------------------------------------------------
                 vals: dict[str, Any] | None = None
+                no_answer = ""  # a request answered wrongly on a connection that stays usable
                 if connected:
                     try:
                         vals = io.read()
@@ -278,9 +280,12 @@ def run(
                         if io.finished:
                             res.reason = "end of data"
                             break
-                        connected = False
-                        next_try = time.monotonic() + backoff
-                        ev.emit("disconnected", k, t, reason=str(exc))
+                        if getattr(exc, "in_sync", False) and io.connected:
+                            no_answer, vals = str(exc), {}
+                        else:
+                            connected = False
+                            next_try = time.monotonic() + backoff
+                            ev.emit("disconnected", k, t, reason=str(exc))
                 if vals is None:  # nothing can be written either: the PLC watchdog sees no heartbeat
                     flags |= Flags.DISCONNECTED
                     resync = True
@@ -303,27 +308,35 @@ def run(
                     if hist is not None:
                         hist.append(row)
                     k += 1
-                    tick += 1
+                    tick = _skip_missed(tick + 1, start, period, res)
                     continue
-                y = float(vals["y"])
-                r = float(vals["setpoint"]) if "setpoint" in vals else float(cfg.loop.setpoint or 0.0)
-                auto = bool(vals.get("auto", True))
+                y = float(vals.get("y", math.nan))
+                if "setpoint" in vals:
+                    r = float(vals["setpoint"])
+                elif not no_answer or r_last is None:
+                    r = float(cfg.loop.setpoint) if cfg.loop.setpoint is not None else math.nan
+                else:
+                    r = r_last
+                r_last = r
+                auto = bool(vals.get("auto", True if auto_prev is None else auto_prev))
                 if auto_prev is not None and auto and not auto_prev and op_manual_latched:
                     op_manual_latched = False
                     ev.emit("manual_released", k, t, y=y)
                 auto_prev = auto
                 # -- validate ----------------------------------------------------------------------
-                bad = safety.validate(y)
+                bad = Flags.NO_ANSWER if no_answer else safety.validate(y)
                 flags |= bad
                 if bad != prev_bad:  # one event per change of the validation state
-                    if bad:
+                    if no_answer:
+                        ev.emit("no_answer", k, t, reason=no_answer, reaction=s.reaction)
+                    elif bad:
                         ev.emit(
                             "invalid_measurement", k, t, y=y, flags=Flags.describe(bad), reaction=s.reaction
                         )
                     else:
                         ev.emit("measurement_valid", k, t, y=y)
                 prev_bad = bad
-                reset_now = bool(vals.get("trip_reset", False))
+                reset_now = bool(vals.get("trip_reset", reset_prev))
                 reset_edge, reset_prev = reset_now and not reset_prev, reset_now  # rising edge only
                 if reset_edge and safety.tripped:
                     if safety.reset_trip(y):
@@ -436,11 +449,7 @@ def run(
                     hist.append(row)
                 status.update(k, r, y, u_write, mode, res.overruns)
                 k += 1
-                tick += 1
-                behind = int((time.monotonic() - start) / period) - tick
-                if behind > 0:  # more than a whole period late: skip the missed deadlines
-                    res.missed += behind
-                    tick += behind
+                tick = _skip_missed(tick + 1, start, period, res)
             else:
                 res.reason = "samples"
             # -- stop: the safe output, then flush -------------------------------------------------
@@ -474,6 +483,19 @@ def run(
                 pass
     res.info = {"n_limited": getattr(ctrl, "n_limited", None)}
     return res
+
+
+def _skip_missed(tick: int, start: float, period: float, res: RunResult) -> int:
+    """Return the next deadline to run.
+
+    Deadlines already a whole period past are skipped (``missed``), never run back to back with
+    made-up plant times (after a slow answer, a lost connection).
+    """
+    behind = int((time.monotonic() - start) / period) - tick
+    if behind > 0:  # deadline `tick` is a whole period past: resume at the next one to come
+        res.missed += behind + 1
+        tick += behind + 1
+    return tick
 
 
 def _row(

@@ -23,6 +23,7 @@ class Flags:
     DISCONNECTED = 32
     MANUAL = 64
     OVERRUN = 128
+    NO_ANSWER = 256
 
     NAMES = {
         1: "nonfinite",
@@ -33,6 +34,7 @@ class Flags:
         32: "disconnected",
         64: "manual",
         128: "overrun",
+        256: "no-answer",
     }
 
     @classmethod
