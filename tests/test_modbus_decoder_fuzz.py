@@ -28,8 +28,12 @@ from pymodbus.pdu.register_message import (
     WriteMultipleRegistersResponse,
 )
 
-RESP = {1: ReadCoilsResponse, 2: ReadDiscreteInputsResponse, 3: ReadHoldingRegistersResponse,
-        4: ReadInputRegistersResponse}
+RESP = {
+    1: ReadCoilsResponse,
+    2: ReadDiscreteInputsResponse,
+    3: ReadHoldingRegistersResponse,
+    4: ReadInputRegistersResponse,
+}
 
 
 def framer() -> FramerSocket:
@@ -87,9 +91,11 @@ def test_valid_replies_decode_as_pymodbus_decodes_them(case):
     frame = build(fc, tid, unit, values)
     req = request(fc, 0, len(values))
     ours = decode_values(parse_reply(frame, tid, unit, req), decoders(fc, len(values)), {})
-    assert ours == pymodbus_values(frame, fc, len(values)) == {
-        f"{'b' if fc <= 2 else 'r'}{i}": float(v) for i, v in enumerate(values)
-    }
+    assert (
+        ours
+        == pymodbus_values(frame, fc, len(values))
+        == {f"{'b' if fc <= 2 else 'r'}{i}": float(v) for i, v in enumerate(values)}
+    )
 
 
 @settings(max_examples=100, deadline=None)
@@ -103,8 +109,12 @@ def test_truncated_extended_or_foreign_replies_are_no_answer(case, data):
     other = data.draw(st.integers(1, 65535).filter(lambda t: t != tid))
     more = data.draw(st.integers(1, 8)) * (8 if fc <= 2 else 1)  # one more byte of bits or registers
     fewer = request(fc, 0, len(values) + more)  # the reply is short for it
-    for bad, rq, t in ((frame[:cut], req, tid), (frame + extra, req, tid), (frame, req, other),
-                       (frame, fewer, tid)):
+    for bad, rq, t in (
+        (frame[:cut], req, tid),
+        (frame + extra, req, tid),
+        (frame, req, other),
+        (frame, fewer, tid),
+    ):
         with pytest.raises(NoAnswer):
             parse_reply(bad, t, unit, rq)
 

@@ -130,3 +130,168 @@ def test_trickling_or_wrong_transaction_reply_drops_the_connection_within_the_ti
     why = "no complete answer within io.timeout" if fault == "trickle" else "expected"
     assert all(why in e["reason"] for e in disc), disc
     assert srv.connections == 5
+
+
+# ------------------------------------------------------------------------------- storage faults
+def sim_config(tmp: Path, log: str, *, samples: int, extra_log: str = "", events: Path | None = None) -> Path:
+    """The reeling machine simulated in-process (no network), 1 ms period, the log at ``log``."""
+    ev = f'events = "{events}"\n' if events is not None else ""
+    text = f"""[controller]
+builtin = "reeling"
+[loop]
+dt = 0.5
+time_scale = 500.0
+samples = {samples}
+safe_output = 0.0
+status = false
+[io]
+backend = "sim"
+plant = "reeling"
+scenario = true
+[safety]
+y_range = [-100.0, 1500.0]
+reaction = "hold"
+[log]
+path = "{log}"
+{ev}chunk = 20
+{extra_log}
+"""
+    path = tmp / "run.toml"
+    path.write_text(text)
+    return path
+
+
+def in_tmpfs(
+    mount: Path, size: str, cmd: list[str], cwd: Path, ro: bool = False
+) -> subprocess.CompletedProcess:
+    """Run ``cmd`` with a tiny tmpfs at ``mount`` (a private mount namespace: ``unshare -rm``)."""
+    import shlex
+    import shutil
+
+    if shutil.which("unshare") is None:
+        pytest.skip("no unshare(1): cannot mount a private tmpfs here")
+    mount.mkdir(exist_ok=True)
+    opts = f"size={size}" + (",ro" if ro else "")
+    script = f"mount -t tmpfs -o {opts} tmpfs {shlex.quote(str(mount))} || exit 97; exec {shlex.join(cmd)}"
+    out = subprocess.run(
+        ["unshare", "-rm", "sh", "-c", script], cwd=cwd, env=ENV, capture_output=True, text=True, timeout=120
+    )
+    if out.returncode == 97 or "unshare:" in out.stderr:
+        pytest.skip(f"cannot mount a tmpfs in a user namespace here: {out.stderr.strip()}")
+    return out
+
+
+def covered(written: list[int], events: list[dict]) -> list[int]:
+    """Every sample k, once: the rows written plus the ranges the loss events count."""
+    ks = list(written)
+    for e in events:
+        if e["event"] in ("log_rows_dropped", "log_rows_lost"):
+            assert e["last_k"] - e["first_k"] + 1 == e["rows"]
+            ks += range(e["first_k"], e["last_k"] + 1)
+    return sorted(ks)
+
+
+def test_full_disk_never_stops_control_and_every_row_is_accounted_for(tmp_path):
+    """The historian on a 48 KB tmpfs (issue #20: ENOSPC after 80 samples, a traceback, a chunk
+    lost): no traceback, control goes on to the last sample, the failure is an event, rows are
+    retried from memory up to log.max_pending and every row is written or counted in an event."""
+    mnt = tmp_path / "full"
+    events = tmp_path / "events.jsonl"
+    cfg = sim_config(
+        tmp_path, f"{mnt}/run.parquet", samples=600, events=events, extra_log="max_pending = 100"
+    )
+    out = in_tmpfs(mnt, "48k", [*CLI, "run", str(cfg), "--json"], cwd=tmp_path)
+    assert "Traceback" not in out.stderr, out.stderr
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["samples"] == 600
+    ev = read_events(events)
+    failed = [e for e in ev if e["event"] == "log_write_failed"]
+    assert failed and "ENOSPC" in failed[0]["reason"], [e["event"] for e in ev]
+    stop = ev[-1]
+    assert stop["event"] == "stop" and stop["reason"] == "samples"
+    assert stop["log_rows_written"] + stop["log_rows_dropped"] == 600
+    assert 0 < stop["log_rows_written"] < 600  # the disk did fill up
+    # the part files are gone with the namespace's tmpfs: the counts in the events are the record;
+    # they cover every sample exactly once (the written prefix, then dropped and lost chunks)
+    n = stop["log_rows_written"]
+    assert covered(list(range(n)), ev) == list(range(600))
+
+
+FLAKY = """
+import errno, json, sys
+import pyarrow.parquet as pq
+from pidplus.cli.run import _builtin
+from pidplus.runtime import run
+real, calls = pq.write_table, [0]
+def flaky(table, where, *a, **kw):  # call 1 is the historian's warm-up, 2 the first chunk
+    calls[0] += 1
+    if calls[0] in {fail}:
+        raise OSError(errno.{code}, "injected")
+    return real(table, where, *a, **kw)
+pq.write_table = flaky
+res = run(sys.argv[1], resolve=_builtin)
+print(json.dumps({{"samples": res.samples, "reason": res.reason, "last_u": res.last_u, **res.info}}))
+"""
+
+
+@pytest.mark.parametrize("code", ["EIO", "EROFS"])
+def test_failing_writes_are_retried_from_memory(tmp_path, code):
+    cfg = sim_config(tmp_path, "run.parquet", samples=200)
+    script = FLAKY.format(fail="{3, 4, 5}", code=code)
+    out = subprocess.run(
+        [sys.executable, "-c", script, str(cfg)],
+        cwd=tmp_path,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
+    res = json.loads(out.stdout)
+    assert res["samples"] == 200 and res["reason"] == "samples"
+    assert res["log_rows_written"] == 200 and res["log_rows_dropped"] == 0
+    log = read_log(tmp_path / "run.parquet")
+    assert log.k.tolist() == list(range(200))  # every row, once, in order, after three failures
+    ev = read_events(tmp_path / "run.events.jsonl")
+    names = [e["event"] for e in ev]
+    assert names.count("log_write_failed") == 1 and names.count("log_write_resumed") == 1
+    fail = ev[names.index("log_write_failed")]
+    assert code in fail["reason"] and fail["k"] == 39  # the second chunk (20 rows) was due at k = 39
+    assert ev[names.index("log_write_resumed")]["rows"] == 80  # retried at k = 59, 79; written at 99
+
+
+def test_on_error_stop_writes_the_safe_output_and_counts_the_lost_rows(tmp_path):
+    cfg = sim_config(tmp_path, "run.parquet", samples=200, extra_log='on_error = "stop"')
+    script = FLAKY.format(fail="set(range(3, 100))", code="ENOSPC")
+    out = subprocess.run(
+        [sys.executable, "-c", script, str(cfg)],
+        cwd=tmp_path,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
+    res = json.loads(out.stdout)
+    assert res["reason"] == "log write failed" and res["samples"] == 40 and res["last_u"] == 0.0
+    assert res["log_rows_written"] == 20 and res["log_rows_dropped"] == 20
+    ev = read_events(tmp_path / "run.events.jsonl")
+    names = [e["event"] for e in ev]
+    assert "safe_output" in names and names.index("log_write_failed") < names.index("safe_output")
+    assert covered(list(range(20)), ev) == list(range(40))
+
+
+def test_a_log_directory_that_cannot_be_written_is_refused_at_start_in_one_line(tmp_path):
+    (tmp_path / "afile").write_text("not a directory")
+    cfg = sim_config(tmp_path, "afile/run.parquet", samples=10)
+    out = run_cli("run", str(cfg), cwd=tmp_path)
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot be written" in lines[0] and "afile" in lines[0], out.stderr
+    # a read-only file system (EROFS), where even root cannot write
+    mnt = tmp_path / "ro"
+    cfg = sim_config(tmp_path, f"{mnt}/run.parquet", samples=10, events=tmp_path / "e.jsonl")
+    out = in_tmpfs(mnt, "16k", [*CLI, "run", str(cfg)], cwd=tmp_path, ro=True)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode != 0 and len(lines) == 1 and "EROFS" in lines[0], out.stderr

@@ -198,7 +198,9 @@ class SafetyConfig(_Strict):
 class LogConfig(_Strict):
     path: str
     events: str | None = None
-    chunk: Annotated[int, Field(gt=0)] = 200
+    chunk: Annotated[int, Field(gt=0, le=100_000)] = 200
+    max_pending: Annotated[int, Field(gt=0, le=10_000_000)] = 20_000  # rows kept while writes fail
+    on_error: Literal["continue", "stop"] = "continue"  # a failing log write: go on, or safe output + stop
 
 
 class RunConfig(_Strict):
@@ -243,8 +245,8 @@ def parse_config(
         raise ConfigError(pydantic_message(exc, source)) from None
     if base is not None:
 
-        def rel(p: str | None) -> str | None:
-            return None if p is None or Path(p).is_absolute() else str(base / p)
+        def rel(p: str | None) -> str | None:  # absolute paths are kept as they are
+            return None if p is None else p if Path(p).is_absolute() else str(base / p)
 
         if cfg.controller.file is not None:
             cfg.controller.file = rel(cfg.controller.file)

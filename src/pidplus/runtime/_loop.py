@@ -205,11 +205,18 @@ def run(
     )
     safe_u = safety.limit(cfg.loop.safe_output, None)
     trip_u = safety.limit(s.trip_output, None) if s.trip_output is not None else safe_u
-    hist = Historian(cfg.log.path, cfg.log.chunk) if cfg.log is not None else None
+    at: list[Any] = [0, 0.0]  # the sample (k, t) being logged: where a historian event belongs
+
+    def log_event(name: str, **values: Any) -> None:
+        ev.emit(name, int(at[0]), float(at[1]), **values)
+
+    hist = None
     events_path = None
     if cfg.log is not None:
+        hist = Historian(cfg.log.path, cfg.log.chunk, max_pending=cfg.log.max_pending, event=log_event)
         events_path = cfg.log.events or str(cfg.log.path).rsplit(".", 1)[0] + ".events.jsonl"
     ev = EventLog(events_path)
+    stop_on_log_error = cfg.log is not None and cfg.log.on_error == "stop"
     res = RunResult()
     dt = cfg.loop.dt
     period = dt / cfg.loop.time_scale
@@ -306,6 +313,7 @@ def run(
                         False,
                     )
                     if hist is not None:
+                        at[:] = k, t
                         hist.append(row)
                     k += 1
                     tick = _skip_missed(tick + 1, start, period, res)
@@ -446,10 +454,14 @@ def run(
                     mode in ("auto", "manual"),
                 )
                 if hist is not None:
+                    at[:] = k, t
                     hist.append(row)
                 status.update(k, r, y, u_write, mode, res.overruns)
                 k += 1
                 tick = _skip_missed(tick + 1, start, period, res)
+                if stop_on_log_error and hist is not None and hist.error is not None:
+                    res.reason = "log write failed"  # log.on_error = "stop": the safe output, then stop
+                    break
             else:
                 res.reason = "samples"
             # -- stop: the safe output, then flush -------------------------------------------------
@@ -464,6 +476,11 @@ def run(
             status.close()
             res.samples = k
             res.last_u = u_last
+            if hist is not None:
+                at[:] = k, tick * dt
+                hist.close()
+                res.info["log_rows_written"] = hist.n_written
+                res.info["log_rows_dropped"] = hist.n_dropped
             ev.emit(
                 "stop",
                 k,
@@ -472,16 +489,16 @@ def run(
                 samples=k,
                 overruns=res.overruns,
                 missed=res.missed,
+                **res.info,
             )
             res.events = ev.count
-            if hist is not None:
-                hist.close()
+            res.info["events_unwritten"] = ev.failed
             ev.close()
             try:
                 io.close()
             except RuntimeIOError:
                 pass
-    res.info = {"n_limited": getattr(ctrl, "n_limited", None)}
+    res.info["n_limited"] = getattr(ctrl, "n_limited", None)
     return res
 
 
