@@ -316,7 +316,12 @@ reaction = "explode"
         run(parse_config(bad), resolve=resolve)
 
 
-def test_controller_file_in_config_is_relative_to_the_config(tmp_path):
+def test_controller_file_in_config_is_relative_to_the_config(tmp_path, monkeypatch):
+    """controller.file and the sim plant are relative to the configuration, the log to the current
+    directory (never beside the configuration, issue #20 item 5)."""
+    monkeypatch.chdir(tmp_path)
+    tmp_path = tmp_path.joinpath("cfg")
+    tmp_path.mkdir()
     save_controller(REELING.controller(), tmp_path / "ctrl.toml")
     (tmp_path / "run.toml").write_text(
         '[controller]\nfile = "ctrl.toml"\n[loop]\ndt = 0.5\nsafe_output = 0.0\nsetpoint = 600.0\n'
@@ -325,7 +330,10 @@ def test_controller_file_in_config_is_relative_to_the_config(tmp_path):
     )
     REELING.plant.save(tmp_path / "plant.toml")
     res = run(str(tmp_path / "run.toml"))
-    assert res.samples == 5 and len(read_log(tmp_path / "out.csv")) == 5
+    assert res.samples == 5 and len(read_log(tmp_path.parent / "out.csv")) == 5
+    assert not (tmp_path / "out.csv").exists()
+    with pytest.raises(ConfigError, match="out-1.csv"):  # never overwritten; the free name is named
+        run(str(tmp_path / "run.toml"))
 
 
 def _rss() -> int:

@@ -256,6 +256,8 @@ def test_server_killed_and_restarted_mid_run_reconnects_bumplessly(tmp_path):
     io += "reconnect_min = 0.05\nreconnect_max = 0.2\n"
     io += modbus_tags()
     cfg = write_config(tmp_path, plant="reeling", io=io, samples=None, time_scale=20)
+    # the restart takes seconds, most of this short run: not a failed run for this test
+    cfg.write_text(cfg.read_text().replace("status = false", "status = false\nmax_lost = 1.0"))
     events = tmp_path / "run.events.jsonl"
     run = Proc("run", str(cfg), "--json", cwd=tmp_path)
     try:
@@ -395,46 +397,97 @@ def test_bitumen_over_temperature_trip_over_modbus(tmp_path):
         assert y[trips[1]] >= 145.0
 
 
-def test_readme_run_against_a_plant_commands_work(tmp_path):
-    """The README's two commands, as written (a free port and 40x instead of 10x), then plot-log."""
+def test_readme_run_against_a_plant_block_works_twice(tmp_path):
+    """The README's plant block, twice: serve-plant, run, plot-log (issue #20 item 5).
+
+    The run and plot-log lines run verbatim in a shell (``pidplus`` on PATH, HOME = tmp_path, so
+    ``~/pidplus-runs`` is the test's); the server line with a free port and 20x instead of 10x
+    (the configuration copied with the same two changes), in its own process. The server ends by
+    itself with its scenario; the second run writes the next numbered log, never overwriting.
+    """
     import re
     import shlex
 
     root = Path(__file__).resolve().parents[1]
     text = (root / "README.md").read_text()
     block = re.search(r"## Run against a plant.*?```bash\n(.*?)```", text, re.S).group(1)
-    serve_cmd, run_cmd = [shlex.split(line) for line in block.strip().splitlines()]
-    assert serve_cmd[:2] == ["pidplus", "serve-plant"] and run_cmd[:2] == ["pidplus", "run"]
+    serve_line, run_line, plot_line = block.strip().splitlines()
+    serve_cmd = shlex.split(serve_line.removesuffix("&"))
+    assert serve_cmd[:2] == ["pidplus", "serve-plant"] and run_line.startswith("pidplus run ")
+    assert plot_line.startswith("pidplus plot-log ")
     port = free_port()
-
-    def fix(arg: str) -> str:
-        return arg.replace("4840", str(port)).replace("--time-scale 10", "")
-
-    serve_args = [fix(a) for a in serve_cmd[1:]]
-    serve_args[serve_args.index("--time-scale") + 1] = "40"
-    cfg_text = (
-        (root / run_cmd[2])
-        .read_text()
-        .replace("4840", str(port))
-        .replace("time_scale = 10.0", "time_scale = 40.0")
+    serve_args = [a.replace("4840", str(port)) for a in serve_cmd[1:]]
+    serve_args[serve_args.index("--time-scale") + 1] = "20"
+    cfg = shlex.split(run_line)[2]
+    (tmp_path / cfg).parent.mkdir(parents=True)
+    (tmp_path / cfg).write_text(
+        (root / cfg).read_text().replace("4840", str(port)).replace("time_scale = 10.0", "time_scale = 20.0")
     )
-    (tmp_path / "run.toml").write_text(cfg_text)
+    env = {**ENV, "HOME": str(tmp_path), "PATH": str(Path(sys.executable).parent) + os.pathsep + ENV["PATH"]}
+    runs = tmp_path / "pidplus-runs"
+    for i in range(2):
+        srv = Proc(*serve_args, cwd=tmp_path)
+        try:
+            srv.wait_for("ready", timeout=90)
+            out = subprocess.run(
+                ["bash", "-c", run_line], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+            )
+            assert out.returncode == 0, out.stderr
+            assert srv.p.wait(30) == 0  # the scenario is over: the server stopped by itself
+        finally:
+            srv.stop()
+        name = "reeling-run.parquet" if i == 0 else "reeling-run-1.parquet"
+        if i == 1:
+            assert f"writing {runs / name}" in out.stderr  # the first log is kept
+        log = read_log(runs / name)
+        # under a heavily loaded machine the plant's own real-time clock can run several samples
+        # between two reads at 40x: a jump beyond the configured spike limit is then held (the safety
+        # reaction of the example), which is correct behaviour; allow a few such samples, nothing else
+        modes = log["mode"].value_counts().to_dict()
+        assert len(log) == 220 and set(modes) <= {"auto", "hold"} and modes.get("hold", 0) <= 11, modes
+        assert abs(log.y.to_numpy()[-20:].mean() - 900.0) < 0.02 * 900  # 900 rpm after the load step
+        out = subprocess.run(
+            ["bash", "-c", plot_line], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+        )
+        assert out.returncode == 0, out.stderr
+        assert (runs / "reeling-run.png").stat().st_size > 10_000
+    assert sorted(p.name for p in runs.iterdir()) == [
+        "reeling-run-1.events.jsonl",
+        "reeling-run-1.parquet",
+        "reeling-run.events.jsonl",
+        "reeling-run.parquet",
+        "reeling-run.png",
+    ]
+    assert not list((tmp_path / "docs").rglob("*.parquet"))  # nothing beside the configuration
+
+
+@pytest.mark.parametrize("proto", ["modbus"])
+def test_docs_example_configuration_runs_against_serve_plant(tmp_path, proto):
+    """docs/examples/run-reeling-<proto>.toml against the serve-plant line in its header (issue #24
+    item 3; the OPC UA example runs in the README test above): a free port and 20x, nothing else."""
+    import shlex
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "docs" / "examples" / f"run-reeling-{proto}.toml").read_text()
+    serve_line = next(line for line in text.splitlines() if "pidplus serve-plant" in line)
+    serve_args = shlex.split(serve_line.lstrip("# "))[1:]
+    port = free_port()
+    default = "5020" if proto == "modbus" else "4840"
+    serve_args = [a.replace(default, str(port)) for a in serve_args]
+    serve_args[serve_args.index("--time-scale") + 1] = "20"
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(text.replace(default, str(port)).replace("time_scale = 10.0", "time_scale = 20.0"))
     srv = Proc(*serve_args, cwd=tmp_path)
     try:
         srv.wait_for("ready", timeout=90)
-        code, out = Proc("run", "run.toml", cwd=tmp_path).finish(timeout=120)
+        code, out = Proc("run", str(cfg), "--json", cwd=tmp_path).finish(timeout=120)
         assert code == 0, out
     finally:
         srv.stop()
-    log = read_log(tmp_path / "reeling-run.parquet")
-    # under a heavily loaded machine the plant's own real-time clock can run several samples
-    # between two reads at 40x: a jump beyond the configured spike limit is then held (the safety
-    # reaction of the example), which is correct behaviour; allow a few such samples, nothing else
+    log = read_log(tmp_path / "reeling-run.parquet")  # in the current directory
     modes = log["mode"].value_counts().to_dict()
     assert len(log) == 220 and set(modes) <= {"auto", "hold"} and modes.get("hold", 0) <= 11, modes
-    assert abs(log.y.to_numpy()[-20:].mean() - 900.0) < 0.02 * 900  # back on 900 rpm after the load step
-    code, _ = Proc("plot-log", "reeling-run.parquet", "--out", "run.png", cwd=tmp_path).finish(timeout=120)
-    assert code == 0 and (tmp_path / "run.png").stat().st_size > 10_000
+    assert abs(log.y.to_numpy()[-20:].mean() - 900.0) < 0.02 * 900  # 900 rpm after the load step
 
 
 def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):

@@ -173,13 +173,30 @@ def run(
         bool, typer.Option("--check", help="validate, connect, read every tag once, exit")
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON")] = False,
+    log: Annotated[
+        Path | None,
+        typer.Option("--log", help="the sample log (.parquet or .csv) instead of the configuration's"),
+    ] = None,
 ) -> None:
-    """Run the controller on a plant (OPC UA, Modbus TCP, simulated, CSV replay) at a fixed rate."""
+    """Run the controller on a plant (OPC UA, Modbus TCP, simulated, CSV replay) at a fixed rate.
+
+    The log goes to ``--log``, else to the configuration's ``log.path`` relative to the current
+    directory; an existing log is never overwritten: the next free numbered name is used.
+    """
     from pidplus.runtime import check as check_fn
     from pidplus.runtime import load_config
     from pidplus.runtime import run as run_fn
+    from pidplus.runtime._config import LogConfig
+    from pidplus.runtime._log import free_log_path
 
     cfg = load_config(config)
+    if log is not None:
+        if log.suffix not in (".parquet", ".csv"):
+            raise UsageError(f"--log {log}: use a .parquet or .csv name")
+        if cfg.log is None:
+            cfg.log = LogConfig(path=str(log))
+        else:
+            cfg.log.path = str(log)
     if cfg.controller.file is not None:  # the first sample starts from the file's (u0, y0)
         from pidplus.runtime import load_controller
 
@@ -193,22 +210,44 @@ def run(
         else:
             console.print(f"configuration OK; {info['backend']} connected; tags read: {info['values']}")
         return
+    if cfg.log is not None:
+        free = free_log_path(cfg.log.path)
+        if str(free) != str(Path(cfg.log.path)):
+            note = f"note: log {cfg.log.path} exists; writing {free} (a log is never overwritten)"
+            err_console.print(note, soft_wrap=True)
+            cfg.log.path = str(free)
     res = run_fn(cfg, resolve=_builtin)
     summary = {
         "samples": res.samples,
         "overruns": res.overruns,
         "missed": res.missed,
+        "lost": res.lost,
         "events": res.events,
         "reason": res.reason,
         "last_u": res.last_u,
+        "ok": res.problem is None,
+        "problem": res.problem,
+        **{k: v for k, v in res.info.items() if k.startswith(("log_", "events_"))},
     }
     if as_json:
         typer.echo(json.dumps(summary))
     else:
-        err_console.print(
-            f"stopped ({res.reason}): {res.samples} samples, {res.overruns} overruns, "
-            f"{res.missed} missed deadlines"
+        dropped = res.info.get("log_rows_dropped") or 0
+        unwritten = res.info.get("events_unwritten") or 0
+        extra = (f", {dropped} log rows not written (counted in the events)" if dropped else "") + (
+            f", {unwritten} events not written" if unwritten else ""
         )
+        line = (
+            f"stopped ({res.reason}): {res.samples} samples, {res.lost} without the plant, "
+            f"{res.overruns} overruns, {res.missed} missed deadlines{extra}"
+        )
+        if res.problem is None:
+            err_console.print(line, soft_wrap=True)
+    if res.problem is not None:  # one line; exit 1: the run did not control the plant as asked
+        from pidplus.cli._app import fail
+
+        fail(f"{res.problem} ({res.samples} samples, reason: {res.reason})", code=1, as_json=as_json,
+             kind="RunFailed")
 
 
 @app.command("serve-plant")
@@ -312,6 +351,14 @@ def serve_plant(
         yi, ui, noise_std, scen = 0.0, 0.0, noise or 0.0, {}
     yi = yi if y0 is None else y0
     ui = ui if u0 is None else u0
+    if scenario and samples is None:  # the scenario has an end: so has the server, after a grace of
+        # a fifth of it (the last setpoint held) for a controller that skipped late deadlines
+        samples = int(len(scen["r"])) * 6 // 5 + 2
+        err_console.print(
+            f"the scenario lasts {len(scen['r'])} samples: the server stops after {samples} "
+            "(--samples to serve longer)",
+            soft_wrap=True,
+        )
     sim = PlantSim(model, y0=yi, u0=ui, noise_std=noise_std, seed=seed, faults=faults, spike=spike, **scen)
     security = None
     if cert is not None or key is not None:

@@ -48,6 +48,8 @@ class LoopConfig(_Strict):
     setpoint: _Finite | None = None
     safe_output: _Finite
     status: bool = True
+    #: the share of samples the plant may be lost (disconnected or no answer) before the run fails
+    max_lost: Annotated[float, Field(ge=0, le=1)] = 0.5
 
 
 class ModbusTag(_Strict):
@@ -202,6 +204,14 @@ class LogConfig(_Strict):
     max_pending: Annotated[int, Field(gt=0, le=10_000_000)] = 20_000  # rows kept while writes fail
     on_error: Literal["continue", "stop"] = "continue"  # a failing log write: go on, or safe output + stop
 
+    @model_validator(mode="after")
+    def _names(self) -> LogConfig:
+        if Path(self.path).suffix not in (".parquet", ".csv"):
+            raise ValueError(f"path = {self.path!r}: use a .parquet (a directory of parts) or .csv name")
+        if self.events is not None and Path(self.events).suffix != ".jsonl":
+            raise ValueError(f"events = {self.events!r}: use a .jsonl name (one JSON object per line)")
+        return self
+
 
 class RunConfig(_Strict):
     controller: ControllerRef
@@ -254,9 +264,8 @@ def parse_config(
             cfg.io.path = rel(cfg.io.path)  # type: ignore[assignment]
         if isinstance(cfg.io, SimIO) and cfg.io.plant.endswith(".toml"):
             cfg.io.plant = rel(cfg.io.plant)  # type: ignore[assignment]
-        if cfg.log is not None:
-            cfg.log.path = rel(cfg.log.path)  # type: ignore[assignment]
-            cfg.log.events = rel(cfg.log.events)
+        # the log (and its events) stays relative to the current directory, where `pidplus run`
+        # is started, never beside the configuration (which may be in a source tree)
     return cfg
 
 

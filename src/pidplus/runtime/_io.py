@@ -270,16 +270,18 @@ class ModbusBackend(Backend):
         from pymodbus.client import ModbusTcpClient
 
         self.close()
-        self.client = ModbusTcpClient(
+        client = ModbusTcpClient(
             self.cfg.host, port=self.cfg.port, timeout=self.cfg.timeout, retries=0, reconnect_delay=0
         )
-        if not self.client.connect():
-            self.client = None
+        try:  # the connection itself (pymodbus's connect() logs the reason on stderr and drops it)
+            client.socket = socket.create_connection((self.cfg.host, self.cfg.port), timeout=self.cfg.timeout)
+        except OSError as exc:
             raise RuntimeIOError(
-                f"modbus: cannot connect to {self.cfg.host}:{self.cfg.port}; is the server "
-                "running and the port right?"
-            )
-        self._sock = self.client.socket
+                f"modbus: cannot connect to {self.cfg.host}:{self.cfg.port} ({exc.strerror or exc}); is "
+                "the server running and the port right?"
+            ) from None
+        self.client = client
+        self._sock = client.socket
         self._sock.setblocking(True)
         self._sock.settimeout(self.cfg.timeout)
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -494,8 +496,27 @@ class _AsyncThread:
             raise
 
     def stop(self) -> None:
+        """Cancel what is left (asyncua's keep-alive tasks...), stop the thread, close the loop.
+
+        A loop left unclosed is collected later in another state and prints ``Exception ignored in:
+        BaseEventLoop.__del__`` dumps.
+        """
+
+        async def cancel_all() -> None:
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            await self.loop.shutdown_asyncgens()
+
+        try:
+            asyncio.run_coroutine_threadsafe(cancel_all(), self.loop).result(2.0)
+        except Exception:  # a loop that does not answer: stop it anyway
+            pass
         self.loop.call_soon_threadsafe(self.loop.stop)
         self.thread.join(timeout=5)
+        if not self.thread.is_alive():
+            self.loop.close()
 
 
 class OpcuaBackend(Backend):

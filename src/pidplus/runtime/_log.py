@@ -24,7 +24,7 @@ from pidplus.errors import ConfigError
 if TYPE_CHECKING:  # pandas is optional (the cli/ident extras); only the annotation needs it here
     import pandas as pd
 
-__all__ = ["Historian", "EventLog", "read_log", "read_events"]
+__all__ = ["Historian", "EventLog", "free_log_path", "read_log", "read_events"]
 
 
 class Historian:
@@ -61,8 +61,9 @@ class Historian:
         self.n_dropped = 0
         self.error: str | None = None  # the reason of the current write failure, None when writing
         if self.path.exists():
-            raise FileExistsError(
-                f"log {self.path} exists already; choose a new name (a log is never overwritten)"
+            raise ConfigError(
+                f"log {self.path} exists already; choose a new name (a log is never overwritten; "
+                f"`pidplus run` writes {free_log_path(self.path)} then)"
             )
         directory = self.path if self.kind == "parquet" else self.path.parent
         check_writable(directory, f"log {self.path}")
@@ -151,6 +152,23 @@ class Historian:
         if self._rows:  # the last retry failed too: the rows are lost, and counted
             rows, self._rows = self._rows, []
             self._dropped("log_rows_lost", rows)
+
+
+def free_log_path(path: str | Path) -> Path:
+    """Return ``path``, or the first free numbered name ``stem-1.suffix``, ``stem-2.suffix``...
+
+    A log is never overwritten: a second run with the same configuration writes the next number
+    (its default event log ``<stem>.events.jsonl`` follows the log's name).
+    """
+    path = Path(path)
+    n = 0
+    candidate = path
+    while candidate.exists() or candidate.with_suffix("").with_suffix(".events.jsonl").exists():
+        n += 1
+        candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
+        if n > 100_000:
+            raise ConfigError(f"log {path}: no free numbered name up to {candidate}; clean up the directory")
+    return candidate
 
 
 def check_writable(directory: Path, what: str) -> None:

@@ -43,6 +43,13 @@ class RunResult:
     events: int = 0
     reason: str = ""
     last_u: float | None = None
+    #: samples without a valid answer from the plant (disconnected, or no answer)
+    lost: int = 0
+    #: whether a connection to the plant was ever made
+    connected: bool = False
+    #: why the run failed (never connected, lost the plant for more than ``loop.max_lost`` of its
+    #: samples, stopped by a failing log): one line, or None -- ``pidplus run`` exits 1 when set
+    problem: str | None = None
     info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -236,6 +243,7 @@ def run(
     prev_bad = 0
     reset_prev = False
     r_last: float | None = None
+    last_error = ""
     k = 0
     tick = 0
     with _Stop() as sig:
@@ -244,9 +252,10 @@ def run(
         try:
             try:  # the first connection is made before the schedule starts (it may take a while)
                 io.connect()
-                connected = True
+                connected = res.connected = True
                 ev.emit("connected", 0, 0.0)
             except RuntimeIOError as exc:
+                last_error = str(exc)
                 next_try = time.monotonic() + backoff
                 ev.emit("connect_failed", 0, 0.0, reason=str(exc), retry_in=backoff)
                 backoff = min(backoff * 2.0, backoff_max)
@@ -269,11 +278,12 @@ def run(
                     if now >= next_try:
                         try:
                             io.connect()
-                            connected = True
+                            connected = res.connected = True
                             backoff = getattr(cfg.io, "reconnect_min", 0.2)
                             ev.emit("connected", k, t)
                             resync = True
                         except RuntimeIOError as exc:
+                            last_error = str(exc)
                             next_try = now + backoff
                             ev.emit("connect_failed", k, t, reason=str(exc), retry_in=backoff)
                             backoff = min(backoff * 2.0, backoff_max)
@@ -289,11 +299,13 @@ def run(
                             break
                         if getattr(exc, "in_sync", False) and io.connected:
                             no_answer, vals = str(exc), {}
+                            res.lost += 1
                         else:
                             connected = False
                             next_try = time.monotonic() + backoff
                             ev.emit("disconnected", k, t, reason=str(exc))
                 if vals is None:  # nothing can be written either: the PLC watchdog sees no heartbeat
+                    res.lost += 1
                     flags |= Flags.DISCONNECTED
                     resync = True
                     row = _row(
@@ -499,19 +511,35 @@ def run(
             except RuntimeIOError:
                 pass
     res.info["n_limited"] = getattr(ctrl, "n_limited", None)
+    where = f"; the events are in {events_path}" if events_path else ""
+    if not res.connected and res.reason != "end of data":
+        res.problem = (
+            f"never connected to the plant ({last_error or 'no attempt'}): all {res.samples} samples "
+            f"logged as disconnected{where}"
+        )
+    elif res.reason == "log write failed":
+        why = hist.error if hist is not None else "?"
+        res.problem = f"the log could not be written ({why}): stopped with the safe output"
+    elif res.samples and res.lost > cfg.loop.max_lost * res.samples:
+        share = res.lost / res.samples
+        res.problem = (
+            f"lost the plant for {res.lost} of {res.samples} samples ({share:.0%}, more than "
+            f"loop.max_lost = {cfg.loop.max_lost:g}){where}"
+        )
     return res
 
 
 def _skip_missed(tick: int, start: float, period: float, res: RunResult) -> int:
     """Return the next deadline to run.
 
-    Deadlines already a whole period past are skipped (``missed``), never run back to back with
-    made-up plant times (after a slow answer, a lost connection).
+    Deadlines already a whole period past are skipped (``missed``): at most one sample runs late
+    (less than a period), never a series back to back with made-up plant times (after a slow
+    answer, during a lost connection).
     """
     behind = int((time.monotonic() - start) / period) - tick
-    if behind > 0:  # deadline `tick` is a whole period past: resume at the next one to come
-        res.missed += behind + 1
-        tick += behind + 1
+    if behind > 0:  # deadline `tick` is a whole period past: run the latest one passed (< 1 period late)
+        res.missed += behind
+        tick += behind
     return tick
 
 
