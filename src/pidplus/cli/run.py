@@ -190,6 +190,7 @@ def run(
     from pidplus.runtime._log import free_log_path
 
     cfg = load_config(config)
+    _trust_warnings(cfg)
     if log is not None:
         if log.suffix not in (".parquet", ".csv"):
             raise UsageError(f"--log {log}: use a .parquet or .csv name")
@@ -250,6 +251,26 @@ def run(
              kind="RunFailed")
 
 
+def _trust_warnings(cfg: Any) -> None:
+    """Print the explicit trust opt-outs of a run configuration, loudly, at start."""
+    io = cfg.io
+    sec = getattr(io, "security", None)
+    if sec is not None and sec.trust_any_server:
+        err_console.print(
+            f"WARNING: io.security.trust_any_server = true: the OPC UA server at {io.url} is NOT "
+            "authenticated (any server there is trusted; a man in the middle goes unnoticed); pin its "
+            "certificate with server_certificate",
+            soft_wrap=True,
+        )
+    plaintext = getattr(io, "allow_plaintext_password", False)
+    if getattr(io, "user", None) is not None and sec is None and plaintext:
+        err_console.print(
+            "WARNING: io.allow_plaintext_password = true: the password of io.user goes over the network "
+            "in CLEARTEXT; add [io.security]",
+            soft_wrap=True,
+        )
+
+
 @app.command("serve-plant")
 @command
 def serve_plant(
@@ -303,6 +324,10 @@ def serve_plant(
         list[Path] | None,
         typer.Option("--trust", help="directory of trusted client certificates (.der/.pem)"),
     ] = None,
+    trust_any_client: Annotated[
+        bool,
+        typer.Option("--trust-any-client", help="with --cert: accept any client certificate"),
+    ] = False,
     users_file: Annotated[
         Path | None, typer.Option("--users-file", help="OPC UA users: lines 'name:password'")
     ] = None,
@@ -364,12 +389,25 @@ def serve_plant(
     if cert is not None or key is not None:
         if cert is None or key is None or opcua is None:
             raise UsageError("--cert and --key go together, with --opcua")
+        if not trust and not trust_any_client:
+            raise UsageError(
+                "--cert needs --trust DIR (the trusted client certificates) or, explicitly, "
+                "--trust-any-client (then any client certificate is accepted)"
+            )
+        if trust and trust_any_client:
+            raise UsageError("give --trust DIR or --trust-any-client, not both")
+        if trust_any_client:
+            err_console.print("WARNING: --trust-any-client: any client certificate is accepted")
         security = {
             "certificate": str(cert),
             "private_key": str(key),
             "trusted": [str(p) for p in trust or []],
         }
     users = None
+    if users_file is not None and security is None:
+        raise UsageError(
+            "--users-file needs --cert/--key: without a secured channel the passwords travel in cleartext"
+        )
     if users_file is not None:
         users = {}
         for line in users_file.read_text(encoding="utf-8").splitlines():
@@ -378,6 +416,14 @@ def serve_plant(
                 users[name.strip()] = pw.strip()
     addr = None if modbus is None else (host, _port(modbus))
     err_console.print(f"serving {plant} (dt = {model.dt} s, time scale {time_scale:g}) at {opcua or modbus}")
+    from pidplus.sim._server import WRITABLE
+
+    if modbus:
+        where = "every holding register and coil, by any client (Modbus has no access control)"
+    else:
+        who = "authenticated users only (--users-file)" if users else "any client"
+        where = f"the nodes Plant.{{{', '.join(WRITABLE)}}}, by {who}"
+    err_console.print(f"writable: {where}", soft_wrap=True)
 
     def ready() -> None:
         err_console.print("ready")

@@ -130,7 +130,19 @@ class OpcuaSecurity(_Strict):
     mode: Literal["Sign", "SignAndEncrypt"]
     certificate: str
     private_key: str
-    server_certificate: str | None = None
+    server_certificate: str | None = None  # the server's certificate, pinned
+    trust_any_server: bool = False  # the loud opt-out: any server at the URL is trusted
+
+    @model_validator(mode="after")
+    def _pinned(self) -> OpcuaSecurity:
+        if self.server_certificate is None and not self.trust_any_server:
+            raise ValueError(
+                "give server_certificate = 'server.der' (the server's certificate, pinned: the server is "
+                "authenticated) or trust_any_server = true (then it is not: anyone at the URL can pose as it)"
+            )
+        if self.server_certificate is not None and self.trust_any_server:
+            raise ValueError("give server_certificate or trust_any_server = true, not both")
+        return self
 
 
 class OpcuaUser(_Strict):
@@ -153,7 +165,17 @@ class OpcuaIO(_Net):
     url: str
     security: OpcuaSecurity | None = None
     user: OpcuaUser | None = None
+    allow_plaintext_password: bool = False  # a password over a channel without security: refused unless
     tags: OpcuaTags
+
+    @model_validator(mode="after")
+    def _secret(self) -> OpcuaIO:
+        if self.user is not None and self.security is None and not self.allow_plaintext_password:
+            raise ValueError(
+                "io.user without io.security would send the password in cleartext; add [io.security] "
+                "(Sign or SignAndEncrypt: the password is then encrypted) or allow_plaintext_password = true"
+            )
+        return self
 
 
 class SimIO(_Strict):
@@ -260,6 +282,12 @@ def parse_config(
 
         if cfg.controller.file is not None:
             cfg.controller.file = rel(cfg.controller.file)
+        if isinstance(cfg.io, OpcuaIO) and cfg.io.security is not None:
+            sec = cfg.io.security
+            sec.certificate, sec.private_key = rel(sec.certificate), rel(sec.private_key)  # type: ignore[assignment]
+            sec.server_certificate = rel(sec.server_certificate)
+        if isinstance(cfg.io, OpcuaIO) and cfg.io.user is not None:
+            cfg.io.user.password_file = rel(cfg.io.user.password_file)
         if isinstance(cfg.io, CsvIO):
             cfg.io.path = rel(cfg.io.path)  # type: ignore[assignment]
         if isinstance(cfg.io, SimIO) and cfg.io.plant.endswith(".toml"):

@@ -550,6 +550,8 @@ class OpcuaBackend(Backend):
             from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 
             client.application_uri = _certificate_uri(s.certificate) or client.application_uri
+            if s.server_certificate is not None:  # pinned: compare before any secure channel is tried
+                await _check_pinned(cfg.url, cfg.timeout, s.server_certificate)
             await client.set_security(
                 SecurityPolicyBasic256Sha256,
                 s.certificate,
@@ -601,6 +603,12 @@ class OpcuaBackend(Backend):
         self._thread = _AsyncThread()
         try:
             self._thread.run(self._connect(), self.cfg.timeout * 4)
+        except CertificateMismatch as exc:
+            self.close()
+            raise CertificateMismatch(f"opcua: {self.cfg.url}: {exc}") from None
+        except ConfigError:
+            self.close()
+            raise
         except Exception as exc:
             self.close()
             raise RuntimeIOError(f"opcua: cannot connect to {self.cfg.url}: {_opcua_reason(exc)}") from None
@@ -656,6 +664,49 @@ class OpcuaBackend(Backend):
         if self._thread is not None:
             self._thread.stop()
             self._thread = None
+
+
+class CertificateMismatch(RuntimeIOError):
+    """The OPC UA server does not present the pinned ``io.security.server_certificate``."""
+
+
+def _der(data: bytes) -> bytes:
+    from cryptography import x509
+    from cryptography.hazmat.primitives.serialization import Encoding
+
+    if b"-----BEGIN" in data:
+        return x509.load_pem_x509_certificate(data).public_bytes(Encoding.DER)
+    return data
+
+
+async def _check_pinned(url: str, timeout: float, pinned_path: str) -> None:
+    """Raise :class:`CertificateMismatch` unless the server's endpoints present the pinned certificate.
+
+    The endpoints (GetEndpoints) are read over an unsecured temporary channel, as every OPC UA
+    client does before it opens a secure one; a mismatch found only later shows up as a secure
+    channel the server cannot decrypt, that is as a time-out.
+    """
+    import hashlib
+
+    from asyncua.client.client import Client, _first_cert_from_chain
+
+    try:
+        pinned = _der(Path(pinned_path).read_bytes())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"io.security.server_certificate: cannot read {pinned_path}: {exc}") from None
+    endpoints = await Client(url, timeout=timeout).connect_and_get_server_endpoints()
+    offered = {_first_cert_from_chain(bytes(e.ServerCertificate)) for e in endpoints if e.ServerCertificate}
+    if pinned not in offered:
+
+        def fp(der: bytes) -> str:
+            return hashlib.sha256(der).hexdigest()[:16]
+
+        got = ", ".join(sorted(fp(c) for c in offered)) or "none"
+        raise CertificateMismatch(
+            f"certificate mismatch: the server presents SHA-256 {got}, the pinned "
+            f"io.security.server_certificate {pinned_path} is {fp(pinned)}; a different server (or a man "
+            "in the middle) answers at this URL, or the pinned file is out of date"
+        )
 
 
 def _certificate_uri(path: str) -> str | None:

@@ -47,7 +47,7 @@ import numpy as np
 
 from pidplus.runtime._io import PlantCore
 
-__all__ = ["FAULTS", "Fault", "parse_fault", "PlantSim", "serve", "MODBUS_MAP"]
+__all__ = ["FAULTS", "Fault", "parse_fault", "PlantSim", "serve", "MODBUS_MAP", "WRITABLE"]
 
 FAULTS = {"none": 0, "nan": 1, "frozen": 2, "spike": 3, "range": 4, "stuck": 5, "disconnect": 6}
 
@@ -63,6 +63,9 @@ MODBUS_MAP = {
     "k": (12, "float32"),
 }
 MODBUS_COILS = {"auto": 0, "trip_reset": 1}
+#: the tags a client may write (OPC UA: the only writable nodes; Modbus has no access control, so
+#: there every holding register and coil can be written)
+WRITABLE = ("u", "heartbeat", "setpoint", "manual_u", "fault", "auto", "trip_reset")
 
 
 @dataclass
@@ -229,7 +232,7 @@ class _OpcuaIO:
                 value,
                 varianttype=vt,
             )
-            if name not in ("y", "u_applied", "k"):
+            if name in WRITABLE:
                 await var.set_writable()
             self.vars[name] = var
         self.server = server
