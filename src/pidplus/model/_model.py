@@ -58,7 +58,7 @@ from numpy.typing import ArrayLike, NDArray
 from pidplus.errors import ModelError
 from pidplus.model.expr import MAX_LAG, Expr, ExprError, parse, to_text, walk
 
-__all__ = ["MAX_FILE_BYTES", "MAX_ORDER", "MAX_TOML_DEPTH", "Param", "ParamSpec", "SDPModel"]
+__all__ = ["MAX_FILE_BYTES", "MAX_ORDER", "MAX_TOML_DEPTH", "Param", "ParamSpec", "SDPModel", "read_toml"]
 
 #: Largest model order n + nb (= n + m + delay - 1): the NMSS of Eq. (7) has n + nb (+1) states
 #: and the controller design works on matrices of that size, so a delay of thousands of samples
@@ -986,33 +986,7 @@ class SDPModel:
     def load(cls, path: str | Path) -> SDPModel:
         """Read a model written by :meth:`save` (or by hand; format in the module docstring)."""
         path = Path(path)
-        with path.open("rb") as fh:
-            raw = fh.read(MAX_FILE_BYTES + 1)  # bounded even for /dev/zero or a pipe
-        if len(raw) > MAX_FILE_BYTES:
-            raise ModelError(
-                f"{path}: larger than MAX_FILE_BYTES = {MAX_FILE_BYTES} bytes; a model file holds a few "
-                "parameters - keep data sets out of it"
-            )
-        try:
-            text = raw.decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise ModelError(
-                f"{path}: not UTF-8 text (byte {raw[exc.start]:#04x} at offset {exc.start}); save the "
-                "model file as UTF-8"
-            ) from None
-        depth, line = _toml_nesting(text)
-        if depth > MAX_TOML_DEPTH:
-            raise ModelError(
-                f"{path}: line {line}: arrays/inline tables nested {depth} deep, more than "
-                f"MAX_TOML_DEPTH = {MAX_TOML_DEPTH}; flatten the value"
-            )
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ModelError(f"{path}: not a valid TOML file: {exc}; fix the syntax there") from None
-        except RecursionError:  # pragma: no cover - _toml_nesting bounds the depth first
-            raise ModelError(f"{path}: nested too deeply for the TOML reader; flatten the values") from None
-        return cls.from_dict(data, source=str(path))
+        return cls.from_dict(read_toml(path), source=str(path))
 
     # ------------------------------------------------------------------ text
     def __repr__(self) -> str:
@@ -1104,6 +1078,45 @@ def _file_bool(value: Any, key: str, source: str) -> bool:
     if not isinstance(value, bool):
         raise ValueError(f"{source}: [model] {key} must be true or false, got {value!r}")
     return value
+
+
+def read_toml(
+    path: str | Path, *, what: str = "model file", error: type[Exception] = ModelError
+) -> dict[str, Any]:
+    """Read a TOML file a user hands us, bounded: size, UTF-8, nesting depth, then ``tomllib``.
+
+    The one reader of model files, controller files and run configurations: at most
+    :data:`MAX_FILE_BYTES` are read (even from ``/dev/zero`` or a pipe), the text must be UTF-8 and
+    nest arrays/inline tables at most :data:`MAX_TOML_DEPTH` deep.  Every refusal is one line
+    (``error``, naming the file, the cause and the fix).
+    """
+    path = Path(path)
+    with path.open("rb") as fh:
+        raw = fh.read(MAX_FILE_BYTES + 1)  # bounded even for /dev/zero or a pipe
+    if len(raw) > MAX_FILE_BYTES:
+        raise error(
+            f"{path}: larger than MAX_FILE_BYTES = {MAX_FILE_BYTES} bytes; a {what} holds a few "
+            "settings - keep data sets out of it"
+        )
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(
+            f"{path}: not UTF-8 text (byte {raw[exc.start]:#04x} at offset {exc.start}); save the "
+            f"{what} as UTF-8"
+        ) from None
+    depth, line = _toml_nesting(text)
+    if depth > MAX_TOML_DEPTH:
+        raise error(
+            f"{path}: line {line}: arrays/inline tables nested {depth} deep, more than "
+            f"MAX_TOML_DEPTH = {MAX_TOML_DEPTH}; flatten the value"
+        )
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not a valid TOML file: {exc}; fix the syntax there") from None
+    except RecursionError:  # pragma: no cover - _toml_nesting bounds the depth first
+        raise error(f"{path}: nested too deeply for the TOML reader; flatten the values") from None
 
 
 def _toml_nesting(text: str) -> tuple[int, int]:

@@ -6,7 +6,6 @@ one line naming every wrong field.  The layout is documented in ``docs/runtime.m
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -22,6 +21,10 @@ TAG_NAMES = ("y", "setpoint", "auto", "manual_u", "trip_reset", "u_applied", "u"
 
 _Finite = Annotated[float, Field(allow_inf_nan=False)]
 _Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+#: a time in seconds for the I/O: positive, at most an hour (a longer one is a mistake)
+_Seconds = Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)]
+#: names (files, hosts, node ids): bounded
+_Name = Annotated[str, Field(min_length=1, max_length=4096)]
 
 
 class _Strict(BaseModel):
@@ -31,20 +34,23 @@ class _Strict(BaseModel):
 class ControllerRef(_Strict):
     """Which controller: a controller file, or a built-in plant's (resolved by the CLI layer)."""
 
-    file: str | None = None
+    file: _Name | None = None
     builtin: Literal["reeling", "bitumen"] | None = None
 
     @model_validator(mode="after")
     def _one(self) -> ControllerRef:
         if (self.file is None) == (self.builtin is None):
             raise ValueError("give exactly one of file = 'controller.toml' or builtin = 'reeling'|'bitumen'")
+        if self.file is not None and Path(self.file).suffix != ".toml":
+            raise ValueError(f"file = {self.file!r}: a controller file is a .toml file (from pidplus design)")
         return self
 
 
 class LoopConfig(_Strict):
-    dt: _Pos
-    time_scale: _Pos = 1.0
-    samples: Annotated[int, Field(gt=0)] | None = None
+    dt: Annotated[float, Field(gt=0, le=1e7, allow_inf_nan=False)]
+    #: 1e-3 (1000x slower than real time) .. 1e15 (as fast as the loop goes: tests, soaks)
+    time_scale: Annotated[float, Field(ge=1e-3, le=1e15, allow_inf_nan=False)] = 1.0
+    samples: Annotated[int, Field(gt=0, le=10**12)] | None = None
     setpoint: _Finite | None = None
     safe_output: _Finite
     status: bool = True
@@ -64,12 +70,15 @@ class ModbusTag(_Strict):
     def _scale(self) -> ModbusTag:
         if self.scale == 0:
             raise ValueError("scale must not be 0")
+        width = 2 if self.type == "float32" and self.table in ("holding", "input") else 1
+        if self.address + width > 65536:
+            raise ValueError(f"address = {self.address}: a {self.type} needs {width} register(s) below 65536")
         return self
 
 
 class OpcuaTag(_Strict):
-    node: str | None = None
-    path: str | None = None
+    node: _Name | None = None
+    path: _Name | None = None
 
     @model_validator(mode="after")
     def _one(self) -> OpcuaTag:
@@ -112,14 +121,22 @@ class OpcuaTags(_Tags):
 
 
 class _Net(_Strict):
-    reconnect_min: _Pos = 0.2
-    reconnect_max: _Pos = 30.0
-    timeout: _Pos = 2.0
+    reconnect_min: _Seconds = 0.2
+    reconnect_max: _Seconds = 30.0
+    timeout: _Seconds = 2.0
+
+    @model_validator(mode="after")
+    def _backoff(self) -> Any:
+        if self.reconnect_min > self.reconnect_max:
+            raise ValueError(
+                f"reconnect_min = {self.reconnect_min:g} is above reconnect_max = {self.reconnect_max:g}"
+            )
+        return self
 
 
 class ModbusIO(_Net):
     backend: Literal["modbus"]
-    host: str
+    host: Annotated[str, Field(min_length=1, max_length=253)]
     port: Annotated[int, Field(gt=0, le=65535)]
     device_id: Annotated[int, Field(ge=0, le=255)] = 1
     tags: ModbusTags
@@ -128,9 +145,9 @@ class ModbusIO(_Net):
 class OpcuaSecurity(_Strict):
     policy: Literal["Basic256Sha256"]
     mode: Literal["Sign", "SignAndEncrypt"]
-    certificate: str
-    private_key: str
-    server_certificate: str | None = None  # the server's certificate, pinned
+    certificate: _Name
+    private_key: _Name
+    server_certificate: _Name | None = None  # the server's certificate, pinned
     trust_any_server: bool = False  # the loud opt-out: any server at the URL is trusted
 
     @model_validator(mode="after")
@@ -146,9 +163,9 @@ class OpcuaSecurity(_Strict):
 
 
 class OpcuaUser(_Strict):
-    name: str
-    password_env: str | None = None
-    password_file: str | None = None
+    name: Annotated[str, Field(min_length=1, max_length=256)]
+    password_env: Annotated[str, Field(min_length=1, max_length=256)] | None = None
+    password_file: _Name | None = None
 
     @model_validator(mode="after")
     def _one(self) -> OpcuaUser:
@@ -162,7 +179,7 @@ class OpcuaUser(_Strict):
 
 class OpcuaIO(_Net):
     backend: Literal["opcua"]
-    url: str
+    url: Annotated[str, Field(pattern=r"^opc\.tcp://", max_length=4096)]
     security: OpcuaSecurity | None = None
     user: OpcuaUser | None = None
     allow_plaintext_password: bool = False  # a password over a channel without security: refused unless
@@ -180,9 +197,9 @@ class OpcuaIO(_Net):
 
 class SimIO(_Strict):
     backend: Literal["sim"]
-    plant: str  # a model file, or a built-in plant name (resolved by the CLI layer)
+    plant: _Name  # a model file, or a built-in plant name (resolved by the CLI layer)
     noise_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
-    seed: int | None = 0
+    seed: Annotated[int, Field(ge=0, lt=2**63)] | None = 0
     scenario: bool = False  # a built-in plant's setpoint and disturbance scenario
     y0: _Finite | None = None
     u0: _Finite | None = None
@@ -190,17 +207,23 @@ class SimIO(_Strict):
 
 class CsvIO(_Strict):
     backend: Literal["csv"]
-    path: str
-    y: str
-    setpoint: str | None = None
-    u_applied: str | None = None
+    path: _Name
+    y: _Name
+    setpoint: _Name | None = None
+    u_applied: _Name | None = None
+
+    @model_validator(mode="after")
+    def _csv(self) -> CsvIO:
+        if Path(self.path).suffix != ".csv":
+            raise ValueError(f"path = {self.path!r}: the replay reads a .csv file")
+        return self
 
 
 class SafetyConfig(_Strict):
     y_range: Annotated[list[_Finite], Field(min_length=2, max_length=2)]
     reaction: Literal["hold", "safe", "manual"]
-    frozen_samples: Annotated[int, Field(ge=2)] | None = None
-    frozen_tol: Annotated[float, Field(ge=0)] = 0.0
+    frozen_samples: Annotated[int, Field(ge=2, le=10**9)] | None = None
+    frozen_tol: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
     spike: _Pos | None = None
     trip_high: _Finite | None = None
     trip_low: _Finite | None = None
@@ -220,8 +243,8 @@ class SafetyConfig(_Strict):
 
 
 class LogConfig(_Strict):
-    path: str
-    events: str | None = None
+    path: _Name
+    events: _Name | None = None
     chunk: Annotated[int, Field(gt=0, le=100_000)] = 200
     max_pending: Annotated[int, Field(gt=0, le=10_000_000)] = 20_000  # rows kept while writes fail
     on_error: Literal["continue", "stop"] = "continue"  # a failing log write: go on, or safe output + stop
@@ -299,10 +322,10 @@ def parse_config(
 
 def load_config(path: str | Path) -> RunConfig:
     """Read and validate a ``pidplus run`` configuration file."""
+    from pidplus.model._model import read_toml
+
     path = Path(path)
-    with path.open("rb") as fh:
-        try:
-            data = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not a valid TOML file: {exc}") from None
+    if path.exists() and not path.is_file():
+        raise ConfigError(f"{path}: not a regular file (a device, directory or pipe); give the configuration")
+    data = read_toml(path, what="run configuration", error=ConfigError)
     return parse_config(data, source=str(path), base=path.parent)

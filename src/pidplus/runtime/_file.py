@@ -307,10 +307,17 @@ def load_controller(path: str | Path) -> SDPPIDPlus:
     FileNotFoundError
         If ``path`` does not exist.
     """
+    from pidplus.model._model import read_toml
+
     path = Path(path)
-    with path.open("rb") as fh:
-        try:
-            data = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not a valid TOML file: {exc}") from None
+    _regular_file(path, "controller file", ".toml")
+    data = read_toml(path, what="controller file", error=ConfigError)
     return controller_from_dict(data, source=str(path))
+
+
+def _regular_file(path: Path, what: str, suffix: str) -> None:
+    """Refuse what is not a regular ``suffix`` file (a device, a FIFO, a directory) in one line."""
+    if path.suffix != suffix:
+        raise ConfigError(f"{path}: a {what} is a {suffix} file; give the {suffix} file")
+    if path.exists() and not path.is_file():
+        raise ConfigError(f"{path}: not a regular file (a device, directory or pipe); give the {what}")

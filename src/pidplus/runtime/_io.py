@@ -170,10 +170,23 @@ class CsvBackend(Backend):
     The written values go to the log only.  ``finished`` turns True after the last row.
     """
 
+    #: the largest replay file read (a recorded data set, not a device)
+    MAX_BYTES = 2_000_000_000
+
     def __init__(self, path: str | Path, y: str, setpoint: str | None = None, u_applied: str | None = None):
         import pandas as pd
 
-        frame = pd.read_csv(path)
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"io.path = {path}: not a regular file; give the recorded .csv file")
+        if p.stat().st_size > self.MAX_BYTES:
+            raise ConfigError(
+                f"io.path = {path}: larger than {self.MAX_BYTES} bytes; replay a shorter record (split it)"
+            )
+        try:
+            frame = pd.read_csv(p)
+        except (ValueError, UnicodeDecodeError) as exc:  # pandas' ParserError is a ValueError
+            raise ConfigError(f"io.path = {path}: not a readable CSV file ({exc}); check the file") from None
         cols = {"y": y, "setpoint": setpoint, "u_applied": u_applied}
         missing = [c for c in cols.values() if c is not None and c not in frame.columns]
         if missing:
@@ -251,6 +264,12 @@ class ModbusBackend(Backend):
         self._reads: list[tuple[bytes, int, int, list[_Decoder]]] = []
         for table, (lo, hi, members) in self._groups.items():
             fc = self._FC[table]
+            limit = 125 if fc >= 3 else 2000  # the most one Modbus read request may ask for
+            if hi - lo > limit:
+                raise ConfigError(
+                    f"io.tags: the {table} tags span addresses {lo}..{hi - 1} ({hi - lo}), more than one "
+                    f"Modbus request reads ({limit}); place them closer together"
+                )
             dec = []
             for name, tag in members:
                 fmt = None if table in ("coil", "discrete") else _REG_FMT[tag.type]
