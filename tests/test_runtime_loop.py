@@ -496,3 +496,34 @@ def test_modbus_frames_and_conversions_match_pymodbus():
     with pytest.raises(RuntimeIOError, match="refused the request"):
         b.read()
     assert b._sock is not None  # a refused request is not a lost connection
+
+
+@pytest.mark.parametrize("reaction", ["hold", "safe"])
+def test_operator_manual_wins_over_a_measurement_fault(tmp_path, reaction):
+    """Issue #20: with auto = false, manual_u = 8 and y = NaN, "safe" wrote 0.0 and "hold" kept 8.0
+    after the operator changed manual_u to 2.0. The documented precedence: the operator's manual
+    output wins (clamped, rate-limited); the controller is not stepped on the bad reading."""
+    ops = lambda k: {"auto": not (100 <= k < 140), "manual_u": 8.0 if k < 120 else 2.0}  # noqa: E731
+    be = Faulty(sim(), dict.fromkeys(range(110, 130), math.nan), extra=ops)
+    cfg = config(tmp_path, io__noise_std=0.0, safety__reaction=reaction)
+    res, log, events = go(tmp_path, cfg, backend=be)
+    u, mode, flags = log.u.to_numpy(), log["mode"].to_numpy(), log["flags"].to_numpy()
+    assert (mode[100:140] == "manual").all() and (flags[110:130] & Flags.NONFINITE).all()
+    assert np.all(u[110:120] == 8.0) and np.all(u[122:130] == 2.0)  # the operator's value, NaN or not
+    assert np.isfinite(log["x0"].to_numpy()[130:]).all()  # the controller state never saw the NaN
+    assert (mode[141:] == "auto").all()
+
+
+def test_setpoint_faults_are_events_and_the_last_valid_setpoint_is_held(tmp_path):
+    """Issue #20: a NaN or 1e300 setpoint was held but the row said auto, flags 0, no event."""
+    bad_sp = {100: math.nan, 101: 1e300, 102: -math.inf}
+    ops = lambda k: {"setpoint": bad_sp[k]} if k in bad_sp else {}  # noqa: E731
+    be = Faulty(sim(), {}, extra=ops)
+    be.tags = tuple(dict.fromkeys(be.tags))
+    cfg = config(tmp_path, io__noise_std=0.0)
+    res, log, events = go(tmp_path, cfg, backend=be)
+    r, flags = log.r.to_numpy(), log["flags"].to_numpy()
+    assert (flags[100:103] & Flags.SETPOINT).all() and not (flags[:100] & Flags.SETPOINT).any()
+    assert np.all(r[100:103] == r[99]) and (log["mode"][100:103] == "auto").all()
+    names = [(e["event"], e["k"]) for e in events if "setpoint" in e["event"]]
+    assert names == [("invalid_setpoint", 100), ("setpoint_valid", 103)]

@@ -228,11 +228,15 @@ class SafetyConfig(_Strict):
     trip_high: _Finite | None = None
     trip_low: _Finite | None = None
     trip_output: _Finite | None = None
+    #: the credible setpoints (default: y_range); outside, or NaN/inf: event, the last valid one held
+    setpoint_range: Annotated[list[_Finite], Field(min_length=2, max_length=2)] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> SafetyConfig:
         if not self.y_range[0] < self.y_range[1]:
             raise ValueError(f"y_range = {self.y_range} must be [low, high] with low < high")
+        if self.setpoint_range is not None and not self.setpoint_range[0] < self.setpoint_range[1]:
+            raise ValueError(f"setpoint_range = {self.setpoint_range} must be [low, high] with low < high")
         if (self.trip_high is not None or self.trip_low is not None) and self.trip_output is None:
             raise ValueError(
                 "a trip (trip_high/trip_low) needs trip_output, the output written while tripped"

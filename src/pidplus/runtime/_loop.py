@@ -242,7 +242,9 @@ def run(
     auto_prev: bool | None = None
     prev_bad = 0
     reset_prev = False
-    r_last: float | None = None
+    r_last: float | None = None  # the last valid setpoint
+    sp_bad = False
+    sp_range = tuple(s.setpoint_range) if s.setpoint_range is not None else tuple(s.y_range)
     last_error = ""
     k = 0
     tick = 0
@@ -337,6 +339,16 @@ def run(
                     r = float(cfg.loop.setpoint) if cfg.loop.setpoint is not None else math.nan
                 else:
                     r = r_last
+                if not no_answer:  # a setpoint fault: an event, the last valid setpoint held
+                    r_ok = math.isfinite(r) and sp_range[0] <= r <= sp_range[1]
+                    if not r_ok:
+                        flags |= Flags.SETPOINT
+                        if not sp_bad:
+                            ev.emit("invalid_setpoint", k, t, r=r, range=list(sp_range), held=r_last)
+                        r = r_last if r_last is not None else float(vals.get("y", math.nan))
+                    elif sp_bad:
+                        ev.emit("setpoint_valid", k, t, r=r)
+                    sp_bad = not r_ok
                 r_last = r
                 auto = bool(vals.get("auto", True if auto_prev is None else auto_prev))
                 if auto_prev is not None and auto and not auto_prev and op_manual_latched:
@@ -380,6 +392,16 @@ def run(
                 if safety.tripped:
                     mode, u, rate = "trip", trip_u, False
                     resync = True
+                elif bad and not auto:  # the operator's manual wins over a measurement fault
+                    mode = "manual"
+                    flags |= Flags.MANUAL
+                    mu = vals.get("manual_u")
+                    u = (
+                        float(mu)
+                        if mu is not None and math.isfinite(mu)
+                        else (u_last if u_last is not None else safe_u)
+                    )
+                    resync = True  # the controller is not stepped on a bad reading: bumpless later
                 elif bad or op_manual_latched:
                     if op_manual_latched:
                         mode = "manual"

@@ -24,6 +24,7 @@ class Flags:
     MANUAL = 64
     OVERRUN = 128
     NO_ANSWER = 256
+    SETPOINT = 512
 
     NAMES = {
         1: "nonfinite",
@@ -35,6 +36,7 @@ class Flags:
         64: "manual",
         128: "overrun",
         256: "no-answer",
+        512: "setpoint",
     }
 
     @classmethod
