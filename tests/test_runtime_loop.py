@@ -527,3 +527,15 @@ def test_setpoint_faults_are_events_and_the_last_valid_setpoint_is_held(tmp_path
     assert np.all(r[100:103] == r[99]) and (log["mode"][100:103] == "auto").all()
     names = [(e["event"], e["k"]) for e in events if "setpoint" in e["event"]]
     assert names == [("invalid_setpoint", 100), ("setpoint_valid", 103)]
+
+
+def test_a_read_back_outside_the_limits_never_makes_the_output_jump(tmp_path):
+    """Issue #20: ``u_applied`` outside the limits made u jump by more than du_max. The written
+    value is rate-limited against the last value written, whatever the read-back says."""
+    ops = lambda k: {"u_applied": 50.0 if 100 <= k < 120 else (-40.0 if 120 <= k < 125 else 4.6)}  # noqa: E731
+    be = Faulty(sim(), {}, extra=ops)
+    ctrl = REELING.controller(du_max=0.5)
+    cfg = config(tmp_path, io__noise_std=0.0)
+    res, log, events = go(tmp_path, cfg, backend=be, controller=ctrl)
+    u = log.u.to_numpy()
+    assert np.all((u >= 0.0) & (u <= 10.0)) and np.max(np.abs(np.diff(u))) <= 0.5 + 1e-12
