@@ -539,3 +539,21 @@ def test_a_read_back_outside_the_limits_never_makes_the_output_jump(tmp_path):
     res, log, events = go(tmp_path, cfg, backend=be, controller=ctrl)
     u = log.u.to_numpy()
     assert np.all((u >= 0.0) & (u <= 10.0)) and np.max(np.abs(np.diff(u))) <= 0.5 + 1e-12
+
+
+def test_reset_keeps_the_mode():
+    """Issue #20: ``reset()`` in manual silently returned to auto."""
+    from pidplus.runtime import BatchSDPPIDPlus
+
+    ctrl = REELING.controller(du_max=0.5)
+    ctrl.set_manual(3.0, bypass_rate=True)
+    ctrl.reset()
+    assert not ctrl.auto and ctrl.manual_u == 3.0
+    assert ctrl.step(600.0, 600.0) == 3.0  # the manual output at once (the bypass kept too)
+    ctrl.set_auto()
+    ctrl.reset()
+    assert ctrl.auto
+    batch = BatchSDPPIDPlus(REELING.controller(), 3)
+    batch.set_manual(np.array([1.0, 2.0, 3.0]))
+    batch.reset()
+    np.testing.assert_array_equal(batch.manual_u, [1.0, 2.0, 3.0])

@@ -397,6 +397,7 @@ def test_bitumen_over_temperature_trip_over_modbus(tmp_path):
         assert y[trips[1]] >= 145.0
 
 
+@pytest.mark.slow
 def test_readme_run_against_a_plant_block_works_twice(tmp_path):
     """The README's plant block, twice: serve-plant, run, plot-log (issue #20 item 5).
 

@@ -334,17 +334,23 @@ class SDPPIDPlus:
     def reset(self, u0: float | None = None, y0: float | None = None) -> None:
         """Forget the past; start at the operating point (u0, y0) with zero error.
 
-        Raises ``ValueError`` (nothing changed) when u0/y0 are unusable, and ``DesignError`` when a
-        parameter, the gain or the integral state is not finite (or the gain not admissible) there.
+        The mode is kept: a controller in manual stays in manual with its output (and rate
+        bypass); only :meth:`set_auto` returns it to automatic.  Raises ``ValueError`` (nothing
+        changed) when u0/y0 are unusable, and ``DesignError`` when a parameter, the gain or the
+        integral state is not finite (or the gain not admissible) there.
         """
         u0, y0 = self._check_point(self._u0 if u0 is None else u0, self._y0 if y0 is None else y0)
         old = self._u0, self._y0
+        manual, bypass = getattr(self, "_manual", None), getattr(self, "_bypass", False)  # the mode, kept
         self._u0, self._y0 = u0, y0
         try:
             self._reset()
         except ValueError:
             self._u0, self._y0 = old
             raise
+        if manual is not None:
+            self.manual_u = manual
+            self._bypass = bypass
 
     def _reset(self) -> None:
         p = self.schedule
@@ -921,7 +927,7 @@ class BatchSDPPIDPlus:
         return self._y0
 
     def reset(self, u0: float | None = None, y0: float | None = None) -> None:
-        """Every run back to the operating point (u0, y0) with zero error (see :meth:`SDPPIDPlus.reset`)."""
+        """Every run back to the operating point (u0, y0) with zero error, the mode kept (see ``reset``)."""
         u0 = self._u0 if u0 is None else float(u0)
         y0 = self._y0 if y0 is None else float(y0)
         for name, v in (("u0", u0), ("y0", y0)):
@@ -931,6 +937,7 @@ class BatchSDPPIDPlus:
             raise ValueError(f"u0 = {u0!r} is outside the actuator limits [{self.u_min}, {self.u_max}]")
         p, N = self.schedule, self.N
         st = initial_state(p, u0, y0, self._feedback, self._ly, self._lu)
+        manual, bypass = getattr(self, "manual_u", None), getattr(self, "_bypass", False)  # kept
         self._u0, self._y0 = u0, y0
         self._Y = LagBuffer(self._ly, N, y0)
         self._U = LagBuffer(self._lu, N, u0, dup=self._u1, head=2)
@@ -943,8 +950,8 @@ class BatchSDPPIDPlus:
         self.k_rows = np.tile(np.asarray(st["k"], float)[:, None], (1, N))  # (n_states, n_runs)
         self.vals = np.tile(np.asarray(st["vals"], float).reshape(-1, 1), (1, N))
         self.P = [st["P"]] * N
-        self.manual_u: NDArray[np.float64] | None = None
-        self._bypass = False
+        self.manual_u: NDArray[np.float64] | None = manual
+        self._bypass = bypass
         self._y_ref = np.full(N, np.nan)
         self._dy_n = np.ones(N)
         self.n_uncontrollable = np.zeros(N, dtype=int)
