@@ -349,3 +349,46 @@ def test_losing_the_plant_for_more_than_max_lost_exits_1(tmp_path):
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 1 and len(lines) == 1, out.stderr
     assert "lost the plant for 15 of 20 samples (75%, more than loop.max_lost = 0.5)" in lines[0]
+
+
+FLAKY_CSV = """
+import errno, json, os, sys
+from pidplus.cli.run import _builtin
+from pidplus.runtime import run
+real, calls = os.fsync, [0]
+def flaky(fd):  # the append has written (part of) the chunk when fsync fails: it must be undone
+    calls[0] += 1
+    if calls[0] in (2, 3):
+        raise OSError(errno.EIO, "injected")
+    return real(fd)
+os.fsync = flaky
+res = run(sys.argv[1], resolve=_builtin)
+print(json.dumps({"samples": res.samples, **res.info}))
+"""
+
+
+def test_a_failed_csv_append_is_truncated_and_retried_without_duplicates(tmp_path):
+    cfg = sim_config(tmp_path, "run.csv", samples=100)
+    out = subprocess.run(
+        [sys.executable, "-c", FLAKY_CSV, str(cfg)],
+        cwd=tmp_path,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
+    res = json.loads(out.stdout)
+    assert res["samples"] == 100 and res["log_rows_written"] == 100
+    log = read_log(tmp_path / "run.csv")
+    assert log.k.tolist() == list(range(100))  # each row once: the failed appends were truncated
+
+
+def test_an_event_log_on_a_full_disk_is_counted_not_raised(tmp_path):
+    mnt = tmp_path / "full"
+    cfg = sim_config(tmp_path, f"{mnt}/run.parquet", samples=400, extra_log="max_pending = 60")
+    out = in_tmpfs(mnt, "48k", [*CLI, "run", str(cfg), "--json"], cwd=tmp_path)
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["samples"] == 400 and summary["events_unwritten"] > 0
+    assert summary["log_rows_written"] + summary["log_rows_dropped"] == 400
