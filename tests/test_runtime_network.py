@@ -652,3 +652,59 @@ def test_server_disconnect_fault_reconnects_with_back_off_bumplessly(
     outage = server.iloc[start + 1 : start + length]  # ticks the controller cannot have reached
     assert (outage.heartbeat == outage.heartbeat.iloc[0]).all(), "the plant saw no heartbeat while down"
     np.testing.assert_allclose(outage.u_applied, u[first - 1], rtol=1e-6)  # on the last u written
+
+
+def test_a_frozen_opcua_server_costs_bounded_time_per_sample(tmp_path):
+    """Issue #20: a frozen (SIGSTOP) OPC UA server held the loop and left deadlines without a row.
+    Every request has its deadline io.timeout, the polite disconnect at most io.timeout, a
+    reconnection attempt 4 x io.timeout: the gaps between rows stay within that, every sample that
+    runs is logged, the deadlines passed meanwhile are counted as missed, and after SIGCONT the run
+    reconnects and controls again."""
+    port = free_port()
+    url = f"opc.tcp://127.0.0.1:{port}"
+    srv = Proc(
+        "serve-plant",
+        "reeling",
+        "--opcua",
+        url,
+        "--time-scale",
+        "10",
+        "--y0",
+        "600",
+        "--u0",
+        "4.6",
+        cwd=tmp_path,
+    )
+    timeout = 0.5
+    try:
+        srv.wait_for("ready", timeout=90)
+        io = f'[io]\nbackend = "opcua"\nurl = "{url}"\ntimeout = {timeout}\nreconnect_min = 0.1\n'
+        io += "reconnect_max = 0.4\n" + opcua_tags()
+        cfg = write_config(tmp_path, plant="reeling", io=io, samples=None, time_scale=10)
+        cfg.write_text(cfg.read_text().replace("status = false", "status = false\nmax_lost = 1.0"))
+        events = tmp_path / "run.events.jsonl"
+        run = Proc("run", str(cfg), "--json", cwd=tmp_path)
+        try:
+            wait_event(events, "connected")
+            time.sleep(1.5)
+            srv.p.send_signal(signal.SIGSTOP)
+            wait_event(events, "disconnected", timeout=20)
+            time.sleep(3 * timeout)
+            srv.p.send_signal(signal.SIGCONT)
+            wait_event(events, "connected", count=2, timeout=30)
+            time.sleep(1.0)
+            assert run.stop(signal.SIGTERM) == 0
+            assert not any("Traceback" in line or "Exception ignored" in line for line in run.err), run.err
+        finally:
+            run.stop()
+    finally:
+        srv.p.send_signal(signal.SIGCONT)
+        srv.stop()
+    log = read_log(tmp_path / "run.parquet")
+    np.testing.assert_array_equal(log.k.to_numpy(), np.arange(len(log)))
+    gaps = np.diff(log.wall.to_numpy())
+    assert gaps.max() <= 4 * timeout + 2 * timeout + 0.5, gaps.max()  # connect + read + disconnect
+    assert (log["mode"].to_numpy()[-5:] == "auto").all()
+    ticks = log.tick.to_numpy()
+    ev = read_events(events)
+    assert ev[-1]["event"] == "stop" and ev[-1]["missed"] == int((np.diff(ticks) - 1).sum())

@@ -675,8 +675,8 @@ class OpcuaBackend(Backend):
 
     def close(self) -> None:
         if self.client is not None and self._thread is not None:
-            try:
-                self._thread.run(self.client.disconnect(), 2.0)
+            try:  # polite, but bounded: a frozen server must not hold the loop (<= io.timeout, 1 s)
+                self._thread.run(self.client.disconnect(), min(1.0, self.cfg.timeout))
             except Exception:
                 pass
         self.client = None
