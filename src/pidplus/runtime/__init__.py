@@ -19,7 +19,16 @@ from pidplus.runtime._controller import (
     state_vector,
 )
 from pidplus.runtime._file import controller_from_dict, controller_to_dict, load_controller, save_controller
-from pidplus.runtime._io import Backend, CsvBackend, ModbusBackend, OpcuaBackend, PlantCore, SimBackend
+from pidplus.runtime._io import (
+    Backend,
+    CertificateMismatch,
+    CsvBackend,
+    ModbusBackend,
+    NoAnswer,
+    OpcuaBackend,
+    PlantCore,
+    SimBackend,
+)
 from pidplus.runtime._log import read_events, read_log
 from pidplus.runtime._loop import RunResult, check, run
 from pidplus.runtime._safety import Flags, Safety
@@ -27,10 +36,12 @@ from pidplus.runtime._safety import Flags, Safety
 __all__ = [
     "Backend",
     "BatchSDPPIDPlus",
+    "CertificateMismatch",
     "CsvBackend",
     "Flags",
     "GainPlan",
     "ModbusBackend",
+    "NoAnswer",
     "OpcuaBackend",
     "PlantCore",
     "RunConfig",

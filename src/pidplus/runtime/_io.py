@@ -33,6 +33,7 @@ __all__ = [
     "ModbusBackend",
     "OpcuaBackend",
     "NoAnswer",
+    "CertificateMismatch",
     "read_secret",
 ]
 
@@ -247,6 +248,7 @@ class ModbusBackend(Backend):
         self.client: Any = None
         self._sock: Any = None
         self._tid = 0
+        self._short = False  # a timeout shorter than io.timeout is set on the socket
         self.tags = tuple(t for t in READ_TAGS if getattr(cfg.tags, t) is not None)
         self._groups: dict[str, tuple[int, int, list[tuple[str, Any]]]] = {}
         for name in self.tags:
@@ -303,6 +305,7 @@ class ModbusBackend(Backend):
         self._sock = client.socket
         self._sock.setblocking(True)
         self._sock.settimeout(self.cfg.timeout)
+        self._short = False
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
     def _lost(self, why: object) -> RuntimeIOError:
@@ -328,15 +331,20 @@ class ModbusBackend(Backend):
             raise RuntimeIOError("modbus: not connected")
         self._tid = tid = self._tid % 0xFFFF + 1  # 1..65535
         unit = self.cfg.device_id
-        timeout = self.cfg.timeout
-        deadline = time.monotonic() + timeout
+        deadline = time.monotonic() + self.cfg.timeout
         try:
-            sock.settimeout(timeout)
+            if self._short:  # the last request left a shorter timeout on the socket
+                sock.settimeout(self.cfg.timeout)
+                self._short = False
             sock.sendall(_MBAP.pack(tid, 0, len(pdu) + 1, unit) + pdu)
-            head = self._recv(7, deadline)
-            length = reply_length(head)
-            body = self._recv(length - 1, deadline)
-            return check_reply(head, body, tid, unit, pdu)
+            left = deadline - time.monotonic()
+            if left < self.cfg.timeout - 1e-3:  # a slow send: only the rest of io.timeout to answer
+                if left <= 0:
+                    raise TimeoutError(f"the request took io.timeout = {self.cfg.timeout:g} s to send")
+                sock.settimeout(left)
+                self._short = True
+            frame = self._recv_frame(deadline)
+            return check_reply(frame[:7], frame[7:], tid, unit, pdu)
         except NoAnswer as exc:
             if not exc.in_sync:
                 self.close()
@@ -344,23 +352,34 @@ class ModbusBackend(Backend):
         except OSError as exc:  # a timeout (socket.timeout is an OSError) or a reset connection
             raise self._lost(str(exc) or type(exc).__name__) from None
 
-    def _recv(self, n: int, deadline: float) -> bytes:
-        data = b""
-        while len(data) < n:  # usually one call; a response may be split over segments
-            left = deadline - time.monotonic()
-            try:
+    def _recv_frame(self, deadline: float) -> bytes:
+        """Receive one whole reply frame before ``deadline`` (usually one ``recv``).
+
+        With one request outstanding, bytes beyond the frame its header announces are garbage:
+        the stream is out of step (NoAnswer, dropped).
+        """
+        sock = self._sock
+        buf = b""
+        need = 7
+        while len(buf) < need:
+            if buf:  # a reply split over segments: only what is left of io.timeout for the rest
+                left = deadline - time.monotonic()
                 if left <= 0:
-                    raise TimeoutError
-                self._sock.settimeout(left)
-                more = self._sock.recv(n - len(data))
+                    raise TimeoutError(f"no complete answer within io.timeout = {self.cfg.timeout:g} s")
+                sock.settimeout(left)
+                self._short = True
+            try:
+                more = sock.recv(260 - len(buf))
             except TimeoutError:
-                raise TimeoutError(
-                    f"no complete answer within io.timeout = {self.cfg.timeout:g} s of the request"
-                ) from None
+                raise TimeoutError(f"no complete answer within io.timeout = {self.cfg.timeout:g} s") from None
             if not more:
                 raise ConnectionResetError("the server closed the connection")
-            data += more
-        return data
+            buf += more
+            if len(buf) >= 7:
+                need = 6 + reply_length(buf[:7])
+        if len(buf) > need:
+            raise NoAnswer(f"{len(buf) - need} bytes after the {need}-byte reply", in_sync=False)
+        return buf
 
     def read(self) -> dict[str, Any]:
         if self._sock is None:
