@@ -90,3 +90,17 @@ def test_serve_plant_option_errors():
         app, ["serve-plant", "reeling", "--modbus", "127.0.0.1:5020", "--disconnect-samples", "0"]
     )
     assert res.exit_code == 2 and "--disconnect-samples" in res.output
+
+
+def test_a_written_u_outside_the_actuator_range_saturates():
+    """Issue #20: any client could write the served plant's u, 1e300 accepted. The served actuator
+    saturates at its range (built-in plants: their limits; a model file: --u-range)."""
+    d = plants.reeling_machine()
+    sim = PlantSim(d.plant, y0=d.y0, u0=d.u0, u_range=(d.u_min, d.u_max))
+    sim.tick(None)
+    assert sim.tick(1e300)["u_applied"] == d.u_max and sim.tick(-1e300)["u_applied"] == d.u_min
+    assert sim.tick(4.5)["u_applied"] == 4.5
+    res = CliRunner().invoke(
+        app, ["serve-plant", "reeling", "--modbus", "127.0.0.1:5999", "--u-range", "3,1"]
+    )
+    assert res.exit_code == 2 and "--u-range" in res.output

@@ -331,6 +331,10 @@ def serve_plant(
     users_file: Annotated[
         Path | None, typer.Option("--users-file", help="OPC UA users: lines 'name:password'")
     ] = None,
+    u_range: Annotated[
+        str | None,
+        typer.Option("--u-range", help="lo,hi: the actuator range; a written u saturates there"),
+    ] = None,
 ) -> None:
     """Serve a plant simulator (advancing in real time) over OPC UA or Modbus TCP."""
     from pidplus.sim._server import PlantSim, parse_fault, serve
@@ -359,8 +363,15 @@ def serve_plant(
         faults = [parse_fault(f) for f in fault or []]
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    ur: tuple[float, float] | None = None
+    if u_range is not None:
+        vals = _numbers(u_range, "--u-range")
+        if len(vals) != 2 or not vals[0] < vals[1]:
+            raise UsageError(f"--u-range {u_range!r}: expected lo,hi with lo < hi, e.g. 0,10")
+        ur = (vals[0], vals[1])
     if plant in BUILTIN:
         d = _builtin(plant)
+        ur = ur or (float(d.u_min), float(d.u_max))
         model, yi, ui = d.plant, d.y0, d.u0
         noise_std = d.noise_std if noise is None else noise
         scen = {"r": d.r, "d_out": d.d_out, "d_in": d.d_in} if scenario else {}
@@ -384,7 +395,9 @@ def serve_plant(
             "(--samples to serve longer)",
             soft_wrap=True,
         )
-    sim = PlantSim(model, y0=yi, u0=ui, noise_std=noise_std, seed=seed, faults=faults, spike=spike, **scen)
+    sim = PlantSim(
+        model, y0=yi, u0=ui, noise_std=noise_std, seed=seed, faults=faults, spike=spike, u_range=ur, **scen
+    )
     security = None
     if cert is not None or key is not None:
         if cert is None or key is None or opcua is None:
@@ -423,7 +436,8 @@ def serve_plant(
     else:
         who = "authenticated users only (--users-file)" if users else "any client"
         where = f"the nodes Plant.{{{', '.join(WRITABLE)}}}, by {who}"
-    err_console.print(f"writable: {where}", soft_wrap=True)
+    bound = f"u saturates at [{ur[0]:g}, {ur[1]:g}]" if ur else "u unbounded (--u-range lo,hi to bound it)"
+    err_console.print(f"writable: {where}; {bound}", soft_wrap=True)
 
     def ready() -> None:
         err_console.print("ready")

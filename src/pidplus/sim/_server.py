@@ -103,7 +103,11 @@ class PlantSim:
         faults: list[Fault] | None = None,
         spike: float | None = None,
         out_of_range: float | None = None,
+        u_range: tuple[float, float] | None = None,
     ) -> None:
+        #: the actuator's range: a written u outside it saturates there (a client cannot drive
+        #: the simulated plant with 1e300); None: unbounded (a model file without --u-range)
+        self.u_range = u_range
         self.core = PlantCore(model, y0=y0, u0=u0, noise_std=noise_std, seed=seed, d_out=d_out, d_in=d_in)
         self.r = None if r is None else np.asarray(r, float)
         self.faults = faults or []
@@ -126,6 +130,8 @@ class PlantSim:
     def tick(self, u_written: float | None, code: int = 0) -> dict[str, float]:
         k = self.core.k + 1
         kind = self.active(k, code)
+        if u_written is not None and self.u_range is not None:
+            u_written = min(max(u_written, self.u_range[0]), self.u_range[1])
         u = u_written
         if kind == "stuck":
             if self._stuck is None:
