@@ -5,7 +5,8 @@ sleeps, so no drift).  A sample that ends after the next deadline is an *overrun
 in the log, an event); if the loop falls more than a whole period behind, the missed deadlines are
 skipped (counted in ``missed``) rather than run back to back.  SIGINT/SIGTERM end the loop after
 the current sample: the safe output is written, the logs are flushed, and :func:`run` returns
-normally (the CLI exits 0).
+normally (the CLI exits 0 unless ``RunResult.problem`` says the run failed: never connected, the
+plant lost for more than ``loop.max_lost`` of the samples, stopped by a failing log).
 """
 
 from __future__ import annotations
