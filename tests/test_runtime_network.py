@@ -465,7 +465,9 @@ def test_readme_run_against_a_plant_block_works_twice(tmp_path):
 @pytest.mark.parametrize("proto", ["modbus"])
 def test_docs_example_configuration_runs_against_serve_plant(tmp_path, proto):
     """docs/examples/run-reeling-<proto>.toml against the serve-plant line in its header (issue #24
-    item 3; the OPC UA example runs in the README test above): a free port and 20x, nothing else."""
+    item 3; the OPC UA example runs in the README test above): a free port and 20x, and the plant
+    in --lockstep instead of --wait-client, so that the run is compared with pidplus.simulate of
+    the same scenario (the tolerance of compare_with_simulation) whatever the machine's load."""
     import shlex
 
     root = Path(__file__).resolve().parents[1]
@@ -474,7 +476,7 @@ def test_docs_example_configuration_runs_against_serve_plant(tmp_path, proto):
     serve_args = shlex.split(serve_line.lstrip("# "))[1:]
     port = free_port()
     default = "5020" if proto == "modbus" else "4840"
-    serve_args = [a.replace(default, str(port)) for a in serve_args]
+    serve_args = [a.replace(default, str(port)).replace("--wait-client", "--lockstep") for a in serve_args]
     serve_args[serve_args.index("--time-scale") + 1] = "20"
     cfg = tmp_path / "run.toml"
     cfg.write_text(text.replace(default, str(port)).replace("time_scale = 10.0", "time_scale = 20.0"))
@@ -486,9 +488,8 @@ def test_docs_example_configuration_runs_against_serve_plant(tmp_path, proto):
     finally:
         srv.stop()
     log = read_log(tmp_path / "reeling-run.parquet")  # in the current directory
-    modes = log["mode"].value_counts().to_dict()
-    assert len(log) == 220 and set(modes) <= {"auto", "hold"} and modes.get("hold", 0) <= 11, modes
-    assert abs(log.y.to_numpy()[-20:].mean() - 900.0) < 0.02 * 900  # 900 rpm after the load step
+    assert len(log) == 220 and (log["mode"] == "auto").all(), log["mode"].value_counts()
+    compare_with_simulation(log, plants.reeling_machine(), 220)
 
 
 def test_sensor_faults_from_the_server_are_held_over_modbus(tmp_path):
