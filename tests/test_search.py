@@ -82,8 +82,8 @@ def test_sorting_by_criterion_and_flagged_rows_last(criterion: str) -> None:
     # good fits first, then the flagged ones
     assert not np.any(np.diff(ok.astype(int)) > 0)
     vals = df.loc[ok, criterion].to_numpy()
-    diffs = np.diff(vals)
-    assert np.all(diffs <= 0) if criterion == "rt2" else np.all(diffs >= 0)
+    ordered = vals[:-1] >= vals[1:] if criterion == "rt2" else vals[:-1] <= vals[1:]
+    assert np.all(ordered)
     failed = df[df["message"].str.startswith("failed")]
     assert len(failed) > 0 and failed["yic"].isna().all()
     assert failed["message"].str.contains("too few samples").all()

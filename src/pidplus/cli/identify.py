@@ -274,8 +274,12 @@ def identify(
     sdp_spec: Annotated[str | None, typer.Option("--sdp", help='e.g. "a1=y[k-3],b3=const"')] = None,
     form_spec: Annotated[str | None, typer.Option("--form", help="e.g. a1=poly2,b3=linear")] = None,
     criterion: Annotated[
-        str, typer.Option(help="ranking criterion: yic, rt2, aic, bic or sim (free-run RMS on --validate)")
-    ] = "yic",
+        str,
+        typer.Option(
+            help="ranking criterion: sim (default: free-run RMS on --validate, else blocked 2-fold "
+            "cross-validation of the estimation record), yic, rt2, aic or bic"
+        ),
+    ] = "sim",
     offset: Annotated[
         str,
         typer.Option(
@@ -314,7 +318,7 @@ def identify(
         )
     criterion = criterion.lower()
     if criterion not in ("yic", "rt2", "aic", "bic", "sim"):
-        raise UsageError(f"--criterion {criterion!r}: use yic, rt2, aic, bic or sim")
+        raise UsageError(f"--criterion {criterion!r}: use sim, yic, rt2, aic or bic")
     offset = offset.lower()
     if offset not in ("auto", "on", "off", "true", "false", "yes", "no"):
         raise UsageError(f"--offset {offset!r}: use auto, on or off")
@@ -341,12 +345,8 @@ def identify(
         val = _load(validate, val_u or u, val_y or y, val_rows, "--validate")
     elif val_u or val_y or val_rows:
         raise UsageError("--val-u/--val-y/--val-rows need --validate FILE (it may be the same file as DATA)")
-    if criterion == "sim" and val is None:
-        err_console.print(
-            "note: --criterion sim without --validate ranks by the free-run error on the estimation data",
-            markup=False,
-            highlight=False,
-        )
+    # the search's ranking column: the validation figure on --validate, else cross-validation
+    rank_by = criterion if criterion != "sim" else ("sim" if val is not None else "cv")
     from pidplus.ident._validate import check_io
 
     uu, yy = check_io(uu, yy)  # constant input/output etc.: DataError naming the signal
@@ -360,6 +360,11 @@ def identify(
     plots = plots or out.parent
     summary: dict[str, Any] = {"data": str(data), "samples": int(uu.size), "criterion": criterion}
     notes: list[str] = []
+    if criterion == "sim" and val is None:
+        notes.append(
+            "no --validate: structures and forms are ranked by blocked 2-fold cross-validation "
+            "of the estimation record (each contiguous half fitted, the other scored by its free run)"
+        )
     bounds = data_bounds(uu, yy)
 
     # ---- offset: auto includes it when the output has a DC level, else when it improves the fit
@@ -381,18 +386,18 @@ def identify(
             with _status(
                 f"SRIV structure search ({len(ranges['n']) * len(ranges['m']) * len(ranges['delay'])} fits)"
             ):
-                return search(uu, yy, criterion=criterion, offset=off, dt=dt, validate=val,
+                return search(uu, yy, criterion=rank_by, offset=off, dt=dt, validate=val,
                               n=ranges["n"], m=ranges["m"], delay=ranges["delay"])
 
         table = run_search(use_offset)
         if offset == "auto" and not use_offset:
             alt = run_search(True)
-            if alt["ok"].any() and (not table["ok"].any() or _better(alt.iloc[0], table.iloc[0], criterion)):
-                table, use_offset, why = alt, True, f"it improves {criterion}"
+            if alt["ok"].any() and (not table["ok"].any() or _better(alt.iloc[0], table.iloc[0], rank_by)):
+                table, use_offset, why = alt, True, f"it improves {rank_by}"
         ok = table[table["ok"]]
         summary["search"] = table.head(10).to_dict(orient="records")
         if not as_json:
-            _print_table(table, criterion)
+            _print_table(table, rank_by)
         if ok.empty:
             reasons = _reason_counts(table)
             raise DataError(
@@ -433,7 +438,13 @@ def identify(
             result = sdp(uu, yy, (n, m, d), states=st, offset=use_offset)
         with _status("SDP parameterisation (forms by hold-out simulation error)"):
             model = fit(
-                result, forms=forms, validate=val, dt=dt, name=f"identified from {data.name}", clip=clip
+                result,
+                forms=forms,
+                validate=val,
+                dt=dt,
+                name=f"identified from {data.name}",
+                clip=clip,
+                folds=2 if criterion == "sim" else 1,
             )
         ident = model.meta["identification"]
         checks = ident["checks"]
@@ -460,11 +471,13 @@ def identify(
         model = _with_bounds(model, bounds, clip)
     summary["offset"] = {"used": use_offset, "why": why}
     summary["checks"] = checks
-    if val is not None and "rms_val" not in summary:
-        from pidplus.ident._checks import simulate_checked
+    if val is not None:
+        # the one validation figure, of the model exactly as written (pidplus.ident.validate)
+        from pidplus.ident._checks import validate as validate_fig
 
-        vr = simulate_checked(model, *val)
-        summary["rms_val"], summary["diverged_val"] = vr["rms"], vr["diverged"]
+        vr = validate_fig(model, *val)
+        summary["rms_val"], summary["rt2_val"], summary["diverged_val"] = vr.rms, vr.rt2, vr.diverged
+        summary["validation"] = vr.as_dict()
     if not checks["stable"]:
         raise DataError(
             f"the identified model is not usable: {'; '.join(checks['warnings'])}; try "
@@ -478,13 +491,16 @@ def identify(
 
     choice = (
         f"chose {{n, m, delay}} = {{{n}, {m}, {d}}}, offset {'on' if use_offset else 'off'} ({why}), "
-        + (f"ranked by {criterion}" if states is None else "structure from --sdp")
+        + (f"ranked by {rank_by}" if states is None else "structure from --sdp")
     )
     if states is not None:
         fm = model.meta["identification"].get("forms", {})
         choice += ", forms " + ", ".join(f"{k}={v}" for k, v in fm.items() if k != "offset")
     if "rms_val" in summary and summary["rms_val"] is not None:
-        choice += f", validation RMS {summary['rms_val']:.4g}"
+        choice += (
+            f", validation RMS {summary['rms_val']:.4g} (free run from the first "
+            f"{summary['validation']['K']} measured outputs)"
+        )
     summary["choice"] = choice
     summary["notes"] = notes
 
@@ -542,6 +558,11 @@ def _better(a: Any, b: Any, criterion: str) -> bool:
     from pidplus.ident._search import CRITERIA
 
     va, vb = float(a[criterion]), float(b[criterion])
+    if criterion in ("sim", "cv"):
+        # a free-run error: the extra parameter must earn its place by the linear-floor margin
+        from pidplus.ident._fit import LINEAR_MARGIN
+
+        return va < (1.0 - LINEAR_MARGIN) * vb
     return va < vb if CRITERIA[criterion] else va > vb
 
 
@@ -560,7 +581,7 @@ def _print_table(table: Any, criterion: str) -> None:
     """Print the ranked candidates: acceptable ones first, the others with the reason."""
     import shutil
 
-    cols = ("n", "m", "delay", "yic", "rt2", "aic", "bic", "sim", "ok")
+    cols = ("n", "m", "delay", "yic", "rt2", "aic", "bic", "sim", "cv", "ok")
     head = table.head(10)
     width = shutil.get_terminal_size((100, 20)).columns
     rows = [
@@ -606,13 +627,15 @@ def _plot_fit(model: Any, u: np.ndarray, y: np.ndarray, val: tuple | None, path:
     if val is not None:
         sets.append(("validation", val[0], val[1]))
     fig, axes = plt.subplots(len(sets), 1, figsize=(9, 3.2 * len(sets)), squeeze=False)
-    L = max(model.lags[0], 1)
+    from pidplus.ident._checks import validate as validate_fig
+
     for ax, (label, uu, yy) in zip(axes[:, 0], sets, strict=True):
-        ys = model.simulate(uu, y0=yy[:L])
-        rms = float(np.sqrt(np.mean((ys - yy) ** 2)))
+        vr = validate_fig(model, uu, yy)
+        ys = vr.y_sim
         t = np.arange(yy.size) * model.dt
         ax.plot(t, yy, "k", lw=1.0, label="data")
-        ax.plot(t, ys, "C1", lw=1.2, label=f"model (free run), RMS {rms:.3g}")
+        lab = f"model (free run from the first {vr.K} outputs), RMS {vr.rms:.4g}"
+        ax.plot(t, ys, "C1", lw=1.2, label=lab)
         ax.set_title(label)
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)

@@ -7,12 +7,14 @@
 * :func:`fit` - parameterise the SDPs and return an :class:`~pidplus.SDPModel` (Section 2.3).
 * :func:`dlr` / :func:`dlropt` - time-varying-parameter regression KF/FIS and ML NVRs.
 * input checks shared by every estimator: :mod:`pidplus.ident._validate` (``check_io``).
+* :func:`validate` - the one validation figure (free run from the first K measured outputs,
+  K = the model's longest lag, scored over samples K..T-1), reported everywhere.
 * model checks before a model is written: :func:`check_model` (frozen poles, gain sign,
   cancellation over the scheduling range), :func:`simulate_checked` (free run from an estimated
   initial state, diverged runs reported as such), :func:`data_bounds`.
 """
 
-from pidplus.ident._checks import check_model, data_bounds, simulate_checked
+from pidplus.ident._checks import Validation, check_model, data_bounds, simulate_checked, validate
 from pidplus.ident._fit import fit
 from pidplus.ident._kalman import KFResult, dlr, dlropt
 from pidplus.ident._sdp import SDPResult, sdp
@@ -24,6 +26,8 @@ __all__ = [
     "check_model",
     "data_bounds",
     "simulate_checked",
+    "validate",
+    "Validation",
     "IdentInputError",
     "KFResult",
     "SDPResult",

@@ -5,15 +5,21 @@
   system"): poles inside the unit circle, a steady-state gain B(1)/A(1) of constant sign, no
   near pole-zero cancellation, no pole at z = 1 (an integrator, usually a DC level fitted
   without an offset).
-* :func:`simulate_checked` - the free-run (response-error) figure of a model on a record, from an
-  estimated initial state, reported as *diverged* (RMS = inf) when the run leaves any sensible
-  range, never as a finite RMS over the finite samples.
+* :func:`validate` - **the** validation figure of a model on a record (the one the search table,
+  the "chose" line, the JSON summary, the figures and docs/ report): the free run from the first K
+  measured outputs, K = the model's longest lag, scored over samples K..T-1 (Eq. V below).
+* :func:`simulate_checked` - a second, labelled figure: the free run from an initial state fitted
+  on the record's first samples (not reported as the validation figure).
+
+Both report a run as *diverged* (RMS = inf) when it leaves any sensible range, never as a finite
+RMS over the finite samples.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -22,7 +28,7 @@ from scipy import optimize
 
 from pidplus.ident._sdp import rt2
 
-__all__ = ["check_model", "data_bounds", "simulate_checked", "DIVERGE_FACTOR"]
+__all__ = ["check_model", "data_bounds", "simulate_checked", "validate", "Validation", "DIVERGE_FACTOR"]
 
 #: a free run whose deviation from the data mean exceeds this many data ranges has diverged
 DIVERGE_FACTOR = 100.0
@@ -189,3 +195,96 @@ def simulate_checked(model: Any, u: NDArray, y: NDArray, n_init: int | None = No
         rms = float(np.sqrt(np.mean(e[ok] ** 2)))
         r2 = rt2(y[L:], ys[L:])
     return {"y_sim": ys, "y0": np.asarray(y0, float), "rms": rms, "rt2": r2, "diverged": diverged}
+
+
+@dataclass(frozen=True)
+class Validation:
+    """Result of :func:`validate`: the one validation figure of a model on a record.
+
+    Attributes
+    ----------
+    rms : float
+        RMS of the free-run error over samples K..T-1 (finite samples of y); ``inf`` if diverged.
+    rt2 : float
+        Young's R_T^2 = 1 - var(e) / var(y) over the same samples; ``-inf`` if diverged.
+    K : int
+        Initial condition length: the model's longest lag max(ly, lu) (at least 1); the run starts
+        from the measured y_0..y_(K-1) and every input it reads is measured.
+    n : int
+        Number of samples scored (finite y over K..T-1).
+    diverged : bool
+        The run is non-finite or strays beyond :data:`DIVERGE_FACTOR` data ranges of the mean.
+    y_sim : ndarray
+        The free-run output (``y_sim[:K] = y[:K]``).
+    """
+
+    rms: float
+    rt2: float
+    K: int
+    n: int
+    diverged: bool
+    y_sim: NDArray[np.float64] = field(repr=False)
+
+    def summary(self) -> str:
+        """One line: ``free-run RMS ..., R_T^2 ... over samples K..T-1 (from the first K outputs)``."""
+        if self.diverged:
+            return f"free run diverged (from the first {self.K} measured outputs)"
+        return (f"free-run RMS {self.rms:.6g}, R_T^2 {self.rt2:.4f} over {self.n} samples "
+                f"(k = {self.K}..{self.y_sim.size - 1}, from the first {self.K} measured outputs)")
+
+    def as_dict(self) -> dict[str, Any]:
+        """``rms``, ``rt2``, ``K``, ``n``, ``diverged`` (plain Python values, for JSON)."""
+        return {"rms": self.rms, "rt2": self.rt2, "K": self.K, "n": self.n, "diverged": self.diverged}
+
+
+def validate(model: Any, u: Any, y: Any) -> Validation:
+    """Return the validation figure of ``model`` on the record ``(u, y)`` (one definition for all).
+
+    With K = max(ly, lu) the model's longest lag (:attr:`SDPModel.lags`, at least 1), the free run
+
+        y_sim = model.simulate(u, y0=y[:K])                                              (V.1)
+
+    starts from the first K measured outputs, reads only measured inputs, and is scored over
+    samples K..T-1 where y is finite:
+
+        rms  = sqrt(mean_k (y_k - y_sim,k)^2),   R_T^2 = 1 - var(y - y_sim) / var(y)      (V.2)
+
+    So ``np.sqrt(np.mean((y[K:] - model.simulate(u, y0=y[:K])[K:]) ** 2))`` reproduces ``rms``
+    exactly (the same arithmetic).  A run that is non-finite or strays more than
+    :data:`DIVERGE_FACTOR` data ranges from the data mean is *diverged* (``rms = inf``).
+
+    Parameters
+    ----------
+    model : SDPModel or SRIVResult
+        Anything with ``simulate(u, y0=)`` and ``lags``; an object with ``to_model()`` (an
+        :class:`~pidplus.ident.SRIVResult`) is converted first, so linear and SDP models are scored
+        by the same simulation.
+    u, y : array_like, 1-D
+        The record (u must be finite; y may hold NaN after its first K samples).
+
+    Returns
+    -------
+    Validation
+    """
+    if not hasattr(model, "lags") and hasattr(model, "to_model"):
+        model = model.to_model()
+    ua = np.asarray(u, dtype=float).ravel()
+    ya = np.asarray(y, dtype=float).ravel()
+    if ua.shape != ya.shape:
+        raise ValueError(f"u and y have different lengths ({ua.size} and {ya.size})")
+    K = max(int(max(model.lags)), 1)
+    if ya.size <= K + 1:
+        raise ValueError(f"the record has {ya.size} samples; validation needs more than K + 1 = {K + 1}")
+    with np.errstate(all="ignore"):
+        try:
+            ys = np.asarray(model.simulate(ua, y0=ya[:K]), dtype=float)
+        except OverflowError:
+            ys = np.full(ya.size, np.inf)
+    e = ya[K:] - ys[K:]
+    ok = np.isfinite(ya[K:])
+    n = int(ok.sum())
+    diverged = _diverged(ys, ya)
+    if diverged:
+        return Validation(math.inf, -math.inf, K, n, True, ys)
+    rms = float(np.sqrt(np.mean(e[ok] ** 2)))
+    return Validation(rms, rt2(ya[K:], ys[K:]), K, n, False, ys)

@@ -360,17 +360,26 @@ SIM_CANDIDATES = ("const", "linear", "poly2", "poly3", "pwl2")
 LINEAR_MARGIN = 0.02
 
 
-def _linear_start(res: SDPResult) -> dict[str, float] | None:
-    """Equation-form constants of the linear SRIV model of the same structure (a refinement start)."""
+#: labels of the linear candidates in notes and tables
+_LIN_LABEL = {"sriv": "SRIV", "oe": "output-error refined from SRIV"}
+
+
+def _linear_start(res: SDPResult, segment: tuple[int, int] | None = None) -> dict[str, float] | None:
+    """Equation-form constants of the linear SRIV model of the same structure.
+
+    Fitted on ``res.u[a:b], res.y[a:b]`` for ``segment = (a, b)`` (default: the whole record); the
+    linear route's model (:func:`pidplus.ident._sriv.sriv`), also a refinement start.
+    """
     import warnings
 
     from pidplus.ident._sriv import sriv
 
     n, m, d, off = res.structure
+    a, b = segment if segment is not None else (0, res.y.size)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            lin = sriv(res.u, res.y, n, m, d, offset=off, warn=False)
+            lin = sriv(res.u[a:b], res.y[a:b], n, m, d, offset=off, warn=False)
     except (ValueError, ArithmeticError, RuntimeError, np.linalg.LinAlgError):
         return None
     out = {f"a{i}": float(v) for i, v in enumerate(lin.a, 1)}
@@ -380,6 +389,31 @@ def _linear_start(res: SDPResult) -> dict[str, float] | None:
     if not all(math.isfinite(v) for v in out.values()):
         return None
     return out
+
+
+def _linear_fits(names: list[str], lin: Mapping[str, float]) -> list[ParamFit]:
+    """Every parameter constant at the linear model's value (the SRIV model as a candidate)."""
+    return [ParamFit(nm, "const", FORM_POLY, np.array([float(lin.get(nm, 0.0))]), np.zeros(0), 0.0, 1.0,
+                     1.0, "const") for nm in names]
+
+
+def _block_sse(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0: int,
+               block: tuple[int, int]) -> tuple[float, int]:
+    """Squared free-run error on ``block`` scored like :func:`pidplus.ident._checks.validate`.
+
+    The run starts from the block's first k0 measured outputs and is scored over the rest of the
+    block: (sum of squares, count); (inf, count) when it diverges.
+    """
+    a, b = block
+    ub, yb = u[a:b], y[a:b]
+    with np.errstate(all="ignore"):
+        ys = simulate_fit(specs, fits, ub, yb, k0)
+    e = (yb - ys)[k0:]
+    ok = np.isfinite(yb[k0:])
+    fin = y[np.isfinite(y)]
+    if not np.all(np.isfinite(ys)) or np.max(np.abs(ys - fin.mean())) > 100.0 * max(np.ptp(fin), 1e-300):
+        return math.inf, int(ok.sum())
+    return float(e[ok] @ e[ok]), int(ok.sum())
 
 
 def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0: int, stop: int,
@@ -445,20 +479,6 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
     return unpack(best_x), best
 
 
-def _holdout_rms(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0: int,
-                 block: tuple[int, int]) -> float:
-    """RMS of the free run over the held-out samples block[0]..block[1]-1 (inf when it diverges)."""
-    with np.errstate(all="ignore"):
-        ys = simulate_fit(specs, fits, u, y, k0)
-    a, b = block
-    e = (y - ys)[a:b]
-    e = e[np.isfinite(y[a:b])]
-    fin = y[np.isfinite(y)]
-    if not np.all(np.isfinite(ys)) or np.max(np.abs(ys - fin.mean())) > 100.0 * max(np.ptp(fin), 1e-300):
-        return math.inf
-    return float(np.sqrt(np.mean(e**2)))
-
-
 def _to_model(res: SDPResult, fits: list[ParamFit], dt: float, name: str | None,
               bounds: dict[str, tuple[float, float]], clip: bool) -> SDPModel:
     by_name = {f.name: (f.text() if f.kind != FORM_POLY or len(f.coef) > 1 else float(f.coef[0]))
@@ -481,7 +501,7 @@ def fit(
     max_nfev: int | None = None,
     select: str = "sim",
     holdout: float = 0.25,
-    folds: int = 1,
+    folds: int = 2,
     margin: float = LINEAR_MARGIN,
     clip: bool = True,
 ) -> SDPModel:
@@ -497,9 +517,9 @@ def fit(
         Form per parameter name (``{"a1": "poly2", "b3": "const"}``); parameters not listed get
         ``"auto"`` (constant parameters of the SDP estimation stay ``"const"``).
     validate : (u_val, y_val), optional
-        Validation record: the model is simulated from an estimated initial state
-        (:func:`pidplus.ident._checks.simulate_checked`) and ``rt2_val`` / ``rms_val`` /
-        ``diverged_val`` are stored in the metadata.
+        Validation record: the forms are chosen by the validation figure on it
+        (:func:`pidplus.ident._checks.validate`: free run from its first K measured outputs,
+        RMS over samples K..T-1) and ``rt2_val`` / ``rms_val`` / ``diverged_val`` are stored.
     refine : bool, default True
         Refine all coefficients together on the simulation error (nonlinear least squares),
         from the weighted fit to the smoothed SDPs and from the linear SRIV model; the better
@@ -511,19 +531,25 @@ def fit(
     max_nfev : int, optional
         Cap on model simulations per refinement (default 100 per coefficient).
     select : {"sim", "bic"}, default "sim"
-        How ``"auto"`` chooses: ``"sim"`` tries :data:`SIM_CANDIDATES` jointly for the auto
-        parameters, refines each on the first ``1 - holdout`` of the record and keeps the one
-        with the smallest free-run RMS on the last ``holdout`` part; ``"bic"`` is the weighted
-        fit's BIC of the module docstring (fast, but blind to the response error).
+        How ``"auto"`` chooses: ``"sim"`` scores the linear candidates and the forms
+        :data:`SIM_CANDIDATES` (tried jointly for the auto parameters) by simulation error - on
+        ``validate`` when given, else by blocked cross-validation (``folds``); ``"bic"`` is the
+        weighted fit's BIC of the module docstring (fast, but blind to the response error).
     holdout : float, default 0.25
-        Fraction of the estimation record held out for ``select="sim"``.
-    folds : {1, 2}, default 1
-        ``1``: the last ``holdout`` part is held out; ``2``: blocked cross-validation, the last
-        and then the first part held out in turn (the score is the RMS over both).
+        Fraction of the estimation record held out when ``folds=1``.
+    folds : int, default 2
+        Without ``validate``: ``>= 2`` is blocked cross-validation over ``folds`` contiguous
+        blocks of equal length; each block is held out in turn, every candidate refitted on the
+        samples outside it (the SRIV start from the longest contiguous training segment, the
+        output-error refinement on all training samples) and scored by the free run over the block
+        from its first k0 measured outputs; the score is the RMS over all held-out samples.
+        ``1``: only the last ``holdout`` part is held out (the behaviour before 0.x).
     margin : float, default 0.02
-        With ``select="sim"`` the linear model (all parameters constant, output-error refined
-        from SRIV) is kept unless the SDP model's hold-out RMS is smaller by this fraction;
-        ``meta["identification"]["selection"]`` gives both figures.
+        The SDP model must beat the best linear candidate's score by this fraction.  The linear
+        candidates are the linear route's model of the same structure (SRIV) and its output-error
+        refinement started from SRIV; "kept the linear model" writes the better of the two on the
+        selection data, so the model returned is never worse there than the best linear
+        candidate.  ``meta["identification"]["selection"]`` gives every score.
     clip : bool, default True
         Clip the scheduling signals to the range of the estimation data (``SDPModel(bounds=,
         clip=)``); the bounds are recorded either way.
@@ -531,8 +557,9 @@ def fit(
     Returns
     -------
     pidplus.model._model.SDPModel
-        With ``meta["identification"]``: ``rt2``/``rms`` (simulation, estimation data),
-        ``rt2_onestep``, ``rt2_val``/``rms_val``/``diverged_val`` (if validated), ``forms``,
+        With ``meta["identification"]``: ``rt2``/``rms`` (the validation figure on the
+        estimation data), ``K`` (its initial-condition length), ``rt2_onestep``,
+        ``rt2_val``/``rms_val``/``diverged_val``/``y0_val`` (if validated), ``forms``,
         ``states``, ``nvr``, ``nvr_at_bound``, ``coefficients``, ``refined``, ``selection``,
         ``checks`` (:func:`pidplus.ident._checks.check_model`) and ``notes``.
 
@@ -542,7 +569,8 @@ def fit(
         Unknown parameter names or forms, a non-constant form for a parameter without a state,
         an external (array) state that a model file cannot express, bad validation data.
     """
-    from pidplus.ident._checks import check_model, data_bounds, simulate_checked
+    from pidplus.ident._checks import check_model, data_bounds
+    from pidplus.ident._checks import validate as validate_fig
 
     if not isinstance(sdp_result, SDPResult):
         raise TypeError(f"sdp_result must be an SDPResult from pidplus.ident.sdp, got {type(sdp_result)}")
@@ -555,7 +583,12 @@ def fit(
     if unknown:
         raise IdentInputError(f"unknown parameter name(s) {unknown} in forms; the model has {names}")
     for k, f in forms.items():
-        _parse_form(k, f)  # every form name checked before any estimation
+        # every form name checked before any estimation
+        if _parse_form(k, f)[0] not in ("const", "auto") and res.params[k].constant:
+            raise IdentInputError(
+                f"forms[{k!r}] = {f!r}, but {k} was estimated as a constant (no state); "
+                "give it a state in sdp(..., states=...) first"
+            )
     specs = res.specs
     for s in specs:
         if s.state_kind == _ST_PRE and s.external is not None and not s.constant:
@@ -591,7 +624,7 @@ def fit(
             "the one-step fit does not resolve the SDPs"
             + ("; the forms are chosen by simulation error" if auto_any and select == "sim" else "")
         )
-    lin0 = _linear_start(res) if refine else None
+    lin0 = _linear_start(res)
 
     def build(form_of: Mapping[str, str]) -> list[ParamFit]:
         out = []
@@ -610,10 +643,10 @@ def fit(
                 out.append(_fit_param(p, form, clip))
         return out
 
-    def starts(fits: list[ParamFit]) -> list[NDArray]:
+    def starts(fits: list[ParamFit], lin: Mapping[str, float] | None = lin0) -> list[NDArray]:
         xs = [np.concatenate([f.coef for f in fits])]
-        if lin0 is not None:
-            xs.append(np.concatenate([np.r_[lin0.get(f.name, f.coef[0]), np.zeros(len(f.coef) - 1)]
+        if lin is not None:
+            xs.append(np.concatenate([np.r_[lin.get(f.name, f.coef[0]), np.zeros(len(f.coef) - 1)]
                                       for f in fits]))
         return xs
 
@@ -627,6 +660,9 @@ def fit(
 
     auto = [nm for nm in names if not res.params[nm].constant and
             _parse_form(nm, forms.get(nm, "auto"))[0] == "auto"]
+    # the linear model may replace the SDPs only when no form was given explicitly
+    all_auto = bool(auto) and all(nm in auto for nm in names if not res.params[nm].constant)
+
     def final(form_of: Mapping[str, str]) -> tuple[list[ParamFit], float, bool]:
         fs = build(form_of)
         r2_w, _ = _metrics(y, simulate_fit(specs, fs, u, y, k0), k0)
@@ -638,79 +674,158 @@ def fit(
                 fs, done = cand, True
         return fs, r2_w, done
 
-    selection: dict[str, Any] = {
-        "method": "given" if not auto else ("bic" if select == "bic" or not refine else "holdout")
-    }
-    done_fit = None
-    if auto and select == "sim" and refine:
-        scores: dict[str, float] = {}
-        fitted: dict[str, tuple[list[ParamFit], float, bool]] = {}
-        if val_data is not None:
-            # a validation record is given: each candidate is fitted on the whole estimation
-            # record and scored by its free run on the validation record
-            selection["method"] = "validation"
-            where = "validation"
-            for cand in SIM_CANDIDATES:
-                try:
-                    fr = final({**forms, **{nm: cand for nm in auto}})
-                except IdentInputError:
-                    continue
-                fitted[cand] = fr
-                mdl = _to_model(res, fr[0], dt, name, bounds, clip)
-                scores[cand] = simulate_checked(mdl, *val_data)["rms"] if stable(fr[0]) else math.inf
+    # ---- the linear floor: the linear route's model of the same structure (SRIV) and its
+    # output-error refinement from SRIV (least squares on the free-run error)
+    def linear_pair(lin: Mapping[str, float] | None, stop: int, skip: tuple[int, int] = (0, 0),
+                    ) -> dict[str, list[ParamFit]]:
+        if lin is None:
+            return {}
+        fs = _linear_fits(names, lin)
+        out = {"sriv": fs}
+        if refine:
+            oe, _ = _refine(specs, fs, u, y, k0, stop, starts(fs, None), max_nfev, skip)
+            out["oe"] = oe
+        return out
+
+    lin_full = linear_pair(lin0, N)
+
+    def val_score(fs: list[ParamFit], check: bool) -> float:
+        assert val_data is not None
+        if check and not stable(fs):
+            return math.inf
+        return validate_fig(_to_model(res, fs, dt, name, bounds, clip), *val_data).rms
+
+    scores: dict[str, float] = {}
+    fitted: dict[str, tuple[list[ParamFit], float, bool]] = {}
+    where = "selection"
+    if val_data is not None:
+        selection: dict[str, Any] = {"method": "validation"}
+        where = "validation"
+    elif not auto or not refine or select == "bic":
+        selection = {"method": "given" if not auto else "bic"}
+    elif folds >= 2:
+        selection = {"method": "cv", "folds": int(folds)}
+        where = f"{int(folds)}-fold blocked cross-validation"
+    else:
+        selection = {"method": "holdout", "holdout_fraction": holdout, "folds": 1}
+        where = "hold-out"
+    sdp_cands = [c for c in SIM_CANDIDATES if c != "const"]
+    if selection["method"] == "validation":
+        # each candidate fitted on the whole estimation record, scored by the validation figure
+        for key, fs in lin_full.items():
+            scores[key] = val_score(fs, False)
+        for cand in (sdp_cands if auto and select == "sim" and refine else []):
+            try:
+                fr = final({**forms, **{nm: cand for nm in auto}})
+            except IdentInputError:
+                continue
+            fitted[cand] = fr
+            scores[cand] = val_score(fr[0], True)
+    elif selection["method"] in ("cv", "holdout"):
+        if selection["method"] == "cv":
+            edges = np.linspace(0, N, int(folds) + 1).round().astype(int)
+            blocks = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
         else:
-            where = "hold-out"
-            cut = int(round(N * (1.0 - holdout)))
-            cut = min(max(cut, k0 + 10), N - 10)
-            # blocked cross-validation: the last and the first part of the record held out in turn
-            head = max(int(round(N * holdout)), k0 + 10)
-            blocks = [(cut, N)] if folds == 1 else [(cut, N), (k0, head)]
-            selection.update({"holdout_fraction": holdout, "folds": len(blocks)})
-            for cand in SIM_CANDIDATES:
+            cut = min(max(int(round(N * (1.0 - holdout))), k0 + 10), N - 10)
+            blocks = [(cut, N)]
+        selection["blocks"] = blocks
+        sse: dict[str, float] = {}
+        cnt: dict[str, int] = {}
+        for a, b in blocks:
+            # training samples: everything outside the block; the SRIV start from the longest
+            # contiguous training segment, the output-error refits on all training samples
+            seg = (b, N) if N - b > a else (0, a)
+            lin_f = _linear_start(res, seg) if seg[1] - seg[0] > 4 * k0 + 20 else None
+            stop, skip = (a, (0, 0)) if b == N else (N, (a, b))
+            cands = linear_pair(lin_f, stop, skip)
+            for cand in sdp_cands:
                 try:
                     f0 = build({**forms, **{nm: cand for nm in auto}})
                 except IdentInputError:
                     continue
-                errs = []
-                for blk in blocks:
-                    stop, skip = (blk[0], (0, 0)) if blk[1] == N else (N, blk)
-                    fc, _ = _refine(specs, f0, u, y, k0, stop, starts(f0), max_nfev, skip)
-                    errs.append(_holdout_rms(specs, fc, u, y, k0, blk) if stable(fc) else math.inf)
-                scores[cand] = float(np.sqrt(np.mean(np.square(errs))))
-        finite = {k: v for k, v in scores.items() if math.isfinite(v)}
-        lin_rms = scores.get("const", math.inf)
-        best = min(finite, key=finite.__getitem__) if finite else "const"
-        sdp_rms = finite.get(best, math.inf)
-        kept_linear = best == "const" or not (sdp_rms < (1.0 - margin) * lin_rms)
-        if kept_linear and best != "const" and math.isfinite(lin_rms):
-            notes.append(
-                f"kept the linear model: the best SDP form ({best}) has {where} RMS {sdp_rms:.4g} "
-                f"against {lin_rms:.4g} for linear, not better by the {100 * margin:g} % margin"
-            )
-        chosen = "const" if kept_linear else best
-        selection.update({"scores": scores, "chosen": chosen, "linear_rms": lin_rms, "sdp_rms": sdp_rms,
-                          "kept_linear": kept_linear, "margin": margin})
-        forms = {**forms, **{nm: chosen for nm in auto}}
-        done_fit = fitted.get(chosen)
+                fc, _ = _refine(specs, f0, u, y, k0, stop, starts(f0, lin_f), max_nfev, skip)
+                cands[cand] = fc if stable(fc) else []
+            for key, fc in cands.items():
+                s, c = _block_sse(specs, fc, u, y, k0, (a, b)) if fc else (math.inf, 1)
+                sse[key] = sse.get(key, 0.0) + s
+                cnt[key] = cnt.get(key, 0) + c
+        scores = {k: math.sqrt(sse[k] / cnt[k]) if math.isfinite(sse[k]) and cnt[k] else math.inf
+                  for k in sse}
 
-    fits, r2_wls, refined = done_fit if done_fit is not None else final(forms)
-    if selection.get("chosen", "const") != "const" and not stable(fits):
-        # the refit on the whole record went unstable: fall back to the linear model
-        notes.append(f"the {selection['chosen']} SDP model refitted on the whole record is unstable "
-                     "or changes its gain sign over the data range; kept the linear model")
-        selection["kept_linear"] = True
-        selection["chosen"] = "const"
-        fits, r2_wls, refined = final({**forms, **{nm: "const" for nm in auto}})
+    lin_scores = {k: scores.get(k, math.inf) for k in lin_full}
+    best_lin = min(lin_scores, key=lin_scores.__getitem__) if lin_scores else None
+    lin_rms = lin_scores[best_lin] if best_lin is not None else math.inf
+    if best_lin is not None and not math.isfinite(lin_rms):
+        best_lin = "oe" if "oe" in lin_full else "sriv"
+    sdp_scores = {k: v for k, v in scores.items() if k not in lin_full and math.isfinite(v)}
+    best_sdp = min(sdp_scores, key=sdp_scores.__getitem__) if sdp_scores else None
+    sdp_rms = sdp_scores[best_sdp] if best_sdp is not None else math.inf
+    chosen: str | None = None
+    if selection["method"] in ("validation", "cv", "holdout") and (auto or best_lin is not None):
+        if auto and best_sdp is not None and (best_lin is None or sdp_rms < (1.0 - margin) * lin_rms):
+            chosen = best_sdp
+        elif auto and best_lin is not None and not all_auto:
+            chosen = best_sdp
+            notes.append(f"the SDP forms given explicitly are kept although the linear model "
+                         f"({_LIN_LABEL[best_lin]}) has {where} RMS {lin_rms:.4g}"
+                         + (f" against {sdp_rms:.4g}" if best_sdp is not None else ""))
+        elif auto and best_lin is not None:
+            chosen = best_lin
+            if best_sdp is not None:
+                notes.append(
+                    f"kept the linear model ({_LIN_LABEL[best_lin]}): the best SDP form ({best_sdp}) has "
+                    f"{where} RMS {sdp_rms:.4g} against {lin_rms:.4g} for linear, not better by the "
+                    f"{100 * margin:g} % margin"
+                )
+            else:
+                notes.append(f"kept the linear model ({_LIN_LABEL[best_lin]}): no SDP form was "
+                             f"acceptable (stable, gain of one sign) on the {where}")
+        selection.update({"scores": scores, "linear_rms": lin_rms, "linear": best_lin or "",
+                          "sdp_rms": sdp_rms, "sdp": best_sdp or "", "margin": margin})
+    kept_linear = chosen is not None and chosen in lin_full
+    if auto:
+        selection["kept_linear"] = kept_linear
+        selection["chosen"] = "const" if kept_linear else chosen
+
+    if kept_linear:
+        assert chosen is not None
+        fits, r2_wls, refined = lin_full[chosen], math.nan, chosen == "oe"
+        forms = {**forms, **{nm: "const" for nm in auto}}
+    else:
+        if chosen is not None:
+            forms = {**forms, **{nm: chosen for nm in auto}}
+        done_fit = fitted.get(chosen) if chosen is not None else None
+        fits, r2_wls, refined = done_fit if done_fit is not None else final(forms)
+        if auto and chosen is not None and not stable(fits) and best_lin is not None:
+            # the refit on the whole record went unstable: fall back to the linear model
+            notes.append(f"the {chosen} SDP model refitted on the whole record is unstable "
+                         f"or changes its gain sign over the data range; kept the linear model "
+                         f"({_LIN_LABEL[best_lin]})")
+            selection["kept_linear"] = True
+            selection["chosen"] = "const"
+            fits, r2_wls, refined = lin_full[best_lin], math.nan, best_lin == "oe"
+            forms = {**forms, **{nm: "const" for nm in auto}}
+            kept_linear = True
+    if selection.get("scores") and best_lin is not None:
+        final_key = best_lin if kept_linear else (chosen if chosen is not None else None)
+        fig = scores.get(final_key, math.nan) if final_key is not None else math.nan
+        selection["final_rms"] = fig
+        if final_key is not None and math.isfinite(fig):
+            notes.append(
+                f"{where} RMS: final model {fig:.4g}, best linear candidate ({_LIN_LABEL[best_lin]}) "
+                f"{lin_rms:.4g}" + (" (the final model is that linear model)" if kept_linear else "")
+            )
     model = _to_model(res, fits, dt, name, bounds, clip)
-    est = simulate_checked(model, u, y)
+    est = validate_fig(model, u, y)
     checks = check_model(model, bounds)
     ident: dict[str, Any] = {
         "method": "sdp back-fitting + fit",
         "structure": list(res.structure[:3]),
-        "rt2": est["rt2"],
-        "rms": est["rms"],
-        "diverged": est["diverged"],
-        "y0": est["y0"].tolist(),
+        "rt2": est.rt2,
+        "rms": est.rms,
+        "diverged": est.diverged,
+        "K": est.K,
+        "y0": np.asarray(y[: est.K], float).tolist(),
         "rt2_wls": r2_wls,
         "rt2_onestep": res.rt2,
         "refined": refined,
@@ -721,14 +836,25 @@ def fit(
         "coefficients": {f.name: _flat_raw(f) for f in fits},
         "expressions": {f.name: f.text() for f in fits},
         "selection": selection,
-        "initial_state": "estimated (least squares on the first samples' simulation error)",
+        "initial_state": f"the first K = {est.K} measured outputs (pidplus.ident.validate)",
     }
     if val_data is not None:
-        vr = simulate_checked(model, *val_data)
-        ident.update({"rt2_val": vr["rt2"], "rms_val": vr["rms"], "diverged_val": vr["diverged"],
-                      "y0_val": vr["y0"].tolist()})
-        if vr["diverged"]:
+        vr = validate_fig(model, *val_data)
+        ident.update({"rt2_val": vr.rt2, "rms_val": vr.rms, "diverged_val": vr.diverged,
+                      "y0_val": np.asarray(val_data[1][: vr.K], float).tolist()})
+        if vr.diverged:
             notes.append("the model diverges in its validation run (free run leaves the data range)")
+        if not kept_linear and lin_full:
+            lin_val = {k: scores[k] if k in scores and selection["method"] == "validation"
+                       else val_score(fs, False) for k, fs in lin_full.items()}
+            kb = min(lin_val, key=lin_val.__getitem__)
+            ident["linear_rms_val"] = lin_val[kb]
+            if vr.rms > lin_val[kb]:
+                notes.append(
+                    f"the SDP model is WORSE on the validation record than the linear model of the same "
+                    f"structure ({_LIN_LABEL[kb]}): RMS {vr.rms:.4g} against {lin_val[kb]:.4g}; "
+                    "drop --form to let the route choose, or use the linear model"
+                )
     notes.extend(checks["warnings"])
     ident["checks"] = checks
     ident["notes"] = notes

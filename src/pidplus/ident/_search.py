@@ -33,7 +33,7 @@ from pidplus.ident._validate import IdentInputError, check_io, check_orders
 __all__ = ["CRITERIA", "search"]
 
 #: criterion -> sort ascending?
-CRITERIA: dict[str, bool] = {"yic": True, "rt2": False, "aic": True, "bic": True, "sim": True}
+CRITERIA: dict[str, bool] = {"yic": True, "rt2": False, "aic": True, "bic": True, "sim": True, "cv": True}
 #: a pole or zero this close to z = 1 flags the fit (an integrator / differentiator)
 UNIT_TOL = 1e-2
 
@@ -46,6 +46,7 @@ COLUMNS = [
     "aic",
     "bic",
     "sim",
+    "cv",
     "converged",
     "stable",
     "cancellation",
@@ -75,17 +76,44 @@ def _ints(values: Iterable[int] | int, name: str) -> list[int]:
 
 
 def _sim_rms(res: Any, u: NDArray, y: NDArray) -> float:
-    """Free-run RMS of a fitted TF on (u, y) from the first measured outputs (inf if it diverges)."""
-    L = max(res.n, 1)
+    """Return the validation figure of a fitted TF on (u, y) (:func:`pidplus.ident._checks.validate`).
+
+    The free run from the first K measured outputs (K = the model's longest lag), scored over
+    samples K..T-1; inf when the fit cannot be simulated or the run diverges.
+    """
+    from pidplus.ident._checks import validate
+
     try:
-        with np.errstate(all="ignore"):
-            ys = res.simulate(u, y0=y[:L])
+        return float(validate(res.to_model(), u, y).rms)
     except (ValueError, ArithmeticError):
         return math.inf
-    e = (y - ys)[L:]
-    if not np.all(np.isfinite(e)) or np.max(np.abs(ys - y.mean())) > 100.0 * max(np.ptp(y), 1e-300):
-        return math.inf
-    return float(np.sqrt(np.mean(e**2)))
+
+
+def _cv_rms(u: NDArray, y: NDArray, triad: tuple[int, int, int], kw: dict) -> float:
+    """Blocked two-fold cross-validation of one triad: the validation figure on each half.
+
+    SRIV is fitted on one contiguous half of the record and scored on the other by
+    :func:`pidplus.ident._checks.validate` (free run from that half's first K measured outputs),
+    then the halves swap; the result is the RMS over all scored samples (inf if a fold fails).
+    """
+    from pidplus.ident._checks import validate
+
+    N = y.size
+    h = N // 2
+    sse, cnt = 0.0, 0
+    for fit_sl, val_sl in ((slice(0, h), slice(h, N)), (slice(h, N), slice(0, h))):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = sriv(u[fit_sl], y[fit_sl], *triad, warn=False, **kw)
+            v = validate(res.to_model(), u[val_sl], y[val_sl])
+        except (IdentInputError, ValueError, np.linalg.LinAlgError, ArithmeticError, RuntimeError):
+            return math.inf
+        if v.diverged:
+            return math.inf
+        sse += v.rms**2 * v.n
+        cnt += v.n
+    return math.sqrt(sse / cnt) if cnt else math.inf
 
 
 def _fit_row(u: NDArray[np.float64], y: NDArray[np.float64], triad: tuple[int, int, int], kw: dict) -> dict:
@@ -93,6 +121,7 @@ def _fit_row(u: NDArray[np.float64], y: NDArray[np.float64], triad: tuple[int, i
     n, m, delay = triad
     kw = dict(kw)
     val = kw.pop("validate", None)
+    want_cv = bool(kw.pop("cv", False))
     row: dict[str, Any] = {"n": n, "m": m, "delay": delay}
     try:
         with warnings.catch_warnings():
@@ -105,6 +134,7 @@ def _fit_row(u: NDArray[np.float64], y: NDArray[np.float64], triad: tuple[int, i
             aic=math.nan,
             bic=math.nan,
             sim=math.nan,
+            cv=math.nan,
             converged=False,
             stable=False,
             cancellation=False,
@@ -143,6 +173,7 @@ def _fit_row(u: NDArray[np.float64], y: NDArray[np.float64], triad: tuple[int, i
         aic=float(res.aic),
         bic=float(res.bic),
         sim=float(sim),
+        cv=_cv_rms(u, y, triad, kw) if want_cv else math.nan,
         converged=bool(res.converged),
         stable=stable,
         cancellation=bool(res.cancellation),
@@ -287,9 +318,13 @@ def search(
         Candidate denominator orders, numerator lengths and delays; every combination is fitted.
     criterion : {"yic", "rt2", "aic", "bic", "sim"}, default "yic"
         Ranking criterion: R_T^2 is sorted descending, the others ascending.  ``"sim"`` is the
-        RMS of the free-run simulation on ``validate`` (on the estimation data without it, where
-        it ranks like R_T^2).  YIC alone favours small models and can under-fit a record with
-        slow dynamics or a large DC level; ``sim`` on a validation record does not.
+        validation figure (:func:`pidplus.ident._checks.validate`: free run from the first K
+        measured outputs, RMS over samples K..T-1) on ``validate`` (on the estimation data without it, where
+        it ranks like R_T^2).  ``"cv"`` is blocked two-fold cross-validation over the record
+        (SRIV on one contiguous half, the validation figure on the other, then swapped; the RMS
+        over both halves; the ``cv`` column is computed only for this criterion).  YIC alone
+        favours small models and can under-fit a record with slow dynamics or a large DC level;
+        ``sim`` on a validation record and ``cv`` do not.
     validate : (u_val, y_val), optional
         Validation record for the ``sim`` column.
     n_jobs : int, optional
@@ -305,7 +340,7 @@ def search(
     Returns
     -------
     pandas.DataFrame
-        One row per triad with columns ``n, m, delay, yic, rt2, aic, bic, sim, converged, stable,
+        One row per triad with columns ``n, m, delay, yic, rt2, aic, bic, sim, cv, converged, stable,
         cancellation, ok, n_iter, n_params, message``. Rows with ``ok=True`` (converged, stable
         denominator, no near pole-zero cancellation, no pole or zero at z = 1, finite criteria)
         come first, ordered by
@@ -330,6 +365,8 @@ def search(
     u_arr, y_arr = check_io(u, y)
     if validate is not None:
         sriv_kwargs = {**sriv_kwargs, "validate": check_io(*validate)}
+    if criterion == "cv":
+        sriv_kwargs = {**sriv_kwargs, "cv": True}
     triads = []
     for ni in _ints(n, "n"):
         for mi in _ints(m, "m"):
