@@ -128,8 +128,10 @@ def _rows(text: str | None, size: int, option: str, path: Path) -> slice:
     return sl
 
 
-def _load(path: Path, u: str, y: str, rows: str | None, option: str) -> tuple[np.ndarray, np.ndarray]:
-    """Read the u and y columns of a CSV file; every problem is one line naming file, column, row."""
+def _load(
+    path: Path, u: str, y: str, rows: str | None, option: str, t: str | None = None
+) -> tuple[np.ndarray, ...]:
+    """Read the u, y (and time) columns of a CSV file; every problem is one line naming file, column, row."""
     import pandas as pd
 
     if not path.exists():
@@ -146,12 +148,18 @@ def _load(path: Path, u: str, y: str, rows: str | None, option: str) -> tuple[np
         ) from None
     except (pd.errors.ParserError, UnicodeDecodeError) as exc:
         raise DataError(f"{path} is not a readable CSV file ({str(exc).splitlines()[0]})") from None
-    for col in (u, y):
+    cols = (u, y) if t is None else (u, y, t)
+    if t is not None and t in (u, y):
+        raise UsageError(f"--time {t!r} is also the input or output column; give the time column")
+    for col in cols:
         if col not in df.columns:
-            raise UsageError(f"{path} has no column {col!r}; columns: {', '.join(map(repr, df.columns))}")
+            what = "--time " if col == t else ""
+            raise UsageError(
+                f"{path} has no {what}column {col!r}; columns: {', '.join(map(repr, df.columns))}"
+            )
     if len(df) == 0:
         raise DataError(f"{path} has a header but no data rows")
-    sub = df[[u, y]]
+    sub = df[list(cols)]
     blank = sub.apply(lambda c: c.str.strip() == "")
     # columns of different lengths (e.g. Cascaded Tanks' Ts column) leave trailing rows where both
     # signals are blank: drop only those at the end of the file
@@ -161,7 +169,7 @@ def _load(path: Path, u: str, y: str, rows: str | None, option: str) -> tuple[np
     sl = _rows(rows, len(sub), "--rows" if option == "DATA" else "--val-rows", path)
     sub, blank = sub.iloc[sl], blank.iloc[sl]
     out = []
-    for col in (u, y):
+    for col in cols:
         b = blank[col].to_numpy()
         if b.any():
             i = int(np.flatnonzero(b)[0])
@@ -183,7 +191,7 @@ def _load(path: Path, u: str, y: str, rows: str | None, option: str) -> tuple[np
             f"{path}: only {out[0].size} row(s) selected; identification needs a record of many samples "
             "(hundreds at least)"
         )
-    return out[0], out[1]
+    return tuple(out)
 
 
 def _fmt(x: Any) -> Any:
@@ -260,7 +268,7 @@ def _dc_level(y: np.ndarray) -> bool:
 def _linear_checks(res: Any, bounds: dict) -> dict[str, Any]:
     from pidplus.ident._checks import check_model
 
-    return check_model(res.to_model(), bounds)
+    return check_model(res.to_model(), bounds, n_obs=int(res.nobs))
 
 
 @app.command()
@@ -286,7 +294,18 @@ def identify(
             help="constant offset: auto (when the data have a DC level or it improves the criterion), on, off"
         ),
     ] = "auto",
-    dt: Annotated[float, typer.Option(help="sampling period (s)")] = 1.0,
+    dt: Annotated[
+        float | None, typer.Option(help="sampling period (s); default: from --time, else 1 (assumed)")
+    ] = None,
+    time_col: Annotated[
+        str | None, typer.Option("--time", help="time column (s): dt = its median step, irregularity shown")
+    ] = None,
+    resample: Annotated[
+        bool, typer.Option(help="interpolate onto a uniform grid of the median step (needs --time)")
+    ] = False,
+    decimate: Annotated[
+        int, typer.Option(help="anti-aliased decimation by N (scipy.signal.decimate); the model's dt is N dt")
+    ] = 1,
     rows: Annotated[str | None, typer.Option(help="estimation rows start:stop")] = None,
     validate: Annotated[Path | None, typer.Option(help="CSV file with validation data")] = None,
     val_u: Annotated[str | None, typer.Option(help="validation input column (default --u)")] = None,
@@ -323,8 +342,14 @@ def identify(
     if offset not in ("auto", "on", "off", "true", "false", "yes", "no"):
         raise UsageError(f"--offset {offset!r}: use auto, on or off")
     offset = {"true": "on", "yes": "on", "false": "off", "no": "off"}.get(offset, offset)
-    if not (math.isfinite(dt) and dt > 0):
+    if dt is not None and not (math.isfinite(dt) and dt > 0):
         raise UsageError(f"--dt {dt}: the sampling period must be a number > 0 (seconds)")
+    if dt is not None and time_col is not None:
+        raise UsageError(f"--dt {dt} and --time {time_col!r}: the time column sets dt; give one of them")
+    if resample and time_col is None:
+        raise UsageError("--resample needs --time COL (the sample times to interpolate from)")
+    if decimate < 1:
+        raise UsageError(f"--decimate {decimate}: give a whole number N >= 1 (1: no decimation)")
     if out.suffix.lower() != ".toml":
         raise UsageError(f"--out {out}: the model file must end in .toml")
     ranges = parse_search(search_spec) if search_spec is not None else None
@@ -339,10 +364,26 @@ def identify(
             _check_forms(forms, states)
     elif form_spec is not None:
         raise UsageError("--form needs --sdp (the forms of the state-dependent parameters)")
-    uu, yy = _load(data, u, y, rows, "DATA")
+    from pidplus.ident._validate import prepare_sampling
+
+    loaded = _load(data, u, y, rows, "DATA", time_col)
+    uu, yy, sampling = prepare_sampling(
+        loaded[0], loaded[1], t=loaded[2] if time_col else None, dt=dt, resample=resample, decimate=decimate
+    )
+    dt = sampling.dt
     val = None
     if validate is not None:
-        val = _load(validate, val_u or u, val_y or y, val_rows, "--validate")
+        vl = _load(validate, val_u or u, val_y or y, val_rows, "--validate", time_col)
+        vu, vy, vs = prepare_sampling(
+            vl[0], vl[1], t=vl[2] if time_col else None, dt=None if time_col else dt / decimate,
+            resample=resample, decimate=decimate,
+        )
+        if time_col and abs(vs.dt - dt) > 0.02 * dt:
+            raise DataError(
+                f"{validate}: the validation record's median step gives dt = {vs.dt:.4g}, but the "
+                f"estimation record's is {dt:.4g}; identify and validate at the same sampling"
+            )
+        val = (vu, vy)
     elif val_u or val_y or val_rows:
         raise UsageError("--val-u/--val-y/--val-rows need --validate FILE (it may be the same file as DATA)")
     # the search's ranking column: the validation figure on --validate, else cross-validation
@@ -359,7 +400,18 @@ def identify(
         )
     plots = plots or out.parent
     summary: dict[str, Any] = {"data": str(data), "samples": int(uu.size), "criterion": criterion}
-    notes: list[str] = []
+    notes: list[str] = list(sampling.notes)
+    summary["sampling"] = sampling.as_dict()
+    from pidplus.ident._validate import oversampling
+
+    tau_s, dec_hint = oversampling(uu, yy)
+    advice_dec = f"--decimate {dec_hint * decimate}, " if dec_hint > 1 else ""
+    if dec_hint > 1:
+        notes.append(
+            f"the record looks over-sampled: the dominant time constant is about {tau_s:.0f} samples; "
+            "low orders resolve such slow poles poorly (all near z = 1): try "
+            f"--decimate {dec_hint * decimate}"
+        )
     if criterion == "sim" and val is None:
         notes.append(
             "no --validate: structures and forms are ranked by blocked 2-fold cross-validation "
@@ -402,6 +454,7 @@ def identify(
             reasons = _reason_counts(table)
             raise DataError(
                 f"no acceptable structure among {len(table)} candidates ({reasons}); try "
+                + advice_dec
                 + ("--offset on, " if not use_offset else "")
                 + "a shorter delay range, smaller orders, or more (and more exciting) data"
             )

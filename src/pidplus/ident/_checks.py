@@ -27,12 +27,15 @@ from numpy.typing import NDArray
 from scipy import optimize
 
 from pidplus.ident._sdp import rt2
+from pidplus.ident._sriv import cancel_tol, unit_tol
 
 __all__ = ["check_model", "data_bounds", "simulate_checked", "validate", "Validation", "DIVERGE_FACTOR"]
 
 #: a free run whose deviation from the data mean exceeds this many data ranges has diverged
 DIVERGE_FACTOR = 100.0
 #: |pole - zero| below this is a near pole-zero cancellation; |pole - 1| below it an integrator
+#: (the fixed tolerances; with the record length given, check_model scales them with the sampling:
+#: :func:`pidplus.ident._sriv.unit_tol`, :func:`pidplus.ident._sriv.cancel_tol`)
 CANCEL_TOL = 1e-2
 
 
@@ -57,8 +60,14 @@ def _signals(model: Any) -> set[str]:
     return sig
 
 
-def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 11) -> dict[str, Any]:
+def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 11,
+                n_obs: int | None = None) -> dict[str, Any]:
     """Frozen-model checks over the scheduling range (a grid of ``grid`` points per signal).
+
+    ``n_obs`` (the estimation record's length in samples) scales the integrator and cancellation
+    tolerances with the sampling (a pole is judged by its continuous-time constant against the
+    record length, :func:`pidplus.ident._sriv.unit_tol` / :func:`~pidplus.ident._sriv.cancel_tol`);
+    without it the fixed :data:`CANCEL_TOL` applies.
 
     Returns
     -------
@@ -72,6 +81,8 @@ def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 
     points = [dict(zip(sig, map(float, pt), strict=True)) for pt in itertools.product(*axes)] or [{}]
     warnings: list[str] = []
     max_pole, gains, worst_cancel, near_one = 0.0, [], math.inf, math.inf
+    worst_dist = math.inf
+    utol = unit_tol(n_obs) if n_obs else CANCEL_TOL
     where_unstable = where_cancel = None
     d = model.delay
     for op in points:
@@ -84,11 +95,14 @@ def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 
             max_pole = pm
             where_unstable = op
         if poles.size:
-            near_one = min(near_one, float(np.min(np.abs(poles - 1.0))))
+            near_one = min(near_one, float(np.min(np.abs(poles - 1.0))) / utol)
         if poles.size and zeros.size:
-            dist = float(np.min(np.abs(poles[:, None] - zeros[None, :])))
-            if dist < worst_cancel:
-                worst_cancel, where_cancel = dist, op
+            tol = np.array([cancel_tol(p, n_obs) if n_obs else CANCEL_TOL for p in poles])
+            rel = np.abs(poles[:, None] - zeros[None, :]) / tol[:, None]
+            i = int(np.argmin(rel))
+            if rel.flat[i] < worst_cancel:
+                worst_cancel, where_cancel = float(rel.flat[i]), op
+                worst_dist = float(np.abs(poles[:, None] - zeros[None, :]).flat[i])
         den = 1.0 + float(np.sum(a))
         gains.append(float(np.sum(b)) / den if den != 0.0 else math.inf)
     g = np.asarray(gains)
@@ -109,10 +123,10 @@ def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 
             f"the steady-state gain changes sign over the data range ({gmin:.4g} .. {gmax:.4g}; "
             f"{gains[i0]:.4g} at {at(points[i0])}): a controller would act the wrong way there"
         )
-    cancel = worst_cancel < CANCEL_TOL
+    cancel = worst_cancel < 1.0
     if cancel:
-        warnings.append(f"near pole-zero cancellation (distance {worst_cancel:.2g}) at {at(where_cancel)}")
-    integrator = near_one < CANCEL_TOL
+        warnings.append(f"near pole-zero cancellation (distance {worst_dist:.2g}) at {at(where_cancel)}")
+    integrator = near_one < 1.0
     if integrator:
         has_offset = not (model.offset.constant and model.offset.value == 0.0)
         warnings.append(

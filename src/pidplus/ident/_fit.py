@@ -655,7 +655,7 @@ def fit(
 
     def stable(fs: list[ParamFit]) -> bool:
         """Tell whether a candidate is acceptable: stable frozen models, a gain of one sign over the data."""
-        c = check_model(_to_model(res, fs, dt, name, bounds, clip), bounds, grid=7)
+        c = check_model(_to_model(res, fs, dt, name, bounds, clip), bounds, grid=7, n_obs=N)
         return bool(c["stable"] and c["gain_sign_constant"])
 
     auto = [nm for nm in names if not res.params[nm].constant and
@@ -746,9 +746,9 @@ def fit(
                 fc, _ = _refine(specs, f0, u, y, k0, stop, starts(f0, lin_f), max_nfev, skip)
                 cands[cand] = fc if stable(fc) else []
             for key, fc in cands.items():
-                s, c = _block_sse(specs, fc, u, y, k0, (a, b)) if fc else (math.inf, 1)
-                sse[key] = sse.get(key, 0.0) + s
-                cnt[key] = cnt.get(key, 0) + c
+                sq, nk = _block_sse(specs, fc, u, y, k0, (a, b)) if fc else (math.inf, 1)
+                sse[key] = sse.get(key, 0.0) + sq
+                cnt[key] = cnt.get(key, 0) + nk
         scores = {k: math.sqrt(sse[k] / cnt[k]) if math.isfinite(sse[k]) and cnt[k] else math.inf
                   for k in sse}
 
@@ -817,7 +817,7 @@ def fit(
             )
     model = _to_model(res, fits, dt, name, bounds, clip)
     est = validate_fig(model, u, y)
-    checks = check_model(model, bounds)
+    checks = check_model(model, bounds, n_obs=N)
     ident: dict[str, Any] = {
         "method": "sdp back-fitting + fit",
         "structure": list(res.structure[:3]),

@@ -27,14 +27,16 @@ import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 
-from pidplus.ident._sriv import IdentificationWarning, sriv
+from pidplus.ident._sriv import IdentificationWarning, sriv, unit_tol
 from pidplus.ident._validate import IdentInputError, check_io, check_orders
 
 __all__ = ["CRITERIA", "search"]
 
 #: criterion -> sort ascending?
 CRITERIA: dict[str, bool] = {"yic": True, "rt2": False, "aic": True, "bic": True, "sim": True, "cv": True}
-#: a pole or zero this close to z = 1 flags the fit (an integrator / differentiator)
+#: a pole or zero this close to z = 1 flags the fit on a short record (an integrator /
+#: differentiator); on longer records the tolerance is :func:`pidplus.ident._sriv.unit_tol`
+#: (a pole whose time constant exceeds the record length)
 UNIT_TOL = 1e-2
 
 COLUMNS = [
@@ -152,10 +154,11 @@ def _fit_row(u: NDArray[np.float64], y: NDArray[np.float64], triad: tuple[int, i
     if not finite:
         reasons.append("non-finite criteria")
     poles = np.asarray(res.poles, complex)
-    unit_pole = bool(poles.size and np.min(np.abs(poles - 1.0)) < UNIT_TOL)
+    utol = min(UNIT_TOL, unit_tol(int(y.size)))
+    unit_pole = bool(poles.size and np.min(np.abs(poles - 1.0)) < utol)
     bb = np.trim_zeros(np.asarray(res.b, float))
     zeros = np.roots(bb) if bb.size > 1 else np.zeros(0)
-    unit_zero = bool(zeros.size and np.min(np.abs(zeros - 1.0)) < UNIT_TOL)
+    unit_zero = bool(zeros.size and np.min(np.abs(zeros - 1.0)) < utol)
     if unit_pole:
         hint = "" if kw.get("offset") else "; a DC level without offset looks like this: use the offset"
         reasons.append(f"pole at z = 1 (integrator){hint}")

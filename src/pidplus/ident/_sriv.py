@@ -96,17 +96,52 @@ def _stabilize(poly: FloatArray) -> tuple[FloatArray, bool]:
 
 #: a pole and a zero closer than this (in the z-plane) are reported as a cancellation
 CANCEL_TOL = 1e-2
+#: a pole whose continuous-time constant tau = -dt / ln|p| exceeds this many record lengths is an
+#: integrator (indistinguishable from z = 1 on the record)
+INTEGRATOR_SPAN = 1.0
+#: poles closer than this to z = 1 (a fast-sampled record) are judged relative to that distance
+FAST_POLE = 0.1
 
 
-def _cancellation(den: FloatArray, b: FloatArray) -> tuple[complex, complex] | None:
-    """Return the closest pole-zero pair of B/A if closer than ``CANCEL_TOL``, else None."""
+def unit_tol(n_obs: int | None = None) -> float:
+    """|p - 1| below which a pole (or zero) counts as being at z = 1, for a record of n_obs samples.
+
+    Judged by the continuous-time constant against the record length: a real pole p has
+    tau / dt = -1 / ln p, and tau > INTEGRATOR_SPAN * n_obs * dt means |ln p| < 1 / (SPAN n_obs),
+    i.e. |p - 1| < 1 / (SPAN n_obs) to first order.  Capped at :data:`CANCEL_TOL` (short records
+    keep the fixed tolerance), so it depends on the sampling only through the record's length in
+    samples: a 10 ms record of a 2 s time constant (p = 0.995) over 60 s is not an integrator.
+    """
+    if n_obs is None or n_obs <= 0:
+        return CANCEL_TOL
+    return min(CANCEL_TOL, 1.0 / (INTEGRATOR_SPAN * float(n_obs)))
+
+
+def cancel_tol(pole: complex, n_obs: int | None = None) -> float:
+    """Pole-zero distance below which ``pole`` counts as cancelled.
+
+    :data:`CANCEL_TOL` for poles at least :data:`FAST_POLE` from z = 1; closer poles (fast sampling:
+    p = exp(s dt) -> 1 as dt -> 0, and so do the zeros) scale the tolerance with their distance
+    from 1, so the test is the same relative distance in the s-plane whatever dt:
+    ``tol = CANCEL_TOL * max(|p - 1|, unit_tol(n_obs)) / FAST_POLE``.
+    """
+    d1 = abs(complex(pole) - 1.0)
+    if d1 >= FAST_POLE:
+        return CANCEL_TOL
+    return CANCEL_TOL * max(d1, unit_tol(n_obs)) / FAST_POLE
+
+
+def _cancellation(den: FloatArray, b: FloatArray, n_obs: int | None = None) -> tuple[complex, complex] | None:
+    """Return the closest pole-zero pair of B/A if closer than :func:`cancel_tol`, else None."""
     nz = np.trim_zeros(np.asarray(b, dtype=np.float64), "b")
     if den.size <= 1 or nz.size <= 1 or nz[0] == 0.0:
         return None
     poles, zeros = np.roots(den), np.roots(nz)
     dist = np.abs(poles[:, None] - zeros[None, :])
-    i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
-    if dist[i, j] < CANCEL_TOL:
+    tol = np.array([cancel_tol(p, n_obs) for p in poles])[:, None]
+    rel = dist / tol
+    i, j = np.unravel_index(int(np.argmin(rel)), rel.shape)
+    if rel[i, j] < 1.0:
         return complex(poles[i]), complex(zeros[j])
     return None
 
@@ -850,11 +885,12 @@ def sriv(
     num = np.concatenate((np.zeros(delay), b))
     x = _aux_output(num, den, ut, d, offset)
     fitted = x + ybar
-    cancel = _cancellation(den, b)
+    cancel = _cancellation(den, b, n_obs)
     if cancel is not None:
         msgs.append(
             f"near pole-zero cancellation (pole {cancel[0]:.4g}, zero {cancel[1]:.4g}, distance "
-            f"{abs(cancel[0] - cancel[1]):.2g} < {CANCEL_TOL:g}): the model is over-parametrised; "
+            f"{abs(cancel[0] - cancel[1]):.2g} < {cancel_tol(cancel[0], n_obs):.2g}): the model is "
+            "over-parametrised; "
             "a lower order describes the same dynamics"
         )
     # the record need not start in the state assumed by the simulation: fit the free response

@@ -13,12 +13,17 @@ Contract (used by colleagues' modules, keep it stable)
     validates a model triad {n, m, delta} (Eq. 3-4) and returns it as Python ints.
 ``min_samples_for(n, m, delay, n_params) -> int``
     the smallest record length for which a fit of that triad is determined.
+``prepare_sampling(u, y, t=None, dt=None, resample=False, decimate=1) -> (u, y, Sampling)``
+    the record's sampling period (from a time column, ``dt`` or assumed 1), its irregularity,
+    optional resampling onto a uniform grid and anti-aliased decimation - done once, before any
+    estimator, so every estimator sees a uniformly sampled record and the model's dt.
 """
 
 from __future__ import annotations
 
 import math
 import numbers
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -31,7 +36,17 @@ __all__ = [
     "check_io",
     "check_orders",
     "min_samples_for",
+    "prepare_sampling",
+    "oversampling",
+    "OVERSAMPLED",
+    "Sampling",
+    "IRREGULAR_TOL",
 ]
+
+#: a dominant time constant longer than this many samples marks the record as over-sampled
+OVERSAMPLED = 50.0
+#: a time step more than this fraction off the median step counts as irregular
+IRREGULAR_TOL = 0.10
 
 
 class IdentInputError(DataError):
@@ -185,3 +200,175 @@ def min_samples_for(n: int, m: int, delay: int, n_params: int | None = None) -> 
     p = n + m if n_params is None else int(n_params)
     lag = max(n, delay + m - 1)
     return lag + p + 1
+
+
+@dataclass
+class Sampling:
+    """How the record is sampled (result of :func:`prepare_sampling`).
+
+    Attributes
+    ----------
+    dt : float
+        The model's sampling period (after decimation).
+    source : str
+        ``"time column"``, ``"dt"`` (given) or ``"assumed"`` (dt = 1, time in samples).
+    decimate : int
+        Decimation factor applied (1: none).
+    resampled : bool
+        The record was interpolated onto a uniform grid.
+    step_min, step_max, irregular_share : float
+        Smallest and largest time step and the share of steps more than :data:`IRREGULAR_TOL`
+        off the median (NaN without a time column).
+    notes : list of str
+        One line each for the user (irregular sampling, assumed dt, decimation).
+    """
+
+    dt: float
+    source: str
+    decimate: int = 1
+    resampled: bool = False
+    step_min: float = math.nan
+    step_max: float = math.nan
+    irregular_share: float = math.nan
+    notes: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain values for a JSON summary (NaN as None)."""
+        def num(v: float) -> float | None:
+            return None if not math.isfinite(v) else float(v)
+
+        return {"dt": self.dt, "source": self.source, "decimate": self.decimate,
+                "resampled": self.resampled, "step_min": num(self.step_min),
+                "step_max": num(self.step_max), "irregular_share": num(self.irregular_share)}
+
+
+def prepare_sampling(
+    u: Any,
+    y: Any,
+    t: Any = None,
+    dt: float | None = None,
+    resample: bool = False,
+    decimate: int = 1,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], Sampling]:
+    """Bring a record onto the uniform sampling the models assume (Eq. 3 is a difference equation).
+
+    1. **Sampling period.** With a time column ``t`` the period is its median step
+       ``dt = median(t[k+1] - t[k])``; the steps' spread is reported (smallest, largest, share more
+       than :data:`IRREGULAR_TOL` off the median).  Without ``t``, ``dt`` is used; without either,
+       dt = 1 (time in samples) is assumed and said so.
+    2. **Resampling** (``resample=True``, needs ``t``): the record is interpolated onto the uniform
+       grid t_0 + j dt.  The input is held (zero-order hold: the value last sampled, as a
+       controller's output is), the output is interpolated linearly.
+    3. **Decimation** (``decimate = N > 1``): :func:`scipy.signal.decimate` (order-8 Chebyshev
+       type I anti-aliasing filter, applied forwards and backwards, then every N-th sample) on u
+       and y; the model's dt becomes N dt.  Use it when the record is over-sampled (the dominant
+       time constant spans many tens of samples), so that low orders can resolve the dynamics.
+
+    Parameters
+    ----------
+    u, y : array_like, 1-D
+        Input and output (finite; checked by :func:`check_io`).
+    t : array_like, 1-D, optional
+        Sample times (seconds), strictly increasing.
+    dt : float, optional
+        The sampling period when there is no time column.
+    resample : bool, default False
+        Interpolate onto a uniform grid (requires ``t``).
+    decimate : int, default 1
+        Decimation factor N >= 1.
+
+    Returns
+    -------
+    u, y : ndarray of float64
+    Sampling
+    """
+    u_arr, y_arr = check_io(u, y)
+    notes: list[str] = []
+    if isinstance(decimate, bool) or not isinstance(decimate, numbers.Integral) or int(decimate) < 1:
+        raise IdentInputError(f"decimate = {decimate!r}: give a whole number N >= 1 (1: no decimation)")
+    decimate = int(decimate)
+    info: Sampling
+    if t is not None:
+        if dt is not None:
+            raise IdentInputError(
+                f"both a time column and dt = {dt} given: the time column sets dt; give one of them"
+            )
+        t_arr = _as_signal(t, "t")
+        if t_arr.size != u_arr.size:
+            raise IdentInputError(f"the time column has {t_arr.size} samples but u and y have {u_arr.size}")
+        if not np.all(np.isfinite(t_arr)):
+            first = int(np.flatnonzero(~np.isfinite(t_arr))[0])
+            raise IdentInputError(f"the time column has a non-finite value at index {first}")
+        steps = np.diff(t_arr)
+        if steps.size == 0 or np.any(steps <= 0):
+            first = int(np.flatnonzero(steps <= 0)[0]) + 1 if steps.size else 0
+            raise IdentInputError(
+                f"the time column is not strictly increasing (t[{first}] = {t_arr[first]:g} after "
+                f"t[{max(first - 1, 0)}] = {t_arr[max(first - 1, 0)]:g}); sort the rows or remove "
+                "duplicates"
+            )
+        med = float(np.median(steps))
+        off = np.abs(steps - med) > IRREGULAR_TOL * med
+        share = float(np.mean(off))
+        info = Sampling(dt=med, source="time column", step_min=float(steps.min()),
+                        step_max=float(steps.max()), irregular_share=share)
+        if share > 0:
+            notes.append(
+                f"irregular sampling: steps {info.step_min:.4g} .. {info.step_max:.4g} s, "
+                f"{100 * share:.3g} % of them more than {100 * IRREGULAR_TOL:g} % off the median "
+                f"dt = {med:.4g} s; "
+                + ("the record is interpolated onto a uniform grid (--resample)" if resample else
+                   "the model treats the samples as uniform (--resample interpolates onto a uniform grid)")
+            )
+        if resample:
+            n_grid = int(math.floor((t_arr[-1] - t_arr[0]) / med + 1e-9)) + 1
+            grid = t_arr[0] + med * np.arange(n_grid)
+            idx = np.clip(np.searchsorted(t_arr, grid, side="right") - 1, 0, t_arr.size - 1)
+            u_arr = np.ascontiguousarray(u_arr[idx])  # zero-order hold of the input
+            y_arr = np.ascontiguousarray(np.interp(grid, t_arr, y_arr))
+            info.resampled = True
+    else:
+        if resample:
+            raise IdentInputError("resample needs a time column (the sample times to interpolate from)")
+        if dt is None:
+            info = Sampling(dt=1.0, source="assumed")
+            notes.append("no time column and no dt given: dt = 1 is assumed (time in samples)")
+        else:
+            if not (math.isfinite(float(dt)) and float(dt) > 0):
+                raise IdentInputError(f"dt = {dt}: the sampling period must be a number > 0 (seconds)")
+            info = Sampling(dt=float(dt), source="dt")
+    if decimate > 1:
+        from scipy import signal
+
+        if u_arr.size < 30 * decimate:
+            raise IdentInputError(
+                f"decimate = {decimate}: the record has {u_arr.size} samples, too few to decimate "
+                f"(at least {30 * decimate}); use a smaller factor"
+            )
+        u_arr = np.ascontiguousarray(signal.decimate(u_arr, decimate, zero_phase=True))
+        y_arr = np.ascontiguousarray(signal.decimate(y_arr, decimate, zero_phase=True))
+        info.decimate = decimate
+        notes.append(f"decimated by {decimate} (anti-aliased): dt = {info.dt * decimate:.4g}, "
+                     f"{u_arr.size} samples")
+        info.dt *= decimate
+    info.notes = notes
+    return u_arr, y_arr, info
+
+
+def oversampling(u: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[float, int]:
+    """Return the record's dominant time constant in samples and a decimation factor (1: none).
+
+    From a first-order ARX fit with offset, y_k = p y_(k-1) + b u_(k-1) + c (least squares; noise
+    biases p towards 0, so the time constant tau = -1 / ln p is if anything under-estimated).
+    When tau exceeds :data:`OVERSAMPLED` samples the suggested factor is N = floor(tau / 10),
+    which leaves about ten samples per time constant.
+    """
+    X = np.column_stack([y[:-1], u[:-1], np.ones(y.size - 1)])
+    try:
+        p = float(np.linalg.lstsq(X, y[1:], rcond=None)[0][0])
+    except np.linalg.LinAlgError:  # pragma: no cover - defensive
+        return math.nan, 1
+    if not (0.0 < p < 1.0):
+        return math.nan, 1
+    tau = -1.0 / math.log(p)
+    return tau, (int(tau // 10) if tau > OVERSAMPLED else 1)
