@@ -129,7 +129,7 @@ def _rows(text: str | None, size: int, option: str, path: Path) -> slice:
 
 
 def _load(
-    path: Path, u: str, y: str, rows: str | None, option: str, t: str | None = None
+    path: Path, u: str, y: str, rows: str | None, option: str, t: str | None = None, r: str | None = None
 ) -> tuple[np.ndarray, ...]:
     """Read the u, y (and time) columns of a CSV file; every problem is one line naming file, column, row."""
     import pandas as pd
@@ -148,12 +148,13 @@ def _load(
         ) from None
     except (pd.errors.ParserError, UnicodeDecodeError) as exc:
         raise DataError(f"{path} is not a readable CSV file ({str(exc).splitlines()[0]})") from None
-    cols = (u, y) if t is None else (u, y, t)
-    if t is not None and t in (u, y):
-        raise UsageError(f"--time {t!r} is also the input or output column; give the time column")
+    cols = (u, y) + ((t,) if t is not None else ()) + ((r,) if r is not None else ())
+    for opt, col in (("--time", t), ("--setpoint", r)):
+        if col is not None and col in (u, y):
+            raise UsageError(f"{opt} {col!r} is also the input or output column; give another column")
     for col in cols:
         if col not in df.columns:
-            what = "--time " if col == t else ""
+            what = "--time " if col == t else ("--setpoint " if col == r else "")
             raise UsageError(
                 f"{path} has no {what}column {col!r}; columns: {', '.join(map(repr, df.columns))}"
             )
@@ -314,6 +315,10 @@ def identify(
     clip: Annotated[bool, typer.Option(help="clip the scheduling signals to the estimation range")] = True,
     plots: Annotated[Path | None, typer.Option(help="folder for the figures (default: beside --out)")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
+    setpoint: Annotated[
+        str | None,
+        typer.Option(help="setpoint column of a closed-loop record: closed-loop IV with instruments from it"),
+    ] = None,
 ) -> None:
     """Identify an SDP-TF model: structure search (SRIV), SDP estimation, parameterisation, checks.
 
@@ -350,6 +355,15 @@ def identify(
         raise UsageError("--resample needs --time COL (the sample times to interpolate from)")
     if decimate < 1:
         raise UsageError(f"--decimate {decimate}: give a whole number N >= 1 (1: no decimation)")
+    if setpoint is not None and (sdp_spec is not None or search_spec is None):
+        raise UsageError(
+            "--setpoint works with --search (a linear closed-loop IV model); the SDP route (--sdp) "
+            "assumes an open-loop record"
+        )
+    if setpoint is not None and (decimate > 1 or resample):
+        raise UsageError(
+            "--setpoint cannot be combined with --decimate or --resample yet; give the record as is"
+        )
     if out.suffix.lower() != ".toml":
         raise UsageError(f"--out {out}: the model file must end in .toml")
     ranges = parse_search(search_spec) if search_spec is not None else None
@@ -366,7 +380,8 @@ def identify(
         raise UsageError("--form needs --sdp (the forms of the state-dependent parameters)")
     from pidplus.ident._validate import prepare_sampling
 
-    loaded = _load(data, u, y, rows, "DATA", time_col)
+    loaded = _load(data, u, y, rows, "DATA", time_col, setpoint)
+    rr = loaded[-1] if setpoint is not None else None
     uu, yy, sampling = prepare_sampling(
         loaded[0], loaded[1], t=loaded[2] if time_col else None, dt=dt, resample=resample, decimate=decimate
     )
@@ -430,8 +445,43 @@ def identify(
         if not use_offset and dc:
             notes.append("the output has a DC level but --offset off: expect an integrator-like fit")
 
+    # ---- closed-loop records: recognised, and with --setpoint estimated by closed-loop IV
+    from pidplus.ident._closedloop import cliv, closed_loop_check
+
+    fb = closed_loop_check(uu, yy)
+    summary["closed_loop"] = {"setpoint": setpoint, "z": fb["z"], "lag": fb["lag"],
+                              "detected": fb["closed_loop"]}
+    closed_hint = ""
+    if setpoint is not None:
+        notes.append(
+            f"closed-loop record (--setpoint {setpoint}): the plant is estimated by closed-loop IV with "
+            "instruments from the setpoint, so an unstable plant is identified as unstable"
+        )
+    elif fb["closed_loop"]:
+        closed_hint = "; the record looks closed-loop: give --setpoint COL if the setpoint was recorded"
+        notes.append(
+            f"the record looks closed-loop: the input reacts to past output disturbances (correlation "
+            f"{fb['z']:.3g} standard errors at lag {fb['lag']}); an open-loop model of it describes "
+            "the loop, not the plant (an unstable plant comes out stable): give --setpoint COL"
+        )
+
     table = None
     best = None
+    closed_res = None
+    if setpoint is not None and ranges is not None:
+        assert rr is not None
+        cands = []
+        for ni in ranges["n"]:
+            for mi in ranges["m"]:
+                for di in ranges["delay"]:
+                    try:
+                        cands.append(cliv(uu, yy, rr, ni, mi, di, offset=use_offset))
+                    except (DataError, np.linalg.LinAlgError) as exc:
+                        last_err = exc
+        if not cands:
+            raise DataError(f"closed-loop IV failed for every structure: {last_err}")
+        closed_res = min(cands, key=lambda c: c.bic)
+        ranges = None  # no open-loop search
     if ranges is not None:
 
         def run_search(off: bool) -> Any:
@@ -457,6 +507,7 @@ def identify(
                 + advice_dec
                 + ("--offset on, " if not use_offset else "")
                 + "a shorter delay range, smaller orders, or more (and more exciting) data"
+                + closed_hint
             )
         best = ok.iloc[0]
         if float(best["rt2"]) < RT2_NONE:
@@ -465,7 +516,21 @@ def identify(
                 f"hardly depends on the input {u!r}); check the columns, the delay range and the excitation"
             )
 
-    if states is None:
+    if closed_res is not None:
+        n, m, d = closed_res.n, closed_res.m, closed_res.delay
+        model = closed_res.to_model(dt=dt, name=f"identified from {data.name} (closed-loop IV)")
+        from pidplus.ident._checks import check_model
+
+        checks = check_model(model, bounds, n_obs=int(uu.size))
+        summary.update({"structure": [n, m, d], "bic": closed_res.bic, "method": "closed-loop IV"})
+        if not checks["stable"]:
+            notes.append(
+                f"the plant is open-loop unstable (largest pole {checks['max_pole']:.4g}): a model for "
+                "control design; its free run diverges"
+            )
+        if not as_json:
+            console.print(closed_res.summary(), markup=False, highlight=False, soft_wrap=True)
+    elif states is None:
         assert best is not None
         n, m, d = int(best["n"]), int(best["m"]), int(best["delay"])
         res = sriv(uu, yy, n, m, d, offset=use_offset, dt=dt, warn=False)
@@ -531,7 +596,7 @@ def identify(
         vr = validate_fig(model, *val)
         summary["rms_val"], summary["rt2_val"], summary["diverged_val"] = vr.rms, vr.rt2, vr.diverged
         summary["validation"] = vr.as_dict()
-    if not checks["stable"]:
+    if not checks["stable"] and closed_res is None:
         raise DataError(
             f"the identified model is not usable: {'; '.join(checks['warnings'])}; try "
             "--offset on, smaller orders or another --sdp state"
@@ -544,7 +609,11 @@ def identify(
 
     choice = (
         f"chose {{n, m, delay}} = {{{n}, {m}, {d}}}, offset {'on' if use_offset else 'off'} ({why}), "
-        + (f"ranked by {rank_by}" if states is None else "structure from --sdp")
+        + (
+            "ranked by BIC of the closed-loop IV fits"
+            if closed_res is not None
+            else (f"ranked by {rank_by}" if states is None else "structure from --sdp")
+        )
     )
     if states is not None:
         fm = model.meta["identification"].get("forms", {})

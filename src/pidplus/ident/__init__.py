@@ -5,6 +5,8 @@
 * :func:`search` - fit and rank triads {n, m, delta} by YIC / R_T^2 / AIC / BIC (Section 2.2).
 * :func:`sdp` - state-dependent parameters by sorted-state KF/FIS back-fitting (Section 2.2).
 * :func:`fit` - parameterise the SDPs and return an :class:`~pidplus.SDPModel` (Section 2.3).
+* :func:`cliv` - closed-loop IV with instruments from the setpoint; :func:`closed_loop_check`
+  recognises a record taken under feedback (:mod:`pidplus.ident._closedloop`).
 * :func:`dlr` / :func:`dlropt` - time-varying-parameter regression KF/FIS and ML NVRs.
 * input checks shared by every estimator: :mod:`pidplus.ident._validate` (``check_io``).
 * :func:`validate` - the one validation figure (free run from the first K measured outputs,
@@ -15,6 +17,7 @@
 """
 
 from pidplus.ident._checks import Validation, check_model, data_bounds, simulate_checked, validate
+from pidplus.ident._closedloop import CLIVResult, cliv, closed_loop_check, feedback_test
 from pidplus.ident._fit import fit
 from pidplus.ident._kalman import KFResult, dlr, dlropt
 from pidplus.ident._sdp import SDPResult, sdp
@@ -23,6 +26,10 @@ from pidplus.ident._sriv import IdentificationError, IdentificationWarning, SRIV
 from pidplus.ident._validate import IdentInputError, check_io
 
 __all__ = [
+    "CLIVResult",
+    "cliv",
+    "closed_loop_check",
+    "feedback_test",
     "check_model",
     "data_bounds",
     "simulate_checked",
