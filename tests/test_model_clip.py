@@ -87,3 +87,58 @@ def test_clipping_a_long_sum_does_not_recurse_and_survives_pickle():
     assert m2.params["a1"].source == big
     assert m2.params["a1"].expr == m.params["a1"].expr  # clipped once, like the original
     assert m2.params["a1"]([100.0, 100.0], [0.0, 0.0]) == m.params["a1"]([100.0, 100.0], [0.0, 0.0])
+
+
+# ------------------------------------------------------------------------------------------------
+# clip="tangent": each SDP continued by its tangent beyond the bounds (issue 17 item 6)
+# ------------------------------------------------------------------------------------------------
+
+CUBIC = "-0.5 + 0.1*y[k-1] - 0.02*y[k-1]**2 + 0.003*y[k-1]**3"
+
+
+def test_tangent_is_the_polynomial_inside_and_its_tangent_outside():
+    m = SDPModel(a=[CUBIC], b=[B], bounds=BOUNDS, clip="tangent")
+    c = [-0.5, 0.1, -0.02, 0.003]  # independent route: numpy's polynomial and its derivative
+    p = np.polynomial.Polynomial(c)
+    for y in (0.0, 0.7, 2.0):
+        assert m.frozen(y=y, u=0.5)[0][0] == pytest.approx(-0.0 + p(y), rel=1e-12, abs=1e-15)
+    for y in (2.5, 7.0, -3.0):
+        edge = min(max(y, 0.0), 2.0)
+        tangent = p(edge) + p.deriv()(edge) * (y - edge)
+        assert m.frozen(y=y, u=0.5)[0][0] == pytest.approx(tangent, rel=1e-12)
+    # b1 = 1 + u^2: tangent beyond u = 1 is 2 + 2 (u - 1)
+    assert m.frozen(y=1.0, u=3.0)[1][0] == pytest.approx(2.0 + 2.0 * 2.0)
+
+
+def test_tangent_value_and_slope_are_continuous_at_the_bounds():
+    m = SDPModel(a=[CUBIC], b=[B], bounds=BOUNDS, clip="tangent")
+    h = 1e-6
+    for edge in (0.0, 2.0):
+        f = [m.frozen(y=edge + d, u=0.5)[0][0] for d in (-h, 0.0, h)]
+        assert f[0] == pytest.approx(f[1], abs=1e-5) and f[2] == pytest.approx(f[1], abs=1e-5)
+        assert (f[2] - f[1]) / h == pytest.approx((f[1] - f[0]) / h, rel=1e-3)
+
+
+def test_tangent_in_the_model_file_and_simulation(tmp_path):
+    m = SDPModel(a=[CUBIC], b=[B], bounds=BOUNDS, clip="tangent")
+    back = SDPModel.load(m.save(tmp_path / "t.toml"))
+    assert back.clip == "tangent"
+    u = np.linspace(0.0, 3.0, 40)
+    np.testing.assert_allclose(back.simulate(u), m.simulate(u), rtol=1e-14)
+    assert "tangents" in m.describe()
+    # the array evaluator agrees with the scalar one beyond the bounds
+    Y = np.array([[0.0, 0.0], [3.0, -1.0]])
+    U = np.zeros((2, 2))
+    np.testing.assert_allclose(m.params["a1"].expr.array(Y, U),
+                               [m.params["a1"]([0.0, v], [0.0, 0.0]) for v in (3.0, -1.0)])
+    again = pickle.loads(pickle.dumps(m))
+    assert again.frozen(y=3.0, u=0.5)[0][0] == pytest.approx(m.frozen(y=3.0, u=0.5)[0][0])
+
+
+def test_tangent_falls_back_to_hold_for_non_smooth_expressions():
+    pwl = "0.5 + 0.2*max(y[k-1] - 1.0, 0)"
+    m = SDPModel(a=[pwl], b=[0.5], bounds=BOUNDS, clip="tangent")
+    held = SDPModel(a=[pwl], b=[0.5], bounds=BOUNDS)
+    assert m.frozen(y=5.0)[0][0] == held.frozen(y=5.0)[0][0]
+    with pytest.raises(ValueError, match="tangent"):
+        SDPModel(a=[CUBIC], b=[B], bounds=BOUNDS, clip="spline")

@@ -480,7 +480,7 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
 
 
 def _to_model(res: SDPResult, fits: list[ParamFit], dt: float, name: str | None,
-              bounds: dict[str, tuple[float, float]], clip: bool) -> SDPModel:
+              bounds: dict[str, tuple[float, float]], clip: bool | str) -> SDPModel:
     by_name = {f.name: (f.text() if f.kind != FORM_POLY or len(f.coef) > 1 else float(f.coef[0]))
                for f in fits}
     n, m, d, off = res.structure
@@ -503,7 +503,7 @@ def fit(
     holdout: float = 0.25,
     folds: int = 2,
     margin: float = LINEAR_MARGIN,
-    clip: bool = True,
+    clip: bool | str = True,
 ) -> SDPModel:
     """Parameterise the SDPs of an :func:`~pidplus.ident._sdp.sdp` result and build an SDPModel.
 
@@ -550,9 +550,14 @@ def fit(
         refinement started from SRIV; "kept the linear model" writes the better of the two on the
         selection data, so the model returned is never worse there than the best linear
         candidate.  ``meta["identification"]["selection"]`` gives every score.
-    clip : bool, default True
-        Clip the scheduling signals to the range of the estimation data (``SDPModel(bounds=,
-        clip=)``); the bounds are recorded either way.
+    clip : bool, "tangent" or "hold", default True
+        The rule beyond the scheduling range of the estimation data (``SDPModel(bounds=, clip=)``;
+        the bounds are recorded either way).  ``True``: each SDP is continued by its tangent at
+        the range end (value and slope continuous), unless holding it at the boundary value is
+        better on ``validate`` (``meta["identification"]["extrapolation"]`` gives both figures);
+        ``"tangent"`` / ``"hold"``: that rule; ``False``: the polynomials themselves (no guard).
+        During the selection and refinement the simulation holds the states at the range (inside
+        the estimation record the rules coincide).
 
     Returns
     -------
@@ -640,7 +645,7 @@ def fit(
                     )
                 out.append(_const_fit(p))
             else:
-                out.append(_fit_param(p, form, clip))
+                out.append(_fit_param(p, form, bool(clip)))
         return out
 
     def starts(fits: list[ParamFit], lin: Mapping[str, float] | None = lin0) -> list[NDArray]:
@@ -810,12 +815,25 @@ def fit(
         final_key = best_lin if kept_linear else (chosen if chosen is not None else None)
         fig = scores.get(final_key, math.nan) if final_key is not None else math.nan
         selection["final_rms"] = fig
-        if final_key is not None and math.isfinite(fig):
+        if final_key is not None and math.isfinite(fig) and val_data is None:
             notes.append(
                 f"{where} RMS: final model {fig:.4g}, best linear candidate ({_LIN_LABEL[best_lin]}) "
                 f"{lin_rms:.4g}" + (" (the final model is that linear model)" if kept_linear else "")
             )
-    model = _to_model(res, fits, dt, name, bounds, clip)
+    # the extrapolation rule beyond the data range (Section 2.3: the SDPs are only identified over
+    # it): clip=True continues each SDP by its tangent, or holds it at the boundary value when
+    # that is better on the validation record
+    rule: bool | str = clip
+    extrap: dict[str, Any] = {}
+    if clip is True:
+        rule = "tangent"
+        if val_data is not None and not all(f.kind == FORM_POLY and len(f.coef) == 1 for f in fits):
+            figs = {r: validate_fig(_to_model(res, fits, dt, name, bounds, r), *val_data).rms
+                    for r in ("tangent", True)}
+            rule = True if figs[True] < figs["tangent"] else "tangent"
+            extrap = {"rms_val_tangent": figs["tangent"], "rms_val_hold": figs[True]}
+    extrap["rule"] = {"tangent": "tangent", True: "hold", False: "none"}[rule]
+    model = _to_model(res, fits, dt, name, bounds, rule)
     est = validate_fig(model, u, y)
     checks = check_model(model, bounds, n_obs=N)
     ident: dict[str, Any] = {
@@ -836,6 +854,7 @@ def fit(
         "coefficients": {f.name: _flat_raw(f) for f in fits},
         "expressions": {f.name: f.text() for f in fits},
         "selection": selection,
+        "extrapolation": extrap,
         "initial_state": f"the first K = {est.K} measured outputs (pidplus.ident.validate)",
     }
     if val_data is not None:
@@ -844,12 +863,16 @@ def fit(
                       "y0_val": np.asarray(val_data[1][: vr.K], float).tolist()})
         if vr.diverged:
             notes.append("the model diverges in its validation run (free run leaves the data range)")
-        if not kept_linear and lin_full:
+        if lin_full:
             lin_val = {k: scores[k] if k in scores and selection["method"] == "validation"
                        else val_score(fs, False) for k, fs in lin_full.items()}
             kb = min(lin_val, key=lin_val.__getitem__)
             ident["linear_rms_val"] = lin_val[kb]
-            if vr.rms > lin_val[kb]:
+            notes.append(
+                f"validation RMS: final model {vr.rms:.4g}, best linear candidate ({_LIN_LABEL[kb]}) "
+                f"{lin_val[kb]:.4g}" + (" (the final model is that linear model)" if kept_linear else "")
+            )
+            if vr.rms > lin_val[kb] and not kept_linear:
                 notes.append(
                     f"the SDP model is WORSE on the validation record than the linear model of the same "
                     f"structure ({_LIN_LABEL[kb]}): RMS {vr.rms:.4g} against {lin_val[kb]:.4g}; "

@@ -26,7 +26,8 @@ Model file format (TOML, read with :mod:`tomllib`, written with :mod:`tomli_w`):
     # lags = [3, 3]              # optional history override (see SDPModel(lags=...))
 
     # bounds = { y = [20.0, 180.0], u = [0.0, 100.0] }  # optional scheduling range (see SDPModel)
-    # clip = true                # clip the signals of the SDPs to bounds (default when bounds given)
+    # clip = true                # beyond bounds: true = hold each SDP at its boundary value,
+    #                            # "tangent" = continue it by its tangent (value and slope continuous)
 
     [parameters]
     a1 = "1e-5*y[k-3]**2 - 0.00135*y[k-3] - 0.995"   # number or expression string
@@ -120,6 +121,114 @@ def _clip_tree(node: tuple[Any, ...], bounds: Bounds) -> tuple[Any, ...]:
     return built[0]
 
 
+class _NoTangent(Exception):
+    """The expression uses a function without a derivative everywhere (abs, min, max, clip)."""
+
+
+_ZERO: tuple[Any, ...] = ("num", 0.0)
+
+
+def _is_num(t: tuple[Any, ...], v: float) -> bool:
+    return t[0] == "num" and float(t[1]) == v
+
+
+def _add(a: tuple[Any, ...], b: tuple[Any, ...], op: str = "+") -> tuple[Any, ...]:
+    if _is_num(b, 0.0):
+        return a
+    if _is_num(a, 0.0):
+        return b if op == "+" else ("neg", b)
+    return ("bin", op, a, b)
+
+
+def _mul(a: tuple[Any, ...], b: tuple[Any, ...]) -> tuple[Any, ...]:
+    if _is_num(a, 0.0) or _is_num(b, 0.0):
+        return _ZERO
+    if _is_num(a, 1.0):
+        return b
+    if _is_num(b, 1.0):
+        return a
+    return ("bin", "*", a, b)
+
+
+def _deriv(tree: tuple[Any, ...], leaf: tuple[Any, ...]) -> tuple[Any, ...]:
+    """Return d tree / d leaf as a tree (iterative over :func:`walk`, zero branches pruned)."""
+    out: list[tuple[Any, ...]] = []
+    for n in walk(tree):
+        tag = n[0]
+        if tag == "num":
+            out.append(_ZERO)
+        elif tag in ("y", "u"):
+            out.append(("num", 1.0) if n == leaf else _ZERO)
+        elif tag == "neg":
+            d = out.pop()
+            out.append(_ZERO if _is_num(d, 0.0) else ("neg", d))
+        elif tag == "bin":
+            dr, dl = out.pop(), out.pop()
+            op, L, R = n[1], n[2], n[3]
+            if op in ("+", "-"):
+                out.append(_add(dl, dr, op))
+            elif op == "*":
+                out.append(_add(_mul(dl, R), _mul(L, dr)))
+            elif op == "/":
+                out.append(_add(_mul(dl, ("bin", "/", ("num", 1.0), R)),
+                                _mul(_mul(L, dr), ("bin", "/", ("num", 1.0), ("bin", "*", R, R))), "-"))
+            else:  # "**"
+                if R[0] == "num":  # x**c: c x**(c-1) dx, the exponent folded (integer powers stay so)
+                    c1 = float(R[1]) - 1.0
+                    pw = ("num", 1.0) if c1 == 0.0 else (L if c1 == 1.0 else ("bin", "**", L, ("num", c1)))
+                    out.append(_mul(_mul(R, pw), dl))
+                elif _is_num(dr, 0.0):  # x**g, g signal-free: g x**(g-1) dx
+                    out.append(_mul(_mul(R, ("bin", "**", L, ("bin", "-", R, ("num", 1.0)))), dl))
+                else:  # x**y (dy log x + y dx / x)
+                    inner = _add(_mul(dr, ("call", "log", (L,))),
+                                 _mul(R, _mul(dl, ("bin", "/", ("num", 1.0), L))))
+                    out.append(_mul(n, inner))
+        else:  # call
+            name, args = n[1], n[2]
+            ds = out[len(out) - len(args):]
+            del out[len(out) - len(args):]
+            if all(_is_num(d, 0.0) for d in ds):
+                out.append(_ZERO)
+                continue
+            if name not in ("exp", "log", "sqrt", "tanh"):
+                raise _NoTangent(name)
+            a, da = args[0], ds[0]
+            if name == "exp":
+                g: tuple[Any, ...] = n
+            elif name == "log":
+                g = ("bin", "/", ("num", 1.0), a)
+            elif name == "sqrt":
+                g = ("bin", "/", ("num", 0.5), n)
+            else:
+                g = ("bin", "-", ("num", 1.0), ("bin", "*", n, n))
+            out.append(_mul(g, da))
+    return out[0]
+
+
+def _tangent_tree(node: tuple[Any, ...], bounds: Bounds) -> tuple[Any, ...]:
+    """``node`` continued beyond ``bounds`` by its tangent (value and slope continuous).
+
+    With c = clip(s, lo, hi) the point of the data range nearest to the signals s,
+
+        f_ext(s) = f(c) + sum_i df/ds_i(c) (s_i - c_i)                                   (X.1)
+
+    which equals f inside the range and is its first-order Taylor continuation outside (for a
+    polynomial SDP: the tangent at the range end).  The derivative is taken symbolically over the
+    tree; an expression with abs/min/max/clip (no derivative everywhere) raises :class:`_NoTangent`
+    and is held at the boundary instead (:func:`_clip_tree`).
+    """
+    leaves = sorted({n for n in walk(node) if n[0] in ("y", "u") and bounds.get(n[0]) is not None})
+    out = _clip_tree(node, bounds)
+    for leaf in leaves:
+        d = _deriv(node, leaf)
+        if _is_num(d, 0.0):
+            continue
+        lo, hi = bounds[leaf[0]]
+        c = ("call", "clip", (leaf, ("num", float(lo)), ("num", float(hi))))
+        out = ("bin", "+", out, ("bin", "*", _clip_tree(d, bounds), ("bin", "-", leaf, c)))
+    return out
+
+
 def _check_bounds(bounds: Any) -> dict[str, tuple[float, float]]:
     """Validate ``{"y": (lo, hi), "u": (lo, hi)}`` (either key optional)."""
     if not isinstance(bounds, Mapping):
@@ -166,6 +275,9 @@ class Param:
         The scheduling range ``{"y": (lo, hi), "u": (lo, hi)}`` the signals are clipped to before
         the expression is evaluated (``None``: no clipping).  ``source`` keeps the unclipped text;
         ``expr`` (and so ``expr.scalar``/``expr.array`` and ``p(Y, U)``) evaluates the clipped one.
+    tangent : bool
+        Beyond ``bounds`` continue the expression by its tangent (Eq. X.1 of :func:`_tangent_tree`)
+        instead of holding it at the boundary value.
 
     Notes
     -----
@@ -174,13 +286,16 @@ class Param:
     broadcasts).
     """
 
-    __slots__ = ("name", "kind", "source", "expr", "value", "y_lags", "u_lags", "fn", "bounds")
+    __slots__ = ("name", "kind", "source", "expr", "value", "y_lags", "u_lags", "fn", "bounds", "tangent")
 
-    def __init__(self, name: str, spec: ParamSpec, bounds: Bounds | None = None) -> None:
+    def __init__(
+        self, name: str, spec: ParamSpec, bounds: Bounds | None = None, tangent: bool = False
+    ) -> None:
         self.name = name
         self.expr: Expr | None = None
         self.value: float | None = None
         self.bounds: dict[str, tuple[float, float]] | None = None
+        self.tangent = False
         if _is_number(spec):
             value = float(spec)  # type: ignore[arg-type]
             if not math.isfinite(value):
@@ -219,6 +334,12 @@ class Param:
                 if bounds:
                     self.bounds = _check_bounds(bounds)
                     clipped = _clip_tree(expr.tree, self.bounds)
+                    if tangent:
+                        try:
+                            clipped = _tangent_tree(expr.tree, self.bounds)
+                            self.tangent = True
+                        except _NoTangent:  # abs/min/max/clip: held at the boundary
+                            pass
                     # the text of the clipped tree, so that an Expr rebuilt from its text (pickle,
                     # copies) keeps the clipping; ``source`` keeps the user's unclipped text
                     self.expr = expr = Expr(to_text(clipped), clipped)
@@ -257,7 +378,7 @@ class Param:
 
     def __reduce__(self) -> tuple[Any, ...]:
         spec = self.source if self.kind == "expression" else self.source
-        return (Param, (self.name, spec, self.bounds))
+        return (Param, (self.name, spec, self.bounds, self.tangent))
 
 
 def _as_list(x: Any, what: str) -> list[Any]:
@@ -322,8 +443,11 @@ class SDPModel:
         range of the estimation data.  With ``clip=True`` every signal an SDP reads is clipped
         to it before the SDP is evaluated, so simulation, :meth:`frozen` and the controller never
         extrapolate a fitted polynomial outside the data that identified it.
-    clip : bool, default True
-        Apply ``bounds``; ``False`` keeps them on record (model file) but extrapolates on purpose.
+    clip : bool or "tangent", default True
+        Apply ``bounds``: ``True`` holds each SDP at its boundary value (its signals clipped);
+        ``"tangent"`` continues each SDP by its tangent at the boundary, value and slope
+        continuous (Eq. X.1 of ``_tangent_tree``; what ``pidplus identify`` writes by default);
+        ``False`` keeps the bounds on record (model file) but extrapolates on purpose.
 
     Raises
     ------
@@ -356,7 +480,7 @@ class SDPModel:
         lags: tuple[int, int] | None = None,
         meta: Mapping[str, Any] | None = None,
         bounds: Bounds | None = None,
-        clip: bool = True,
+        clip: bool | str = True,
     ) -> None:
         a_list = _as_list(a, "a")
         b_list = _as_list(b, "b")
@@ -380,11 +504,12 @@ class SDPModel:
         self._dt = float(dt)
         self._name = name
         self._bounds = _check_bounds(bounds) if bounds is not None else None
-        self._clip = bool(clip)
+        self._clip: bool | str = _clip_rule(clip)
         active = self._bounds if self._clip else None
-        self._a = tuple(Param(f"a{i}", s, active) for i, s in enumerate(a_list, 1))
-        self._b = tuple(Param(f"b{delay + j}", s, active) for j, s in enumerate(b_list))
-        self._offset = Param("offset", offset, active)
+        tan = self._clip == "tangent"
+        self._a = tuple(Param(f"a{i}", s, active, tan) for i, s in enumerate(a_list, 1))
+        self._b = tuple(Param(f"b{delay + j}", s, active, tan) for j, s in enumerate(b_list))
+        self._offset = Param("offset", offset, active, tan)
         params: dict[str, Param] = {p.name: p for p in self._a}
         params.update({p.name: p for p in self._b})
         self._params = params
@@ -440,8 +565,13 @@ class SDPModel:
         return None if self._bounds is None else dict(self._bounds)
 
     @property
-    def clip(self) -> bool:
-        """Whether the SDPs clip their signals to :attr:`bounds` (no effect without bounds)."""
+    def clip(self) -> bool | str:
+        """The extrapolation rule beyond :attr:`bounds` (no effect without bounds).
+
+        ``True``: the SDPs' signals are clipped to the bounds (each SDP held at its boundary value);
+        ``"tangent"``: each SDP is continued by its tangent at the boundary (value and slope
+        continuous, Eq. X.1; expressions with abs/min/max/clip are held); ``False``: none.
+        """
         return self._clip
 
     @property
@@ -956,7 +1086,11 @@ class SDPModel:
                 lags=tuple(lags) if lags is not None else None,
                 meta=meta,
                 bounds=mdl.get("bounds"),
-                clip=_file_bool(mdl.get("clip", True), "clip", source),
+                clip=(
+                    "tangent"
+                    if mdl.get("clip") == "tangent"
+                    else _file_bool(mdl.get("clip", True), "clip", source)
+                ),
             )
         except ExprError as exc:
             raise ExprError(f"{source}: {exc.reason}", exc.text, exc.token, exc.column, exc.hint) from None
@@ -1056,7 +1190,8 @@ class SDPModel:
             lines.append(f"  {p.name} = {p.text()}{note}")
         if self._bounds is not None and not self.is_linear:
             rng = ", ".join(f"{k} in [{lo:.6g}, {hi:.6g}]" for k, (lo, hi) in self._bounds.items())
-            how = "clipped to" if self._clip else "identified over (not clipped)"
+            how = ("continued by tangents beyond" if self._clip == "tangent" else
+                   "clipped to" if self._clip else "identified over (not clipped)")
             lines.append(f"  scheduling signals {how} {rng}")
         ly, lu = self._lags
         kind = "linear (constant parameters)" if self.is_linear else "state-dependent"
@@ -1094,10 +1229,20 @@ def _rebuild(
     lags: tuple[int, int] | None,
     meta: dict[str, Any],
     bounds: Bounds | None = None,
-    clip: bool = True,
+    clip: bool | str = True,
 ) -> SDPModel:
     return SDPModel(a, b, delay, dt, offset=offset, name=name, lags=lags, meta=meta, bounds=bounds,
                     clip=clip)
+
+
+def _clip_rule(clip: Any) -> bool | str:
+    """``True``/``"hold"`` (clip), ``"tangent"`` or ``False`` (the extrapolation rule beyond bounds)."""
+    if isinstance(clip, str):
+        rule = clip.strip().lower()
+        if rule in ("tangent", "hold"):
+            return "tangent" if rule == "tangent" else True
+        raise ValueError(f"clip = {clip!r}: use True (hold at the bounds), 'tangent' or False")
+    return bool(clip)
 
 
 def _file_bool(value: Any, key: str, source: str) -> bool:
