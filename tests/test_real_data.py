@@ -265,3 +265,58 @@ def test_cli_readme_search_heat_exchanger(tmp_path):
     a, b = SDPModel.load(out).frozen()
     poles = np.roots(np.r_[1.0, a])
     assert np.max(np.abs(poles)) < 0.999  # no pole at z = 1 (the old {2,2,1} with cancelling pole/zero)
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 17: the user's command with and without --validate, scored by the one validation figure
+# ------------------------------------------------------------------------------------------------
+
+
+def _val_rms(out, u, y):
+    from pidplus import SDPModel
+    from pidplus.ident import validate
+
+    return validate(SDPModel.load(out), u, y).rms
+
+
+@pytest.fixture
+def tanks_est_csv(tmp_path, tanks):
+    """The estimation record alone, as a user has it: est.csv with columns u, y."""
+    import pandas as pd
+
+    ue, ye, _, _ = tanks
+    path = tmp_path / "est.csv"
+    pd.DataFrame({"u": ue, "y": ye}).to_csv(path, index=False)
+    return path
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 17 evidence not reached: without --validate the blocked 2-fold cross-validation keeps "
+    "the linear (output-error) model, validation RMS 0.591 V measured 2026-12-20; the poly2 forms "
+    "that reach 0.397 V score 1.14 V on the held-out halves (docs/identification-sdp.md section 8)"))
+def test_cli_tanks_without_validate(tmp_path, tanks, tanks_est_csv):
+    _, _, uv, yv = tanks
+    summary, err, out = _cli(tmp_path, [str(tanks_est_csv), "--u", "u", "--y", "y", "--sdp",
+                                        "a1=y[k-1],a2=y[k-1],b1=y[k-1]"])
+    assert "cross-validation" in err and "dt = 1 is assumed" in err
+    assert _val_rms(out, uv, yv) <= 0.40
+
+
+def test_cli_tanks_without_validate_never_below_the_linear_floor(tmp_path, tanks, tanks_est_csv):
+    """What the route does guarantee without --validate: the linear model of the same structure at
+    least (the linear OE figure 0.59 V), stated with both cross-validation figures."""
+    _, _, uv, yv = tanks
+    summary, err, out = _cli(tmp_path, [str(tanks_est_csv), "--u", "u", "--y", "y", "--sdp",
+                                        "a1=y[k-1],a2=y[k-1],b1=y[k-1]"])
+    sel = summary["selection"]
+    assert sel["method"] == "cv" and "best linear candidate" in err
+    assert sel["final_rms"] <= sel["linear_rms"]
+    assert _val_rms(out, uv, yv) <= 0.60
+
+
+def test_cli_heat_exchanger_without_validate(tmp_path, heatx):
+    _, _, uv, yv = heatx
+    summary, err, out = _cli(tmp_path, [str(HEATX), "--u", "q", "--y", "th", "--rows", "0:2000",
+                                        "--sdp", "a1=u[k-1],a2=u[k-1],b1=u[k-1]"])
+    assert summary["selection"]["method"] == "cv"
+    assert _val_rms(out, uv, yv) <= 0.50

@@ -574,6 +574,31 @@ def fit(
         Unknown parameter names or forms, a non-constant form for a parameter without a state,
         an external (array) state that a model file cannot express, bad validation data.
     """
+    from pidplus.ident._search import _single_thread_blas
+
+    # the refinements' least-squares steps (SVDs of 3 000 x p Jacobians) run single-threaded: on a
+    # shared 2-core machine a multi-threaded BLAS made them 3.7x slower (bench/bench_ident_route.py)
+    with _single_thread_blas():
+        return _fit(sdp_result, forms, validate, refine, dt=dt, name=name, max_nfev=max_nfev,
+                    select=select, holdout=holdout, folds=folds, margin=margin, clip=clip)
+
+
+def _fit(
+    sdp_result: SDPResult,
+    forms: Mapping[str, str] | None = None,
+    validate: tuple[ArrayLike, ArrayLike] | None = None,
+    refine: bool = True,
+    *,
+    dt: float = 1.0,
+    name: str | None = None,
+    max_nfev: int | None = None,
+    select: str = "sim",
+    holdout: float = 0.25,
+    folds: int = 2,
+    margin: float = LINEAR_MARGIN,
+    clip: bool | str = True,
+) -> SDPModel:
+    """Implement :func:`fit` (same parameters)."""
     from pidplus.ident._checks import check_model, data_bounds
     from pidplus.ident._checks import validate as validate_fig
 
