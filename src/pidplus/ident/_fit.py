@@ -418,10 +418,12 @@ def _block_sse(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray,
 
 def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0: int, stop: int,
             starts: list[NDArray], max_nfev: int | None, skip: tuple[int, int] = (0, 0),
-            ) -> tuple[list[ParamFit], float]:
+            one_start: bool = False) -> tuple[list[ParamFit], float]:
     """Fit by least squares on the free-run error from each start; return the best.
 
     The error runs over samples k0..stop-1 without ``skip[0]..skip[1]-1`` (a held-out block).
+    ``one_start``: only the start with the smallest error is refined (the cross-validation folds:
+    half the cost, measured in bench/bench_ident_route.py).
     """
     sizes = [len(f.coef) for f in fits]
     ok = np.isfinite(y)
@@ -464,6 +466,9 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
         i += nc
 
     best_x, best = starts[0], sse(starts[0])
+    if one_start and len(starts) > 1:
+        errs = [sse(x0) for x0 in starts]
+        starts = [starts[int(np.argmin(errs))]]
     for x0 in starts:
         cands = [x0]
         try:
@@ -773,7 +778,8 @@ def _fit(
                     f0 = build({**forms, **{nm: cand for nm in auto}})
                 except IdentInputError:
                     continue
-                fc, _ = _refine(specs, f0, u, y, k0, stop, starts(f0, lin_f), max_nfev, skip)
+                fc, _ = _refine(specs, f0, u, y, k0, stop, starts(f0, lin_f), max_nfev, skip,
+                                one_start=True)
                 cands[cand] = fc if stable(fc) else []
             for key, fc in cands.items():
                 sq, nk = _block_sse(specs, fc, u, y, k0, (a, b)) if fc else (math.inf, 1)
