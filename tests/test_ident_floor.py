@@ -105,3 +105,31 @@ def test_default_route_never_worse_than_the_best_linear_candidate(case):
     lin_rms = min(lin_rms, validate(lin.to_model(), uv, yv).rms)
     sel = model.meta["identification"]["selection"]
     assert v.rms <= 1.02 * lin_rms, (v.rms, lin_rms, sel.get("scores"), sel.get("chosen"))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_kept_linear_writes_the_linear_candidate_and_validation_never_worse(seed):
+    """A linear plant: the route keeps a linear candidate and writes exactly it (the SRIV model's
+    coefficients, or its output-error refinement, which then fits the estimation record better);
+    with a validation record the final model is never worse there than the best linear one."""
+    rng = np.random.default_rng(seed)
+    true = SDPModel(a=[-1.2, 0.4], b=[0.3], delay=1, offset=0.5)
+    u = random_levels(1600, 0.0, 2.0, (3, 25), rng)
+    y = true.simulate(u, y0=[0.0, 0.0]) + 0.03 * rng.standard_normal(1600)
+    ue, ye, uv, yv = u[:800], y[:800], u[800:], y[800:]
+    res = sdp(ue, ye, (2, 1, 1), states={"a1": "y[k-1]"}, offset=True)
+    model = fit(res)
+    sel = model.meta["identification"]["selection"]
+    assert sel["kept_linear"] and model.is_linear
+    lin = sriv(ue, ye, 2, 1, 1, offset=True, warn=False)
+    a, b = model.frozen()
+    if sel["linear"] == "sriv":
+        np.testing.assert_allclose(a, lin.a, rtol=1e-12)
+        np.testing.assert_allclose(b[0], lin.b[0], rtol=1e-12)
+    else:
+        assert sel["linear"] == "oe"
+        assert validate(model, ue, ye).rms <= validate(lin.to_model(), ue, ye).rms * (1 + 1e-9)
+    with_val = fit(res, validate=(uv, yv))
+    ident = with_val.meta["identification"]
+    assert ident["rms_val"] <= ident["linear_rms_val"] * (1 + 1e-12)
+    assert any("best linear candidate" in n for n in ident["notes"])
