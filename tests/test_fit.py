@@ -199,3 +199,41 @@ def test_bad_input():
     gaps[100] = np.nan
     with pytest.raises(IdentInputError, match="missing input"):
         fit(sdp(gaps, y, (1, 1, 3), states={"a1": "u[k-2]"}))
+
+
+@pytest.mark.parametrize("form", ["poly2", "pwl2", "rbf3"])
+def test_sensitivity_kernel_matches_finite_differences(form):
+    """The refinement's analytic Jacobian (forward sensitivities, Eq. S.1) against central
+    differences of the plain simulation kernel, with y-lag states, y regressors and an offset."""
+    from pidplus.ident import _fit as F
+    from pidplus.ident._sdp import simulate_specs_sens
+
+    rng = np.random.default_rng(3)
+    u = random_levels(1200, 0.0, 2.0, (3, 20), rng)
+    true = SDPModel(a=["-1.3 + 0.05*y[k-1]", 0.4], b=[0.3], delay=1, offset=0.2)
+    y = true.simulate(u, y0=[0.0, 0.0]) + 0.01 * rng.standard_normal(1200)
+    res = sdp(u, y, (2, 1, 1), states={"a1": "y[k-1]", "b1": "u[k-1]"}, offset=True)
+    fits = [F._const_fit(res.params[n]) if res.params[n].constant else F._fit_param(res.params[n], form, True)
+            for n in res.params]
+    sizes = [len(f.coef) for f in fits]
+    x = np.concatenate([f.coef for f in fits])
+
+    def unpack(v):
+        out, i = [], 0
+        for f, nc in zip(fits, sizes, strict=True):
+            out.append(F.ParamFit(f.name, f.form, f.kind, v[i:i + nc].copy(), f.knots, f.shift, f.scale,
+                                  f.width, f.state, f.bic, f.lo, f.hi))
+            i += nc
+        return out
+
+    ys, S = simulate_specs_sens(res.specs, F._sim_forms(unpack(x)), u, y, res.k0)
+    np.testing.assert_allclose(ys, F.simulate_fit(res.specs, unpack(x), u, y, res.k0), rtol=1e-13)
+    fd = np.zeros_like(S)
+    for j in range(x.size):
+        h = 1e-6 * max(1.0, abs(x[j]))
+        xp, xm = x.copy(), x.copy()
+        xp[j] += h
+        xm[j] -= h
+        fd[:, j] = (F.simulate_fit(res.specs, unpack(xp), u, y, res.k0)
+                    - F.simulate_fit(res.specs, unpack(xm), u, y, res.k0)) / (2 * h)
+    assert np.max(np.abs(S - fd)) <= 1e-6 * np.max(np.abs(fd))

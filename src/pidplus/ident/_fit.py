@@ -75,6 +75,7 @@ from pidplus.ident._sdp import (
     _Spec,
     rt2,
     simulate_specs,
+    simulate_specs_sens,
 )
 from pidplus.ident._validate import IdentInputError, check_io
 from pidplus.model._model import SDPModel
@@ -423,7 +424,9 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
 
     The error runs over samples k0..stop-1 without ``skip[0]..skip[1]-1`` (a held-out block).
     ``one_start``: only the start with the smallest error is refined (the cross-validation folds:
-    half the cost, measured in bench/bench_ident_route.py).
+    half the cost, measured in bench/bench_ident_route.py).  The Jacobian comes from the forward
+    sensitivities of :func:`pidplus.ident._sdp.simulate_sens_kernel` (one run instead of one per
+    coefficient), finite differences where that kernel does not apply.
     """
     sizes = [len(f.coef) for f in fits]
     ok = np.isfinite(y)
@@ -465,6 +468,16 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
         typ[i: i + nc] = mag if mag > 0 and math.isfinite(mag) else 1.0
         i += nc
 
+    def jac_x(x: NDArray) -> NDArray | None:
+        """Return d resid / d x from the sensitivity kernel (None: not available for these specs)."""
+        with np.errstate(all="ignore"):
+            out = simulate_specs_sens(specs, _sim_forms(unpack(x)), u[:stop], y[:stop], k0)
+        if out is None:
+            return None
+        J = out[1][ok[:stop]] / sy
+        return np.where(np.isfinite(J), J, 0.0)
+
+    use_sens = jac_x(starts[0]) is not None
     best_x, best = starts[0], sse(starts[0])
     if one_start and len(starts) > 1:
         errs = [sse(x0) for x0 in starts]
@@ -472,7 +485,8 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
     for x0 in starts:
         cands = [x0]
         try:
-            sol = optimize.least_squares(lambda xi: resid(xi * typ), x0 / typ, method="trf",
+            jac: Any = (lambda xi: np.asarray(jac_x(xi * typ)) * typ) if use_sens else "2-point"
+            sol = optimize.least_squares(lambda xi: resid(xi * typ), x0 / typ, jac=jac, method="trf",
                                          x_scale="jac", max_nfev=max_nfev or 100 * len(x0))
             cands.append(sol.x * typ)
         except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - defensive

@@ -418,6 +418,193 @@ def simulate_kernel(
     return ys
 
 
+@njit(cache=True)
+def simulate_sens_kernel(
+    u: NDArray,
+    y_init: NDArray,
+    k0: int,
+    reg_kind: NDArray,
+    reg_lag: NDArray,
+    st_kind: NDArray,
+    st_lag: NDArray,
+    st_pre: NDArray,
+    form: NDArray,
+    coef: NDArray,
+    ncoef: NDArray,
+    knots: NDArray,
+    nknots: NDArray,
+    shift: NDArray,
+    scale: NDArray,
+    width: NDArray,
+    lo: float,
+    hi: float,
+    slo: NDArray,
+    shi: NDArray,
+    off: NDArray,
+    ntot: int,
+) -> tuple[NDArray, NDArray]:  # pragma: no cover - compiled
+    """:func:`simulate_kernel` (POLY/PWL/RBF forms, no general y-expressions) with its sensitivities.
+
+    Returns ``(ys, S)`` with ``S[k, j] = d ys[k] / d c_j`` (c the coefficients of all parameters
+    concatenated, parameter p's at ``off[p]..off[p] + ncoef[p] - 1``), propagated exactly along the
+    free run (forward sensitivity equations): differentiating y_k = sum_p theta_p(s_p,k) x_p,k,
+
+        S_k = sum_p [ b_p(z_p,k) x_p,k  +  theta_p dx_p,k/dc  +  x_p,k theta_p'(s_p,k) ds_p,k/dc ]   (S.1)
+
+    where b_p is the basis of parameter p (in its block), dx/dc = -S_(k-l) for an output regressor
+    -y_(k-l), ds/dc = S_(k-l) for an output-lag state inside its range (zero where clipped), and
+    S_k = 0 where the output is held at [lo, hi].  Replaces the finite-difference Jacobian of the
+    refinement (one run instead of 1 + ntot; checked against finite differences in the tests).
+    """
+    N = u.shape[0]
+    P = reg_kind.shape[0]
+    ys = y_init.copy()
+    S = np.zeros((N, ntot))
+    g = np.zeros(ntot)
+    nb = 1
+    for p in range(P):
+        if ncoef[p] > nb:
+            nb = ncoef[p]
+    basis = np.zeros(nb)
+    for k in range(k0, N):
+        acc = 0.0
+        for j in range(ntot):
+            g[j] = 0.0
+        for p in range(P):
+            rk = reg_kind[p]
+            if rk == 0:
+                x = -ys[k - reg_lag[p]]
+            elif rk == 1:
+                x = u[k - reg_lag[p]]
+            else:
+                x = 1.0
+            sk = st_kind[p]
+            dflag = False
+            if sk == 0:
+                s = ys[k - st_lag[p]]
+                dflag = True
+            elif sk == 1:
+                s = u[k - st_lag[p]]
+            elif sk == 2:
+                s = st_pre[p, k]
+            else:
+                s = 0.0
+            if s < slo[p]:
+                s = slo[p]
+                dflag = False
+            elif s > shi[p]:
+                s = shi[p]
+                dflag = False
+            nc = ncoef[p]
+            sc = scale[p]
+            z = (s - shift[p]) / sc
+            fp = form[p]
+            c = coef[p]
+            th = 0.0
+            dth = 0.0
+            if fp == 0:
+                zi = 1.0
+                for i in range(nc):
+                    basis[i] = zi
+                    th += c[i] * zi
+                    zi *= z
+                zi = 1.0
+                for i in range(1, nc):
+                    dth += i * c[i] * zi
+                    zi *= z
+            elif fp == 1:
+                basis[0] = 1.0
+                basis[1] = z
+                th = c[0] + c[1] * z
+                dth = c[1]
+                for j in range(nknots[p]):
+                    d = z - knots[p, j]
+                    if d > 0.0:
+                        basis[j + 2] = d
+                        th += c[j + 2] * d
+                        dth += c[j + 2]
+                    else:
+                        basis[j + 2] = 0.0
+            else:
+                basis[0] = 1.0
+                th = c[0]
+                w = width[p]
+                for j in range(nknots[p]):
+                    d = (z - knots[p, j]) / w
+                    e = np.exp(-d * d)
+                    basis[j + 1] = e
+                    th += c[j + 1] * e
+                    dth += c[j + 1] * e * (-2.0 * d / w)
+            dth /= sc
+            acc += th * x
+            o = off[p]
+            for i in range(nc):
+                g[o + i] += basis[i] * x
+            if rk == 0:
+                row = k - reg_lag[p]
+                for j in range(ntot):
+                    g[j] -= th * S[row, j]
+            if dflag and dth != 0.0:
+                row = k - st_lag[p]
+                f = x * dth
+                for j in range(ntot):
+                    g[j] += f * S[row, j]
+        if acc < lo:
+            acc = lo
+            for j in range(ntot):
+                g[j] = 0.0
+        elif acc > hi:
+            acc = hi
+            for j in range(ntot):
+                g[j] = 0.0
+        ys[k] = acc
+        for j in range(ntot):
+            S[k, j] = g[j]
+    return ys, S
+
+
+def simulate_specs_sens(
+    specs: Sequence[_Spec], forms: SimForms, u: NDArray, y_init: NDArray, k0: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """Free run and its coefficient sensitivities (:func:`simulate_sens_kernel`), or None.
+
+    None when a state is a general expression of y or a form is a table (no compiled sensitivity
+    there; the caller falls back to finite differences).  The same output bounds as
+    :func:`simulate_specs`.
+    """
+    P = len(specs)
+    if any(s.state_kind == _ST_YEXPR for s in specs) or np.any(forms.form == FORM_TABLE):
+        return None
+    N = u.shape[0]
+    y0 = np.array(y_init, dtype=np.float64, copy=True)
+    y0[k0:] = np.nan
+    fin = y_init[np.isfinite(y_init)]
+    span = float(np.ptp(fin)) if fin.size else 1.0
+    span = span if span > 0 else 1.0
+    lo = float(np.min(fin)) - 10.0 * span if fin.size else -1e300
+    hi = float(np.max(fin)) + 10.0 * span if fin.size else 1e300
+    st_pre = np.zeros((P, N))
+    Ly = max([0, *[max(s.y_lags, default=0) for s in specs]])
+    Lu = max([0, *[max(s.u_lags, default=0) for s in specs]])
+    cache: dict[str, NDArray] = {}
+    for p, s in enumerate(specs):
+        if s.state_kind == _ST_PRE:
+            st_pre[p] = _state_series(s, u, y_init, Ly, Lu, cache)
+    f = forms
+    off = np.concatenate([[0], np.cumsum(f.ncoef)[:-1]]).astype(np.int64)
+    return simulate_sens_kernel(
+        u, y0, k0,
+        np.array([s.reg_kind for s in specs], np.int64),
+        np.array([s.reg_lag for s in specs], np.int64),
+        np.array([s.state_kind for s in specs], np.int64),
+        np.array([s.state_lag for s in specs], np.int64),
+        st_pre, f.form, f.coef, f.ncoef, f.knots, f.nknots, f.shift, f.scale, f.width, lo, hi,
+        f.slo if f.slo is not None else np.full(P, -np.inf),
+        f.shi if f.shi is not None else np.full(P, np.inf),
+        off, int(np.sum(f.ncoef)),
+    )
+
+
 @dataclass
 class SimForms:
     """Per-parameter parameterised SDPs in the layout of :func:`simulate_kernel`."""
