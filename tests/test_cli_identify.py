@@ -111,3 +111,32 @@ def test_dc_level_without_offset_is_flagged_as_an_integrator():
     assert flagged["message"].str.contains("use the offset", regex=False).all()
     with_offset = search(u, y, n=1, m=1, delay=1, n_jobs=1, offset=True)
     assert bool(with_offset["ok"].iloc[0])
+
+
+def test_linear_route_refines_sriv_on_the_output_error_where_better(tmp_path):
+    """The linear route: SRIV, then its output-error refinement where that is better on the
+    selection data (here the validation record); the written model is the one reported."""
+    from pidplus.ident import validate
+
+    rng = np.random.default_rng(21)
+    T = 1600
+    u = np.repeat(rng.uniform(-1.0, 1.0, T // 15 + 1), 15)[:T]
+    true = SDPModel(a=[-1.5, 0.6], b=[0.2], delay=1)
+    # coloured output noise: SRIV (no noise model) and OE differ
+    e = np.convolve(rng.standard_normal(T), np.ones(8) / 8, mode="same") * 0.2
+    y = true.simulate(u, y0=[0.0, 0.0]) + e + 3.0
+    est, val = tmp_path / "e.csv", tmp_path / "v.csv"
+    pd.DataFrame({"u": u[:800], "y": y[:800]}).to_csv(est, index=False)
+    pd.DataFrame({"u": u[800:], "y": y[800:]}).to_csv(val, index=False)
+    out = tmp_path / "m.toml"
+    res = CliRunner().invoke(app, ["identify", str(est), "--u", "u", "--y", "y", "--search",
+                                   "n=2,m=1,delay=1", "--validate", str(val), "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    lin = summary["linear"]
+    assert lin["chosen"] in ("sriv", "oe") and lin["oe"] is not None
+    best = min(lin["sriv"], lin["oe"])
+    assert lin[lin["chosen"]] == best
+    assert summary["rms_val"] == pytest.approx(best, rel=1e-9)
+    written = validate(SDPModel.load(out), u[800:], y[800:]).rms
+    assert written == pytest.approx(best, rel=1e-9)

@@ -539,6 +539,20 @@ def identify(
         summary.update({"structure": [n, m, d], "rt2": res.rt2, "yic": res.yic})
         if not as_json:
             console.print(res.summary(), markup=False, highlight=False, soft_wrap=True)
+        # SRIV, then its output-error refinement where that is better on the selection data (the
+        # validation record, else the estimation record: both models have the same parameters)
+        oe_model, lin_figs = _oe_refinement(uu, yy, (n, m, d), use_offset, dt, model, val)
+        summary["linear"] = lin_figs
+        if oe_model is not None:
+            where = "validation" if val is not None else "estimation"
+            notes.append(
+                f"output-error refinement of SRIV kept: {where} RMS {lin_figs['oe']:.6g} against "
+                f"{lin_figs['sriv']:.6g} for SRIV"
+            )
+            model = oe_model
+            from pidplus.ident._checks import check_model
+
+            checks = check_model(model, bounds, n_obs=int(uu.size))
     else:
         if (
             ranges is not None
@@ -649,6 +663,29 @@ def identify(
         console.print(
             f"model: {path}\nfigures: {', '.join(figs)}", markup=False, highlight=False, soft_wrap=True
         )
+
+
+def _oe_refinement(
+    u: np.ndarray, y: np.ndarray, triad: tuple[int, int, int], offset: bool, dt: float, sriv_model: Any,
+    val: tuple[np.ndarray, np.ndarray] | None,
+) -> tuple[Any, dict[str, Any]]:
+    """Refine the SRIV model on the output error (``fit`` on a constant-parameter ``sdp``).
+
+    Returns (the OE model if it is better than SRIV on the selection data, else None; figures).
+    """
+    from pidplus.ident._checks import validate as validate_fig
+    from pidplus.ident._fit import fit
+    from pidplus.ident._sdp import sdp
+
+    sel = val if val is not None else (u, y)
+    f_sriv = validate_fig(sriv_model, *sel).rms
+    try:
+        oe = fit(sdp(u, y, triad, states={}, offset=offset), dt=dt, name=sriv_model.name)
+    except (DataError, ValueError, ArithmeticError, np.linalg.LinAlgError):
+        return None, {"sriv": f_sriv, "oe": None, "chosen": "sriv"}
+    f_oe = validate_fig(oe, *sel).rms
+    better = bool(np.isfinite(f_oe) and f_oe < f_sriv)
+    return (oe if better else None), {"sriv": f_sriv, "oe": f_oe, "chosen": "oe" if better else "sriv"}
 
 
 _REASONS = (
