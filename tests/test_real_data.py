@@ -293,7 +293,7 @@ def tanks_est_csv(tmp_path, tanks):
 @pytest.mark.xfail(strict=True, reason=(
     "issue 17 evidence not reached: without --validate the blocked 2-fold cross-validation keeps "
     "the linear (output-error) model, validation RMS 0.591 V measured 2026-12-20; the poly2 forms "
-    "that reach 0.397 V score 1.14 V on the held-out halves (docs/identification-sdp.md section 8)"))
+    "that reach 0.398 V score 1.14 V on the held-out halves (docs/identification-sdp.md section 8)"))
 def test_cli_tanks_without_validate(tmp_path, tanks, tanks_est_csv):
     _, _, uv, yv = tanks
     summary, err, out = _cli(tmp_path, [str(tanks_est_csv), "--u", "u", "--y", "y", "--sdp",
