@@ -80,7 +80,8 @@ def test_fixed_integrator_tolerance_scales_with_the_record():
 def test_oversampling_estimate_against_truth():
     _, u, y = _fast_record(2)
     tau_s, factor = oversampling(u, y)
-    assert tau_s == pytest.approx(TAU / DT, rel=0.1) and factor == int(tau_s // 10)
+    assert tau_s == pytest.approx(TAU / DT, rel=0.1) and factor == min(int(tau_s // 10), N // 1000)
+    assert oversampling(u[:1500], y[:1500])[1] == 1  # decimating would leave fewer than 1 000 samples
     assert oversampling(u[::40], y[::40])[1] == 1  # 0.4 s steps: 5 samples per time constant
 
 

@@ -360,8 +360,10 @@ def oversampling(u: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[float,
 
     From a first-order ARX fit with offset, y_k = p y_(k-1) + b u_(k-1) + c (least squares; noise
     biases p towards 0, so the time constant tau = -1 / ln p is if anything under-estimated).
-    When tau exceeds :data:`OVERSAMPLED` samples the suggested factor is N = floor(tau / 10),
-    which leaves about ten samples per time constant.
+    When tau exceeds :data:`OVERSAMPLED` samples the suggested factor is
+    N = min(floor(tau / 10), floor(T / 1000)): about ten samples per time constant, and at least
+    1 000 samples left (a short record of a slow plant, e.g. Cascaded Tanks with tau ~ 185 samples
+    in 1 024, is not decimated).
     """
     X = np.column_stack([y[:-1], u[:-1], np.ones(y.size - 1)])
     try:
@@ -371,4 +373,5 @@ def oversampling(u: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[float,
     if not (0.0 < p < 1.0):
         return math.nan, 1
     tau = -1.0 / math.log(p)
-    return tau, (int(tau // 10) if tau > OVERSAMPLED else 1)
+    factor = min(int(tau // 10), y.size // 1000) if tau > OVERSAMPLED else 1
+    return tau, max(factor, 1)
