@@ -62,6 +62,20 @@ def test_detection_open_and_closed_loop():
     assert not closed_loop_check(uo, yo)["closed_loop"]
 
 
+def test_no_false_alarm_on_random_open_loop_records():
+    from signals import random_levels
+
+    for seed in range(12):
+        rng = np.random.default_rng(100 + seed)
+        poles = rng.uniform(0.3, 0.95, int(rng.integers(1, 4)))
+        b = ["0.5*(1 + 0.4*u[k-1])"] if seed % 2 else [0.5]
+        model = SDPModel(a=np.poly(poles)[1:].tolist(), b=b, delay=1, offset=0.3)
+        u = random_levels(1500, 0.0, 2.0, (2, 30), rng) if seed % 3 else rng.standard_normal(1500)
+        y = model.simulate(u, y0=np.zeros(max(model.lags)))
+        y = y + 0.05 * np.std(y) * np.convolve(rng.standard_normal(1500), np.ones(5) / 5, "same")
+        assert not closed_loop_check(u, y)["closed_loop"], seed
+
+
 def _cli(tmp_path, *extra):
     u, y, r = loop(7)
     path = tmp_path / "loop.csv"
