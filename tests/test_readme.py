@@ -22,5 +22,8 @@ def test_readme_has_the_two_setup_commands():
     text = README.read_text()
     assert 'pip install -e ".[all]" && pidplus demo reeling' in text  # the demo needs the cli + plot extras
     ci = (README.parent / ".ci" / "run").read_text()
-    cmd = 'pip install -e ".[test]" && python -m pytest -q -n 2'
+    cmd = 'pip install -e ".[test]" -c requirements/constraints-dev.txt && python -m pytest -q -n 2'
     assert cmd in text and cmd in ci
+    assert text.count("pip install -e \".[test]\"") == 1  # one test set-up command
+    assert (README.parent / "requirements" / "constraints-dev.txt").is_file()
+    assert "-m slow" in ci  # CI runs the slow tests the default run skips

@@ -779,7 +779,8 @@ def sriv(
         if method == "rivbj" and it > 1:
             c_poly, d_poly = _arma_hannan_rissanen(yt - x, p, q)
         f_num = c_poly
-        f_den = np.convolve(den, d_poly)
+        # explicit float64: numpy's stubs type convolve's result floating[Any] in some releases
+        f_den = np.asarray(np.convolve(den, d_poly), dtype=np.float64)
         yf = lfilter(f_num, f_den, yt)
         uf = lfilter(f_num, f_den, ut)
         xf = lfilter(f_num, f_den, x)
@@ -876,7 +877,7 @@ def sriv(
         # statistics from the final estimates (issue 8 item 5): the last iteration's Gram matrix was
         # built with the prefilter and auxiliary model of the previous estimate, which for a
         # non-converged (or stabilised) fit can be far from the one returned
-        f_den = np.convolve(den, d_poly)
+        f_den = np.asarray(np.convolve(den, d_poly), dtype=np.float64)
         xf = lfilter(c_poly, f_den, x)
         yf = lfilter(c_poly, f_den, yt)
         uf = lfilter(c_poly, f_den, ut)

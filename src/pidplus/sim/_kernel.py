@@ -77,6 +77,23 @@ from numpy.typing import ArrayLike, NDArray
 
 from pidplus.model.expr import compile_tree, has_signal, literals, powi_exponent, walk
 from pidplus.sim._kernel_ops import (
+    A_FINITE,
+    A_FIRST,
+    A_IAE,
+    A_ISE,
+    A_LAST,
+    A_MASKOK,
+    A_MAXABS,
+    A_NINB,
+    A_NINBSET,
+    A_NSAT,
+    A_NSET,
+    A_OV,
+    A_SEGMAX,
+    A_ST,
+    A_TV,
+    A_UPREV,
+    NACC,
     OP_ABS,
     OP_ADD,
     OP_ADDC,
@@ -368,10 +385,7 @@ def _lower_param(prog: Program, p: Any, recipe: dict[str, Any] | None = None) ->
 # ---------------------------------------------------------------------------------------------
 # the compiled pieces
 # ---------------------------------------------------------------------------------------------
-#: accumulator columns of the in-loop metrics
-A_IAE, A_ISE, A_TV, A_OV, A_SEGMAX, A_ST, A_LAST, A_NINB, A_NSET, A_NINBSET = range(10)
-A_FIRST, A_NSAT, A_FINITE, A_MAXABS, A_MASKOK, A_UPREV = range(10, 16)
-NACC = 16
+# the accumulator columns of the in-loop metrics (A_*, NACC) live in pidplus.sim._kernel_ops
 
 def _compiler(**options: Any) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """``numba.njit(**options)`` (the identity without numba: the plan then refuses the kernel)."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["KernelPlan"]
+__all__ = ["NACC", "KernelPlan"]
 
 OP_CONST, OP_PCONST, OP_Y, OP_U, OP_NEG = 0, 1, 2, 3, 4
 OP_ADD, OP_SUB, OP_MUL, OP_DIV, OP_POW = 5, 6, 7, 8, 9
@@ -28,6 +28,11 @@ OP_LIN = 27
 # x**n by the integer-power rule of pidplus.model.expr (iop = n, |n| <= POWI_MAX): products
 OP_POWI = 28
 T_CONST, T_Y, T_U = 100, 101, 102  # term entries; +3: subtracted
+
+#: accumulator columns of the in-loop metrics
+A_IAE, A_ISE, A_TV, A_OV, A_SEGMAX, A_ST, A_LAST, A_NINB, A_NSET, A_NINBSET = range(10)
+A_FIRST, A_NSAT, A_FINITE, A_MAXABS, A_MASKOK, A_UPREV = range(10, 16)
+NACC = 16
 
 
 @dataclass

@@ -41,7 +41,7 @@ from pidplus.sim import _kernel_ops as K
 __all__ = ["compiled", "source"]
 
 _LOADED: dict[str, Callable[..., Any]] = {}
-#: the metric accumulators (the A_* columns of pidplus.sim._kernel), one local each
+#: the metric accumulators (the A_* columns of pidplus.sim._kernel_ops), one local each
 _ACC = ("iae", "ise", "tv", "ov", "segmax", "st", "last", "ninb", "nset", "ninbset", "first", "nsat",
         "maxabs", "uprev", "finite", "maskok")
 
