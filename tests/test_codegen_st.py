@@ -53,6 +53,7 @@ def _representatives() -> list:
 REPS = _representatives()
 
 
+@pytest.mark.slow  # blark's parser, 5-20 s a case
 @pytest.mark.parametrize("case", REPS, ids=lambda c: c.name)
 def test_st_parses_with_blark(case):
     real = "float" if case.name == "reeling" else "double"
@@ -77,6 +78,7 @@ def test_unsupported_kinds_are_refused_with_the_c_target_named(tmp_path):
         assert not (tmp_path / case.name).exists()  # nothing half-written
 
 
+@pytest.mark.slow  # ~20 s
 def test_blark_rejects_broken_st():
     """The parse check can fail: a truncated block does not parse."""
     text = generate_st(spec_of(demo_cases()[0].ctrl, "FB"), "double")["FB.st"]

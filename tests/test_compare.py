@@ -237,6 +237,7 @@ def test_nonlinear_scenarios_in_compare(name):
     assert resolve_target(name).name == name
 
 
+@pytest.mark.slow  # two tunings, ~13 s
 def test_cli_compare_tuned_is_the_fair_comparison():
     """`pidplus compare --tuned`: every controller tuned to one spec by the same optimiser (issue 12
     item 3); the reported best meets the spec with the lowest cost of those that do."""

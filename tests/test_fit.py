@@ -123,6 +123,7 @@ def test_auto_form_and_constant_parameters():
     assert m2.params["a1"].value == pytest.approx(-0.7, abs=0.01)
 
 
+@pytest.mark.slow  # ~23 s
 def test_pwl_and_rbf_forms_write_whitelisted_expressions():
     """A saturating gain b1(u[k-1]) fitted with piecewise-linear and RBF forms."""
     rng = np.random.default_rng(8)

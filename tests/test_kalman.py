@@ -179,6 +179,7 @@ def test_bad_input_is_rejected():
         dlr(X, y, 0.1, tvp="AR")
 
 
+@pytest.mark.slow  # ~35 s of statsmodels fits
 def test_time_varying_spacing_matches_statsmodels():
     """Unequal steps (spacing): RW Q = NVR h, IRW T = [[1, h], [0, 1]], Q = NVR [[h^3/3, h^2/2],
     [h^2/2, h]]; statsmodels with the same time-varying matrices; h = 0 freezes the parameter."""

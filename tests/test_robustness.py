@@ -177,6 +177,7 @@ def test_batch_metrics_match_simresult_metrics():
 
 
 # ------------------------------------------------------------------------------ Monte Carlo
+@pytest.mark.slow  # a process pool and a Dask cluster, ~40 s
 def test_summaries_identical_serial_processes_dask():
     serial = robustness("reeling", scheduler="serial", **KW)
     procs = robustness("reeling", scheduler="processes", workers=2, **KW)

@@ -30,6 +30,9 @@ import pytest
 from pidplus.runtime import read_events, read_log
 from pidplus.sim import metrics, plants
 
+# real servers and real-time closed loops, 13-45 s each: CI runs them (pytest -m slow)
+pytestmark = pytest.mark.slow
+
 pytest.importorskip("pymodbus")
 pytest.importorskip("asyncua")
 

@@ -14,6 +14,9 @@ pytest.importorskip("asyncua")
 
 from test_runtime_network import CLI, ENV, Proc, free_port
 
+# a secured OPC UA server and client, ~45 s: CI runs it (pytest -m slow)
+pytestmark = pytest.mark.slow
+
 PASSWORD = "c0rrect-h0rse"
 
 

@@ -36,8 +36,9 @@ STRICT = [
     "src/pidplus/runtime/_safety.py",
 ]
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("mypy") is None,
-                                reason="mypy is not installed (pip install -e '.[test]')")
+pytestmark = [pytest.mark.skipif(importlib.util.find_spec("mypy") is None,
+                                 reason="mypy is not installed (pip install -e '.[test]')"),
+              pytest.mark.slow]  # two mypy runs, ~1 min; CI also runs mypy itself
 
 
 def _mypy(*args: str) -> subprocess.CompletedProcess[str]:
