@@ -162,3 +162,13 @@ def test_expand_powi_is_bounded():
     assert t == ("bin", "*", ("bin", "*", b, b), b)
     with pytest.raises(ExprError, match="expand to more than"):
         expand_powi(parse("((((y[k-1]**16)**16)**16)**16)").tree)
+
+
+@pytest.mark.parametrize("n", range(1, 9))
+def test_fixed_point_target_expands_powers_by_the_same_rule(n):
+    """The fixed-point C/Verilog expand x**n (1..8) themselves: the same products, same order."""
+    from pidplus.codegen._emit import fold_constants
+    from pidplus.codegen._fixed import _poly_tree
+
+    tree = parse(f"0.5*y[k-1]**{n} - 2*(u[k-2] + 1)**{n}").tree
+    assert _poly_tree(tree) == expand_powi(fold_constants(tree))
