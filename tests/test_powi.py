@@ -172,3 +172,21 @@ def test_fixed_point_target_expands_powers_by_the_same_rule(n):
 
     tree = parse(f"0.5*y[k-1]**{n} - 2*(u[k-2] + 1)**{n}").tree
     assert _poly_tree(tree) == expand_powi(fold_constants(tree))
+
+
+def test_specialised_kernel_computes_integer_powers_as_the_generic_one():
+    """The generated numba source calls the same products (_powi): traces equal bit for bit."""
+    from test_kernel_src import _identical, _run
+
+    from pidplus import LQ, SDPModel, SDPPIDPlus
+    from pidplus.sim import _kernel
+
+    model = SDPModel(a=["-0.7 + 1e-3*y[k-1]**3 - 2e-4*u[k-2]**4 + 1e-4*y[k-1]**(1+1)"],
+                     b=["0.5 + 1e-3*(1 + 0.1*u[k-1]**2)**-1"], delay=2, dt=1.0)
+    ctrl = SDPPIDPlus(model, LQ(Q=1.0, R=2.0, frozen={"y": 0.0, "u": 0.0}), u_min=-3.0, u_max=3.0)
+    kp, why = _kernel.plan(model, ctrl, 9)
+    assert kp is not None, why
+    assert _kernel.OP_POWI in kp.plant[0].tolist()
+    r = np.r_[np.zeros(5), np.full(55, 1.5)]
+    kw = dict(noise_std=0.05, seed=3)
+    _identical(_run(kp, ctrl, r, False, **kw), _run(kp, ctrl, r, True, **kw))
