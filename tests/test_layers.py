@@ -15,13 +15,15 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "pidplus"
 
 #: the pipeline, lowest first (docs/architecture.md)
 LAYERS = ["errors", "model", "ident", "control", "runtime", "sim", "evaluation", "codegen", "cli"]
+#: modules of the package root that only give a public module another import path (top layer)
+ROOT_ALIASES = {"pidplus.plants"}
 
 
 def _layer(module: str) -> int | None:
     parts = module.split(".")
     if parts[0] != "pidplus":
         return None
-    if len(parts) == 1:
+    if len(parts) == 1 or module in ROOT_ALIASES:
         return LAYERS.index("cli")  # the package root re-exports everything: only the CLI may use it
     head = parts[1]
     return LAYERS.index(head) if head in LAYERS else None

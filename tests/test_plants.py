@@ -118,3 +118,21 @@ def test_full_range_scenario_ramps_across_the_speed_range():
     assert res.u.max() <= 10.0
     with pytest.raises(ValueError, match="unknown demonstrator"):
         plants.demonstrator("nope")
+
+
+def test_plants_importable_as_a_module_path():
+    import subprocess
+    import sys
+
+    code = ("from pidplus.plants import reeling_machine\n"
+            "import pidplus, pidplus.plants, pidplus.sim.plants\n"
+            "assert pidplus.plants is pidplus.sim.plants\n"
+            "assert reeling_machine is pidplus.sim.plants.reeling_machine\n"
+            "print('ok')\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr
+    # the attribute spelling, first in a fresh process, gives the same module too
+    res = subprocess.run([sys.executable, "-c", "import pidplus, sys\n"
+                          "m = pidplus.plants\nimport pidplus.plants as p\nassert m is p\nprint('ok')"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr
