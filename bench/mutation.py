@@ -53,7 +53,8 @@ AREAS: dict[str, list[str]] = {
               "tests/test_sdp.py"],
     "kernel": ["tests/test_kernel_blocks.py", "tests/test_kernel.py", "tests/test_kernel_src.py"],
     "codegen": ["tests/test_st_executed.py", "tests/test_codegen_c.py"],
-    "io": ["tests/test_historian.py", "tests/test_runtime_loop.py", "tests/test_runtime_file.py"],
+    "io": ["tests/test_historian.py", "tests/test_safety_limit.py", "tests/test_runtime_loop.py",
+           "tests/test_runtime_file.py"],
 }
 
 
