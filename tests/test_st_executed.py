@@ -116,10 +116,11 @@ FLOAT_CASES = [c for i, c in enumerate(CASES) if i % 2 == 0 or c.name in ("reeli
 
 @pytest.mark.parametrize("case", FLOAT_CASES, ids=[c.name for c in FLOAT_CASES])
 def test_real_st_within_the_float_bound(case):
-    """``--real float``: every operation in float32.  overflow="inf": the REAL text still carries
-    the 1.0E+150 guard bound and the 1.797E+308 "no limit" literals, outside the REAL range
-    (see test_real_text_has_out_of_range_literals); IEEE conversion makes them +/-inf, under
-    which the guard still rejects NaN, inf and the 1e200/1e308 readings (they become inf too)."""
+    """``--real float``: every operation in float32.  overflow="inf": a REAL text that carries
+    the 1.0E+150 guard bound and the 1.797E+308 "no limit" literals (outside the REAL range, see
+    test_real_text_has_out_of_range_literals) runs with them as +/-inf, under which the guard
+    still rejects NaN, inf and the 1e200/1e308 readings (they become inf too); a text with
+    REAL-range constants is unaffected by the option."""
     py = case.ctrl
     stc = _st(case, "float", overflow="inf")
     _, u_py = closed_loop(case, py)
