@@ -2,7 +2,7 @@
 """Hand-made mutation run: plausible one-line bugs, each run against its area's fast tests.
 
 Each mutant is a ``(file, old, new)`` text replacement (``nth`` picks the occurrence when ``old``
-is not unique).  The run copies ``src/``, ``tests/`` and ``pyproject.toml`` of this checkout to a
+is not unique; ``alt`` holds other spellings of the same bug for code that was rewritten).  The run copies ``src/``, ``tests/`` and ``pyproject.toml`` of this checkout to a
 temporary directory once (``__pycache__`` included, modification times kept, so numba's caches stay
 valid), checks that every area's tests pass on the unmutated copy (the baseline), then for each
 mutant: writes the mutated file *in the copy* (never in the real tree), runs
@@ -67,6 +67,8 @@ class Mutant:
     new: str
     what: str
     nth: int = 1
+    #: other spellings of the same bug, tried in order when ``old`` no longer occurs (code rewritten)
+    alt: tuple[tuple[str, str], ...] = ()
 
 
 S = "src/pidplus/"
@@ -153,7 +155,8 @@ MUTANTS: list[Mutant] = [
            "C manual rate limit upwards"),
     # ---- I/O (historian, safety layer, Modbus)
     Mutant("O1", "io", S + "runtime/_log.py", "if len(self._rows) >= self.chunk:", "if len(self._rows) > self.chunk:",
-           "historian chunk flush one row late (missed by the first run)"),
+           "historian chunk flush one row late (missed by the first run)",
+           alt=(("if len(self._rows) % self.chunk == 0:", "if len(self._rows) % (self.chunk + 1) == 0:"),)),
     Mutant("O2", "io", S + "runtime/_safety.py", "u = min(max(u, u_prev - self.du_max), u_prev + self.du_max)",
            "u = max(u, u_prev - self.du_max)", "safety layer: rate limit upwards dropped"),
     Mutant("O3", "io", S + "runtime/_io.py", "value = raw * scale + offset", "value = raw * scale - offset",
@@ -205,13 +208,16 @@ def _numba_files(path: Path) -> list[Path]:
 
 
 def apply(m: Mutant, text: str) -> str:
-    """The mutated text (ValueError when ``old`` no longer occurs ``nth`` times: a stale mutant)."""
-    at = -1
-    for _ in range(m.nth):
-        at = text.find(m.old, at + 1)
-        if at < 0:
-            raise ValueError(f"{m.id}: {m.old!r} does not occur {m.nth} time(s) in {m.file}")
-    return text[:at] + m.new + text[at + len(m.old):]
+    """The mutated text (ValueError when no spelling occurs ``nth`` times: a stale mutant)."""
+    for old, new in ((m.old, m.new), *m.alt):
+        at = -1
+        for _ in range(m.nth):
+            at = text.find(old, at + 1)
+            if at < 0:
+                break
+        else:
+            return text[:at] + new + text[at + len(old):]
+    raise ValueError(f"{m.id}: {m.old!r} does not occur {m.nth} time(s) in {m.file}")
 
 
 def main() -> int:
