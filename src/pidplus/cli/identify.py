@@ -128,8 +128,10 @@ def _rows(text: str | None, size: int, option: str, path: Path) -> slice:
     return sl
 
 
-def _load(path: Path, u: str, y: str, rows: str | None, option: str) -> tuple[np.ndarray, np.ndarray]:
-    """Read the u and y columns of a CSV file; every problem is one line naming file, column, row."""
+def _load(
+    path: Path, u: str, y: str, rows: str | None, option: str, t: str | None = None, r: str | None = None
+) -> tuple[np.ndarray, ...]:
+    """Read the u, y (and time) columns of a CSV file; every problem is one line naming file, column, row."""
     import pandas as pd
 
     if not path.exists():
@@ -146,12 +148,19 @@ def _load(path: Path, u: str, y: str, rows: str | None, option: str) -> tuple[np
         ) from None
     except (pd.errors.ParserError, UnicodeDecodeError) as exc:
         raise DataError(f"{path} is not a readable CSV file ({str(exc).splitlines()[0]})") from None
-    for col in (u, y):
+    cols = (u, y) + ((t,) if t is not None else ()) + ((r,) if r is not None else ())
+    for opt, col in (("--time", t), ("--setpoint", r)):
+        if col is not None and col in (u, y):
+            raise UsageError(f"{opt} {col!r} is also the input or output column; give another column")
+    for col in cols:
         if col not in df.columns:
-            raise UsageError(f"{path} has no column {col!r}; columns: {', '.join(map(repr, df.columns))}")
+            what = "--time " if col == t else ("--setpoint " if col == r else "")
+            raise UsageError(
+                f"{path} has no {what}column {col!r}; columns: {', '.join(map(repr, df.columns))}"
+            )
     if len(df) == 0:
         raise DataError(f"{path} has a header but no data rows")
-    sub = df[[u, y]]
+    sub = df[list(cols)]
     blank = sub.apply(lambda c: c.str.strip() == "")
     # columns of different lengths (e.g. Cascaded Tanks' Ts column) leave trailing rows where both
     # signals are blank: drop only those at the end of the file
@@ -161,7 +170,7 @@ def _load(path: Path, u: str, y: str, rows: str | None, option: str) -> tuple[np
     sl = _rows(rows, len(sub), "--rows" if option == "DATA" else "--val-rows", path)
     sub, blank = sub.iloc[sl], blank.iloc[sl]
     out = []
-    for col in (u, y):
+    for col in cols:
         b = blank[col].to_numpy()
         if b.any():
             i = int(np.flatnonzero(b)[0])
@@ -183,7 +192,7 @@ def _load(path: Path, u: str, y: str, rows: str | None, option: str) -> tuple[np
             f"{path}: only {out[0].size} row(s) selected; identification needs a record of many samples "
             "(hundreds at least)"
         )
-    return out[0], out[1]
+    return tuple(out)
 
 
 def _fmt(x: Any) -> Any:
@@ -260,7 +269,7 @@ def _dc_level(y: np.ndarray) -> bool:
 def _linear_checks(res: Any, bounds: dict) -> dict[str, Any]:
     from pidplus.ident._checks import check_model
 
-    return check_model(res.to_model(), bounds)
+    return check_model(res.to_model(), bounds, n_obs=int(res.nobs))
 
 
 @app.command()
@@ -274,15 +283,30 @@ def identify(
     sdp_spec: Annotated[str | None, typer.Option("--sdp", help='e.g. "a1=y[k-3],b3=const"')] = None,
     form_spec: Annotated[str | None, typer.Option("--form", help="e.g. a1=poly2,b3=linear")] = None,
     criterion: Annotated[
-        str, typer.Option(help="ranking criterion: yic, rt2, aic, bic or sim (free-run RMS on --validate)")
-    ] = "yic",
+        str,
+        typer.Option(
+            help="ranking criterion: sim (default: free-run RMS on --validate, else blocked 2-fold "
+            "cross-validation of the estimation record), yic, rt2, aic or bic"
+        ),
+    ] = "sim",
     offset: Annotated[
         str,
         typer.Option(
             help="constant offset: auto (when the data have a DC level or it improves the criterion), on, off"
         ),
     ] = "auto",
-    dt: Annotated[float, typer.Option(help="sampling period (s)")] = 1.0,
+    dt: Annotated[
+        float | None, typer.Option(help="sampling period (s); default: from --time, else 1 (assumed)")
+    ] = None,
+    time_col: Annotated[
+        str | None, typer.Option("--time", help="time column (s): dt = its median step, irregularity shown")
+    ] = None,
+    resample: Annotated[
+        bool, typer.Option(help="interpolate onto a uniform grid of the median step (needs --time)")
+    ] = False,
+    decimate: Annotated[
+        int, typer.Option(help="anti-aliased decimation by N (scipy.signal.decimate); the model's dt is N dt")
+    ] = 1,
     rows: Annotated[str | None, typer.Option(help="estimation rows start:stop")] = None,
     validate: Annotated[Path | None, typer.Option(help="CSV file with validation data")] = None,
     val_u: Annotated[str | None, typer.Option(help="validation input column (default --u)")] = None,
@@ -291,6 +315,10 @@ def identify(
     clip: Annotated[bool, typer.Option(help="clip the scheduling signals to the estimation range")] = True,
     plots: Annotated[Path | None, typer.Option(help="folder for the figures (default: beside --out)")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON summary")] = False,
+    setpoint: Annotated[
+        str | None,
+        typer.Option(help="setpoint column of a closed-loop record: closed-loop IV with instruments from it"),
+    ] = None,
 ) -> None:
     """Identify an SDP-TF model: structure search (SRIV), SDP estimation, parameterisation, checks.
 
@@ -314,13 +342,28 @@ def identify(
         )
     criterion = criterion.lower()
     if criterion not in ("yic", "rt2", "aic", "bic", "sim"):
-        raise UsageError(f"--criterion {criterion!r}: use yic, rt2, aic, bic or sim")
+        raise UsageError(f"--criterion {criterion!r}: use sim, yic, rt2, aic or bic")
     offset = offset.lower()
     if offset not in ("auto", "on", "off", "true", "false", "yes", "no"):
         raise UsageError(f"--offset {offset!r}: use auto, on or off")
     offset = {"true": "on", "yes": "on", "false": "off", "no": "off"}.get(offset, offset)
-    if not (math.isfinite(dt) and dt > 0):
+    if dt is not None and not (math.isfinite(dt) and dt > 0):
         raise UsageError(f"--dt {dt}: the sampling period must be a number > 0 (seconds)")
+    if dt is not None and time_col is not None:
+        raise UsageError(f"--dt {dt} and --time {time_col!r}: the time column sets dt; give one of them")
+    if resample and time_col is None:
+        raise UsageError("--resample needs --time COL (the sample times to interpolate from)")
+    if decimate < 1:
+        raise UsageError(f"--decimate {decimate}: give a whole number N >= 1 (1: no decimation)")
+    if setpoint is not None and (sdp_spec is not None or search_spec is None):
+        raise UsageError(
+            "--setpoint works with --search (a linear closed-loop IV model); the SDP route (--sdp) "
+            "assumes an open-loop record"
+        )
+    if setpoint is not None and (decimate > 1 or resample):
+        raise UsageError(
+            "--setpoint cannot be combined with --decimate or --resample yet; give the record as is"
+        )
     if out.suffix.lower() != ".toml":
         raise UsageError(f"--out {out}: the model file must end in .toml")
     ranges = parse_search(search_spec) if search_spec is not None else None
@@ -335,18 +378,31 @@ def identify(
             _check_forms(forms, states)
     elif form_spec is not None:
         raise UsageError("--form needs --sdp (the forms of the state-dependent parameters)")
-    uu, yy = _load(data, u, y, rows, "DATA")
+    from pidplus.ident._validate import prepare_sampling
+
+    loaded = _load(data, u, y, rows, "DATA", time_col, setpoint)
+    rr = loaded[-1] if setpoint is not None else None
+    uu, yy, sampling = prepare_sampling(
+        loaded[0], loaded[1], t=loaded[2] if time_col else None, dt=dt, resample=resample, decimate=decimate
+    )
+    dt = sampling.dt
     val = None
     if validate is not None:
-        val = _load(validate, val_u or u, val_y or y, val_rows, "--validate")
+        vl = _load(validate, val_u or u, val_y or y, val_rows, "--validate", time_col)
+        vu, vy, vs = prepare_sampling(
+            vl[0], vl[1], t=vl[2] if time_col else None, dt=None if time_col else dt / decimate,
+            resample=resample, decimate=decimate,
+        )
+        if time_col and abs(vs.dt - dt) > 0.02 * dt:
+            raise DataError(
+                f"{validate}: the validation record's median step gives dt = {vs.dt:.4g}, but the "
+                f"estimation record's is {dt:.4g}; identify and validate at the same sampling"
+            )
+        val = (vu, vy)
     elif val_u or val_y or val_rows:
         raise UsageError("--val-u/--val-y/--val-rows need --validate FILE (it may be the same file as DATA)")
-    if criterion == "sim" and val is None:
-        err_console.print(
-            "note: --criterion sim without --validate ranks by the free-run error on the estimation data",
-            markup=False,
-            highlight=False,
-        )
+    # the search's ranking column: the validation figure on --validate, else cross-validation
+    rank_by = criterion if criterion != "sim" else ("sim" if val is not None else "cv")
     from pidplus.ident._validate import check_io
 
     uu, yy = check_io(uu, yy)  # constant input/output etc.: DataError naming the signal
@@ -359,7 +415,23 @@ def identify(
         )
     plots = plots or out.parent
     summary: dict[str, Any] = {"data": str(data), "samples": int(uu.size), "criterion": criterion}
-    notes: list[str] = []
+    notes: list[str] = list(sampling.notes)
+    summary["sampling"] = sampling.as_dict()
+    from pidplus.ident._validate import oversampling
+
+    tau_s, dec_hint = oversampling(uu, yy)
+    advice_dec = f"--decimate {dec_hint * decimate}, " if dec_hint > 1 else ""
+    if dec_hint > 1:
+        notes.append(
+            f"the record looks over-sampled: the dominant time constant is about {tau_s:.0f} samples; "
+            "low orders resolve such slow poles poorly (all near z = 1): try "
+            f"--decimate {dec_hint * decimate}"
+        )
+    if criterion == "sim" and val is None:
+        notes.append(
+            "no --validate: structures and forms are ranked by blocked 2-fold cross-validation "
+            "of the estimation record (each contiguous half fitted, the other scored by its free run)"
+        )
     bounds = data_bounds(uu, yy)
 
     # ---- offset: auto includes it when the output has a DC level, else when it improves the fit
@@ -373,32 +445,69 @@ def identify(
         if not use_offset and dc:
             notes.append("the output has a DC level but --offset off: expect an integrator-like fit")
 
+    # ---- closed-loop records: recognised, and with --setpoint estimated by closed-loop IV
+    from pidplus.ident._closedloop import cliv, closed_loop_check
+
+    fb = closed_loop_check(uu, yy)
+    summary["closed_loop"] = {"setpoint": setpoint, "z": fb["z"], "lag": fb["lag"],
+                              "detected": fb["closed_loop"]}
+    closed_hint = ""
+    if setpoint is not None:
+        notes.append(
+            f"closed-loop record (--setpoint {setpoint}): the plant is estimated by closed-loop IV with "
+            "instruments from the setpoint, so an unstable plant is identified as unstable"
+        )
+    elif fb["closed_loop"]:
+        closed_hint = "; the record looks closed-loop: give --setpoint COL if the setpoint was recorded"
+        notes.append(
+            f"the record looks closed-loop: the input reacts to past output disturbances (correlation "
+            f"{fb['z']:.3g} standard errors at lag {fb['lag']}); an open-loop model of it describes "
+            "the loop, not the plant (an unstable plant comes out stable): give --setpoint COL"
+        )
+
     table = None
     best = None
+    closed_res = None
+    if setpoint is not None and ranges is not None:
+        assert rr is not None
+        cands = []
+        for ni in ranges["n"]:
+            for mi in ranges["m"]:
+                for di in ranges["delay"]:
+                    try:
+                        cands.append(cliv(uu, yy, rr, ni, mi, di, offset=use_offset))
+                    except (DataError, np.linalg.LinAlgError) as exc:
+                        last_err = exc
+        if not cands:
+            raise DataError(f"closed-loop IV failed for every structure: {last_err}")
+        closed_res = min(cands, key=lambda c: c.bic)
+        ranges = None  # no open-loop search
     if ranges is not None:
 
         def run_search(off: bool) -> Any:
             with _status(
                 f"SRIV structure search ({len(ranges['n']) * len(ranges['m']) * len(ranges['delay'])} fits)"
             ):
-                return search(uu, yy, criterion=criterion, offset=off, dt=dt, validate=val,
+                return search(uu, yy, criterion=rank_by, offset=off, dt=dt, validate=val,
                               n=ranges["n"], m=ranges["m"], delay=ranges["delay"])
 
         table = run_search(use_offset)
         if offset == "auto" and not use_offset:
             alt = run_search(True)
-            if alt["ok"].any() and (not table["ok"].any() or _better(alt.iloc[0], table.iloc[0], criterion)):
-                table, use_offset, why = alt, True, f"it improves {criterion}"
+            if alt["ok"].any() and (not table["ok"].any() or _better(alt.iloc[0], table.iloc[0], rank_by)):
+                table, use_offset, why = alt, True, f"it improves {rank_by}"
         ok = table[table["ok"]]
         summary["search"] = table.head(10).to_dict(orient="records")
         if not as_json:
-            _print_table(table, criterion)
+            _print_table(table, rank_by)
         if ok.empty:
             reasons = _reason_counts(table)
             raise DataError(
                 f"no acceptable structure among {len(table)} candidates ({reasons}); try "
+                + advice_dec
                 + ("--offset on, " if not use_offset else "")
                 + "a shorter delay range, smaller orders, or more (and more exciting) data"
+                + closed_hint
             )
         best = ok.iloc[0]
         if float(best["rt2"]) < RT2_NONE:
@@ -407,7 +516,21 @@ def identify(
                 f"hardly depends on the input {u!r}); check the columns, the delay range and the excitation"
             )
 
-    if states is None:
+    if closed_res is not None:
+        n, m, d = closed_res.n, closed_res.m, closed_res.delay
+        model = closed_res.to_model(dt=dt, name=f"identified from {data.name} (closed-loop IV)")
+        from pidplus.ident._checks import check_model
+
+        checks = check_model(model, bounds, n_obs=int(uu.size))
+        summary.update({"structure": [n, m, d], "bic": closed_res.bic, "method": "closed-loop IV"})
+        if not checks["stable"]:
+            notes.append(
+                f"the plant is open-loop unstable (largest pole {checks['max_pole']:.4g}): a model for "
+                "control design; its free run diverges"
+            )
+        if not as_json:
+            console.print(closed_res.summary(), markup=False, highlight=False, soft_wrap=True)
+    elif states is None:
         assert best is not None
         n, m, d = int(best["n"]), int(best["m"]), int(best["delay"])
         res = sriv(uu, yy, n, m, d, offset=use_offset, dt=dt, warn=False)
@@ -416,6 +539,20 @@ def identify(
         summary.update({"structure": [n, m, d], "rt2": res.rt2, "yic": res.yic})
         if not as_json:
             console.print(res.summary(), markup=False, highlight=False, soft_wrap=True)
+        # SRIV, then its output-error refinement where that is better on the selection data (the
+        # validation record, else the estimation record: both models have the same parameters)
+        oe_model, lin_figs = _oe_refinement(uu, yy, (n, m, d), use_offset, dt, model, val)
+        summary["linear"] = lin_figs
+        if oe_model is not None:
+            where = "validation" if val is not None else "estimation"
+            notes.append(
+                f"output-error refinement of SRIV kept: {where} RMS {lin_figs['oe']:.6g} against "
+                f"{lin_figs['sriv']:.6g} for SRIV"
+            )
+            model = oe_model
+            from pidplus.ident._checks import check_model
+
+            checks = check_model(model, bounds, n_obs=int(uu.size))
     else:
         if (
             ranges is not None
@@ -433,7 +570,13 @@ def identify(
             result = sdp(uu, yy, (n, m, d), states=st, offset=use_offset)
         with _status("SDP parameterisation (forms by hold-out simulation error)"):
             model = fit(
-                result, forms=forms, validate=val, dt=dt, name=f"identified from {data.name}", clip=clip
+                result,
+                forms=forms,
+                validate=val,
+                dt=dt,
+                name=f"identified from {data.name}",
+                clip=clip,
+                folds=2 if criterion == "sim" else 1,
             )
         ident = model.meta["identification"]
         checks = ident["checks"]
@@ -460,12 +603,14 @@ def identify(
         model = _with_bounds(model, bounds, clip)
     summary["offset"] = {"used": use_offset, "why": why}
     summary["checks"] = checks
-    if val is not None and "rms_val" not in summary:
-        from pidplus.ident._checks import simulate_checked
+    if val is not None:
+        # the one validation figure, of the model exactly as written (pidplus.ident.validate)
+        from pidplus.ident._checks import validate as validate_fig
 
-        vr = simulate_checked(model, *val)
-        summary["rms_val"], summary["diverged_val"] = vr["rms"], vr["diverged"]
-    if not checks["stable"]:
+        vr = validate_fig(model, *val)
+        summary["rms_val"], summary["rt2_val"], summary["diverged_val"] = vr.rms, vr.rt2, vr.diverged
+        summary["validation"] = vr.as_dict()
+    if not checks["stable"] and closed_res is None:
         raise DataError(
             f"the identified model is not usable: {'; '.join(checks['warnings'])}; try "
             "--offset on, smaller orders or another --sdp state"
@@ -478,13 +623,20 @@ def identify(
 
     choice = (
         f"chose {{n, m, delay}} = {{{n}, {m}, {d}}}, offset {'on' if use_offset else 'off'} ({why}), "
-        + (f"ranked by {criterion}" if states is None else "structure from --sdp")
+        + (
+            "ranked by BIC of the closed-loop IV fits"
+            if closed_res is not None
+            else (f"ranked by {rank_by}" if states is None else "structure from --sdp")
+        )
     )
     if states is not None:
         fm = model.meta["identification"].get("forms", {})
         choice += ", forms " + ", ".join(f"{k}={v}" for k, v in fm.items() if k != "offset")
     if "rms_val" in summary and summary["rms_val"] is not None:
-        choice += f", validation RMS {summary['rms_val']:.4g}"
+        choice += (
+            f", validation RMS {summary['rms_val']:.4g} (free run from the first "
+            f"{summary['validation']['K']} measured outputs)"
+        )
     summary["choice"] = choice
     summary["notes"] = notes
 
@@ -511,6 +663,29 @@ def identify(
         console.print(
             f"model: {path}\nfigures: {', '.join(figs)}", markup=False, highlight=False, soft_wrap=True
         )
+
+
+def _oe_refinement(
+    u: np.ndarray, y: np.ndarray, triad: tuple[int, int, int], offset: bool, dt: float, sriv_model: Any,
+    val: tuple[np.ndarray, np.ndarray] | None,
+) -> tuple[Any, dict[str, Any]]:
+    """Refine the SRIV model on the output error (``fit`` on a constant-parameter ``sdp``).
+
+    Returns (the OE model if it is better than SRIV on the selection data, else None; figures).
+    """
+    from pidplus.ident._checks import validate as validate_fig
+    from pidplus.ident._fit import fit
+    from pidplus.ident._sdp import sdp
+
+    sel = val if val is not None else (u, y)
+    f_sriv = validate_fig(sriv_model, *sel).rms
+    try:
+        oe = fit(sdp(u, y, triad, states={}, offset=offset), dt=dt, name=sriv_model.name)
+    except (DataError, ValueError, ArithmeticError, np.linalg.LinAlgError):
+        return None, {"sriv": f_sriv, "oe": None, "chosen": "sriv"}
+    f_oe = validate_fig(oe, *sel).rms
+    better = bool(np.isfinite(f_oe) and f_oe < f_sriv)
+    return (oe if better else None), {"sriv": f_sriv, "oe": f_oe, "chosen": "oe" if better else "sriv"}
 
 
 _REASONS = (
@@ -542,6 +717,11 @@ def _better(a: Any, b: Any, criterion: str) -> bool:
     from pidplus.ident._search import CRITERIA
 
     va, vb = float(a[criterion]), float(b[criterion])
+    if criterion in ("sim", "cv"):
+        # a free-run error: the extra parameter must earn its place by the linear-floor margin
+        from pidplus.ident._fit import LINEAR_MARGIN
+
+        return va < (1.0 - LINEAR_MARGIN) * vb
     return va < vb if CRITERIA[criterion] else va > vb
 
 
@@ -560,7 +740,7 @@ def _print_table(table: Any, criterion: str) -> None:
     """Print the ranked candidates: acceptable ones first, the others with the reason."""
     import shutil
 
-    cols = ("n", "m", "delay", "yic", "rt2", "aic", "bic", "sim", "ok")
+    cols = ("n", "m", "delay", "yic", "rt2", "aic", "bic", "sim", "cv", "ok")
     head = table.head(10)
     width = shutil.get_terminal_size((100, 20)).columns
     rows = [
@@ -606,13 +786,15 @@ def _plot_fit(model: Any, u: np.ndarray, y: np.ndarray, val: tuple | None, path:
     if val is not None:
         sets.append(("validation", val[0], val[1]))
     fig, axes = plt.subplots(len(sets), 1, figsize=(9, 3.2 * len(sets)), squeeze=False)
-    L = max(model.lags[0], 1)
+    from pidplus.ident._checks import validate as validate_fig
+
     for ax, (label, uu, yy) in zip(axes[:, 0], sets, strict=True):
-        ys = model.simulate(uu, y0=yy[:L])
-        rms = float(np.sqrt(np.mean((ys - yy) ** 2)))
+        vr = validate_fig(model, uu, yy)
+        ys = vr.y_sim
         t = np.arange(yy.size) * model.dt
         ax.plot(t, yy, "k", lw=1.0, label="data")
-        ax.plot(t, ys, "C1", lw=1.2, label=f"model (free run), RMS {rms:.3g}")
+        lab = f"model (free run from the first {vr.K} outputs), RMS {vr.rms:.4g}"
+        ax.plot(t, ys, "C1", lw=1.2, label=lab)
         ax.set_title(label)
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
