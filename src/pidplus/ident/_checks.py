@@ -5,15 +5,21 @@
   system"): poles inside the unit circle, a steady-state gain B(1)/A(1) of constant sign, no
   near pole-zero cancellation, no pole at z = 1 (an integrator, usually a DC level fitted
   without an offset).
-* :func:`simulate_checked` - the free-run (response-error) figure of a model on a record, from an
-  estimated initial state, reported as *diverged* (RMS = inf) when the run leaves any sensible
-  range, never as a finite RMS over the finite samples.
+* :func:`validate` - **the** validation figure of a model on a record (the one the search table,
+  the "chose" line, the JSON summary, the figures and docs/ report): the free run from the first K
+  measured outputs, K = the model's longest lag, scored over samples K..T-1 (Eq. V below).
+* :func:`simulate_checked` - a second, labelled figure: the free run from an initial state fitted
+  on the record's first samples (not reported as the validation figure).
+
+Both report a run as *diverged* (RMS = inf) when it leaves any sensible range, never as a finite
+RMS over the finite samples.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -21,12 +27,15 @@ from numpy.typing import NDArray
 from scipy import optimize
 
 from pidplus.ident._sdp import rt2
+from pidplus.ident._sriv import cancel_tol, unit_tol
 
-__all__ = ["check_model", "data_bounds", "simulate_checked", "DIVERGE_FACTOR"]
+__all__ = ["check_model", "data_bounds", "simulate_checked", "validate", "Validation", "DIVERGE_FACTOR"]
 
 #: a free run whose deviation from the data mean exceeds this many data ranges has diverged
 DIVERGE_FACTOR = 100.0
 #: |pole - zero| below this is a near pole-zero cancellation; |pole - 1| below it an integrator
+#: (the fixed tolerances; with the record length given, check_model scales them with the sampling:
+#: :func:`pidplus.ident._sriv.unit_tol`, :func:`pidplus.ident._sriv.cancel_tol`)
 CANCEL_TOL = 1e-2
 
 
@@ -51,8 +60,14 @@ def _signals(model: Any) -> set[str]:
     return sig
 
 
-def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 11) -> dict[str, Any]:
+def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 11,
+                n_obs: int | None = None) -> dict[str, Any]:
     """Frozen-model checks over the scheduling range (a grid of ``grid`` points per signal).
+
+    ``n_obs`` (the estimation record's length in samples) scales the integrator and cancellation
+    tolerances with the sampling (a pole is judged by its continuous-time constant against the
+    record length, :func:`pidplus.ident._sriv.unit_tol` / :func:`~pidplus.ident._sriv.cancel_tol`);
+    without it the fixed :data:`CANCEL_TOL` applies.
 
     Returns
     -------
@@ -66,6 +81,8 @@ def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 
     points = [dict(zip(sig, map(float, pt), strict=True)) for pt in itertools.product(*axes)] or [{}]
     warnings: list[str] = []
     max_pole, gains, worst_cancel, near_one = 0.0, [], math.inf, math.inf
+    worst_dist = math.inf
+    utol = unit_tol(n_obs) if n_obs else CANCEL_TOL
     where_unstable = where_cancel = None
     d = model.delay
     for op in points:
@@ -78,11 +95,14 @@ def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 
             max_pole = pm
             where_unstable = op
         if poles.size:
-            near_one = min(near_one, float(np.min(np.abs(poles - 1.0))))
+            near_one = min(near_one, float(np.min(np.abs(poles - 1.0))) / utol)
         if poles.size and zeros.size:
-            dist = float(np.min(np.abs(poles[:, None] - zeros[None, :])))
-            if dist < worst_cancel:
-                worst_cancel, where_cancel = dist, op
+            tol = np.array([cancel_tol(p, n_obs) if n_obs else CANCEL_TOL for p in poles])
+            rel = np.abs(poles[:, None] - zeros[None, :]) / tol[:, None]
+            i = int(np.argmin(rel))
+            if rel.flat[i] < worst_cancel:
+                worst_cancel, where_cancel = float(rel.flat[i]), op
+                worst_dist = float(np.abs(poles[:, None] - zeros[None, :]).flat[i])
         den = 1.0 + float(np.sum(a))
         gains.append(float(np.sum(b)) / den if den != 0.0 else math.inf)
     g = np.asarray(gains)
@@ -103,10 +123,10 @@ def check_model(model: Any, bounds: dict[str, tuple[float, float]], grid: int = 
             f"the steady-state gain changes sign over the data range ({gmin:.4g} .. {gmax:.4g}; "
             f"{gains[i0]:.4g} at {at(points[i0])}): a controller would act the wrong way there"
         )
-    cancel = worst_cancel < CANCEL_TOL
+    cancel = worst_cancel < 1.0
     if cancel:
-        warnings.append(f"near pole-zero cancellation (distance {worst_cancel:.2g}) at {at(where_cancel)}")
-    integrator = near_one < CANCEL_TOL
+        warnings.append(f"near pole-zero cancellation (distance {worst_dist:.2g}) at {at(where_cancel)}")
+    integrator = near_one < 1.0
     if integrator:
         has_offset = not (model.offset.constant and model.offset.value == 0.0)
         warnings.append(
@@ -189,3 +209,96 @@ def simulate_checked(model: Any, u: NDArray, y: NDArray, n_init: int | None = No
         rms = float(np.sqrt(np.mean(e[ok] ** 2)))
         r2 = rt2(y[L:], ys[L:])
     return {"y_sim": ys, "y0": np.asarray(y0, float), "rms": rms, "rt2": r2, "diverged": diverged}
+
+
+@dataclass(frozen=True)
+class Validation:
+    """Result of :func:`validate`: the one validation figure of a model on a record.
+
+    Attributes
+    ----------
+    rms : float
+        RMS of the free-run error over samples K..T-1 (finite samples of y); ``inf`` if diverged.
+    rt2 : float
+        Young's R_T^2 = 1 - var(e) / var(y) over the same samples; ``-inf`` if diverged.
+    K : int
+        Initial condition length: the model's longest lag max(ly, lu) (at least 1); the run starts
+        from the measured y_0..y_(K-1) and every input it reads is measured.
+    n : int
+        Number of samples scored (finite y over K..T-1).
+    diverged : bool
+        The run is non-finite or strays beyond :data:`DIVERGE_FACTOR` data ranges of the mean.
+    y_sim : ndarray
+        The free-run output (``y_sim[:K] = y[:K]``).
+    """
+
+    rms: float
+    rt2: float
+    K: int
+    n: int
+    diverged: bool
+    y_sim: NDArray[np.float64] = field(repr=False)
+
+    def summary(self) -> str:
+        """One line: ``free-run RMS ..., R_T^2 ... over samples K..T-1 (from the first K outputs)``."""
+        if self.diverged:
+            return f"free run diverged (from the first {self.K} measured outputs)"
+        return (f"free-run RMS {self.rms:.6g}, R_T^2 {self.rt2:.4f} over {self.n} samples "
+                f"(k = {self.K}..{self.y_sim.size - 1}, from the first {self.K} measured outputs)")
+
+    def as_dict(self) -> dict[str, Any]:
+        """``rms``, ``rt2``, ``K``, ``n``, ``diverged`` (plain Python values, for JSON)."""
+        return {"rms": self.rms, "rt2": self.rt2, "K": self.K, "n": self.n, "diverged": self.diverged}
+
+
+def validate(model: Any, u: Any, y: Any) -> Validation:
+    """Return the validation figure of ``model`` on the record ``(u, y)`` (one definition for all).
+
+    With K = max(ly, lu) the model's longest lag (:attr:`SDPModel.lags`, at least 1), the free run
+
+        y_sim = model.simulate(u, y0=y[:K])                                              (V.1)
+
+    starts from the first K measured outputs, reads only measured inputs, and is scored over
+    samples K..T-1 where y is finite:
+
+        rms  = sqrt(mean_k (y_k - y_sim,k)^2),   R_T^2 = 1 - var(y - y_sim) / var(y)      (V.2)
+
+    So ``np.sqrt(np.mean((y[K:] - model.simulate(u, y0=y[:K])[K:]) ** 2))`` reproduces ``rms``
+    exactly (the same arithmetic).  A run that is non-finite or strays more than
+    :data:`DIVERGE_FACTOR` data ranges from the data mean is *diverged* (``rms = inf``).
+
+    Parameters
+    ----------
+    model : SDPModel or SRIVResult
+        Anything with ``simulate(u, y0=)`` and ``lags``; an object with ``to_model()`` (an
+        :class:`~pidplus.ident.SRIVResult`) is converted first, so linear and SDP models are scored
+        by the same simulation.
+    u, y : array_like, 1-D
+        The record (u must be finite; y may hold NaN after its first K samples).
+
+    Returns
+    -------
+    Validation
+    """
+    if not hasattr(model, "lags") and hasattr(model, "to_model"):
+        model = model.to_model()
+    ua = np.asarray(u, dtype=float).ravel()
+    ya = np.asarray(y, dtype=float).ravel()
+    if ua.shape != ya.shape:
+        raise ValueError(f"u and y have different lengths ({ua.size} and {ya.size})")
+    K = max(int(max(model.lags)), 1)
+    if ya.size <= K + 1:
+        raise ValueError(f"the record has {ya.size} samples; validation needs more than K + 1 = {K + 1}")
+    with np.errstate(all="ignore"):
+        try:
+            ys = np.asarray(model.simulate(ua, y0=ya[:K]), dtype=float)
+        except OverflowError:
+            ys = np.full(ya.size, np.inf)
+    e = ya[K:] - ys[K:]
+    ok = np.isfinite(ya[K:])
+    n = int(ok.sum())
+    diverged = _diverged(ys, ya)
+    if diverged:
+        return Validation(math.inf, -math.inf, K, n, True, ys)
+    rms = float(np.sqrt(np.mean(e[ok] ** 2)))
+    return Validation(rms, rt2(ya[K:], ys[K:]), K, n, False, ys)
