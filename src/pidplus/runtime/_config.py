@@ -6,7 +6,6 @@ one line naming every wrong field.  The layout is documented in ``docs/runtime.m
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -22,6 +21,10 @@ TAG_NAMES = ("y", "setpoint", "auto", "manual_u", "trip_reset", "u_applied", "u"
 
 _Finite = Annotated[float, Field(allow_inf_nan=False)]
 _Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+#: a time in seconds for the I/O: positive, at most an hour (a longer one is a mistake)
+_Seconds = Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)]
+#: names (files, hosts, node ids): bounded
+_Name = Annotated[str, Field(min_length=1, max_length=4096)]
 
 
 class _Strict(BaseModel):
@@ -31,23 +34,28 @@ class _Strict(BaseModel):
 class ControllerRef(_Strict):
     """Which controller: a controller file, or a built-in plant's (resolved by the CLI layer)."""
 
-    file: str | None = None
+    file: _Name | None = None
     builtin: Literal["reeling", "bitumen"] | None = None
 
     @model_validator(mode="after")
     def _one(self) -> ControllerRef:
         if (self.file is None) == (self.builtin is None):
             raise ValueError("give exactly one of file = 'controller.toml' or builtin = 'reeling'|'bitumen'")
+        if self.file is not None and Path(self.file).suffix != ".toml":
+            raise ValueError(f"file = {self.file!r}: a controller file is a .toml file (from pidplus design)")
         return self
 
 
 class LoopConfig(_Strict):
-    dt: _Pos
-    time_scale: _Pos = 1.0
-    samples: Annotated[int, Field(gt=0)] | None = None
+    dt: Annotated[float, Field(gt=0, le=1e7, allow_inf_nan=False)]
+    #: 1e-3 (1000x slower than real time) .. 1e15 (as fast as the loop goes: tests, soaks)
+    time_scale: Annotated[float, Field(ge=1e-3, le=1e15, allow_inf_nan=False)] = 1.0
+    samples: Annotated[int, Field(gt=0, le=10**12)] | None = None
     setpoint: _Finite | None = None
     safe_output: _Finite
     status: bool = True
+    #: the share of samples the plant may be lost (disconnected or no answer) before the run fails
+    max_lost: Annotated[float, Field(ge=0, le=1)] = 0.5
 
 
 class ModbusTag(_Strict):
@@ -62,12 +70,15 @@ class ModbusTag(_Strict):
     def _scale(self) -> ModbusTag:
         if self.scale == 0:
             raise ValueError("scale must not be 0")
+        width = 2 if self.type == "float32" and self.table in ("holding", "input") else 1
+        if self.address + width > 65536:
+            raise ValueError(f"address = {self.address}: a {self.type} needs {width} register(s) below 65536")
         return self
 
 
 class OpcuaTag(_Strict):
-    node: str | None = None
-    path: str | None = None
+    node: _Name | None = None
+    path: _Name | None = None
 
     @model_validator(mode="after")
     def _one(self) -> OpcuaTag:
@@ -110,14 +121,22 @@ class OpcuaTags(_Tags):
 
 
 class _Net(_Strict):
-    reconnect_min: _Pos = 0.2
-    reconnect_max: _Pos = 30.0
-    timeout: _Pos = 2.0
+    reconnect_min: _Seconds = 0.2
+    reconnect_max: _Seconds = 30.0
+    timeout: _Seconds = 2.0
+
+    @model_validator(mode="after")
+    def _backoff(self) -> Any:
+        if self.reconnect_min > self.reconnect_max:
+            raise ValueError(
+                f"reconnect_min = {self.reconnect_min:g} is above reconnect_max = {self.reconnect_max:g}"
+            )
+        return self
 
 
 class ModbusIO(_Net):
     backend: Literal["modbus"]
-    host: str
+    host: Annotated[str, Field(min_length=1, max_length=253)]
     port: Annotated[int, Field(gt=0, le=65535)]
     device_id: Annotated[int, Field(ge=0, le=255)] = 1
     tags: ModbusTags
@@ -126,15 +145,27 @@ class ModbusIO(_Net):
 class OpcuaSecurity(_Strict):
     policy: Literal["Basic256Sha256"]
     mode: Literal["Sign", "SignAndEncrypt"]
-    certificate: str
-    private_key: str
-    server_certificate: str | None = None
+    certificate: _Name
+    private_key: _Name
+    server_certificate: _Name | None = None  # the server's certificate, pinned
+    trust_any_server: bool = False  # the loud opt-out: any server at the URL is trusted
+
+    @model_validator(mode="after")
+    def _pinned(self) -> OpcuaSecurity:
+        if self.server_certificate is None and not self.trust_any_server:
+            raise ValueError(
+                "give server_certificate = 'server.der' (the server's certificate, pinned: the server is "
+                "authenticated) or trust_any_server = true (then it is not: anyone at the URL can pose as it)"
+            )
+        if self.server_certificate is not None and self.trust_any_server:
+            raise ValueError("give server_certificate or trust_any_server = true, not both")
+        return self
 
 
 class OpcuaUser(_Strict):
-    name: str
-    password_env: str | None = None
-    password_file: str | None = None
+    name: Annotated[str, Field(min_length=1, max_length=256)]
+    password_env: Annotated[str, Field(min_length=1, max_length=256)] | None = None
+    password_file: _Name | None = None
 
     @model_validator(mode="after")
     def _one(self) -> OpcuaUser:
@@ -148,17 +179,27 @@ class OpcuaUser(_Strict):
 
 class OpcuaIO(_Net):
     backend: Literal["opcua"]
-    url: str
+    url: Annotated[str, Field(pattern=r"^opc\.tcp://", max_length=4096)]
     security: OpcuaSecurity | None = None
     user: OpcuaUser | None = None
+    allow_plaintext_password: bool = False  # a password over a channel without security: refused unless
     tags: OpcuaTags
+
+    @model_validator(mode="after")
+    def _secret(self) -> OpcuaIO:
+        if self.user is not None and self.security is None and not self.allow_plaintext_password:
+            raise ValueError(
+                "io.user without io.security would send the password in cleartext; add [io.security] "
+                "(Sign or SignAndEncrypt: the password is then encrypted) or allow_plaintext_password = true"
+            )
+        return self
 
 
 class SimIO(_Strict):
     backend: Literal["sim"]
-    plant: str  # a model file, or a built-in plant name (resolved by the CLI layer)
+    plant: _Name  # a model file, or a built-in plant name (resolved by the CLI layer)
     noise_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
-    seed: int | None = 0
+    seed: Annotated[int, Field(ge=0, lt=2**63)] | None = 0
     scenario: bool = False  # a built-in plant's setpoint and disturbance scenario
     y0: _Finite | None = None
     u0: _Finite | None = None
@@ -166,26 +207,36 @@ class SimIO(_Strict):
 
 class CsvIO(_Strict):
     backend: Literal["csv"]
-    path: str
-    y: str
-    setpoint: str | None = None
-    u_applied: str | None = None
+    path: _Name
+    y: _Name
+    setpoint: _Name | None = None
+    u_applied: _Name | None = None
+
+    @model_validator(mode="after")
+    def _csv(self) -> CsvIO:
+        if Path(self.path).suffix != ".csv":
+            raise ValueError(f"path = {self.path!r}: the replay reads a .csv file")
+        return self
 
 
 class SafetyConfig(_Strict):
     y_range: Annotated[list[_Finite], Field(min_length=2, max_length=2)]
     reaction: Literal["hold", "safe", "manual"]
-    frozen_samples: Annotated[int, Field(ge=2)] | None = None
-    frozen_tol: Annotated[float, Field(ge=0)] = 0.0
+    frozen_samples: Annotated[int, Field(ge=2, le=10**9)] | None = None
+    frozen_tol: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
     spike: _Pos | None = None
     trip_high: _Finite | None = None
     trip_low: _Finite | None = None
     trip_output: _Finite | None = None
+    #: the credible setpoints (default: y_range); outside, or NaN/inf: event, the last valid one held
+    setpoint_range: Annotated[list[_Finite], Field(min_length=2, max_length=2)] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> SafetyConfig:
         if not self.y_range[0] < self.y_range[1]:
             raise ValueError(f"y_range = {self.y_range} must be [low, high] with low < high")
+        if self.setpoint_range is not None and not self.setpoint_range[0] < self.setpoint_range[1]:
+            raise ValueError(f"setpoint_range = {self.setpoint_range} must be [low, high] with low < high")
         if (self.trip_high is not None or self.trip_low is not None) and self.trip_output is None:
             raise ValueError(
                 "a trip (trip_high/trip_low) needs trip_output, the output written while tripped"
@@ -196,9 +247,19 @@ class SafetyConfig(_Strict):
 
 
 class LogConfig(_Strict):
-    path: str
-    events: str | None = None
-    chunk: Annotated[int, Field(gt=0)] = 200
+    path: _Name
+    events: _Name | None = None
+    chunk: Annotated[int, Field(gt=0, le=100_000)] = 200
+    max_pending: Annotated[int, Field(gt=0, le=10_000_000)] = 20_000  # rows kept while writes fail
+    on_error: Literal["continue", "stop"] = "continue"  # a failing log write: go on, or safe output + stop
+
+    @model_validator(mode="after")
+    def _names(self) -> LogConfig:
+        if Path(self.path).suffix not in (".parquet", ".csv"):
+            raise ValueError(f"path = {self.path!r}: use a .parquet (a directory of parts) or .csv name")
+        if self.events is not None and Path(self.events).suffix != ".jsonl":
+            raise ValueError(f"events = {self.events!r}: use a .jsonl name (one JSON object per line)")
+        return self
 
 
 class RunConfig(_Strict):
@@ -243,27 +304,32 @@ def parse_config(
         raise ConfigError(pydantic_message(exc, source)) from None
     if base is not None:
 
-        def rel(p: str | None) -> str | None:
-            return None if p is None or Path(p).is_absolute() else str(base / p)
+        def rel(p: str | None) -> str | None:  # absolute paths are kept as they are
+            return None if p is None else p if Path(p).is_absolute() else str(base / p)
 
         if cfg.controller.file is not None:
             cfg.controller.file = rel(cfg.controller.file)
+        if isinstance(cfg.io, OpcuaIO) and cfg.io.security is not None:
+            sec = cfg.io.security
+            sec.certificate, sec.private_key = rel(sec.certificate), rel(sec.private_key)  # type: ignore[assignment]
+            sec.server_certificate = rel(sec.server_certificate)
+        if isinstance(cfg.io, OpcuaIO) and cfg.io.user is not None:
+            cfg.io.user.password_file = rel(cfg.io.user.password_file)
         if isinstance(cfg.io, CsvIO):
             cfg.io.path = rel(cfg.io.path)  # type: ignore[assignment]
         if isinstance(cfg.io, SimIO) and cfg.io.plant.endswith(".toml"):
             cfg.io.plant = rel(cfg.io.plant)  # type: ignore[assignment]
-        if cfg.log is not None:
-            cfg.log.path = rel(cfg.log.path)  # type: ignore[assignment]
-            cfg.log.events = rel(cfg.log.events)
+        # the log (and its events) stays relative to the current directory, where `pidplus run`
+        # is started, never beside the configuration (which may be in a source tree)
     return cfg
 
 
 def load_config(path: str | Path) -> RunConfig:
     """Read and validate a ``pidplus run`` configuration file."""
+    from pidplus.model._model import read_toml
+
     path = Path(path)
-    with path.open("rb") as fh:
-        try:
-            data = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not a valid TOML file: {exc}") from None
+    if path.exists() and not path.is_file():
+        raise ConfigError(f"{path}: not a regular file (a device, directory or pipe); give the configuration")
+    data = read_toml(path, what="run configuration", error=ConfigError)
     return parse_config(data, source=str(path), base=path.parent)

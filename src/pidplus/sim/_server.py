@@ -47,7 +47,7 @@ import numpy as np
 
 from pidplus.runtime._io import PlantCore
 
-__all__ = ["FAULTS", "Fault", "parse_fault", "PlantSim", "serve", "MODBUS_MAP"]
+__all__ = ["FAULTS", "Fault", "parse_fault", "PlantSim", "serve", "MODBUS_MAP", "WRITABLE"]
 
 FAULTS = {"none": 0, "nan": 1, "frozen": 2, "spike": 3, "range": 4, "stuck": 5, "disconnect": 6}
 
@@ -63,6 +63,9 @@ MODBUS_MAP = {
     "k": (12, "float32"),
 }
 MODBUS_COILS = {"auto": 0, "trip_reset": 1}
+#: the tags a client may write (OPC UA: the only writable nodes; Modbus has no access control, so
+#: there every holding register and coil can be written)
+WRITABLE = ("u", "heartbeat", "setpoint", "manual_u", "fault", "auto", "trip_reset")
 
 
 @dataclass
@@ -100,7 +103,11 @@ class PlantSim:
         faults: list[Fault] | None = None,
         spike: float | None = None,
         out_of_range: float | None = None,
+        u_range: tuple[float, float] | None = None,
     ) -> None:
+        #: the actuator's range: a written u outside it saturates there (a client cannot drive
+        #: the simulated plant with 1e300); None: unbounded (a model file without --u-range)
+        self.u_range = u_range
         self.core = PlantCore(model, y0=y0, u0=u0, noise_std=noise_std, seed=seed, d_out=d_out, d_in=d_in)
         self.r = None if r is None else np.asarray(r, float)
         self.faults = faults or []
@@ -123,6 +130,8 @@ class PlantSim:
     def tick(self, u_written: float | None, code: int = 0) -> dict[str, float]:
         k = self.core.k + 1
         kind = self.active(k, code)
+        if u_written is not None and self.u_range is not None:
+            u_written = min(max(u_written, self.u_range[0]), self.u_range[1])
         u = u_written
         if kind == "stuck":
             if self._stuck is None:
@@ -229,7 +238,7 @@ class _OpcuaIO:
                 value,
                 varianttype=vt,
             )
-            if name not in ("y", "u_applied", "k"):
+            if name in WRITABLE:
                 await var.set_writable()
             self.vars[name] = var
         self.server = server
