@@ -74,6 +74,7 @@ from pidplus.ident._sdp import (
     SimForms,
     _Spec,
     rt2,
+    sens_available,
     simulate_specs,
     simulate_specs_sens,
 )
@@ -442,10 +443,20 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
             i += nc
         return out
 
+    # sse is a pure function of x: each point's free run is computed once (the start is scored
+    # for the one_start choice, as the best-so-far and as a candidate: 3 runs before; the same
+    # numbers, bench/bench_ident_route.py)
+    sse_memo: dict[bytes, float] = {}
+
     def sse(x: NDArray) -> float:
+        key = np.ascontiguousarray(x, dtype=np.float64).tobytes()
+        if key in sse_memo:
+            return sse_memo[key]
         with np.errstate(all="ignore"):
             e = (simulate_fit(specs, unpack(x), u[:stop], y[:stop], k0) - y[:stop])[ok[:stop]]
-        return float(e @ e) if np.all(np.isfinite(e)) else math.inf
+        v = float(e @ e) if np.all(np.isfinite(e)) else math.inf
+        sse_memo[key] = v
+        return v
 
     # residuals in units of the output's spread: least_squares' absolute gradient tolerance then
     # stops at the same point whatever the units of y (issue 8 item 6)
@@ -490,8 +501,9 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
         J = S[ok[:stop]] / sy
         return np.where(np.isfinite(J), J, 0.0)
 
-    use_sens = False
-    use_sens = jac_x(starts[0]) is not None
+    # whether the sensitivity kernel applies depends only on the specs and the form kinds (the
+    # former probe ran one sensitivity simulation per refinement to learn it)
+    use_sens = sens_available(specs, _sim_forms(unpack(starts[0])))
     best_x, best = starts[0], sse(starts[0])
     if one_start and len(starts) > 1:
         errs = [sse(x0) for x0 in starts]

@@ -563,6 +563,11 @@ def simulate_sens_kernel(
     return ys, S
 
 
+def sens_available(specs: Sequence[_Spec], forms: SimForms) -> bool:
+    """Tell whether :func:`simulate_specs_sens` applies (no general y-expression state, no table)."""
+    return not (any(s.state_kind == _ST_YEXPR for s in specs) or bool(np.any(forms.form == FORM_TABLE)))
+
+
 def simulate_specs_sens(
     specs: Sequence[_Spec], forms: SimForms, u: NDArray, y_init: NDArray, k0: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
@@ -573,7 +578,7 @@ def simulate_specs_sens(
     :func:`simulate_specs`.
     """
     P = len(specs)
-    if any(s.state_kind == _ST_YEXPR for s in specs) or np.any(forms.form == FORM_TABLE):
+    if not sens_available(specs, forms):
         return None
     N = u.shape[0]
     y0 = np.array(y_init, dtype=np.float64, copy=True)
