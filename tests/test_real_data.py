@@ -293,7 +293,10 @@ def tanks_est_csv(tmp_path, tanks):
 @pytest.mark.xfail(strict=True, reason=(
     "issue 17 evidence not reached: without --validate the blocked 2-fold cross-validation keeps "
     "the linear (output-error) model, validation RMS 0.591 V measured 2026-12-20; the poly2 forms "
-    "that reach 0.398 V score 1.14 V on the held-out halves (docs/identification-sdp.md section 8)"))
+    "that reach 0.398 V score 1.14 V on the held-out halves, and no in-sample penalised free-run "
+    "criterion ln(MSE) + (lambda/N) k ranks poly2 first for any lambda (its best pick, poly3, "
+    "validates at 0.467 V): test_tanks_estimation_record_alone_cannot_rank_poly2_first, "
+    "docs/identification-sdp.md section 8.3"))
 def test_cli_tanks_without_validate(tmp_path, tanks, tanks_est_csv):
     _, _, uv, yv = tanks
     summary, err, out = _cli(tmp_path, [str(tanks_est_csv), "--u", "u", "--y", "y", "--sdp",
@@ -320,3 +323,49 @@ def test_cli_heat_exchanger_without_validate(tmp_path, heatx):
                                         "--sdp", "a1=u[k-1],a2=u[k-1],b1=u[k-1]"])
     assert summary["selection"]["method"] == "cv"
     assert _val_rms(out, uv, yv) <= 0.50
+
+
+def test_tanks_estimation_record_alone_cannot_rank_poly2_first(tanks):
+    """The bound behind the xfail above (docs/identification-sdp.md section 8.3).
+
+    Two classes of selection rules that use only the estimation record:
+
+    * in-sample: each candidate (SRIV, OE, the joint forms linear/poly2/poly3/pwl2) fitted on the
+      whole record and scored by its free-run MSE there, penalised per coefficient,
+      C(c) = ln(MSE_c) + (lambda / N) k_c, for ANY lambda >= 0 (AIC, BIC and every effective-N
+      variant are points of this family).  The candidates that some lambda selects are computed
+      over a dense lambda grid; poly2 is never one of them, and every one of them validates worse
+      than 0.40 V (with the better of the tangent / hold extrapolation rules).
+    * hold-out: fitted on a part of the record, scored on the rest (2 and 3 blocked folds, the
+      last third): the poly2 form scores worse than the best linear candidate every time.
+    """
+    from pidplus.ident._checks import validate
+
+    ue, ye, uv, yv = tanks
+    st = {"a1": "y[k-1]", "a2": "y[k-1]", "b1": "y[k-1]"}
+    res = sdp(ue, ye, (2, 1, 1), states=st, offset=True)
+    ins = fit(res, validate=(ue, ye)).meta["identification"]["selection"]["scores"]
+    ncoef = {"sriv": 4, "oe": 4, "linear": 7, "poly2": 10, "poly3": 13, "pwl2": 13}
+    cands = [c for c in ncoef if np.isfinite(ins[c])]
+    lam = np.concatenate([[0.0], np.geomspace(1e-6, 10.0, 4000)])  # lambda / N
+    crit = np.array([[np.log(ins[c] ** 2) + lm * ncoef[c] for c in cands] for lm in lam])
+    picked = {cands[i] for i in np.unique(np.argmin(crit, axis=1))}
+    assert "poly2" not in picked
+    # poly2 needs lambda/N above 0.20 (against poly3) and below 0.10 (against linear): empty
+    assert ins["poly3"] < ins["poly2"] < ins["linear"] < ins["oe"]
+
+    def val_of(c):
+        if c in ("sriv", "oe"):
+            lin = fit(res, forms={k: "const" for k in st}, validate=(uv, yv))
+            return min(lin.meta["identification"]["linear_rms_val"], lin.meta["identification"]["rms_val"])
+        m = fit(res, forms={k: c for k in st}, validate=(uv, yv))
+        return m.meta["identification"]["rms_val"]
+
+    for c in picked:
+        assert val_of(c) > 0.40, c
+    for kw in ({"folds": 2}, {"folds": 3}, {"folds": 1, "holdout": 1 / 3}):
+        sc = fit(res, **kw).meta["identification"]["selection"]["scores"]
+        assert sc["poly2"] > min(sc["sriv"], sc["oe"]), kw
+    # the same poly2 form fitted on the whole record does validate at 0.40 V: the information is
+    # in the validation record, not in the estimation record's own hold-outs
+    assert validate(fit(res, forms={k: "poly2" for k in st}, validate=(uv, yv)), uv, yv).rms <= 0.40
