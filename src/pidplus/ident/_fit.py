@@ -443,6 +443,17 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
             i += nc
         return out
 
+    # the kernels' layout of the candidate, built once: only the coefficients change with x (the
+    # same numbers as _sim_forms(unpack(x)); a SimForms was rebuilt per evaluation before)
+    sf = _sim_forms(fits)
+
+    def forms_of(x: NDArray) -> SimForms:
+        i = 0
+        for p, nc in enumerate(sizes):
+            sf.coef[p, :nc] = x[i: i + nc]
+            i += nc
+        return sf
+
     # sse is a pure function of x: each point's free run is computed once (the start is scored
     # for the one_start choice, as the best-so-far and as a candidate: 3 runs before; the same
     # numbers, bench/bench_ident_route.py)
@@ -453,7 +464,7 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
         if key in sse_memo:
             return sse_memo[key]
         with np.errstate(all="ignore"):
-            e = (simulate_fit(specs, unpack(x), u[:stop], y[:stop], k0) - y[:stop])[ok[:stop]]
+            e = (simulate_specs(specs, forms_of(x), u[:stop], y[:stop], k0) - y[:stop])[ok[:stop]]
         v = float(e @ e) if np.all(np.isfinite(e)) else math.inf
         sse_memo[key] = v
         return v
@@ -471,10 +482,10 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
     def resid(x: NDArray) -> NDArray:
         with np.errstate(all="ignore"):
             if use_sens:
-                ys, S = simulate_specs_sens(specs, _sim_forms(unpack(x)), u[:stop], y[:stop], k0)  # type: ignore[misc]
+                ys, S = simulate_specs_sens(specs, forms_of(x), u[:stop], y[:stop], k0)  # type: ignore[misc]
                 cache["x"], cache["S"] = x.copy(), S
             else:
-                ys = simulate_fit(specs, unpack(x), u[:stop], y[:stop], k0)
+                ys = simulate_specs(specs, forms_of(x), u[:stop], y[:stop], k0)
             e = (ys - y[:stop])[ok[:stop]] / sy
         return np.where(np.isfinite(e), np.clip(e, -1e150, 1e150), 1e150)
 
@@ -494,7 +505,7 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
             S = cache["S"]
         else:
             with np.errstate(all="ignore"):
-                out = simulate_specs_sens(specs, _sim_forms(unpack(x)), u[:stop], y[:stop], k0)
+                out = simulate_specs_sens(specs, forms_of(x), u[:stop], y[:stop], k0)
             if out is None:
                 return None
             S = out[1]
@@ -503,7 +514,7 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
 
     # whether the sensitivity kernel applies depends only on the specs and the form kinds (the
     # former probe ran one sensitivity simulation per refinement to learn it)
-    use_sens = sens_available(specs, _sim_forms(unpack(starts[0])))
+    use_sens = sens_available(specs, sf)
     best_x, best = starts[0], sse(starts[0])
     if one_start and len(starts) > 1:
         errs = [sse(x0) for x0 in starts]
