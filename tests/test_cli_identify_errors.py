@@ -90,6 +90,17 @@ def test_blank_cells_name_the_first_line(tmp_path):
     )
 
 
+@pytest.mark.parametrize("bad", ["nan", ""])
+def test_the_first_bad_row_is_reported_whichever_column(tmp_path, bad):
+    # y bad on line 53, u bad on line 54: the error names line 53 (the row the file shows first)
+    lines = [f"{i % 7},{i % 5}" for i in range(80)]
+    lines[51] = f"1,{bad}"
+    lines[52] = f"{bad},2"
+    p = _csv(tmp_path, "u,y\n" + "\n".join(lines) + "\n")
+    line = "line 53" if bad else "the first on line 53"
+    _assert_error(*_run(tmp_path, [str(p), "--u", "u", "--y", "y", "--search", "n=1"]), 1, "column 'y'", line)
+
+
 def test_one_row(tmp_path):
     p = _csv(tmp_path, "u,y\n1,2\n")
     _assert_error(
@@ -245,3 +256,24 @@ def test_no_acceptable_candidate_exits_1_with_what_to_try(tmp_path):
                                    "--offset", "off"])
     _assert_error(res, written, 1, "no acceptable structure among 8 candidates",
                   "pole at z = 1 (integrator) in", "try --offset on")
+
+
+def test_search_table_labels_remarks_of_accepted_fits(monkeypatch):
+    # an accepted fit may carry a remark (roots reflected on the way): the column must not call it
+    # the reason the fit is not ok
+    import io
+
+    import pandas as pd
+    from rich.console import Console
+
+    from pidplus.cli import identify
+
+    out = io.StringIO()
+    monkeypatch.setattr(identify, "console", Console(file=out, width=80))
+    row = dict(n=1, m=1, delay=1, yic=-9.0, rt2=0.99, aic=-10.0, bic=-9.0, sim=0.1, cv=0.1)
+    table = pd.DataFrame([{**row, "ok": True, "message": "roots reflected in 2 iteration(s)"},
+                          {**row, "n": 2, "ok": False, "message": "unstable"}])
+    identify._print_table(table, "cv")
+    header = out.getvalue().splitlines()[1]
+    assert "remarks (why not ok, when ok is False)" in header
+    assert header.rstrip().endswith("remarks (why not ok, when ok is False)")

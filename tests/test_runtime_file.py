@@ -225,3 +225,16 @@ def test_cli_run_says_when_the_controller_file_does_not_start_at_a_steady_state(
         assert res.exit_code == 0, res.output
         assert ("not a steady state" in res.stderr) == (name == "off.toml"), res.stderr
     assert "to pidplus design --out" in runner.invoke(app, ["run", str(tmp_path / "run-off.toml")]).stderr
+
+
+@pytest.mark.parametrize("argv", [["compare"], ["codegen", "--target", "c", "--out", "gen"]])
+def test_crossed_limits_read_as_our_own_line_in_every_command(tmp_path, argv, monkeypatch):
+    # the validator's message, without the validation library's "Value error, " prefix, and the
+    # same exit code (1: a file that cannot be used) whichever command reads the file
+    path = _write(tmp_path, BASE.replace("u_max = 10.0", "u_max = -1.0"))
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, [argv[0], str(path), *argv[1:]])
+    assert res.exit_code == 1, res.output
+    line = res.stderr.strip()
+    assert "\n" not in line and "Value error" not in line
+    assert line.endswith("controller: u_min = 0.0 must be below u_max = -1.0"), line

@@ -169,24 +169,24 @@ def _load(
     sub, blank = sub.iloc[:last], blank.iloc[:last]
     sl = _rows(rows, len(sub), "--rows" if option == "DATA" else "--val-rows", path)
     sub, blank = sub.iloc[sl], blank.iloc[sl]
-    out = []
-    for col in cols:
-        b = blank[col].to_numpy()
-        if b.any():
-            i = int(np.flatnonzero(b)[0])
-            raise DataError(
-                f"{path} column {col!r}: {int(b.sum())} blank cell(s), the first on line {sub.index[i] + 2}; "
-                "fill them (interpolate) or select complete rows with --rows"
-            )
-        vals = pd.to_numeric(sub[col].str.strip(), errors="coerce").to_numpy(float)
-        bad = ~np.isfinite(vals)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise DataError(
-                f"{path} column {col!r} line {sub.index[i] + 2}: {sub[col].iloc[i]!r} is not a finite "
-                "number; fix or remove that row"
-            )
-        out.append(vals)
+    # the first bad row of the file is reported, whichever column it is in (not the first column's)
+    first_blank = [(int(np.flatnonzero(blank[c].to_numpy())[0]), c) for c in cols
+                   if blank[c].to_numpy().any()]
+    if first_blank:
+        i, col = min(first_blank)
+        raise DataError(
+            f"{path} column {col!r}: {int(blank[col].to_numpy().sum())} blank cell(s), the first on line "
+            f"{sub.index[i] + 2}; fill them (interpolate) or select complete rows with --rows"
+        )
+    out = [pd.to_numeric(sub[col].str.strip(), errors="coerce").to_numpy(float) for col in cols]
+    first_bad = [(int(np.flatnonzero(~np.isfinite(v))[0]), c) for v, c in zip(out, cols, strict=True)
+                 if not np.isfinite(v).all()]
+    if first_bad:
+        i, col = min(first_bad)
+        raise DataError(
+            f"{path} column {col!r} line {sub.index[i] + 2}: {sub[col].iloc[i]!r} is not a finite "
+            "number; fix or remove that row"
+        )
     if out[0].size < 10:
         raise DataError(
             f"{path}: only {out[0].size} row(s) selected; identification needs a record of many samples "
@@ -737,7 +737,11 @@ def _with_bounds(model: Any, bounds: dict, clip: bool) -> Any:
 
 
 def _print_table(table: Any, criterion: str) -> None:
-    """Print the ranked candidates: acceptable ones first, the others with the reason."""
+    """Print the ranked candidates: acceptable ones first, the others with the reason.
+
+    The last column holds the estimator's remarks: for a rejected fit (ok False) the reason, for an
+    accepted one what was noticed on the way (e.g. roots reflected during the iterations).
+    """
     import shutil
 
     cols = ("n", "m", "delay", "yic", "rt2", "aic", "bic", "sim", "cv", "ok")
@@ -753,7 +757,8 @@ def _print_table(table: Any, criterion: str) -> None:
             f"structure search, ranked by {criterion} (acceptable fits first)", markup=False, highlight=False
         )
         console.print(
-            "  ".join(f"{c:>7}" for c in cols) + "  why not ok", markup=False, highlight=False, soft_wrap=True
+            "  ".join(f"{c:>7}" for c in cols) + "  remarks (why not ok, when ok is False)",
+            markup=False, highlight=False, soft_wrap=True,
         )
         for r in rows:
             console.print(
@@ -769,7 +774,7 @@ def _print_table(table: Any, criterion: str) -> None:
     t = Table(title=f"structure search, ranked by {criterion} (acceptable fits first)")
     for c in cols:
         t.add_column(c, justify="right", no_wrap=True)
-    t.add_column("why not ok", overflow="fold")
+    t.add_column("remarks (why not ok, when ok is False)", overflow="fold")
     for r in rows:
         t.add_row(*(escape(v) for v in r))
     console.print(t)

@@ -80,6 +80,9 @@ def pydantic_message(exc: ValidationError, source: str) -> str:
             msg = "unknown key (check the spelling; see docs/runtime.md)"
         elif err["type"] == "missing":
             msg = "missing (required, no default)"
+        elif err["type"] in ("value_error", "assertion_error"):
+            # our validators' own one-line message, without pydantic's "Value error, " prefix
+            msg = str(err.get("ctx", {}).get("error", msg.partition(", ")[2] or msg))
         parts.append(f"{loc or '<top>'}: {msg}")
     return f"{source}: " + "; ".join(parts)
 
