@@ -17,6 +17,7 @@ nav:
       - SDP identification: identification-sdp.md
       - Parameter expressions: expressions.md
       - Baseline PIDs: baselines.md
+      - First-principles plants: plants.md
       - Evaluation: evaluation.md
       - The bitumen reading: bitumen-reading.md
       - Code generation: codegen.md

@@ -446,6 +446,11 @@ class _GainScaled:
     def output(self, Y: Any, U: Any) -> Any:
         return self.plant.output(Y, U * self.scale)
 
+    def reset(self) -> None:  # a stateful (first-principles) plant starts afresh each simulation
+        fn = getattr(self.plant, "reset", None)
+        if callable(fn):
+            fn()
+
 
 # ---------------------------------------------------------------------------------------------
 # search spaces

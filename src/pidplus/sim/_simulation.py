@@ -185,6 +185,17 @@ def _setup(
     return r, L, y0, u0
 
 
+def _reset_plant(plant: Any) -> None:
+    """Start a stateful plant afresh (a first-principles plant, :class:`pidplus.sim.plants.ODEPlant`).
+
+    An SDP-TF plant carries no state of its own (its past is the simulation's histories); a plant
+    with a ``reset()`` method, e.g. an ODE plant, is reset at the start of every simulation.
+    """
+    fn = getattr(plant, "reset", None)
+    if callable(fn):
+        fn()
+
+
 def simulate(
     plant: Any,
     controller: Any,
@@ -202,8 +213,9 @@ def simulate(
 
     Parameters
     ----------
-    plant : SDPModel
-        Anything with ``output(Y, U)`` (Eq. 3 from lag-indexed histories) and ``lags``.
+    plant : SDPModel or ODEPlant
+        Anything with ``output(Y, U)`` (Eq. 3 from lag-indexed histories) and ``lags``; a plant with
+        ``reset()`` (the first-principles plants of :mod:`pidplus.sim.plants`) is reset first.
     controller : object
         Anything with ``step(r, y) -> u`` (SDP-PID+, the baseline PIDs).
     r : array_like, shape (T,)
@@ -220,6 +232,7 @@ def simulate(
     """
     if reset and hasattr(controller, "reset"):
         controller.reset()
+    _reset_plant(plant)
     ra, L, y0, u0 = _setup(plant, r, y0, u0, controller)
     T = ra.size
     d_out_a, d_in_a = _series(d_out, T, "d_out"), _series(d_in, T, "d_in")
@@ -457,6 +470,7 @@ def _simulate_batch_numpy(
     ctrl = controller.batch(N) if hasattr(controller, "batch") else controller
     if hasattr(ctrl, "reset"):
         ctrl.reset()
+    _reset_plant(plant)
     T = r.size
     # the noise of run i is row i of standard_normal((N, T)) (the compiled kernel draws it run by run)
     noise = (np.random.default_rng(seed).standard_normal((N, T)).T * float(noise_std)) if noise_std else None

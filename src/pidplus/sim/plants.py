@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from pidplus.control._specs import LQ, Poles
 from pidplus.model._model import SDPModel
@@ -20,6 +21,11 @@ from pidplus.sim._simulation import SimResult, simulate
 
 __all__ = [
     "BITUMEN_READINGS",
+    "HeatExchanger",
+    "ODEPlant",
+    "PHCSTR",
+    "PH_PARAMETERS",
+    "TorricelliTank",
     "DEMONSTRATORS",
     "Demonstrator",
     "bitumen_a1",
@@ -207,6 +213,341 @@ def reeling_full_range() -> Demonstrator:
     d.d_in = np.zeros(T)
     d.notes = "full speed range 0 -> 1300 -> 200 -> 700 rpm with ramps"
     return d
+
+
+# ---------------------------------------------------------------------------------------------
+# First-principles plants: continuous-time ODEs sampled under a zero-order hold
+# ---------------------------------------------------------------------------------------------
+
+#: classic Runge-Kutta (RK4) sub-steps per sample of the first-principles plants (see ODEPlant)
+RK4_SUBSTEPS = 8
+
+
+class ODEPlant:
+    """A continuous-time plant dx/dt = f(x, u, d), y = g(x), sampled every ``dt`` under a zero-order hold.
+
+    The interface :func:`pidplus.simulate`, :func:`pidplus.simulate_batch` (numpy path) and
+    ``pidplus serve-plant`` step (the SDP-TF's ``output(Y, U)`` / ``lags`` contract):
+
+    * ``output(Y, U)`` advances the state from t_(k-1) to t_k with the plant input held at
+      ``U[1]`` = u_(k-1) (plus the input disturbance) and returns y_k = g(x(t_k)).  ``Y`` and ``U``
+      may be (L,) or (L, N): N runs at once (the state is then (n_x, N)).  ``Y`` is not read: the
+      state carries the past.
+    * ``reset()`` forgets the state; the next ``output`` call starts the plant at the steady state
+      of its first input ``U[1]`` (the simulation's u0), with the disturbance stream at its value for
+      sample 0.  :func:`pidplus.simulate` and :func:`pidplus.simulate_batch` call ``reset()`` at the
+      start of every run.
+    * ``simulate(u, y0=None)`` is the open-loop response to an input sequence from the steady state
+      at ``u[0]`` (the step/relay experiments of :mod:`pidplus.evaluation.baselines`).
+    * ``disturbance``: an optional series (one value per sample, the last value held) of the
+      plant's own disturbance stream (e.g. the buffer flow of the pH CSTR), read at the sample
+      index counted from ``reset()``; ``None`` holds the nominal value.
+
+    Integration: RK4 with :data:`RK4_SUBSTEPS` equal sub-steps per sample (the right-hand sides are
+    smooth and the sub-step is below a tenth of the fastest time constant of every plant here; the
+    tests check the sampled trajectories against ``scipy.integrate.solve_ivp`` at rtol = 1e-10 and
+    state the error).  Hand-written RK4 rather than ``solve_ivp``: the batch path advances N runs
+    with different inputs at once (one vectorised step for all runs, where ``solve_ivp`` would need
+    one call per run and sample: ~400 us each, measured, against ~60 us for the whole batch step).
+    """
+
+    name = "ODE plant"
+    dt = 1.0
+    delay = 1
+    #: output and input lags read by ``output`` (the simulators size their histories from them)
+    lags = (1, 1)
+    #: name and nominal value of the plant's own disturbance stream
+    d_name = "d"
+    d_nominal = 0.0
+    #: (low, high) of the output and the input inside which the model is meant to be used
+    y_range: tuple[float, float] = (-np.inf, np.inf)
+    u_range: tuple[float, float] = (-np.inf, np.inf)
+
+    def __init__(self, disturbance: Any = None) -> None:
+        self.disturbance = None if disturbance is None else np.asarray(disturbance, dtype=float)
+        self._x: np.ndarray | None = None
+        self._k = 0
+
+    # -- to be provided by a plant --------------------------------------------------------------
+    def rhs(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:  # pragma: no cover
+        """dx/dt for states x (n_x, ...) under input u and disturbance d (broadcast)."""
+        raise NotImplementedError
+
+    def measure(self, x: np.ndarray) -> np.ndarray:  # pragma: no cover
+        """Return the output y = g(x)."""
+        raise NotImplementedError
+
+    def steady_state(self, u: Any, d: Any = None) -> np.ndarray:  # pragma: no cover
+        """Return the equilibrium state for a constant input u (and disturbance d, default nominal)."""
+        raise NotImplementedError
+
+    # -- shared ---------------------------------------------------------------------------------
+    def steady_output(self, u: Any, d: Any = None) -> Any:
+        """Return the steady output for a constant input u: g(x_ss(u)) (the static curve)."""
+        y = self.measure(self.steady_state(u, d))
+        return float(y) if np.ndim(y) == 0 else y
+
+    def d_at(self, k: int) -> float:
+        """Return the disturbance stream at sample k (nominal without a series; the last value held)."""
+        if self.disturbance is None or self.disturbance.size == 0:
+            return float(self.d_nominal)
+        return float(self.disturbance[min(max(k, 0), self.disturbance.size - 1)])
+
+    def reset(self) -> None:
+        """Forget the state: the next :meth:`output` starts at the steady state of its input."""
+        self._x, self._k = None, 0
+
+    def step_state(self, x: np.ndarray, u: Any, d: Any, dt: float | None = None) -> np.ndarray:
+        """Advance states x over ``dt`` (default: one sample) with u and d held (RK4, Eq. ZOH)."""
+        h = (self.dt if dt is None else float(dt)) / RK4_SUBSTEPS
+        u = np.asarray(u, dtype=float)
+        d = np.asarray(d, dtype=float)
+        for _ in range(RK4_SUBSTEPS):
+            k1 = self.rhs(x, u, d)
+            k2 = self.rhs(x + 0.5 * h * k1, u, d)
+            k3 = self.rhs(x + 0.5 * h * k2, u, d)
+            k4 = self.rhs(x + h * k3, u, d)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return x
+
+    def output(self, Y: Any, U: Any) -> Any:
+        """y_k after one sample with the input held at U[1] = u_(k-1) (see the class docstring)."""
+        u = np.asarray(U, dtype=float)[1]
+        if self._x is None:  # first call after reset: steady at the starting input
+            self._x = np.asarray(self.steady_state(u, self.d_at(0)), dtype=float)
+            self._k = 0
+        else:
+            self._k += 1
+            self._x = self.step_state(self._x, u, self.d_at(self._k))
+        y = self.measure(self._x)
+        return float(y) if np.ndim(y) == 0 else y
+
+    def simulate(self, u: ArrayLike, y0: ArrayLike | None = None) -> np.ndarray:
+        """Open-loop response to ``u`` (T,) or (T, N) from the steady state at ``u[0]``.
+
+        y_k is the output at t_k with u_(k-1) applied over [t_(k-1), t_k] (y_0 steady); ``y0`` is
+        accepted for the SDP-TF signature and not used (the state starts at the steady state).
+        """
+        ua = np.asarray(u, dtype=float)
+        if ua.ndim not in (1, 2) or ua.shape[0] == 0 or not np.all(np.isfinite(ua)):
+            raise ValueError(f"u must be a finite, non-empty array of shape (T,) or (T, N), got {ua.shape}")
+        self.reset()
+        y = np.empty(ua.shape)
+        prev = ua[0]
+        for k in range(ua.shape[0]):
+            y[k] = self.output(None, np.stack([prev, prev]))
+            prev = ua[k]
+        self.reset()
+        return y
+
+
+def _bisect_increasing(f: Callable[[np.ndarray], np.ndarray], lo: float, hi: float, shape: tuple[int, ...],
+                       iters: int = 48) -> np.ndarray:
+    """Root of an increasing f on [lo, hi], element-wise (bisection, |error| <= (hi-lo)/2^iters)."""
+    a = np.full(shape, float(lo))
+    b = np.full(shape, float(hi))
+    for _ in range(iters):
+        m = 0.5 * (a + b)
+        pos = f(m) > 0.0
+        b = np.where(pos, m, b)
+        a = np.where(pos, a, m)
+    return 0.5 * (a + b)
+
+
+#: Henson & Seborg (1994), Table I: the nominal pH neutralisation CSTR (acid HNO3, buffer NaHCO3,
+#: base NaOH); flows in ml/s, concentrations in mol/l, lengths in cm
+PH_PARAMETERS: dict[str, float] = {
+    "A": 207.0, "z": 11.5, "n": 0.607, "pK1": 6.35, "pK2": 10.25, "pKw": 14.0,
+    "Wa1": 3.0e-3, "Wa2": -3.0e-2, "Wa3": -3.05e-3, "Wb1": 0.0, "Wb2": 3.0e-2, "Wb3": 5.0e-5,
+    "q1": 16.6, "q2": 0.55, "q3": 15.6, "h": 14.0,
+}
+
+
+class PHCSTR(ODEPlant):
+    """pH neutralisation CSTR of Hall & Seborg (1989) / Henson & Seborg (1994) (``docs/plants.md``).
+
+    Streams: acid q1 (HNO3), buffer q2 (NaHCO3), base q3 (NaOH with a trace of NaHCO3) into a tank of
+    area A whose outflow is q4 = Cv (h + z)^n.  States x = (W_a4, W_b4, h): the reaction invariants
+    of the effluent and the level (Eqs. P1-P3 of docs/plants.md):
+
+        A h dW_a4/dt = q1 (W_a1 - W_a4) + q2 (W_a2 - W_a4) + q3 (W_a3 - W_a4)          (P1)
+        A h dW_b4/dt = q1 (W_b1 - W_b4) + q2 (W_b2 - W_b4) + q3 (W_b3 - W_b4)          (P2)
+        A   dh/dt    = q1 + q2 + q3 - Cv (h + z)^n                                      (P3)
+
+    The output is the pH, the root of the titration equation (P4) at every sample:
+
+        W_a4 + 10^(pH-pKw) + W_b4 (1 + 2*10^(pH-pK2)) / (1 + 10^(pK1-pH) + 10^(pH-pK2)) - 10^(-pH) = 0
+
+    The input u is the base flow q3 (ml/s); the plant's own disturbance stream is the buffer flow
+    q2 (``disturbance_stream="q2"``, nominal 0.55 ml/s) or the acid flow q1 (``"q1"``, 16.6 ml/s).
+    Cv is set so the nominal flows hold the nominal level h = 14 cm (Cv = 4.586 ml/s/cm^n).  The
+    model holds while the level is above the outlet: q1 + q2 + q3 > Cv z^n (q3 > 3.05 ml/s nominal);
+    ``u_range`` is (4, 40) ml/s.
+    """
+
+    name = "pH neutralisation CSTR (Henson & Seborg 1994)"
+    #: below q3 = Cv z^n - q1 - q2 = 3.05 ml/s the steady level would fall under the outlet (h < 0)
+    u_range = (4.0, 40.0)
+    y_range = (3.0, 11.0)
+
+    def __init__(self, dt: float = 15.0, disturbance: Any = None, disturbance_stream: str = "q2",
+                 **parameters: float) -> None:
+        super().__init__(disturbance)
+        unknown = set(parameters) - set(PH_PARAMETERS)
+        if unknown:
+            raise ValueError(f"unknown pH CSTR parameters {sorted(unknown)}; known: {sorted(PH_PARAMETERS)}")
+        if disturbance_stream not in ("q1", "q2"):
+            raise ValueError(f"disturbance_stream must be 'q1' (acid) or 'q2' (buffer), "
+                             f"got {disturbance_stream!r}")
+        self.p = dict(PH_PARAMETERS, **parameters)
+        self.dt = float(dt)
+        self.d_name = disturbance_stream
+        self.d_nominal = self.p[disturbance_stream]
+        p = self.p
+        self.Cv = (p["q1"] + p["q2"] + p["q3"]) / (p["h"] + p["z"]) ** p["n"]
+
+    def _flows(self, u: Any, d: Any) -> tuple[Any, Any]:
+        """(q1, q2) with the disturbance stream replaced by d."""
+        return (d, self.p["q2"]) if self.d_name == "q1" else (self.p["q1"], d)
+
+    def rhs(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Eqs. (P1)-(P3)."""
+        p = self.p
+        q1, q2 = self._flows(u, d)
+        q3 = np.maximum(u, 0.0)  # a flow cannot be negative
+        wa, wb, h = x[0], x[1], np.maximum(x[2], 1e-6)
+        Ah = p["A"] * h
+        dwa = (q1 * (p["Wa1"] - wa) + q2 * (p["Wa2"] - wa) + q3 * (p["Wa3"] - wa)) / Ah
+        dwb = (q1 * (p["Wb1"] - wb) + q2 * (p["Wb2"] - wb) + q3 * (p["Wb3"] - wb)) / Ah
+        dh = (q1 + q2 + q3 - self.Cv * (h + p["z"]) ** p["n"]) / p["A"]
+        return np.stack(np.broadcast_arrays(dwa, dwb, dh))
+
+    def titration(self, pH: Any, wa: Any, wb: Any) -> Any:
+        """Left side of the titration equation (P4); increasing in pH, zero at the effluent's pH."""
+        p = self.p
+        return (wa + 10.0 ** (pH - p["pKw"])
+                + wb * (1.0 + 2.0 * 10.0 ** (pH - p["pK2"]))
+                / (1.0 + 10.0 ** (p["pK1"] - pH) + 10.0 ** (pH - p["pK2"]))
+                - 10.0 ** (-pH))
+
+    def ph(self, wa: Any, wb: Any) -> Any:
+        """Return the pH of the invariants: the root of (P4) in [-2, 16].
+
+        Vectorised bisection (48 halvings of 18 pH units: error < 1e-13); brentq is scalar only.
+        """
+        wa, wb = np.broadcast_arrays(np.asarray(wa, dtype=float), np.asarray(wb, dtype=float))
+        return _bisect_increasing(lambda v: self.titration(v, wa, wb), -2.0, 16.0, wa.shape)
+
+    def measure(self, x: np.ndarray) -> np.ndarray:
+        """Return the pH of the effluent, Eq. (P4)."""
+        return self.ph(x[0], x[1])
+
+    def steady_state(self, u: Any, d: Any = None) -> np.ndarray:
+        """Equilibrium of (P1)-(P3): flow-weighted invariants, level from q4 = q1 + q2 + q3."""
+        p = self.p
+        q1, q2 = self._flows(u, self.d_nominal if d is None else d)
+        q3 = np.maximum(np.asarray(u, dtype=float), 0.0)
+        q = q1 + q2 + q3
+        wa = (q1 * p["Wa1"] + q2 * p["Wa2"] + q3 * p["Wa3"]) / q
+        wb = (q1 * p["Wb1"] + q2 * p["Wb2"] + q3 * p["Wb3"]) / q
+        h = (q / self.Cv) ** (1.0 / p["n"]) - p["z"]
+        return np.stack(np.broadcast_arrays(wa, wb, h)).astype(float)
+
+    def residence_time(self, u: Any, d: Any = None) -> Any:
+        """Return A h / q4 at the steady state of u (s): the time constant of (P1)-(P2)."""
+        x = self.steady_state(u, d)
+        q1, q2 = self._flows(u, self.d_nominal if d is None else d)
+        return self.p["A"] * x[2] / (q1 + q2 + np.maximum(np.asarray(u, float), 0.0))
+
+    def steady_input(self, pH: float, d: Any = None) -> float:
+        """Return the base flow q3 whose steady effluent has this pH (inverse titration curve, brentq)."""
+        from scipy.optimize import brentq
+
+        lo, hi = 1e-9, 1e4
+        f = lambda q3: float(self.steady_output(q3, d)) - pH  # noqa: E731
+        if f(lo) > 0 or f(hi) < 0:
+            raise ValueError(f"pH {pH} is not reachable with a base flow in [0, {hi:g}] ml/s")
+        return float(brentq(f, lo, hi, xtol=1e-12, rtol=1e-14))
+
+
+class TorricelliTank(ODEPlant):
+    """A tank with free (Torricelli) outflow: A dh/dt = q_in - a sqrt(2 g h)   (T1, docs/plants.md).
+
+    Input u = q_in (cm^3/s), output y = h (cm); default area and outlet of the lower tanks of
+    Johansson's quadruple tank (A = 28 cm^2, a = 0.071 cm^2, g = 981 cm/s^2).  Steady level
+    h = (q / (a sqrt(2 g)))^2 (T2); local time constant 2 A h / q = (A/a) sqrt(2 h / g) (T3).
+    """
+
+    name = "Torricelli tank"
+    u_range = (0.0, 20.0)
+    y_range = (0.0, 40.0)
+
+    def __init__(self, dt: float = 5.0, A: float = 28.0, a: float = 0.071, g: float = 981.0,
+                 disturbance: Any = None) -> None:
+        super().__init__(disturbance)
+        self.dt, self.A, self.a, self.g = float(dt), float(A), float(a), float(g)
+        self.d_name = "q_leak"  # an extra outflow (cm^3/s), nominal 0
+
+    def rhs(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Eq. (T1), the disturbance an extra outflow."""
+        h = np.maximum(x[0], 0.0)
+        return ((np.maximum(u, 0.0) - d - self.a * np.sqrt(2.0 * self.g * h)) / self.A)[None]
+
+    def measure(self, x: np.ndarray) -> np.ndarray:
+        """Return the level h (cm)."""
+        return np.maximum(x[0], 0.0)
+
+    def steady_state(self, u: Any, d: Any = None) -> np.ndarray:
+        """Eq. (T2)."""
+        q = np.maximum(np.asarray(u, dtype=float) - (0.0 if d is None else d), 0.0)
+        return np.asarray((q / (self.a * np.sqrt(2.0 * self.g))) ** 2, dtype=float)[None]
+
+
+class HeatExchanger(ODEPlant):
+    """A lumped heat exchanger: product flow through a hold-up heated by a hot side (H1, docs/plants.md).
+
+        M c dT/dt = w c (T_in - T) + UA (T_h - T)
+
+    Input u = w, the product flow (kg/s); output y = T, the outlet temperature (C).  Steady state
+    T = (w T_in + k T_h) / (w + k) with k = UA / c (H2); time constant M / (w + k) (H3): it
+    scales with 1/(flow + k), from 67 s at 0.1 kg/s to 22 s at 0.7 kg/s with the defaults
+    (M = 20 kg, c = 4.18 kJ/(kg K), UA = 0.836 kW/K, T_in = 20 C, T_h = 120 C).  The disturbance
+    stream is the inlet temperature T_in.
+    """
+
+    name = "heat exchanger (lumped)"
+    u_range = (0.05, 1.0)
+    y_range = (20.0, 120.0)
+
+    def __init__(self, dt: float = 2.0, M: float = 20.0, c: float = 4.18, UA: float = 0.836,
+                 T_in: float = 20.0, T_h: float = 120.0, disturbance: Any = None) -> None:
+        super().__init__(disturbance)
+        self.dt, self.M, self.c, self.UA, self.T_h = float(dt), float(M), float(c), float(UA), float(T_h)
+        self.d_name, self.d_nominal = "T_in", float(T_in)
+
+    @property
+    def k(self) -> float:
+        """UA / c (kg/s): the hot side's equivalent flow."""
+        return self.UA / self.c
+
+    def rhs(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Eq. (H1), the disturbance the inlet temperature."""
+        w = np.maximum(u, 0.0)
+        return ((w * (d - x[0]) + self.k * (self.T_h - x[0])) / self.M)[None]
+
+    def measure(self, x: np.ndarray) -> np.ndarray:
+        """Return the outlet temperature (C)."""
+        return x[0]
+
+    def steady_state(self, u: Any, d: Any = None) -> np.ndarray:
+        """Eq. (H2)."""
+        w = np.maximum(np.asarray(u, dtype=float), 0.0)
+        t_in = self.d_nominal if d is None else d
+        return np.asarray((w * t_in + self.k * self.T_h) / (w + self.k), dtype=float)[None]
+
+    def time_constant(self, u: Any) -> Any:
+        """M / (w + k) (s), Eq. (H3)."""
+        return self.M / (np.maximum(np.asarray(u, float), 0.0) + self.k)
 
 
 #: the demonstrators by name (:func:`demonstrator`)
