@@ -53,7 +53,12 @@ def _spec(path: Path | None, options: dict[str, Any]) -> Any:
     from pidplus.evaluation._tune import Spec
 
     given = {k: v for k, v in options.items() if v is not None}
+    constraint = {"max_overshoot_pct", "max_settling_time", "min_band_after_rise_pct", "max_tv_u", "max_du",
+                  "max_saturated_pct"}
     try:
+        if path is None and not constraint & set(given) and options:
+            # the stated default spec (that of compare --tuned): no overshoot, in the band after the rise
+            return Spec.no_overshoot(**given)
         if path is None:
             return Spec(**given)
         return Spec(**{**Spec.from_toml(path).model_dump(), **given})
@@ -76,11 +81,71 @@ def _saver(out: Path) -> Any:
     return save_controller
 
 
+def _is_builtin(target: str) -> bool:
+    from pidplus.sim.plants import DEMONSTRATORS
+
+    return target.lower().replace("_", "-") in {*DEMONSTRATORS, "reeling-machine", "bitumen-tank"}
+
+
+def _spec_text(spec: Any) -> str:
+    """Return the spec in one line: its constraints, or 'no constraint' (then nothing can 'meet' it)."""
+    cons = spec.constraints()
+    what = ", ".join(f"{name} {op} {limit:g}" for name, op, limit in cons) if cons else "no constraint"
+    return f"minimise {spec.criterion} subject to {what} (band +/-{100 * spec.band:g} %)"
+
+
+def _with_limits(d: Any, target: str, *, u_min: float | None, u_max: float | None, du_max: float | None,
+                 u0: float | None, y0: float | None, needs_limits: bool) -> Any:
+    """Apply the limit and operating-point options; refuse missing limits before the search."""
+    import dataclasses
+    import math
+
+
+    lo = d.u_min if u_min is None else float(u_min)
+    hi = d.u_max if u_max is None else float(u_max)
+    if needs_limits and not (math.isfinite(lo) and math.isfinite(hi)):
+        raise UsageError(f"{target}: the actuator range is [{lo:g}, {hi:g}]; pass --u-min and --u-max (the "
+                         "tuned loop is simulated and the controller file written with those limits)")
+    if not lo < hi:
+        raise UsageError(f"--u-min {lo:g} must be below --u-max {hi:g}")
+    if u_min is not None or u_max is not None or u0 is not None or y0 is not None:
+        if u_min is not None or u_max is not None:
+            if d.plant is d.model and u0 is None and y0 is None:  # a model file: rebuild at the new range
+                from pidplus.evaluation._comparison import auto_scenario
+
+                d = dataclasses.replace(auto_scenario(d.model, u_limits=(lo, hi), name=d.name),
+                                        design=d.design, controller_options=d.controller_options)
+            else:
+                d = dataclasses.replace(d, u_min=lo, u_max=hi)
+        if u0 is not None or y0 is not None:
+            if d.plant is not d.model:
+                raise UsageError("--u0/--y0 set the operating point of a model or controller file's "
+                             "scenario; a demonstrator has its own")
+            from pidplus.evaluation._comparison import auto_scenario
+
+            u_op = u0
+            if u_op is None and y0 is not None:
+                from pidplus.evaluation._comparison import steady_state_u
+
+                u_op = steady_state_u(d.model, float(y0), guess=0.5 * (lo + hi))
+            try:
+                d = dataclasses.replace(auto_scenario(d.model, u_limits=(lo, hi), u0=u_op, name=d.name),
+                                        design=d.design, controller_options=d.controller_options)
+            except (ValueError, TypeError) as exc:
+                raise UsageError(f"--u0/--y0: {exc}") from None
+    if du_max is not None:
+        if not du_max > 0:
+            raise UsageError(f"--du-max {du_max:g} must be > 0 (the largest input change per sample)")
+        d = dataclasses.replace(d, controller_options={**d.controller_options, "du_max": float(du_max)})
+    return d
+
+
 @app.command("tune")
 @command
 def tune_cmd(
-    target: Annotated[str, typer.Argument(help="a model file (TOML), reeling, bitumen, bitumen-heatup or "
-                                               "reeling-fullrange")],
+    target: Annotated[str, typer.Argument(help="a model file (TOML) from `pidplus identify`, a controller "
+                                               "file from `pidplus design`, or a demonstrator: reeling, "
+                                               "bitumen, bitumen-heatup, reeling-fullrange, ph")],
     spec_file: Annotated[Path | None, typer.Option("--spec", help="spec TOML (keys of pidplus Spec)")] = None,
     scenario: Annotated[str | None, typer.Option(help="a demonstrator whose scenario to use")] = None,
     search: Annotated[Search, typer.Option(help="what to search")] = Search.lq,
@@ -102,12 +167,24 @@ def tune_cmd(
     seed: Annotated[int, typer.Option(help="seed of the search and the noise")] = 0,
     compare: Annotated[bool, typer.Option("--compare", help="also tune linear PID+, PID, PI; score with "
                                                             "the rule-tuned PIDs")] = False,
+    u_min: Annotated[float | None, typer.Option(
+        "--u-min", help="actuator lower limit (required for a model file without u_min in its meta)")] = None,
+    u_max: Annotated[float | None, typer.Option("--u-max", help="actuator upper limit (likewise)")] = None,
+    du_max: Annotated[float | None, typer.Option("--du-max", help="rate limit per sample")] = None,
+    u0: Annotated[float | None, typer.Option("--u0", help="operating-point input of the scenario")] = None,
+    y0: Annotated[float | None, typer.Option("--y0", help="operating-point output of the scenario")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="write the tuned controller (TOML)")] = None,
     png: Annotated[Path | None, typer.Option("--png", help="figure of the tuned loop")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress lines")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
 ) -> None:
-    """Search LQ weights, poles or PID gains so that the closed loop meets a spec at minimum cost."""
+    """Search LQ weights, poles or PID gains so that the closed loop meets a spec at minimum cost.
+
+    Accepts a model file (its automatic scenario at --u0/--y0, or the model's operating point), a
+    controller file (its design, limits and options) or a demonstrator.  Default spec (every
+    target): no overshoot (<= 0.5 % of the move) and >= 95 % of the samples inside the +/-5 % band
+    after the rise, minimising IAE; --spec and the --max-/--min- options change it.
+    """
     from pidplus.evaluation._comparison import resolve_target
     from pidplus.evaluation._tune import InfeasibleSpecError, compare_designs, tune, tune_pid
 
@@ -128,6 +205,9 @@ def tune_cmd(
             d = dataclasses.replace(resolve_target(scenario), model=d.model)
     except (ValueError, TypeError) as exc:
         raise UsageError(str(exc)) from None
+    d = _with_limits(d, target, u_min=u_min, u_max=u_max, du_max=du_max, u0=u0, y0=y0,
+                     needs_limits=out is not None or not _is_builtin(target))
+    console.print(f"spec: {_spec_text(spec)}", highlight=False, markup=False) if not as_json else None
 
     def show(rec: dict[str, Any]) -> None:
         state = "feasible" if rec["feasible"] else f"violation {rec['violation']:.3g}"
@@ -168,6 +248,9 @@ def tune_cmd(
         payload["controller_file"] = None if out is None else str(out)
         typer.echo(json.dumps(payload, indent=2))
     else:
-        console.print(res.summary(), highlight=False, markup=False)
+        text = res.summary()
+        if not spec.constraints():  # "meets the spec" only means something against a constraint
+            text = text.replace("meets the spec", "no constraint to meet (criterion minimised only)")
+        console.print(text, highlight=False, markup=False)
         if out is not None:
             console.print(f"controller: {out}")

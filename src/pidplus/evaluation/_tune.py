@@ -476,9 +476,13 @@ def _sdp_space(d: Demonstrator, search: str, scheduled: bool, form: str | None,
                structure: str | None = None) -> _Space:
     model = d.model
     n, nb = int(model.n), int(model.nb)
+    # the scenario's controller options (e.g. the pH demonstrator's incremental PI+ law, a controller
+    # file's options) are kept; an explicit ``form`` overrides the scenario's
+    base = dict(d.controller_options)
+    form = form if form is not None else base.pop("form", None)
     states = list(state_names(n, nb, form))
     frozen = _frozen_of(d)
-    opts: dict[str, Any] = {"u_min": d.u_min, "u_max": d.u_max, "u0": d.u0, "y0": d.y0, "form": form}
+    opts: dict[str, Any] = {**base, "u_min": d.u_min, "u_max": d.u_max, "u0": d.u0, "y0": d.y0, "form": form}
     if structure is not None:  # SDPPIDPlus(structure=...): "unity" (the paper's) or "feedback" (CAPTAIN's)
         opts["structure"] = structure
     if search == "lq":

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,8 @@ __all__ = [
     "bitumen_heatup",
     "bitumen_tank",
     "demonstrator",
+    "ph_model",
+    "ph_neutralisation",
     "reeling_full_range",
     "reeling_machine",
 ]
@@ -550,12 +553,58 @@ class HeatExchanger(ODEPlant):
         return self.M / (np.maximum(np.asarray(u, float), 0.0) + self.k)
 
 
+#: the pH demonstrator's identified model (package data, written by bench/ph_identify.py)
+PH_MODEL_FILE = "ph_model.toml"
+
+
+def ph_model() -> SDPModel:
+    """Return the SDP-TF identified from the pH CSTR (``bench/ph_identify.py``; ``docs/evaluation.md``).
+
+    y_k = -a1 y_(k-1) + b1(y_(k-1)) u_(k-1) + c(y_(k-1)): a1 the residence-time pole, b1(pH) the local
+    slope of the titration curve times (1 + a1), c(pH) the offset that puts the equilibria on the
+    titration curve; pH bounds of the experiment (4.17-9.74), clipped.
+    """
+    from importlib.resources import files
+
+    return SDPModel.load(Path(str(files("pidplus.sim").joinpath(PH_MODEL_FILE))))
+
+
+def ph_neutralisation() -> Demonstrator:
+    """Return the pH neutralisation demonstrator: across the titration curve, where the SDP matters.
+
+    Plant: the first-principles CSTR :class:`PHCSTR` (Henson & Seborg 1994), dt = 15 s, base flow
+    u = q3 in [4, 40] ml/s.  Model: :func:`ph_model`, identified from a simulated multi-level
+    experiment.  Design: the SDP-PI+ form (n = 1, Eqs. 17-19) with the incremental law (Eq. 36:
+    a gain that moves with the pH does not bump the input), LQ with Q = diag(1, 0.1) (output,
+    integral-of-error states), R = 1, P frozen at pH 7.  Scenario (120 min): steady at pH 7;
+    setpoint 7 -> 9 at 2.5 min, 9 -> 5 at 30 min, 5 -> 7 at 60 min; the buffer flow q2 steps
+    0.55 -> 1.1 ml/s at 90 min; 0.005 pH measurement noise.  The process gain dpH/dq3 is 0.50
+    at pH 7, 2.6 at pH 8, 1.0 at pH 9 and 1.4 at pH 5 (docs/plants.md).
+    """
+    T = 480
+    q2 = _steps(T, [(0, 0.55), (360, 1.1)])
+    plant = PHCSTR(disturbance=q2)
+    model = ph_model()
+    y0 = 7.0
+    u0 = plant.steady_input(y0)
+    r = _steps(T, [(0, y0), (10, 9.0), (120, 5.0), (240, 7.0)])
+    return Demonstrator(
+        name="ph", plant=plant, model=model,
+        design=LQ(Q=np.diag([1.0, 0.1]), R=1.0, frozen={"y": 7.0}),
+        u_min=4.0, u_max=40.0, y_label="pH", u_label="base flow q3 (ml/s)",
+        r=r, y0=y0, u0=u0, d_out=np.zeros(T), d_in=np.zeros(T), noise_std=0.005, band=0.05,
+        notes="setpoints 7 -> 9 -> 5 -> 7 across the titration curve, buffer flow step 0.55 -> 1.1 ml/s",
+        tune_at=7.0, controller_options={"form": "pi+", "law": "incremental"},
+    )
+
+
 #: the demonstrators by name (:func:`demonstrator`)
 DEMONSTRATORS: dict[str, Callable[..., Demonstrator]] = {
     "reeling": reeling_machine,
     "bitumen": bitumen_tank,
     "bitumen-heatup": bitumen_heatup,
     "reeling-fullrange": reeling_full_range,
+    "ph": ph_neutralisation,
 }
 
 
@@ -565,13 +614,14 @@ def demonstrator(name: str, *, reading: str = "corrected") -> Demonstrator:
     Parameters
     ----------
     name : str
-        ``"reeling"``, ``"bitumen"``, ``"bitumen-heatup"`` or ``"reeling-fullrange"``
+        ``"reeling"``, ``"bitumen"``, ``"bitumen-heatup"``, ``"reeling-fullrange"`` or ``"ph"``
         (``"reeling_machine"``, ``"bitumen_tank"`` are accepted too).
     reading : str
         Bitumen tank: reading of Eq. (37)(ii).
     """
     key = str(name).lower().replace("_", "-")
-    key = {"reeling-machine": "reeling", "bitumen-tank": "bitumen"}.get(key, key)
+    aliases = {"reeling-machine": "reeling", "bitumen-tank": "bitumen", "ph-neutralisation": "ph"}
+    key = aliases.get(key, key)
     if key not in DEMONSTRATORS:
         raise ValueError(f"unknown demonstrator {name!r}; choose from {', '.join(DEMONSTRATORS)}")
     if key.startswith("bitumen"):
