@@ -13,16 +13,18 @@ from pidplus.cli._app import Reading, app, command, console, jsonable, print_tab
 
 
 class DemoName(StrEnum):
-    """The paper's demonstrators."""
+    """The paper's demonstrators and the pH neutralisation CSTR."""
 
     reeling = "reeling"
     bitumen = "bitumen"
+    ph = "ph"
 
 
 @app.command()
 @command
 def demo(
-    name: Annotated[DemoName, typer.Argument(help="reeling (Section 5) or bitumen (Section 4)")],
+    name: Annotated[DemoName, typer.Argument(
+        help="reeling (Section 5), bitumen (Section 4) or ph (pH neutralisation, docs/plants.md)")],
     out: Annotated[Path | None, typer.Option("--out", "-o", help="PNG path")] = None,
     reading: Annotated[Reading, typer.Option(help="bitumen: reading of Eq. (37)(ii)")] = Reading.corrected,
     noise: Annotated[float | None, typer.Option(help="measurement noise std (default: scenario's)")] = None,
@@ -32,14 +34,17 @@ def demo(
     """Run a demonstrator closed loop with a setpoint change and a load disturbance; save a figure."""
     from pidplus.errors import UsageError, require
     from pidplus.evaluation._plotting import plot_closed_loop
-    from pidplus.sim.plants import bitumen_tank, reeling_machine
+    from pidplus.sim.plants import bitumen_tank, ph_neutralisation, reeling_machine
 
     if noise is not None and not noise >= 0.0:
         raise UsageError(f"--noise {noise:g} is not a standard deviation; give a value >= 0")
     if out is not None and out.is_dir():
         raise UsageError(f"--out {out} is a directory; give a PNG file name, e.g. {out / 'demo.png'}")
     require("matplotlib", "plot", "pidplus demo")
-    d = reeling_machine() if name is DemoName.reeling else bitumen_tank(reading.value)
+    if name is DemoName.ph:
+        d = ph_neutralisation()
+    else:
+        d = reeling_machine() if name is DemoName.reeling else bitumen_tank(reading.value)
     res = d.run(seed=seed, noise_std=noise)
     m = res.metrics(band=d.band)
     m.update({k: float(v) for k, v in res.info.items() if k.startswith("n_")})

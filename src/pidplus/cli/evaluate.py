@@ -20,9 +20,10 @@ class LoopController(StrEnum):
     linear = "linear"
 
 
-_TARGET_HELP = ("reeling, bitumen, a model file (TOML) from `pidplus identify`, or a controller file "
-                "from `pidplus design`")
-_DEMONSTRATORS = ("reeling", "reeling_machine", "reeling-machine", "bitumen", "bitumen_tank", "bitumen-tank")
+_TARGET_HELP = ("reeling, bitumen, ph (pH neutralisation), a model file (TOML) from `pidplus identify`, "
+                "or a controller file from `pidplus design`")
+_DEMONSTRATORS = ("reeling", "reeling_machine", "reeling-machine", "bitumen", "bitumen_tank", "bitumen-tank",
+                  "bitumen-heatup", "reeling-fullrange", "ph", "ph-neutralisation")
 #: short column headers for the terminal
 _SHORT = {"iae": "IAE", "ise": "ISE", "overshoot_pct": "OS %", "settling_time": "Ts (s)",
           "inside_band_pct": "band %", "tv_u": "TV(u)", "saturated_pct": "sat %"}
@@ -34,7 +35,7 @@ def _check_target(target: str) -> None:
         return
     path = Path(target)
     if not path.exists():
-        raise UsageError(f"{target!r} is neither a demonstrator ('reeling', 'bitumen') nor an existing "
+        raise UsageError(f"{target!r} is neither a demonstrator ('reeling', 'bitumen', 'ph') nor an existing "
                          "model or controller file; give one of those, or write a model with "
                          "`pidplus identify`")
     if path.is_dir():
@@ -78,13 +79,25 @@ def compare_cmd(
                         "and score them with the rule-tuned PIDs/PIs")] = False,
     spec_file: Annotated[Path | None, typer.Option(
         "--spec", help="with --tuned: the spec TOML (keys of pidplus Spec, see `pidplus tune`)")] = None,
+    u0: Annotated[float | None, typer.Option(
+        "--u0", help="model/controller file: operating-point input of the scenario")] = None,
+    y0: Annotated[float | None, typer.Option(
+        "--y0", help="model/controller file: operating-point output (the steady input at it)")] = None,
 ) -> None:
-    """Compare SDP-PID+, the linear PID+ and ZN/CHR-tuned PIDs on the same scenario."""
+    """Compare SDP-PID+, the linear PID+ and ZN/CHR-tuned PIDs on the same scenario.
+
+    On a model or controller file the scenario is built at the file's operating point (or
+    --u0/--y0) with a setpoint step inside the range the model was identified on; a scenario outside
+    that range is refused, and a run that leaves it is reported with the status "outside data".
+    """
     _check_target(target)
     _check_outputs("compare", png=png, html=html)
     if spec_file is not None and not tuned:
         raise UsageError("--spec goes with --tuned (the spec the optimiser tunes every controller to)")
     if tuned:
+        if u0 is not None or y0 is not None:
+            raise UsageError("--u0/--y0 go with the rule-tuned comparison; for --tuned, tune at an operating "
+                             "point with `pidplus tune FILE --u0 ...`")
         _compare_tuned(target, spec_file, png=png, html=html, as_json=as_json, seed=seed, reading=reading)
         return
     if noise is not None and not noise >= 0.0:
@@ -95,7 +108,7 @@ def compare_cmd(
     try:
         types = ("PID", "PI") if pi else ("PID",)
         c = compare(target, seed=seed, noise_std=noise, controller_types=types, tune_at=tune_at,
-                    experiment_noise=experiment_noise, reading=reading.value)
+                    experiment_noise=experiment_noise, reading=reading.value, u0=u0, y0=y0)
     except (ValueError, TypeError, OSError) as exc:
         raise _data_error(target, exc) from exc
     if png is not None:

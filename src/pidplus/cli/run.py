@@ -15,16 +15,18 @@ import typer
 from pidplus.cli._app import app, command, console, err_console
 from pidplus.errors import ConfigError, UsageError
 
-BUILTIN = ("reeling", "bitumen")
+BUILTIN = ("reeling", "bitumen", "ph")
 
 
 def _builtin(name: str) -> Any:
-    from pidplus.sim.plants import bitumen_tank, reeling_machine
+    from pidplus.sim.plants import bitumen_tank, ph_neutralisation, reeling_machine
 
     if name == "reeling":
         return reeling_machine()
     if name == "bitumen":
         return bitumen_tank()
+    if name == "ph":  # the first-principles pH CSTR (an ODEPlant: the served plant steps its ODE)
+        return ph_neutralisation()
     raise UsageError(f"unknown built-in plant {name!r}; choose one of {list(BUILTIN)} or give a model file")
 
 
@@ -214,7 +216,7 @@ def run(
 @app.command("serve-plant")
 @command
 def serve_plant(
-    plant: Annotated[str, typer.Argument(help="reeling | bitumen | model.toml")],
+    plant: Annotated[str, typer.Argument(help="reeling | bitumen | ph | model.toml")],
     opcua: Annotated[str | None, typer.Option("--opcua", help="serve OPC UA at this opc.tcp:// URL")] = None,
     modbus: Annotated[str | None, typer.Option("--modbus", help="serve Modbus TCP at host:port")] = None,
     time_scale: Annotated[float, typer.Option("--time-scale", help="speed-up of the plant clock")] = 1.0,

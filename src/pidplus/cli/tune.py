@@ -90,7 +90,8 @@ def _is_builtin(target: str) -> bool:
 def _spec_text(spec: Any) -> str:
     """Return the spec in one line: its constraints, or 'no constraint' (then nothing can 'meet' it)."""
     cons = spec.constraints()
-    what = ", ".join(f"{name} {op} {limit:g}" for name, op, limit in cons) if cons else "no constraint"
+    parts = [f"{name} {'>=' if name.startswith('min_') else '<='} {limit:g}" for name, _, limit in cons]
+    what = ", ".join(parts) if parts else "no constraint"
     return f"minimise {spec.criterion} subject to {what} (band +/-{100 * spec.band:g} %)"
 
 

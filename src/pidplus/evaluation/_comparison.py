@@ -147,6 +147,9 @@ def steady_state_u(model: Any, y: float, *, guess: float = 0.0) -> float:
     ValueError
         If the static map ``y = output(y, .., u, ..)`` has no root near ``guess``.
     """
+    exact = getattr(model, "steady_input", None)
+    if callable(exact):  # a first-principles plant (ODEPlant): its own static curve, not a stepped history
+        return float(exact(float(y)))
     return _secant(lambda u: _static(model, y, u) - y, float(guess), f"output y = {y:g}")
 
 
@@ -166,6 +169,9 @@ def steady_state_y(model: Any, u: float, *, guess: float = 0.0) -> float:
     -------
     float
     """
+    exact = getattr(model, "steady_output", None)
+    if callable(exact):  # a first-principles plant (ODEPlant)
+        return float(exact(float(u)))
     return _secant(lambda y: _static(model, y, u) - y, float(guess), f"input u = {u:g}")
 
 
@@ -255,8 +261,11 @@ def auto_scenario(
         step = float(np.ptp(r_arr)) or max(abs(y_op), 1.0)
         notes.append("user setpoint sequence")
     else:
+        data_u = model_range_of(model).get("u")
         if u0 is None:
             u0 = _meta_value(meta, ("u_op", "u0", "u"))
+        if u0 is None and data_u is not None:  # the middle of the data the model was identified on
+            u0 = min(max(0.5 * (data_u[0] + data_u[1]), u_min), u_max)
         if u0 is None:
             u0 = 0.5 * (u_min + u_max) if finite else 0.0
             if not finite and math.isfinite(u_min):
@@ -267,6 +276,10 @@ def auto_scenario(
         y_guess = _meta_value(meta, ("y_op", "y0", "y")) or 0.0
         y_op = steady_state_y(model, u_op, guess=y_guess)
         du = 0.1 * (u_max - u_min) if finite else (0.1 * abs(u_op) if u_op != 0.0 else 1.0)
+        if data_u is not None and data_u[1] > data_u[0]:  # a step inside the data: 20 % of its input range
+            du = min(abs(du), 0.2 * (data_u[1] - data_u[0]))
+            if u_op + du > data_u[1]:
+                du = -du
         if u_op + du > u_max:
             du = -du
         y1 = steady_state_y(model, u_op + du, guess=y_op)
@@ -342,6 +355,74 @@ def resolve_target(target: Any, *, reading: str = "corrected") -> Demonstrator:
     )
 
 
+#: a run is "outside the data" when it leaves the model's identified range by more than this fraction
+#: of the range's width
+RANGE_MARGIN = 0.05
+#: status of a run that left the range the model was identified on
+OUTSIDE = "outside data"
+
+
+def model_range_of(model: Any) -> dict[str, tuple[float, float]]:
+    """Return the range the model was identified on: its ``bounds`` (``{"y": .., "u": ..}``), or {}."""
+    b = getattr(model, "bounds", None) or {}
+    out = {}
+    for key in ("y", "u"):
+        v = b.get(key) if isinstance(b, Mapping) else None
+        if v is not None and len(v) == 2 and all(math.isfinite(float(x)) for x in v):
+            out[key] = (float(v[0]), float(v[1]))
+    return out
+
+
+def _range_text(rng: Mapping[str, tuple[float, float]]) -> str:
+    return ", ".join(f"{k} in [{fmt_num(lo)}, {fmt_num(hi)}]" for k, (lo, hi) in rng.items())
+
+
+def fmt_num(v: float) -> str:
+    """Format a number in 4 significant digits (the findings' and errors' format)."""
+    return f"{v:.4g}"
+
+
+def check_scenario_range(d: Demonstrator) -> None:
+    """Refuse a scenario whose operating point or setpoints lie outside the model's identified range.
+
+    Raises
+    ------
+    ValueError
+        One line naming the value, the range (the model's bounds) and the fix.
+    """
+    rng = model_range_of(d.model)
+    if not rng:
+        return
+    for key, vals in (("u", (float(d.u0),)), ("y", (float(d.y0), float(np.min(d.r)), float(np.max(d.r))))):
+        if key not in rng:
+            continue
+        lo, hi = rng[key]
+        tol = RANGE_MARGIN * (hi - lo)
+        bad = [v for v in vals if not lo - tol <= v <= hi + tol]
+        if bad:
+            what = "operating point" if key == "u" or bad[0] == float(d.y0) else "setpoint"
+            raise ValueError(
+                f"the scenario's {what} {key} = {fmt_num(bad[0])} lies outside the range the model was "
+                f"identified on ({_range_text(rng)}: its bounds); give an operating point inside it "
+                "(--u0/--y0) or actuator limits of the data (--u-min/--u-max)"
+            )
+
+
+def left_range(res: SimResult, rng: Mapping[str, tuple[float, float]]) -> str | None:
+    """Describe how a run left the identified range (None when it stayed inside)."""
+    parts = []
+    for key, arr in (("y", res.y), ("u", res.u)):
+        if key not in rng:
+            continue
+        lo, hi = rng[key]
+        tol = RANGE_MARGIN * (hi - lo)
+        a = np.asarray(arr, float)
+        a = a[np.isfinite(a)]
+        if a.size and (a.min() < lo - tol or a.max() > hi + tol):
+            parts.append(f"{key} reached [{fmt_num(float(a.min()))}, {fmt_num(float(a.max()))}]")
+    return "; ".join(parts) or None
+
+
 def operating_point(d: Demonstrator) -> dict[str, float]:
     """Return the design's frozen point, or without one the scenario's point ``{y: y0, u: u0}``.
 
@@ -404,7 +485,60 @@ def controller_scenario(ctrl: SDPPIDPlus, *, name: str | None = None) -> Demonst
         value = getattr(ctrl, key, None)
         if value is not None:
             opts[key] = value
-    return dataclasses.replace(d, design=ctrl.design, controller_options=opts)
+    notes = [n for n in d.notes.split("; ") if not n.startswith("SDP-PID+:")]
+    notes.append(f"SDP-PID+: the controller file's design, {describe_design(ctrl.design, opts)}")
+    return dataclasses.replace(d, design=ctrl.design, controller_options=opts, notes="; ".join(notes))
+
+
+def describe_design(design: Any, options: Mapping[str, Any] | None = None) -> str:
+    """Describe a design in one line: LQ weights or poles, the frozen point, scheduling, structure, law.
+
+    The label ``compare`` shows for a controller file (its actual design, not the automatic one).
+    """
+    opts = dict(options or {})
+    if isinstance(design, LQ):
+        Q = np.asarray(design.Q, dtype=float)
+        if Q.ndim == 0:
+            qtxt = "Q = I" if float(Q) == 1.0 else f"Q = {float(Q):.4g} I"
+        elif Q.ndim == 1 or (Q.ndim == 2 and np.allclose(Q, np.diag(np.diag(Q)))):
+            qtxt = "Q = diag(" + ", ".join(f"{v:.4g}" for v in (Q if Q.ndim == 1 else np.diag(Q))) + ")"
+        else:
+            qtxt = f"Q = {np.array2string(np.atleast_1d(Q), precision=4, separator=', ')}"
+        head = f"LQ with {qtxt}, R = {float(np.asarray(design.R, float).reshape(-1)[0]):.4g}"
+    elif isinstance(design, Poles):
+        head = "pole placement at " + ", ".join(f"{complex(p).real:.4g}" if complex(p).imag == 0
+                                                else f"{complex(p):.4g}" for p in design.poles)
+    else:
+        head = type(design).__name__
+    frozen = getattr(design, "frozen", None)
+    if frozen:
+        head += ", P frozen at " + ", ".join(f"{k} = {float(v):.4g}" for k, v in frozen.items())
+    if isinstance(design, LQ) and not design.scheduled:
+        head += ", gains held (linear PID+)"
+    extra = [f"{k} {opts[k]}" for k in ("form", "structure", "law") if opts.get(k)]
+    if opts.get("du_max") is not None:
+        extra.append(f"du_max {float(opts['du_max']):.4g}")
+    return head + (f" ({', '.join(extra)})" if extra else "")
+
+
+def at_operating_point(d: Demonstrator, *, u0: float | None = None, y0: float | None = None) -> Demonstrator:
+    """Rebuild a model or controller file's automatic scenario at the user's operating point.
+
+    ``u0`` (or the steady input at ``y0``) becomes the scenario's operating input; the design and
+    the controller options stay the file's (an automatic design is re-frozen at the new point).
+    A demonstrator with a plant of its own (not its model) keeps its scenario: ``ValueError``.
+    """
+    if d.plant is not d.model:
+        raise ValueError(f"{d.name} has a scenario of its own; --u0/--y0 set the operating point of a "
+                         "model or controller file")
+    u_op = u0
+    if u_op is None and y0 is not None:
+        guess = d.u0 if math.isfinite(d.u0) else 0.0
+        u_op = steady_state_u(d.model, float(y0), guess=guess)
+    new = auto_scenario(d.model, u_limits=(d.u_min, d.u_max), u0=u_op, name=d.name)
+    if not d.controller_options:  # a model file: its automatic design, frozen at the new point
+        return new
+    return dataclasses.replace(new, design=d.design, controller_options=d.controller_options)
 
 
 _SCENARIO_KEYS = ("r", "y0", "u0", "d_out", "d_in", "noise_std", "band", "u_min", "u_max")
@@ -683,7 +817,8 @@ class Comparison:
         One closed-loop run per controller (same noise sequence).
     table : pandas.DataFrame
         One row per controller (index), columns :data:`METRICS` plus ``diverged`` and ``status``
-        (``"ok"``, ``"diverged"`` or ``"not tuned"``).
+        (``"ok"``, ``"diverged"``, ``"not tuned"`` or ``"outside data"``: the run left the model's
+        identified range, :attr:`model_range`; how is in :attr:`left_range`).
     tunings : dict of str to TunedPID
         How each PID was tuned (including failed experiments).
     sdp_gains : dict
@@ -708,6 +843,9 @@ class Comparison:
     seed: int
     noise_std: float
     diagnostics: dict[str, dict[str, float]] = field(default_factory=dict)
+    #: the range the model was identified on (its bounds), and how each run that left it did
+    model_range: dict[str, tuple[float, float]] = field(default_factory=dict)
+    left_range: dict[str, str] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -818,6 +956,8 @@ def compare(
     tune_at: float | None = None,
     experiment_noise: bool = False,
     reading: str = "corrected",
+    u0: float | None = None,
+    y0: float | None = None,
 ) -> Comparison:
     """Run SDP-PID+, the linear PID+ and classically tuned PIDs through the same scenario.
 
@@ -845,12 +985,21 @@ def compare(
         Run the tuning experiments with the scenario's noise (default noise-free).
     reading : str
         Bitumen tank: reading of Eq. (37)(ii).
+    u0, y0 : float, optional
+        The user's operating point (a model or controller file): the automatic scenario is built
+        there (:func:`at_operating_point`).  A scenario whose operating point or setpoints leave
+        the model's identified range (its ``bounds``) is refused (``ValueError``); a run that
+        leaves it gets the status ``"outside data"`` and a finding naming the range.
 
     Returns
     -------
     Comparison
     """
     d = apply_scenario(resolve_target(target, reading=reading), scenario)
+    if u0 is not None or y0 is not None:
+        d = at_operating_point(d, u0=u0, y0=y0)
+    check_scenario_range(d)
+    rng = model_range_of(d.model)
     noise = d.noise_std if noise_std is None else float(noise_std)
     names, custom = _select(controllers)
     rule_of = {v: k for k, v in RULE_LABELS.items()}
@@ -915,6 +1064,7 @@ def compare(
         order.append(label)
 
     rows = []
+    ranges_left: dict[str, str] = {}
     for label in order:
         row: dict[str, float | str]
         if label in results:
@@ -923,6 +1073,10 @@ def compare(
             row = {k: float(m.get(k, math.nan)) for k in METRICS}
             row["diverged"] = float(m.get("diverged", 0.0))
             row["status"] = "diverged" if row["diverged"] else "ok"
+            outside = left_range(res, rng) if rng else None
+            if outside is not None and row["status"] == "ok":
+                row["status"] = OUTSIDE
+                ranges_left[label] = outside
         elif label in status:
             row = {k: math.nan for k in METRICS}
             row["diverged"] = math.nan
@@ -948,6 +1102,7 @@ def compare(
     return Comparison(
         demonstrator=d, results=results, table=table, tunings=tunings, sdp_gains=sdp_gains,
         linear_gains=linear_gains, seed=int(seed), noise_std=float(noise), diagnostics=diagnostics,
+        model_range=rng, left_range=ranges_left,
     )
 
 

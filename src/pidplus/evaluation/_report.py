@@ -150,6 +150,10 @@ def _oscillates(row: Any, ref_tv: float) -> bool:
             and math.isfinite(ref_tv) and row["tv_u"] > 5 * ref_tv)
 
 
+#: statuses of a run that completed (its figures are reported; "outside data" is flagged separately)
+_RAN = ("ok", "outside data")
+
+
 def findings(c: Any) -> list[str]:
     """Plain-language findings of one comparison, derived from its numbers.
 
@@ -168,11 +172,19 @@ def findings(c: Any) -> list[str]:
     t = c.table
     d = c.demonstrator
     out: list[str] = []
+    left = getattr(c, "left_range", {}) or {}
+    if left:  # first: which figures are extrapolation of the model beyond its data
+        rng = ", ".join(f"{k} in [{lo:.4g}, {hi:.4g}]" for k, (lo, hi) in c.model_range.items())
+        out.append(
+            f"Outside the data: {', '.join(f'{lab} ({how})' for lab, how in left.items())} left the range "
+            f"the model was identified on ({rng}); those figures are the model's extrapolation, not a "
+            "prediction of the plant (status 'outside data')."
+        )
     if SDP not in t.index:
-        return ["SDP-PID+ was not part of this comparison; no findings relative to it."]
+        return [*out, "SDP-PID+ was not part of this comparison; no findings relative to it."]
     s = t.loc[SDP]
     band = f"±{100 * d.band:g} %"
-    if s["status"] != "ok":
+    if s["status"] not in _RAN:
         out.append(
             "SDP-PID+ diverged in this scenario; the other controllers are compared by their own numbers."
         )
@@ -184,7 +196,7 @@ def findings(c: Any) -> list[str]:
             "an actuator limit."
         )
     # -- what the state dependence buys
-    if LINEAR in t.index and s["status"] == "ok":
+    if LINEAR in t.index and s["status"] in _RAN:
         lrow = t.loc[LINEAR]
         spread, worst = 0.0, ""
         for name, g in c.sdp_gains.items():
@@ -194,7 +206,7 @@ def findings(c: Any) -> list[str]:
                 spread, worst = sp, name
         frozen = d.design.frozen or {}
         at = ", ".join(f"{k} = {fmt(v, 3)}" for k, v in frozen.items()) or "the model's constants"
-        if lrow["status"] != "ok":
+        if lrow["status"] not in _RAN:
             out.append(
                 f"The linear PID+ (gains held at {at}) diverges: the scheduling is what keeps this loop "
                 "stable."
@@ -222,7 +234,7 @@ def findings(c: Any) -> list[str]:
                     "frozen-point gains happen to be faster here."
                 )
     # -- the PIDs
-    ref_tv = float(s["tv_u"]) if s["status"] == "ok" else math.nan
+    ref_tv = float(s["tv_u"]) if s["status"] in _RAN else math.nan
     unbounded = not (math.isfinite(d.u_min) or math.isfinite(d.u_max))
     good: dict[str, list[str]] = {}
     pids = [lab for lab in t.index if lab in c.tunings]
@@ -273,7 +285,7 @@ def findings(c: Any) -> list[str]:
                 + ("; " + "; ".join(why) if why else "") + "."
             )
             continue
-        if s["status"] != "ok":
+        if s["status"] not in _RAN:
             continue
         metrics = [m for m in _NAMES if not (m == "saturated_pct" and unbounded)]
         better = [m for m in metrics if _as_good(m, float(row[m]), float(s[m]))]
@@ -309,7 +321,7 @@ def findings(c: Any) -> list[str]:
                 f"{label} is worse on IAE ({iae_txt}) but as good or better on "
                 + ", ".join(f"{_NAMES[m]} ({_mval(m, row[m])} vs {_mval(m, s[m])})" for m in better) + "."
             )
-    if s["status"] == "ok" and pids:
+    if s["status"] in _RAN and pids:
         none = [_NAMES[m] for m in _NAMES if m not in good and not (m == "saturated_pct" and unbounded)]
         if none:
             out.append("No tuned PID matches SDP-PID+ on " + ", ".join(none) + ".")

@@ -23,6 +23,7 @@ reproduces the figures it was selected on.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import sys
@@ -414,6 +415,30 @@ class _Population:
         return u
 
 
+class _Each:
+    """A population of designs run by their own :meth:`SDPPIDPlus.step`, one run at a time.
+
+    The fallback of :class:`_Population` for what it does not vectorise (the incremental law of
+    Eq. 36, e.g. the pH demonstrator's SDP-PI+): exact by construction (each run *is* its
+    candidate's controller; ``repeat`` copies each), at the cost of one Python call per run and
+    sample.  Runs are candidate-major like :class:`_Population`.
+    """
+
+    def __init__(self, ctrls: Sequence[SDPPIDPlus], repeat: int = 1) -> None:
+        self.runs = [c if j == 0 else copy.deepcopy(c) for c in ctrls for j in range(int(repeat))]
+        c0 = ctrls[0]
+        self.u_min, self.u_max, self.du_max, self.dt = c0.u_min, c0.u_max, c0.du_max, c0.dt
+        self.u0, self.y0 = float(c0.u0), float(c0.y0)
+
+    def reset(self) -> None:
+        for c in self.runs:
+            c.reset()
+
+    def step(self, r: Any, y: NDArray[np.float64]) -> NDArray[np.float64]:
+        ra = np.broadcast_to(np.asarray(r, dtype=float), (len(self.runs),))
+        return np.array([c.step(float(ri), float(yi)) for c, ri, yi in zip(self.runs, ra, y, strict=True)])
+
+
 class _Measured:
     """A controller that sees ``y + noise[k]``: one noise sequence shared by every run."""
 
@@ -626,7 +651,10 @@ class _Evaluator:
                         ctrls.append(self.space.build(x))
                 except (ValueError, ArithmeticError, np.linalg.LinAlgError):
                     ok[i] = False
-            ctrl = _Population(ctrls, D) if ctrls else None
+            ctrl = None
+            if ctrls:
+                vectorised = getattr(ctrls[0], "law", "state") == "state"
+                ctrl = _Population(ctrls, D) if vectorised else _Each(ctrls, D)
         figs = {k: np.full(P, np.nan) for k in (*CRITERIA, "overshoot_pct", "settling_time",
                                                "band_after_rise_pct", "tv_u", "max_du", "saturated_pct",
                                                "diverged")}
@@ -1120,6 +1148,19 @@ def tune_pid(
 # the fair comparison
 # ---------------------------------------------------------------------------------------------
 TUNED_SDP = "SDP-PID+ (tuned)"
+#: the tuned SDP-PID+ run with its gains frozen at its design point (not re-tuned)
+FROZEN_SDP = "SDP-PID+ (tuned, gains frozen)"
+
+
+def _with_design(c: SDPPIDPlus, design: Any) -> SDPPIDPlus:
+    """Return the same controller (model, limits, options) with another design."""
+    opts = {k: getattr(c, k) for k in ("u_min", "u_max", "du_max", "u0", "y0", "form", "law", "structure")
+            if hasattr(c, k)}
+    return SDPPIDPlus(c.model, design, **opts)
+
+
+def _point_text(point: Mapping[str, float] | None) -> str:
+    return ", ".join(f"{k} = {v:.4g}" for k, v in (point or {}).items()) or "the model's constants"
 TUNED_LINEAR = "PID+ linear (tuned)"
 OPT_PID = "PID (optimised)"
 OPT_PI = "PI (optimised)"
@@ -1259,14 +1300,22 @@ def compare_designs(
     results: dict[str, DesignResult] = {}
     ctrls: dict[str, Any] = {}
     how: dict[str, str] = {}
+    frozen_sdp: Any = None
+    frozen_how = ""
     for label, sched in ((TUNED_SDP, True), (TUNED_LINEAR, False)):
         c: Any
         c, r = tune(d, spec, search=search, scheduled=sched, structure=structure, **kw)
         results[label], ctrls[label], how[label] = r, c, f"{search} search"
+        if sched and isinstance(getattr(c, "design", None), LQ):
+            # the same tuned SDP-PID+ with its gains frozen at the design point: what the scheduling buys
+            frozen_sdp = _with_design(c, dataclasses.replace(c.design, scheduled=False))
+            frozen_how = f"{TUNED_SDP}, gains frozen at {_point_text(c.design.frozen)}"
     if pid:
         for label, st in ((OPT_PID, "pid"), (OPT_PI, "pi")):
             c, r = tune_pid(d, spec, structure=st, **kw)
             results[label], ctrls[label], how[label] = r, c, f"{st} search"
+    if frozen_sdp is not None:
+        ctrls[FROZEN_SDP], how[FROZEN_SDP] = frozen_sdp, frozen_how
     for ct in ("PID", "PI"):
         for tp in tune_pids(d, rules=list(rules), controller_type=ct):
             if tp.pid is not None:

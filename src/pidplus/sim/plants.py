@@ -290,6 +290,16 @@ class ODEPlant:
         y = self.measure(self.steady_state(u, d))
         return float(y) if np.ndim(y) == 0 else y
 
+    def steady_input(self, y: float, d: Any = None) -> float:
+        """Return the constant input whose steady output is y (brentq on the static curve, ``u_range``)."""
+        from scipy.optimize import brentq
+
+        lo, hi = self.u_range
+        f = lambda u: float(self.steady_output(u, d)) - float(y)  # noqa: E731
+        if not (np.isfinite(lo) and np.isfinite(hi)) or f(lo) * f(hi) > 0:
+            raise ValueError(f"output {y:g} is no steady state for an input in {self.u_range} ({self.name})")
+        return float(brentq(f, lo, hi, xtol=1e-12, rtol=1e-14))
+
     def d_at(self, k: int) -> float:
         """Return the disturbance stream at sample k (nominal without a series; the last value held)."""
         if self.disturbance is None or self.disturbance.size == 0:
