@@ -55,7 +55,8 @@ class Demonstrator:
     """A plant, its design model and design, the actuator range and a test scenario."""
 
     name: str
-    plant: SDPModel
+    #: the simulated process: an SDP-TF model, or a first-principles :class:`ODEPlant`
+    plant: SDPModel | ODEPlant
     model: SDPModel
     design: LQ | Poles
     u_min: float
