@@ -1180,8 +1180,9 @@ def robustness(
     d = resolve_target(target, reading=reading)
     plant = d.plant
     if not isinstance(plant, SDPModel):  # a first-principles plant (the pH CSTR) has no SDP parameters
-        raise ValueError(f"{d.name}: the plant is a first-principles {type(plant).__name__}, whose parameters "
-                         "are not SDP-TF parameters to perturb; run robustness on its identified model file")
+        raise ValueError(f"{d.name}: the plant is a first-principles {type(plant).__name__}, whose "
+                         "parameters are not SDP-TF parameters to perturb; run robustness on its "
+                         "identified model file")
     if ranges is not None:
         pert = Perturbation(plant, ranges=parse_ranges(ranges, plant))
     else:
