@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import socket
+
 import numpy as np
 import pytest
 
@@ -46,3 +48,36 @@ def test_ph_demonstrator_runs_across_the_curve():
         assert np.max(np.abs(res.y[k0:k1] - level)) < 0.1  # each setpoint reached before the next move
     assert res.y[-1] == pytest.approx(7.0, abs=0.1)  # the buffer step rejected
     assert d.u_min <= res.u.min() and res.u.max() <= d.u_max
+
+
+def test_user_path_on_the_identified_ph_model_file_sits_at_the_users_point(tmp_path):
+    from pidplus.evaluation._comparison import compare, model_range_of
+
+    path = ph_model().save(tmp_path / "ph.toml")
+    c = compare(str(path), controllers=["SDP-PID+", "PID+ (linear)"], y0=7.0)
+    d = c.demonstrator
+    lo, hi = model_range_of(d.model)["y"]
+    assert d.y0 == pytest.approx(7.0, abs=1e-6)
+    assert lo <= d.r.min() and d.r.max() <= hi  # the setpoint step stays inside the identified pH range
+    assert d.design.frozen["y"] == pytest.approx(7.0, abs=1e-6)
+    assert c.table.loc["SDP-PID+", "status"] in ("ok", "outside data")
+    with pytest.raises(ValueError, match="outside the range the model was identified on"):
+        compare(str(path), controllers=["SDP-PID+"], y0=12.0)
+
+
+def test_demo_and_serve_plant_ph_cli(tmp_path):
+    from typer.testing import CliRunner
+
+    from pidplus.cli import app
+
+    res = CliRunner().invoke(app, ["demo", "ph", "--json", "--out", str(tmp_path / "ph.png")])
+    assert res.exit_code == 0, res.output
+    log = tmp_path / "srv.csv"
+    with socket.socket() as sock:  # a free port on the loopback interface
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    res = CliRunner().invoke(app, ["serve-plant", "ph", "--modbus", f"127.0.0.1:{port}", "--samples", "3",
+                                   "--time-scale", "1000", "--log", str(log)])
+    assert res.exit_code == 0, res.output
+    rows = log.read_text().splitlines()[1:]
+    assert len(rows) == 3 and abs(float(rows[0].split(",")[1]) - 7.0) < 1e-6  # steady at pH 7
