@@ -114,3 +114,14 @@ def test_closed_loop_through_simulate_resets_the_plant_and_batches():
     for i, kp in enumerate([1.0, 2.0, 4.0]):
         one = simulate(plant, PID(kp, 0.1, 0.0, plant.dt, u_min=0.0, u_max=20.0, u0=11.0), r, y0=y0, u0=11.0)
         np.testing.assert_allclose(batch.y[:, i], one.y, rtol=1e-12)
+
+
+def test_ph_solver_matches_brentq_for_random_invariants_and_starts():
+    p = PHCSTR()
+    rng = np.random.default_rng(5)
+    wa = rng.uniform(-3e-3, 3e-3, 200)
+    wb = rng.uniform(0.0, 3e-3, 200)
+    guess = rng.uniform(-2.0, 16.0, 200)  # any start: the bracket keeps Newton's method safe
+    got = p.ph(wa, wb, guess)
+    ref = [brentq(lambda v, a=a, b=b: p.titration(v, a, b), -2.0, 16.0, xtol=1e-14) for a, b in zip(wa, wb, strict=True)]
+    np.testing.assert_allclose(got, ref, atol=1e-10)

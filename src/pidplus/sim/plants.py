@@ -223,7 +223,7 @@ def reeling_full_range() -> Demonstrator:
 # First-principles plants: continuous-time ODEs sampled under a zero-order hold
 # ---------------------------------------------------------------------------------------------
 
-#: classic Runge-Kutta (RK4) sub-steps per sample of the first-principles plants (see ODEPlant)
+#: classic Runge-Kutta (RK4) sub-steps per sample of the first-principles plants (default; see ODEPlant)
 RK4_SUBSTEPS = 8
 
 
@@ -247,16 +247,19 @@ class ODEPlant:
       plant's own disturbance stream (e.g. the buffer flow of the pH CSTR), read at the sample
       index counted from ``reset()``; ``None`` holds the nominal value.
 
-    Integration: RK4 with :data:`RK4_SUBSTEPS` equal sub-steps per sample (the right-hand sides are
-    smooth and the sub-step is below a tenth of the fastest time constant of every plant here; the
-    tests check the sampled trajectories against ``scipy.integrate.solve_ivp`` at rtol = 1e-10 and
-    state the error).  Hand-written RK4 rather than ``solve_ivp``: the batch path advances N runs
-    with different inputs at once (one vectorised step for all runs, where ``solve_ivp`` would need
-    one call per run and sample: ~400 us each, measured, against ~60 us for the whole batch step).
+    Integration: RK4 with ``substeps`` equal sub-steps per sample (default :data:`RK4_SUBSTEPS`; the
+    pH CSTR 4: its fastest time constant, the 88 s residence time, is 23 sub-steps of 3.75 s); the
+    tests check the sampled trajectories against ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-11)
+    within 1e-7 (measured: 4.5e-8 pH, 2.1e-9 cm, 7.5e-9 C; the tank emptying towards h = 0,
+    where sqrt(h) is not smooth, 2e-4 cm).  Hand-written RK4 rather than ``solve_ivp``: the batch
+    path advances N runs with different inputs at once, one vectorised step for all of them, where
+    ``solve_ivp`` needs one call per run and sample (measured on the pH CSTR, 8 runs, one sample,
+    load average 8.5: 8 solve_ivp calls at rtol 1e-8 take 10 x the time of one batch RK4 step).
     """
 
     name = "ODE plant"
     dt = 1.0
+    substeps = RK4_SUBSTEPS
     delay = 1
     #: output and input lags read by ``output`` (the simulators size their histories from them)
     lags = (1, 1)
@@ -313,10 +316,11 @@ class ODEPlant:
 
     def step_state(self, x: np.ndarray, u: Any, d: Any, dt: float | None = None) -> np.ndarray:
         """Advance states x over ``dt`` (default: one sample) with u and d held (RK4, Eq. ZOH)."""
-        h = (self.dt if dt is None else float(dt)) / RK4_SUBSTEPS
-        u = np.asarray(u, dtype=float)
-        d = np.asarray(d, dtype=float)
-        for _ in range(RK4_SUBSTEPS):
+        n_sub = int(getattr(self, "substeps", RK4_SUBSTEPS))
+        h = (self.dt if dt is None else float(dt)) / n_sub
+        u = np.broadcast_to(np.asarray(u, dtype=float), np.shape(x)[1:])
+        d = np.broadcast_to(np.asarray(d, dtype=float), np.shape(x)[1:])
+        for _ in range(n_sub):
             k1 = self.rhs(x, u, d)
             k2 = self.rhs(x + 0.5 * h * k1, u, d)
             k3 = self.rhs(x + 0.5 * h * k2, u, d)
@@ -355,17 +359,32 @@ class ODEPlant:
         return y
 
 
-def _bisect_increasing(f: Callable[[np.ndarray], np.ndarray], lo: float, hi: float, shape: tuple[int, ...],
-                       iters: int = 48) -> np.ndarray:
-    """Root of an increasing f on [lo, hi], element-wise (bisection, |error| <= (hi-lo)/2^iters)."""
-    a = np.full(shape, float(lo))
-    b = np.full(shape, float(hi))
-    for _ in range(iters):
-        m = 0.5 * (a + b)
-        pos = f(m) > 0.0
-        b = np.where(pos, m, b)
-        a = np.where(pos, a, m)
-    return 0.5 * (a + b)
+def _newton_increasing(f: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], lo: float, hi: float,
+                       x0: np.ndarray, tol: float = 1e-12, max_iter: int = 200) -> np.ndarray:
+    """Root of an increasing f on [lo, hi], element-wise: Newton steps safeguarded by bisection.
+
+    ``f(x)`` returns (f, f').  Each iteration narrows the bracket with the sign of f; a Newton step
+    that leaves the bracket (or is not finite) is replaced by its midpoint, so the iteration cannot
+    diverge and ends within ``tol`` of the root (checked against brentq in tests/test_plants_ode.py).
+    Warm-started from the last sample's pH it takes 2-3 steps instead of 48 halvings.
+    """
+    x = np.clip(np.array(x0, dtype=float), lo, hi)
+    a = np.full(x.shape, float(lo))
+    b = np.full(x.shape, float(hi))
+    for _ in range(max_iter):
+        fx, dfx = f(x)
+        pos = fx > 0.0
+        b = np.where(pos, x, b)
+        a = np.where(pos, a, x)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = x - fx / dfx
+        bad = ~np.isfinite(xn) | (xn < a) | (xn > b)
+        xn = np.where(bad, 0.5 * (a + b), xn)
+        done = np.all(np.abs(xn - x) <= tol) or np.all(b - a <= tol)
+        x = xn
+        if done:
+            break
+    return x
 
 
 #: Henson & Seborg (1994), Table I: the nominal pH neutralisation CSTR (acid HNO3, buffer NaHCO3,
@@ -400,6 +419,7 @@ class PHCSTR(ODEPlant):
     """
 
     name = "pH neutralisation CSTR (Henson & Seborg 1994)"
+    substeps = 4
     #: below q3 = Cv z^n - q1 - q2 = 3.05 ml/s the steady level would fall under the outlet (h < 0)
     u_range = (4.0, 40.0)
     y_range = (3.0, 11.0)
@@ -434,6 +454,8 @@ class PHCSTR(ODEPlant):
         dwa = (q1 * (p["Wa1"] - wa) + q2 * (p["Wa2"] - wa) + q3 * (p["Wa3"] - wa)) / Ah
         dwb = (q1 * (p["Wb1"] - wb) + q2 * (p["Wb2"] - wb) + q3 * (p["Wb3"] - wb)) / Ah
         dh = (q1 + q2 + q3 - self.Cv * (h + p["z"]) ** p["n"]) / p["A"]
+        if np.shape(dwa) == np.shape(dwb) == np.shape(dh):  # the common case (step_state broadcasts u, d)
+            return np.array((dwa, dwb, dh))
         return np.stack(np.broadcast_arrays(dwa, dwb, dh))
 
     def titration(self, pH: Any, wa: Any, wb: Any) -> Any:
@@ -444,17 +466,35 @@ class PHCSTR(ODEPlant):
                 / (1.0 + 10.0 ** (p["pK1"] - pH) + 10.0 ** (pH - p["pK2"]))
                 - 10.0 ** (-pH))
 
-    def ph(self, wa: Any, wb: Any) -> Any:
-        """Return the pH of the invariants: the root of (P4) in [-2, 16].
+    def titration_slope(self, pH: Any, wa: Any, wb: Any) -> Any:
+        """Return d/dpH of the left side of (P4) (positive: the left side increases with the pH)."""
+        p, ln10 = self.p, np.log(10.0)
+        e2, e1 = 10.0 ** (pH - p["pK2"]), 10.0 ** (p["pK1"] - pH)
+        num, den = 1.0 + 2.0 * e2, 1.0 + e1 + e2
+        dnum, dden = 2.0 * ln10 * e2, ln10 * (e2 - e1)
+        return ln10 * (10.0 ** (pH - p["pKw"]) + 10.0 ** (-pH)) + wb * (dnum * den - num * dden) / den**2
 
-        Vectorised bisection (48 halvings of 18 pH units: error < 1e-13); brentq is scalar only.
+    def ph(self, wa: Any, wb: Any, guess: Any = 7.0) -> Any:
+        """Return the pH of the invariants: the root of (P4) in [-2, 16] (within 1e-12 pH).
+
+        Newton's method safeguarded by bisection (:func:`_newton_increasing`), vectorised over runs
+        (scipy's brentq is scalar only); ``guess`` is the start (the last sample's pH in simulation).
         """
         wa, wb = np.broadcast_arrays(np.asarray(wa, dtype=float), np.asarray(wb, dtype=float))
-        return _bisect_increasing(lambda v: self.titration(v, wa, wb), -2.0, 16.0, wa.shape)
+        x0 = np.broadcast_to(np.asarray(guess, dtype=float), wa.shape)
+
+        def f(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return self.titration(v, wa, wb), self.titration_slope(v, wa, wb)
+
+        return _newton_increasing(f, -2.0, 16.0, x0)
 
     def measure(self, x: np.ndarray) -> np.ndarray:
-        """Return the pH of the effluent, Eq. (P4)."""
-        return self.ph(x[0], x[1])
+        """Return the pH of the effluent, Eq. (P4) (warm-started from the last pH computed)."""
+        last = getattr(self, "_last_ph", None)
+        guess = last if last is not None and np.shape(last) == np.shape(x[0]) else 7.0
+        y = self.ph(x[0], x[1], guess)
+        self._last_ph = y
+        return y
 
     def steady_state(self, u: Any, d: Any = None) -> np.ndarray:
         """Equilibrium of (P1)-(P3): flow-weighted invariants, level from q4 = q1 + q2 + q3."""
