@@ -123,5 +123,6 @@ def test_ph_solver_matches_brentq_for_random_invariants_and_starts():
     wb = rng.uniform(0.0, 3e-3, 200)
     guess = rng.uniform(-2.0, 16.0, 200)  # any start: the bracket keeps Newton's method safe
     got = p.ph(wa, wb, guess)
-    ref = [brentq(lambda v, a=a, b=b: p.titration(v, a, b), -2.0, 16.0, xtol=1e-14) for a, b in zip(wa, wb, strict=True)]
+    ref = [brentq(lambda v, a=a, b=b: p.titration(v, a, b), -2.0, 16.0, xtol=1e-14)
+           for a, b in zip(wa, wb, strict=True)]
     np.testing.assert_allclose(got, ref, atol=1e-10)
