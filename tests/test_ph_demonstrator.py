@@ -44,7 +44,7 @@ def test_ph_demonstrator_runs_across_the_curve():
     d = demonstrator("ph")
     res = d.run()
     assert np.all(np.isfinite(res.y))
-    for k0, k1, level in ((100, 120, 9.0), (220, 240, 5.0), (340, 360, 7.0)):
+    for k0, k1, level in ((100, 120, 9.0), (240, 260, 5.0), (340, 360, 7.0)):
         assert np.max(np.abs(res.y[k0:k1] - level)) < 0.1  # each setpoint reached before the next move
     assert res.y[-1] == pytest.approx(7.0, abs=0.1)  # the buffer step rejected
     assert d.u_min <= res.u.min() and res.u.max() <= d.u_max
@@ -81,3 +81,19 @@ def test_demo_and_serve_plant_ph_cli(tmp_path):
     assert res.exit_code == 0, res.output
     rows = log.read_text().splitlines()[1:]
     assert len(rows) == 3 and abs(float(rows[0].split(",")[1]) - 7.0) < 1e-6  # steady at pH 7
+
+
+@pytest.mark.slow
+def test_tuned_sdp_pid_plus_beats_the_optimised_pid_and_its_frozen_self():
+    """Issue 19's evidence: on the ramps across the titration curve, every controller tuned by the same
+    optimiser to the demonstrator's spec, the tuned SDP-PID+ IAE <= 0.7 x the optimised PID's, both
+    meeting the spec, and the same tuned SDP-PID+ with its gains frozen at pH 7 >= 1.3 x worse."""
+    from pidplus.evaluation._tune import FROZEN_SDP, OPT_PID, TUNED_SDP, Spec, compare_designs
+
+    d = demonstrator("ph")
+    dc = compare_designs("ph", Spec(**{**Spec.no_overshoot().model_dump(), **d.spec}), seed=0)
+    rows = {r["controller"]: r for r in dc.table}
+    sdp, pid, frozen = rows[TUNED_SDP], rows[OPT_PID], rows[FROZEN_SDP]
+    assert sdp["meets_spec"] and pid["meets_spec"]
+    assert sdp["cost"] <= 0.7 * pid["cost"]
+    assert frozen["iae"] >= 1.3 * sdp["iae"]

@@ -156,6 +156,12 @@ def _compare_tuned(target: str, spec_file: Path | None, *, png: Path | None, htm
     from pidplus.evaluation._tune import Spec, compare_designs
 
     spec = Spec.no_overshoot() if spec_file is None else _spec(spec_file, {})
+    if spec_file is None and target.lower() in _DEMONSTRATORS:  # a scenario with its own stated spec
+        from pidplus.evaluation._comparison import resolve_target
+
+        own = getattr(resolve_target(target, reading=reading.value), "spec", None)
+        if own:
+            spec = Spec(**{**spec.model_dump(), **own})
     try:
         dc = compare_designs(target, spec, seed=seed, reading=reading.value)
     except (ValueError, TypeError, OSError) as exc:

@@ -74,6 +74,9 @@ class Demonstrator:
     notes: str = ""
     #: output level at which on-site PID tuning experiments run (None: middle of the setpoint range)
     tune_at: float | None = None
+    #: the scenario's own default spec for ``compare --tuned`` / ``tune`` (keys of
+    #: :class:`pidplus.evaluation._tune.Spec`; empty: the issue-12 default "no overshoot, inside the band")
+    spec: dict[str, float] = field(default_factory=dict)
     #: further SDPPIDPlus options of the designed controller (du_max, form, law, structure,
     #: y_range, dy_max...), e.g. those of a controller file; :meth:`controller` passes them on
     controller_options: dict[str, Any] = field(default_factory=dict)
@@ -628,7 +631,8 @@ def ph_neutralisation() -> Demonstrator:
     experiment.  Design: the SDP-PI+ form (n = 1, Eqs. 17-19) with the incremental law (Eq. 36:
     a gain that moves with the pH does not bump the input), LQ with Q = diag(1, 0.1) (output,
     integral-of-error states), R = 1, P frozen at pH 7.  Scenario (120 min): steady at pH 7;
-    setpoint 7 -> 9 at 2.5 min, 9 -> 5 at 30 min, 5 -> 7 at 60 min; the buffer flow q2 steps
+    setpoint ramps across the titration curve, 7 -> 9 from 2.5 to 12.5 min, held to 30 min,
+    9 -> 5 from 30 to 50 min, held to 65 min, 5 -> 7 from 65 to 75 min; the buffer flow q2 steps
     0.55 -> 1.1 ml/s at 90 min; 0.005 pH measurement noise.  The process gain dpH/dq3 is 0.50
     at pH 7, 2.6 at pH 8, 1.0 at pH 9 and 1.4 at pH 5 (docs/plants.md).
     """
@@ -638,14 +642,19 @@ def ph_neutralisation() -> Demonstrator:
     model = ph_model()
     y0 = 7.0
     u0 = plant.steady_input(y0)
-    r = _steps(T, [(0, y0), (10, 9.0), (120, 5.0), (240, 7.0)])
+    # ramps across the titration curve: the scheduling variable (the pH) moves at a rate the loop
+    # follows, so the frozen model at the current pH is the loop's local model along the way
+    r = _ramps(T, [(0, y0), (10, y0), (50, 9.0), (120, 9.0), (200, 5.0), (260, 5.0), (300, 7.0)])
     return Demonstrator(
         name="ph", plant=plant, model=model,
         design=LQ(Q=np.diag([1.0, 0.1]), R=1.0, frozen={"y": 7.0}),
         u_min=4.0, u_max=40.0, y_label="pH", u_label="base flow q3 (ml/s)",
         r=r, y0=y0, u0=u0, d_out=np.zeros(T), d_in=np.zeros(T), noise_std=0.005, band=0.05,
-        notes="setpoints 7 -> 9 -> 5 -> 7 across the titration curve, buffer flow step 0.55 -> 1.1 ml/s",
+        notes="setpoint ramps 7 -> 9 -> 5 -> 7 across the titration curve, buffer flow step 0.55 -> 1.1 ml/s",
         tune_at=7.0, controller_options={"form": "pi+", "law": "incremental"},
+        # a loop of type 1 that follows a ramp lags it and overshoots where the ramp ends; 2 % of a
+        # 2-4 pH move (0.04-0.08 pH) is within a pH electrode's accuracy (docs/evaluation.md)
+        spec={"max_overshoot_pct": 2.0, "min_band_after_rise_pct": 95.0},
     )
 
 
