@@ -48,7 +48,7 @@ import pandas as pd
 from pidplus.control._gains import named_gains
 from pidplus.control._specs import LQ, Poles
 from pidplus.evaluation._plotting import time_axis as _time_axis  # old name kept for _montecarlo
-from pidplus.evaluation._report import LINEAR, METRIC_LABELS, METRICS, SDP, json_clean
+from pidplus.evaluation._report import LINEAR, METRIC_LABELS, METRICS, SDP, describe_design, json_clean
 from pidplus.evaluation.baselines import (
     RULES,
     RelayTest,
@@ -489,36 +489,6 @@ def controller_scenario(ctrl: SDPPIDPlus, *, name: str | None = None) -> Demonst
     notes.append(f"SDP-PID+: the controller file's design, {describe_design(ctrl.design, opts)}")
     return dataclasses.replace(d, design=ctrl.design, controller_options=opts, notes="; ".join(notes))
 
-
-def describe_design(design: Any, options: Mapping[str, Any] | None = None) -> str:
-    """Describe a design in one line: LQ weights or poles, the frozen point, scheduling, structure, law.
-
-    The label ``compare`` shows for a controller file (its actual design, not the automatic one).
-    """
-    opts = dict(options or {})
-    if isinstance(design, LQ):
-        Q = np.asarray(design.Q, dtype=float)
-        if Q.ndim == 0:
-            qtxt = "Q = I" if float(Q) == 1.0 else f"Q = {float(Q):.4g} I"
-        elif Q.ndim == 1 or (Q.ndim == 2 and np.allclose(Q, np.diag(np.diag(Q)))):
-            qtxt = "Q = diag(" + ", ".join(f"{v:.4g}" for v in (Q if Q.ndim == 1 else np.diag(Q))) + ")"
-        else:
-            qtxt = f"Q = {np.array2string(np.atleast_1d(Q), precision=4, separator=', ')}"
-        head = f"LQ with {qtxt}, R = {float(np.asarray(design.R, float).reshape(-1)[0]):.4g}"
-    elif isinstance(design, Poles):
-        head = "pole placement at " + ", ".join(f"{complex(p).real:.4g}" if complex(p).imag == 0
-                                                else f"{complex(p):.4g}" for p in design.poles)
-    else:
-        head = type(design).__name__
-    frozen = getattr(design, "frozen", None)
-    if frozen:
-        head += ", P frozen at " + ", ".join(f"{k} = {float(v):.4g}" for k, v in frozen.items())
-    if isinstance(design, LQ) and not design.scheduled:
-        head += ", gains held (linear PID+)"
-    extra = [f"{k} {opts[k]}" for k in ("form", "structure", "law") if opts.get(k)]
-    if opts.get("du_max") is not None:
-        extra.append(f"du_max {float(opts['du_max']):.4g}")
-    return head + (f" ({', '.join(extra)})" if extra else "")
 
 
 def at_operating_point(d: Demonstrator, *, u0: float | None = None, y0: float | None = None) -> Demonstrator:

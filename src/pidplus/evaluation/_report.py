@@ -19,7 +19,7 @@ import base64
 import html
 import io
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -302,8 +302,9 @@ def findings(c: Any) -> list[str]:
             if row["overshoot_pct"] > s["overshoot_pct"] + 1.0:
                 reason.append(
                     f"it buys its speed with {fmt(row['overshoot_pct'], 3)} % overshoot (SDP-PID+ "
-                    f"{fmt(s['overshoot_pct'], 3)} %): a speed/overshoot trade-off, where the LQ weights "
-                    "make SDP-PID+ slower and overshoot-free"
+                    f"{fmt(s['overshoot_pct'], 3)} %): a speed/overshoot trade-off, where the design "
+                    "makes SDP-PID+ slower and "
+                    + ("overshoot-free" if s["overshoot_pct"] < 0.5 else "less overshooting")
                 )
             else:
                 reason.append(
@@ -434,16 +435,42 @@ def _gains_table(c: Any) -> str:
             '<th>max over run</th><th>linear PID+ (held)</th></tr>' + rows + "</table>")
 
 
+def describe_design(design: Any, options: Mapping[str, Any] | None = None) -> str:
+    """Describe a design in one line: LQ weights or poles, the frozen point, scheduling, structure, law.
+
+    The label ``compare`` shows for a controller file (its actual design, not the automatic one).
+    """
+    opts = dict(options or {})
+    from pidplus.control._specs import LQ, Poles
+
+    if isinstance(design, LQ):
+        Q = np.asarray(design.Q, dtype=float)
+        if Q.ndim == 0:
+            qtxt = "Q = I" if float(Q) == 1.0 else f"Q = {float(Q):.4g} I"
+        elif Q.ndim == 1 or (Q.ndim == 2 and np.allclose(Q, np.diag(np.diag(Q)))):
+            qtxt = "Q = diag(" + ", ".join(f"{v:.4g}" for v in (Q if Q.ndim == 1 else np.diag(Q))) + ")"
+        else:
+            qtxt = f"Q = {np.array2string(np.atleast_1d(Q), precision=4, separator=', ')}"
+        head = f"LQ with {qtxt}, R = {float(np.asarray(design.R, float).reshape(-1)[0]):.4g}"
+    elif isinstance(design, Poles):
+        head = "pole placement at " + ", ".join(f"{complex(p).real:.4g}" if complex(p).imag == 0
+                                                else f"{complex(p):.4g}" for p in design.poles)
+    else:
+        head = type(design).__name__
+    frozen = getattr(design, "frozen", None)
+    if frozen:
+        head += ", P frozen at " + ", ".join(f"{k} = {float(v):.4g}" for k, v in frozen.items())
+    if isinstance(design, LQ) and not design.scheduled:
+        head += ", gains held (linear PID+)"
+    extra = [f"{k} {opts[k]}" for k in ("form", "structure", "law") if opts.get(k)]
+    if opts.get("du_max") is not None:
+        extra.append(f"du_max {float(opts['du_max']):.4g}")
+    return head + (f" ({', '.join(extra)})" if extra else "")
+
+
 def _design_text(c: Any) -> str:
     d = c.demonstrator
-    des = d.design
-    q = des.Q
-    if isinstance(q, np.ndarray):
-        qt = "diag(" + ", ".join(fmt(v) for v in np.diag(q)) + ")" if q.ndim == 2 else str(q.tolist())
-    else:
-        qt = str(q)
-    fr = ", ".join(f"{k} = {fmt(v)}" for k, v in (des.frozen or {}).items()) or "-"
-    return (f"SDP-PID+/LQ design: Q = {qt}, R = {fmt(des.R)}, P frozen at {fr}; actuator "
+    return (f"SDP-PID+ design: {describe_design(d.design, d.controller_options)}; actuator "
             f"[{fmt(d.u_min)}, {fmt(d.u_max)}]; sample time {fmt(d.dt)} s.")
 
 
