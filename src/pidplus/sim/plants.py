@@ -629,8 +629,8 @@ def ph_neutralisation() -> Demonstrator:
     Plant: the first-principles CSTR :class:`PHCSTR` (Henson & Seborg 1994), dt = 15 s, base flow
     u = q3 in [4, 40] ml/s.  Model: :func:`ph_model`, identified from a simulated multi-level
     experiment.  Design: the SDP-PI+ form (n = 1, Eqs. 17-19) with the incremental law (Eq. 36:
-    a gain that moves with the pH does not bump the input), LQ with Q = diag(1, 0.1) (output,
-    integral-of-error states), R = 1, P frozen at pH 7.  Scenario (120 min): steady at pH 7;
+    a gain that moves with the pH does not bump the input), LQ with Q = diag(100, 1) (states z, e of
+    Eq. 18), R = 1, P frozen at pH 7.  Scenario (120 min): steady at pH 7;
     setpoint ramps across the titration curve, 7 -> 9 from 2.5 to 12.5 min, held to 30 min,
     9 -> 5 from 30 to 50 min, held to 65 min, 5 -> 7 from 65 to 75 min; the buffer flow q2 steps
     0.55 -> 1.1 ml/s at 90 min; 0.005 pH measurement noise.  The process gain dpH/dq3 is 0.50
@@ -647,7 +647,7 @@ def ph_neutralisation() -> Demonstrator:
     r = _ramps(T, [(0, y0), (10, y0), (50, 9.0), (120, 9.0), (200, 5.0), (260, 5.0), (300, 7.0)])
     return Demonstrator(
         name="ph", plant=plant, model=model,
-        design=LQ(Q=np.diag([1.0, 0.1]), R=1.0, frozen={"y": 7.0}),
+        design=LQ(Q=np.diag([100.0, 1.0]), R=1.0, frozen={"y": 7.0}),
         u_min=4.0, u_max=40.0, y_label="pH", u_label="base flow q3 (ml/s)",
         r=r, y0=y0, u0=u0, d_out=np.zeros(T), d_in=np.zeros(T), noise_std=0.005, band=0.05,
         notes="setpoint ramps 7 -> 9 -> 5 -> 7 across the titration curve, buffer flow step 0.55 -> 1.1 ml/s",
