@@ -97,3 +97,15 @@ def test_tuned_sdp_pid_plus_beats_the_optimised_pid_and_its_frozen_self():
     assert sdp["meets_spec"] and pid["meets_spec"]
     assert sdp["cost"] <= 0.7 * pid["cost"]
     assert frozen["iae"] >= 1.3 * sdp["iae"]
+
+
+def test_the_plants_own_disturbance_ends_the_setpoint_metrics():
+    from pidplus.sim import metrics
+
+    d = demonstrator("ph")
+    assert d.plant.disturbance_start == 360  # the buffer step
+    res = d.run()
+    got = res.metrics(band=d.band)
+    ref = metrics(res.t, res.r, res.y, res.u, band=d.band, disturbance_start=360, u_limits=res.u_limits)
+    assert got["overshoot_pct"] == ref["overshoot_pct"]
+    assert got["overshoot_pct"] != metrics(res.t, res.r, res.y, res.u, band=d.band)["overshoot_pct"]

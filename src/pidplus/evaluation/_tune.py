@@ -471,6 +471,10 @@ class _GainScaled:
     def output(self, Y: Any, U: Any) -> Any:
         return self.plant.output(Y, U * self.scale)
 
+    @property
+    def disturbance_start(self) -> int | None:  # the plant's own disturbance stream (an ODEPlant's)
+        return getattr(self.plant, "disturbance_start", None)
+
     def reset(self) -> None:  # a stateful (first-principles) plant starts afresh each simulation
         fn = getattr(self.plant, "reset", None)
         if callable(fn):
@@ -999,7 +1003,8 @@ def _arr4(res: Any) -> tuple[Any, Any, Any, Any]:
 
 
 def _dstart(d: Demonstrator) -> int | None:
-    starts = [s for s in (_first_change(d.d_out), _first_change(d.d_in)) if s is not None]
+    starts = [s for s in (_first_change(d.d_out), _first_change(d.d_in),
+                          getattr(d.plant, "disturbance_start", None)) if s is not None]
     return min(starts) if starts else None
 
 

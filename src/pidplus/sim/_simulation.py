@@ -139,7 +139,8 @@ class SimResult:
 
     def metrics(self, band: float = 0.05, settle: float = 0.02) -> dict[str, float]:
         """Return the performance figures, see :func:`metrics`."""
-        starts = [s for s in (_first_change(self.d_out), _first_change(self.d_in)) if s is not None]
+        starts = [s for s in (_first_change(self.d_out), _first_change(self.d_in),
+                              self.info.get("plant_disturbance_start")) if s is not None]
         return metrics(
             self.t, self.r, self.y, self.u, band=band, settle=settle,
             disturbance_start=min(starts) if starts else None, u_limits=self.u_limits,
@@ -183,6 +184,12 @@ def _setup(
         u0 = getattr(controller, "u0", 0.0)
         u0 = float(np.mean(u0)) if np.ndim(u0) else float(u0)
     return r, L, y0, u0
+
+
+def plant_disturbance_start(plant: Any) -> int | None:
+    """First sample at which a plant's own disturbance stream moves (an ODEPlant's), else None."""
+    v = getattr(plant, "disturbance_start", None)
+    return None if v is None else int(v)
 
 
 def _reset_plant(plant: Any) -> None:
@@ -256,10 +263,12 @@ def simulate(
     dt = float(getattr(controller, "dt", getattr(plant, "dt", 1.0)))
     lim = (getattr(controller, "u_min", -np.inf), getattr(controller, "u_max", np.inf))
     counters = {c: int(getattr(controller, c)) for c in COUNTERS if hasattr(controller, c)}
+    pstart = plant_disturbance_start(plant)
+    pdist = {} if pstart is None else {"plant_disturbance_start": pstart}
     return SimResult(
         t=np.arange(T, dtype=np.float64) * dt, r=ra, y=y, u=u, ym=ym, d_out=d_out_a, d_in=d_in_a,
         u_limits=lim,
-        info={"noise_std": noise_std, "seed": seed, "diverged_at": diverged, **counters},
+        info={"noise_std": noise_std, "seed": seed, "diverged_at": diverged, **counters, **pdist},
     )
 
 
@@ -416,7 +425,7 @@ def simulate_batch(
     dt = float(getattr(controller, "dt", getattr(plant, "dt", 1.0)))
     lim = (getattr(controller, "u_min", -np.inf), getattr(controller, "u_max", np.inf))
     found = [_first_change(d) for d in (d_out_a, d_in_a) if d is not None]
-    starts = [s for s in found if s is not None]
+    starts = [s for s in (*found, plant_disturbance_start(plant)) if s is not None]
     dstart = min(starts) if starts else None
     keep = np.arange(min(n_keep, N), dtype=np.int64)
     t = np.arange(T, dtype=np.float64) * dt

@@ -297,6 +297,18 @@ class ODEPlant:
         y = self.measure(self.steady_state(u, d))
         return float(y) if np.ndim(y) == 0 else y
 
+    @property
+    def disturbance_start(self) -> int | None:
+        """First sample at which the disturbance stream moves (None: it never does).
+
+        The simulators read it like the first change of ``d_in``/``d_out``: the metrics of the
+        setpoint response (overshoot, settling) stop there.
+        """
+        if self.disturbance is None or self.disturbance.size == 0:
+            return None
+        moved = np.flatnonzero(self.disturbance != self.disturbance[0])
+        return int(moved[0]) if moved.size else None
+
     def steady_input(self, y: float, d: Any = None) -> float:
         """Return the constant input whose steady output is y (brentq on the static curve, ``u_range``)."""
         from scipy.optimize import brentq
