@@ -109,3 +109,19 @@ def test_the_plants_own_disturbance_ends_the_setpoint_metrics():
     ref = metrics(res.t, res.r, res.y, res.u, band=d.band, disturbance_start=360, u_limits=res.u_limits)
     assert got["overshoot_pct"] == ref["overshoot_pct"]
     assert got["overshoot_pct"] != metrics(res.t, res.r, res.y, res.u, band=d.band)["overshoot_pct"]
+
+
+@pytest.mark.slow
+def test_the_package_model_file_is_what_bench_ph_identify_writes():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "ph_identify.py"
+    spec = importlib.util.spec_from_file_location("ph_identify", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    new, old = mod.identify(), ph_model()
+    for pH in (5.0, 6.0, 7.0, 8.0, 9.0):
+        (a_new, b_new), (a_old, b_old) = new.frozen(y=pH), old.frozen(y=pH)
+        assert a_new[0] == pytest.approx(a_old[0], rel=1e-6)
+        assert b_new[0] == pytest.approx(b_old[0], rel=1e-5)
