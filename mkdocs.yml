@@ -23,6 +23,7 @@ nav:
       - SDP identification: identification-sdp.md
       - Parameter expressions: expressions.md
       - Baseline PIDs: baselines.md
+      - First-principles plants: plants.md
       - Evaluation: evaluation.md
       - The bitumen reading: bitumen-reading.md
       - Running against a plant: runtime.md

@@ -19,7 +19,7 @@ import base64
 import html
 import io
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -150,6 +150,10 @@ def _oscillates(row: Any, ref_tv: float) -> bool:
             and math.isfinite(ref_tv) and row["tv_u"] > 5 * ref_tv)
 
 
+#: statuses of a run that completed (its figures are reported; "outside data" is flagged separately)
+_RAN = ("ok", "outside data")
+
+
 def findings(c: Any) -> list[str]:
     """Plain-language findings of one comparison, derived from its numbers.
 
@@ -168,11 +172,19 @@ def findings(c: Any) -> list[str]:
     t = c.table
     d = c.demonstrator
     out: list[str] = []
+    left = getattr(c, "left_range", {}) or {}
+    if left:  # first: which figures are extrapolation of the model beyond its data
+        rng = ", ".join(f"{k} in [{lo:.4g}, {hi:.4g}]" for k, (lo, hi) in c.model_range.items())
+        out.append(
+            f"Outside the data: {', '.join(f'{lab} ({how})' for lab, how in left.items())} left the range "
+            f"the model was identified on ({rng}); those figures are the model's extrapolation, not a "
+            "prediction of the plant (status 'outside data')."
+        )
     if SDP not in t.index:
-        return ["SDP-PID+ was not part of this comparison; no findings relative to it."]
+        return [*out, "SDP-PID+ was not part of this comparison; no findings relative to it."]
     s = t.loc[SDP]
     band = f"±{100 * d.band:g} %"
-    if s["status"] != "ok":
+    if s["status"] not in _RAN:
         out.append(
             "SDP-PID+ diverged in this scenario; the other controllers are compared by their own numbers."
         )
@@ -184,7 +196,7 @@ def findings(c: Any) -> list[str]:
             "an actuator limit."
         )
     # -- what the state dependence buys
-    if LINEAR in t.index and s["status"] == "ok":
+    if LINEAR in t.index and s["status"] in _RAN:
         lrow = t.loc[LINEAR]
         spread, worst = 0.0, ""
         for name, g in c.sdp_gains.items():
@@ -194,7 +206,7 @@ def findings(c: Any) -> list[str]:
                 spread, worst = sp, name
         frozen = d.design.frozen or {}
         at = ", ".join(f"{k} = {fmt(v, 3)}" for k, v in frozen.items()) or "the model's constants"
-        if lrow["status"] != "ok":
+        if lrow["status"] not in _RAN:
             out.append(
                 f"The linear PID+ (gains held at {at}) diverges: the scheduling is what keeps this loop "
                 "stable."
@@ -222,7 +234,7 @@ def findings(c: Any) -> list[str]:
                     "frozen-point gains happen to be faster here."
                 )
     # -- the PIDs
-    ref_tv = float(s["tv_u"]) if s["status"] == "ok" else math.nan
+    ref_tv = float(s["tv_u"]) if s["status"] in _RAN else math.nan
     unbounded = not (math.isfinite(d.u_min) or math.isfinite(d.u_max))
     good: dict[str, list[str]] = {}
     pids = [lab for lab in t.index if lab in c.tunings]
@@ -273,7 +285,7 @@ def findings(c: Any) -> list[str]:
                 + ("; " + "; ".join(why) if why else "") + "."
             )
             continue
-        if s["status"] != "ok":
+        if s["status"] not in _RAN:
             continue
         metrics = [m for m in _NAMES if not (m == "saturated_pct" and unbounded)]
         better = [m for m in metrics if _as_good(m, float(row[m]), float(s[m]))]
@@ -290,8 +302,9 @@ def findings(c: Any) -> list[str]:
             if row["overshoot_pct"] > s["overshoot_pct"] + 1.0:
                 reason.append(
                     f"it buys its speed with {fmt(row['overshoot_pct'], 3)} % overshoot (SDP-PID+ "
-                    f"{fmt(s['overshoot_pct'], 3)} %): a speed/overshoot trade-off, where the LQ weights "
-                    "make SDP-PID+ slower and overshoot-free"
+                    f"{fmt(s['overshoot_pct'], 3)} %): a speed/overshoot trade-off, where the design "
+                    "makes SDP-PID+ slower and "
+                    + ("overshoot-free" if s["overshoot_pct"] < 0.5 else "less overshooting")
                 )
             else:
                 reason.append(
@@ -309,7 +322,7 @@ def findings(c: Any) -> list[str]:
                 f"{label} is worse on IAE ({iae_txt}) but as good or better on "
                 + ", ".join(f"{_NAMES[m]} ({_mval(m, row[m])} vs {_mval(m, s[m])})" for m in better) + "."
             )
-    if s["status"] == "ok" and pids:
+    if s["status"] in _RAN and pids:
         none = [_NAMES[m] for m in _NAMES if m not in good and not (m == "saturated_pct" and unbounded)]
         if none:
             out.append("No tuned PID matches SDP-PID+ on " + ", ".join(none) + ".")
@@ -422,16 +435,42 @@ def _gains_table(c: Any) -> str:
             '<th>max over run</th><th>linear PID+ (held)</th></tr>' + rows + "</table>")
 
 
+def describe_design(design: Any, options: Mapping[str, Any] | None = None) -> str:
+    """Describe a design in one line: LQ weights or poles, the frozen point, scheduling, structure, law.
+
+    The label ``compare`` shows for a controller file (its actual design, not the automatic one).
+    """
+    opts = dict(options or {})
+    from pidplus.control._specs import LQ, Poles
+
+    if isinstance(design, LQ):
+        Q = np.asarray(design.Q, dtype=float)
+        if Q.ndim == 0:
+            qtxt = "Q = I" if float(Q) == 1.0 else f"Q = {float(Q):.4g} I"
+        elif Q.ndim == 1 or (Q.ndim == 2 and np.allclose(Q, np.diag(np.diag(Q)))):
+            qtxt = "Q = diag(" + ", ".join(f"{v:.4g}" for v in (Q if Q.ndim == 1 else np.diag(Q))) + ")"
+        else:
+            qtxt = f"Q = {np.array2string(np.atleast_1d(Q), precision=4, separator=', ')}"
+        head = f"LQ with {qtxt}, R = {float(np.asarray(design.R, float).reshape(-1)[0]):.4g}"
+    elif isinstance(design, Poles):
+        head = "pole placement at " + ", ".join(f"{complex(p).real:.4g}" if complex(p).imag == 0
+                                                else f"{complex(p):.4g}" for p in design.poles)
+    else:
+        head = type(design).__name__
+    frozen = getattr(design, "frozen", None)
+    if frozen:
+        head += ", P frozen at " + ", ".join(f"{k} = {float(v):.4g}" for k, v in frozen.items())
+    if isinstance(design, LQ) and not design.scheduled:
+        head += ", gains held (linear PID+)"
+    extra = [f"{k} {opts[k]}" for k in ("form", "structure", "law") if opts.get(k)]
+    if opts.get("du_max") is not None:
+        extra.append(f"du_max {float(opts['du_max']):.4g}")
+    return head + (f" ({', '.join(extra)})" if extra else "")
+
+
 def _design_text(c: Any) -> str:
     d = c.demonstrator
-    des = d.design
-    q = des.Q
-    if isinstance(q, np.ndarray):
-        qt = "diag(" + ", ".join(fmt(v) for v in np.diag(q)) + ")" if q.ndim == 2 else str(q.tolist())
-    else:
-        qt = str(q)
-    fr = ", ".join(f"{k} = {fmt(v)}" for k, v in (des.frozen or {}).items()) or "-"
-    return (f"SDP-PID+/LQ design: Q = {qt}, R = {fmt(des.R)}, P frozen at {fr}; actuator "
+    return (f"SDP-PID+ design: {describe_design(d.design, d.controller_options)}; actuator "
             f"[{fmt(d.u_min)}, {fmt(d.u_max)}]; sample time {fmt(d.dt)} s.")
 
 

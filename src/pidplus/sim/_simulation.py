@@ -139,7 +139,8 @@ class SimResult:
 
     def metrics(self, band: float = 0.05, settle: float = 0.02) -> dict[str, float]:
         """Return the performance figures, see :func:`metrics`."""
-        starts = [s for s in (_first_change(self.d_out), _first_change(self.d_in)) if s is not None]
+        starts = [s for s in (_first_change(self.d_out), _first_change(self.d_in),
+                              self.info.get("plant_disturbance_start")) if s is not None]
         return metrics(
             self.t, self.r, self.y, self.u, band=band, settle=settle,
             disturbance_start=min(starts) if starts else None, u_limits=self.u_limits,
@@ -185,6 +186,23 @@ def _setup(
     return r, L, y0, u0
 
 
+def plant_disturbance_start(plant: Any) -> int | None:
+    """First sample at which a plant's own disturbance stream moves (an ODEPlant's), else None."""
+    v = getattr(plant, "disturbance_start", None)
+    return None if v is None else int(v)
+
+
+def _reset_plant(plant: Any) -> None:
+    """Start a stateful plant afresh (a first-principles plant, :class:`pidplus.sim.plants.ODEPlant`).
+
+    An SDP-TF plant carries no state of its own (its past is the simulation's histories); a plant
+    with a ``reset()`` method, e.g. an ODE plant, is reset at the start of every simulation.
+    """
+    fn = getattr(plant, "reset", None)
+    if callable(fn):
+        fn()
+
+
 def simulate(
     plant: Any,
     controller: Any,
@@ -202,8 +220,9 @@ def simulate(
 
     Parameters
     ----------
-    plant : SDPModel
-        Anything with ``output(Y, U)`` (Eq. 3 from lag-indexed histories) and ``lags``.
+    plant : SDPModel or ODEPlant
+        Anything with ``output(Y, U)`` (Eq. 3 from lag-indexed histories) and ``lags``; a plant with
+        ``reset()`` (the first-principles plants of :mod:`pidplus.sim.plants`) is reset first.
     controller : object
         Anything with ``step(r, y) -> u`` (SDP-PID+, the baseline PIDs).
     r : array_like, shape (T,)
@@ -220,6 +239,7 @@ def simulate(
     """
     if reset and hasattr(controller, "reset"):
         controller.reset()
+    _reset_plant(plant)
     ra, L, y0, u0 = _setup(plant, r, y0, u0, controller)
     T = ra.size
     d_out_a, d_in_a = _series(d_out, T, "d_out"), _series(d_in, T, "d_in")
@@ -243,10 +263,12 @@ def simulate(
     dt = float(getattr(controller, "dt", getattr(plant, "dt", 1.0)))
     lim = (getattr(controller, "u_min", -np.inf), getattr(controller, "u_max", np.inf))
     counters = {c: int(getattr(controller, c)) for c in COUNTERS if hasattr(controller, c)}
+    pstart = plant_disturbance_start(plant)
+    pdist = {} if pstart is None else {"plant_disturbance_start": pstart}
     return SimResult(
         t=np.arange(T, dtype=np.float64) * dt, r=ra, y=y, u=u, ym=ym, d_out=d_out_a, d_in=d_in_a,
         u_limits=lim,
-        info={"noise_std": noise_std, "seed": seed, "diverged_at": diverged, **counters},
+        info={"noise_std": noise_std, "seed": seed, "diverged_at": diverged, **counters, **pdist},
     )
 
 
@@ -403,7 +425,7 @@ def simulate_batch(
     dt = float(getattr(controller, "dt", getattr(plant, "dt", 1.0)))
     lim = (getattr(controller, "u_min", -np.inf), getattr(controller, "u_max", np.inf))
     found = [_first_change(d) for d in (d_out_a, d_in_a) if d is not None]
-    starts = [s for s in found if s is not None]
+    starts = [s for s in (*found, plant_disturbance_start(plant)) if s is not None]
     dstart = min(starts) if starts else None
     keep = np.arange(min(n_keep, N), dtype=np.int64)
     t = np.arange(T, dtype=np.float64) * dt
@@ -457,6 +479,7 @@ def _simulate_batch_numpy(
     ctrl = controller.batch(N) if hasattr(controller, "batch") else controller
     if hasattr(ctrl, "reset"):
         ctrl.reset()
+    _reset_plant(plant)
     T = r.size
     # the noise of run i is row i of standard_normal((N, T)) (the compiled kernel draws it run by run)
     noise = (np.random.default_rng(seed).standard_normal((N, T)).T * float(noise_std)) if noise_std else None
