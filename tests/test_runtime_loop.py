@@ -316,7 +316,12 @@ reaction = "explode"
         run(parse_config(bad), resolve=resolve)
 
 
-def test_controller_file_in_config_is_relative_to_the_config(tmp_path):
+def test_controller_file_in_config_is_relative_to_the_config(tmp_path, monkeypatch):
+    """controller.file and the sim plant are relative to the configuration, the log to the current
+    directory (never beside the configuration, issue #20 item 5)."""
+    monkeypatch.chdir(tmp_path)
+    tmp_path = tmp_path.joinpath("cfg")
+    tmp_path.mkdir()
     save_controller(REELING.controller(), tmp_path / "ctrl.toml")
     (tmp_path / "run.toml").write_text(
         '[controller]\nfile = "ctrl.toml"\n[loop]\ndt = 0.5\nsafe_output = 0.0\nsetpoint = 600.0\n'
@@ -325,7 +330,10 @@ def test_controller_file_in_config_is_relative_to_the_config(tmp_path):
     )
     REELING.plant.save(tmp_path / "plant.toml")
     res = run(str(tmp_path / "run.toml"))
-    assert res.samples == 5 and len(read_log(tmp_path / "out.csv")) == 5
+    assert res.samples == 5 and len(read_log(tmp_path.parent / "out.csv")) == 5
+    assert not (tmp_path / "out.csv").exists()
+    with pytest.raises(ConfigError, match="out-1.csv"):  # never overwritten; the free name is named
+        run(str(tmp_path / "run.toml"))
 
 
 def _rss() -> int:
@@ -402,6 +410,9 @@ class _FakeModbusSocket:
         self.regs, self.bits, self.refuse = regs, bits, refuse
         self.out = b""
         self.written: list[tuple[int, list[int]]] = []
+
+    def settimeout(self, timeout: float) -> None:
+        assert 0 < timeout <= 1.0  # what is left of io.timeout = 1.0 for this request
 
     def sendall(self, frame: bytes) -> None:
         import struct
@@ -485,3 +496,64 @@ def test_modbus_frames_and_conversions_match_pymodbus():
     with pytest.raises(RuntimeIOError, match="refused the request"):
         b.read()
     assert b._sock is not None  # a refused request is not a lost connection
+
+
+@pytest.mark.parametrize("reaction", ["hold", "safe"])
+def test_operator_manual_wins_over_a_measurement_fault(tmp_path, reaction):
+    """Issue #20: with auto = false, manual_u = 8 and y = NaN, "safe" wrote 0.0 and "hold" kept 8.0
+    after the operator changed manual_u to 2.0. The documented precedence: the operator's manual
+    output wins (clamped, rate-limited); the controller is not stepped on the bad reading."""
+    ops = lambda k: {"auto": not (100 <= k < 140), "manual_u": 8.0 if k < 120 else 2.0}  # noqa: E731
+    be = Faulty(sim(), dict.fromkeys(range(110, 130), math.nan), extra=ops)
+    cfg = config(tmp_path, io__noise_std=0.0, safety__reaction=reaction)
+    res, log, events = go(tmp_path, cfg, backend=be)
+    u, mode, flags = log.u.to_numpy(), log["mode"].to_numpy(), log["flags"].to_numpy()
+    assert (mode[100:140] == "manual").all() and (flags[110:130] & Flags.NONFINITE).all()
+    assert np.all(u[110:120] == 8.0) and np.all(u[122:130] == 2.0)  # the operator's value, NaN or not
+    assert np.isfinite(log["x0"].to_numpy()[130:]).all()  # the controller state never saw the NaN
+    assert (mode[141:] == "auto").all()
+
+
+def test_setpoint_faults_are_events_and_the_last_valid_setpoint_is_held(tmp_path):
+    """Issue #20: a NaN or 1e300 setpoint was held but the row said auto, flags 0, no event."""
+    bad_sp = {100: math.nan, 101: 1e300, 102: -math.inf}
+    ops = lambda k: {"setpoint": bad_sp[k]} if k in bad_sp else {}  # noqa: E731
+    be = Faulty(sim(), {}, extra=ops)
+    be.tags = tuple(dict.fromkeys(be.tags))
+    cfg = config(tmp_path, io__noise_std=0.0)
+    res, log, events = go(tmp_path, cfg, backend=be)
+    r, flags = log.r.to_numpy(), log["flags"].to_numpy()
+    assert (flags[100:103] & Flags.SETPOINT).all() and not (flags[:100] & Flags.SETPOINT).any()
+    assert np.all(r[100:103] == r[99]) and (log["mode"][100:103] == "auto").all()
+    names = [(e["event"], e["k"]) for e in events if "setpoint" in e["event"]]
+    assert names == [("invalid_setpoint", 100), ("setpoint_valid", 103)]
+
+
+def test_a_read_back_outside_the_limits_never_makes_the_output_jump(tmp_path):
+    """Issue #20: ``u_applied`` outside the limits made u jump by more than du_max. The written
+    value is rate-limited against the last value written, whatever the read-back says."""
+    ops = lambda k: {"u_applied": 50.0 if 100 <= k < 120 else (-40.0 if 120 <= k < 125 else 4.6)}  # noqa: E731
+    be = Faulty(sim(), {}, extra=ops)
+    ctrl = REELING.controller(du_max=0.5)
+    cfg = config(tmp_path, io__noise_std=0.0)
+    res, log, events = go(tmp_path, cfg, backend=be, controller=ctrl)
+    u = log.u.to_numpy()
+    assert np.all((u >= 0.0) & (u <= 10.0)) and np.max(np.abs(np.diff(u))) <= 0.5 + 1e-12
+
+
+def test_reset_keeps_the_mode():
+    """Issue #20: ``reset()`` in manual silently returned to auto."""
+    from pidplus.runtime import BatchSDPPIDPlus
+
+    ctrl = REELING.controller(du_max=0.5)
+    ctrl.set_manual(3.0, bypass_rate=True)
+    ctrl.reset()
+    assert not ctrl.auto and ctrl.manual_u == 3.0
+    assert ctrl.step(600.0, 600.0) == 3.0  # the manual output at once (the bypass kept too)
+    ctrl.set_auto()
+    ctrl.reset()
+    assert ctrl.auto
+    batch = BatchSDPPIDPlus(REELING.controller(), 3)
+    batch.set_manual(np.array([1.0, 2.0, 3.0]))
+    batch.reset()
+    np.testing.assert_array_equal(batch.manual_u, [1.0, 2.0, 3.0])

@@ -80,6 +80,9 @@ def pydantic_message(exc: ValidationError, source: str) -> str:
             msg = "unknown key (check the spelling; see docs/runtime.md)"
         elif err["type"] == "missing":
             msg = "missing (required, no default)"
+        elif err["type"] in ("value_error", "assertion_error"):
+            # our validators' own one-line message, without pydantic's "Value error, " prefix
+            msg = str(err.get("ctx", {}).get("error", msg.partition(", ")[2] or msg))
         parts.append(f"{loc or '<top>'}: {msg}")
     return f"{source}: " + "; ".join(parts)
 
@@ -307,10 +310,17 @@ def load_controller(path: str | Path) -> SDPPIDPlus:
     FileNotFoundError
         If ``path`` does not exist.
     """
+    from pidplus.model._model import read_toml
+
     path = Path(path)
-    with path.open("rb") as fh:
-        try:
-            data = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not a valid TOML file: {exc}") from None
+    _regular_file(path, "controller file", ".toml")
+    data = read_toml(path, what="controller file", error=ConfigError)
     return controller_from_dict(data, source=str(path))
+
+
+def _regular_file(path: Path, what: str, suffix: str) -> None:
+    """Refuse what is not a regular ``suffix`` file (a device, a FIFO, a directory) in one line."""
+    if path.suffix != suffix:
+        raise ConfigError(f"{path}: a {what} is a {suffix} file; give the {suffix} file")
+    if path.exists() and not path.is_file():
+        raise ConfigError(f"{path}: not a regular file (a device, directory or pipe); give the {what}")

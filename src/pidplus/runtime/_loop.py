@@ -5,7 +5,8 @@ sleeps, so no drift).  A sample that ends after the next deadline is an *overrun
 in the log, an event); if the loop falls more than a whole period behind, the missed deadlines are
 skipped (counted in ``missed``) rather than run back to back.  SIGINT/SIGTERM end the loop after
 the current sample: the safe output is written, the logs are flushed, and :func:`run` returns
-normally (the CLI exits 0).
+normally (the CLI exits 0 unless ``RunResult.problem`` says the run failed: never connected, the
+plant lost for more than ``loop.max_lost`` of the samples, stopped by a failing log).
 """
 
 from __future__ import annotations
@@ -43,6 +44,13 @@ class RunResult:
     events: int = 0
     reason: str = ""
     last_u: float | None = None
+    #: samples without a valid answer from the plant (disconnected, or no answer)
+    lost: int = 0
+    #: whether a connection to the plant was ever made
+    connected: bool = False
+    #: why the run failed (never connected, lost the plant for more than ``loop.max_lost`` of its
+    #: samples, stopped by a failing log): one line, or None -- ``pidplus run`` exits 1 when set
+    problem: str | None = None
     info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -205,11 +213,18 @@ def run(
     )
     safe_u = safety.limit(cfg.loop.safe_output, None)
     trip_u = safety.limit(s.trip_output, None) if s.trip_output is not None else safe_u
-    hist = Historian(cfg.log.path, cfg.log.chunk) if cfg.log is not None else None
+    at: list[Any] = [0, 0.0]  # the sample (k, t) being logged: where a historian event belongs
+
+    def log_event(name: str, **values: Any) -> None:
+        ev.emit(name, int(at[0]), float(at[1]), **values)
+
+    hist = None
     events_path = None
     if cfg.log is not None:
+        hist = Historian(cfg.log.path, cfg.log.chunk, max_pending=cfg.log.max_pending, event=log_event)
         events_path = cfg.log.events or str(cfg.log.path).rsplit(".", 1)[0] + ".events.jsonl"
     ev = EventLog(events_path)
+    stop_on_log_error = cfg.log is not None and cfg.log.on_error == "stop"
     res = RunResult()
     dt = cfg.loop.dt
     period = dt / cfg.loop.time_scale
@@ -228,6 +243,10 @@ def run(
     auto_prev: bool | None = None
     prev_bad = 0
     reset_prev = False
+    r_last: float | None = None  # the last valid setpoint
+    sp_bad = False
+    sp_range = tuple(s.setpoint_range) if s.setpoint_range is not None else tuple(s.y_range)
+    last_error = ""
     k = 0
     tick = 0
     with _Stop() as sig:
@@ -236,9 +255,10 @@ def run(
         try:
             try:  # the first connection is made before the schedule starts (it may take a while)
                 io.connect()
-                connected = True
+                connected = res.connected = True
                 ev.emit("connected", 0, 0.0)
             except RuntimeIOError as exc:
+                last_error = str(exc)
                 next_try = time.monotonic() + backoff
                 ev.emit("connect_failed", 0, 0.0, reason=str(exc), retry_in=backoff)
                 backoff = min(backoff * 2.0, backoff_max)
@@ -261,16 +281,18 @@ def run(
                     if now >= next_try:
                         try:
                             io.connect()
-                            connected = True
+                            connected = res.connected = True
                             backoff = getattr(cfg.io, "reconnect_min", 0.2)
                             ev.emit("connected", k, t)
                             resync = True
                         except RuntimeIOError as exc:
+                            last_error = str(exc)
                             next_try = now + backoff
                             ev.emit("connect_failed", k, t, reason=str(exc), retry_in=backoff)
                             backoff = min(backoff * 2.0, backoff_max)
                 # -- read ------------------------------------------------------------------------
                 vals: dict[str, Any] | None = None
+                no_answer = ""  # a request answered wrongly on a connection that stays usable
                 if connected:
                     try:
                         vals = io.read()
@@ -278,10 +300,15 @@ def run(
                         if io.finished:
                             res.reason = "end of data"
                             break
-                        connected = False
-                        next_try = time.monotonic() + backoff
-                        ev.emit("disconnected", k, t, reason=str(exc))
+                        if getattr(exc, "in_sync", False) and io.connected:
+                            no_answer, vals = str(exc), {}
+                            res.lost += 1
+                        else:
+                            connected = False
+                            next_try = time.monotonic() + backoff
+                            ev.emit("disconnected", k, t, reason=str(exc))
                 if vals is None:  # nothing can be written either: the PLC watchdog sees no heartbeat
+                    res.lost += 1
                     flags |= Flags.DISCONNECTED
                     resync = True
                     row = _row(
@@ -301,29 +328,48 @@ def run(
                         False,
                     )
                     if hist is not None:
+                        at[:] = k, t
                         hist.append(row)
                     k += 1
-                    tick += 1
+                    tick = _skip_missed(tick + 1, start, period, res)
                     continue
-                y = float(vals["y"])
-                r = float(vals["setpoint"]) if "setpoint" in vals else float(cfg.loop.setpoint or 0.0)
-                auto = bool(vals.get("auto", True))
+                y = float(vals.get("y", math.nan))
+                if "setpoint" in vals:
+                    r = float(vals["setpoint"])
+                elif not no_answer or r_last is None:
+                    r = float(cfg.loop.setpoint) if cfg.loop.setpoint is not None else math.nan
+                else:
+                    r = r_last
+                if not no_answer:  # a setpoint fault: an event, the last valid setpoint held
+                    r_ok = math.isfinite(r) and sp_range[0] <= r <= sp_range[1]
+                    if not r_ok:
+                        flags |= Flags.SETPOINT
+                        if not sp_bad:
+                            ev.emit("invalid_setpoint", k, t, r=r, range=list(sp_range), held=r_last)
+                        r = r_last if r_last is not None else float(vals.get("y", math.nan))
+                    elif sp_bad:
+                        ev.emit("setpoint_valid", k, t, r=r)
+                    sp_bad = not r_ok
+                r_last = r
+                auto = bool(vals.get("auto", True if auto_prev is None else auto_prev))
                 if auto_prev is not None and auto and not auto_prev and op_manual_latched:
                     op_manual_latched = False
                     ev.emit("manual_released", k, t, y=y)
                 auto_prev = auto
                 # -- validate ----------------------------------------------------------------------
-                bad = safety.validate(y)
+                bad = Flags.NO_ANSWER if no_answer else safety.validate(y)
                 flags |= bad
                 if bad != prev_bad:  # one event per change of the validation state
-                    if bad:
+                    if no_answer:
+                        ev.emit("no_answer", k, t, reason=no_answer, reaction=s.reaction)
+                    elif bad:
                         ev.emit(
                             "invalid_measurement", k, t, y=y, flags=Flags.describe(bad), reaction=s.reaction
                         )
                     else:
                         ev.emit("measurement_valid", k, t, y=y)
                 prev_bad = bad
-                reset_now = bool(vals.get("trip_reset", False))
+                reset_now = bool(vals.get("trip_reset", reset_prev))
                 reset_edge, reset_prev = reset_now and not reset_prev, reset_now  # rising edge only
                 if reset_edge and safety.tripped:
                     if safety.reset_trip(y):
@@ -347,6 +393,16 @@ def run(
                 if safety.tripped:
                     mode, u, rate = "trip", trip_u, False
                     resync = True
+                elif bad and not auto:  # the operator's manual wins over a measurement fault
+                    mode = "manual"
+                    flags |= Flags.MANUAL
+                    mu = vals.get("manual_u")
+                    u = (
+                        float(mu)
+                        if mu is not None and math.isfinite(mu)
+                        else (u_last if u_last is not None else safe_u)
+                    )
+                    resync = True  # the controller is not stepped on a bad reading: bumpless later
                 elif bad or op_manual_latched:
                     if op_manual_latched:
                         mode = "manual"
@@ -433,14 +489,14 @@ def run(
                     mode in ("auto", "manual"),
                 )
                 if hist is not None:
+                    at[:] = k, t
                     hist.append(row)
                 status.update(k, r, y, u_write, mode, res.overruns)
                 k += 1
-                tick += 1
-                behind = int((time.monotonic() - start) / period) - tick
-                if behind > 0:  # more than a whole period late: skip the missed deadlines
-                    res.missed += behind
-                    tick += behind
+                tick = _skip_missed(tick + 1, start, period, res)
+                if stop_on_log_error and hist is not None and hist.error is not None:
+                    res.reason = "log write failed"  # log.on_error = "stop": the safe output, then stop
+                    break
             else:
                 res.reason = "samples"
             # -- stop: the safe output, then flush -------------------------------------------------
@@ -455,6 +511,11 @@ def run(
             status.close()
             res.samples = k
             res.last_u = u_last
+            if hist is not None:
+                at[:] = k, tick * dt
+                hist.close()
+                res.info["log_rows_written"] = hist.n_written
+                res.info["log_rows_dropped"] = hist.n_dropped
             ev.emit(
                 "stop",
                 k,
@@ -463,17 +524,46 @@ def run(
                 samples=k,
                 overruns=res.overruns,
                 missed=res.missed,
+                **res.info,
             )
             res.events = ev.count
-            if hist is not None:
-                hist.close()
+            res.info["events_unwritten"] = ev.failed
             ev.close()
             try:
                 io.close()
             except RuntimeIOError:
                 pass
-    res.info = {"n_limited": getattr(ctrl, "n_limited", None)}
+    res.info["n_limited"] = getattr(ctrl, "n_limited", None)
+    where = f"; the events are in {events_path}" if events_path else ""
+    if not res.connected and res.reason != "end of data":
+        res.problem = (
+            f"never connected to the plant ({last_error or 'no attempt'}): all {res.samples} samples "
+            f"logged as disconnected{where}"
+        )
+    elif res.reason == "log write failed":
+        why = hist.error if hist is not None else "?"
+        res.problem = f"the log could not be written ({why}): stopped with the safe output"
+    elif res.samples and res.lost > cfg.loop.max_lost * res.samples:
+        share = res.lost / res.samples
+        res.problem = (
+            f"lost the plant for {res.lost} of {res.samples} samples ({share:.0%}, more than "
+            f"loop.max_lost = {cfg.loop.max_lost:g}){where}"
+        )
     return res
+
+
+def _skip_missed(tick: int, start: float, period: float, res: RunResult) -> int:
+    """Return the next deadline to run.
+
+    Deadlines already a whole period past are skipped (``missed``): at most one sample runs late
+    (less than a period), never a series back to back with made-up plant times (after a slow
+    answer, during a lost connection).
+    """
+    behind = int((time.monotonic() - start) / period) - tick
+    if behind > 0:  # deadline `tick` is a whole period past: run the latest one passed (< 1 period late)
+        res.missed += behind
+        tick += behind
+    return tick
 
 
 def _row(

@@ -23,6 +23,8 @@ class Flags:
     DISCONNECTED = 32
     MANUAL = 64
     OVERRUN = 128
+    NO_ANSWER = 256
+    SETPOINT = 512
 
     NAMES = {
         1: "nonfinite",
@@ -33,6 +35,8 @@ class Flags:
         32: "disconnected",
         64: "manual",
         128: "overrun",
+        256: "no-answer",
+        512: "setpoint",
     }
 
     @classmethod
