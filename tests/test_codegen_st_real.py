@@ -80,6 +80,7 @@ def test_real_refuses_a_constant_beyond_its_range():
         generate_st(spec_of(c, "FB"), "float")
 
 
+@pytest.mark.slow  # blark parses, ~15 s each
 def test_real_and_lreal_parse_with_blark():
     blark_parse = pytest.importorskip("blark.parse", reason="blark (PyPI) is needed to parse the ST")
     name, ctrl, _, _ = CASES[2]
