@@ -11,20 +11,21 @@ from pidplus.errors import ConfigError
 
 __all__ = ["generate", "TARGETS"]
 
-TARGETS = ("c", "st", "fmu", "verilog")
+TARGETS = ("c", "st", "plcopen", "fmu", "verilog")
 
 
 def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplus",
              real: str = "double", riccati_iter: int | None = None, word_length: int | None = None,
-             runs: list | None = None) -> list[Path]:
+             runs: list | None = None, y_range: tuple[float, float] | None = None) -> list[Path]:
     """Generate code for the controller ``ctrl`` and write it into ``out_dir``.
 
     Parameters
     ----------
     ctrl : SDPPIDPlus
         The controller; its model, design, limits, rate limit and operating point are embedded.
-    target : {"c", "st", "fmu", "verilog"}
-        C99 header + source, a Structured Text FUNCTION_BLOCK, an FMI 2.0 co-simulation FMU
+    target : {"c", "st", "plcopen", "fmu", "verilog"}
+        C99 header + source, a Structured Text FUNCTION_BLOCK, the same POUs as PLCopen TC6 XML
+        v2.01 (TwinCAT / CODESYS / OpenPLC project exchange), an FMI 2.0 co-simulation FMU
         (built with the system C compiler), or the fixed-point Verilog datapath.
     out_dir : path
         Created if missing; files are written only after every file was generated.
@@ -39,7 +40,12 @@ def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplu
         for ``"verilog"`` (default 24 there).
     runs : list of (r, y_measured), optional
         Closed-loop records of the operating envelope for the word-length analysis (fixed point
-        and Verilog); see :func:`pidplus.codegen._fixed.envelope_of`.
+        and Verilog; see :func:`pidplus.codegen._fixed.envelope_of`): the formats then also cover
+        twice the envelope.  Without runs the formats come from the accepted box alone.
+    y_range : (lo, hi), optional
+        Fixed point and Verilog: the accepted reading/setpoint range (default: the controller's
+        ``y_range``, else the model's bounds of y, else the envelope of ``runs`` widened); readings
+        outside it are rejected, as ``SDPPIDPlus(y_range=...)`` does (docs/codegen.md).
 
     Returns
     -------
@@ -56,12 +62,8 @@ def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplu
     if target == "verilog" or word_length is not None:
         from pidplus.codegen._fixed import FixedController, envelope_of, generate_c_fixed
 
-        if not runs:
-            raise ConfigError(
-                "fixed point needs the operating envelope for its word-length analysis: pass "
-                "runs=[(r, y_measured), ...] (closed-loop records of the design scenario)"
-            )
-        fx = FixedController(ctrl, int(word_length or 24), envelope_of(ctrl, runs))
+        fx = FixedController(ctrl, int(word_length or 24), envelope_of(ctrl, runs) if runs else None,
+                             y_range=y_range)
         if target == "verilog":
             from pidplus.codegen._verilog import generate_verilog
 
@@ -76,6 +78,10 @@ def generate(ctrl: Any, target: str, out_dir: str | Path, *, name: str = "pidplu
         from pidplus.codegen._st import generate_st
 
         files = dict(generate_st(sp, real))
+    elif target == "plcopen":
+        from pidplus.codegen._plcopen import generate_plcopen
+
+        files = dict(generate_plcopen(sp, real))
     elif target == "fmu":
         from pidplus.codegen._fmu import build_fmu
 

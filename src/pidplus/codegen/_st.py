@@ -26,7 +26,9 @@ function where the vendor supports it).
 
 from __future__ import annotations
 
+import functools
 import math
+import re
 
 from pidplus.codegen._emit import ST_LREAL, emit
 from pidplus.codegen._spec import SIGNAL_MAX, Spec
@@ -34,21 +36,40 @@ from pidplus.errors import ConfigError
 
 __all__ = ["generate_st"]
 
-SMAX = f"{SIGNAL_MAX:.1E}"  # 1.0E+150: the output contract's bound on usable signals
-_BIG = 1.7976931348623157e308  # "no limit": ST has no infinity literal; comparisons behave alike
+SMAX = f"{SIGNAL_MAX:.1E}"  # 1.0E+150: the output contract's bound on usable signals (LREAL only)
+_BIG = 1.7976931348623157e308  # "no limit" in LREAL: ST has no infinity literal; comparisons behave alike
+#: the largest REAL (IEC 60559 single, FLT_MAX): "no limit" in REAL code, and the bound every REAL
+#: literal must respect (a PLC compiler refuses or saturates a REAL literal beyond it)
+FLT_MAX = 3.4028234663852886e38
+_NUM = re.compile(r"(?<![\w.])(\d+\.\d*(?:E[+-]?\d+)?|\d+E[+-]?\d+)")
 
 
-def _lit(v: float) -> str:
+def _lit(v: float, real: str = "double") -> str:
+    """Return the ST literal of ``v``: 17 significant digits (LREAL), 10 (REAL: round-trips float32)."""
     if math.isinf(v):
-        v = math.copysign(_BIG, v)
+        v = math.copysign(_BIG if real == "double" else FLT_MAX, v)
     if math.isnan(v):
         raise ConfigError("a NaN constant cannot be written in Structured Text")
-    s = f"{float(v):.17E}"
+    if real == "float" and abs(v) > FLT_MAX:
+        raise ConfigError(
+            f"the constant {v!r} is beyond REAL's range (|v| <= 3.4e38); use --real double (LREAL)"
+        )
+    s = f"{float(v):.17E}" if real == "double" else f"{float(v):.9E}"
     return f"({s})" if v < 0 else s
 
 
-def _arr(vals: list[float]) -> str:
-    return "[" + ", ".join(_lit(v) for v in vals) + "]"
+def _arr(vals: list[float], real: str = "double") -> str:
+    return "[" + ", ".join(_lit(v, real) for v in vals) + "]"
+
+
+def _check_real_literals(text: str) -> None:
+    """Refuse REAL code with a numeric literal beyond REAL's range (comments excluded)."""
+    code = re.sub(r"\(\*.*?\*\)", "", text, flags=re.S)
+    for m in _NUM.finditer(code):
+        if abs(float(m.group(1))) > FLT_MAX:
+            raise ConfigError(
+                f"the literal {m.group(1)} is beyond REAL's range (3.4e38); use --real double (LREAL)"
+            )
 
 
 def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
@@ -64,6 +85,13 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
             f"test (m = {sp.m} with varying parameters); use --target c (or fmu)"
         )
     T = "LREAL" if real == "double" else "REAL"
+    lit = functools.partial(_lit, real=real)
+    arr = functools.partial(_arr, real=real)
+    # usable: |v| < 1e150 (LREAL); every finite REAL is below 1e150, so in REAL code the test is
+    # finiteness, (v - v) = 0.0 (NaN and +/-inf fail), with no out-of-range literal
+    def usable(v: str) -> str:
+        return f"ABS({v}) < {SMAX}" if real == "double" else f"({v} - {v}) = 0.0"
+
     nm = sp.name
     n, nb, N, nv = sp.n, sp.nb, sp.N, len(sp.varying)
     npar = n + nb
@@ -116,13 +144,15 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
     w("    n_uncontrollable : DINT;")
     w("    n_nonfinite : DINT;")
     w("    n_limited : DINT;")
+    if sp.y_range is not None:
+        w("    n_implausible : DINT;  (* readings outside y_range, rejected (status 2) *)")
     w("END_VAR")
     w("VAR")
-    w(f"    u0 : {T} := {_lit(sp.u0)};")
-    w(f"    y0 : {T} := {_lit(sp.y0)};")
-    w(f"    U_MIN : {T} := {_lit(sp.u_min)};")
-    w(f"    U_MAX : {T} := {_lit(sp.u_max)};")
-    w(f"    DU_MAX : {T} := {_lit(sp.du_max if sp.du_max is not None else 1.0)};")
+    w(f"    u0 : {T} := {lit(sp.u0)};")
+    w(f"    y0 : {T} := {lit(sp.y0)};")
+    w(f"    U_MIN : {T} := {lit(sp.u_min)};")
+    w(f"    U_MAX : {T} := {lit(sp.u_max)};")
+    w(f"    DU_MAX : {T} := {lit(sp.du_max if sp.du_max is not None else 1.0)};")
     w(f"    RATE : BOOL := {'TRUE' if sp.du_max is not None else 'FALSE'};")
     w(f"    YH : ARRAY[0..{LY - 1}] OF {T};  (* YH[i] = y_(k+1-i) *)")
     w(f"    UH : ARRAY[0..{LU - 1}] OF {T};  (* UH[j] = u_(k+1-j), UH[1] = UH[2] = u_k *)")
@@ -134,21 +164,21 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
     w(f"    XH : ARRAY[0..{N - 1}] OF {T};")
     w(f"    V : ARRAY[0..{max(nv, 1) - 1}] OF {T};")
     w(f"    TH : ARRAY[0..{npar - 1}] OF {T};")
-    w(f"    TH0 : ARRAY[0..{npar - 1}] OF {T} := {_arr(sp.theta0)};")
+    w(f"    TH0 : ARRAY[0..{npar - 1}] OF {T} := {arr(sp.theta0)};")
     if sp.kind == "fixed":
-        w(f"    KF : ARRAY[0..{N - 1}] OF {T} := {_arr(sp.k_frozen)};")
+        w(f"    KF : ARRAY[0..{N - 1}] OF {T} := {arr(sp.k_frozen)};")
     elif sp.kind == "affine":
-        w(f"    C0 : ARRAY[0..{N - 1}] OF {T} := {_arr(sp.c0)};")
-        w(f"    CV : ARRAY[0..{nv * N - 1}] OF {T} := {_arr([v for row in sp.C for v in row])};")
+        w(f"    C0 : ARRAY[0..{N - 1}] OF {T} := {arr(sp.c0)};")
+        w(f"    CV : ARRAY[0..{nv * N - 1}] OF {T} := {arr([v for row in sp.C for v in row])};")
     else:
-        w(f"    PF : ARRAY[0..{N * N - 1}] OF {T} := {_arr([v for row in sp.P for v in row])};")
+        w(f"    PF : ARRAY[0..{N * N - 1}] OF {T} := {arr([v for row in sp.P for v in row])};")
         w(f"    F : ARRAY[0..{N * N - 1}] OF {T};")
         w(f"    G : ARRAY[0..{N - 1}] OF {T};")
         w(f"    W : ARRAY[0..{N - 1}] OF {T};")
     w(f"    Z, DE, E, SG, S0, DEN, ZN, U_RAW, UU, ACC, MANUAL_U, S2, KI, KP1, KD, LO, HI, Y_LAST, S_LAST : {T};")
     w(f"    KP : ARRAY[0..{n + 1}] OF {T};")
     w(f"    KPN : ARRAY[0..{n + 1}] OF {T};")
-    w("    IS_MANUAL, BYPASS, REJECT, READY, OK, INIT_OK : BOOL;")
+    w("    IS_MANUAL, BYPASS, REJECT, READY, OK, INIT_OK, IMPL : BOOL;")
     w("    I, J, P : INT;")
     w("END_VAR")
     w("")
@@ -168,13 +198,13 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
             return
         if sp.b_ref is not None:
             w(f"    ACC := 0.0; FOR I := {n} TO {npar - 1} DO IF ABS(TH[I]) > ACC THEN ACC := ABS(TH[I]); END_IF; END_FOR;")
-            w(f"    IF NOT (ACC > {_lit(sp.ctrl_tol * sp.b_ref)}) THEN {target} := FALSE; END_IF;")
+            w(f"    IF NOT (ACC > {lit(sp.ctrl_tol * sp.b_ref)}) THEN {target} := FALSE; END_IF;")
         w(f"    IF TH[{npar - 1}] = 0.0 THEN {target} := FALSE; END_IF;")
 
     def admissible(src: str, target: str) -> None:
         # Python's max(map(abs, k)) <= k_max: a NaN first gain fails, later ones compare with >
         w(f"    ACC := ABS({src}[0]); FOR I := 1 TO {N - 1} DO IF ABS({src}[I]) > ACC THEN ACC := ABS({src}[I]); END_IF; END_FOR;")
-        w(f"    IF NOT (ACC <= {_lit(sp.k_max)}) THEN {target} := FALSE; END_IF;")
+        w(f"    IF NOT (ACC <= {lit(sp.k_max)}) THEN {target} := FALSE; END_IF;")
 
     def gain_into(dst: str) -> None:
         if sp.kind == "fixed":
@@ -187,20 +217,20 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
             for i in range(N):
                 for j in range(N):
                     terms = [(vi[q], sp.Fp[q][i][j]) for q in range(nv) if sp.Fp[q][i][j] != 0.0]
-                    rhs = _lit(sp.F0[i][j])
+                    rhs = lit(sp.F0[i][j])
                     if terms:
-                        rhs += " + (" + " + ".join(f"TH[{p}] * {_lit(v)}" for p, v in terms) + ")"
+                        rhs += " + (" + " + ".join(f"TH[{p}] * {lit(v)}" for p, v in terms) + ")"
                     w(f"    F[{i * N + j}] := {rhs};")
             for i in range(N):
                 terms = [(vi[q], sp.gp[q][i]) for q in range(nv) if sp.gp[q][i] != 0.0]
-                rhs = _lit(sp.g0[i])
+                rhs = lit(sp.g0[i])
                 if terms:
-                    rhs += " + (" + " + ".join(f"TH[{p}] * {_lit(v)}" for p, v in terms) + ")"
+                    rhs += " + (" + " + ".join(f"TH[{p}] * {lit(v)}" for p, v in terms) + ")"
                 w(f"    G[{i}] := {rhs};")
             w("    (* Eq. (30): k = (g'Pg + R)^-1 g'P F *)")
             w(f"    FOR I := 0 TO {N - 1} DO W[I] := 0.0; FOR J := 0 TO {N - 1} DO W[I] := W[I] + PF[I * {N} + J] * G[J]; END_FOR; END_FOR;")
             w(f"    ACC := 0.0; FOR I := 0 TO {N - 1} DO ACC := ACC + G[I] * W[I]; END_FOR;")
-            w(f"    ACC := ACC + {_lit(sp.R)};")
+            w(f"    ACC := ACC + {lit(sp.R)};")
             w(f"    FOR J := 0 TO {N - 1} DO {dst}[J] := 0.0; FOR I := 0 TO {N - 1} DO {dst}[J] := {dst}[J] + W[I] * F[I * {N} + J]; END_FOR; {dst}[J] := {dst}[J] / ACC; END_FOR;")
 
     def indent(start: int) -> None:
@@ -227,7 +257,7 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
     w(f"    S0 := {'-y0' if sp.feedback else '0.0'};  (* the error-like states at the start *)")
     w(f"    FOR I := 0 TO {n} DO EH[I] := S0; END_FOR;")
     w("    DE := 0.0; IS_MANUAL := FALSE; BYPASS := FALSE; MANUAL_U := u0;")
-    w("    n_uncontrollable := 0; n_nonfinite := 0; n_limited := 0; status := 0;")
+    w("    n_uncontrollable := 0; n_nonfinite := 0; n_limited := 0; status := 0;" + (" n_implausible := 0;" if sp.y_range is not None else ""))
     params()
     controllable("INIT_OK")
     w("    IF NOT INIT_OK THEN status := -1; END_IF;")
@@ -261,7 +291,7 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
     w("   the limits; the sample is rejected when r or y is NaN, inf or |.| >= 1e150.")
     w("   ================================================================================== *)")
     w("IF manual THEN")
-    w(f"    IF ABS(u_manual) < {SMAX} THEN")
+    w(f"    IF {usable('u_manual')} THEN")
     w("        MANUAL_U := u_manual;")
     w("    " * 2 + "IF MANUAL_U < U_MIN THEN MANUAL_U := U_MIN; ELSIF MANUAL_U > U_MAX THEN MANUAL_U := U_MAX; END_IF;")
     w("        IS_MANUAL := TRUE; BYPASS := bypass_rate;")
@@ -272,7 +302,10 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
     w("ELSE")
     w("    IS_MANUAL := FALSE; BYPASS := FALSE; status := 0;")
     w("END_IF;")
-    w(f"REJECT := NOT (ABS(y) < {SMAX} AND ABS(r) < {SMAX});")
+    w(f"REJECT := NOT ({usable('y')} AND {usable('r')});")
+    if sp.y_range is not None:  # then the accepted range (SDPPIDPlus y_range): implausible
+        w(f"IMPL := NOT REJECT AND NOT ({lit(sp.y_range[0])} <= y AND y <= {lit(sp.y_range[1])});")
+        w("REJECT := REJECT OR IMPL;")
     w("(* ============================ end of part 1 ======================================== *)")
     w("")
     w("IF NOT REJECT THEN")
@@ -295,9 +328,9 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
         params()
         if sp.aff1 is not None:
             assert sp.interval is not None and sp.c0 is not None and sp.C is not None
-            w(f"IF {_lit(sp.interval[0])} <= V[0] AND V[0] <= {_lit(sp.interval[1])} THEN  (* finite, |k_i| <= k_max *)")
+            w(f"IF {lit(sp.interval[0])} <= V[0] AND V[0] <= {lit(sp.interval[1])} THEN  (* finite, |k_i| <= k_max *)")
             for j in sp.aff1:
-                w(f"    KN[{j}] := {_lit(sp.c0[j])} + V[0] * {_lit(sp.C[0][j])};")
+                w(f"    KN[{j}] := {lit(sp.c0[j])} + V[0] * {lit(sp.C[0][j])};")
             w("ELSE")
             w("    OK := FALSE;")
             w("END_IF;")
@@ -392,8 +425,11 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
     w("   ================================================================================== *)")
     w("IF REJECT THEN")
     start = len(L)
-    w("n_nonfinite := n_nonfinite + 1;")
-    w("status := 1;")
+    if sp.y_range is not None:
+        w("IF IMPL THEN n_implausible := n_implausible + 1; status := 2; ELSE n_nonfinite := n_nonfinite + 1; status := 1; END_IF;")
+    else:
+        w("n_nonfinite := n_nonfinite + 1;")
+        w("status := 1;")
     w("IF NOT IS_MANUAL THEN")
     w("    UU := UH[2];")
     w("    IF UU < U_MIN THEN UU := U_MIN; ELSIF UU > U_MAX THEN UU := U_MAX; END_IF;")
@@ -424,4 +460,5 @@ def generate_st(sp: Spec, real: str = "double") -> dict[str, str]:
     text = "\n".join(L) + "\n"
     if real == "float":
         text = text.replace("LREAL", "REAL")
+        _check_real_literals(text)
     return {f"{nm}.st": text}
