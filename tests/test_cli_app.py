@@ -208,3 +208,24 @@ def test_environment_variable_mistakes_are_usage_errors(var, value, monkeypatch)
     monkeypatch.setenv(var, value)
     line = _one_line_error(runner.invoke(app, ["robustness", "reeling", "--draws", "20"]), 2)
     assert f"{var}={value!r}" in line
+
+
+def test_demo_readings_write_distinct_figures_and_titles_name_both_models(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    titles = {}
+    from pidplus.evaluation import _plotting
+
+    real = _plotting.plot_closed_loop
+
+    def spy(results, out, **kw):
+        titles[str(out)] = kw["title"]
+        return real(results, out, **kw)
+
+    monkeypatch.setattr(_plotting, "plot_closed_loop", spy)
+    for argv in (["bitumen"], ["bitumen", "--reading", "as-printed"], ["reeling"]):
+        res = runner.invoke(app, ["demo", *argv, "--json"])
+        assert res.exit_code == 0, res.stderr
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == [
+        "pidplus-bitumen-as-printed.png", "pidplus-bitumen.png", "pidplus-reeling.png"]
+    # the reeling demo simulates the Eq. 40 plant with a design on Eq. 42 (the README's model)
+    assert "Eq. 40" in titles["pidplus-reeling.png"] and "Eq. 42" in titles["pidplus-reeling.png"]

@@ -48,8 +48,13 @@ def demo(
     res = d.run(seed=seed, noise_std=noise)
     m = res.metrics(band=d.band)
     m.update({k: float(v) for k, v in res.info.items() if k.startswith("n_")})
-    out = out or Path(f"pidplus-{d.name}.png")
+    # the as-printed reading gets its own default name: it never overwrites the corrected demo's figure
+    suffix = "" if name is not DemoName.bitumen or reading is Reading.corrected else f"-{reading.value}"
+    out = out or Path(f"pidplus-{d.name}{suffix}.png")
+    # the simulated plant and the design model can be different equations (reeling: Eq. 40 / Eq. 42)
     title = f"SDP-PID+/LQ: {d.plant.name}"
+    if d.model.name and d.model.name != d.plant.name:
+        title += f", designed on {d.model.name}"
     if res.info.get("diverged_at") is not None:
         title += f" -- DIVERGED at sample {res.info['diverged_at']}"
     plot_closed_loop({"SDP-PID+": res}, out, band=d.band, y_label=d.y_label, u_label=d.u_label,

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import sys
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
-from pidplus.cli._app import Reading, app, command, console, jsonable, print_table
+from pidplus.cli._app import Reading, app, command, console, err_console, jsonable, print_table
 from pidplus.errors import DataError, PidplusError, UsageError, require
 
 
@@ -213,6 +214,14 @@ def robustness_cmd(
     from pidplus.evaluation._montecarlo import RangeError, robustness
     from pidplus.evaluation._report import fmt
 
+    if as_json:
+        progress = False  # results only, on stdout: no bar on stderr either
+    elif progress is None and sys.stderr.isatty():
+        # on a terminal the bar is on for any number of draws, and a first line says what the silent
+        # start is (process start-up and, on a cold cache, the batch kernel's compilation)
+        progress = True
+        err_console.print(f"robustness: {draws} draws of {target}; starting the workers (a first run "
+                          "also compiles the batch kernel, up to ~30 s)", markup=False, highlight=False)
     sched: Any = scheduler
     if scheduler is None and workers is not None:
         sched = "serial" if workers == 1 else "processes"

@@ -252,9 +252,9 @@ def _check_forms(forms: dict[str, str], states: dict[str, str]) -> None:
 
 
 @contextmanager
-def _status(text: str) -> Iterator[None]:
-    """Show a spinner on stderr while a slow stage runs (on a terminal only)."""
-    if sys.stderr.isatty():
+def _status(text: str, *, off: bool = False) -> Iterator[None]:
+    """Show a spinner on stderr while a slow stage runs (on a terminal only, never with ``off``)."""
+    if sys.stderr.isatty() and not off:
         with err_console.status(text):
             yield
     else:
@@ -486,7 +486,8 @@ def identify(
 
         def run_search(off: bool) -> Any:
             with _status(
-                f"SRIV structure search ({len(ranges['n']) * len(ranges['m']) * len(ranges['delay'])} fits)"
+                f"SRIV structure search ({len(ranges['n']) * len(ranges['m']) * len(ranges['delay'])} fits)",
+                off=as_json,
             ):
                 return search(uu, yy, criterion=rank_by, offset=off, dt=dt, validate=val,
                               n=ranges["n"], m=ranges["m"], delay=ranges["delay"])
@@ -566,9 +567,9 @@ def identify(
         if "offset" in states:
             use_offset, why = True, "--sdp gives an offset state"
         st = {k: v for k, v in states.items() if v.lower() != "const"}
-        with _status("SDP estimation (KF/FIS back-fitting, ML NVRs)"):
+        with _status("SDP estimation (KF/FIS back-fitting, ML NVRs)", off=as_json):
             result = sdp(uu, yy, (n, m, d), states=st, offset=use_offset)
-        with _status("SDP parameterisation (forms by hold-out simulation error)"):
+        with _status("SDP parameterisation (forms by hold-out simulation error)", off=as_json):
             model = fit(
                 result,
                 forms=forms,
