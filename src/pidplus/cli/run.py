@@ -148,7 +148,7 @@ def _warn_off_steady_state(model: Any, u0: float, y0: float, given: tuple[bool, 
     ``where``: words after the suggested flags (``pidplus run`` points at ``pidplus design``).
     """
     from pidplus.cli._app import err_console
-    from pidplus.evaluation._comparison import steady_state_y
+    from pidplus.model import steady_state_y
 
     try:
         y_ss = steady_state_y(model, u0, guess=y0)

@@ -60,7 +60,7 @@ from pidplus.evaluation.baselines import (
 )
 from pidplus.evaluation.baselines._pid import PID
 from pidplus.evaluation.baselines._tuning import Controller, Rule, Tuning
-from pidplus.model._model import SDPModel
+from pidplus.model._model import SDPModel, steady_state_u, steady_state_y
 from pidplus.runtime._controller import SDPPIDPlus
 from pidplus.runtime._file import controller_from_dict
 from pidplus.sim._simulation import SimResult, simulate
@@ -103,70 +103,7 @@ MIN_RELAY_SAMPLES = 4.0
 # ---------------------------------------------------------------------------------------------
 # steady states
 # ---------------------------------------------------------------------------------------------
-def _static(model: Any, y: float, u: float) -> float:
-    """One output sample of ``model`` with every past output ``y`` and every past input ``u``."""
-    ly, lu = model.lags
-    return float(model.output([y] * (int(ly) + 1), [u] * (int(lu) + 1)))
-
-
-def _secant(f: Any, x0: float, what: str) -> float:
-    """Root of a scalar function by the secant method (exact in one step for affine f)."""
-    x1 = x0 + max(1.0, abs(x0)) * 1e-3
-    f0, f1 = f(x0), f(x1)
-    scale = 1.0 + abs(f0)
-    for _ in range(100):
-        if not (math.isfinite(f0) and math.isfinite(f1)):
-            break
-        if abs(f1) <= 1e-11 * scale:
-            return x1
-        if f1 == f0:
-            break
-        x0, x1, f0 = x1, x1 - f1 * (x1 - x0) / (f1 - f0), f1
-        f1 = f(x1)
-    raise ValueError(f"no steady state found for {what} (the static map has no root near the start value)")
-
-
-def steady_state_u(model: Any, y: float, *, guess: float = 0.0) -> float:
-    """Return the constant input that holds ``model`` at the constant output ``y``.
-
-    Parameters
-    ----------
-    model : SDPModel
-        Any plant with ``output(Y, U)`` and ``lags``.
-    y : float
-        Output level.
-    guess : float
-        Start value of the secant iteration (picks the root for a multivalued static map).
-
-    Returns
-    -------
-    float
-
-    Raises
-    ------
-    ValueError
-        If the static map ``y = output(y, .., u, ..)`` has no root near ``guess``.
-    """
-    return _secant(lambda u: _static(model, y, u) - y, float(guess), f"output y = {y:g}")
-
-
-def steady_state_y(model: Any, u: float, *, guess: float = 0.0) -> float:
-    """Return the constant output reached with the constant input ``u`` (root near ``guess``).
-
-    Parameters
-    ----------
-    model : SDPModel
-        Any plant with ``output(Y, U)`` and ``lags``.
-    u : float
-        Input level.
-    guess : float
-        Start value (an SDP static map may have several roots; the one near ``guess`` is returned).
-
-    Returns
-    -------
-    float
-    """
-    return _secant(lambda y: _static(model, y, u) - y, float(guess), f"input u = {u:g}")
+# the steady states are model properties (pidplus.model); re-exported here for the callers of this module
 
 
 # ---------------------------------------------------------------------------------------------

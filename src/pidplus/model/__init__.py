@@ -7,7 +7,17 @@
 """
 
 from pidplus.model._history import LagBuffer
-from pidplus.model._model import MAX_FILE_BYTES, MAX_ORDER, MAX_TOML_DEPTH, Param, ParamSpec, SDPModel
+from pidplus.model._model import (
+    MAX_FILE_BYTES,
+    MAX_ORDER,
+    MAX_TOML_DEPTH,
+    Linearisation,
+    Param,
+    ParamSpec,
+    SDPModel,
+    steady_state_u,
+    steady_state_y,
+)
 from pidplus.model.expr import MAX_DEPTH, MAX_LAG, MAX_LENGTH, MAX_TERMS, Expr, ExprError, parse
 
 __all__ = [
@@ -21,8 +31,11 @@ __all__ = [
     "Expr",
     "ExprError",
     "LagBuffer",
+    "Linearisation",
     "Param",
     "ParamSpec",
     "SDPModel",
     "parse",
+    "steady_state_u",
+    "steady_state_y",
 ]

@@ -58,7 +58,10 @@ from numpy.typing import ArrayLike, NDArray
 from pidplus.errors import ModelError
 from pidplus.model.expr import MAX_LAG, Expr, ExprError, parse, to_text, walk
 
-__all__ = ["MAX_FILE_BYTES", "MAX_ORDER", "MAX_TOML_DEPTH", "Param", "ParamSpec", "SDPModel"]
+__all__ = [
+    "MAX_FILE_BYTES", "MAX_ORDER", "MAX_TOML_DEPTH", "Linearisation", "Param", "ParamSpec", "SDPModel",
+    "steady_state_u", "steady_state_y",
+]
 
 #: Largest model order n + nb (= n + m + delay - 1): the NMSS of Eq. (7) has n + nb (+1) states
 #: and the controller design works on matrices of that size, so a delay of thousands of samples
@@ -721,6 +724,111 @@ class SDPModel:
         a, b = self.frozen(**operating_point)
         return float(np.sum(b) / (1.0 + np.sum(a)))
 
+    # ------------------------------------------------------------------ equilibria and linearisation
+    def steady_state(self, *, u: float | None = None, y: float | None = None,
+                     guess: float | None = None) -> tuple[float, float]:
+        """Equilibrium ``(u0, y0)`` of Eq. (3) with every lag at its level, offset included.
+
+        Give exactly one of ``u`` (the output it settles at is found) or ``y`` (the input that
+        holds it).  The static map y0 = -sum_i a_i y0 + sum_j b_j u0 + offset (the parameters at
+        the constant histories) is solved by the secant method from ``guess`` (default: the middle
+        of the model's ``bounds`` for that signal, else the other level): an SDP static map may
+        have several roots, the one near ``guess`` is returned.  Whether it is *stable* is told by
+        :meth:`linearise` (``Linearisation.stable``).
+
+        Raises
+        ------
+        ModelError
+            Neither or both of ``u``, ``y``; or no root near ``guess`` (the message names the level).
+        """
+        if (u is None) == (y is None):
+            raise ModelError("steady_state needs exactly one of u= (find y) or y= (find u)")
+        sig = "y" if u is not None else "u"
+        if guess is None:
+            b = (self._bounds or {}).get(sig)
+            guess = 0.5 * (b[0] + b[1]) if b is not None else float(u if u is not None else y)  # type: ignore[arg-type]
+        try:
+            if u is not None:
+                return float(u), steady_state_y(self, float(u), guess=float(guess))
+            return steady_state_u(self, float(y), guess=float(guess)), float(y)  # type: ignore[arg-type]
+        except ValueError as exc:
+            raise ModelError(str(exc)) from None
+
+    def linearise(self, u0: float, y0: float) -> Linearisation:
+        """Local linearisation of the one-step map of Eq. (3) at the point (u0, y0).
+
+        The model is the map y_k = f(y_(k-1)..y_(k-ly), u_(k-1)..u_(k-lu)) (the parameters *and*
+        the signals they multiply, offset included).  Its Jacobian at the constant histories y0, u0
+        is the deviation model (Eq. 3 in deviation variables dy = y - y0, du = u - u0)
+
+            dy_k = - sum_i alpha_i dy_(k-i) + sum_j beta_j du_(k-j),
+            alpha_i = -df/dy_(k-i),  beta_j = df/du_(k-j).
+
+        For a linear model alpha = a and beta = b (exactly, no differencing).  For an SDP model
+        alpha_i = a_i + sum_l (da_l/dy_(k-i)) y0 - sum_l (db_l/dy_(k-i)) u0 - doffset/dy_(k-i): the
+        frozen model (:meth:`frozen`) equals the linearisation only where those products vanish
+        (docs/conventions.md, "Frozen model and local linearisation").  The derivatives are taken
+        by :func:`scipy.differentiate.jacobian` (adaptive central differences with Richardson
+        extrapolation) on the batch evaluator of :meth:`output`, with steps of 1 % of the model's
+        ``bounds`` span (or of max(1, |level|)).
+
+        Parameters
+        ----------
+        u0, y0 : float
+            The point; normally an equilibrium from :meth:`steady_state` (``residual`` says how far
+            from one it is).
+
+        Returns
+        -------
+        Linearisation
+        """
+        from scipy.differentiate import jacobian
+
+        u0, y0 = float(u0), float(y0)
+        if not (math.isfinite(u0) and math.isfinite(y0)):
+            raise ModelError(f"linearise at (u0, y0) = ({u0}, {y0}): the point must be finite")
+        ly, lu = self._lags
+        f0 = float(self.output([y0] * (ly + 1), [u0] * (lu + 1)))
+        if self.is_linear:
+            a = np.array([p.value for p in self._a], dtype=float)
+            b = np.zeros(self.nb)
+            b[self._delay - 1:] = [p.value for p in self._b]
+        else:
+            def scale(sig: str, level: float) -> float:
+                bd = (self._bounds or {}).get(sig)
+                span = (bd[1] - bd[0]) if bd is not None else 0.0
+                return 0.01 * (span if span > 0 else max(1.0, abs(level)))
+
+            x0 = np.array([y0] * ly + [u0] * lu)
+            h = np.array([scale("y", y0)] * ly + [scale("u", u0)] * lu)
+
+            def f(xi: NDArray[np.float64]) -> NDArray[np.float64]:
+                shape = xi.shape[1:]
+                X = (x0[:, None] + h[:, None] * xi.reshape(xi.shape[0], -1))
+                N = X.shape[1]
+                Y = np.vstack([np.full((1, N), np.nan), X[:ly]])
+                U = np.vstack([np.full((1, N), np.nan), X[ly:]])
+                with np.errstate(all="ignore"):
+                    out = np.asarray(self._output(Y, U), dtype=float)
+                return np.broadcast_to(out, (N,)).reshape(shape)
+
+            res = jacobian(f, np.zeros(ly + lu), initial_step=1.0)
+            g = np.asarray(res.df, dtype=float).ravel() / h
+            if not np.all(np.isfinite(g)):
+                raise ModelError(
+                    f"the model has no finite derivative at (u0, y0) = ({u0:g}, {y0:g}); linearise at "
+                    "a point inside the model's range"
+                )
+            a, b = -g[:ly], g[ly:]
+            # the NMSS needs at least the TF orders; higher lags only where they matter
+            nz_a = np.flatnonzero(a)
+            a = a[: max(self.n, int(nz_a[-1]) + 1 if nz_a.size else 0)]
+            nz_b = np.flatnonzero(b)
+            b = b[: max(self.nb, int(nz_b[-1]) + 1 if nz_b.size else 0)]
+        c = y0 * (1.0 + float(np.sum(a))) - u0 * float(np.sum(b))
+        return Linearisation(a=a, b=b, u0=u0, y0=y0, offset=c, residual=f0 - y0, dt=self._dt,
+                             delay=self._delay)
+
     # ------------------------------------------------------------------ simulation
     def simulate(self, u: ArrayLike, y0: ArrayLike | None = None) -> NDArray[np.float64]:
         """Open-loop simulation of Eq. (3).
@@ -1082,6 +1190,132 @@ class SDPModel:
                 self._clip,
             ),
         )
+
+
+def _static(model: Any, y: float, u: float) -> float:
+    """One output sample of ``model`` with every past output ``y`` and every past input ``u``."""
+    ly, lu = model.lags
+    return float(model.output([y] * (int(ly) + 1), [u] * (int(lu) + 1)))
+
+
+def _secant(f: Callable[[float], float], x0: float, what: str) -> float:
+    """Root of a scalar function by the secant method (exact in one step for affine f)."""
+    x1 = x0 + max(1.0, abs(x0)) * 1e-3
+    f0, f1 = f(x0), f(x1)
+    scale = 1.0 + abs(f0)
+    for _ in range(100):
+        if not (math.isfinite(f0) and math.isfinite(f1)):
+            break
+        if abs(f1) <= 1e-11 * scale:
+            return x1
+        if f1 == f0:
+            break
+        x0, x1, f0 = x1, x1 - f1 * (x1 - x0) / (f1 - f0), f1
+        f1 = f(x1)
+    raise ValueError(f"no steady state found for {what} (the static map has no root near the start value)")
+
+
+def steady_state_u(model: Any, y: float, *, guess: float = 0.0) -> float:
+    """Return the constant input that holds ``model`` at the constant output ``y``.
+
+    Parameters
+    ----------
+    model : SDPModel
+        Any plant with ``output(Y, U)`` and ``lags``.
+    y : float
+        Output level.
+    guess : float
+        Start value of the secant iteration (picks the root for a multivalued static map).
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    ValueError
+        If the static map ``y = output(y, .., u, ..)`` has no root near ``guess``.
+    """
+    return _secant(lambda u: _static(model, y, u) - y, float(guess), f"output y = {y:g}")
+
+
+def steady_state_y(model: Any, u: float, *, guess: float = 0.0) -> float:
+    """Return the constant output reached with the constant input ``u`` (root near ``guess``).
+
+    Parameters
+    ----------
+    model : SDPModel
+        Any plant with ``output(Y, U)`` and ``lags``.
+    u : float
+        Input level.
+    guess : float
+        Start value (an SDP static map may have several roots; the one near ``guess`` is returned).
+
+    Returns
+    -------
+    float
+    """
+    return _secant(lambda y: _static(model, y, u) - y, float(guess), f"input u = {u:g}")
+
+
+class Linearisation:
+    """The local linearisation of an :class:`SDPModel` at (u0, y0) (:meth:`SDPModel.linearise`).
+
+    Attributes
+    ----------
+    a : ndarray, shape (n',)
+        alpha_1..alpha_n' of the deviation model dy_k = -sum alpha_i dy_(k-i) + sum beta_j du_(k-j).
+    b : ndarray, shape (nb',)
+        beta_1..beta_nb' (leading zeros for the delay).
+    u0, y0 : float
+        The point.
+    offset : float
+        The constant that makes the tangent model y_k = -sum alpha_i y_(k-i) + sum beta_j
+        u_(k-j) + offset pass through (u0, y0).
+    residual : float
+        f(y0.., u0..) - y0: zero at an equilibrium.
+    dt : float
+    delay : int
+        First input lag with a nonzero beta (at least 1; the model's delay when the linearisation
+        has no earlier input term).
+    """
+
+    __slots__ = ("a", "b", "u0", "y0", "offset", "residual", "dt", "delay")
+
+    def __init__(self, *, a: NDArray[np.float64], b: NDArray[np.float64], u0: float, y0: float,
+                 offset: float, residual: float, dt: float, delay: int) -> None:
+        self.a, self.b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+        self.u0, self.y0, self.offset, self.residual, self.dt = u0, y0, offset, residual, dt
+        nz = np.flatnonzero(self.b)
+        self.delay = min(int(delay), int(nz[0]) + 1) if nz.size else int(delay)
+
+    @property
+    def poles(self) -> NDArray[np.complex128]:
+        """Roots of z^n' + alpha_1 z^(n'-1) + ... + alpha_n' (sorted by decreasing modulus)."""
+        r = np.roots(np.concatenate([[1.0], self.a]))
+        return np.asarray(r[np.argsort(-np.abs(r), kind="stable")], dtype=complex)
+
+    @property
+    def gain(self) -> float:
+        """Static gain dy0/du0 = sum beta / (1 + sum alpha) (inf where 1 + sum alpha = 0)."""
+        den = 1.0 + float(np.sum(self.a))
+        num = float(np.sum(self.b))
+        return num / den if den != 0.0 else math.copysign(math.inf, num)
+
+    @property
+    def stable(self) -> bool:
+        """True when every pole lies strictly inside the unit circle (a stable equilibrium)."""
+        return bool(np.all(np.abs(self.poles) < 1.0))
+
+    def model(self, *, name: str | None = None, deviation: bool = False) -> SDPModel:
+        """Return the tangent model as a linear :class:`SDPModel` (with ``offset``; none if ``deviation``)."""
+        d = self.delay
+        return SDPModel(a=self.a.tolist(), b=self.b[d - 1:].tolist(), delay=d, dt=self.dt,
+                        offset=0.0 if deviation else self.offset, name=name)
+
+    def __repr__(self) -> str:
+        return (f"Linearisation(u0={self.u0:g}, y0={self.y0:g}, a={self.a.tolist()}, b={self.b.tolist()}, "
+                f"gain={self.gain:.6g})")
 
 
 def _rebuild(
