@@ -7,6 +7,7 @@ layer above ``pidplus.runtime``, so the runtime receives them through a resolver
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -78,15 +79,27 @@ def design(
     du_max: Annotated[float | None, typer.Option("--du-max", help="rate limit per sample")] = None,
     u0: Annotated[float | None, typer.Option("--u0", help="operating-point input")] = None,
     y0: Annotated[float | None, typer.Option("--y0", help="operating-point output")] = None,
+    local: Annotated[
+        str, typer.Option("--local", help="design on the local linearisation: auto (when the frozen model "
+                          "is not the local dynamics), on, off (the frozen model as identified)")
+    ] = "auto",
     as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
 ) -> None:
-    """Design an SDP-PID+ and write the controller file read by `run`, `compare` and code generation."""
+    """Design an SDP-PID+ and write the controller file read by `run`, `compare` and code generation.
+
+    For a state-dependent model file the design point is --frozen (default: the middle of the
+    model's identified output range) and the frozen model there is compared with the model's local
+    linearisation, at that point and across the range; when they differ the design is made on the
+    local linearisation in deviation variables (--local auto; docs/conventions.md).
+    """
     from pidplus.control._specs import LQ, Poles
     from pidplus.model._model import SDPModel
     from pidplus.runtime import SDPPIDPlus, save_controller
 
     if lq and poles is not None:
         raise UsageError("give either --lq (with --q/--r) or --poles, not both")
+    if local not in ("auto", "on", "off"):
+        raise UsageError(f"--local {local!r}: choose auto, on or off")
     if fixed and poles is not None:
         raise UsageError("--fixed goes with an LQ design (the frozen point's gain held); pole placement "
                          "on an SDP model is placed per sample: use --lq --fixed for a held gain")
@@ -98,9 +111,22 @@ def design(
             raise ConfigError(str(exc)) from None
     else:
         mdl = demo.model
+    lo = u_min if u_min is not None else (demo.u_min if demo is not None else None)
+    hi = u_max if u_max is not None else (demo.u_max if demo is not None else None)
+    if lo is None or hi is None:
+        raise UsageError("--u-min and --u-max are required: a controller file states the actuator range")
     fz = _frozen(frozen)
+    fz_poles = fz  # pole placement without --frozen is placed per sample (no design point needed)
+    plan: dict[str, Any] | None = None
+    if demo is None and not mdl.is_linear:
+        plan = _design_point(mdl, fz, u0, y0, scheduled=not fixed and not (poles is not None and fz),
+                             local=local)
+        if plan["local"] is not None:
+            mdl = plan["local"].model
+            fz_poles = plan["frozen"] if fz else None
+        fz = plan["frozen"]
     if poles is not None:
-        spec: Any = Poles(poles=_poles(poles), frozen=fz)
+        spec: Any = Poles(poles=_poles(poles), frozen=fz_poles)
     elif lq or q is not None or r is not None or demo is None:
         Q: Any = 1.0
         if q is not None:
@@ -113,32 +139,123 @@ def design(
             if fz is None
             else LQ(Q=demo.design.Q, R=demo.design.R, frozen=fz, scheduled=not fixed)
         )
-    lo = u_min if u_min is not None else (demo.u_min if demo is not None else None)
-    hi = u_max if u_max is not None else (demo.u_max if demo is not None else None)
-    if lo is None or hi is None:
-        raise UsageError("--u-min and --u-max are required: a controller file states the actuator range")
     kw: dict[str, Any] = {"u_min": lo, "u_max": hi, "du_max": du_max}
-    kw["u0"] = u0 if u0 is not None else (demo.u0 if demo is not None else min(max(0.0, lo), hi))
-    kw["y0"] = y0 if y0 is not None else (demo.y0 if demo is not None else 0.0)
+    lm = plan["local"] if plan is not None else None
+    start = plan["point"] if plan is not None and lm is not None else None  # the local design's equilibrium
+    kw["u0"] = u0 if u0 is not None else (
+        demo.u0 if demo is not None else (start[0] if start else min(max(0.0, lo), hi)))
+    kw["y0"] = y0 if y0 is not None else (demo.y0 if demo is not None else (start[1] if start else 0.0))
+    if lm is not None and not lo <= kw["u0"] <= hi:
+        raise UsageError(
+            f"the equilibrium input u = {kw['u0']:.6g} at the design point y = {kw['y0']:.6g} is outside "
+            f"--u-min {lo:g} .. --u-max {hi:g}: widen the limits or pass --frozen y=<a level the actuator "
+            "can hold>")
+    if lm is not None and lm.scheduled:
+        kw["law"] = "velocity"  # deviation variables: the scheduled gain never meets the offset
     try:
         ctrl = SDPPIDPlus(mdl, spec, **kw)
     except ValueError as exc:
         from pidplus.errors import DesignError
 
-        raise DesignError(f"the design cannot be computed: {exc}") from None
+        raise DesignError(f"the design cannot be computed: {_cli_words(str(exc))}") from None
     if demo is None:
-        _warn_off_steady_state(mdl, kw["u0"], kw["y0"], given=(u0 is not None, y0 is not None))
+        _warn_off_steady_state(plan["model"] if plan is not None else mdl,
+                               kw["u0"], kw["y0"], given=(u0 is not None, y0 is not None))
     save_controller(ctrl, out)
     gains = {k: float(v) for k, v in ctrl.named_gains().items()}
     if as_json:
-        typer.echo(
-            json.dumps(
-                {"controller": str(out), "states": list(ctrl.states), "k": ctrl.k.tolist(), "gains": gains}
-            )
-        )
+        info: dict[str, Any] = {"controller": str(out), "states": list(ctrl.states), "k": ctrl.k.tolist(),
+                                "gains": gains, "law": ctrl.law}
+        if plan is not None:
+            info["design_point"] = {"u": plan["point"][0], "y": plan["point"][1]}
+            info["relevance"] = plan["relevance"].to_dict()
+            info["design_model"] = "local linearisation" if lm is not None else "frozen model"
+        typer.echo(json.dumps(info))
     else:
         console.print(f"controller file: {out}")
         console.print("gains at the start: " + ", ".join(f"{k}={v:.4g}" for k, v in gains.items()))
+
+
+def _cli_words(msg: str) -> str:
+    """Rewrite the library's Python-call hints of a design error into ``pidplus design`` options."""
+    return msg.replace("SDPPIDPlus(..., y0=..., u0=...) or reset(u0=..., y0=...)", "--u0 ... --y0 ...")
+
+
+def _design_point(model: Any, fz: dict[str, float] | None, u0: float | None, y0: float | None, *,
+                  scheduled: bool, local: str) -> dict[str, Any]:
+    """Return the design point of a state-dependent model file, the relevance check and the local model.
+
+    The point: --frozen (as given), else --y0, else the equilibrium of --u0, else the middle of the
+    model's identified output range (its bounds); an equilibrium (u, y) of the model is found
+    there.  Prints the relevance line on stderr when the frozen model is not the local dynamics.
+    """
+    from pidplus.control import local_model, relevance
+    from pidplus.errors import DesignError, ModelError
+
+    bounds = model.bounds or {}
+    mid = {k: 0.5 * (lo + hi) for k, (lo, hi) in bounds.items()}
+    point: tuple[float, float] | None = None
+    if fz is None:
+        if y0 is not None:
+            fz = {"y": float(y0)}
+        elif u0 is not None:
+            point = model.steady_state(u=float(u0), guess=y0)
+            fz = {"y": point[1]}
+        elif "y" in mid:
+            fz = {"y": mid["y"]}
+        else:
+            raise UsageError(
+                "this state-dependent model needs a design point and has no identified range (bounds) to "
+                "take one from: pass --frozen y=<level> (or --y0 <level>), e.g. --frozen y=7"
+            )
+        needs_u = any(p.u_lags for p in (*model.a_params, *model.b_params) if not p.constant and p.u_lags)
+        if needs_u and "u" not in fz:
+            if point is None:
+                try:
+                    point = model.steady_state(y=fz["y"], guess=u0 if u0 is not None else mid.get("u"))
+                except ModelError:
+                    point = None
+            if point is not None:
+                fz["u"] = point[0]
+    try:
+        model.frozen(**fz)
+    except ValueError as exc:
+        hint = ", ".join(f"{k}={v:.6g}" for k, v in mid.items()) or "y=<level>"
+        raise UsageError(
+            f"--frozen {' '.join(f'{k}={v:g}' for k, v in fz.items())} does not fix every signal the model's "
+            f"parameters read ({str(exc).split(': ', 1)[-1].split(' (pass')[0]}): add e.g. --frozen "
+            f"{hint.replace(', ', ' --frozen ')} (the middle of the identified range)"
+        ) from None
+    if point is None:
+        try:
+            if "y" in fz:
+                guess = fz.get("u", u0 if u0 is not None else mid.get("u"))
+                point = model.steady_state(y=fz["y"], guess=guess)
+            elif "u" in fz:
+                point = model.steady_state(u=fz["u"], guess=y0 if y0 is not None else mid.get("y"))
+        except ModelError:
+            point = None
+    if point is None:  # a design point given by lags only, or a static map without a root there
+        if local == "on":
+            raise DesignError("no equilibrium of the model at the design point; --local on needs one: pass "
+                              "--frozen y=<level> inside the identified range")
+        return {"frozen": fz, "point": (math.nan, math.nan), "relevance": None, "local": None, "model": model}
+    rel = relevance(model, point[0], point[1])
+    use = local == "on" or (local == "auto" and not rel.agrees)
+    lm = None
+    if use:
+        try:
+            lm = local_model(model, point[0], point[1], scheduled=scheduled)
+        except DesignError:
+            if not scheduled:
+                raise
+            lm = local_model(model, point[0], point[1], scheduled=False)
+    if not rel.agrees:
+        action = (f"designing on {lm.describe()}" if lm is not None
+                  else "designing on the frozen model as asked (--local off)")
+        err_console.print(f"note: {rel.message()}; {action}", soft_wrap=True)
+    fz_out = dict(lm.frozen) if lm is not None else fz
+    return {"frozen": fz_out or None, "point": point, "relevance": rel, "local": lm, "model": model}
 
 
 def _warn_off_steady_state(model: Any, u0: float, y0: float, given: tuple[bool, bool],

@@ -137,6 +137,11 @@ def spec_of(ctrl: SDPPIDPlus, name: str = "pidplus", *, riccati_iter: int | None
             f"structure={ctrl.structure!r} is not supported by the code generator yet; use "
             f"structure='unity' or 'feedback' (or run the Python controller)"
         )
+    if ctrl.law == "velocity" and ctrl.schedule.kind != "fixed":  # issue 26: not emitted yet
+        raise ConfigError(
+            "law='velocity' (the scheduled design in deviation variables) is not supported by the code "
+            "generator yet; run the Python controller, or design with --fixed (a held gain)"
+        )
     for opt in ("y_range", "dy_max"):
         if getattr(ctrl, opt) is not None:
             raise ConfigError(
@@ -148,7 +153,9 @@ def spec_of(ctrl: SDPPIDPlus, name: str = "pidplus", *, riccati_iter: int | None
     m = p.nb - int(p.model.delay) + 1
     ly, lu = p.model.lags  # the controller's history lengths (SDPPIDPlus: max(ly, 1), max(lu, nb, 2))
     sp = Spec(
-        name=name, kind=p.kind, form=p.form, law=ctrl.law, n=p.n, nb=p.nb, m=m, N=p.N,
+        # law "velocity" with a fixed gain is the state law exactly (scheduled ones are refused above)
+        name=name, kind=p.kind, form=p.form, law="state" if ctrl.law == "velocity" else ctrl.law,
+        n=p.n, nb=p.nb, m=m, N=p.N,
         states=tuple(p.states), ly=max(int(ly), 1), lu=max(int(lu), p.nb, 2), u0=ctrl.u0, y0=ctrl.y0,
         u_min=ctrl.u_min, u_max=ctrl.u_max,
         du_max=None if ctrl.du_max is None else float(ctrl.du_max), dt=ctrl.dt,

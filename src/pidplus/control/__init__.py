@@ -13,6 +13,15 @@ from pidplus.control._gains import (
     incremental_u,
     named_gains,
 )
+from pidplus.control._local import (
+    GAIN_TOL,
+    POLE_TOL,
+    LocalModel,
+    Relevance,
+    RelevanceRow,
+    local_model,
+    relevance,
+)
 from pidplus.control._lq import LQResult, lq, lq_gain, riccati_step, weight_matrix
 from pidplus.control._nmss import FORMS, NMSS, nmss, resolve_form, state_names
 from pidplus.control._place import acker, desired_polynomial, place
@@ -20,6 +29,13 @@ from pidplus.control._schedule import K_MAX, KINDS, GainSchedule
 from pidplus.control._specs import LQ, Poles, grouped_weights
 
 __all__ = [
+    "GAIN_TOL",
+    "POLE_TOL",
+    "LocalModel",
+    "Relevance",
+    "RelevanceRow",
+    "local_model",
+    "relevance",
     "K_MAX",
     "KINDS",
     "GainSchedule",

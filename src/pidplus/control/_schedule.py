@@ -172,9 +172,12 @@ class GainSchedule:
     def _frozen_theta(self, frozen: Mapping[str, float] | None, what: str) -> NDArray[np.float64]:
         if frozen is None:
             if self.varying:
+                yb = (getattr(self.model, "bounds", None) or {}).get("y")
+                lvl = f"{0.5 * (yb[0] + yb[1]):.6g}" if yb is not None else "<level>"
                 raise DesignError(
-                    f"{what} needs an operating point for this state-dependent model, e.g. "
-                    f"frozen={{'y': 30.0}} (see SDPModel.frozen)"
+                    f"{what} needs an operating point for this state-dependent model: pass --frozen y={lvl} "
+                    f"to pidplus design (in Python {what}(frozen={{'y': {lvl}}}))"
+                    + (", the middle of its identified range" if yb is not None else "")
                 )
             return self.theta0.copy()
         a, b = self.model.frozen(**dict(frozen))

@@ -270,8 +270,9 @@ class _Population:
         kinds = {c.plan.kind for c in ctrls}
         if len(kinds) != 1:
             raise ValueError(f"a population needs designs of one kind, got {sorted(kinds)}")
-        if getattr(c0, "law", "state") != "state":
-            raise ValueError("a population runs the state-feedback law (Eq. 24)")
+        if getattr(c0, "law", "state") not in ("state", "velocity"):
+            raise ValueError("a population runs the state-feedback law (Eq. 24) and its velocity form")
+        self.velocity = getattr(c0, "law", "state") == "velocity" and c0.plan.kind != "fixed"
         self.ctrls, self.repeat = list(ctrls), int(repeat)
         self.N = len(self.ctrls) * self.repeat
         self.kind = c0.plan.kind
@@ -386,6 +387,11 @@ class _Population:
         e = r - y
         s = -y if self.feedback else e
         S, Y, U = self.S, self.Y, self.U
+        if self.velocity:  # x_(k-1) before the histories move: S[i] = s_(k-1-i), U[j] = u_(k+1-j)
+            Xp = self._x(self.z, S[0], self.de)
+            for q, i in enumerate(self.i_u):
+                Xp[i] = U[q + 3]
+            k_prev = self.k
         if self.n >= 2:
             de = s - S[0]  # Eq. (11)
         else:
@@ -396,6 +402,11 @@ class _Population:
         Y[1] = y
         self._gain()
         z = self.z + e
+        if self.velocity:  # rebase the integral state on the new gain (SDPPIDPlus, law="velocity")
+            kz = self.k[:, 0]
+            with np.errstate(all="ignore"):
+                dz = np.einsum("nj,jn->n", k_prev - self.k, Xp) / np.where(kz != 0.0, kz, np.inf)
+            z = z + np.where(np.isfinite(dz), dz, 0.0)
         X = self._x(z, s, de)
         u_raw = -np.einsum("nj,jn->n", self.k, X)
         lo, hi = self.u_min, self.u_max

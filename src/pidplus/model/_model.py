@@ -770,7 +770,8 @@ class SDPModel:
         (docs/conventions.md, "Frozen model and local linearisation").  The derivatives are taken
         by :func:`scipy.differentiate.jacobian` (adaptive central differences with Richardson
         extrapolation) on the batch evaluator of :meth:`output`, with steps of 1 % of the model's
-        ``bounds`` span (or of max(1, |level|)).
+        ``bounds`` span (or of max(1, |level|)), one-sided into the range within a step of a
+        clipping bound (the derivative from inside the data).
 
         Parameters
         ----------
@@ -812,7 +813,15 @@ class SDPModel:
                     out = np.asarray(self._output(Y, U), dtype=float)
                 return np.broadcast_to(out, (N,)).reshape(shape)
 
-            res = jacobian(f, np.zeros(ly + lu), initial_step=1.0)
+            # one-sided steps into the range at a clipping bound (the clipped SDP has a kink there)
+            direction = np.zeros(ly + lu)
+            if self._clip and self._bounds is not None:
+                for sl, sig in ((slice(0, ly), "y"), (slice(ly, ly + lu), "u")):
+                    bd = self._bounds.get(sig)
+                    if bd is not None:
+                        direction[sl] = np.where(x0[sl] >= bd[1] - h[sl], -1.0,
+                                                 np.where(x0[sl] <= bd[0] + h[sl], 1.0, 0.0))
+            res = jacobian(f, np.zeros(ly + lu), initial_step=1.0, step_direction=direction)
             g = np.asarray(res.df, dtype=float).ravel() / h
             if not np.all(np.isfinite(g)):
                 raise ModelError(

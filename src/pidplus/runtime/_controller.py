@@ -45,7 +45,7 @@ from pidplus.errors import DesignError
 from pidplus.model._history import LagBuffer
 
 __all__ = [
-    "SDPPIDPlus", "BatchSDPPIDPlus", "GainPlan", "SIGNAL_MAX", "STRUCTURES", "back_calculate",
+    "SDPPIDPlus", "BatchSDPPIDPlus", "GainPlan", "LAWS", "SIGNAL_MAX", "STRUCTURES", "back_calculate",
     "difference", "initial_state", "law", "limit", "state_vector",
 ]
 
@@ -60,6 +60,9 @@ _NEG_SIGNAL_MAX = -SIGNAL_MAX
 #: as "feedback", but those states act on -y_hat, the output of an internal copy of the design model
 #: driven by the controller's own (applied) inputs; only the integral of error sees the measurement.
 STRUCTURES = ("unity", "feedback", "forward")
+
+#: The control laws (see :class:`SDPPIDPlus`, ``law``).
+LAWS = ("state", "incremental", "velocity")
 
 #: Compatibility alias: the gain schedule used to live here as ``GainPlan``.
 GainPlan = GainSchedule
@@ -179,9 +182,15 @@ class SDPPIDPlus:
         current limits) and leaves the controller state untouched (counted in ``n_nonfinite`` or
         ``n_implausible``); ``"raise"`` raises ``ValueError``, also without changing the state.  In
         manual mode the manual value is applied whatever the reading, and nothing is raised.
-    law : {"state", "incremental"}
-        State-feedback law (Eq. 24, default) or the incremental law (Eq. 36; not for the n = 1
-        PID+ form, whose difference state is filtered, and only with ``structure="unity"``).
+    law : {"state", "incremental", "velocity"}
+        State-feedback law (Eq. 24, default), the incremental law (Eq. 36; not for the n = 1
+        PID+ form, whose difference state is filtered, and only with ``structure="unity"``), or the
+        velocity form of Eq. (24) for every form and structure: u_k = u_(k-1) - k_k (x_k - x_(k-1)),
+        run as the state law whose integral state is rebased whenever the gain changes
+        (z_(k-1) += (k_(k-1) - k_k) x_(k-1) / k_z,k, so that -k_k x_(k-1) = -k_(k-1) x_(k-1)).  Only
+        increments of the signals enter, so the law is the same in absolute and in deviation
+        variables: a scheduled gain never meets the operating point's offset (docs/conventions.md,
+        "Deviation variables").  With a fixed gain it equals the state law exactly.
     u0, y0 : float, optional
         Operating point at start/reset: past inputs are u0, past outputs y0, and the integral
         state is initialised so that at zero error the law returns u0 (bumpless start).  An explicit
@@ -232,8 +241,9 @@ class SDPPIDPlus:
         self.u_min, self.u_max, self.du_max = _check_limits(u_min, u_max, du_max)
         if on_nonfinite not in ("hold", "raise"):
             raise ValueError(f"on_nonfinite must be 'hold' or 'raise', got {on_nonfinite!r}")
-        if law not in ("state", "incremental"):
-            raise ValueError(f"law must be 'state' (Eq. 24) or 'incremental' (Eq. 36), got {law!r}")
+        if law not in LAWS:
+            raise ValueError(f"law must be 'state' (Eq. 24), 'incremental' (Eq. 36) or 'velocity' (Eq. 24 in "
+                             f"increments), got {law!r}")
         if structure not in STRUCTURES:
             raise ValueError(f"structure must be one of {list(STRUCTURES)}, got {structure!r}")
         if law == "incremental" and structure != "unity":
@@ -258,12 +268,13 @@ class SDPPIDPlus:
         self._has_de = self.form == "pid+"
         self._filtered = p.n == 1 and self._has_de
         self._state_law = law == "state"
+        self._velocity = law == "velocity"
         self._feedback = structure != "unity"  # the error-like states act on -y (or -y_hat)
         self._forward = structure == "forward"
         self._plaus = y_range is not None or dy_max is not None
         # the hot path reads its configuration in one tuple unpacking
         self._cfg = (p.n, p.nb, self._has_de, self._filtered, self._feedback, self._forward,
-                     p.kind not in ("fixed", "affine") or self._aff1_possible(p), self._state_law)
+                     p.kind not in ("fixed", "affine") or self._aff1_possible(p), law != "incremental")
         ly, lu = model.lags
         self._ly, self._lu = max(int(ly), 1), max(int(lu), p.nb, 2)
         # the varying gains of the single-parameter affine schedule (issue 11: only those change)
@@ -663,8 +674,15 @@ class SDPPIDPlus:
                 self.n_uncontrollable += 1
             else:
                 k, P = kn
+        # -- velocity form: rebase the integral state on the new gain (see ``law``) ----------------
+        z_prev = self._z
+        if self._velocity and k[0] != 0.0:
+            k_prev = k_old if k_old is not None else (self._k if k is not self._k else None)
+            if k_prev is not None:
+                xp = self._x_list  # x_(k-1), set above before the histories changed
+                z_prev = z_prev + (law(k, xp) - law(k_prev, xp)) / k[0]
         # -- state: x_k of Eq. (8) --------------------------------------------------------------
-        z = self._z + e  # the integral of the error r - y in every structure
+        z = z_prev + e  # the integral of the error r - y in every structure
         x = state_vector(z, s, de, eh[2:n], U[2 : nb + 1], has_de)
         # -- law: u = -k x (Eq. 24) or the incremental law (Eq. 36) ------------------------------
         if state_law:
@@ -876,8 +894,9 @@ class BatchSDPPIDPlus:
     """
 
     def __init__(self, ctrl: SDPPIDPlus, n_runs: int) -> None:
-        if ctrl.law != "state":
-            raise ValueError("batch mode runs the state-feedback law (Eq. 24)")
+        if ctrl.law not in ("state", "velocity"):
+            raise ValueError("batch mode runs the state-feedback law (Eq. 24) and its velocity form")
+        self.law = ctrl.law
         n_runs = int(n_runs)
         if n_runs < 1:
             raise ValueError(f"n_runs must be at least 1, got {n_runs}")
@@ -1144,6 +1163,11 @@ class BatchSDPPIDPlus:
         k_old, vals_old = self._rows(), self.vals
         u_prev = Uv[2]  # a view; still valid after the push (push writes rows 0 and 1 of this view)
         u_lags = list(Uv[2 : nb + 1])
+        velocity = self.law == "velocity" and p.kind != "fixed"
+        if velocity:  # x_(k-1), before the histories move (E[1 + i] = s_(k-1-i), Uv[j] = u_(k+1-j))
+            xp = state_vector(self.z, self.s1, self.de,
+                              list(self._E.view()[3 : n + 1]) if self._E is not None else [],
+                              list(Uv[3 : nb + 2]), self._has_de)
         e = r - y
         if self._forward:  # the internal model, driven by the inputs (see SDPPIDPlus.step)
             with np.errstate(all="ignore"):
@@ -1162,6 +1186,11 @@ class BatchSDPPIDPlus:
             k, vals = self._schedule_gain(counted)
         # -- state --------------------------------------------------------------------------------
         z = self.z + e
+        if velocity:  # rebase the integral state on the new gain (SDPPIDPlus, ``law``)
+            kz = np.broadcast_to(np.asarray(k[0], dtype=float), (N,))
+            with np.errstate(all="ignore"):
+                dz = (law(k, xp) - law(k_old, xp)) / np.where(kz != 0.0, kz, np.inf)
+            z = z + np.where(np.isfinite(dz), dz, 0.0)
         s_lags = list(self._E.view()[3 : n + 1]) if self._E is not None else []
         x = state_vector(z, s, de, s_lags, u_lags, self._has_de)
         with np.errstate(all="ignore"):

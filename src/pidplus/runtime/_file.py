@@ -28,7 +28,7 @@ that is commissioned is exactly the one that was designed and evaluated.  Layout
     du_max = 1.0                    # optional rate limit per sample
     anti_windup = "back-calculation"  # the one mechanism (see SDPPIDPlus); optional
     form = "pid+"                   # optional ("pid+" or "pi+", n = 1 models only)
-    law = "state"                   # optional ("state" Eq. 24 or "incremental" Eq. 36)
+    law = "state"                   # optional ("state" Eq. 24, "incremental" Eq. 36, "velocity")
     u0 = 0.0                        # optional operating point (default 0)
     y0 = 0.0
     # optional, for controllers that support them: structure, y_range = [lo, hi], dy_max
@@ -148,7 +148,7 @@ class ControllerSection(_Strict):
     du_max: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
     anti_windup: Literal["back-calculation"] = "back-calculation"
     form: Literal["pid+", "pi+"] | None = None
-    law: Literal["state", "incremental"] = "state"
+    law: Literal["state", "incremental", "velocity"] = "state"
     on_nonfinite: Literal["hold", "raise"] = "hold"
     u0: _Finite = 0.0
     y0: _Finite = 0.0
