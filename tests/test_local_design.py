@@ -160,7 +160,8 @@ def test_design_says_so_and_its_default_loop_on_the_plant_is_stable_and_meets_th
                               "--u-min", "0", "--u-max", "30", "--json"])
     assert res.exit_code == 0, res.output
     note = [ln for ln in res.stderr.splitlines() if "not the local dynamics" in ln]
-    assert len(note) == 1 and "-0.4" in note[0] and "0.8" in note[0] and "local linearisation" in note[0] and "velocity form" in note[0]
+    assert len(note) == 1 and "-0.4" in note[0] and "0.8" in note[0]
+    assert "local linearisation" in note[0] and "velocity form" in note[0]
     info = json.loads(res.stdout)
     assert info["design_model"] == "local linearisation" and info["law"] == "velocity"
     assert info["design_point"]["y"] == pytest.approx(7.0)  # the middle of the identified range

@@ -19,10 +19,19 @@ from pidplus.control._local import (
     LocalModel,
     Relevance,
     RelevanceRow,
+    identified_model,
     local_model,
     relevance,
 )
 from pidplus.control._lq import LQResult, lq, lq_gain, riccati_step, weight_matrix
+from pidplus.control._margins import (
+    frozen_points,
+    loop_ss,
+    loop_tf,
+    modulus_margin,
+    sensitivity_peak,
+    stable_tf,
+)
 from pidplus.control._nmss import FORMS, NMSS, nmss, resolve_form, state_names
 from pidplus.control._place import acker, desired_polynomial, place
 from pidplus.control._schedule import K_MAX, KINDS, GainSchedule
@@ -34,8 +43,15 @@ __all__ = [
     "LocalModel",
     "Relevance",
     "RelevanceRow",
+    "identified_model",
     "local_model",
     "relevance",
+    "frozen_points",
+    "loop_ss",
+    "loop_tf",
+    "modulus_margin",
+    "sensitivity_peak",
+    "stable_tf",
     "K_MAX",
     "KINDS",
     "GainSchedule",

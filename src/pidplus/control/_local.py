@@ -33,8 +33,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pidplus.errors import DesignError, ModelError
+from pidplus.model._model import SDPModel
 
-__all__ = ["GAIN_TOL", "POLE_TOL", "LocalModel", "Relevance", "RelevanceRow", "local_model", "relevance"]
+__all__ = [
+    "GAIN_TOL", "POLE_TOL", "LocalModel", "Relevance", "RelevanceRow", "identified_model", "local_model",
+    "relevance",
+]
 
 #: largest |difference| of the dominant poles (frozen vs linearised) that counts as agreement
 POLE_TOL = 0.05
@@ -277,6 +281,32 @@ def _poly_text(coef: NDArray[np.float64], var: str) -> str:
     return " + ".join(terms).replace("+ -", "- ")
 
 
+def _provenance(model: Any, signal: str | None, equilibria: int, fit_error: float) -> dict[str, Any]:
+    """Return the ``[design_model]`` table of a local model: how it was made, and the identified model.
+
+    The identified model (its model-file tables) is kept so that a scenario can simulate the
+    identified model rather than the design model (``identified_model()``).
+    """
+    out: dict[str, Any] = {"kind": "local linearisation", "equilibria": int(equilibria),
+                           "fit_error": float(fit_error)}
+    if signal is not None:
+        out["scheduled_on"] = signal
+    try:
+        ident = model.to_dict()
+    except ValueError:  # a callable parameter: not representable in a file
+        return out
+    out["identified"] = {k: v for k, v in ident.items() if k in ("model", "parameters")}
+    return out
+
+
+def identified_model(model: Any) -> Any:
+    """Return the identified model a local design model was made from (``model`` itself otherwise)."""
+    src = (getattr(model, "meta", None) or {}).get("design_model", {}).get("identified")
+    if not src:
+        return model
+    return SDPModel.from_dict(src, source="the identified model of the local design model")
+
+
 def local_model(model: Any, u0: float, y0: float, *, scheduled: bool = True,
                 points: int = FIT_POINTS) -> LocalModel:
     """Build the design model on the local dynamics (see the module docstring).
@@ -309,6 +339,10 @@ def local_model(model: Any, u0: float, y0: float, *, scheduled: bool = True,
     if not scheduled or sig is None or rng is None or not rng[1] > rng[0]:
         lin = model.linearise(u0, y0)
         lm = lin.model(name=name)
+        data = lm.to_dict()
+        if model.bounds:  # the identified range, on record (scenarios read it)
+            data["model"] = {**data["model"], "bounds": model.bounds}
+        lm = SDPModel.from_dict({**data, "design_model": _provenance(model, None, 1, 0.0)})
         return LocalModel(model=lm, frozen={}, scheduled=False, signal=None, fit_error=0.0, equilibria=1)
     which, lag = sig
     levels = np.linspace(rng[0], rng[1], int(points))
@@ -371,12 +405,10 @@ def local_model(model: Any, u0: float, y0: float, *, scheduled: bool = True,
             f"schedule (polynomial fit error {worst:.2g} of the parameters' size); design with --fixed at "
             "the operating point"
         )
-    from pidplus.model._model import SDPModel
-
-    lm = SDPModel(a=a_txt, b=b_txt, delay=delay, dt=model.dt, offset=c_txt, name=name,
-                  bounds={which: (float(rng[0]), float(rng[1]))}, clip=True,
-                  meta={"design_model": {"kind": "local linearisation", "scheduled_on": f"{which}[k-{lag}]",
-                                         "equilibria": len(pts), "fit_error": worst}})
+    # the identified model's whole range (u as well: scenarios read it), clipped like the schedule
+    bounds = {**(model.bounds or {}), which: (float(rng[0]), float(rng[1]))}
+    lm = SDPModel(a=a_txt, b=b_txt, delay=delay, dt=model.dt, offset=c_txt, name=name, bounds=bounds,
+                  clip=True, meta={"design_model": _provenance(model, f"{which}[k-{lag}]", len(pts), worst)})
     fz = {which: float(y0 if which == "y" else u0)}
     return LocalModel(model=lm, frozen=fz, scheduled=True, signal=f"{which}[k-{lag}]", fit_error=worst,
                       equilibria=len(pts))

@@ -36,6 +36,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from pidplus.control._local import identified_model
+from pidplus.control._margins import frozen_points, loop_tf, modulus_margin, sensitivity_peak, stable_tf
 from pidplus.control._nmss import state_names
 from pidplus.control._specs import LQ, Poles
 from pidplus.errors import DesignError
@@ -92,6 +94,11 @@ class Spec(BaseModel):
         Total variation of u, largest |u_k - u_(k-1)|.
     max_saturated_pct : float, optional
         % of the time at an actuator limit.
+    max_ms : float, optional
+        Largest modulus margin Ms = max |1/(1 + L)| of the loop at the frozen points (the design's
+        operating point and 5 equilibria across the model's range; :func:`pidplus.control.modulus_margin`),
+        e.g. 1.6 (Grimholt & Skogestad's robust PI/PID trade-off).  The figure ``ms`` is computed
+        and reported for every search; ``max_ms`` constrains it.
     robust : {"nominal", "worst", "p95"}
         Score the nominal plant, or the worst / 95th-percentile value (of the criterion and of
         every constrained figure) over ``n_draws`` plants whose actuator gain is drawn uniformly in
@@ -108,6 +115,7 @@ class Spec(BaseModel):
     max_tv_u: float | None = Field(None, gt=0.0)
     max_du: float | None = Field(None, gt=0.0)
     max_saturated_pct: float | None = Field(None, ge=0.0, le=100.0)
+    max_ms: float | None = Field(None, ge=1.0)
     band: float = Field(0.05, gt=0.0)
     settle: float = Field(0.02, gt=0.0)
     robust: Literal["nominal", "worst", "p95"] = "nominal"
@@ -149,7 +157,7 @@ class Spec(BaseModel):
         table = (
             ("max_overshoot_pct", "overshoot_pct"), ("max_settling_time", "settling_time"),
             ("min_band_after_rise_pct", "band_after_rise_pct"), ("max_tv_u", "tv_u"),
-            ("max_du", "max_du"), ("max_saturated_pct", "saturated_pct"),
+            ("max_du", "max_du"), ("max_saturated_pct", "saturated_pct"), ("max_ms", "ms"),
         )
         return [(f, m, float(getattr(self, f))) for f, m in table if getattr(self, f) is not None]
 
@@ -554,10 +562,48 @@ def _pid_starts(d: Demonstrator, structure: str) -> tuple[list[NDArray[np.float6
             x += [math.log10(max(Td, d.dt / 10)), 1.0]
         starts.append(np.array(x))
         sign = math.copysign(1.0, K)
+    simc = _simc_start(d, structure)
+    if simc is not None:
+        if not starts:
+            sign = simc[1]
+        if simc[1] == sign:
+            starts.append(simc[0])
     if not starts:
         raise DesignError(f"no rule could start the {structure.upper()} search on {d.name}: every "
-                          "step/relay test failed; give x0")
+                          "step/relay test failed and the model has no usable linearisation; give x0")
     return starts, sign
+
+
+def _simc_start(d: Demonstrator, structure: str) -> tuple[NDArray[np.float64], float] | None:
+    """SIMC PI(D) settings (Skogestad 2003, tau_c = theta) of the design model's linearisation.
+
+    The model's local linearisation at the scenario's operating point, read as a first-order plus
+    dead-time process: gain K = B(1)/A(1), time constant tau = -dt / ln(p) of the dominant pole p,
+    dead time theta = (delay - 1/2) dt (the half sample of the hold).  The start of the PID search
+    when the simulated step and relay tests cannot tune (a first-order plant without delay has no
+    reaction-curve dead time and a relay cycle set by the sampling).
+    """
+    try:
+        lin = d.model.linearise(d.u0, d.y0)
+    except (ValueError, ArithmeticError, AttributeError):
+        return None
+    K = lin.gain
+    pole = _dominant_real(lin.poles)
+    if not (math.isfinite(K) and K != 0.0 and 0.0 < pole < 1.0):
+        return None
+    tau = -d.dt / math.log(pole)
+    theta = (lin.delay - 0.5) * d.dt
+    Kc = tau / (abs(K) * 2.0 * theta)
+    Ti = min(tau, 8.0 * theta)
+    x = [math.log10(Kc), math.log10(Ti)]
+    if structure == "pid":
+        x += [math.log10(d.dt / 10), 1.0]
+    return np.array(x), math.copysign(1.0, K)
+
+
+def _dominant_real(poles: NDArray[np.complex128]) -> float:
+    p = np.asarray(poles, dtype=complex)
+    return float(p[int(np.argmax(np.abs(p)))].real) if p.size else math.nan
 
 
 def _pid_space(d: Demonstrator, structure: str) -> tuple[_Space, float]:
@@ -620,6 +666,40 @@ class _Evaluator:
         self.cons = spec.constraints()
         self.n_evals = 0
         self.elapsed = 0.0
+        try:  # the frozen points of the robustness margin (the operating point and the model's range)
+            self.points = frozen_points(d.model, d.u0, d.y0)
+        except (ValueError, ArithmeticError):
+            self.points = []
+
+    def ms(self, ctrl: Any, X: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Modulus margin of every candidate at the frozen points (SDP-PID+: ``ctrl`` a list)."""
+        if not self.points:
+            return np.full(len(X), np.nan)
+        if not self.pid:
+            return np.array([modulus_margin(c, self.points) for c in ctrl])
+        D = self.draws.size
+        p = ctrl._p
+        out = np.ones(len(X))
+        for u, y in self.points:
+            try:
+                lin = self.d.model.linearise(u, y)
+            except (ValueError, ArithmeticError):
+                return np.full(len(X), np.inf)
+            pp = np.polynomial.polynomial
+            dt = self.d.dt
+            for i in range(len(X)):
+                kp, ki, kd, tf = (float(np.ravel(p[n])[i * D]) for n in ("kp", "ki", "kd", "tf"))
+                # C(z^-1) of the PID's backward-Euler law (feedback from y): kp + ki dt/(1 - z^-1)
+                # + kd (1 - z^-1)/((tf + dt) - tf z^-1) over the common denominator
+                dd = np.array([tf + dt, -tf])
+                den = pp.polymul([1.0, -1.0], dd)
+                num = pp.polyadd(pp.polyadd(kp * den, ki * dt * dd), kd * np.array([1.0, -2.0, 1.0]))
+                with np.errstate(all="ignore"):
+                    if not stable_tf(lin.a, lin.b, num, den):
+                        out[i] = math.inf
+                    elif math.isfinite(out[i]):
+                        out[i] = max(out[i], sensitivity_peak(loop_tf(lin.a, lin.b, num, den)))
+        return out
 
     def simulate(self, X: NDArray[np.float64]) -> tuple[dict[str, NDArray[np.float64]], NDArray[np.bool_]]:
         """Figures of every candidate (aggregated over the draws) and which could be designed."""
@@ -640,7 +720,12 @@ class _Evaluator:
             ctrl = _Population(ctrls, D) if ctrls else None
         figs = {k: np.full(P, np.nan) for k in (*CRITERIA, "overshoot_pct", "settling_time",
                                                "band_after_rise_pct", "tv_u", "max_du", "saturated_pct",
-                                               "diverged")}
+                                               "diverged", "ms")}
+        if ctrl is not None:
+            if self.pid:
+                figs["ms"] = self.ms(ctrl, X)
+            else:
+                figs["ms"][ok] = self.ms(ctrls, X[ok])
         if ctrl is not None:
             n_ok = int(ok.sum())
             plant = d.plant if D == 1 else _GainScaled(d.plant, np.tile(self.draws, n_ok))
@@ -767,6 +852,9 @@ class DesignResult:
         for k, v in self.params.items():
             lines.append(f"  {k}: {_fmt_param(v)}")
         lines.append(f"  {self.criterion.upper()} = {self.cost:.6g}")
+        ms = self.figures.get("ms", math.nan)
+        if math.isfinite(ms):
+            lines.append(f"  modulus margin Ms = {ms:.3g} at the frozen points (Ms <= 1.6 is robust)")
         for name, m in self.margins.items():
             flag = "ok" if m["margin"] >= 0 else "VIOLATED"
             bind = "  (binding)" if name == self.binding else ""
@@ -864,7 +952,19 @@ def _resolve(model: Any, scenario: Any, reading: str) -> Demonstrator:
         d = dataclasses.replace(d2, model=d.model) if not isinstance(model, str) else d2
     elif isinstance(scenario, Mapping):
         d = apply_scenario(d, scenario)
-    return d
+    return _identified_plant(d)
+
+
+def _identified_plant(d: Demonstrator) -> Demonstrator:
+    """Simulate the identified model, not the local design model made from it (issue 26).
+
+    A controller designed on the local linearisation (:func:`pidplus.control.local_model`) carries
+    the model it was identified from; a scenario whose plant is the design model runs on that one.
+    """
+    if d.plant is not d.model:
+        return d
+    plant = identified_model(d.model)
+    return d if plant is d.model else dataclasses.replace(d, plant=plant)
 
 
 def _blas_single_thread() -> Any:
@@ -956,6 +1056,9 @@ def _finish(
         figs = {k: float(v[0]) for k, v in figs_b.items()}
     else:
         figs = {k: float(v[0]) for k, v in figs_nom.items()}
+    if "ms" not in figs or not math.isfinite(figs.get("ms", math.nan)):
+        ms = ev.ms(ctrl if ev.pid else [ctrl], np.atleast_2d(x))
+        figs["ms"] = float(ms[0])
     margins = _margins(spec, figs)
     feasible = all(m["margin"] >= 0 for m in margins.values()) and not figs["diverged"]
     binding = min(margins, key=lambda k: margins[k]["margin"] / max(abs(margins[k]["limit"]), 1.0),

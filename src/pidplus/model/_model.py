@@ -1230,7 +1230,9 @@ def steady_state_u(model: Any, y: float, *, guess: float = 0.0) -> float:
     Parameters
     ----------
     model : SDPModel
-        Any plant with ``output(Y, U)`` and ``lags``.
+        Any plant with ``output(Y, U)`` and ``lags`` (the static map is one output sample with
+        constant histories), or with its own ``steady_output(u)`` (a stateful plant such as
+        :class:`pidplus.sim.plants.ODEPlant`).
     y : float
         Output level.
     guess : float
@@ -1245,6 +1247,10 @@ def steady_state_u(model: Any, y: float, *, guess: float = 0.0) -> float:
     ValueError
         If the static map ``y = output(y, .., u, ..)`` has no root near ``guess``.
     """
+    if hasattr(model, "steady_input"):  # a plant that inverts its own static map (sim.plants.PHCSTR)
+        return float(model.steady_input(float(y)))
+    if hasattr(model, "steady_output"):  # a plant with its own static map (sim.plants.ODEPlant)
+        return _secant(lambda u: float(model.steady_output(u)) - y, float(guess), f"output y = {y:g}")
     return _secant(lambda u: _static(model, y, u) - y, float(guess), f"output y = {y:g}")
 
 
@@ -1264,6 +1270,8 @@ def steady_state_y(model: Any, u: float, *, guess: float = 0.0) -> float:
     -------
     float
     """
+    if hasattr(model, "steady_output"):  # a plant with its own static map (sim.plants.ODEPlant)
+        return float(model.steady_output(float(u)))
     return _secant(lambda y: _static(model, y, u) - y, float(guess), f"input u = {u:g}")
 
 

@@ -1,0 +1,178 @@
+"""The user path on the three first-principles plants (issue 26), run on the plants themselves.
+
+For each plant of :mod:`pidplus.sim.plants` (pH CSTR, Torricelli tank, heat exchanger):
+
+1. an identification experiment: multi-level steps of the input (levels and seeds not those of
+   ``bench/ph_identify.py``), 0.2 % measurement noise, written to CSV;
+2. ``pidplus identify data.csv --u u --y y --dt DT --sdp "a1=y[k-1],b1=y[k-1]"`` (the issue's route);
+3. ``pidplus design model.toml --out c.toml --u-min LO --u-max HI`` (defaults);
+4. the tuning of that controller file on the identified model (``pidplus.evaluation.tune``, the
+   function behind ``pidplus tune``) to the spec "minimise IAE subject to Ms <= 1.6", over a scenario
+   of setpoint steps inside the model's identified range;
+5. each controller run ON THE PLANT across its range (setpoint steps and a disturbance step),
+   against a PI tuned on the plant by the same optimiser to the same spec (``tune_pid``).
+
+    python bench/e2e_plants.py [--plants ph,tank,hx] [--json out.json]
+
+Prints one row per controller: IAE on the plant, overshoot (% of the largest move), Ms at the frozen
+points.  ``tests/test_plants_e2e.py`` runs the same function (slow).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pidplus.control import LQ
+from pidplus.evaluation._tune import Spec, spec_metrics, tune, tune_pid
+from pidplus.runtime import load_controller
+from pidplus.sim import simulate
+from pidplus.sim.plants import PHCSTR, Demonstrator, HeatExchanger, TorricelliTank
+
+#: plant name -> (factory(disturbance), experiment levels, hold samples, u range, scenario levels on the
+#: plant (output), disturbance (before, after), y label)
+PLANTS: dict[str, dict[str, Any]] = {
+    "ph": {"make": lambda d=None: PHCSTR(disturbance=d), "levels": [15.6, 12.5, 10.8, 13.5, 16.2, 17.2, 18.0,
+                                                                     16.6, 14.5, 11.5, 15.6],
+           "hold": 80, "u": (4.0, 40.0), "r": [7.0, 8.5, 6.0, 7.0], "dist": (0.55, 1.1)},
+    "tank": {"make": lambda d=None: TorricelliTank(disturbance=d), "levels": [10.0, 6.0, 13.0, 8.0, 15.0, 4.5,
+                                                                             11.5, 10.0],
+             "hold": 120, "u": (0.0, 20.0), "r": [10.0, 18.0, 5.0, 10.0], "dist": (0.0, 1.5)},
+    "hx": {"make": lambda d=None: HeatExchanger(disturbance=d), "levels": [0.3, 0.15, 0.5, 0.22, 0.65, 0.12,
+                                                                        0.4, 0.3],
+           "hold": 150, "u": (0.05, 0.8), "r": [60.0, 75.0, 48.0, 60.0], "dist": (20.0, 25.0)},
+}
+SPEC = Spec(criterion="iae", max_ms=1.6)
+
+
+def _pidplus(*args: str) -> Any:
+    """Run a ``pidplus`` command in this process (typer's runner); its result (stdout, stderr)."""
+    from typer.testing import CliRunner
+
+    from pidplus.cli import app
+
+    r = CliRunner().invoke(app, list(args))
+    if r.exit_code != 0:
+        raise RuntimeError(f"pidplus {' '.join(args)} failed ({r.exit_code}): {r.output.strip()}")
+    return r
+
+
+def experiment(name: str, folder: Path, seed: int = 26) -> Path:
+    """Write the identification experiment of plant ``name`` (multi-level steps) to CSV."""
+    import pandas as pd
+
+    cfg = PLANTS[name]
+    plant = cfg["make"]()
+    u = np.concatenate([np.full(cfg["hold"], v) for v in cfg["levels"]])
+    y = plant.simulate(u)
+    y = y + np.random.default_rng(seed).normal(0.0, 0.002 * float(np.ptp(y)), y.size)
+    path = folder / f"{name}.csv"
+    pd.DataFrame({"u": u, "y": y}).to_csv(path, index=False)
+    return path
+
+
+def plant_scenario(name: str) -> Demonstrator:
+    """The plant's test scenario: setpoint steps across its range, then a disturbance step."""
+    cfg = PLANTS[name]
+    levels = cfg["r"]
+    seg = 150 if name != "ph" else 120
+    T = seg * len(levels)
+    r = np.concatenate([np.full(seg, v) for v in levels])
+    r[:10] = levels[0]
+    dist = np.full(T, cfg["dist"][0])
+    dist[T - seg // 2:] = cfg["dist"][1]
+    plant = cfg["make"](dist)
+    y0 = levels[0]
+    from pidplus.model import steady_state_u
+
+    u0 = steady_state_u(plant, y0, guess=0.5 * (cfg["u"][0] + cfg["u"][1]))
+    zeros = np.zeros(T)
+    return Demonstrator(name=f"{name} plant", plant=plant, model=plant, design=LQ(), u_min=cfg["u"][0],
+                        u_max=cfg["u"][1], y_label="y", u_label="u", r=r, y0=y0, u0=u0, d_out=zeros,
+                        d_in=zeros, noise_std=0.0)
+
+
+def model_scenario(model: Any, u_lim: tuple[float, float]) -> dict[str, Any]:
+    """Setpoint steps inside the identified range: middle -> upper quarter -> lower quarter -> middle."""
+    lo, hi = model.bounds["y"]
+    mid, q = 0.5 * (lo + hi), 0.25 * (hi - lo)
+    levels = [mid, mid + q, mid - q, mid]
+    seg = 120
+    r = np.concatenate([np.full(seg, v) for v in levels])
+    r[:10] = mid
+    u0, y0 = model.steady_state(y=mid)
+    return {"r": r, "y0": y0, "u0": u0, "noise_std": 0.0, "u_min": u_lim[0], "u_max": u_lim[1]}
+
+
+def _on_plant(ctrl: Any, d: Demonstrator) -> dict[str, float]:
+    ctrl.reset(u0=d.u0, y0=d.y0) if hasattr(ctrl, "schedule") else ctrl.reset()
+    res = simulate(d.plant, ctrl, d.r, y0=d.y0, u0=d.u0)
+    m = spec_metrics(res.t, res.r, res.y, res.u, u_limits=(d.u_min, d.u_max))
+    return {k: float(v[0]) for k, v in m.items()}
+
+
+def user_path(name: str, folder: Path, *, pi: bool = True) -> dict[str, Any]:
+    """Run steps 1-5 for plant ``name``; return the figures (see the module docstring)."""
+    cfg = PLANTS[name]
+    t0 = time.perf_counter()
+    data = experiment(name, folder)
+    dt = cfg["make"]().dt
+    mfile, cfile = folder / f"{name}-model.toml", folder / f"{name}-c.toml"
+    _pidplus("identify", str(data), "--u", "u", "--y", "y", "--dt", f"{dt:g}", "--sdp", "a1=y[k-1],b1=y[k-1]",
+             "--out", str(mfile))
+    lo, hi = cfg["u"]
+    des = _pidplus("design", str(mfile), "--out", str(cfile), "--u-min", f"{lo:g}", "--u-max", f"{hi:g}")
+    ctrl = load_controller(cfile)
+    from pidplus.control import identified_model
+
+    ident = identified_model(ctrl.model)
+    tuned, tres = tune(str(cfile), SPEC, scenario=model_scenario(ident, (lo, hi)), raise_infeasible=False)
+    d = plant_scenario(name)
+    out: dict[str, Any] = {"plant": name, "design_note": des.stderr.strip(), "law": ctrl.law,
+                           "design": _on_plant(ctrl, d), "tuned": _on_plant(tuned, d),
+                           "tuned_ms": tres.figures.get("ms"), "tuned_feasible": tres.feasible}
+    from pidplus.control import frozen_points, modulus_margin
+
+    out["design_ms"] = modulus_margin(ctrl, frozen_points(ctrl.model, ctrl.u0, ctrl.y0))
+    if pi:
+        dp = Demonstrator(**{**d.__dict__, "model": ident})  # Ms of the PI from the identified model
+        pic, pres = tune_pid(dp, SPEC, structure="pi", raise_infeasible=False)
+        out["pi"] = _on_plant(pic, d)
+        out["pi_ms"] = pres.figures.get("ms")
+        out["pi_params"] = pres.params
+    out["elapsed_s"] = time.perf_counter() - t0
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--plants", default="ph,tank,hx")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.plants.split(","):
+            res = user_path(name, Path(tmp))
+            rows.append(res)
+            pi = res.get("pi", {})
+            for who in ("design", "tuned", "pi"):
+                f = res.get(who)
+                if f is None:
+                    continue
+                ms = res.get(f"{who}_ms")
+                ratio = f["iae"] / pi["iae"] if pi else float("nan")
+                print(f"{name:5s} {who:7s} IAE {f['iae']:10.4g} ({ratio:5.2f}x PI)  overshoot "
+                      f"{f['overshoot_pct']:6.2f} %  Ms {ms if ms is None else f'{ms:.3g}'}")
+            print(f"{name}: {res['elapsed_s']:.0f} s; {res['design_note'][:200]}")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
