@@ -7,8 +7,10 @@ For each plant of :mod:`pidplus.sim.plants` (pH CSTR, Torricelli tank, heat exch
 2. ``pidplus identify data.csv --u u --y y --dt DT --sdp "a1=y[k-1],b1=y[k-1]"`` (the issue's route);
 3. ``pidplus design model.toml --out c.toml --u-min LO --u-max HI`` (defaults);
 4. the tuning of that controller file on the identified model (``pidplus.evaluation.tune``, the
-   function behind ``pidplus tune``) to the spec "minimise IAE subject to Ms <= 1.6", over a scenario
-   of setpoint steps inside the model's identified range;
+   function behind ``pidplus tune``) to the spec "minimise IAE subject to Ms <= 1.6" ("nominal"),
+   and the same scored on the worst of the model's local gains across its range ("tuned",
+   ``Spec(robust="worst", plants="range")``), over a scenario of setpoint steps inside the model's
+   identified range;
 5. each controller run ON THE PLANT across its range (setpoint steps and a disturbance step),
    against a PI tuned on the plant by the same optimiser to the same spec (``tune_pid``).
 
@@ -48,7 +50,11 @@ PLANTS: dict[str, dict[str, Any]] = {
                                                                         0.4, 0.3],
            "hold": 150, "u": (0.05, 0.8), "r": [60.0, 75.0, 48.0, 60.0], "dist": (20.0, 25.0)},
 }
+#: the spec of the PI tuned on the plant (the plant is known exactly: nominal)
 SPEC = Spec(criterion="iae", max_ms=1.6)
+#: the spec of the SDP-PID+ tuned on the identified model: robust over the model's own local gains
+#: across its range (for a linear model: the nominal plant)
+ROBUST = Spec(criterion="iae", max_ms=1.6, robust="worst", plants="range")
 
 
 def _pidplus(*args: str) -> Any:
@@ -132,11 +138,16 @@ def user_path(name: str, folder: Path, *, pi: bool = True) -> dict[str, Any]:
     from pidplus.control import identified_model
 
     ident = identified_model(ctrl.model)
-    tuned, tres = tune(str(cfile), SPEC, scenario=model_scenario(ident, (lo, hi)), raise_infeasible=False)
+    scen = model_scenario(ident, (lo, hi))
+    tuned, tres = tune(str(cfile), ROBUST, scenario=scen, raise_infeasible=False)
+    nominal, nres = tune(str(cfile), SPEC, scenario=scen, raise_infeasible=False)
     d = plant_scenario(name)
     out: dict[str, Any] = {"plant": name, "design_note": des.stderr.strip(), "law": ctrl.law,
+                           "identified": "linear" if ident.is_linear else "SDP",
                            "design": _on_plant(ctrl, d), "tuned": _on_plant(tuned, d),
-                           "tuned_ms": tres.figures.get("ms"), "tuned_feasible": tres.feasible}
+                           "tuned_ms": tres.figures.get("ms"), "tuned_feasible": tres.feasible,
+                           "tuned_draws": int(tres.figures.get("n_draws", 0)),
+                           "nominal": _on_plant(nominal, d), "nominal_ms": nres.figures.get("ms")}
     from pidplus.control import frozen_points, modulus_margin
 
     out["design_ms"] = modulus_margin(ctrl, frozen_points(ctrl.model, ctrl.u0, ctrl.y0))
@@ -161,7 +172,8 @@ def main() -> None:
             res = user_path(name, Path(tmp))
             rows.append(res)
             pi = res.get("pi", {})
-            for who in ("design", "tuned", "pi"):
+            print(f"{name}: identified {res['identified']} model, design law {res['law']}")
+            for who in ("design", "nominal", "tuned", "pi"):
                 f = res.get(who)
                 if f is None:
                     continue

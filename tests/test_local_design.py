@@ -229,3 +229,27 @@ def test_library_message_names_the_cli_option():
     m = SDPModel(a=["-0.8 + 0.001*y[k-1]"], b=[0.5], bounds={"y": (6.0, 8.0)})
     with pytest.raises(DesignError, match=r"--frozen y=7 to pidplus design"):
         SDPPIDPlus(m, LQ())
+
+
+def test_codegen_refuses_a_scheduled_velocity_design_and_emits_a_fixed_one_as_the_state_law():
+    from pidplus.codegen._spec import spec_of
+    from pidplus.errors import ConfigError
+
+    m = sdp_model()
+    sched = SDPPIDPlus(m, LQ(frozen={"y": 3.0}), u_min=0.0, u_max=20.0, law="velocity")
+    with pytest.raises(ConfigError, match="velocity"):
+        spec_of(sched)
+    fixed = SDPPIDPlus(m, LQ(frozen={"y": 3.0}, scheduled=False), u_min=0.0, u_max=20.0, law="velocity")
+    assert spec_of(fixed).law == "state"
+
+
+def test_velocity_controller_file_round_trip(tmp_path):
+    from pidplus.runtime import save_controller
+
+    m = sdp_model()
+    c = SDPPIDPlus(m, LQ(frozen={"y": 3.0}), u_min=0.0, u_max=20.0, law="velocity", u0=5.0, y0=3.0)
+    save_controller(c, tmp_path / "v.toml")
+    back = load_controller(tmp_path / "v.toml")
+    assert back.law == "velocity"
+    ys = _readings(50, 1, 1.0, 6.0)
+    assert [c.step(3.5, y) for y in ys] == [back.step(3.5, y) for y in ys]

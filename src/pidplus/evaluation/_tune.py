@@ -103,6 +103,12 @@ class Spec(BaseModel):
         Score the nominal plant, or the worst / 95th-percentile value (of the criterion and of
         every constrained figure) over ``n_draws`` plants whose actuator gain is drawn uniformly in
         ``gain_range`` (the endpoints and 1 always included).
+    plants : {"gain", "range"}
+        The plant set of a robust score: actuator gains drawn in ``gain_range`` (default), or the
+        model's own local gains across its identified range (the static gains of the local
+        linearisations at the frozen points of ``max_ms``, relative to the operating point's),
+        applied as actuator gains to the scenario's plant: a design tuned at one operating point
+        then holds where the model says the process gain is different.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -120,6 +126,7 @@ class Spec(BaseModel):
     settle: float = Field(0.02, gt=0.0)
     robust: Literal["nominal", "worst", "p95"] = "nominal"
     gain_range: tuple[float, float] = (0.8, 1.25)
+    plants: Literal["gain", "range"] = "gain"
     n_draws: int = Field(5, ge=3, le=200)
 
     @model_validator(mode="after")
@@ -657,8 +664,14 @@ class _Evaluator:
         T = d.r.size
         self.noise = (np.random.default_rng(seed).normal(0.0, 1.0, T) * float(d.noise_std)
                       if d.noise_std else None)
+        try:  # the frozen points of the robustness margin (the operating point and the model's range)
+            self.points = frozen_points(d.model, d.u0, d.y0)
+        except (ValueError, ArithmeticError):
+            self.points = []
         if spec.robust == "nominal":
             self.draws = np.ones(1)
+        elif spec.plants == "range":
+            self.draws = self._range_gains()
         else:
             lo, hi = spec.gain_range
             extra = np.random.default_rng(seed + 7919).uniform(lo, hi, max(spec.n_draws - 3, 0))
@@ -666,10 +679,22 @@ class _Evaluator:
         self.cons = spec.constraints()
         self.n_evals = 0
         self.elapsed = 0.0
-        try:  # the frozen points of the robustness margin (the operating point and the model's range)
-            self.points = frozen_points(d.model, d.u0, d.y0)
-        except (ValueError, ArithmeticError):
-            self.points = []
+
+    def _range_gains(self) -> NDArray[np.float64]:
+        """Local static gains across the model's range relative to the operating point's (1 first)."""
+        gains = []
+        for u, y in self.points:
+            try:
+                g = self.d.model.linearise(u, y).gain
+            except (ValueError, ArithmeticError):
+                continue
+            if math.isfinite(g) and g != 0.0:
+                gains.append(g)
+        if len(gains) < 2 or gains[0] == 0.0:
+            return np.ones(1)
+        ratio = np.array(gains[1:]) / gains[0]
+        ratio = np.clip(ratio[ratio > 0], 0.05, 20.0)  # a sign change is not a gain perturbation
+        return np.concatenate([[1.0], ratio])
 
     def ms(self, ctrl: Any, X: NDArray[np.float64]) -> NDArray[np.float64]:
         """Modulus margin of every candidate at the frozen points (SDP-PID+: ``ctrl`` a list)."""
