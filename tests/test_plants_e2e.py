@@ -38,6 +38,10 @@ def test_user_path_on_the_plant(name, tmp_path):
         assert math.isfinite(f["iae"])
     assert math.isfinite(res["tuned_ms"]) and res["tuned_ms"] <= 1.6 + 1e-9  # the margin it states
     assert math.isfinite(pi["iae"])
+    if name != "ph":  # the SDP route: design on the local model, in deviation variables
+        assert res["identified"] == "SDP" and res["law"] == "velocity"
+        assert "not the local dynamics" in res["design_note"]
+    assert res["design"]["iae"] <= 1.3 * pi["iae"]  # the default design holds on every plant
     # the figures of docs/evaluation.md (seeded, deterministic): within 2 % of the recorded ones
     rec = RECORDED[name]
     for who, iae in rec.items():
@@ -45,7 +49,11 @@ def test_user_path_on_the_plant(name, tmp_path):
 
 
 #: IAE on the plant of docs/evaluation.md ("End to end on first-principles plants")
-RECORDED: dict[str, dict[str, float]] = {}
+RECORDED: dict[str, dict[str, float]] = {
+    "tank": {"design": 468.9, "nominal": 432.6, "tuned": 432.5, "pi": 431.5},
+    "hx": {"design": 742.3, "nominal": 2458.0, "tuned": 2372.0, "pi": 756.5},
+    "ph": {"design": 203.0, "nominal": 1886.0, "tuned": 1886.0, "pi": 160.6},
+}
 
 
 def test_plant_scenarios_start_at_the_plants_steady_state():
