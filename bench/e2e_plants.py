@@ -165,11 +165,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plants", default="ph,tank,hx")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--no-pi", action="store_true", help="skip the PI tuned on the plant (the slow part)")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.plants.split(","):
-            res = user_path(name, Path(tmp))
+            res = user_path(name, Path(tmp), pi=not args.no_pi)
             rows.append(res)
             pi = res.get("pi", {})
             print(f"{name}: identified {res['identified']} model, design law {res['law']}")

@@ -253,3 +253,20 @@ def test_velocity_controller_file_round_trip(tmp_path):
     assert back.law == "velocity"
     ys = _readings(50, 1, 1.0, 6.0)
     assert [c.step(3.5, y) for y in ys] == [back.step(3.5, y) for y in ys]
+
+
+def test_a_design_point_that_is_no_admissible_equilibrium_keeps_the_frozen_design(tmp_path):
+    """The bitumen model frozen at the ambient 30 C (a cold start, Section 4.2): its equilibrium there
+    needs u = -12.6, outside 0..100, so the tangent model would describe no reachable state; design
+    says so and designs on the frozen model, bit for bit the library's design."""
+    from pidplus.sim.plants import bitumen_tank
+
+    m = bitumen_tank().model
+    m.save(tmp_path / "b.toml")
+    res = runner.invoke(app, ["design", str(tmp_path / "b.toml"), "--out", str(tmp_path / "c.toml"),
+                              "--u-min", "0", "--u-max", "100", "--frozen", "y=30"])
+    assert res.exit_code == 0, res.output
+    assert "not the local dynamics" in res.stderr and "outside --u-min 0 .. --u-max 100" in res.stderr
+    ref = SDPPIDPlus(m, LQ(frozen={"y": 30.0}), u_min=0.0, u_max=100.0)
+    c = load_controller(tmp_path / "c.toml")
+    assert c.k.tolist() == ref.k.tolist() and c.law == "state"

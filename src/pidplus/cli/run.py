@@ -120,7 +120,7 @@ def design(
     plan: dict[str, Any] | None = None
     if demo is None and not mdl.is_linear:
         plan = _design_point(mdl, fz, u0, y0, scheduled=not fixed and not (poles is not None and fz),
-                             local=local)
+                             local=local, limits=(lo, hi))
         if plan["local"] is not None:
             mdl = plan["local"].model
             fz_poles = plan["frozen"] if fz else None
@@ -182,7 +182,7 @@ def _cli_words(msg: str) -> str:
 
 
 def _design_point(model: Any, fz: dict[str, float] | None, u0: float | None, y0: float | None, *,
-                  scheduled: bool, local: str) -> dict[str, Any]:
+                  scheduled: bool, local: str, limits: tuple[float, float]) -> dict[str, Any]:
     """Return the design point of a state-dependent model file, the relevance check and the local model.
 
     The point: --frozen (as given), else --y0, else the equilibrium of --u0, else the middle of the
@@ -242,6 +242,12 @@ def _design_point(model: Any, fz: dict[str, float] | None, u0: float | None, y0:
         return {"frozen": fz, "point": (math.nan, math.nan), "relevance": None, "local": None, "model": model}
     rel = relevance(model, point[0], point[1])
     use = local == "on" or (local == "auto" and not rel.agrees)
+    outside = not limits[0] <= point[0] <= limits[1]
+    if use and outside and local == "auto":  # a frozen instant (e.g. a cold start), not an equilibrium
+        err_console.print(f"note: {rel.message()}; the equilibrium at the design point needs u = "
+                          f"{point[0]:.6g}, outside --u-min {limits[0]:g} .. --u-max {limits[1]:g}: "
+                          "designing on the frozen model as identified (--local on to insist)", soft_wrap=True)
+        return {"frozen": fz, "point": point, "relevance": rel, "local": None, "model": model}
     lm = None
     if use:
         try:

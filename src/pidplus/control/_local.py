@@ -135,9 +135,12 @@ class Relevance:
         bad = [r for r in self.rows if not r.agrees(self.pole_tol, self.gain_tol)]
         first = self.rows[0]
         n_range = len(self.rows) - 1
-        where = (f"at the design point and {len(bad) - 1} of {n_range} equilibria of the data range"
-                 if not first.agrees(self.pole_tol, self.gain_tol)
-                 else f"at {len(bad)} of {n_range} equilibria of the data range")
+        if not n_range:
+            where = "at the design point (no identified range to check further)"
+        elif not first.agrees(self.pole_tol, self.gain_tol):
+            where = f"at the design point and {len(bad) - 1} of {n_range} equilibria of the data range"
+        else:
+            where = f"at {len(bad)} of {n_range} equilibria of the data range"
         row = first if not first.agrees(self.pole_tol, self.gain_tol) else self.worst
         return f"the frozen model is not the local dynamics {where}: {row.text()} {tol}"
 

@@ -683,9 +683,10 @@ class _Evaluator:
     def _range_gains(self) -> NDArray[np.float64]:
         """Local static gains across the model's range relative to the operating point's (1 first)."""
         gains = []
+        plant = identified_model(self.d.model)  # a local design model's own Jacobian is not the plant's
         for u, y in self.points:
             try:
-                g = self.d.model.linearise(u, y).gain
+                g = plant.linearise(u, y).gain
             except (ValueError, ArithmeticError):
                 continue
             if math.isfinite(g) and g != 0.0:
@@ -705,9 +706,10 @@ class _Evaluator:
         D = self.draws.size
         p = ctrl._p
         out = np.ones(len(X))
+        plant = identified_model(self.d.model)
         for u, y in self.points:
             try:
-                lin = self.d.model.linearise(u, y)
+                lin = plant.linearise(u, y)
             except (ValueError, ArithmeticError):
                 return np.full(len(X), np.inf)
             pp = np.polynomial.polynomial
