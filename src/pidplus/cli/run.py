@@ -246,7 +246,8 @@ def _design_point(model: Any, fz: dict[str, float] | None, u0: float | None, y0:
     if use and outside and local == "auto":  # a frozen instant (e.g. a cold start), not an equilibrium
         err_console.print(f"note: {rel.message()}; the equilibrium at the design point needs u = "
                           f"{point[0]:.6g}, outside --u-min {limits[0]:g} .. --u-max {limits[1]:g}: "
-                          "designing on the frozen model as identified (--local on to insist)", soft_wrap=True)
+                          "designing on the frozen model as identified (--local on to insist)",
+                          soft_wrap=True)
         return {"frozen": fz, "point": point, "relevance": rel, "local": None, "model": model}
     lm = None
     if use:
