@@ -14,7 +14,8 @@ For each plant of :mod:`pidplus.sim.plants` (pH CSTR, Torricelli tank, heat exch
 5. each controller run ON THE PLANT across its range (setpoint steps and a disturbance step),
    against a PI tuned on the plant by the same optimiser to the same spec (``tune_pid``).
 
-    python bench/e2e_plants.py [--plants ph,tank,hx] [--json out.json]
+    python bench/e2e_plants.py [--plants ph,tank,hx] [--json out.json] [--no-pi]
+    python bench/e2e_plants.py --ph-demo     # the rows of the pH demonstrator's own SDP model
 
 Prints one row per controller: IAE on the plant, overshoot (% of the largest move), Ms at the frozen
 points.  ``tests/test_plants_e2e.py`` runs the same function (slow).
@@ -161,13 +162,41 @@ def user_path(name: str, folder: Path, *, pi: bool = True) -> dict[str, Any]:
     return out
 
 
+def ph_demonstrator_model(folder: Path) -> dict[str, Any]:
+    """The pH rows of the pH demonstrator's SDP model (``ph_model.toml``): design, tune, run on the plant."""
+    from importlib.resources import files
+
+    from pidplus.control import identified_model
+
+    src = Path(str(files("pidplus.sim").joinpath("ph_model.toml")))
+    cfile = folder / "ph-demo-c.toml"
+    _pidplus("design", str(src), "--out", str(cfile), "--u-min", "4", "--u-max", "40")
+    ctrl = load_controller(cfile)
+    scen = model_scenario(identified_model(ctrl.model), (4.0, 40.0))
+    d = plant_scenario("ph")
+    out: dict[str, Any] = {"design": _on_plant(ctrl, d)}
+    for who, spec in (("nominal", SPEC), ("tuned", ROBUST)):
+        t, res = tune(str(cfile), spec, scenario=scen, raise_infeasible=False)
+        out[who], out[f"{who}_ms"] = _on_plant(t, d), res.figures.get("ms")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plants", default="ph,tank,hx")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--no-pi", action="store_true", help="skip the PI tuned on the plant (the slow part)")
+    ap.add_argument("--ph-demo", action="store_true", help="only the rows of the pH demonstrator's model")
     args = ap.parse_args()
     rows = []
+    if args.ph_demo:
+        with tempfile.TemporaryDirectory() as tmp:
+            res = ph_demonstrator_model(Path(tmp))
+        for who in ("design", "nominal", "tuned"):
+            f = res[who]
+            print(f"ph-demo {who:7s} IAE {f['iae']:10.4g}  overshoot {f['overshoot_pct']:6.2f} %  "
+                  f"Ms {res.get(f'{who}_ms')}")
+        return
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.plants.split(","):
             res = user_path(name, Path(tmp), pi=not args.no_pi)

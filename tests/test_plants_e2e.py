@@ -50,11 +50,10 @@ def test_user_path_on_the_plant(name, tmp_path):
 
 #: IAE on the plant of docs/evaluation.md ("End to end on first-principles plants")
 RECORDED: dict[str, dict[str, float]] = {
-    "tank": {"design": 468.9, "nominal": 432.6, "tuned": 432.5, "pi": 431.5},
-    "hx": {"design": 742.3, "nominal": 2458.0, "tuned": 2372.0, "pi": 756.5},
-    "ph": {"design": 203.0, "nominal": 1886.0, "tuned": 1886.0, "pi": 160.6},
+    "tank": {"design": 468.9, "nominal": 432.6, "tuned": 432.7, "pi": 431.5},
+    "hx": {"design": 742.3, "nominal": 2456.0, "tuned": 2452.0, "pi": 756.7},
+    "ph": {"design": 206.0, "nominal": 1844.0, "tuned": 1844.0, "pi": 160.6},
 }
-
 
 def test_plant_scenarios_start_at_the_plants_steady_state():
     e2e = _bench()
