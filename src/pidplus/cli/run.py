@@ -16,16 +16,18 @@ import typer
 from pidplus.cli._app import app, command, console, err_console
 from pidplus.errors import ConfigError, UsageError
 
-BUILTIN = ("reeling", "bitumen")
+BUILTIN = ("reeling", "bitumen", "ph")
 
 
 def _builtin(name: str) -> Any:
-    from pidplus.sim.plants import bitumen_tank, reeling_machine
+    from pidplus.sim.plants import bitumen_tank, ph_neutralisation, reeling_machine
 
     if name == "reeling":
         return reeling_machine()
     if name == "bitumen":
         return bitumen_tank()
+    if name == "ph":  # the first-principles pH CSTR (an ODEPlant: the served plant steps its ODE)
+        return ph_neutralisation()
     raise UsageError(f"unknown built-in plant {name!r}; choose one of {list(BUILTIN)} or give a model file")
 
 
@@ -297,13 +299,31 @@ def run(
         bool, typer.Option("--check", help="validate, connect, read every tag once, exit")
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON")] = False,
+    log: Annotated[
+        Path | None,
+        typer.Option("--log", help="the sample log (.parquet or .csv) instead of the configuration's"),
+    ] = None,
 ) -> None:
-    """Run the controller on a plant (OPC UA, Modbus TCP, simulated, CSV replay) at a fixed rate."""
+    """Run the controller on a plant (OPC UA, Modbus TCP, simulated, CSV replay) at a fixed rate.
+
+    The log goes to ``--log``, else to the configuration's ``log.path`` relative to the current
+    directory; an existing log is never overwritten: the next free numbered name is used.
+    """
     from pidplus.runtime import check as check_fn
     from pidplus.runtime import load_config
     from pidplus.runtime import run as run_fn
+    from pidplus.runtime._config import LogConfig
+    from pidplus.runtime._log import free_log_path
 
     cfg = load_config(config)
+    _trust_warnings(cfg)
+    if log is not None:
+        if log.suffix not in (".parquet", ".csv"):
+            raise UsageError(f"--log {log}: use a .parquet or .csv name")
+        if cfg.log is None:
+            cfg.log = LogConfig(path=str(log))
+        else:
+            cfg.log.path = str(log)
     if cfg.controller.file is not None:  # the first sample starts from the file's (u0, y0)
         from pidplus.runtime import load_controller
 
@@ -317,28 +337,70 @@ def run(
         else:
             console.print(f"configuration OK; {info['backend']} connected; tags read: {info['values']}")
         return
+    if cfg.log is not None:
+        free = free_log_path(cfg.log.path)
+        if str(free) != str(Path(cfg.log.path)):
+            note = f"note: log {cfg.log.path} exists; writing {free} (a log is never overwritten)"
+            err_console.print(note, soft_wrap=True)
+            cfg.log.path = str(free)
     res = run_fn(cfg, resolve=_builtin)
     summary = {
         "samples": res.samples,
         "overruns": res.overruns,
         "missed": res.missed,
+        "lost": res.lost,
         "events": res.events,
         "reason": res.reason,
         "last_u": res.last_u,
+        "ok": res.problem is None,
+        "problem": res.problem,
+        **{k: v for k, v in res.info.items() if k.startswith(("log_", "events_"))},
     }
     if as_json:
         typer.echo(json.dumps(summary))
     else:
+        dropped = res.info.get("log_rows_dropped") or 0
+        unwritten = res.info.get("events_unwritten") or 0
+        extra = (f", {dropped} log rows not written (counted in the events)" if dropped else "") + (
+            f", {unwritten} events not written" if unwritten else ""
+        )
+        line = (
+            f"stopped ({res.reason}): {res.samples} samples, {res.lost} without the plant, "
+            f"{res.overruns} overruns, {res.missed} missed deadlines{extra}"
+        )
+        if res.problem is None:
+            err_console.print(line, soft_wrap=True)
+    if res.problem is not None:  # one line; exit 1: the run did not control the plant as asked
+        from pidplus.cli._app import fail
+
+        fail(f"{res.problem} ({res.samples} samples, reason: {res.reason})", code=1, as_json=as_json,
+             kind="RunFailed")
+
+
+def _trust_warnings(cfg: Any) -> None:
+    """Print the explicit trust opt-outs of a run configuration, loudly, at start."""
+    io = cfg.io
+    sec = getattr(io, "security", None)
+    if sec is not None and sec.trust_any_server:
         err_console.print(
-            f"stopped ({res.reason}): {res.samples} samples, {res.overruns} overruns, "
-            f"{res.missed} missed deadlines"
+            f"WARNING: io.security.trust_any_server = true: the OPC UA server at {io.url} is NOT "
+            "authenticated (any server there is trusted; a man in the middle goes unnoticed); pin its "
+            "certificate with server_certificate",
+            soft_wrap=True,
+        )
+    plaintext = getattr(io, "allow_plaintext_password", False)
+    if getattr(io, "user", None) is not None and sec is None and plaintext:
+        err_console.print(
+            "WARNING: io.allow_plaintext_password = true: the password of io.user goes over the network "
+            "in CLEARTEXT; add [io.security]",
+            soft_wrap=True,
         )
 
 
 @app.command("serve-plant")
 @command
 def serve_plant(
-    plant: Annotated[str, typer.Argument(help="reeling | bitumen | model.toml")],
+    plant: Annotated[str, typer.Argument(help="reeling | bitumen | ph | model.toml")],
     opcua: Annotated[str | None, typer.Option("--opcua", help="serve OPC UA at this opc.tcp:// URL")] = None,
     modbus: Annotated[str | None, typer.Option("--modbus", help="serve Modbus TCP at host:port")] = None,
     time_scale: Annotated[float, typer.Option("--time-scale", help="speed-up of the plant clock")] = 1.0,
@@ -388,8 +450,16 @@ def serve_plant(
         list[Path] | None,
         typer.Option("--trust", help="directory of trusted client certificates (.der/.pem)"),
     ] = None,
+    trust_any_client: Annotated[
+        bool,
+        typer.Option("--trust-any-client", help="with --cert: accept any client certificate"),
+    ] = False,
     users_file: Annotated[
         Path | None, typer.Option("--users-file", help="OPC UA users: lines 'name:password'")
+    ] = None,
+    u_range: Annotated[
+        str | None,
+        typer.Option("--u-range", help="lo,hi: the actuator range; a written u saturates there"),
     ] = None,
 ) -> None:
     """Serve a plant simulator (advancing in real time) over OPC UA or Modbus TCP."""
@@ -419,8 +489,15 @@ def serve_plant(
         faults = [parse_fault(f) for f in fault or []]
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    ur: tuple[float, float] | None = None
+    if u_range is not None:
+        vals = _numbers(u_range, "--u-range")
+        if len(vals) != 2 or not vals[0] < vals[1]:
+            raise UsageError(f"--u-range {u_range!r}: expected lo,hi with lo < hi, e.g. 0,10")
+        ur = (vals[0], vals[1])
     if plant in BUILTIN:
         d = _builtin(plant)
+        ur = ur or (float(d.u_min), float(d.u_max))
         model, yi, ui = d.plant, d.y0, d.u0
         noise_std = d.noise_std if noise is None else noise
         scen = {"r": d.r, "d_out": d.d_out, "d_in": d.d_in} if scenario else {}
@@ -436,17 +513,40 @@ def serve_plant(
         yi, ui, noise_std, scen = 0.0, 0.0, noise or 0.0, {}
     yi = yi if y0 is None else y0
     ui = ui if u0 is None else u0
-    sim = PlantSim(model, y0=yi, u0=ui, noise_std=noise_std, seed=seed, faults=faults, spike=spike, **scen)
+    if scenario and samples is None:  # the scenario has an end: so has the server, after a grace of
+        # a fifth of it (the last setpoint held) for a controller that skipped late deadlines
+        samples = int(len(scen["r"])) * 6 // 5 + 2
+        err_console.print(
+            f"the scenario lasts {len(scen['r'])} samples: the server stops after {samples} "
+            "(--samples to serve longer)",
+            soft_wrap=True,
+        )
+    sim = PlantSim(
+        model, y0=yi, u0=ui, noise_std=noise_std, seed=seed, faults=faults, spike=spike, u_range=ur, **scen
+    )
     security = None
     if cert is not None or key is not None:
         if cert is None or key is None or opcua is None:
             raise UsageError("--cert and --key go together, with --opcua")
+        if not trust and not trust_any_client:
+            raise UsageError(
+                "--cert needs --trust DIR (the trusted client certificates) or, explicitly, "
+                "--trust-any-client (then any client certificate is accepted)"
+            )
+        if trust and trust_any_client:
+            raise UsageError("give --trust DIR or --trust-any-client, not both")
+        if trust_any_client:
+            err_console.print("WARNING: --trust-any-client: any client certificate is accepted")
         security = {
             "certificate": str(cert),
             "private_key": str(key),
             "trusted": [str(p) for p in trust or []],
         }
     users = None
+    if users_file is not None and security is None:
+        raise UsageError(
+            "--users-file needs --cert/--key: without a secured channel the passwords travel in cleartext"
+        )
     if users_file is not None:
         users = {}
         for line in users_file.read_text(encoding="utf-8").splitlines():
@@ -455,6 +555,15 @@ def serve_plant(
                 users[name.strip()] = pw.strip()
     addr = None if modbus is None else (host, _port(modbus))
     err_console.print(f"serving {plant} (dt = {model.dt} s, time scale {time_scale:g}) at {opcua or modbus}")
+    from pidplus.sim._server import WRITABLE
+
+    if modbus:
+        where = "every holding register and coil, by any client (Modbus has no access control)"
+    else:
+        who = "authenticated users only (--users-file)" if users else "any client"
+        where = f"the nodes Plant.{{{', '.join(WRITABLE)}}}, by {who}"
+    bound = f"u saturates at [{ur[0]:g}, {ur[1]:g}]" if ur else "u unbounded (--u-range lo,hi to bound it)"
+    err_console.print(f"writable: {where}; {bound}", soft_wrap=True)
 
     def ready() -> None:
         err_console.print("ready")

@@ -90,7 +90,8 @@ def _is_builtin(target: str) -> bool:
 def _spec_text(spec: Any) -> str:
     """Return the spec in one line: its constraints, or 'no constraint' (then nothing can 'meet' it)."""
     cons = spec.constraints()
-    what = ", ".join(f"{name} {op} {limit:g}" for name, op, limit in cons) if cons else "no constraint"
+    parts = [f"{name} {'>=' if name.startswith('min_') else '<='} {limit:g}" for name, _, limit in cons]
+    what = ", ".join(parts) if parts else "no constraint"
     return f"minimise {spec.criterion} subject to {what} (band +/-{100 * spec.band:g} %)"
 
 
@@ -207,6 +208,12 @@ def tune_cmd(
         raise UsageError(str(exc)) from None
     d = _with_limits(d, target, u_min=u_min, u_max=u_max, du_max=du_max, u0=u0, y0=y0,
                      needs_limits=out is not None or not _is_builtin(target))
+    constraint_given = any(v is not None for v in (max_overshoot, max_settling, min_band, max_tv, max_du,
+                                                    max_saturated))
+    if spec_file is None and not constraint_given and getattr(d, "spec", None):
+        from pidplus.evaluation._tune import Spec  # the scenario's own stated spec (e.g. the pH ramps)
+
+        spec = Spec(**{**spec.model_dump(), **d.spec})
     console.print(f"spec: {_spec_text(spec)}", highlight=False, markup=False) if not as_json else None
 
     def show(rec: dict[str, Any]) -> None:

@@ -17,6 +17,7 @@ import math
 import os
 import struct
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,17 @@ import numpy as np
 
 from pidplus.errors import ConfigError, RuntimeIOError
 
-__all__ = ["Backend", "PlantCore", "SimBackend", "CsvBackend", "ModbusBackend", "OpcuaBackend", "read_secret"]
+__all__ = [
+    "Backend",
+    "PlantCore",
+    "SimBackend",
+    "CsvBackend",
+    "ModbusBackend",
+    "OpcuaBackend",
+    "NoAnswer",
+    "CertificateMismatch",
+    "read_secret",
+]
 
 READ_TAGS = ("y", "setpoint", "auto", "manual_u", "trip_reset", "u_applied")
 BOOL_TAGS = ("auto", "trip_reset")
@@ -52,6 +63,11 @@ class Backend:
     def finished(self) -> bool:
         """True when a finite source (CSV replay) has no more samples."""
         return False
+
+    @property
+    def connected(self) -> bool:
+        """True while the connection can carry a request (after a failed one: still usable)."""
+        return True
 
 
 class PlantCore:
@@ -155,10 +171,23 @@ class CsvBackend(Backend):
     The written values go to the log only.  ``finished`` turns True after the last row.
     """
 
+    #: the largest replay file read (a recorded data set, not a device)
+    MAX_BYTES = 2_000_000_000
+
     def __init__(self, path: str | Path, y: str, setpoint: str | None = None, u_applied: str | None = None):
         import pandas as pd
 
-        frame = pd.read_csv(path)
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"io.path = {path}: not a regular file; give the recorded .csv file")
+        if p.stat().st_size > self.MAX_BYTES:
+            raise ConfigError(
+                f"io.path = {path}: larger than {self.MAX_BYTES} bytes; replay a shorter record (split it)"
+            )
+        try:
+            frame = pd.read_csv(p)
+        except (ValueError, UnicodeDecodeError) as exc:  # pandas' ParserError is a ValueError
+            raise ConfigError(f"io.path = {path}: not a readable CSV file ({exc}); check the file") from None
         cols = {"y": y, "setpoint": setpoint, "u_applied": u_applied}
         missing = [c for c in cols.values() if c is not None and c not in frame.columns]
         if missing:
@@ -219,6 +248,7 @@ class ModbusBackend(Backend):
         self.client: Any = None
         self._sock: Any = None
         self._tid = 0
+        self._short = False  # a timeout shorter than io.timeout is set on the socket
         self.tags = tuple(t for t in READ_TAGS if getattr(cfg.tags, t) is not None)
         self._groups: dict[str, tuple[int, int, list[tuple[str, Any]]]] = {}
         for name in self.tags:
@@ -236,6 +266,12 @@ class ModbusBackend(Backend):
         self._reads: list[tuple[bytes, int, int, list[_Decoder]]] = []
         for table, (lo, hi, members) in self._groups.items():
             fc = self._FC[table]
+            limit = 125 if fc >= 3 else 2000  # the most one Modbus read request may ask for
+            if hi - lo > limit:
+                raise ConfigError(
+                    f"io.tags: the {table} tags span addresses {lo}..{hi - 1} ({hi - lo}), more than one "
+                    f"Modbus request reads ({limit}); place them closer together"
+                )
             dec = []
             for name, tag in members:
                 fmt = None if table in ("coil", "discrete") else _REG_FMT[tag.type]
@@ -255,79 +291,102 @@ class ModbusBackend(Backend):
         from pymodbus.client import ModbusTcpClient
 
         self.close()
-        self.client = ModbusTcpClient(
+        client = ModbusTcpClient(
             self.cfg.host, port=self.cfg.port, timeout=self.cfg.timeout, retries=0, reconnect_delay=0
         )
-        if not self.client.connect():
-            self.client = None
+        try:  # the connection itself (pymodbus's connect() logs the reason on stderr and drops it)
+            client.socket = socket.create_connection((self.cfg.host, self.cfg.port), timeout=self.cfg.timeout)
+        except OSError as exc:
             raise RuntimeIOError(
-                f"modbus: cannot connect to {self.cfg.host}:{self.cfg.port}; is the server "
-                "running and the port right?"
-            )
-        self._sock = self.client.socket
+                f"modbus: cannot connect to {self.cfg.host}:{self.cfg.port} ({exc.strerror or exc}); is "
+                "the server running and the port right?"
+            ) from None
+        self.client = client
+        self._sock = client.socket
         self._sock.setblocking(True)
         self._sock.settimeout(self.cfg.timeout)
+        self._short = False
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
     def _lost(self, why: object) -> RuntimeIOError:
         self.close()
-        return RuntimeIOError(f"modbus: connection to {self.cfg.host}:{self.cfg.port} lost: {why}")
+        return NoAnswer(f"modbus: connection to {self.cfg.host}:{self.cfg.port} lost: {why}", in_sync=False)
+
+    @property
+    def connected(self) -> bool:
+        return self._sock is not None
 
     def _exchange(self, pdu: bytes) -> bytes:
-        """One request/response (Modbus TCP, MBAP header); returns the response PDU."""
+        """One request/response (Modbus TCP, MBAP header); returns the checked response PDU.
+
+        The whole answer must arrive within ``io.timeout`` of the request (a deadline over every
+        ``recv``, so a reply trickling in byte by byte is no answer either).  A reply that is late,
+        short, oversized, for another transaction or device, or with a bad header leaves the
+        stream out of step: the connection is dropped (:class:`NoAnswer` with ``in_sync=False``).
+        A complete frame whose PDU is wrong (function code, byte count, echo) or an exception
+        response is ``NoAnswer(in_sync=True)``: the connection stays usable.
+        """
         sock = self._sock
         if sock is None:
             raise RuntimeIOError("modbus: not connected")
-        self._tid = tid = (self._tid + 1) & 0xFFFF
+        self._tid = tid = self._tid % 0xFFFF + 1  # 1..65535
         unit = self.cfg.device_id
+        deadline = time.monotonic() + self.cfg.timeout
         try:
+            if self._short:  # the last request left a shorter timeout on the socket
+                sock.settimeout(self.cfg.timeout)
+                self._short = False
             sock.sendall(_MBAP.pack(tid, 0, len(pdu) + 1, unit) + pdu)
-            head = self._recv(7)
-            rtid, proto, length, runit = _MBAP.unpack(head)
-            if proto != 0 or length < 2 or length > 254:
-                raise self._lost(f"malformed response header {head.hex()}")
-            body = self._recv(length - 1)
+            left = deadline - time.monotonic()
+            if left < self.cfg.timeout - 1e-3:  # a slow send: only the rest of io.timeout to answer
+                if left <= 0:
+                    raise TimeoutError(f"the request took io.timeout = {self.cfg.timeout:g} s to send")
+                sock.settimeout(left)
+                self._short = True
+            frame = self._recv_frame(deadline)
+            return check_reply(frame[:7], frame[7:], tid, unit, pdu)
+        except NoAnswer as exc:
+            if not exc.in_sync:
+                self.close()
+            raise NoAnswer(f"modbus: {self.cfg.host}:{self.cfg.port}: {exc}", in_sync=exc.in_sync) from None
         except OSError as exc:  # a timeout (socket.timeout is an OSError) or a reset connection
-            raise self._lost(exc) from None
-        if rtid != tid or runit != unit:
-            raise self._lost(f"response for transaction {rtid} / device {runit}, expected {tid} / {unit}")
-        if body[0] & 0x80:
-            code = body[1] if len(body) > 1 else -1
-            raise RuntimeIOError(
-                f"modbus: the server refused the request (function code {body[0] & 0x7F}, "
-                f"exception code {code})"
-            )
-        if body[0] != pdu[0]:
-            raise self._lost(f"response function code {body[0]}, expected {pdu[0]}")
-        return body
+            raise self._lost(str(exc) or type(exc).__name__) from None
 
-    def _recv(self, n: int) -> bytes:
-        data = b""
-        while len(data) < n:  # usually one call; a response may be split over segments
-            more = self._sock.recv(n - len(data))
+    def _recv_frame(self, deadline: float) -> bytes:
+        """Receive one whole reply frame before ``deadline`` (usually one ``recv``).
+
+        With one request outstanding, bytes beyond the frame its header announces are garbage:
+        the stream is out of step (NoAnswer, dropped).
+        """
+        sock = self._sock
+        buf = b""
+        need = 7
+        while len(buf) < need:
+            if buf:  # a reply split over segments: only what is left of io.timeout for the rest
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"no complete answer within io.timeout = {self.cfg.timeout:g} s")
+                sock.settimeout(left)
+                self._short = True
+            try:
+                more = sock.recv(260 - len(buf))
+            except TimeoutError:
+                raise TimeoutError(f"no complete answer within io.timeout = {self.cfg.timeout:g} s") from None
             if not more:
                 raise ConnectionResetError("the server closed the connection")
-            data += more
-        return data
+            buf += more
+            if len(buf) >= 7:
+                need = 6 + reply_length(buf[:7])
+        if len(buf) > need:
+            raise NoAnswer(f"{len(buf) - need} bytes after the {need}-byte reply", in_sync=False)
+        return buf
 
     def read(self) -> dict[str, Any]:
         if self._sock is None:
             raise RuntimeIOError("modbus: not connected")
         out: dict[str, Any] = {}
-        for pdu, fc, count, dec in self._reads:
-            body = self._exchange(pdu)
-            data = body[2:]
-            if len(data) != body[1] or len(data) < (count * 2 if fc >= 3 else (count + 7) // 8):
-                raise self._lost(f"short response ({len(data)} bytes) to function code {fc}")
-            for name, idx, fmt, swap, scale, offset, as_bool in dec:
-                if fmt is None:
-                    raw = float((data[idx >> 3] >> (idx & 7)) & 1)
-                elif swap:  # float32, low word first
-                    raw = _F32.unpack(data[2 * idx + 2 : 2 * idx + 4] + data[2 * idx : 2 * idx + 2])[0]
-                else:
-                    raw = float(struct.unpack_from(fmt, data, 2 * idx)[0])
-                value = raw * scale + offset
-                out[name] = bool(value) if as_bool else value
+        for pdu, _fc, _count, dec in self._reads:
+            decode_values(self._exchange(pdu), dec, out)
         return out
 
     @staticmethod
@@ -375,6 +434,88 @@ _REG_FMT = {"int16": ">h", "uint16": ">H", "float32": ">f"}
 _Decoder = tuple[str, int, "str | None", bool, float, float, bool]
 
 
+class NoAnswer(RuntimeIOError):
+    """A request got no valid answer within ``io.timeout`` (the loop's "no answer").
+
+    ``in_sync`` tells whether the connection can carry the next request (a complete but wrong
+    frame, an exception response) or was dropped (timeout, reset, a frame out of step).
+    """
+
+    def __init__(self, message: str, *, in_sync: bool) -> None:
+        super().__init__(message)
+        self.in_sync = in_sync
+
+
+def reply_length(head: bytes) -> int:
+    """Return the MBAP length field of a 7-byte reply header (unit id + PDU), checked: 2..254."""
+    if len(head) != 7:
+        raise NoAnswer(f"short response header ({len(head)} of 7 bytes)", in_sync=False)
+    _tid, proto, length, _unit = _MBAP.unpack(head)
+    if proto != 0 or not 2 <= length <= 254:  # a PDU is 1..253 bytes
+        raise NoAnswer(f"malformed response header {head.hex(' ')}", in_sync=False)
+    return int(length)
+
+
+def check_reply(head: bytes, body: bytes, tid: int, unit: int, request: bytes) -> bytes:
+    """Check a reply PDU ``body`` (after the header ``head``) against its ``request`` PDU.
+
+    Returns ``body`` when it is exactly the answer the request asks for: same transaction and
+    device, same function code, the byte count the request implies (function codes 1-4) or the
+    echo of address and quantity (5, 6, 15, 16).  Anything else raises :class:`NoAnswer`.
+    """
+    rtid, _proto, _length, runit = _MBAP.unpack(head)
+    if rtid != tid or runit != unit:
+        raise NoAnswer(
+            f"response for transaction {rtid} / device {runit}, expected {tid} / {unit}", in_sync=False
+        )
+    fc = request[0]
+    if body[0] & 0x80:
+        if len(body) == 2 and body[0] & 0x7F == fc:
+            raise NoAnswer(
+                f"the server refused the request (function code {fc}, exception code {body[1]})",
+                in_sync=True,
+            )
+        raise NoAnswer(f"malformed exception response {body.hex(' ')} to function code {fc}", in_sync=True)
+    if body[0] != fc:
+        raise NoAnswer(f"response function code {body[0]}, expected {fc}", in_sync=True)
+    if fc <= 4:
+        count = int.from_bytes(request[3:5], "big")
+        want = 2 * count if fc >= 3 else (count + 7) // 8
+        if len(body) != want + 2 or body[1] != want:
+            got = body[1] if len(body) > 1 else "no"
+            raise NoAnswer(
+                f"malformed response to function code {fc}: byte count {got}, "
+                f"{max(len(body) - 2, 0)} data bytes, expected {want}",
+                in_sync=True,
+            )
+    elif body != request[:5]:
+        raise NoAnswer(f"response {body.hex(' ')} does not echo the write request", in_sync=True)
+    return body
+
+
+def parse_reply(frame: bytes, tid: int, unit: int, request: bytes) -> bytes:
+    """Check a whole Modbus TCP reply ``frame`` as :meth:`ModbusBackend._exchange` reads it."""
+    length = reply_length(frame[:7])
+    if len(frame) != 6 + length:
+        raise NoAnswer(f"frame of {len(frame)} bytes, its header says {6 + length}", in_sync=False)
+    return check_reply(frame[:7], frame[7:], tid, unit, request)
+
+
+def decode_values(body: bytes, dec: list[_Decoder], out: dict[str, Any]) -> dict[str, Any]:
+    """Engineering values of a checked read response (:func:`check_reply`) into ``out``."""
+    data = body[2:]
+    for name, idx, fmt, swap, scale, offset, as_bool in dec:
+        if fmt is None:
+            raw = float((data[idx >> 3] >> (idx & 7)) & 1)
+        elif swap:  # float32, low word first
+            raw = _F32.unpack(data[2 * idx + 2 : 2 * idx + 4] + data[2 * idx : 2 * idx + 2])[0]
+        else:
+            raw = float(struct.unpack_from(fmt, data, 2 * idx)[0])
+        value = raw * scale + offset
+        out[name] = bool(value) if as_bool else value
+    return out
+
+
 # ---------------------------------------------------------------------------------------- OPC UA
 class _AsyncThread:
     """One asyncio loop in a daemon thread; the synchronous loop submits coroutines to it."""
@@ -393,8 +534,27 @@ class _AsyncThread:
             raise
 
     def stop(self) -> None:
+        """Cancel what is left (asyncua's keep-alive tasks...), stop the thread, close the loop.
+
+        A loop left unclosed is collected later in another state and prints ``Exception ignored in:
+        BaseEventLoop.__del__`` dumps.
+        """
+
+        async def cancel_all() -> None:
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            await self.loop.shutdown_asyncgens()
+
+        try:
+            asyncio.run_coroutine_threadsafe(cancel_all(), self.loop).result(2.0)
+        except Exception:  # a loop that does not answer: stop it anyway
+            pass
         self.loop.call_soon_threadsafe(self.loop.stop)
         self.thread.join(timeout=5)
+        if not self.thread.is_alive():
+            self.loop.close()
 
 
 class OpcuaBackend(Backend):
@@ -428,6 +588,8 @@ class OpcuaBackend(Backend):
             from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 
             client.application_uri = _certificate_uri(s.certificate) or client.application_uri
+            if s.server_certificate is not None:  # pinned: compare before any secure channel is tried
+                await _check_pinned(cfg.url, cfg.timeout, s.server_certificate)
             await client.set_security(
                 SecurityPolicyBasic256Sha256,
                 s.certificate,
@@ -479,9 +641,19 @@ class OpcuaBackend(Backend):
         self._thread = _AsyncThread()
         try:
             self._thread.run(self._connect(), self.cfg.timeout * 4)
+        except CertificateMismatch as exc:
+            self.close()
+            raise CertificateMismatch(f"opcua: {self.cfg.url}: {exc}") from None
+        except ConfigError:
+            self.close()
+            raise
         except Exception as exc:
             self.close()
             raise RuntimeIOError(f"opcua: cannot connect to {self.cfg.url}: {_opcua_reason(exc)}") from None
+
+    @property
+    def connected(self) -> bool:
+        return self.client is not None
 
     def read(self) -> dict[str, Any]:
         if self.client is None or self._thread is None:
@@ -522,14 +694,57 @@ class OpcuaBackend(Backend):
 
     def close(self) -> None:
         if self.client is not None and self._thread is not None:
-            try:
-                self._thread.run(self.client.disconnect(), 2.0)
+            try:  # polite, but bounded: a frozen server must not hold the loop (<= io.timeout, 1 s)
+                self._thread.run(self.client.disconnect(), min(1.0, self.cfg.timeout))
             except Exception:
                 pass
         self.client = None
         if self._thread is not None:
             self._thread.stop()
             self._thread = None
+
+
+class CertificateMismatch(RuntimeIOError):
+    """The OPC UA server does not present the pinned ``io.security.server_certificate``."""
+
+
+def _der(data: bytes) -> bytes:
+    from cryptography import x509
+    from cryptography.hazmat.primitives.serialization import Encoding
+
+    if b"-----BEGIN" in data:
+        return x509.load_pem_x509_certificate(data).public_bytes(Encoding.DER)
+    return data
+
+
+async def _check_pinned(url: str, timeout: float, pinned_path: str) -> None:
+    """Raise :class:`CertificateMismatch` unless the server's endpoints present the pinned certificate.
+
+    The endpoints (GetEndpoints) are read over an unsecured temporary channel, as every OPC UA
+    client does before it opens a secure one; a mismatch found only later shows up as a secure
+    channel the server cannot decrypt, that is as a time-out.
+    """
+    import hashlib
+
+    from asyncua.client.client import Client, _first_cert_from_chain
+
+    try:
+        pinned = _der(Path(pinned_path).read_bytes())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"io.security.server_certificate: cannot read {pinned_path}: {exc}") from None
+    endpoints = await Client(url, timeout=timeout).connect_and_get_server_endpoints()
+    offered = {_first_cert_from_chain(bytes(e.ServerCertificate)) for e in endpoints if e.ServerCertificate}
+    if pinned not in offered:
+
+        def fp(der: bytes) -> str:
+            return hashlib.sha256(der).hexdigest()[:16]
+
+        got = ", ".join(sorted(fp(c) for c in offered)) or "none"
+        raise CertificateMismatch(
+            f"certificate mismatch: the server presents SHA-256 {got}, the pinned "
+            f"io.security.server_certificate {pinned_path} is {fp(pinned)}; a different server (or a man "
+            "in the middle) answers at this URL, or the pinned file is out of date"
+        )
 
 
 def _certificate_uri(path: str) -> str | None:

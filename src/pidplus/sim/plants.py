@@ -55,7 +55,8 @@ class Demonstrator:
     """A plant, its design model and design, the actuator range and a test scenario."""
 
     name: str
-    plant: SDPModel
+    #: the simulated process: an SDP-TF model, or a first-principles :class:`ODEPlant`
+    plant: SDPModel | ODEPlant
     model: SDPModel
     design: LQ | Poles
     u_min: float
@@ -73,6 +74,9 @@ class Demonstrator:
     notes: str = ""
     #: output level at which on-site PID tuning experiments run (None: middle of the setpoint range)
     tune_at: float | None = None
+    #: the scenario's own default spec for ``compare --tuned`` / ``tune`` (keys of
+    #: :class:`pidplus.evaluation._tune.Spec`; empty: the issue-12 default "no overshoot, inside the band")
+    spec: dict[str, float] = field(default_factory=dict)
     #: further SDPPIDPlus options of the designed controller (du_max, form, law, structure,
     #: y_range, dy_max...), e.g. those of a controller file; :meth:`controller` passes them on
     controller_options: dict[str, Any] = field(default_factory=dict)
@@ -222,7 +226,7 @@ def reeling_full_range() -> Demonstrator:
 # First-principles plants: continuous-time ODEs sampled under a zero-order hold
 # ---------------------------------------------------------------------------------------------
 
-#: classic Runge-Kutta (RK4) sub-steps per sample of the first-principles plants (see ODEPlant)
+#: classic Runge-Kutta (RK4) sub-steps per sample of the first-principles plants (default; see ODEPlant)
 RK4_SUBSTEPS = 8
 
 
@@ -246,16 +250,19 @@ class ODEPlant:
       plant's own disturbance stream (e.g. the buffer flow of the pH CSTR), read at the sample
       index counted from ``reset()``; ``None`` holds the nominal value.
 
-    Integration: RK4 with :data:`RK4_SUBSTEPS` equal sub-steps per sample (the right-hand sides are
-    smooth and the sub-step is below a tenth of the fastest time constant of every plant here; the
-    tests check the sampled trajectories against ``scipy.integrate.solve_ivp`` at rtol = 1e-10 and
-    state the error).  Hand-written RK4 rather than ``solve_ivp``: the batch path advances N runs
-    with different inputs at once (one vectorised step for all runs, where ``solve_ivp`` would need
-    one call per run and sample: ~400 us each, measured, against ~60 us for the whole batch step).
+    Integration: RK4 with ``substeps`` equal sub-steps per sample (default :data:`RK4_SUBSTEPS`; the
+    pH CSTR 4: its fastest time constant, the 88 s residence time, is 23 sub-steps of 3.75 s); the
+    tests check the sampled trajectories against ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-11)
+    within 1e-7 (measured: 4.5e-8 pH, 2.1e-9 cm, 7.5e-9 C; the tank emptying towards h = 0,
+    where sqrt(h) is not smooth, 2e-4 cm).  Hand-written RK4 rather than ``solve_ivp``: the batch
+    path advances N runs with different inputs at once, one vectorised step for all of them, where
+    ``solve_ivp`` needs one call per run and sample (measured on the pH CSTR, 8 runs, one sample,
+    load average 8.5: 8 solve_ivp calls at rtol 1e-8 take 10 x the time of one batch RK4 step).
     """
 
     name = "ODE plant"
     dt = 1.0
+    substeps = RK4_SUBSTEPS
     delay = 1
     #: output and input lags read by ``output`` (the simulators size their histories from them)
     lags = (1, 1)
@@ -290,6 +297,28 @@ class ODEPlant:
         y = self.measure(self.steady_state(u, d))
         return float(y) if np.ndim(y) == 0 else y
 
+    @property
+    def disturbance_start(self) -> int | None:
+        """First sample at which the disturbance stream moves (None: it never does).
+
+        The simulators read it like the first change of ``d_in``/``d_out``: the metrics of the
+        setpoint response (overshoot, settling) stop there.
+        """
+        if self.disturbance is None or self.disturbance.size == 0:
+            return None
+        moved = np.flatnonzero(self.disturbance != self.disturbance[0])
+        return int(moved[0]) if moved.size else None
+
+    def steady_input(self, y: float, d: Any = None) -> float:
+        """Return the constant input whose steady output is y (brentq on the static curve, ``u_range``)."""
+        from scipy.optimize import brentq
+
+        lo, hi = self.u_range
+        f = lambda u: float(self.steady_output(u, d)) - float(y)  # noqa: E731
+        if not (np.isfinite(lo) and np.isfinite(hi)) or f(lo) * f(hi) > 0:
+            raise ValueError(f"output {y:g} is no steady state for an input in {self.u_range} ({self.name})")
+        return float(brentq(f, lo, hi, xtol=1e-12, rtol=1e-14))
+
     def d_at(self, k: int) -> float:
         """Return the disturbance stream at sample k (nominal without a series; the last value held)."""
         if self.disturbance is None or self.disturbance.size == 0:
@@ -302,10 +331,11 @@ class ODEPlant:
 
     def step_state(self, x: np.ndarray, u: Any, d: Any, dt: float | None = None) -> np.ndarray:
         """Advance states x over ``dt`` (default: one sample) with u and d held (RK4, Eq. ZOH)."""
-        h = (self.dt if dt is None else float(dt)) / RK4_SUBSTEPS
-        u = np.asarray(u, dtype=float)
-        d = np.asarray(d, dtype=float)
-        for _ in range(RK4_SUBSTEPS):
+        n_sub = int(getattr(self, "substeps", RK4_SUBSTEPS))
+        h = (self.dt if dt is None else float(dt)) / n_sub
+        u = np.broadcast_to(np.asarray(u, dtype=float), np.shape(x)[1:])
+        d = np.broadcast_to(np.asarray(d, dtype=float), np.shape(x)[1:])
+        for _ in range(n_sub):
             k1 = self.rhs(x, u, d)
             k2 = self.rhs(x + 0.5 * h * k1, u, d)
             k3 = self.rhs(x + 0.5 * h * k2, u, d)
@@ -344,17 +374,32 @@ class ODEPlant:
         return y
 
 
-def _bisect_increasing(f: Callable[[np.ndarray], np.ndarray], lo: float, hi: float, shape: tuple[int, ...],
-                       iters: int = 48) -> np.ndarray:
-    """Root of an increasing f on [lo, hi], element-wise (bisection, |error| <= (hi-lo)/2^iters)."""
-    a = np.full(shape, float(lo))
-    b = np.full(shape, float(hi))
-    for _ in range(iters):
-        m = 0.5 * (a + b)
-        pos = f(m) > 0.0
-        b = np.where(pos, m, b)
-        a = np.where(pos, a, m)
-    return 0.5 * (a + b)
+def _newton_increasing(f: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], lo: float, hi: float,
+                       x0: np.ndarray, tol: float = 1e-12, max_iter: int = 200) -> np.ndarray:
+    """Root of an increasing f on [lo, hi], element-wise: Newton steps safeguarded by bisection.
+
+    ``f(x)`` returns (f, f').  Each iteration narrows the bracket with the sign of f; a Newton step
+    that leaves the bracket (or is not finite) is replaced by its midpoint, so the iteration cannot
+    diverge and ends within ``tol`` of the root (checked against brentq in tests/test_plants_ode.py).
+    Warm-started from the last sample's pH it takes 2-3 steps instead of 48 halvings.
+    """
+    x = np.clip(np.array(x0, dtype=float), lo, hi)
+    a = np.full(x.shape, float(lo))
+    b = np.full(x.shape, float(hi))
+    for _ in range(max_iter):
+        fx, dfx = f(x)
+        pos = fx > 0.0
+        b = np.where(pos, x, b)
+        a = np.where(pos, a, x)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = x - fx / dfx
+        bad = ~np.isfinite(xn) | (xn < a) | (xn > b)
+        xn = np.where(bad, 0.5 * (a + b), xn)
+        done = np.all(np.abs(xn - x) <= tol) or np.all(b - a <= tol)
+        x = xn
+        if done:
+            break
+    return x
 
 
 #: Henson & Seborg (1994), Table I: the nominal pH neutralisation CSTR (acid HNO3, buffer NaHCO3,
@@ -389,6 +434,7 @@ class PHCSTR(ODEPlant):
     """
 
     name = "pH neutralisation CSTR (Henson & Seborg 1994)"
+    substeps = 4
     #: below q3 = Cv z^n - q1 - q2 = 3.05 ml/s the steady level would fall under the outlet (h < 0)
     u_range = (4.0, 40.0)
     y_range = (3.0, 11.0)
@@ -423,6 +469,8 @@ class PHCSTR(ODEPlant):
         dwa = (q1 * (p["Wa1"] - wa) + q2 * (p["Wa2"] - wa) + q3 * (p["Wa3"] - wa)) / Ah
         dwb = (q1 * (p["Wb1"] - wb) + q2 * (p["Wb2"] - wb) + q3 * (p["Wb3"] - wb)) / Ah
         dh = (q1 + q2 + q3 - self.Cv * (h + p["z"]) ** p["n"]) / p["A"]
+        if np.shape(dwa) == np.shape(dwb) == np.shape(dh):  # the common case (step_state broadcasts u, d)
+            return np.array((dwa, dwb, dh))
         return np.stack(np.broadcast_arrays(dwa, dwb, dh))
 
     def titration(self, pH: Any, wa: Any, wb: Any) -> Any:
@@ -433,17 +481,35 @@ class PHCSTR(ODEPlant):
                 / (1.0 + 10.0 ** (p["pK1"] - pH) + 10.0 ** (pH - p["pK2"]))
                 - 10.0 ** (-pH))
 
-    def ph(self, wa: Any, wb: Any) -> Any:
-        """Return the pH of the invariants: the root of (P4) in [-2, 16].
+    def titration_slope(self, pH: Any, wa: Any, wb: Any) -> Any:
+        """Return d/dpH of the left side of (P4) (positive: the left side increases with the pH)."""
+        p, ln10 = self.p, np.log(10.0)
+        e2, e1 = 10.0 ** (pH - p["pK2"]), 10.0 ** (p["pK1"] - pH)
+        num, den = 1.0 + 2.0 * e2, 1.0 + e1 + e2
+        dnum, dden = 2.0 * ln10 * e2, ln10 * (e2 - e1)
+        return ln10 * (10.0 ** (pH - p["pKw"]) + 10.0 ** (-pH)) + wb * (dnum * den - num * dden) / den**2
 
-        Vectorised bisection (48 halvings of 18 pH units: error < 1e-13); brentq is scalar only.
+    def ph(self, wa: Any, wb: Any, guess: Any = 7.0) -> Any:
+        """Return the pH of the invariants: the root of (P4) in [-2, 16] (within 1e-12 pH).
+
+        Newton's method safeguarded by bisection (:func:`_newton_increasing`), vectorised over runs
+        (scipy's brentq is scalar only); ``guess`` is the start (the last sample's pH in simulation).
         """
         wa, wb = np.broadcast_arrays(np.asarray(wa, dtype=float), np.asarray(wb, dtype=float))
-        return _bisect_increasing(lambda v: self.titration(v, wa, wb), -2.0, 16.0, wa.shape)
+        x0 = np.broadcast_to(np.asarray(guess, dtype=float), wa.shape)
+
+        def f(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return self.titration(v, wa, wb), self.titration_slope(v, wa, wb)
+
+        return _newton_increasing(f, -2.0, 16.0, x0)
 
     def measure(self, x: np.ndarray) -> np.ndarray:
-        """Return the pH of the effluent, Eq. (P4)."""
-        return self.ph(x[0], x[1])
+        """Return the pH of the effluent, Eq. (P4) (warm-started from the last pH computed)."""
+        last = getattr(self, "_last_ph", None)
+        guess = last if last is not None and np.shape(last) == np.shape(x[0]) else 7.0
+        y = self.ph(x[0], x[1], guess)
+        self._last_ph = y
+        return y
 
     def steady_state(self, u: Any, d: Any = None) -> np.ndarray:
         """Equilibrium of (P1)-(P3): flow-weighted invariants, level from q4 = q1 + q2 + q3."""
@@ -575,9 +641,10 @@ def ph_neutralisation() -> Demonstrator:
     Plant: the first-principles CSTR :class:`PHCSTR` (Henson & Seborg 1994), dt = 15 s, base flow
     u = q3 in [4, 40] ml/s.  Model: :func:`ph_model`, identified from a simulated multi-level
     experiment.  Design: the SDP-PI+ form (n = 1, Eqs. 17-19) with the incremental law (Eq. 36:
-    a gain that moves with the pH does not bump the input), LQ with Q = diag(1, 0.1) (output,
-    integral-of-error states), R = 1, P frozen at pH 7.  Scenario (120 min): steady at pH 7;
-    setpoint 7 -> 9 at 2.5 min, 9 -> 5 at 30 min, 5 -> 7 at 60 min; the buffer flow q2 steps
+    a gain that moves with the pH does not bump the input), LQ with Q = diag(100, 1) (states z, e of
+    Eq. 18), R = 1, P frozen at pH 7.  Scenario (120 min): steady at pH 7;
+    setpoint ramps across the titration curve, 7 -> 9 from 2.5 to 12.5 min, held to 30 min,
+    9 -> 5 from 30 to 50 min, held to 65 min, 5 -> 7 from 65 to 75 min; the buffer flow q2 steps
     0.55 -> 1.1 ml/s at 90 min; 0.005 pH measurement noise.  The process gain dpH/dq3 is 0.50
     at pH 7, 2.6 at pH 8, 1.0 at pH 9 and 1.4 at pH 5 (docs/plants.md).
     """
@@ -587,14 +654,19 @@ def ph_neutralisation() -> Demonstrator:
     model = ph_model()
     y0 = 7.0
     u0 = plant.steady_input(y0)
-    r = _steps(T, [(0, y0), (10, 9.0), (120, 5.0), (240, 7.0)])
+    # ramps across the titration curve: the scheduling variable (the pH) moves at a rate the loop
+    # follows, so the frozen model at the current pH is the loop's local model along the way
+    r = _ramps(T, [(0, y0), (10, y0), (50, 9.0), (120, 9.0), (200, 5.0), (260, 5.0), (300, 7.0)])
     return Demonstrator(
         name="ph", plant=plant, model=model,
-        design=LQ(Q=np.diag([1.0, 0.1]), R=1.0, frozen={"y": 7.0}),
+        design=LQ(Q=np.diag([100.0, 1.0]), R=1.0, frozen={"y": 7.0}),
         u_min=4.0, u_max=40.0, y_label="pH", u_label="base flow q3 (ml/s)",
         r=r, y0=y0, u0=u0, d_out=np.zeros(T), d_in=np.zeros(T), noise_std=0.005, band=0.05,
-        notes="setpoints 7 -> 9 -> 5 -> 7 across the titration curve, buffer flow step 0.55 -> 1.1 ml/s",
+        notes="setpoint ramps 7 -> 9 -> 5 -> 7 across the titration curve, buffer flow step 0.55 -> 1.1 ml/s",
         tune_at=7.0, controller_options={"form": "pi+", "law": "incremental"},
+        # a loop of type 1 that follows a ramp lags it and overshoots where the ramp ends; 2 % of a
+        # 2-4 pH move (0.04-0.08 pH) is within a pH electrode's accuracy (docs/evaluation.md)
+        spec={"max_overshoot_pct": 2.0, "min_band_after_rise_pct": 95.0},
     )
 
 
