@@ -37,6 +37,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from pidplus.control._local import identified_model
+from pidplus.control._margins import frozen_points, loop_tf, modulus_margin, sensitivity_peak, stable_tf
 from pidplus.control._nmss import state_names
 from pidplus.control._specs import LQ, Poles
 from pidplus.errors import DesignError
@@ -93,10 +95,21 @@ class Spec(BaseModel):
         Total variation of u, largest |u_k - u_(k-1)|.
     max_saturated_pct : float, optional
         % of the time at an actuator limit.
+    max_ms : float, optional
+        Largest modulus margin Ms = max |1/(1 + L)| of the loop at the frozen points (the design's
+        operating point and 5 equilibria across the model's range; :func:`pidplus.control.modulus_margin`),
+        e.g. 1.6 (Grimholt & Skogestad's robust PI/PID trade-off).  The figure ``ms`` is computed
+        and reported for every search; ``max_ms`` constrains it.
     robust : {"nominal", "worst", "p95"}
         Score the nominal plant, or the worst / 95th-percentile value (of the criterion and of
         every constrained figure) over ``n_draws`` plants whose actuator gain is drawn uniformly in
         ``gain_range`` (the endpoints and 1 always included).
+    plants : {"gain", "range"}
+        The plant set of a robust score: actuator gains drawn in ``gain_range`` (default), or the
+        model's own local gains across its identified range (the static gains of the local
+        linearisations at the frozen points of ``max_ms``, relative to the operating point's),
+        applied as actuator gains to the scenario's plant: a design tuned at one operating point
+        then holds where the model says the process gain is different.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -109,10 +122,12 @@ class Spec(BaseModel):
     max_tv_u: float | None = Field(None, gt=0.0)
     max_du: float | None = Field(None, gt=0.0)
     max_saturated_pct: float | None = Field(None, ge=0.0, le=100.0)
+    max_ms: float | None = Field(None, ge=1.0)
     band: float = Field(0.05, gt=0.0)
     settle: float = Field(0.02, gt=0.0)
     robust: Literal["nominal", "worst", "p95"] = "nominal"
     gain_range: tuple[float, float] = (0.8, 1.25)
+    plants: Literal["gain", "range"] = "gain"
     n_draws: int = Field(5, ge=3, le=200)
 
     @model_validator(mode="after")
@@ -150,7 +165,7 @@ class Spec(BaseModel):
         table = (
             ("max_overshoot_pct", "overshoot_pct"), ("max_settling_time", "settling_time"),
             ("min_band_after_rise_pct", "band_after_rise_pct"), ("max_tv_u", "tv_u"),
-            ("max_du", "max_du"), ("max_saturated_pct", "saturated_pct"),
+            ("max_du", "max_du"), ("max_saturated_pct", "saturated_pct"), ("max_ms", "ms"),
         )
         return [(f, m, float(getattr(self, f))) for f, m in table if getattr(self, f) is not None]
 
@@ -271,8 +286,9 @@ class _Population:
         kinds = {c.plan.kind for c in ctrls}
         if len(kinds) != 1:
             raise ValueError(f"a population needs designs of one kind, got {sorted(kinds)}")
-        if getattr(c0, "law", "state") != "state":
-            raise ValueError("a population runs the state-feedback law (Eq. 24)")
+        if getattr(c0, "law", "state") not in ("state", "velocity"):
+            raise ValueError("a population runs the state-feedback law (Eq. 24) and its velocity form")
+        self.velocity = getattr(c0, "law", "state") == "velocity" and c0.plan.kind != "fixed"
         self.ctrls, self.repeat = list(ctrls), int(repeat)
         self.N = len(self.ctrls) * self.repeat
         self.kind = c0.plan.kind
@@ -387,6 +403,11 @@ class _Population:
         e = r - y
         s = -y if self.feedback else e
         S, Y, U = self.S, self.Y, self.U
+        if self.velocity:  # x_(k-1) before the histories move: S[i] = s_(k-1-i), U[j] = u_(k+1-j)
+            Xp = self._x(self.z, S[0], self.de)
+            for q, i in enumerate(self.i_u):
+                Xp[i] = U[q + 3]
+            k_prev = self.k
         if self.n >= 2:
             de = s - S[0]  # Eq. (11)
         else:
@@ -397,6 +418,11 @@ class _Population:
         Y[1] = y
         self._gain()
         z = self.z + e
+        if self.velocity:  # rebase the integral state on the new gain (SDPPIDPlus, law="velocity")
+            kz = self.k[:, 0]
+            with np.errstate(all="ignore"):
+                dz = np.einsum("nj,jn->n", k_prev - self.k, Xp) / np.where(kz != 0.0, kz, np.inf)
+            z = z + np.where(np.isfinite(dz), dz, 0.0)
         X = self._x(z, s, de)
         u_raw = -np.einsum("nj,jn->n", self.k, X)
         lo, hi = self.u_min, self.u_max
@@ -572,10 +598,48 @@ def _pid_starts(d: Demonstrator, structure: str) -> tuple[list[NDArray[np.float6
             x += [math.log10(max(Td, d.dt / 10)), 1.0]
         starts.append(np.array(x))
         sign = math.copysign(1.0, K)
+    simc = _simc_start(d, structure)
+    if simc is not None:
+        if not starts:
+            sign = simc[1]
+        if simc[1] == sign:
+            starts.append(simc[0])
     if not starts:
         raise DesignError(f"no rule could start the {structure.upper()} search on {d.name}: every "
-                          "step/relay test failed; give x0")
+                          "step/relay test failed and the model has no usable linearisation; give x0")
     return starts, sign
+
+
+def _simc_start(d: Demonstrator, structure: str) -> tuple[NDArray[np.float64], float] | None:
+    """SIMC PI(D) settings (Skogestad 2003, tau_c = theta) of the design model's linearisation.
+
+    The model's local linearisation at the scenario's operating point, read as a first-order plus
+    dead-time process: gain K = B(1)/A(1), time constant tau = -dt / ln(p) of the dominant pole p,
+    dead time theta = (delay - 1/2) dt (the half sample of the hold).  The start of the PID search
+    when the simulated step and relay tests cannot tune (a first-order plant without delay has no
+    reaction-curve dead time and a relay cycle set by the sampling).
+    """
+    try:
+        lin = d.model.linearise(d.u0, d.y0)
+    except (ValueError, ArithmeticError, AttributeError):
+        return None
+    K = lin.gain
+    pole = _dominant_real(lin.poles)
+    if not (math.isfinite(K) and K != 0.0 and 0.0 < pole < 1.0):
+        return None
+    tau = -d.dt / math.log(pole)
+    theta = (lin.delay - 0.5) * d.dt
+    Kc = tau / (abs(K) * 2.0 * theta)
+    Ti = min(tau, 8.0 * theta)
+    x = [math.log10(Kc), math.log10(Ti)]
+    if structure == "pid":
+        x += [math.log10(d.dt / 10), 1.0]
+    return np.array(x), math.copysign(1.0, K)
+
+
+def _dominant_real(poles: NDArray[np.complex128]) -> float:
+    p = np.asarray(poles, dtype=complex)
+    return float(p[int(np.argmax(np.abs(p)))].real) if p.size else math.nan
 
 
 def _pid_space(d: Demonstrator, structure: str) -> tuple[_Space, float]:
@@ -629,8 +693,14 @@ class _Evaluator:
         T = d.r.size
         self.noise = (np.random.default_rng(seed).normal(0.0, 1.0, T) * float(d.noise_std)
                       if d.noise_std else None)
+        try:  # the frozen points of the robustness margin (the operating point and the model's range)
+            self.points = frozen_points(d.model, d.u0, d.y0)
+        except (ValueError, ArithmeticError):
+            self.points = []
         if spec.robust == "nominal":
             self.draws = np.ones(1)
+        elif spec.plants == "range":
+            self.draws = self._range_gains()
         else:
             lo, hi = spec.gain_range
             extra = np.random.default_rng(seed + 7919).uniform(lo, hi, max(spec.n_draws - 3, 0))
@@ -638,6 +708,54 @@ class _Evaluator:
         self.cons = spec.constraints()
         self.n_evals = 0
         self.elapsed = 0.0
+
+    def _range_gains(self) -> NDArray[np.float64]:
+        """Local static gains across the model's range relative to the operating point's (1 first)."""
+        gains = []
+        plant = identified_model(self.d.model)  # a local design model's own Jacobian is not the plant's
+        for u, y in self.points:
+            try:
+                g = plant.linearise(u, y).gain
+            except (ValueError, ArithmeticError):
+                continue
+            if math.isfinite(g) and g != 0.0:
+                gains.append(g)
+        if len(gains) < 2 or gains[0] == 0.0:
+            return np.ones(1)
+        ratio = np.array(gains[1:]) / gains[0]
+        ratio = np.clip(ratio[ratio > 0], 0.05, 20.0)  # a sign change is not a gain perturbation
+        return np.concatenate([[1.0], ratio])
+
+    def ms(self, ctrl: Any, X: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Modulus margin of every candidate at the frozen points (SDP-PID+: ``ctrl`` a list)."""
+        if not self.points:
+            return np.full(len(X), np.nan)
+        if not self.pid:
+            return np.array([modulus_margin(c, self.points) for c in ctrl])
+        D = self.draws.size
+        p = ctrl._p
+        out = np.ones(len(X))
+        plant = identified_model(self.d.model)
+        for u, y in self.points:
+            try:
+                lin = plant.linearise(u, y)
+            except (ValueError, ArithmeticError):
+                return np.full(len(X), np.inf)
+            pp = np.polynomial.polynomial
+            dt = self.d.dt
+            for i in range(len(X)):
+                kp, ki, kd, tf = (float(np.ravel(p[n])[i * D]) for n in ("kp", "ki", "kd", "tf"))
+                # C(z^-1) of the PID's backward-Euler law (feedback from y): kp + ki dt/(1 - z^-1)
+                # + kd (1 - z^-1)/((tf + dt) - tf z^-1) over the common denominator
+                dd = np.array([tf + dt, -tf])
+                den = pp.polymul([1.0, -1.0], dd)
+                num = pp.polyadd(pp.polyadd(kp * den, ki * dt * dd), kd * np.array([1.0, -2.0, 1.0]))
+                with np.errstate(all="ignore"):
+                    if not stable_tf(lin.a, lin.b, num, den):
+                        out[i] = math.inf
+                    elif math.isfinite(out[i]):
+                        out[i] = max(out[i], sensitivity_peak(loop_tf(lin.a, lin.b, num, den)))
+        return out
 
     def simulate(self, X: NDArray[np.float64]) -> tuple[dict[str, NDArray[np.float64]], NDArray[np.bool_]]:
         """Figures of every candidate (aggregated over the draws) and which could be designed."""
@@ -657,11 +775,16 @@ class _Evaluator:
                     ok[i] = False
             ctrl = None
             if ctrls:
-                vectorised = getattr(ctrls[0], "law", "state") == "state"
+                vectorised = getattr(ctrls[0], "law", "state") in ("state", "velocity")
                 ctrl = _Population(ctrls, D) if vectorised else _Each(ctrls, D)
         figs = {k: np.full(P, np.nan) for k in (*CRITERIA, "overshoot_pct", "settling_time",
                                                "band_after_rise_pct", "tv_u", "max_du", "saturated_pct",
-                                               "diverged")}
+                                               "diverged", "ms")}
+        if ctrl is not None:
+            if self.pid:
+                figs["ms"] = self.ms(ctrl, X)
+            else:
+                figs["ms"][ok] = self.ms(ctrls, X[ok])
         if ctrl is not None:
             n_ok = int(ok.sum())
             plant = d.plant if D == 1 else _GainScaled(d.plant, np.tile(self.draws, n_ok))
@@ -788,6 +911,9 @@ class DesignResult:
         for k, v in self.params.items():
             lines.append(f"  {k}: {_fmt_param(v)}")
         lines.append(f"  {self.criterion.upper()} = {self.cost:.6g}")
+        ms = self.figures.get("ms", math.nan)
+        if math.isfinite(ms):
+            lines.append(f"  modulus margin Ms = {ms:.3g} at the frozen points (Ms <= 1.6 is robust)")
         for name, m in self.margins.items():
             flag = "ok" if m["margin"] >= 0 else "VIOLATED"
             bind = "  (binding)" if name == self.binding else ""
@@ -885,7 +1011,19 @@ def _resolve(model: Any, scenario: Any, reading: str) -> Demonstrator:
         d = dataclasses.replace(d2, model=d.model) if not isinstance(model, str) else d2
     elif isinstance(scenario, Mapping):
         d = apply_scenario(d, scenario)
-    return d
+    return _identified_plant(d)
+
+
+def _identified_plant(d: Demonstrator) -> Demonstrator:
+    """Simulate the identified model, not the local design model made from it (issue 26).
+
+    A controller designed on the local linearisation (:func:`pidplus.control.local_model`) carries
+    the model it was identified from; a scenario whose plant is the design model runs on that one.
+    """
+    if d.plant is not d.model:
+        return d
+    plant = identified_model(d.model)
+    return d if plant is d.model else dataclasses.replace(d, plant=plant)
 
 
 def _blas_single_thread() -> Any:
@@ -977,6 +1115,9 @@ def _finish(
         figs = {k: float(v[0]) for k, v in figs_b.items()}
     else:
         figs = {k: float(v[0]) for k, v in figs_nom.items()}
+    if "ms" not in figs or not math.isfinite(figs.get("ms", math.nan)):
+        ms = ev.ms(ctrl if ev.pid else [ctrl], np.atleast_2d(x))
+        figs["ms"] = float(ms[0])
     margins = _margins(spec, figs)
     feasible = all(m["margin"] >= 0 for m in margins.values()) and not figs["diverged"]
     binding = min(margins, key=lambda k: margins[k]["margin"] / max(abs(margins[k]["limit"]), 1.0),
