@@ -386,9 +386,11 @@ def test_a_failed_csv_append_is_truncated_and_retried_without_duplicates(tmp_pat
 
 def test_an_event_log_on_a_full_disk_is_counted_not_raised(tmp_path):
     mnt = tmp_path / "full"
-    cfg = sim_config(tmp_path, f"{mnt}/run.parquet", samples=400, extra_log="max_pending = 60")
+    # 1 600 samples: enough failure events after the disk fills that the event log's own appends
+    # outgrow the page tmpfs gave it (with 400, whether one event failed depended on the run)
+    cfg = sim_config(tmp_path, f"{mnt}/run.parquet", samples=1600, extra_log="max_pending = 60")
     out = in_tmpfs(mnt, "48k", [*CLI, "run", str(cfg), "--json"], cwd=tmp_path)
     assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
     summary = json.loads(out.stdout)
-    assert summary["samples"] == 400 and summary["events_unwritten"] > 0
-    assert summary["log_rows_written"] + summary["log_rows_dropped"] == 400
+    assert summary["samples"] == 1600 and summary["events_unwritten"] > 0
+    assert summary["log_rows_written"] + summary["log_rows_dropped"] == 1600
