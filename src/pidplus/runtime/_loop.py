@@ -396,23 +396,13 @@ def run(
                 elif bad and not auto:  # the operator's manual wins over a measurement fault
                     mode = "manual"
                     flags |= Flags.MANUAL
-                    mu = vals.get("manual_u")
-                    u = (
-                        float(mu)
-                        if mu is not None and math.isfinite(mu)
-                        else (u_last if u_last is not None else safe_u)
-                    )
+                    u = _manual_value(vals.get("manual_u"), u_last, safe_u)
                     resync = True  # the controller is not stepped on a bad reading: bumpless later
                 elif bad or op_manual_latched:
                     if op_manual_latched:
                         mode = "manual"
                         flags |= Flags.MANUAL
-                        mu = vals.get("manual_u")
-                        u = (
-                            float(mu)
-                            if mu is not None and math.isfinite(mu)
-                            else (u_last if u_last is not None else safe_u)
-                        )
+                        u = _manual_value(vals.get("manual_u"), u_last, safe_u)
                     elif s.reaction == "hold":
                         mode, u = "hold", (u_last if u_last is not None else safe_u)
                     else:
@@ -422,12 +412,7 @@ def run(
                     manual = not auto
                     if manual:
                         flags |= Flags.MANUAL
-                        mu = vals.get("manual_u")
-                        target = (
-                            float(mu)
-                            if mu is not None and math.isfinite(mu)
-                            else (u_last if u_last is not None else ctrl.u0)
-                        )
+                        target = _manual_value(vals.get("manual_u"), u_last, ctrl.u0)
                         ctrl.set_manual(safety.limit(target, u_last))
                         mode = "manual"
                     elif resync and u_last is not None:
@@ -550,6 +535,13 @@ def run(
             f"loop.max_lost = {cfg.loop.max_lost:g}){where}"
         )
     return res
+
+
+def _manual_value(manual_u: float | None, u_last: float | None, fallback: float) -> float:
+    """Return the operator's manual value if finite, else the last output, else ``fallback``."""
+    if manual_u is not None and math.isfinite(manual_u):
+        return float(manual_u)
+    return u_last if u_last is not None else fallback
 
 
 def _skip_missed(tick: int, start: float, period: float, res: RunResult) -> int:
