@@ -41,6 +41,11 @@ READ_TAGS = ("y", "setpoint", "auto", "manual_u", "trip_reset", "u_applied")
 BOOL_TAGS = ("auto", "trip_reset")
 
 
+
+def _quiet_teardown(record: Any) -> bool:
+    """Drop asyncua's tracebacks of a failing disconnect (the loop reports it as an event)."""
+    return "during disconnect; continuing teardown" not in record.getMessage()
+
 class Backend:
     """The interface every backend implements (see the module docstring)."""
 
@@ -580,6 +585,12 @@ class OpcuaBackend(Backend):
         from asyncua.client.client import Client
 
         logging.getLogger("asyncua").setLevel(logging.ERROR)
+        # a disconnect after a failure (a frozen or lost server) is expected to fail: the loop reports
+        # it as a disconnection event; asyncua's teardown tracebacks ("... raised during disconnect;
+        # continuing teardown") would only print to stderr, depending on timing
+        client_log = logging.getLogger("asyncua.client.client")
+        if _quiet_teardown not in client_log.filters:
+            client_log.addFilter(_quiet_teardown)
         cfg = self.cfg
         client = Client(cfg.url, timeout=cfg.timeout)
         if cfg.security is not None:
