@@ -13,21 +13,34 @@ For each plant of :mod:`pidplus.sim.plants` (pH CSTR, Torricelli tank, heat exch
    model alone ("nominal", ``robust="nominal"``: the explicit opt-in), over a scenario of setpoint
    steps inside the model's identified range;
 5. each controller run ON THE PLANT across its range (setpoint steps and a disturbance step),
-   against a PI tuned on the plant by the same optimiser to the same spec (``tune_pid``).
+   against a PI tuned on the plant by the same optimiser to the same spec (``tune_pid``), its Ms
+   judged on the identified model's linearisations ("pi"), and the same PI search with its Ms
+   judged on the plant's own linearisations ("pi_plant", ``tune_pid(margin_on=...)``: the
+   plant's equilibria at :data:`MARGIN_LEVELS` points across the scenario's range and its
+   setpoints);
+6. every controller's Ms ON THE PLANT (``ms_plant``: :func:`pidplus.evaluation.ms_on_plant`, the
+   worst over the plant's sampled linearisations at the scenario's setpoints and 5 points across
+   the range it crosses; ``ms_plant_dense``: the same over :data:`MARGIN_LEVELS` points, a check
+   that nothing between the 5 points is missed).
 
-    python bench/e2e_plants.py [--plants ph,tank,hx] [--json out.json] [--no-pi]
+``--design-args "--max-ms 1.6"`` passes extra options to ``pidplus design`` (the user path with
+another design: the integration run of issue 26).
+
+    python bench/e2e_plants.py [--plants ph,tank,hx] [--json out.json] [--no-pi] [--design-args ARGS]
     python bench/e2e_plants.py --ph-demo     # the rows of the pH demonstrator's own SDP model
     python bench/e2e_plants.py --ph-bounds   # pH: the time-optimal bound, the plant's own schedule (issue 26)
     python bench/e2e_plants.py --ph-scheduled-pi   # the best scheduled PI+ law searched on the plant
 
 Prints one row per controller: IAE on the plant, overshoot (% of the largest move), Ms at the frozen
-points.  ``tests/test_plants_e2e.py`` runs the same function (slow).
+points (of the design model; the PI's of the identified model or of the plant), Ms on the plant.
+``tests/test_plants_e2e.py`` runs the same function (slow).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import tempfile
 import time
 from pathlib import Path
@@ -36,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from pidplus.control import LQ
+from pidplus.evaluation._plant_margins import ms_on_plant, plant_points, range_levels
 from pidplus.evaluation._tune import Spec, spec_metrics, tune, tune_pid
 from pidplus.runtime import load_controller
 from pidplus.sim import simulate
@@ -61,6 +75,14 @@ SPEC = Spec(criterion="iae", max_ms=1.6)
 ROBUST = Spec(criterion="iae", max_ms=1.6, robust="worst", plants="range")
 #: the model trusted: the explicit opt-in of a nominal score on the identified model
 NOMINAL = Spec(criterion="iae", max_ms=1.6, robust="nominal")
+#: points across the scenario's range of the "Ms on the plant" column (the brief: 5), and of the
+#: denser check and of the margin model of the PI tuned with its Ms judged on the plant
+MS_LEVELS, MARGIN_LEVELS = 5, 21
+
+
+def margin_points(name: str, n: int = MS_LEVELS) -> list[Any]:
+    """The plant's linearisations at the scenario's setpoints and ``n`` points across their range."""
+    return plant_points(PLANTS[name]["make"](), range_levels(PLANTS[name]["r"], n))
 
 
 def _pidplus(*args: str) -> Any:
@@ -129,8 +151,8 @@ def _on_plant(ctrl: Any, d: Demonstrator) -> dict[str, float]:
     return {k: float(v[0]) for k, v in m.items()}
 
 
-def user_path(name: str, folder: Path, *, pi: bool = True) -> dict[str, Any]:
-    """Run steps 1-5 for plant ``name``; return the figures (see the module docstring)."""
+def user_path(name: str, folder: Path, *, pi: bool = True, design_args: str = "") -> dict[str, Any]:
+    """Run steps 1-6 for plant ``name``; return the figures (see the module docstring)."""
     cfg = PLANTS[name]
     t0 = time.perf_counter()
     data = experiment(name, folder)
@@ -139,7 +161,8 @@ def user_path(name: str, folder: Path, *, pi: bool = True) -> dict[str, Any]:
     _pidplus("identify", str(data), "--u", "u", "--y", "y", "--dt", f"{dt:g}", "--sdp", "a1=y[k-1],b1=y[k-1]",
              "--out", str(mfile))
     lo, hi = cfg["u"]
-    des = _pidplus("design", str(mfile), "--out", str(cfile), "--u-min", f"{lo:g}", "--u-max", f"{hi:g}")
+    des = _pidplus("design", str(mfile), "--out", str(cfile), "--u-min", f"{lo:g}", "--u-max", f"{hi:g}",
+                   *shlex.split(design_args))
     ctrl = load_controller(cfile)
     from pidplus.control import identified_model
 
@@ -158,12 +181,26 @@ def user_path(name: str, folder: Path, *, pi: bool = True) -> dict[str, Any]:
     from pidplus.control import frozen_points, modulus_margin
 
     out["design_ms"] = modulus_margin(ctrl, frozen_points(ctrl.model, ctrl.u0, ctrl.y0))
+    pts, dense = margin_points(name), margin_points(name, MARGIN_LEVELS)
+    ctrls = {"design": ctrl, "tuned": tuned, "nominal": nominal}
     if pi:
         dp = Demonstrator(**{**d.__dict__, "model": ident})  # Ms of the PI from the identified model
         pic, pres = tune_pid(dp, SPEC, structure="pi", raise_infeasible=False)
         out["pi"] = _on_plant(pic, d)
         out["pi_ms"] = pres.figures.get("ms")
         out["pi_params"] = pres.params
+        # the same search, its Ms judged on the plant's own linearisations (the dense grid)
+        pp, ppres = tune_pid(dp, SPEC, structure="pi", raise_infeasible=False, margin_on=dense)
+        out["pi_plant"] = _on_plant(pp, d)
+        out["pi_plant_ms"] = ppres.figures.get("ms")
+        out["pi_plant_params"] = ppres.params
+        out["pi_plant_feasible"] = ppres.feasible
+        ctrls.update(pi=pic, pi_plant=pp)
+    for who, c in ctrls.items():
+        out[f"{who}_ms_plant"] = ms_on_plant(c, pts)
+        out[f"{who}_ms_plant_dense"] = ms_on_plant(c, dense)
+    out["ms_plant_levels"] = [float(p[1]) for p in pts]
+    out["design_args"] = design_args
     out["elapsed_s"] = time.perf_counter() - t0
     return out
 
@@ -407,6 +444,8 @@ def main() -> None:
     ap.add_argument("--plants", default="ph,tank,hx")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--no-pi", action="store_true", help="skip the PI tuned on the plant (the slow part)")
+    ap.add_argument("--design-args", default="",
+                    help='extra options of `pidplus design`, e.g. "--max-ms 1.6"')
     ap.add_argument("--ph-demo", action="store_true", help="only the rows of the pH demonstrator's model")
     ap.add_argument("--ph-bounds", action="store_true",
                     help="only the pH bounds: time-optimal IAE; the plant's own schedule tuned on it")
@@ -437,18 +476,20 @@ def main() -> None:
         return
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.plants.split(","):
-            res = user_path(name, Path(tmp), pi=not args.no_pi)
+            res = user_path(name, Path(tmp), pi=not args.no_pi, design_args=args.design_args)
             rows.append(res)
             pi = res.get("pi", {})
-            print(f"{name}: identified {res['identified']} model, design law {res['law']}")
-            for who in ("design", "nominal", "tuned", "pi"):
+            print(f"{name}: identified {res['identified']} model, design law {res['law']}"
+                  + (f", design {args.design_args}" if args.design_args else ""))
+            for who in ("design", "nominal", "tuned", "pi", "pi_plant"):
                 f = res.get(who)
                 if f is None:
                     continue
                 ms = res.get(f"{who}_ms")
                 ratio = f["iae"] / pi["iae"] if pi else float("nan")
-                print(f"{name:5s} {who:7s} IAE {f['iae']:10.4g} ({ratio:5.2f}x PI)  overshoot "
-                      f"{f['overshoot_pct']:6.2f} %  Ms {ms if ms is None else f'{ms:.3g}'}")
+                print(f"{name:5s} {who:8s} IAE {f['iae']:10.4g} ({ratio:5.2f}x PI)  overshoot "
+                      f"{f['overshoot_pct']:6.2f} %  Ms {ms if ms is None else f'{ms:.3g}'}  Ms on the plant "
+                      f"{res[f'{who}_ms_plant']:.3g} (dense {res[f'{who}_ms_plant_dense']:.3g})")
             print(f"{name}: {res['elapsed_s']:.0f} s; {res['design_note'][:200]}")
             print(f"{name}: default tune scored {res['tuned_spec'].robust} over {res['tuned_spec'].plants}, "
                   f"kept untuned {res['tuned_kept_untuned']}; notes: {res['tuned_notes']}")

@@ -31,10 +31,18 @@ from pidplus.control._local import (
 )
 from pidplus.control._lq import LQResult, input_weight, lq, lq_gain, riccati_step, weight_matrix
 from pidplus.control._margins import (
+    BREAKS,
+    closed_loop,
+    frozen_controller,
     frozen_points,
     loop_ss,
     loop_tf,
     modulus_margin,
+    nmss_controller,
+    pid_controller,
+    plant_loop,
+    plant_margin,
+    plant_modulus_margin,
     sensitivity_peak,
     stable_tf,
 )
@@ -64,6 +72,14 @@ __all__ = [
     "loop_ss",
     "loop_tf",
     "modulus_margin",
+    "BREAKS",
+    "closed_loop",
+    "frozen_controller",
+    "nmss_controller",
+    "pid_controller",
+    "plant_loop",
+    "plant_margin",
+    "plant_modulus_margin",
     "sensitivity_peak",
     "stable_tf",
     "K_MAX",

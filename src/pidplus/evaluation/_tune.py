@@ -1520,6 +1520,30 @@ def _raise_infeasible(res: DesignResult, d: Demonstrator) -> None:
         f"misses {what}{extra}; relax that limit or change the search", res)
 
 
+class _PlantMarginEvaluator(_Evaluator):
+    """The PID evaluator whose Ms is judged on given plant linearisations (``tune_pid(margin_on=)``)."""
+
+    def __init__(self, *args: Any, margin_on: Sequence[Any], **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.margin_on = list(margin_on)
+
+    def ms(self, ctrl: Any, X: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Modulus margin of every PID candidate on the plant's own linearisations (the worst)."""
+        from pidplus.control._margins import pid_controller, plant_margin
+
+        D = self.draws.size
+        p = ctrl._p
+        out = np.ones(len(X))
+        for i in range(len(X)):
+            kp, ki, kd, tf = (float(np.ravel(p[n])[i * D]) for n in ("kp", "ki", "kd", "tf"))
+            k = pid_controller(kp, ki, kd, tf, self.d.dt)
+            for _, _, lin in self.margin_on:
+                out[i] = max(out[i], plant_margin(lin, k))
+                if not math.isfinite(out[i]):
+                    break
+        return out
+
+
 def tune_pid(
     target: Any,
     spec: Spec | Mapping[str, Any] | None = None,
@@ -1535,6 +1559,7 @@ def tune_pid(
     progress: Callable[[dict[str, Any]], None] | None = None,
     raise_infeasible: bool = True,
     reading: str = "corrected",
+    margin_on: Sequence[Any] | None = None,
 ) -> tuple[PID, DesignResult]:
     """Tune a discrete PID or PI to the same specification, plant and scenario as :func:`tune`.
 
@@ -1550,6 +1575,13 @@ def tune_pid(
         As ``model`` of :func:`tune` (the plant is the scenario's).
     structure : {"pid", "pi"}
         A PID or a PI.
+    margin_on : sequence of (u, y, (A, B, C, D)), optional
+        Judge the modulus margin (the figure ``ms`` and the constraint ``max_ms``) on these
+        linearisations instead of the scenario model's: e.g. the plant's own at its equilibria
+        (:func:`pidplus.evaluation.plant_points`, ``ODEPlant.linearise``), so that a PI tuned on a
+        plant whose model is wrong holds its margin on the plant (issue 26).  Ms is the worst over
+        them, inf where a loop is unstable (:func:`pidplus.control.plant_margin`); the result's
+        notes say so.
 
     Other Parameters
     ----------------
@@ -1565,7 +1597,8 @@ def tune_pid(
     d = _resolve(target, scenario, reading)
     spec = resolve_robust(spec, d, stated_plant=_stated_plant(target, scenario))
     space, _ = _pid_space(d, structure)
-    ev = _Evaluator(d, spec, space, seed, pid=True)
+    ev = (_Evaluator(d, spec, space, seed, pid=True) if margin_on is None
+          else _PlantMarginEvaluator(d, spec, space, seed, pid=True, margin_on=margin_on))
     if x0 is None:  # start from the best of the rule tunings (feasible and cheapest, else least violating)
         starts = np.array(space.starts)  # type: ignore[attr-defined]
         f, _, _ = ev.fitness(starts)
@@ -1574,6 +1607,10 @@ def tune_pid(
     x, hist, gens = _optimise(ev, space, optimizer=optimizer, popsize=popsize, max_iter=max_iter, seed=seed,
                               progress=prog, x0=None if x0 is None else np.asarray(x0, float))
     res = _finish(ev, space, x, hist, gens, d, spec, seed, optimizer, t0, raise_infeasible)
+    if margin_on is not None:
+        ys = ", ".join(f"{float(pt[1]):.4g}" for pt in margin_on)
+        res.notes.append(f"Ms judged on the given linearisations (the plant's own), {len(margin_on)} "
+                         f"equilibria at y = {ys}")
     return res.controller, res
 
 

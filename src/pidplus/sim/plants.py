@@ -369,6 +369,57 @@ class ODEPlant:
             x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         return x
 
+    # -- the plant's own sampled linearisation (issue 26: margins judged on the plant) -------------
+    def linearise(self, u: Any, d: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Return (A_d, B_d, C_d, D_d): the plant's sampled linearisation at the steady state of ``u``.
+
+        ``x_(k+1) = x_ss + A_d (x_k - x_ss) + B_d (u_k - u)`` and ``y_k = y_ss + C_d (x_k - x_ss)
+        + D_d (u_k - u)``, to first order, under the zero-order hold and the plant's own integration
+        (:meth:`step_state`, one sample of RK4), i.e. exactly the map the simulations step.  Central
+        differences of :meth:`step_state` and :meth:`measure` around :meth:`steady_state` (``d``:
+        the disturbance stream, default nominal), step ``cbrt(eps) max(|x_i|, 1e-8)`` per state
+        (relative truncation and round-off errors about 1e-10; checked against the continuous
+        Jacobian sampled by ``scipy.signal.cont2discrete`` and the analytic poles,
+        ``tests/test_plant_margins.py``).  ``measure`` reads only x, so ``D_d`` is zero; it is
+        returned for the general (A, B, C, D) contract.  A multivariable plant gives B (n_x, n_u),
+        C (n_y, n_x).
+        """
+        dd = float(self.d_nominal if d is None else d)
+        ua = np.atleast_1d(np.asarray(u, dtype=float)).ravel()
+        uu: Any = float(ua[0]) if self.n_inputs == 1 else ua
+        x0 = np.asarray(self.steady_state(uu, dd), dtype=float).ravel()
+        nx, nu = x0.size, ua.size
+        saved = self.__dict__.get("_last_ph")  # measure() may keep a warm start: leave it as it was
+        rel = float(np.finfo(float).eps) ** (1.0 / 3.0)
+        hx = rel * np.maximum(np.abs(x0), 1e-8)
+        hu = rel * np.maximum(np.abs(ua), 1e-8)
+        X = np.concatenate([x0[:, None] + np.diag(hx), x0[:, None] - np.diag(hx),
+                            np.repeat(x0[:, None], 2 * nu, axis=1)], axis=1)
+        U = np.concatenate([np.repeat(ua[:, None], 2 * nx, axis=1), ua[:, None] + np.diag(hu),
+                            ua[:, None] - np.diag(hu)], axis=1)
+        try:
+            Xn = np.asarray(self.step_state(X, U[0] if self.n_inputs == 1 else U, dd), dtype=float)
+            Y = np.atleast_2d(np.asarray(self.measure(X[:, : 2 * nx]), dtype=float))
+        finally:
+            if saved is None:
+                self.__dict__.pop("_last_ph", None)
+            else:
+                self.__dict__["_last_ph"] = saved
+        A = (Xn[:, :nx] - Xn[:, nx: 2 * nx]) / (2.0 * hx)
+        B = (Xn[:, 2 * nx: 2 * nx + nu] - Xn[:, 2 * nx + nu:]) / (2.0 * hu)
+        C = (Y[:, :nx] - Y[:, nx:]) / (2.0 * hx)
+        return A, B, C, np.zeros((C.shape[0], nu))
+
+    def equilibria(self, ys: Sequence[float], d: Any = None) -> list[tuple[float, float]]:
+        """Return the (u, y) equilibria of the outputs ``ys`` (:meth:`steady_input`; unreachable skipped)."""
+        out = []
+        for y in ys:
+            try:
+                out.append((self.steady_input(float(y), d), float(y)))
+            except ValueError:
+                continue
+        return out
+
     def output(self, Y: Any, U: Any, V: Any = None) -> Any:
         """y_k after one sample with the input held at U[1] = u_(k-1) (see the class docstring).
 
