@@ -54,7 +54,7 @@ def _jacobian_zoh(p, u):
 def test_the_sampled_linearisation_is_the_continuous_jacobian_under_zoh(cls, us):
     p = cls()
     for u in us:
-        A, B, C, D = p.linearise(u)
+        A, B, C, D = p.sampled_linearisation(u)
         Ad, Bd = _jacobian_zoh(p, u)
         assert np.max(np.abs(A - Ad)) <= 1e-6 * np.max(np.abs(Ad))
         assert np.max(np.abs(B - Bd)) <= 1e-6 * np.max(np.abs(Bd))
@@ -69,7 +69,7 @@ def test_the_sampled_linearisation_is_the_continuous_jacobian_under_zoh(cls, us)
 def test_the_plants_poles_are_the_analytic_ones():
     tank = TorricelliTank()
     for u in (2.0, 7.5, 15.0):
-        A, B, C, _ = tank.linearise(u)
+        A, B, C, _ = tank.sampled_linearisation(u)
         h = float(tank.steady_output(u))
         tau = 2 * tank.A * h / u  # Eq. (T3)
         p = math.exp(-tank.dt / tau)
@@ -79,14 +79,14 @@ def test_the_plants_poles_are_the_analytic_ones():
         assert C[0, 0] == pytest.approx(1.0, rel=1e-10)
     hx = HeatExchanger()
     for w in (0.1, 0.3, 0.7):
-        A, B, C, _ = hx.linearise(w)
+        A, B, C, _ = hx.sampled_linearisation(w)
         m = hx.miso_model(w, measured=False)  # Eq. (H4): the exact ZOH sampling
         assert A[0, 0] == pytest.approx(-m.frozen()[0][0], rel=1e-6)
         assert (C @ B).item() == pytest.approx(m.frozen()[1][0], rel=1e-6)
     ph = PHCSTR()
     P = ph.p
     for u in (8.0, 15.6, 30.0):
-        A, B, C, _ = ph.linearise(u)
+        A, B, C, _ = ph.sampled_linearisation(u)
         x = ph.steady_state(u)
         q = P["q1"] + P["q2"] + u
         mix = math.exp(-ph.dt * q / (P["A"] * x[2]))  # (P1)-(P2): the residence time, twice
@@ -105,7 +105,7 @@ def test_linearise_leaves_the_running_plant_alone():
     p = PHCSTR()
     y = p.simulate(np.full(5, 15.6))
     before = p.__dict__.get("_last_ph")
-    p.linearise(20.0)
+    p.sampled_linearisation(20.0)
     assert p.__dict__.get("_last_ph") is before
     assert p.equilibria([7.0, 20.0]) == [(pytest.approx(p.steady_input(7.0)), 7.0)]  # pH 20: unreachable
     assert y.shape == (5,)
@@ -233,7 +233,7 @@ def test_an_unstable_loop_on_the_plant_is_inf_and_a_stable_one_is_its_simulated_
     """The closed-loop eigenvalues against a simulation of the plant's ODE with the PI near pH 7."""
     p = PHCSTR()
     u0 = p.steady_input(7.0)
-    lin = p.linearise(u0)
+    lin = p.sampled_linearisation(u0)
     for K, Ti, expect_stable in ((1.0, 60.0, True), (40.0, 5.0, False)):
         k = pid_controller(K, K / Ti, 0.0, 0.0, p.dt)
         assert math.isfinite(plant_margin(lin, k)) == expect_stable
@@ -247,3 +247,56 @@ def test_an_unstable_loop_on_the_plant_is_inf_and_a_stable_one_is_its_simulated_
             x = p.step_state(x, pid.step(7.0, y), p.d_nominal)
         grows = max(dev[-50:]) > 100 * dev[0]
         assert grows != expect_stable
+
+
+def _tank_scenario(model_gain_factor: float):
+    """A short Torricelli-tank scenario whose design model's gain is off by a factor (the model error)."""
+    from pidplus.sim.plants import Demonstrator
+
+    tank = TorricelliTank()
+    u0 = tank.steady_input(10.0)
+    A, B, C, _ = tank.sampled_linearisation(u0)
+    p, b = float(A[0, 0]), float((C @ B).item()) * model_gain_factor
+    y0 = 10.0
+    model = SDPModel(a=[-p], b=[b], offset=y0 * (1 - p) - b * u0, dt=tank.dt, bounds={"y": (5.0, 15.0)})
+    T = 90
+    r = np.full(T, y0)
+    r[10:50], r[50:] = 13.0, 8.0
+    z = np.zeros(T)
+    return tank, Demonstrator(name="tank (short)", plant=tank, model=model, design=LQ(), u_min=0.0,
+                              u_max=20.0,
+                              y_label="h", u_label="q", r=r, y0=y0, u0=u0, d_out=z, d_in=z,
+                              noise_std=0.0)
+
+
+def test_tune_pid_judges_the_margin_on_the_plant_when_asked():
+    """tune_pid(margin_on=): the PI's Ms constraint judged on the plant's linearisations, recomputed
+    by scipy's transfer functions; the same search judged on a model with half the plant's gain
+    spends a margin the plant does not give."""
+    from pidplus.evaluation._tune import Spec, tune_pid
+
+    tank, d = _tank_scenario(0.5)
+    pts = plant_points(tank, [8.0, 10.0, 13.0])
+    spec = Spec(criterion="iae", max_ms=1.2)
+    kw = dict(structure="pi", max_iter=6, popsize=6, raise_infeasible=False)
+    c_plant, r_plant = tune_pid(d, spec, margin_on=pts, **kw)
+    c_model, r_model = tune_pid(d, spec, **kw)
+    assert any("the plant's own" in n for n in r_plant.notes)
+
+    def ms_scipy(c):  # the PI u = -(K + K dt/Ti / (1 - z^-1)) y on P = C (zI - A)^-1 B, by scipy
+        worst = 1.0
+        for _, _, (A, B, C, D) in pts:
+            pn, pd = sig.ss2tf(A, B, C, D)
+            kp, ki = float(c.kp), float(c.ki)
+            cn, cd = np.array([kp + ki * c.dt, -kp]), np.array([1.0, -1.0])
+            char = np.polyadd(np.polymul(pd, cd), np.polymul(pn[0], cn))
+            if np.max(np.abs(np.roots(char))) >= 1.0:
+                return math.inf
+            _, S = sig.freqz(np.polymul(pd, cd), char, worN=_omega())
+            worst = max(worst, float(np.max(np.abs(S))))
+        return worst
+
+    assert r_plant.figures["ms"] == pytest.approx(ms_scipy(c_plant), rel=1e-9)
+    assert r_plant.feasible and ms_scipy(c_plant) <= 1.2 + 1e-9
+    assert r_model.feasible and r_model.figures["ms"] <= 1.2 + 1e-9  # on the model ...
+    assert ms_scipy(c_model) > 1.25  # ... but not on the plant

@@ -216,7 +216,7 @@ def plant_loop(plant: SS, ctrl: SS, w: NDArray[np.float64] | None = None,
     """Return (L(e^(jw)), stable): a controller's loop gain on a plant's sampled linearisation.
 
     The controller from :func:`nmss_controller` or :func:`pid_controller`, the plant e.g. from
-    ``ODEPlant.linearise``.
+    ``ODEPlant.sampled_linearisation``.
 
     ``at="input"`` (default, :data:`BREAKS`): broken at the actuator, ``L = -Ck (zI - Ak)^(-1)
     (Bk_y P + Bk_u) - Dk_y P``: the plant and the controller's memory of the applied input are cut
@@ -275,7 +275,7 @@ def frozen_controller(ctrl: Any, u: float, y: float) -> SS:
 def plant_modulus_margin(ctrl: Any, points: list[tuple[float, float, SS]], at: str = "input") -> float:
     """Return the largest Ms of an SDP-PID+ controller on a plant's linearisations.
 
-    ``points``: (u, y, (A, B, C, D)) per equilibrium of the plant (``ODEPlant.linearise``); at
+    ``points``: (u, y, (A, B, C, D)) per equilibrium of the plant (``ODEPlant.sampled_linearisation``); at
     each the controller is frozen at the measured y and the applied u (:func:`frozen_controller`)
     and the loop closed with the plant's own dynamics there.  inf when a loop is unstable or a
     gain cannot be computed.  On a plant that is the design model itself this is

@@ -4,7 +4,7 @@
 of a PI (:func:`pidplus.evaluation.tune_pid`) judges its Ms on the identified model's
 linearisations.  Where the model is wrong (the pH CSTR's identified gain is 4x too low near pH 8)
 neither says whether the loop holds on the plant.  Here the plant's own sampled linearisation at
-each equilibrium (:meth:`pidplus.sim.plants.ODEPlant.linearise`: one sample of the plant's own
+each equilibrium (:meth:`pidplus.sim.plants.ODEPlant.sampled_linearisation`: one sample of the plant's own
 integration under the zero-order hold) is closed with the controller's linear map there
 (:func:`pidplus.control.frozen_controller` for an SDP-PID+ controller, its gain the schedule's at
 the measured y; :func:`pidplus.control.pid_controller` for the baseline PID/PI), and Ms = max
@@ -37,7 +37,7 @@ def range_levels(levels: Sequence[float], n: int = 5) -> list[float]:
 
 def plant_points(plant: Any, ys: Sequence[float], d: Any = None) -> list[PlantPoint]:
     """Return the plant's linearisation at the equilibrium of every output in ``ys`` (unreachable skipped)."""
-    return [(u, y, plant.linearise(u, d)) for u, y in plant.equilibria(ys, d)]
+    return [(u, y, plant.sampled_linearisation(u, d)) for u, y in plant.equilibria(ys, d)]
 
 
 def _pid_ss(ctrl: Any, i: int = 0) -> SS:

@@ -1578,7 +1578,7 @@ def tune_pid(
     margin_on : sequence of (u, y, (A, B, C, D)), optional
         Judge the modulus margin (the figure ``ms`` and the constraint ``max_ms``) on these
         linearisations instead of the scenario model's: e.g. the plant's own at its equilibria
-        (:func:`pidplus.evaluation.plant_points`, ``ODEPlant.linearise``), so that a PI tuned on a
+        (:func:`pidplus.evaluation.plant_points`, ``ODEPlant.sampled_linearisation``), so that a PI tuned on a
         plant whose model is wrong holds its margin on the plant (issue 26).  Ms is the worst over
         them, inf where a loop is unstable (:func:`pidplus.control.plant_margin`); the result's
         notes say so.

@@ -370,7 +370,8 @@ class ODEPlant:
         return x
 
     # -- the plant's own sampled linearisation (issue 26: margins judged on the plant) -------------
-    def linearise(self, u: Any, d: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def sampled_linearisation(self, u: Any, d: Any = None,
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Return (A_d, B_d, C_d, D_d): the plant's sampled linearisation at the steady state of ``u``.
 
         ``x_(k+1) = x_ss + A_d (x_k - x_ss) + B_d (u_k - u)`` and ``y_k = y_ss + C_d (x_k - x_ss)
