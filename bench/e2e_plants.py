@@ -200,6 +200,7 @@ def user_path(name: str, folder: Path, *, pi: bool = True, design_args: str = ""
         out[f"{who}_ms_plant"] = ms_on_plant(c, pts)
         out[f"{who}_ms_plant_dense"] = ms_on_plant(c, dense)
     out["ms_plant_levels"] = [float(p[1]) for p in pts]
+    out["_controllers"] = ctrls  # for the tests' recomputation (not written to --json)
     out["design_args"] = design_args
     out["elapsed_s"] = time.perf_counter() - t0
     return out
@@ -494,6 +495,7 @@ def main() -> None:
             print(f"{name}: default tune scored {res['tuned_spec'].robust} over {res['tuned_spec'].plants}, "
                   f"kept untuned {res['tuned_kept_untuned']}; notes: {res['tuned_notes']}")
     if args.json:
+        rows = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
         args.json.write_text(json.dumps(rows, indent=1, default=str))
 
 

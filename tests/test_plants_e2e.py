@@ -51,6 +51,52 @@ def test_user_path_on_the_plant(name, tmp_path):
     rec = RECORDED[name]
     for who, iae in rec.items():
         assert res[who]["iae"] == pytest.approx(iae, rel=0.02), (who, res[who]["iae"])
+    _check_margins_on_the_plant(e2e, name, res)
+
+
+def _pi_ms_scipy(K, Ti, dt, points):
+    """Ms of the PI u = -(K + K dt/Ti / (1 - z^-1)) y on each (A, B, C, D), by scipy's transfer functions."""
+    import scipy.signal as sig
+
+    from pidplus.control._margins import _omega
+
+    worst = 1.0
+    for _, _, (A, B, C, D) in points:
+        pn, pd = sig.ss2tf(A, B, C, D)
+        cn, cd = np.array([K + K / Ti * dt, -K]), np.array([1.0, -1.0])
+        char = np.polyadd(np.polymul(pd, cd), np.polymul(pn[0], cn))
+        if np.max(np.abs(np.roots(char))) >= 1.0:
+            return math.inf
+        _, S = sig.freqz(np.polymul(pd, cd), char, worN=_omega())
+        worst = max(worst, float(np.max(np.abs(S))))
+    return worst
+
+
+def _check_margins_on_the_plant(e2e, name, res):
+    """The "Ms on the plant" columns (issue 26, night) against recomputation, and the PI whose Ms is
+    judged on the plant: it meets Ms <= 1.6 on the plant's own linearisations (the dense grid it was
+    tuned on), which the PI judged on the identified model does not on pH."""
+    from pidplus.evaluation._plant_margins import ms_on_plant
+
+    pts, dense = e2e.margin_points(name), e2e.margin_points(name, e2e.MARGIN_LEVELS)
+    assert [p[1] for p in pts] == res["ms_plant_levels"]
+    for who, c in res["_controllers"].items():  # fresh linearisations, the same figure
+        assert ms_on_plant(c, pts) == res[f"{who}_ms_plant"], who
+        assert ms_on_plant(c, dense) == res[f"{who}_ms_plant_dense"], who
+        assert res[f"{who}_ms_plant_dense"] >= res[f"{who}_ms_plant"] * (1 - 1e-6), who  # a superset
+    dt = e2e.PLANTS[name]["make"]().dt
+    for who in ("pi", "pi_plant"):  # the PIs by an independent route (scipy)
+        K, Ti = res[f"{who}_params"]["K"], res[f"{who}_params"]["Ti"]
+        for grid, key in ((pts, f"{who}_ms_plant"), (dense, f"{who}_ms_plant_dense")):
+            want = _pi_ms_scipy(K, Ti, dt, grid)
+            assert res[key] == (pytest.approx(want, rel=1e-8) if math.isfinite(want) else math.inf), key
+    assert res["pi_plant_feasible"] and res["pi_plant_ms"] <= 1.6 + 1e-9
+    assert res["pi_plant_ms"] == pytest.approx(res["pi_plant_ms_plant_dense"], rel=1e-12)
+    assert res["pi_plant"]["diverged"] == 0.0
+    for who, ms in MS_PLANT[name].items():  # the recorded figures (docs/evaluation.md, night)
+        got = res[f"{who}_ms_plant"]
+        assert (math.isinf(got) if math.isinf(ms) else got == pytest.approx(ms, rel=0.02)), (who, got)
+    assert res["pi_plant"]["iae"] == pytest.approx(PI_PLANT_IAE[name], rel=0.02)
 
 
 #: IAE on the plant of docs/evaluation.md ("End to end on first-principles plants"; "tuned" = the
@@ -60,6 +106,14 @@ RECORDED: dict[str, dict[str, float]] = {
     "hx": {"design": 742.3, "nominal": 758.1, "tuned": 758.3, "pi": 756.7},
     "ph": {"design": 206.0, "nominal": 1844.0, "tuned": 224.5, "pi": 160.6},
 }
+#: Ms on the plant (the scenario's setpoints and 5 points across its range) of docs/evaluation.md,
+#: "Margins judged on the plant (issue 26, night)", and the IAE of the PI whose Ms is judged there
+MS_PLANT: dict[str, dict[str, float]] = {
+    "ph": {"design": 3.25, "tuned": 3.25, "nominal": math.inf, "pi": 65.9, "pi_plant": 1.46},
+    "tank": {},
+    "hx": {},
+}
+PI_PLANT_IAE = {"ph": 327.0, "tank": math.nan, "hx": math.nan}
 
 @pytest.mark.slow  # ~1 min on a loaded machine
 def test_the_ph_demonstrators_model_tuned_by_default_is_not_worse_on_the_plant():
