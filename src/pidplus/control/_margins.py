@@ -260,15 +260,16 @@ def frozen_controller(ctrl: Any, u: float, y: float) -> SS:
     """Return :func:`nmss_controller` of an SDP-PID+ controller frozen at (u, y).
 
     The gain is the schedule's at the design model's frozen parameters there (as
-    :func:`modulus_margin`: the gain a controller that measures y and has applied u computes), the
-    structure the controller's.  Raises ``ValueError``/``ArithmeticError`` where the gain cannot be
-    computed.
+    :func:`modulus_margin`: the gain a controller that measures y and has applied u computes; a
+    margin-scheduled weight at its signal there), the structure the controller's.  Raises
+    ``ValueError``/``ArithmeticError`` where the gain cannot be computed.
     """
     p = ctrl.schedule
     a, b = ctrl.model.frozen(y=y, u=u)
     th = np.concatenate([np.asarray(a, float), np.asarray(b, float)])
     F, g = p.matrices(th)
-    k, _ = p.gain(th, None)
+    ws = getattr(p, "weights", None)  # a margin-scheduled weight R(s) (issue 26c): s at this point
+    k, _ = p.gain(th, None) if ws is None else p.gain(th, None, s=y if ws.which == "y" else u)
     return nmss_controller(F, g, np.asarray(k, float), p.n, p.form, getattr(ctrl, "structure", "unity"))
 
 
