@@ -101,6 +101,22 @@ def test_the_plants_poles_are_the_analytic_ones():
         assert abs(C[0, 2]) < 1e-9
 
 
+def test_the_sampled_linearisation_of_the_multivariable_plant_is_its_analytic_one_under_zoh():
+    """General for every ODEPlant: the quadruple tank (2 x 2, 4 states) against its own analytic
+    linearisation (``QuadrupleTank.linearise``, Johansson's Eq. 3) sampled by cont2discrete."""
+    from pidplus.sim.plants import QuadrupleTank
+
+    q = QuadrupleTank()
+    for v in ([3.0, 3.0], [2.0, 4.5]):
+        A, B, C = q.linearise(np.array(v))
+        Ad, Bd, Cd, _, _ = sig.cont2discrete((A, B, C, np.zeros((2, 2))), q.dt, "zoh")
+        a, b, c, d = q.sampled_linearisation(np.array(v))
+        assert np.max(np.abs(a - Ad)) <= 1e-6 * np.max(np.abs(Ad))
+        assert np.max(np.abs(b - Bd)) <= 1e-6 * np.max(np.abs(Bd))
+        assert np.max(np.abs(c - Cd)) <= 1e-9 * np.max(np.abs(Cd))
+        assert d.shape == (2, 2) and not d.any()
+
+
 def test_linearise_leaves_the_running_plant_alone():
     p = PHCSTR()
     y = p.simulate(np.full(5, 15.6))
