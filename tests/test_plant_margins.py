@@ -191,6 +191,37 @@ def test_the_controller_map_is_the_runtime_controller_sample_by_sample(n, nb, fo
     assert np.max(np.abs(np.array(mine) - us)) <= 1e-9 * max(1.0, np.max(np.abs(us)))
 
 
+@pytest.mark.parametrize("law", ["velocity", "state"])
+@pytest.mark.parametrize("form,structure", [("pi+", "unity"), ("pid+", "feedback")])
+def test_the_controller_map_is_the_linearisation_of_a_scheduled_controller(law, form, structure):
+    """A gain scheduled on y: the runtime controller near an equilibrium (6, 2) away from its design
+    point, fed y* + eps w, differs from the linear map by O(eps^2) (relative error falls 10x per
+    decade of eps): for the velocity law the frozen gain is exact, for the state law with the gain-slope
+    term; without it (exact=False) the state law's error is O(1)."""
+    m = SDPModel(a=["-0.8 - 0.02*(y[k-1]-5)"], b=["0.5 + 0.1*(y[k-1]-5)"], dt=1.0)
+    u_s, y_s = 2.0, 6.0  # the controller's equilibrium: e = 0, u = u_s (the plant is not needed)
+    c = SDPPIDPlus(m, LQ(frozen={"y": 5.0}), law=law, form=form, structure=structure, u0=u_s, y0=y_s)
+    assert c.schedule.kind not in ("fixed",)
+    w = np.random.default_rng(3).normal(size=40)
+
+    def rel_err(eps, exact=True):
+        Ak, Bk, Ck, Dk = frozen_controller(c, u_s, y_s, exact=exact)
+        c.reset(u0=u_s, y0=y_s)
+        us = np.array([c.step(y_s, y_s + eps * wk) for wk in w]) - u_s
+        x, mine = np.zeros(Ak.shape[0]), []
+        for wk in w:
+            y = eps * wk
+            u = (Ck @ x + Dk[:, 0] * y).item()
+            mine.append(u)
+            x = Ak @ x + Bk @ np.array([y, u])
+        return float(np.max(np.abs(us - np.array(mine)))) / float(np.max(np.abs(us)))
+
+    e2, e3 = rel_err(1e-2), rel_err(1e-3)
+    assert e3 < 5e-3 and e3 < 0.2 * e2
+    if law == "state":
+        assert rel_err(1e-3, exact=False) > 0.05  # the frozen gain alone misses the slope term
+
+
 def test_pi_on_a_first_order_plant_against_scipy_transfer_functions():
     """A PI on y_k = p y_(k-1) + b u_(k-1): S from scipy.signal.freqz, stability from the roots."""
     p, b, dt = 0.9, 0.4, 2.0

@@ -256,37 +256,92 @@ def plant_margin(plant: SS, ctrl: SS, at: str = "input") -> float:
     return sensitivity_peak(L) if stable else math.inf
 
 
-def frozen_controller(ctrl: Any, u: float, y: float) -> SS:
-    """Return :func:`nmss_controller` of an SDP-PID+ controller frozen at (u, y).
-
-    The gain is the schedule's at the design model's frozen parameters there (as
-    :func:`modulus_margin`: the gain a controller that measures y and has applied u computes; a
-    margin-scheduled weight at its signal there), the structure the controller's.  Raises
-    ``ValueError``/``ArithmeticError`` where the gain cannot be computed.
-    """
+def _frozen_gain(ctrl: Any, u: float, y: float) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                                          NDArray[np.float64]]:
+    """(F, g, k) of an SDP-PID+ controller's schedule at the design model's frozen parameters at (u, y)."""
     p = ctrl.schedule
     a, b = ctrl.model.frozen(y=y, u=u)
     th = np.concatenate([np.asarray(a, float), np.asarray(b, float)])
     F, g = p.matrices(th)
     ws = getattr(p, "weights", None)  # a margin-scheduled weight R(s) (issue 26c): s at this point
     k, _ = p.gain(th, None) if ws is None else p.gain(th, None, s=y if ws.which == "y" else u)
-    return nmss_controller(F, g, np.asarray(k, float), p.n, p.form, getattr(ctrl, "structure", "unity"))
+    return F, g, np.asarray(k, float)
 
 
-def plant_modulus_margin(ctrl: Any, points: list[tuple[float, float, SS]], at: str = "input") -> float:
+def _gain_slope_term(ctrl: Any, u: float, y: float, k: NDArray[np.float64]) -> float | None:
+    """(dk/dy) x_ss of the state law with a gain scheduled on y_k (None where it does not apply).
+
+    The state law u_k = -k(y_k) x_k linearised at an equilibrium has, beside -k dx_k, the term
+    -((dk/dy) x_ss) dy_k: the gain's change multiplies the absolute state (docs/conventions.md,
+    "Deviation variables").  Computed for parameters (and a scheduled weight's signal) that read
+    y[k-1] only (at chi_(k+1): the measurement y_k), the unity and feedback structures and no
+    measured inputs; x_ss: the error states 0 (unity) or -y (feedback), the past inputs u, the
+    integral the one with -k x_ss = u.
+    """
+    p = ctrl.schedule
+    structure = getattr(ctrl, "structure", "unity")
+    if getattr(ctrl, "law", "state") != "state" or p.kind == "fixed" or structure == "forward" or p.inputs:
+        return None
+    pars = [par for _, par in p.varying]
+    if getattr(p, "signal", None) is not None:
+        pars.append(p.signal)
+    if not pars or any(par.y_lags is None or par.u_lags is None or set(par.y_lags) - {1} or par.u_lags
+                       for par in pars):
+        return None
+    if k[0] == 0.0:
+        return None
+    x = np.zeros(k.size)
+    s0 = 0.0 if structure == "unity" else -float(y)
+    for i, name in enumerate(p.states):
+        if name == "e" or name.startswith("e["):
+            x[i] = s0
+        elif name.startswith("u["):
+            x[i] = float(u)
+    x[0] = -(float(u) + float(k[1:] @ x[1:])) / float(k[0])
+    h = 1e-6 * max(1.0, abs(float(y)))
+    dk = (_frozen_gain(ctrl, u, y + h)[2] - _frozen_gain(ctrl, u, y - h)[2]) / (2.0 * h)
+    return float(dk @ x)
+
+
+def frozen_controller(ctrl: Any, u: float, y: float, *, exact: bool = True) -> SS:
+    """Return :func:`nmss_controller` of an SDP-PID+ controller linearised at the equilibrium (u, y).
+
+    The gain is the schedule's at the design model's frozen parameters there (as
+    :func:`modulus_margin`: the gain a controller that measures y and has applied u computes; a
+    margin-scheduled weight at its signal there), the structure the controller's.  For the velocity
+    law and every fixed gain this is the controller's exact linearisation.  For the state law with
+    a gain scheduled on y_k, ``exact=True`` adds the term -((dk/dy) x_ss) dy_k to the direct
+    feedthrough (:func:`_gain_slope_term`; parameters reading y[k-1] only), ``exact=False`` keeps
+    the frozen gain alone (the figure of :func:`modulus_margin`).  Raises
+    ``ValueError``/``ArithmeticError`` where the gain cannot be computed.
+    """
+    p = ctrl.schedule
+    F, g, k = _frozen_gain(ctrl, u, y)
+    Ak, Bk, Ck, Dk = nmss_controller(F, g, k, p.n, p.form, getattr(ctrl, "structure", "unity"))
+    if exact:
+        term = _gain_slope_term(ctrl, u, y, k)
+        if term is not None:
+            Dk = Dk.copy()
+            Dk[0, 0] -= term
+    return Ak, Bk, Ck, Dk
+
+
+def plant_modulus_margin(ctrl: Any, points: list[tuple[float, float, SS]], at: str = "input",
+                         exact: bool = True) -> float:
     """Return the largest Ms of an SDP-PID+ controller on a plant's linearisations.
 
     ``points``: (u, y, (A, B, C, D)) per equilibrium of the plant (``ODEPlant.sampled_linearisation``); at
     each the controller is frozen at the measured y and the applied u (:func:`frozen_controller`)
     and the loop closed with the plant's own dynamics there.  inf when a loop is unstable or a
     gain cannot be computed.  On a plant that is the design model itself this is
-    :func:`modulus_margin` (tested).
+    :func:`modulus_margin` (tested) for a fixed gain or the velocity law, and with ``exact=False``
+    always; ``exact=True`` (default) adds the state law's gain-slope term (:func:`frozen_controller`).
     """
     worst = 1.0
     for u, y, lin in points:
         try:
             with np.errstate(all="ignore"):
-                worst = max(worst, plant_margin(lin, frozen_controller(ctrl, u, y), at=at))
+                worst = max(worst, plant_margin(lin, frozen_controller(ctrl, u, y, exact=exact), at=at))
         except (ValueError, ArithmeticError, np.linalg.LinAlgError):
             return math.inf
     return worst
