@@ -141,7 +141,8 @@ def nmss_controller(F: NDArray[np.float64], g: NDArray[np.float64], k: NDArray[n
     For a fixed gain this is the law of every ``law`` (state, incremental, velocity); for the
     velocity law with a scheduled gain it is the exact linearisation at an equilibrium (the gain's
     change multiplies an increment, zero there); for the state law with a scheduled gain the
-    frozen gain leaves out the term (dk/dy) x_ss dy, as :func:`modulus_margin` does.
+    frozen gain leaves out the term -((dk/dy) x_ss) dy, as :func:`modulus_margin` does
+    (:func:`frozen_controller` adds it).
     """
     F, g, kk = (np.asarray(v, dtype=float) for v in (F, g, k))
     N = F.shape[0]
