@@ -1520,6 +1520,12 @@ def _raise_infeasible(res: DesignResult, d: Demonstrator) -> None:
         f"misses {what}{extra}; relax that limit or change the search", res)
 
 
+#: the search's Ms of a loop unstable on a given linearisation: this times the closed loop's spectral
+#: radius (Deb's rule then ranks unstable candidates by how unstable they are, below every stable
+#: one, inside deb_fitness's clip of the violation at 1e6; reported as inf)
+_UNSTABLE_MS = 1e5
+
+
 class _PlantMarginEvaluator(_Evaluator):
     """The PID evaluator whose Ms is judged on given plant linearisations (``tune_pid(margin_on=)``)."""
 
@@ -1529,7 +1535,7 @@ class _PlantMarginEvaluator(_Evaluator):
 
     def ms(self, ctrl: Any, X: NDArray[np.float64]) -> NDArray[np.float64]:
         """Modulus margin of every PID candidate on the plant's own linearisations (the worst)."""
-        from pidplus.control._margins import pid_controller, plant_margin
+        from pidplus.control._margins import closed_loop, pid_controller, plant_margin
 
         D = self.draws.size
         p = ctrl._p
@@ -1537,10 +1543,17 @@ class _PlantMarginEvaluator(_Evaluator):
         for i in range(len(X)):
             kp, ki, kd, tf = (float(np.ravel(p[n])[i * D]) for n in ("kp", "ki", "kd", "tf"))
             k = pid_controller(kp, ki, kd, tf, self.d.dt)
+            rho = 0.0  # the largest spectral radius of the loops that are unstable
             for _, _, lin in self.margin_on:
-                out[i] = max(out[i], plant_margin(lin, k))
-                if not math.isfinite(out[i]):
-                    break
+                ms = plant_margin(lin, k)
+                if math.isfinite(ms):
+                    out[i] = max(out[i], ms)
+                    continue
+                with np.errstate(all="ignore"):
+                    eig = np.abs(np.linalg.eigvals(closed_loop(lin, k)))
+                rho = max(rho, float(np.max(eig)) if np.all(np.isfinite(eig)) else 1e6)
+            if rho > 0.0:
+                out[i] = _UNSTABLE_MS * max(rho, 1.0)
         return out
 
 
@@ -1608,6 +1621,10 @@ def tune_pid(
                               progress=prog, x0=None if x0 is None else np.asarray(x0, float))
     res = _finish(ev, space, x, hist, gens, d, spec, seed, optimizer, t0, raise_infeasible)
     if margin_on is not None:
+        if res.figures.get("ms", 0.0) >= _UNSTABLE_MS:  # the search's ranking value: report it as inf
+            res.figures["ms"] = math.inf
+            if "max_ms" in res.margins:
+                res.margins["max_ms"].update(value=math.inf, margin=-math.inf)
         ys = ", ".join(f"{float(pt[1]):.4g}" for pt in margin_on)
         res.notes.append(f"Ms judged on the given linearisations (the plant's own), {len(margin_on)} "
                          f"equilibria at y = {ys}")
