@@ -347,3 +347,20 @@ def test_tune_pid_judges_the_margin_on_the_plant_when_asked():
     assert r_plant.feasible and ms_scipy(c_plant) <= 1.2 + 1e-9
     assert r_model.feasible and r_model.figures["ms"] <= 1.2 + 1e-9  # on the model ...
     assert ms_scipy(c_model) > 1.25  # ... but not on the plant
+
+
+def test_tune_pid_with_the_margin_on_the_plant_climbs_out_of_starts_unstable_there():
+    """A model with a quarter of the plant's gain: every rule start is unstable on the plant.  The
+    search ranks unstable loops by their closed-loop spectral radius (reported as inf), so it
+    reaches a PI that meets Ms <= 1.3 on the plant; that the starts are unstable is checked."""
+    from pidplus.evaluation._tune import Spec, _pid_space, tune_pid
+
+    tank, d = _tank_scenario(0.25)
+    pts = plant_points(tank, [8.0, 10.0, 13.0])
+    space, _ = _pid_space(d, "pi")
+    starts = [space.build(np.asarray(x)) for x in space.starts]
+    assert all(math.isinf(ms_on_plant(c, pts)) for c in starts)
+    c, r = tune_pid(d, Spec(criterion="iae", max_ms=1.3), structure="pi", max_iter=6, popsize=6,
+                    raise_infeasible=False, margin_on=pts)
+    assert r.feasible and ms_on_plant(c, pts) <= 1.3 + 1e-9
+    assert r.figures["ms"] == pytest.approx(ms_on_plant(c, pts), rel=1e-12)
