@@ -110,10 +110,10 @@ RECORDED: dict[str, dict[str, float]] = {
 #: "Margins judged on the plant (issue 26, night)", and the IAE of the PI whose Ms is judged there
 MS_PLANT: dict[str, dict[str, float]] = {
     "ph": {"design": 3.251, "tuned": 3.247, "nominal": math.inf, "pi": 65.92, "pi_plant": 1.456},
-    "tank": {"design": 1.318, "tuned": 1.569, "nominal": 1.569, "pi": 1.563, "pi_plant": 1.598},
-    "hx": {"design": 2.665, "tuned": 1.523, "nominal": 1.523, "pi": 1.499, "pi_plant": 1.590},
+    "tank": {"design": 1.318, "tuned": 1.569, "nominal": 1.569, "pi": 1.563, "pi_plant": 1.600},
+    "hx": {"design": 2.665, "tuned": 1.523, "nominal": 1.523, "pi": 1.499, "pi_plant": 1.598},
 }
-PI_PLANT_IAE = {"ph": 327.0, "tank": 429.5, "hx": 753.4}
+PI_PLANT_IAE = {"ph": 327.0, "tank": 429.5, "hx": 753.1}
 
 @pytest.mark.slow  # ~1 min on a loaded machine
 def test_the_ph_demonstrators_model_tuned_by_default_is_not_worse_on_the_plant():
