@@ -364,3 +364,14 @@ def test_tune_pid_with_the_margin_on_the_plant_climbs_out_of_starts_unstable_the
                     raise_infeasible=False, margin_on=pts)
     assert r.feasible and ms_on_plant(c, pts) <= 1.3 + 1e-9
     assert r.figures["ms"] == pytest.approx(ms_on_plant(c, pts), rel=1e-12)
+
+
+def test_tune_pid_with_the_margin_on_the_plant_says_when_it_cannot_meet_it():
+    """raise_infeasible=True: one line naming Ms on the plant (inf: unstable) and where it was judged."""
+    from pidplus.evaluation._tune import InfeasibleSpecError, Spec, tune_pid
+
+    tank, d = _tank_scenario(0.25)
+    pts = plant_points(tank, [8.0, 10.0, 13.0])
+    with pytest.raises(InfeasibleSpecError, match=r"max_ms = inf against 1\.3 \(Ms judged on the given "
+                                                  r"linearisations \(the plant's own\), 3 equilibria"):
+        tune_pid(d, Spec(criterion="iae", max_ms=1.3), structure="pi", max_iter=1, popsize=4, margin_on=pts)

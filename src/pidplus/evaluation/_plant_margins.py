@@ -1,7 +1,7 @@
 """Margins judged on the plant (issue 26): Ms of a controller on a plant's own linearisations.
 
 :func:`pidplus.control.modulus_margin` judges an SDP-PID+ loop on its design model, and the tuning
-of a PI (:func:`pidplus.evaluation.tune_pid`) judges its Ms on the identified model's
+of a PI (:func:`pidplus.evaluation._tune.tune_pid`) judges its Ms on the identified model's
 linearisations.  Where the model is wrong (the pH CSTR's identified gain is 4x too low near pH 8)
 neither says whether the loop holds on the plant.  Here the plant's own sampled linearisation at
 each equilibrium (:meth:`pidplus.sim.plants.ODEPlant.sampled_linearisation`: one sample of the plant's own

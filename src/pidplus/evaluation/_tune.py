@@ -1591,10 +1591,10 @@ def tune_pid(
     margin_on : sequence of (u, y, (A, B, C, D)), optional
         Judge the modulus margin (the figure ``ms`` and the constraint ``max_ms``) on these
         linearisations instead of the scenario model's: e.g. the plant's own at its equilibria
-        (:func:`pidplus.evaluation.plant_points`, ``ODEPlant.sampled_linearisation``), so that a PI tuned on a
-        plant whose model is wrong holds its margin on the plant (issue 26).  Ms is the worst over
-        them, inf where a loop is unstable (:func:`pidplus.control.plant_margin`); the result's
-        notes say so.
+        (:func:`pidplus.evaluation._plant_margins.plant_points`, ``ODEPlant.sampled_linearisation``),
+        so that a PI tuned on a plant whose model is wrong holds its margin on the plant (issue 26).
+        Ms is the worst over them, inf where a loop is unstable (:func:`pidplus.control.plant_margin`);
+        the result's notes say so.
 
     Other Parameters
     ----------------
@@ -1619,7 +1619,8 @@ def tune_pid(
     prog = progress if progress is not None else (_printer(structure) if verbose else None)
     x, hist, gens = _optimise(ev, space, optimizer=optimizer, popsize=popsize, max_iter=max_iter, seed=seed,
                               progress=prog, x0=None if x0 is None else np.asarray(x0, float))
-    res = _finish(ev, space, x, hist, gens, d, spec, seed, optimizer, t0, raise_infeasible)
+    res = _finish(ev, space, x, hist, gens, d, spec, seed, optimizer, t0,
+                  raise_infeasible and margin_on is None)
     if margin_on is not None:
         if res.figures.get("ms", 0.0) >= _UNSTABLE_MS:  # the search's ranking value: report it as inf
             res.figures["ms"] = math.inf
@@ -1628,6 +1629,8 @@ def tune_pid(
         ys = ", ".join(f"{float(pt[1]):.4g}" for pt in margin_on)
         res.notes.append(f"Ms judged on the given linearisations (the plant's own), {len(margin_on)} "
                          f"equilibria at y = {ys}")
+        if raise_infeasible and not res.feasible:
+            _raise_infeasible(res, d)
     return res.controller, res
 
 
