@@ -85,6 +85,12 @@ def design(
         str, typer.Option("--local", help="design on the local linearisation: auto (when the frozen model "
                           "is not the local dynamics), on, off (the frozen model as identified)")
     ] = "auto",
+    max_ms: Annotated[
+        float | None,
+        typer.Option("--max-ms", help="margin-scheduled LQ: at each frozen point (the operating point and "
+                     "equilibria across the range) the input weight R is set so that Ms equals this target, "
+                     "and R is scheduled with the measurement between them (e.g. 1.6)"),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
     v0: Annotated[
         list[str] | None,
@@ -108,6 +114,15 @@ def design(
 
     if lq and poles is not None:
         raise UsageError("give either --lq (with --q/--r) or --poles, not both")
+    if max_ms is not None:
+        if poles is not None:
+            raise UsageError("--max-ms sets the LQ input weight at each operating point; it does not go with "
+                             "--poles (use --lq --max-ms)")
+        if r is not None:
+            raise UsageError(f"--max-ms {max_ms:g} chooses R at each operating point: leave out --r {r:g}")
+        if not (math.isfinite(max_ms) and max_ms > 1.0):
+            raise UsageError(f"--max-ms {max_ms:g}: Ms is at least 1 for any loop; give a target > 1 "
+                             "(1.6 is usual, 1.4 more robust)")
     if local not in ("auto", "on", "off"):
         raise UsageError(f"--local {local!r}: choose auto, on or off")
     if fixed and poles is not None:
@@ -143,6 +158,8 @@ def design(
             vals = _numbers(q, "--q")
             Q = vals[0] if len(vals) == 1 else vals
         spec = LQ(Q=Q, R=1.0 if r is None else r, frozen=fz, scheduled=not fixed)
+        if max_ms is not None and demo is not None:
+            raise UsageError("--max-ms designs from a model file (a built-in plant's design is the paper's)")
     else:  # the paper's design of the built-in plant
         spec = (
             demo.design
@@ -175,6 +192,11 @@ def design(
             "can hold>")
     if lm is not None and lm.scheduled:
         kw["law"] = "velocity"  # deviation variables: the scheduled gain never meets the offset
+    msched = None
+    if max_ms is not None:
+        pt = (plan["point"] if plan is not None and all(map(math.isfinite, plan["point"]))
+              else (kw["u0"], kw["y0"]))
+        spec, msched = _margin_design(mdl, spec, max_ms, *pt)
     try:
         ctrl = SDPPIDPlus(mdl, spec, **kw)
     except ValueError as exc:
@@ -193,10 +215,60 @@ def design(
             info["design_point"] = {"u": plan["point"][0], "y": plan["point"][1]}
             info["relevance"] = plan["relevance"].to_dict()
             info["design_model"] = "local linearisation" if lm is not None else "frozen model"
+        if msched is not None:
+            info["margin"] = {"max_ms": max_ms, "signal": msched.signal, "knots": msched.knots.tolist(),
+                              "R": msched.R.tolist(), "ms": msched.ms.tolist(), "met": msched.met.tolist()}
         typer.echo(json.dumps(info))
     else:
         console.print(f"controller file: {out}")
         console.print("gains at the start: " + ", ".join(f"{k}={v:.4g}" for k, v in gains.items()))
+        if msched is not None:
+            console.print(_margin_line(msched, max_ms), soft_wrap=True)  # type: ignore[arg-type]
+    if msched is not None and not msched.met.all():
+        err_console.print(_margin_unmet(msched, max_ms), soft_wrap=True)  # type: ignore[arg-type]
+
+
+def _margin_design(model: Any, spec: Any, max_ms: float, u0: float, y0: float) -> tuple[Any, Any]:
+    """Return the margin-scheduled LQ spec (``--max-ms``) and its :class:`MarginSchedule`.
+
+    The frozen points are the operating point and the equilibria across the design model's range
+    (``frozen_points``); at each the input weight is set so Ms equals the target
+    (``margin_schedule``, Eq. M2), scheduled with the measurement between them (Eq. M3).
+    """
+    from dataclasses import replace
+
+    from pidplus.control import frozen_points, margin_schedule
+
+    pts = frozen_points(model, u0, y0) if not model.is_linear else [(u0, y0)]
+    held = None
+    if not spec.scheduled or model.is_linear:
+        held = dict(spec.frozen) if spec.frozen else {"y": y0, "u": u0}
+    try:
+        ms = margin_schedule(model, max_ms, pts, Q=spec.Q, form=None, held=held)
+    except ValueError as exc:
+        from pidplus.errors import DesignError
+
+        raise DesignError(f"the margin-scheduled design cannot be computed: {exc}") from None
+    ws = ms.weights(max_ms)
+    s0 = y0 if ws is None or ws.which == "y" else u0
+    return replace(spec, R=ms.r_at(s0), R_schedule=ws), ms
+
+
+def _margin_line(ms: Any, max_ms: float) -> str:
+    """One line: the Ms reached at each frozen point (and R there)."""
+    var = "y" if ms.signal is None or ms.signal[0] == "y" else "u"
+    parts = [f"{var}={k:.4g}: {m:.3g} (R={r:.3g})" for k, m, r in zip(ms.knots, ms.ms, ms.R, strict=True)]
+    return f"Ms at the frozen points (target {max_ms:g}): " + ", ".join(parts)
+
+
+def _margin_unmet(ms: Any, max_ms: float) -> str:
+    """One line: where the target cannot be met, and the least Ms reached there."""
+    var = "y" if ms.signal is None or ms.signal[0] == "y" else "u"
+    bad = [f"{var}={k:.4g} (least Ms {m:.3g})"
+           for k, m, ok in zip(ms.knots, ms.ms, ms.met, strict=True) if not ok]
+    return (f"note: Ms <= {max_ms:g} cannot be met at {len(bad)} of {ms.knots.size} frozen point(s): "
+            + ", ".join(bad) + "; the weight of the least Ms is used there (no slower or faster loop of "
+            "these weights reaches the target; try other --q, or a larger --max-ms)")
 
 
 def _cli_words(msg: str) -> str:

@@ -48,8 +48,8 @@ from pidplus.control._mimo import (
 )
 from pidplus.control._nmss import FORMS, MIMONMSS, NMSS, mimo_nmss, nmss, resolve_form, state_names
 from pidplus.control._place import acker, desired_polynomial, place
-from pidplus.control._schedule import K_MAX, KINDS, GainSchedule
-from pidplus.control._specs import LQ, Poles, grouped_weights
+from pidplus.control._schedule import K_MAX, KINDS, GainSchedule, MarginSchedule, margin_schedule
+from pidplus.control._specs import LQ, Poles, WeightSchedule, grouped_weights
 
 __all__ = [
     "GAIN_TOL",
@@ -69,6 +69,9 @@ __all__ = [
     "K_MAX",
     "KINDS",
     "GainSchedule",
+    "MarginSchedule",
+    "margin_schedule",
+    "WeightSchedule",
     "FORMS",
     "NMSS",
     "controllable",

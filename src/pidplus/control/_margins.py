@@ -98,7 +98,8 @@ def modulus_margin(ctrl: Any, points: list[tuple[float, float]]) -> float:
             a, b = ctrl.model.frozen(y=y, u=u)
             th = np.concatenate([np.asarray(a, float), np.asarray(b, float)])
             F, g = p.matrices(th)
-            k, _ = p.gain(th, None)
+            s = None if p.weights is None else (y if p.weights.which == "y" else u)
+            k, _ = p.gain(th, None, s=s)  # the margin kind: the weight R(s) at this point (Eq. M3)
             kk = np.asarray(k, float)
             with np.errstate(all="ignore"):
                 if not float(np.max(np.abs(np.linalg.eigvals(F - np.outer(g, kk))))) < 1.0:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,15 +32,17 @@ from pidplus.control._controllability import DEFAULT_TOL, controllable
 from pidplus.control._lq import lq, lq_gain, riccati_step, weight_matrix
 from pidplus.control._nmss import mimo_nmss, nmss, resolve_form, state_names
 from pidplus.control._place import place
-from pidplus.control._specs import LQ, Poles
+from pidplus.control._specs import LQ, Poles, WeightSchedule
 from pidplus.errors import DesignError
+from pidplus.model._model import Param
 
-__all__ = ["GainSchedule", "KINDS", "K_MAX"]
+__all__ = ["GainSchedule", "KINDS", "K_MAX", "MarginSchedule", "margin_schedule"]
 
 #: the kinds of schedule: a fixed gain; a gain affine in the varying parameters (frozen-P LQ, Eq. 30,
 #: g constant); Eq. (30) with g varying; the per-sample Riccati recursion (Eq. 28); per-sample pole
-#: placement (Eqs. 32-35).
-KINDS = ("fixed", "affine", "lq", "riccati", "place")
+#: placement (Eqs. 32-35); the LQ design of the frozen F_k, g_k at every sample with the input weight
+#: scheduled with a measured signal (``margin``: Eq. M3, :func:`margin_schedule`).
+KINDS = ("fixed", "affine", "lq", "riccati", "place", "margin")
 
 #: Default bound on |k_i|: a larger gain is treated like lost controllability (held, counted) at a
 #: sample and refused with DesignError at design time.  Gains that large come from a numerator that
@@ -99,6 +101,9 @@ class GainSchedule:
         max |b| at the design point (the vanishing-numerator test of :meth:`is_controllable`).
     poles : ndarray
         Pole-placement designs only: the requested closed-loop poles.
+    weights : WeightSchedule or None
+        ``margin`` kind only: R(s) of Eq. (M3); ``signal`` is its scheduling signal as a ``Param``
+        (evaluated on the controller's histories like the model's parameters, :meth:`signal_value`).
     n, nb, N, form, k_max, tol, design, model
         The model orders, the number of states, the NMSS form and the construction arguments.
 
@@ -168,6 +173,8 @@ class GainSchedule:
         self.b_ref: float | None = None
         self.k_design: NDArray[np.float64] | None = None
         self.interval: tuple[float, float] | None = None
+        self.weights: WeightSchedule | None = None
+        self.signal: Param | None = None
         self.kind = self._build()
 
     def _fg(self, theta: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -266,6 +273,10 @@ class GainSchedule:
             self.R = float(d.R)  # validated by LQ itself (the only R check)
             th = self._frozen_theta(d.frozen, "LQ")
             where = f"the frozen point {dict(d.frozen or {})}"
+            if d.R_schedule is not None:
+                self.weights = d.R_schedule
+                self.signal = Param("R_schedule", d.R_schedule.signal)
+                self.R = d.R_schedule.value(self._frozen_signal(d.frozen, d.R_schedule))
             self._check_controllable_at(th, where)
             F, g = self.matrices(th)
             try:
@@ -288,6 +299,8 @@ class GainSchedule:
             self.k_design = self._check_design_gain(res.K, where)
             if not d.scheduled or not self.varying:
                 return "fixed"
+            if self.weights is not None:
+                return "margin"
             if d.per_sample:
                 return "riccati"
             if not self.g_varies:  # k = (w'F)/s with w = P g, s = g'Pg + R constant
@@ -318,6 +331,24 @@ class GainSchedule:
             self.k_design = self._check_design_gain(place(*self.ab(th), poles, self.form), where)
             return "fixed"
         return "place"
+
+    def _frozen_signal(self, frozen: Mapping[str, float] | None, ws: WeightSchedule) -> float:
+        """Return the scheduling signal's value at the design point (``frozen``: ``{"y": 7}`` or by lag)."""
+        fz = dict(frozen or {})
+        for key in (ws.signal, ws.which):
+            if key in fz:
+                return float(fz[key])
+        if len(ws.R) == 1:
+            return ws.knots[0]
+        raise DesignError(
+            f"the margin-scheduled weight reads {ws.signal}, but the design point {fz or 'None'} does not "
+            f"fix it: pass frozen={{'{ws.which}': <level>}} (pidplus design --frozen {ws.which}=<level>)"
+        )
+
+    def signal_value(self, Y: Any, U: Any) -> Any:
+        """Return the ``margin`` kind's scheduling signal at chi_(k+1) from the controller's histories."""
+        assert self.signal is not None
+        return self.signal(Y, U)
 
     def _check_controllable_at(self, th: NDArray[np.float64], where: str) -> None:
         a, b = self.ab(th)
@@ -360,15 +391,26 @@ class GainSchedule:
         return m <= self.k_max  # False for NaN
 
     def gain(
-        self, theta: NDArray[np.float64], P: NDArray[np.float64] | None = None
+        self, theta: NDArray[np.float64], P: NDArray[np.float64] | None = None, s: float | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
         """Gain vector for the full parameter vector theta at chi_(k+1); returns ``(k, P_new)``.
 
         ``P`` is the warm start of the per-sample Riccati recursion (``riccati`` kind; passed through
-        unchanged by the other kinds).  No admissibility test here: see :meth:`is_controllable` and
-        :meth:`admissible`.
+        unchanged by the other kinds).  ``s``: the ``margin`` kind's scheduling signal at chi_(k+1)
+        (:meth:`signal_value`; needed by that kind only).  No admissibility test here: see
+        :meth:`is_controllable` and :meth:`admissible`.
         """
         kind = self.kind
+        if kind == "margin":
+            if s is None:
+                raise ValueError(f"the margin-scheduled gain needs its signal {self.signal.source!r} (s=...)"
+                                 if self.signal is not None else "the margin-scheduled gain needs s=")
+            F, g = self.matrices(theta)
+            assert self.weights is not None
+            with np.errstate(all="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = lq(F, g, self.Q, self.weights.value(float(s)))  # Eqs. 29-30 with R(s) of Eq. M3
+            return res.K, res.P
         if kind == "fixed":
             return self.k_design, P  # type: ignore[return-value]
         if kind == "affine":
@@ -396,3 +438,186 @@ class GainSchedule:
     def __repr__(self) -> str:
         return (f"GainSchedule(kind={self.kind!r}, states={list(self.states)}, "
                 f"varying={list(self.names)}, design={self.design!r})")
+
+
+# -- the margin-scheduled design (issue 26) -------------------------------------------------------
+#: the search range of the input weight, relative to the R given (decades below, above)
+R_DECADES = (-6.0, 8.0)
+#: relative tolerance on Ms at each frozen point (the bisection stops inside it)
+MS_RTOL = 1e-4
+
+
+class MarginSchedule(NamedTuple):
+    """Result of :func:`margin_schedule` (plain arrays, sorted by the scheduling signal)."""
+
+    signal: str | None
+    """The scheduling signal (``"y[k-1]"``...), None for one weight (no state dependence, or held)."""
+    knots: NDArray[np.float64]
+    """The frozen points' levels of the signal (their outputs, or inputs)."""
+    R: NDArray[np.float64]
+    """The input weight at each knot (Eq. M2)."""
+    ms: NDArray[np.float64]
+    """Ms reached at each frozen point (of the held gain's loop when ``held``)."""
+    met: NDArray[np.bool_]
+    """Whether Ms <= the target there (False: the least Ms over the weights searched)."""
+    points: NDArray[np.float64]
+    """The frozen points (u, y), shape (n, 2), in the order of ``knots``."""
+
+    def weights(self, max_ms: float | None = None) -> WeightSchedule | None:
+        """Return the :class:`WeightSchedule` of :class:`LQ` (None for one weight)."""
+        if self.signal is None or self.knots.size < 2:
+            return None
+        return WeightSchedule(self.signal, tuple(self.knots.tolist()), tuple(self.R.tolist()), max_ms)
+
+    def r_at(self, s: float) -> float:
+        """R at the level ``s`` of the signal (Eq. M3; the one weight when there is no schedule)."""
+        ws = self.weights()
+        return float(self.R[0]) if ws is None else ws.value(s)
+
+
+def _loop_ms(F: NDArray[np.float64], g: NDArray[np.float64], k: NDArray[np.float64]) -> float:
+    """Ms of the frozen loop u = -k x (inf when the closed loop is not stable)."""
+    from pidplus.control._margins import loop_ss, sensitivity_peak
+
+    with np.errstate(all="ignore"):
+        if not float(np.max(np.abs(np.linalg.eigvals(F - np.outer(g, k))))) < 1.0:
+            return math.inf
+        return sensitivity_peak(loop_ss(F, g, k))
+
+
+def _bisect_weight(ms_of: Any, target: float, lo: float, hi: float, rtol: float) -> tuple[float, float, bool]:
+    """Return (log10 R, Ms, met): the fastest weight on the grid of [lo, hi] with Ms <= target, refined.
+
+    ``ms_of(log10 R)`` is Ms at that weight (inf when unstable).  The grid (decades from the
+    fastest, small R, upwards) finds the first weight that meets the target; bisection between it
+    and the grid point before it puts Ms at the target within ``rtol`` (Eq. M2).  A target met at
+    the fastest weight is not binding (that weight is returned); one met nowhere returns the weight
+    of the least Ms.
+    """
+    grid = np.arange(lo, hi + 1e-9, 1.0)
+    vals = [ms_of(float(x)) for x in grid]
+    if vals[0] <= target:
+        return float(grid[0]), vals[0], True
+    ok = [i for i, v in enumerate(vals) if v <= target]
+    if not ok:
+        i = int(np.argmin(vals))
+        return float(grid[i]), vals[i], False
+    a, b = float(grid[ok[0] - 1]), float(grid[ok[0]])  # Ms(a) > target >= Ms(b)
+    mb = vals[ok[0]]
+    for _ in range(60):
+        if abs(mb - target) <= rtol * target or b - a < 1e-12:
+            break
+        m = 0.5 * (a + b)
+        mm = ms_of(m)
+        if mm <= target:
+            b, mb = m, mm
+        else:
+            a = m
+    return b, mb, True
+
+
+def margin_schedule(
+    model: Any, max_ms: float, points: Any, *, Q: Any = 1.0, R: float = 1.0, form: str | None = None,
+    held: Mapping[str, float] | None = None, rtol: float = MS_RTOL,
+) -> MarginSchedule:
+    """Set the LQ input weight at each frozen point so that the loop's Ms there meets ``max_ms``.
+
+    At each frozen point (u_i, y_i) of the design model (e.g. :func:`pidplus.control.frozen_points`:
+    the operating point and equilibria across the range) the NMSS F_i, g_i (Eq. 7) is frozen and
+    the weight r_i of the LQ design (Q, r) (Eqs. 26-30, u = -k_i(r) x) is chosen by bisection in
+    log r such that
+
+        Ms_i(r_i) = max_w |1 / (1 + k_i(r_i) (e^(jw) I - F_i)^(-1) g_i)| = max_ms        (M2)
+
+    the smallest such r (the fastest loop with that margin), or the smallest r of the search when
+    the target is not binding there, or the r of the least Ms when no r meets it (``met`` False).
+    Between the points the weight is interpolated in the scheduling signal s (the signal the
+    model's parameters read, ``y[k-1]`` for y-dependent parameters),
+
+        log R(s) = interp(s; s_i, log r_i),  held at the end values outside the knots     (M3)
+
+    so the gain at each sample is the LQ design of the frozen F_k, g_k with R(s_k) (the ``margin``
+    kind of :class:`GainSchedule`, ``LQ(R_schedule=...)``).  With ``held`` (a design point) the
+    gain is instead computed once there and held (the linear PID+): one weight, the largest Ms
+    over the points of that held gain at the target.
+
+    Parameters
+    ----------
+    model : SDPModel
+        The design model (for a local design: the local model of :func:`local_model`).
+    max_ms : float
+        The Ms target (> 1; Grimholt and Skogestad use 1.6).
+    points : sequence of (u, y)
+        The frozen points.
+    Q, R : optional
+        The state weights (fixed) and the reference input weight (the search spans R 1e-6 .. 1e8).
+    form : {"pid+", "pi+"}, optional
+        NMSS form for n = 1.
+    held : mapping, optional
+        The design point of a held (``scheduled=False``) gain.
+    rtol : float
+        Relative tolerance on Ms at each point.
+
+    Returns
+    -------
+    MarginSchedule
+    """
+    from pidplus.control._local import _sched_signal
+
+    if not (math.isfinite(max_ms) and max_ms > 1.0):
+        raise ValueError(f"max_ms = {max_ms!r} must be a number > 1 (Ms >= 1 for any loop; 1.6 is usual)")
+    pts = [(float(u), float(y)) for u, y in points]
+    if not pts:
+        raise ValueError("margin_schedule needs at least one frozen point (u, y)")
+    base = GainSchedule(model, LQ(Q=Q, R=R, frozen={"y": pts[0][1], "u": pts[0][0]}, scheduled=False), form)
+    mats = []
+    for u, y in pts:
+        F, g = base.matrices(base._frozen_theta({"y": y, "u": u}, "LQ"))
+        mats.append((F, g))
+    lo, hi = math.log10(R) + R_DECADES[0], math.log10(R) + R_DECADES[1]
+
+    def k_of(F: NDArray[np.float64], g: NDArray[np.float64], lr: float) -> NDArray[np.float64] | None:
+        try:
+            with np.errstate(all="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                k = lq(F, g, base.Q, 10.0 ** lr).K
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+        return k if np.all(np.isfinite(k)) and float(np.max(np.abs(k))) <= base.k_max else None
+
+    if held is not None:
+        Fh, gh = base.matrices(base._frozen_theta(held, "LQ"))
+
+        def worst(lr: float) -> float:
+            k = k_of(Fh, gh, lr)
+            return math.inf if k is None else max(_loop_ms(F, g, k) for F, g in mats)
+
+        lr, _, ok = _bisect_weight(worst, max_ms, lo, hi, rtol)
+        k = k_of(Fh, gh, lr)
+        ms = np.array([math.inf if k is None else _loop_ms(F, g, k) for F, g in mats])
+        order = np.argsort([y for _, y in pts], kind="stable")
+        return MarginSchedule(None, np.array([pts[i][1] for i in order]), np.full(len(pts), 10.0 ** lr),
+                              ms[order], ms[order] <= max_ms * (1 + rtol), np.array(pts)[order])
+    sig = _sched_signal(model) if base.varying else None
+    which = "y" if sig is None else sig[0]
+    rows = []
+    for (u, y), (F, g) in zip(pts, mats, strict=True):
+        def ms_of(lr: float, F: NDArray[np.float64] = F, g: NDArray[np.float64] = g) -> float:
+            k = k_of(F, g, lr)
+            return math.inf if k is None else _loop_ms(F, g, k)
+
+        lr, m, ok = _bisect_weight(ms_of, max_ms, lo, hi, rtol)
+        rows.append((y if which == "y" else u, 10.0 ** lr, m, ok, u, y))
+    rows.sort(key=lambda r: r[0])
+    merged: list[tuple[float, float, float, bool, float, float]] = []
+    for r in rows:  # the operating point may be one of the equilibria: one knot, the slower weight
+        if merged and abs(r[0] - merged[-1][0]) <= 1e-9 * max(1.0, abs(r[0])):
+            if r[1] > merged[-1][1]:
+                merged[-1] = r
+            continue
+        merged.append(r)
+    arr = np.array([r[:3] for r in merged], dtype=float)
+    signal = None if sig is None else f"{sig[0]}[k-{sig[1]}]"
+    return MarginSchedule(signal, arr[:, 0].copy(), arr[:, 1].copy(), arr[:, 2].copy(),
+                          np.array([r[3] for r in merged], dtype=bool),
+                          np.array([r[4:] for r in merged], dtype=float))

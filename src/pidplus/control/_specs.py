@@ -6,6 +6,7 @@ its model.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -14,7 +15,7 @@ from numpy.typing import NDArray
 
 from pidplus.control._nmss import resolve_form, state_names
 
-__all__ = ["LQ", "Poles", "grouped_weights"]
+__all__ = ["LQ", "Poles", "WeightSchedule", "grouped_weights"]
 
 
 def grouped_weights(
@@ -79,6 +80,65 @@ def grouped_weights(
 
 
 @dataclass(frozen=True)
+class WeightSchedule:
+    """The LQ input weight as a function of one measured signal: the margin schedule (issue 26).
+
+    ``R(s) = exp(interp(s, knots, log R))`` (Eq. M3 of docs/conventions.md, "A design that holds
+    the margin"): linear interpolation of log R between the knots, held at the end values outside
+    them.  Built by :func:`pidplus.control.margin_schedule`, which sets each knot's R so that the
+    loop's modulus margin Ms at that frozen point equals ``max_ms``.
+
+    Parameters
+    ----------
+    signal : str
+        The scheduling signal as the model's parameters read it, ``"y[k-1]"`` or ``"u[k-2]"``...
+    knots : sequence of float
+        Strictly increasing levels of ``signal`` (the frozen points' outputs or inputs).
+    R : sequence of float
+        The input weight at each knot (> 0).
+    max_ms : float, optional
+        The Ms target the weights were set for (informational).
+    """
+
+    signal: str
+    knots: tuple[float, ...]
+    R: tuple[float, ...]
+    max_ms: float | None = None
+
+    def __post_init__(self) -> None:
+        kn = np.asarray(self.knots, dtype=float).reshape(-1)
+        rr = np.asarray(self.R, dtype=float).reshape(-1)
+        if kn.size == 0 or kn.size != rr.size:
+            raise ValueError(f"R_schedule needs one R per knot, got {kn.size} knots and {rr.size} weights")
+        if not (np.all(np.isfinite(kn)) and np.all(np.diff(kn) > 0)):
+            raise ValueError(f"R_schedule knots {kn.tolist()} must be finite and strictly increasing")
+        if not (np.all(np.isfinite(rr)) and np.all(rr > 0)):
+            raise ValueError(f"R_schedule weights {rr.tolist()} must be finite and positive")
+        sig = str(self.signal).replace(" ", "")
+        if not (len(sig) >= 6 and sig[0] in "yu" and sig[1:4] == "[k-" and sig[-1] == "]"
+                and sig[4:-1].isdigit() and int(sig[4:-1]) >= 1):
+            raise ValueError(f"R_schedule signal {self.signal!r} must be one lagged signal, e.g. 'y[k-1]'")
+        object.__setattr__(self, "signal", sig)
+        object.__setattr__(self, "knots", tuple(float(v) for v in kn))
+        object.__setattr__(self, "R", tuple(float(v) for v in rr))
+        object.__setattr__(self, "_logR", np.log(rr))
+        object.__setattr__(self, "_kn", kn)
+
+    @property
+    def which(self) -> str:
+        """``"y"`` or ``"u"``: the signal the schedule reads."""
+        return self.signal[0]
+
+    def value(self, s: float) -> float:
+        """Return R(s) of Eq. (M3): log-linear between the knots, the end values outside."""
+        if not math.isfinite(s):
+            raise ValueError(f"the scheduling signal {self.signal} = {s!r} is not finite")
+        if len(self.R) == 1:
+            return self.R[0]
+        return float(np.exp(np.interp(float(s), self._kn, self._logR)))  # type: ignore[attr-defined]
+
+
+@dataclass(frozen=True)
 class LQ:
     """SDP-PID+/LQ (Section 3.3.1).
 
@@ -102,6 +162,11 @@ class LQ:
         state dependence buys.
     max_iter, tol : int, float
         Riccati iterations per sample and their relative stopping tolerance (``per_sample=True``).
+    R_schedule : WeightSchedule, optional
+        The input weight scheduled with a measured signal (the margin-scheduled design of
+        :func:`pidplus.control.margin_schedule`): at each sample the gain is the LQ design (Eqs.
+        29-30) of the frozen F_k, g_k with R = R(s_k) (Eq. M3); ``R`` is then the weight at the
+        design point (informational).
     """
 
     Q: object = 1.0
@@ -113,6 +178,7 @@ class LQ:
     tol: float = 1e-10
     #: the group weights an :meth:`LQ.grouped` design was built from (informational; Q holds them)
     groups: Mapping[str, float] | None = None
+    R_schedule: WeightSchedule | None = None
 
     @classmethod
     def grouped(
@@ -152,6 +218,9 @@ class LQ:
         if self.per_sample and not self.scheduled:
             raise ValueError("per_sample=True solves the Riccati equation at every sample; "
                              "it cannot be combined with scheduled=False")
+        if self.R_schedule is not None and (self.per_sample or not self.scheduled):
+            raise ValueError("R_schedule (the margin-scheduled weight) solves the design at every sample; "
+                             "it cannot be combined with per_sample=True or scheduled=False")
 
 
 @dataclass(frozen=True)

@@ -576,8 +576,9 @@ class SDPPIDPlus:
         if not p.is_controllable(th):
             return None
         try:
-            k, P = p.gain(th, self._P)
-        except (ValueError, np.linalg.LinAlgError):
+            s = None if p.signal is None else float(p.signal_value(self._Y, self._U))  # the margin kind
+            k, P = p.gain(th, self._P, s=s)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
             return None
         kl = np.asarray(k, float).tolist()
         if not p.admissible(kl):
@@ -1016,7 +1017,11 @@ def initial_state(
     where = f"the starting point (y0 = {y0!r}, u0 = {u0!r})"
     if not p.is_controllable(th):
         raise DesignError(f"the NMSS is not controllable at {where}")
-    k, P = p.gain(th, None)
+    try:
+        s = None if p.signal is None else float(p.signal_value(Y, U))  # the margin kind's R(s), Eq. M3
+        k, P = p.gain(th, None, s=s)
+    except (ValueError, ArithmeticError) as exc:
+        raise DesignError(f"no margin-scheduled gain at {where}: {exc}") from None
     kl = p._check_design_gain(k, where).tolist()
     s0 = -y0 if feedback else 0.0
     has_de = p.form == "pid+"
@@ -1249,9 +1254,12 @@ class BatchSDPPIDPlus:
                 ok = self._controllable(th)
                 knew = self._full(self.k_rows).copy()
                 Pn = list(self.P)
+                sig = p.signal_value(self._Y.view(), self._U.view())
+                sv = (np.broadcast_to(np.asarray(sig, float), (self.N,))
+                      if p.signal is not None else None)  # the margin kind's signal, per run
                 for i in np.flatnonzero(ok):
                     try:
-                        ki, Pn[i] = p.gain(th[:, i], self.P[i])
+                        ki, Pn[i] = p.gain(th[:, i], self.P[i], s=None if sv is None else float(sv[i]))
                         knew[:, i] = ki
                     except (ValueError, np.linalg.LinAlgError):
                         ok[i] = False

@@ -20,6 +20,8 @@ that is commissioned is exactly the one that was designed and evaluated.  Layout
     frozen = { "u[k-2]" = 0.0, "u[k-3]" = 0.0 }
     scheduled = true                # optional (default true: gains follow Eq. 30)
     per_sample = false              # optional (Riccati at every sample, Eq. 28)
+    # optional: the margin-scheduled input weight (design --max-ms; Eq. M3 of docs/conventions.md)
+    # R_schedule = { signal = "y[k-1]", knots = [6.0, 7.0, 8.0], R = [0.5, 2.0, 9.0], max_ms = 1.6 }
     # kind = "poles"; poles = [0.5, [0.6, 0.1], [0.6, -0.1]]   ([re, im] for a complex pole)
 
     [controller]
@@ -79,7 +81,7 @@ from typing import Annotated, Any, Literal, overload
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from pidplus.control._specs import LQ, Poles
+from pidplus.control._specs import LQ, Poles, WeightSchedule
 from pidplus.errors import ConfigError
 from pidplus.model._model import SDPModel
 from pidplus.runtime._controller import SDPPIDPlus
@@ -134,6 +136,24 @@ _Weights = _Finite | list[_Finite] | list[list[_Finite]] | dict[str, _Finite]
 _Pole = _Finite | Annotated[list[_Finite], Field(min_length=2, max_length=2)]
 
 
+_Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+
+class WeightScheduleTable(_Strict):
+    signal: Annotated[str, Field(max_length=32)]
+    knots: Annotated[list[_Finite], Field(min_length=1, max_length=1024)]
+    R: Annotated[list[_Positive], Field(min_length=1, max_length=1024)]
+    max_ms: Annotated[float, Field(gt=1, allow_inf_nan=False)] | None = None
+
+    @model_validator(mode="after")
+    def _valid(self) -> WeightScheduleTable:
+        self.spec()  # one knot per weight, increasing knots, one lagged signal: named by WeightSchedule
+        return self
+
+    def spec(self) -> WeightSchedule:
+        return WeightSchedule(self.signal, tuple(self.knots), tuple(self.R), self.max_ms)
+
+
 class LQDesign(_Strict):
     kind: Literal["lq"]
     Q: _Weights = 1.0
@@ -143,11 +163,14 @@ class LQDesign(_Strict):
     per_sample: bool = False
     max_iter: Annotated[int, Field(gt=0)] = 200
     tol: Annotated[float, Field(gt=0)] = 1e-10
+    R_schedule: WeightScheduleTable | None = None
 
     @model_validator(mode="after")
     def _combo(self) -> LQDesign:
         if self.per_sample and not self.scheduled:
             raise ValueError("per_sample = true needs scheduled = true")
+        if self.R_schedule is not None and (self.per_sample or not self.scheduled):
+            raise ValueError("R_schedule needs scheduled = true and per_sample = false")
         return self
 
     def spec(self) -> LQ:
@@ -160,6 +183,7 @@ class LQDesign(_Strict):
             per_sample=self.per_sample,
             max_iter=self.max_iter,
             tol=self.tol,
+            R_schedule=None if self.R_schedule is None else self.R_schedule.spec(),
         )
 
 
@@ -349,6 +373,10 @@ def controller_to_dict(ctrl: SDPPIDPlus | MIMOSDPPIDPlus) -> dict[str, Any]:
         design.update(scheduled=bool(d.scheduled), per_sample=bool(d.per_sample))
         if d.per_sample:
             design.update(max_iter=int(d.max_iter), tol=float(d.tol))
+        ws = d.R_schedule
+        if ws is not None:  # floats written by repr: the loaded schedule is the same numbers
+            design["R_schedule"] = {"signal": ws.signal, "knots": list(ws.knots), "R": list(ws.R),
+                                    **({"max_ms": float(ws.max_ms)} if ws.max_ms is not None else {})}
     elif isinstance(d, Poles):
         design = {"kind": "poles", "poles": _toml(np.atleast_1d(np.asarray(d.poles, dtype=complex)))}
         if d.frozen is not None:

@@ -1,0 +1,159 @@
+"""The margin-scheduled SDP-PID+ design (``design --max-ms``, issue 26): Ms at the target at every point.
+
+The Ms of each frozen loop is recomputed independently of ``pidplus.control._margins`` with
+scipy.signal's discrete state-space frequency response of the closed loop's sensitivity.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.signal
+from typer.testing import CliRunner
+
+import pidplus
+from pidplus.cli import app
+from pidplus.control import LQ, WeightSchedule, frozen_points, margin_schedule, modulus_margin
+from pidplus.runtime import SDPPIDPlus, load_controller
+
+runner = CliRunner()
+
+
+def _model(**kw: object) -> pidplus.SDPModel:
+    """A first-order plant whose gain grows 6x across its range (0..10), pole 0.9 (0.8 at the top)."""
+    return pidplus.SDPModel(a=["-0.9 + 0.01*y[k-1]"], b=["0.1*(1 + 0.5*y[k-1])"], dt=1.0,
+                            bounds={"y": (0.0, 10.0)}, **kw)  # type: ignore[arg-type]
+
+
+def _ms_scipy(F: np.ndarray, g: np.ndarray, k: np.ndarray) -> float:
+    """Ms = max |S| on a dense grid: S(z) = 1 - k (zI - (F - g k))^-1 g (the sensitivity at the input)."""
+    Fc = F - np.outer(g, k)
+    sys = scipy.signal.dlti(Fc, g.reshape(-1, 1), -k.reshape(1, -1), np.ones((1, 1)), dt=1.0)
+    w = np.concatenate([np.logspace(-5, math.log10(math.pi), 20000), [math.pi]])
+    _, H = sys.freqresp(w)
+    return float(np.max(np.abs(H)))
+
+
+def _ctrl(m: pidplus.SDPModel, target: float, y0: float = 4.0) -> tuple[SDPPIDPlus, list, object]:
+    u0, y0 = m.steady_state(y=y0)
+    pts = frozen_points(m, u0, y0)
+    ms = margin_schedule(m, target, pts)
+    spec = LQ(frozen={"y": y0}, R=ms.r_at(y0), R_schedule=ms.weights(target))
+    return SDPPIDPlus(m, spec, u_min=0.0, u_max=20.0, u0=u0, y0=y0, law="velocity"), pts, ms
+
+
+@pytest.mark.parametrize("target", [1.4, 1.6, 2.0])
+def test_ms_is_the_target_at_every_frozen_point(target: float) -> None:
+    m = _model()
+    ctrl, pts, ms = _ctrl(m, target)
+    assert ctrl.schedule.kind == "margin"
+    assert ms.met.all() and ms.knots.size == 6  # the operating point and 5 equilibria
+    p = ctrl.schedule
+    for u, y in pts:
+        a, b = m.frozen(y=y, u=u)
+        th = np.concatenate([a, b])
+        F, g = p.matrices(th)
+        k, _ = p.gain(th, None, s=y)
+        assert abs(_ms_scipy(F, g, np.asarray(k)) - target) <= 2e-3 * target, (y, target)
+    # the schedule's weights differ across the range (the plant's gain varies 6x): not one design
+    assert ms.R.max() / ms.R.min() > 3.0
+    assert modulus_margin(ctrl, pts) == pytest.approx(target, rel=2e-3)
+
+
+def test_the_controller_runs_the_design_of_its_weight_at_each_sample() -> None:
+    """On a run, the gain at each sample is the LQ design of the frozen model with R(y_k)."""
+    m = _model()
+    ctrl, _, ms = _ctrl(m, 1.6)
+    p = ctrl.schedule
+    rng = np.random.default_rng(3)
+    y = 5.0
+    for _ in range(40):
+        y = float(np.clip(y + rng.normal(0, 1.0), 0.0, 10.0))
+        ctrl.step(6.0, y)
+        a, b = m.frozen(y=y)
+        F, g = p.matrices(np.concatenate([a, b]))
+        kref = pidplus.control.lq(F, g, 1.0, ms.r_at(y)).K
+        np.testing.assert_allclose(ctrl.k, kref, rtol=1e-9, atol=1e-12)
+
+
+def test_weight_schedule_is_monotone_between_knots_and_held_outside() -> None:
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        kn = np.sort(rng.uniform(-5, 5, 6))
+        R = 10.0 ** rng.uniform(-3, 3, 6)
+        ws = WeightSchedule("y[k-1]", tuple(kn), tuple(R))
+        for i in range(5):
+            s = np.linspace(kn[i], kn[i + 1], 23)
+            v = np.array([ws.value(x) for x in s])
+            d = np.diff(v)
+            assert np.all(d >= -1e-12 * v.max()) or np.all(d <= 1e-12 * v.max())  # monotone per interval
+            assert v[0] == pytest.approx(R[i], rel=1e-12) and v[-1] == pytest.approx(R[i + 1], rel=1e-12)
+            lo, hi = min(R[i], R[i + 1]), max(R[i], R[i + 1])
+            assert np.all(v >= lo * (1 - 1e-12)) and np.all(v <= hi * (1 + 1e-12))
+        assert ws.value(kn[0] - 100) == pytest.approx(R[0]) and ws.value(kn[-1] + 1) == pytest.approx(R[-1])
+    with pytest.raises(ValueError, match="strictly increasing"):
+        WeightSchedule("y[k-1]", (1.0, 1.0), (1.0, 2.0))
+    with pytest.raises(ValueError, match="one lagged signal"):
+        WeightSchedule("y", (1.0,), (1.0,))
+
+
+def _model_file(tmp_path, m: pidplus.SDPModel) -> str:  # type: ignore[no-untyped-def]
+    path = tmp_path / "m.toml"
+    m.save(path)
+    return str(path)
+
+
+def test_design_max_ms_writes_the_schedule_and_load_reproduces_the_gains(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    mfile = _model_file(tmp_path, _model())
+    out = tmp_path / "c.toml"
+    r = runner.invoke(app, ["design", mfile, "--out", str(out), "--u-min", "0", "--u-max", "20",
+                            "--frozen", "y=4", "--max-ms", "1.6", "--local", "off"])
+    assert r.exit_code == 0, r.output
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("Ms at the frozen points")]
+    assert len(line) == 1 and line[0].count(": 1.6 (R=") == 6, r.stdout
+    text = out.read_text()
+    assert "R_schedule" in text and 'signal = "y[k-1]"' in text
+    c1 = load_controller(out)
+    assert c1.schedule.kind == "margin" and c1.design.R_schedule is not None
+    c2 = load_controller(out)
+    assert c2.design.R_schedule == c1.design.R_schedule
+    # the same file, loaded twice and saved again: the same numbers, the same gains at every sample
+    out2 = tmp_path / "c2.toml"
+    pidplus.runtime.save_controller(c1, out2)
+    assert out2.read_text() == text
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        y = float(rng.uniform(0, 10))
+        u1, u2 = c1.step(6.0, y), c2.step(6.0, y)
+        assert u1 == u2 and np.array_equal(c1.k, c2.k)
+    assert modulus_margin(c1, frozen_points(c1.model, c1.u0, c1.y0)) == pytest.approx(1.6, rel=2e-3)
+
+
+def test_an_unreachable_target_is_said_in_one_line(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """An open-loop unstable plant (pole 1.3): no LQ weight brings Ms to 1.2."""
+    mfile = _model_file(tmp_path, pidplus.SDPModel(a=[-1.3], b=[0.5], dt=1.0))
+    out = tmp_path / "c.toml"
+    r = runner.invoke(app, ["design", mfile, "--out", str(out), "--u-min", "-50", "--u-max", "50",
+                            "--max-ms", "1.2"])
+    assert r.exit_code == 0, r.output
+    notes = [ln for ln in r.stderr.splitlines() if "cannot be met" in ln]
+    assert len(notes) == 1 and "least Ms 1.3" in notes[0], r.stderr
+    assert out.exists()
+    r = runner.invoke(app, ["design", mfile, "--out", str(out), "--u-min", "-50", "--u-max", "50",
+                            "--max-ms", "2"])
+    assert r.exit_code == 0 and "cannot be met" not in r.stderr
+    c = load_controller(out)
+    assert modulus_margin(c, [(0.0, 0.0)]) == pytest.approx(2.0, rel=2e-3)
+
+
+def test_max_ms_usage_errors(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    mfile = _model_file(tmp_path, _model())
+    base = ["design", mfile, "--out", str(tmp_path / "c.toml"), "--u-min", "0", "--u-max", "20"]
+    for extra, word in ((["--max-ms", "1.0"], "target > 1"),
+                        (["--max-ms", "1.6", "--r", "2"], "leave out --r"),
+                        (["--max-ms", "1.6", "--poles", "0.5,0.5,0.5"], "--poles")):
+        r = runner.invoke(app, base + extra)
+        assert r.exit_code == 2 and word in r.output, r.output
+        assert not (tmp_path / "c.toml").exists()
