@@ -6,6 +6,7 @@ scipy.signal's discrete state-space frequency response of the closed loop's sens
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -76,6 +77,22 @@ def test_the_controller_runs_the_design_of_its_weight_at_each_sample() -> None:
         F, g = p.matrices(np.concatenate([a, b]))
         kref = pidplus.control.lq(F, g, 1.0, ms.r_at(y)).K
         np.testing.assert_allclose(ctrl.k, kref, rtol=1e-9, atol=1e-12)
+
+
+def test_scalar_and_batch_controllers_agree() -> None:
+    """The batch controller runs the same margin-scheduled gains as the scalar one, run by run."""
+    from pidplus.runtime import BatchSDPPIDPlus
+
+    m = _model()
+    ctrl, _, _ = _ctrl(m, 1.6)
+    b = BatchSDPPIDPlus(ctrl, 3)
+    rng = np.random.default_rng(5)
+    ys = np.clip(4.0 + np.cumsum(rng.normal(0, 0.3, (80, 3)), axis=0), 0.0, 10.0)
+    singles = [copy.copy(ctrl) for _ in range(3)]
+    for k in range(80):
+        ub = b.step(6.0, ys[k])
+        us = [c.step(6.0, float(ys[k, i])) for i, c in enumerate(singles)]
+        np.testing.assert_allclose(ub, us, rtol=1e-12, atol=1e-12)
 
 
 def test_weight_schedule_is_monotone_between_knots_and_held_outside() -> None:

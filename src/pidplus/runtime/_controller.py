@@ -1254,9 +1254,10 @@ class BatchSDPPIDPlus:
                 ok = self._controllable(th)
                 knew = self._full(self.k_rows).copy()
                 Pn = list(self.P)
-                sig = p.signal_value(self._Y.view(), self._U.view())
-                sv = (np.broadcast_to(np.asarray(sig, float), (self.N,))
-                      if p.signal is not None else None)  # the margin kind's signal, per run
+                sv = None  # the margin kind's signal, per run
+                if p.signal is not None:
+                    sv = np.broadcast_to(np.asarray(p.signal_value(self._Y.view(), self._U.view()), float),
+                                         (self.N,))
                 for i in np.flatnonzero(ok):
                     try:
                         ki, Pn[i] = p.gain(th[:, i], self.P[i], s=None if sv is None else float(sv[i]))

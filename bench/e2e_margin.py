@@ -1,0 +1,126 @@
+"""The margin-scheduled design (``pidplus design --max-ms``) on the three plants, run ON THE PLANT (issue 26).
+
+For each plant of ``bench/e2e_plants.py`` the same identification experiment and ``pidplus identify``
+route as its user path, then ``pidplus design`` with the defaults and with ``--max-ms 1.6``, each
+controller run on the plant's scenario (``plant_scenario``), with the Ms reached at each frozen point
+of the design model (``modulus_margin`` / ``margin_schedule``).  pH also with the plant's own local
+dynamics (``oracle_ph_model``, designed in Python as ``oracle_row`` does: LQ frozen at pH 7, velocity
+law) and the pH demonstrator's SDP model (``ph_model.toml``).
+
+    python bench/e2e_margin.py [--plants tank,hx,ph] [--ph-model FILE] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from e2e_plants import PLANTS, _on_plant, _pidplus, experiment, oracle_ph_model, plant_scenario
+
+from pidplus.control import LQ, frozen_points, margin_schedule, modulus_margin
+from pidplus.runtime import SDPPIDPlus, load_controller
+
+#: the recorded PI tuned on the plant (docs/evaluation.md, issue 26): IAE on the plant
+PI_IAE = {"tank": 431.5, "hx": 756.7, "ph": 160.6}
+TARGET = 1.6
+
+
+def _per_point(ctrl: Any) -> list[tuple[float, float]]:
+    """(y, Ms) at each frozen point of the controller's design model."""
+    pts = frozen_points(ctrl.model, ctrl.u0, ctrl.y0)
+    return [(y, modulus_margin(ctrl, [(u, y)])) for u, y in pts]
+
+
+def _pair(mfile: Path, folder: Path, tag: str, lo: float, hi: float, d: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for who, extra in (("default", []), ("max_ms", ["--max-ms", f"{TARGET:g}"])):
+        cfile = folder / f"{tag}-{who}.toml"
+        r = _pidplus("design", str(mfile), "--out", str(cfile), "--u-min", f"{lo:g}", "--u-max", f"{hi:g}",
+                     *extra)
+        ctrl = load_controller(cfile)
+        t0 = time.perf_counter()
+        out[who] = {"plant": _on_plant(ctrl, d), "ms_points": _per_point(ctrl), "kind": ctrl.schedule.kind,
+                    "law": ctrl.law, "stdout": r.stdout.strip().splitlines()[-1], "stderr": r.stderr.strip(),
+                    "run_s": time.perf_counter() - t0}
+    return out
+
+
+def plant_rows(name: str, folder: Path) -> dict[str, Any]:
+    """Identify as the user path does, then the two designs run on the plant."""
+    cfg = PLANTS[name]
+    data = experiment(name, folder)
+    dt = cfg["make"]().dt
+    mfile = folder / f"{name}-model.toml"
+    _pidplus("identify", str(data), "--u", "u", "--y", "y", "--dt", f"{dt:g}", "--sdp", "a1=y[k-1],b1=y[k-1]",
+             "--out", str(mfile))
+    lo, hi = cfg["u"]
+    return _pair(mfile, folder, name, lo, hi, plant_scenario(name))
+
+
+def ph_oracle_rows() -> dict[str, Any]:
+    """pH with the plant's own local gain and pole (``oracle_ph_model``): LQ frozen at pH 7, velocity law."""
+    d = plant_scenario("ph")
+    m = oracle_ph_model()
+    u0, y0 = m.steady_state(y=7.0)
+    pts = frozen_points(m, u0, y0)
+    base = SDPPIDPlus(m, LQ(frozen={"y": 7.0}), u_min=4.0, u_max=40.0, law="velocity", u0=u0, y0=y0)
+    ms = margin_schedule(m, TARGET, pts)
+    spec = LQ(frozen={"y": 7.0}, R=ms.r_at(7.0), R_schedule=ms.weights(TARGET))
+    c = SDPPIDPlus(m, spec, u_min=4.0, u_max=40.0, law="velocity", u0=u0, y0=y0)
+    return {"default": {"plant": _on_plant(base, d), "ms_points": _per_point(base)},
+            "max_ms": {"plant": _on_plant(c, d), "ms_points": _per_point(c), "R": ms.R.tolist(),
+                       "knots": ms.knots.tolist()}}
+
+
+def ph_model_rows(folder: Path, mfile: Path | None = None) -> dict[str, Any]:
+    """pH with an SDP model file (default: the pH demonstrator's ``ph_model.toml``)."""
+    from importlib.resources import files
+
+    src = mfile or Path(str(files("pidplus.sim").joinpath("ph_model.toml")))
+    return _pair(src, folder, "ph-file", 4.0, 40.0, plant_scenario("ph"))
+
+
+def _print(tag: str, rows: dict[str, Any], pi: float) -> None:
+    for who in ("default", "max_ms"):
+        r = rows[who]
+        iae = r["plant"]["iae"]
+        ms = ", ".join(f"{y:.3g}:{m:.3g}" for y, m in r["ms_points"])
+        print(f"{tag:28s} {who:8s} IAE {iae:9.1f}  /PI {iae / pi:5.2f}  overshoot "
+              f"{r['plant']['overshoot_pct']:5.1f} %  Ms(y) {ms}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--plants", default="tank,hx,ph")
+    ap.add_argument("--ph-model", type=Path, default=None, help="also a pH SDP model file (e.g. issue-26a's)")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        for name in a.plants.split(","):
+            t0 = time.perf_counter()
+            if name == "ph":
+                out["ph-oracle"] = ph_oracle_rows()
+                _print("ph (oracle_ph_model)", out["ph-oracle"], PI_IAE["ph"])
+                out["ph-demo"] = ph_model_rows(folder)
+                _print("ph (ph_model.toml)", out["ph-demo"], PI_IAE["ph"])
+                out["ph-ident"] = plant_rows("ph", folder)
+                _print("ph (identify default)", out["ph-ident"], PI_IAE["ph"])
+                if a.ph_model is not None:
+                    out["ph-file"] = ph_model_rows(folder, a.ph_model)
+                    _print(f"ph ({a.ph_model.name})", out["ph-file"], PI_IAE["ph"])
+            else:
+                out[name] = plant_rows(name, folder)
+                _print(name, out[name], PI_IAE[name])
+            print(f"  ({name}: {time.perf_counter() - t0:.0f} s)", flush=True)
+    if a.json is not None:
+        a.json.write_text(json.dumps(out, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()
