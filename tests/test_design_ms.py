@@ -95,6 +95,24 @@ def test_scalar_and_batch_controllers_agree() -> None:
         np.testing.assert_allclose(ub, us, rtol=1e-12, atol=1e-12)
 
 
+def test_a_held_gain_is_judged_on_every_loop_given_the_worst_binds() -> None:
+    """held= with loops= (the identified model's local linearisations): max Ms over them = the target."""
+    lin = pidplus.SDPModel(a=[-0.85], b=[0.3], dt=1.0)  # the tangent model at the design point
+    loops = [np.array([-0.85, 0.3]), np.array([-0.95, 0.4]), np.array([-0.7, 0.9]), np.array([-0.9, 0.05])]
+    pts = [(1.0, 2.0), (1.0, 1.0), (1.0, 3.0), (1.0, 4.0)]
+    r = margin_schedule(lin, 1.6, pts, held={"y": 2.0}, loops=loops)
+    assert r.signal is None and np.all(r.R == r.R[0]) and r.met.all()
+    s0 = pidplus.control.nmss(np.array([-0.85]), np.array([0.3]))
+    k = pidplus.control.lq(s0.F, s0.g, 1.0, float(r.R[0])).K
+    ms = []
+    for th in loops:
+        si = pidplus.control.nmss(th[:1], th[1:])
+        ms.append(_ms_scipy(si.F, si.g, k))
+    assert max(ms) == pytest.approx(1.6, rel=2e-3)
+    assert np.allclose(sorted(ms), sorted(r.ms), rtol=2e-3)
+    assert ms[2] == max(ms)  # the largest gain binds
+
+
 def test_weight_schedule_is_monotone_between_knots_and_held_outside() -> None:
     rng = np.random.default_rng(7)
     for _ in range(50):

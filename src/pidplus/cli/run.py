@@ -196,7 +196,7 @@ def design(
     if max_ms is not None:
         pt = (plan["point"] if plan is not None and all(map(math.isfinite, plan["point"]))
               else (kw["u0"], kw["y0"]))
-        spec, msched = _margin_design(mdl, spec, max_ms, *pt)
+        spec, msched = _margin_design(mdl, spec, max_ms, *pt, identified=plan["model"] if plan else None)
     try:
         ctrl = SDPPIDPlus(mdl, spec, **kw)
     except ValueError as exc:
@@ -228,23 +228,41 @@ def design(
         err_console.print(_margin_unmet(msched, max_ms), soft_wrap=True)  # type: ignore[arg-type]
 
 
-def _margin_design(model: Any, spec: Any, max_ms: float, u0: float, y0: float) -> tuple[Any, Any]:
+def _margin_design(model: Any, spec: Any, max_ms: float, u0: float, y0: float, *,
+                   identified: Any = None) -> tuple[Any, Any]:
     """Return the margin-scheduled LQ spec (``--max-ms``) and its :class:`MarginSchedule`.
 
     The frozen points are the operating point and the equilibria across the design model's range
     (``frozen_points``); at each the input weight is set so Ms equals the target
-    (``margin_schedule``, Eq. M2), scheduled with the measurement between them (Eq. M3).
+    (``margin_schedule``, Eq. M2), scheduled with the measurement between them (Eq. M3).  A held
+    gain (``--fixed``, or a design model with one gain: the tangent model of an SDP model) is judged
+    at the identified SDP model's local linearisations across its range: the worst point binds.
     """
     from dataclasses import replace
 
+    import numpy as np
+
     from pidplus.control import frozen_points, margin_schedule
 
-    pts = frozen_points(model, u0, y0) if not model.is_linear else [(u0, y0)]
     held = None
+    loops = None
     if not spec.scheduled or model.is_linear:
         held = dict(spec.frozen) if spec.frozen else {"y": y0, "u": u0}
+    if held is not None and identified is not None and not identified.is_linear:
+        pts = frozen_points(identified, u0, y0)
+        loops = []
+        for u, y in pts:
+            lin = identified.linearise(u, y)
+            loops.append(np.concatenate([np.asarray(lin.a, float), np.asarray(lin.b, float)]))
+    else:
+        pts = frozen_points(model, u0, y0) if not model.is_linear else [(u0, y0)]
+    if held is not None and loops is None and model.is_linear:
+        err_console.print(
+            f"note: the design model is linear (one gain across its range): Ms <= {max_ms:g} holds on the "
+            "model's word only; a plant whose gain is larger somewhere is not covered (an SDP model "
+            "states how the gain varies)", soft_wrap=True)
     try:
-        ms = margin_schedule(model, max_ms, pts, Q=spec.Q, form=None, held=held)
+        ms = margin_schedule(model, max_ms, pts, Q=spec.Q, form=None, held=held, loops=loops)
     except ValueError as exc:
         from pidplus.errors import DesignError
 

@@ -518,7 +518,7 @@ def _bisect_weight(ms_of: Any, target: float, lo: float, hi: float, rtol: float)
 
 def margin_schedule(
     model: Any, max_ms: float, points: Any, *, Q: Any = 1.0, R: float = 1.0, form: str | None = None,
-    held: Mapping[str, float] | None = None, rtol: float = MS_RTOL,
+    held: Mapping[str, float] | None = None, loops: Any = None, rtol: float = MS_RTOL,
 ) -> MarginSchedule:
     """Set the LQ input weight at each frozen point so that the loop's Ms there meets ``max_ms``.
 
@@ -555,6 +555,11 @@ def margin_schedule(
         NMSS form for n = 1.
     held : mapping, optional
         The design point of a held (``scheduled=False``) gain.
+    loops : sequence of array_like, optional
+        With ``held``: the parameters [a_1..a_n, b_1..b_nb] of the loop to judge at each point
+        instead of the design model frozen there, e.g. the identified model's local linearisation
+        at each point when the design model is its tangent model at one point (one gain: the
+        identified model says how the gain varies across the range).
     rtol : float
         Relative tolerance on Ms at each point.
 
@@ -571,9 +576,21 @@ def margin_schedule(
         raise ValueError("margin_schedule needs at least one frozen point (u, y)")
     base = GainSchedule(model, LQ(Q=Q, R=R, frozen={"y": pts[0][1], "u": pts[0][0]}, scheduled=False), form)
     mats = []
-    for u, y in pts:
-        F, g = base.matrices(base._frozen_theta({"y": y, "u": u}, "LQ"))
-        mats.append((F, g))
+    if loops is not None:
+        if held is None or len(loops) != len(pts):
+            raise ValueError("loops= goes with held= and one parameter vector per point")
+        npar = base.n + base.nb
+        for th in loops:
+            th = np.asarray(th, dtype=float).reshape(-1)
+            a_, b_ = th[: base.n], th[base.n:]
+            full = np.zeros(npar)
+            full[: base.n] = a_
+            full[base.n: base.n + min(b_.size, base.nb)] = b_[: base.nb]
+            mats.append(base._fg(full))  # F, g of Eq. 7 at these parameters (matrices() folds constants)
+    else:
+        for u, y in pts:
+            F, g = base.matrices(base._frozen_theta({"y": y, "u": u}, "LQ"))
+            mats.append((F, g))
     lo, hi = math.log10(R) + R_DECADES[0], math.log10(R) + R_DECADES[1]
 
     def k_of(F: NDArray[np.float64], g: NDArray[np.float64], lr: float) -> NDArray[np.float64] | None:
@@ -595,9 +612,11 @@ def margin_schedule(
         lr, _, ok = _bisect_weight(worst, max_ms, lo, hi, rtol)
         k = k_of(Fh, gh, lr)
         ms = np.array([math.inf if k is None else _loop_ms(F, g, k) for F, g in mats])
-        order = np.argsort([y for _, y in pts], kind="stable")
-        return MarginSchedule(None, np.array([pts[i][1] for i in order]), np.full(len(pts), 10.0 ** lr),
-                              ms[order], ms[order] <= max_ms * (1 + rtol), np.array(pts)[order])
+        order = [int(i) for i in np.argsort([y for _, y in pts], kind="stable")]
+        keep = [i for j, i in enumerate(order)  # the operating point may be one of the equilibria
+                if j == 0 or abs(pts[i][1] - pts[order[j - 1]][1]) > 1e-9 * max(1.0, abs(pts[i][1]))]
+        return MarginSchedule(None, np.array([pts[i][1] for i in keep]), np.full(len(keep), 10.0 ** lr),
+                              ms[keep], ms[keep] <= max_ms * (1 + rtol), np.array(pts)[keep])
     sig = _sched_signal(model) if base.varying else None
     which = "y" if sig is None else sig[0]
     rows = []
