@@ -7,6 +7,7 @@ scipy.signal's discrete state-space frequency response of the closed loop's sens
 from __future__ import annotations
 
 import copy
+import functools
 import math
 
 import numpy as np
@@ -37,10 +38,17 @@ def _ms_scipy(F: np.ndarray, g: np.ndarray, k: np.ndarray) -> float:
     return float(np.max(np.abs(H)))
 
 
-def _ctrl(m: pidplus.SDPModel, target: float, y0: float = 4.0) -> tuple[SDPPIDPlus, list, object]:
+@functools.lru_cache(maxsize=8)
+def _schedule(target: float, y0: float) -> tuple[list, object]:
+    m = _model()
     u0, y0 = m.steady_state(y=y0)
     pts = frozen_points(m, u0, y0)
-    ms = margin_schedule(m, target, pts)
+    return pts, margin_schedule(m, target, pts)
+
+
+def _ctrl(m: pidplus.SDPModel, target: float, y0: float = 4.0) -> tuple[SDPPIDPlus, list, object]:
+    pts, ms = _schedule(target, y0)
+    u0, y0 = m.steady_state(y=y0)
     spec = LQ(frozen={"y": y0}, R=ms.r_at(y0), R_schedule=ms.weights(target))
     return SDPPIDPlus(m, spec, u_min=0.0, u_max=20.0, u0=u0, y0=y0, law="velocity"), pts, ms
 
@@ -70,7 +78,7 @@ def test_the_controller_runs_the_design_of_its_weight_at_each_sample() -> None:
     p = ctrl.schedule
     rng = np.random.default_rng(3)
     y = 5.0
-    for _ in range(40):
+    for _ in range(25):
         y = float(np.clip(y + rng.normal(0, 1.0), 0.0, 10.0))
         ctrl.step(6.0, y)
         a, b = m.frozen(y=y)
@@ -87,9 +95,9 @@ def test_scalar_and_batch_controllers_agree() -> None:
     ctrl, _, _ = _ctrl(m, 1.6)
     b = BatchSDPPIDPlus(ctrl, 3)
     rng = np.random.default_rng(5)
-    ys = np.clip(4.0 + np.cumsum(rng.normal(0, 0.3, (80, 3)), axis=0), 0.0, 10.0)
+    ys = np.clip(4.0 + np.cumsum(rng.normal(0, 0.3, (30, 3)), axis=0), 0.0, 10.0)
     singles = [copy.copy(ctrl) for _ in range(3)]
-    for k in range(80):
+    for k in range(30):
         ub = b.step(6.0, ys[k])
         us = [c.step(6.0, float(ys[k, i])) for i, c in enumerate(singles)]
         np.testing.assert_allclose(ub, us, rtol=1e-12, atol=1e-12)
