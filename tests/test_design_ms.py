@@ -174,6 +174,17 @@ def test_design_max_ms_writes_the_schedule_and_load_reproduces_the_gains(tmp_pat
     assert modulus_margin(c1, frozen_points(c1.model, c1.u0, c1.y0)) == pytest.approx(1.6, rel=2e-3)
 
 
+def test_codegen_refuses_the_margin_kind_in_one_line(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    mfile = _model_file(tmp_path, _model())
+    out = tmp_path / "c.toml"
+    r = runner.invoke(app, ["design", mfile, "--out", str(out), "--u-min", "0", "--u-max", "20",
+                            "--frozen", "y=4", "--max-ms", "1.6", "--local", "off"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["codegen", str(out), "--target", "c", "--out", str(tmp_path / "gen")])
+    assert r.exit_code == 1 and "margin-scheduled" in r.output and len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "gen").exists()
+
+
 def test_an_unreachable_target_is_said_in_one_line(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """An open-loop unstable plant (pole 1.3): no LQ weight brings Ms to 1.2."""
     mfile = _model_file(tmp_path, pidplus.SDPModel(a=[-1.3], b=[0.5], dt=1.0))

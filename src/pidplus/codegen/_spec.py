@@ -138,6 +138,12 @@ def spec_of(ctrl: SDPPIDPlus, name: str = "pidplus", *, riccati_iter: int | None
             f"structure={ctrl.structure!r} is not supported by the code generator yet; use "
             f"structure='unity' or 'feedback' (or run the Python controller)"
         )
+    if ctrl.schedule.kind == "margin":  # issue 26: a Riccati solution per sample with R(y), not emitted
+        raise ConfigError(
+            "the margin-scheduled weight (design --max-ms: the LQ design of every sample with R(y)) is not "
+            "supported by the code generator yet; run the Python controller, or design with --fixed --max-ms "
+            "(a held gain)"
+        )
     if ctrl.law == "velocity" and ctrl.schedule.kind != "fixed":  # issue 26: not emitted yet
         raise ConfigError(
             "law='velocity' (the scheduled design in deviation variables) is not supported by the code "
