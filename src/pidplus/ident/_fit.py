@@ -368,6 +368,24 @@ def _metrics(y: NDArray, ysim: NDArray, k0: int) -> tuple[float, float]:
 SIM_CANDIDATES = ("const", "linear", "poly2", "poly3", "pwl2")
 #: the SDP model must beat the linear one on the hold-out by this fraction of its RMS
 LINEAR_MARGIN = 0.02
+#: centres of the smoothed SDPs (rbf forms fitted by the penalised output error of Eq. (F.1)),
+#: tried when the one-step ML NVRs do not resolve the SDPs (at most one per 25 sorted samples)
+SMOOTH_CENTRES = 8
+#: the smoothing levels lambda of Eq. (F.1) tried (per scored sample, in units of the output's
+#: spread and of each parameter's magnitude); each is a candidate of the same selection
+SMOOTH_LAMBDAS = (1e-4, 1e-3, 1e-2, 1e-1)
+SMOOTH_ALWAYS = True
+
+
+def _smooth_key(form: str, lam: float) -> str:
+    """Candidate label of a smoothed form: ``"rbf8~0.001"`` (form ~ smoothing level)."""
+    return f"{form}~{lam:g}"
+
+
+def _split_key(key: str) -> tuple[str, float]:
+    """(form, lambda) of a candidate label (lambda 0: an unpenalised form)."""
+    form, _, lam = key.partition("~")
+    return form, float(lam) if lam else 0.0
 
 
 #: labels of the linear candidates in notes and tables
@@ -432,7 +450,7 @@ def _block_sse(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray,
 def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0: int, stop: int,
             starts: list[NDArray], max_nfev: int | None, skip: tuple[int, int] = (0, 0),
             one_start: bool = False, v: Mapping[str, NDArray] | None = None,
-            cov: dict[str, Any] | None = None) -> tuple[list[ParamFit], float]:
+            cov: dict[str, Any] | None = None, smooth: float = 0.0) -> tuple[list[ParamFit], float]:
     """Fit by least squares on the free-run error from each start; return the best.
 
     The error runs over samples k0..stop-1 without ``skip[0]..skip[1]-1`` (a held-out block).
@@ -443,7 +461,9 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
     inputs' records of a MISO model.  ``cov``: a dict that receives ``"x"`` (the best
     coefficients), ``"cov"`` (their Gauss-Newton covariance s^2 (J'J)^-1 at it, s^2 the residual
     variance over n - p degrees of freedom; the output-error model's large-sample covariance when
-    the simulation error is white) and ``"dof"``.
+    the simulation error is white) and ``"dof"``.  ``smooth`` > 0: the penalised output error of
+    Eq. (F.1) (:func:`_smooth_rows`; the second differences of every rbf form's weights), the
+    smoothing level lambda = ``smooth`` per scored sample; no covariance is returned then.
     """
     sizes = [len(f.coef) for f in fits]
     vs = _vcut(v, None, stop)
@@ -516,6 +536,18 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
         typ[i: i + nc] = mag if mag > 0 and math.isfinite(mag) else 1.0
         i += nc
 
+    # Eq. (F.1): the penalty rows in the optimisation's scaled coordinates xi = x / typ, weighted
+    # so that lambda is per scored sample (the same level on a fold and on the whole record)
+    Rx = _smooth_rows(fits) / typ[None, :] if smooth > 0 else np.zeros((0, typ.size))
+    Rx = Rx * math.sqrt(smooth * max(int(ok[:stop].sum()), 1)) if Rx.size else Rx
+
+    def pen(x: NDArray) -> float:
+        r = Rx @ x
+        return float(r @ r) * sy * sy if Rx.size else 0.0
+
+    def obj(x: NDArray) -> float:
+        return sse(x) + pen(x)
+
     def jac_x(x: NDArray) -> NDArray | None:
         """Return d resid / d x from the sensitivity kernel (None: not available for these specs)."""
         if "x" in cache and np.array_equal(cache["x"], x):
@@ -527,31 +559,60 @@ def _refine(specs: list[_Spec], fits: list[ParamFit], u: NDArray, y: NDArray, k0
                 return None
             S = out[1]
         J = S[ok[:stop]] / sy
-        return np.where(np.isfinite(J), J, 0.0)
+        J = np.where(np.isfinite(J), J, 0.0)
+        return np.vstack([J, Rx]) if Rx.size else J
+
+    def resid_pen(x: NDArray) -> NDArray:
+        e = resid(x)
+        return np.concatenate([e, Rx @ x]) if Rx.size else e
 
     # whether the sensitivity kernel applies depends only on the specs and the form kinds (the
     # former probe ran one sensitivity simulation per refinement to learn it)
     use_sens = sens_available(specs, sf)
-    best_x, best = starts[0], sse(starts[0])
+    best_x, best = starts[0], obj(starts[0])
     if one_start and len(starts) > 1:
-        errs = [sse(x0) for x0 in starts]
+        errs = [obj(x0) for x0 in starts]
         starts = [starts[int(np.argmin(errs))]]
     for x0 in starts:
         cands = [x0]
         try:
             jac: Any = (lambda xi: np.asarray(jac_x(xi * typ)) * typ) if use_sens else "2-point"
-            sol = optimize.least_squares(lambda xi: resid(xi * typ), x0 / typ, jac=jac, method="trf",
+            if not use_sens and Rx.size:
+                jac = "2-point"
+            sol = optimize.least_squares(lambda xi: resid_pen(xi * typ), x0 / typ, jac=jac, method="trf",
                                          x_scale="jac", max_nfev=max_nfev or 100 * len(x0))
             cands.append(sol.x * typ)
         except (ValueError, np.linalg.LinAlgError):  # pragma: no cover - defensive
             pass
         for x in cands:
-            val = sse(x)
+            val = obj(x)
             if val < best:
                 best_x, best = x, val
-    if cov is not None:
+    if cov is not None and not Rx.size:
         cov.update(_gn_cov(best_x, best, jac_x if use_sens else None, resid, sy, int(ok[:stop].sum())))
     return unpack(best_x), best
+
+
+def _smooth_rows(fits: list[ParamFit]) -> NDArray[np.float64]:
+    """Rows D of the smoothness penalty of Eq. (F.1) on the stacked coefficients of ``fits``.
+
+    For every rbf form with K >= 3 centres, the second differences of its centre weights
+    d_(j-1) - 2 d_j + d_(j+1), j = 2..K-1 (the discrete analogue of the IRW prior of the
+    back-fitting, whose smoothing level the NVR sets: a large lambda drives the weights to a
+    straight line in the centre index); other forms are not penalised.
+    """
+    sizes = [len(f.coef) for f in fits]
+    P = sum(sizes)
+    rows = []
+    i = 0
+    for f, nc in zip(fits, sizes, strict=True):
+        if f.kind == FORM_RBF and nc - 1 >= 3:
+            for j in range(1, nc - 2):  # weights are coef[1:]
+                r = np.zeros(P)
+                r[i + j: i + j + 3] = (1.0, -2.0, 1.0)
+                rows.append(r)
+        i += nc
+    return np.array(rows) if rows else np.zeros((0, P))
 
 
 def _gn_cov(x: NDArray, sse: float, jac: Any, resid: Any, sy: float, n_obs: int) -> dict[str, Any]:
@@ -771,7 +832,9 @@ def _fit(
         notes.append(
             f"the ML NVRs of {', '.join(at_bound)} are at a bound of their range (normalised units): "
             "the one-step fit does not resolve the SDPs"
-            + ("; the forms are chosen by simulation error" if auto_any and select == "sim" else "")
+            + ("; the forms are chosen by simulation error, smoothed rbf SDPs fitted by penalised output "
+               "error (the smoothing level chosen by the same score) among them"
+               if auto_any and select == "sim" and refine else "")
         )
     lin0 = _linear_start(res)
 
@@ -802,10 +865,16 @@ def _fit(
     N = y.size
     bounds = data_bounds(u, y)
 
-    def stable(fs: list[ParamFit]) -> bool:
-        """Tell whether a candidate is acceptable: stable frozen models, a gain of one sign over the data."""
-        c = check_model(_to_model(res, fs, dt, name, bounds, clip), bounds, grid=7, n_obs=N)
-        return bool(c["stable"] and c["gain_sign_constant"])
+    def stable(fs: list[ParamFit], local: bool = False) -> bool:
+        """Tell whether a candidate is acceptable: stable frozen models, a gain of one sign over the data.
+
+        ``local``: also stable local linearisations with a static gain of one sign at its equilibria
+        across the output range (:func:`_local_ok`; the smoothed forms, whose factorisation the
+        frozen check alone does not judge).
+        """
+        mdl = _to_model(res, fs, dt, name, bounds, clip)
+        c = check_model(mdl, bounds, grid=7, n_obs=N)
+        return bool(c["stable"] and c["gain_sign_constant"] and (not local or _local_ok(mdl)))
 
     auto = [nm for nm in names if not res.params[nm].constant and
             _parse_form(nm, forms.get(nm, "auto"))[0] == "auto"]
@@ -814,13 +883,13 @@ def _fit(
 
     cov_of: dict[int, dict[str, Any]] = {}  # id(fits) -> the refinement's covariance (whole record)
 
-    def final(form_of: Mapping[str, str]) -> tuple[list[ParamFit], float, bool]:
+    def final(form_of: Mapping[str, str], smooth: float = 0.0) -> tuple[list[ParamFit], float, bool]:
         fs = build(form_of)
         r2_w, _ = _metrics(y, simulate_fit(specs, fs, u, y, k0, v), k0)
         done = False
         if refine:
             cv: dict[str, Any] = {}
-            cand, _ = _refine(specs, fs, u, y, k0, N, starts(fs), max_nfev, v=v, cov=cv)
+            cand, _ = _refine(specs, fs, u, y, k0, N, starts(fs), max_nfev, v=v, cov=cv, smooth=smooth)
             r2_ref, _ = _metrics(y, simulate_fit(specs, cand, u, y, k0, v), k0)
             if np.isfinite(r2_ref) and (not np.isfinite(r2_w) or r2_ref > r2_w):
                 fs, done = cand, True
@@ -868,17 +937,32 @@ def _fit(
         selection = {"method": "holdout", "holdout_fraction": holdout, "folds": 1}
         where = "hold-out"
     sdp_cands = [c for c in SIM_CANDIDATES if c != "const"]
+    # the one-step ML NVRs do not resolve the SDPs: smoothed rbf forms fitted by the penalised output
+    # error of Eq. (F.1), one candidate per smoothing level, join the same selection (issue 26)
+    smooth_on = SMOOTH_ALWAYS or bool(at_bound)
+    smooth_on = smooth_on and bool(auto) and select == "sim" and refine
+    if smooth_on:
+        M = min(int(np.sum(np.isfinite(res.params[nm].state_values))) for nm in auto)
+        K = min(SMOOTH_CENTRES, M // 25)
+        if K >= 3:
+            sdp_cands += [_smooth_key(f"rbf{K}", lam) for lam in SMOOTH_LAMBDAS]
+        else:
+            smooth_on = False
+
+    def with_cand(key: str) -> dict[str, str]:
+        return {**dict(forms or {}), **{nm: _split_key(key)[0] for nm in auto}}
+
     if selection["method"] == "validation":
         # each candidate fitted on the whole estimation record, scored by the validation figure
         for key, fs in lin_full.items():
             scores[key] = val_score(fs, False)
         for cand in (sdp_cands if auto and select == "sim" and refine else []):
             try:
-                fr = final({**forms, **{nm: cand for nm in auto}})
+                fr = final(with_cand(cand), _split_key(cand)[1])
             except IdentInputError:
                 continue
             fitted[cand] = fr
-            scores[cand] = val_score(fr[0], True)
+            scores[cand] = val_score(fr[0], True) if stable(fr[0], "~" in cand) else math.inf
     elif selection["method"] in ("cv", "holdout"):
         if selection["method"] == "cv":
             edges = np.linspace(0, N, int(folds) + 1).round().astype(int)
@@ -898,12 +982,12 @@ def _fit(
             cands = linear_pair(lin_f, stop, skip)
             for cand in sdp_cands:
                 try:
-                    f0 = build({**forms, **{nm: cand for nm in auto}})
+                    f0 = build(with_cand(cand))
                 except IdentInputError:
                     continue
                 fc, _ = _refine(specs, f0, u, y, k0, stop, starts(f0, lin_f), max_nfev, skip,
-                                one_start=True, v=v)
-                cands[cand] = fc if stable(fc) else []
+                                one_start=True, v=v, smooth=_split_key(cand)[1])
+                cands[cand] = fc if stable(fc, "~" in cand) else []
             for key, fc in cands.items():
                 sq, nk = _block_sse(specs, fc, u, y, k0, (a, b), v) if fc else (math.inf, 1)
                 sse[key] = sse.get(key, 0.0) + sq
@@ -950,7 +1034,7 @@ def _fit(
             models = {}
             for k in near:
                 try:
-                    fitted[k] = fitted.get(k) or final({**forms, **{nm: k for nm in auto}})
+                    fitted[k] = fitted.get(k) or final(with_cand(k), _split_key(k)[1])
                 except IdentInputError:
                     continue
                 models[k] = _to_model(res, fitted[k][0], dt, name, bounds, clip)
@@ -967,20 +1051,55 @@ def _fit(
         fits, r2_wls, refined = lin_full[chosen], math.nan, chosen == "oe"
         forms = {**forms, **{nm: "const" for nm in auto}}
     else:
-        if chosen is not None:
-            forms = {**forms, **{nm: chosen for nm in auto}}
-        done_fit = fitted.get(chosen) if chosen is not None else None
-        fits, r2_wls, refined = done_fit if done_fit is not None else final(forms)
-        if auto and chosen is not None and not stable(fits) and best_lin is not None:
-            # the refit on the whole record went unstable: fall back to the linear model
-            notes.append(f"the {chosen} SDP model refitted on the whole record is unstable "
-                         f"or changes its gain sign over the data range; kept the linear model "
-                         f"({_LIN_LABEL[best_lin]})")
+        # the chosen candidate refitted on the whole record; when that refit is unstable (or changes
+        # its gain sign), the next candidate that also beat the linear model by the margin, then linear
+        beat = chosen in sdp_scores and (best_lin is None or sdp_rms < (1.0 - margin) * lin_rms)
+        order: list[str | None] = [chosen]
+        if beat:
+            order += sorted((k for k in sdp_scores if k != chosen and (best_lin is None or sdp_scores[k] <
+                             (1.0 - margin) * lin_rms)), key=sdp_scores.__getitem__)
+        rejected: list[str] = []
+        smooth = 0.0
+        for ck in order:
+            forms_k: dict[str, str] = with_cand(ck) if ck is not None else dict(forms or {})
+            smooth = _split_key(ck)[1] if ck is not None else 0.0
+            try:
+                got = fitted.get(ck) if ck is not None else None
+                fr = got if got is not None else final(forms_k, smooth)
+            except IdentInputError:
+                if ck is None or best_lin is None:
+                    raise
+                continue
+            if not (auto and ck is not None and best_lin is not None) or stable(fr[0], smooth > 0):
+                chosen, forms = ck, forms_k
+                fits, r2_wls, refined = fr
+                break
+            rejected.append(str(ck))
+        else:
+            chosen = None
+        fell_back = bool(rejected) and chosen is None
+        if rejected:
+            notes.append(f"the {', '.join(rejected)} SDP model(s) refitted on the whole record are unstable "
+                         "(frozen or local) or change their gain sign over the data range; "
+                         + (f"took the next best, {chosen}" if chosen is not None
+                            else f"kept the linear model ({_LIN_LABEL[best_lin]})"))  # type: ignore[index]
+        if fell_back:
+            assert best_lin is not None
             selection["kept_linear"] = True
             selection["chosen"] = "const"
             fits, r2_wls, refined = lin_full[best_lin], math.nan, best_lin == "oe"
             forms = {**forms, **{nm: "const" for nm in auto}}
             kept_linear = True
+            smooth = 0.0
+        elif auto and chosen is not None:
+            selection["chosen"] = chosen
+        if smooth > 0:
+            selection["smoothing"] = {"form": _split_key(chosen or "")[0], "lambda": smooth}
+            notes.append(
+                f"chose the smoothed SDPs {_split_key(chosen or '')[0]} (penalised output error, Eq. F.1, "
+                f"smoothing level lambda = {smooth:g} chosen by the {where} among "
+                f"{', '.join(f'{lam:g}' for lam in SMOOTH_LAMBDAS)})"
+            )
     if selection.get("scores") and best_lin is not None:
         final_key = best_lin if kept_linear else (chosen if chosen is not None else None)
         fig = scores.get(final_key, math.nan) if final_key is not None else math.nan
@@ -1062,6 +1181,38 @@ def _fit(
     return model
 
 
+def _local_ok(model: SDPModel, points: int = 7) -> bool:
+    """Tell whether the model's equilibria across its output range are stable with one gain sign.
+
+    At ``points`` levels over ``model.bounds["y"]`` the equilibrium (:meth:`SDPModel.steady_state`,
+    each guess continued from the previous level) and the local linearisation there
+    (:meth:`SDPModel.linearise`): every pole inside the unit circle, the static gains finite and of
+    one sign.  A level without an equilibrium fails.  This judges the model's own small-signal
+    dynamics, which for an SDP factorisation the frozen parameters need not be (section 9 of
+    docs/identification-sdp.md).
+    """
+    from pidplus.errors import ModelError
+
+    b = (model.bounds or {}).get("y")
+    if b is None or not b[1] > b[0]:
+        return True
+    gains = []
+    guess: float | None = None
+    for yv in np.linspace(b[0], b[1], points):
+        try:
+            u0, y0 = model.steady_state(y=float(yv), guess=guess)
+            lin = model.linearise(u0, y0)
+        except (ModelError, ValueError, ArithmeticError):
+            return False
+        poles = np.asarray(lin.poles, complex)
+        if (poles.size and float(np.max(np.abs(poles))) >= 1.0) or not math.isfinite(lin.gain):
+            return False
+        gains.append(float(lin.gain))
+        guess = u0
+    g = np.asarray(gains)
+    return bool(np.all(g > 0) or np.all(g < 0))
+
+
 def relevance_note(model: SDPModel) -> dict[str, Any]:
     """Check the model's control relevance at the middle of its data range (``agrees``, ``message``).
 
@@ -1122,7 +1273,7 @@ def _coef_se(fits: list[ParamFit], cov: Mapping[str, Any] | None) -> dict[str, l
     model was not refined on the whole record (the SRIV model or the weighted fit kept): ``{}``.
     """
     out: dict[str, list[float]] = {}
-    if cov is None or not np.array_equal(np.asarray(cov["x"]), np.concatenate([f.coef for f in fits])):
+    if not cov or not np.array_equal(np.asarray(cov["x"]), np.concatenate([f.coef for f in fits])):
         return out
     C = np.asarray(cov["cov"], float)
     i = 0
