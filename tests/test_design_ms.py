@@ -121,6 +121,23 @@ def test_a_held_gain_is_judged_on_every_loop_given_the_worst_binds() -> None:
     assert ms[2] == max(ms)  # the largest gain binds
 
 
+def test_held_gain_of_a_margin_design_is_the_design_points_weight() -> None:
+    """scheduled=False (what tune's linear PID+ and compare do to a design): R(s_0) held."""
+    import dataclasses
+
+    m = _model()
+    ctrl, _, ms = _ctrl(m, 1.6)
+    held = SDPPIDPlus(m, dataclasses.replace(ctrl.design, scheduled=False), u_min=0.0, u_max=20.0,
+                      u0=ctrl.u0, y0=ctrl.y0)
+    assert held.schedule.kind == "fixed"
+    a, b = m.frozen(y=4.0)
+    F, g = held.schedule.matrices(np.concatenate([a, b]))
+    kref = pidplus.control.lq(F, g, 1.0, ms.r_at(4.0)).K
+    np.testing.assert_allclose(held.schedule.k_design, kref, rtol=1e-12)
+    with pytest.raises(ValueError, match="per_sample"):
+        dataclasses.replace(ctrl.design, per_sample=True)
+
+
 def test_weight_schedule_is_monotone_between_knots_and_held_outside() -> None:
     rng = np.random.default_rng(7)
     for _ in range(50):

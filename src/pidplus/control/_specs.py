@@ -166,7 +166,8 @@ class LQ:
         The input weight scheduled with a measured signal (the margin-scheduled design of
         :func:`pidplus.control.margin_schedule`): at each sample the gain is the LQ design (Eqs.
         29-30) of the frozen F_k, g_k with R = R(s_k) (Eq. M3); ``R`` is then the weight at the
-        design point (informational).
+        design point (informational).  With ``scheduled=False`` the gain of the design point's
+        weight R(s_0) is held (the linear PID+ of the same design).
     """
 
     Q: object = 1.0
@@ -218,9 +219,9 @@ class LQ:
         if self.per_sample and not self.scheduled:
             raise ValueError("per_sample=True solves the Riccati equation at every sample; "
                              "it cannot be combined with scheduled=False")
-        if self.R_schedule is not None and (self.per_sample or not self.scheduled):
+        if self.R_schedule is not None and self.per_sample:
             raise ValueError("R_schedule (the margin-scheduled weight) solves the design at every sample; "
-                             "it cannot be combined with per_sample=True or scheduled=False")
+                             "it cannot be combined with per_sample=True")
 
 
 @dataclass(frozen=True)

@@ -169,8 +169,8 @@ class LQDesign(_Strict):
     def _combo(self) -> LQDesign:
         if self.per_sample and not self.scheduled:
             raise ValueError("per_sample = true needs scheduled = true")
-        if self.R_schedule is not None and (self.per_sample or not self.scheduled):
-            raise ValueError("R_schedule needs scheduled = true and per_sample = false")
+        if self.R_schedule is not None and self.per_sample:
+            raise ValueError("R_schedule (the weight per sample) needs per_sample = false")
         return self
 
     def spec(self) -> LQ:
