@@ -29,6 +29,16 @@ PI_IAE = {"tank": 431.5, "hx": 756.7, "ph": 160.6}
 TARGET = 1.6
 
 
+def _on_plant_ms(ctrl: Any, name: str) -> list[tuple[float, float]]:
+    """(y, Ms) of the controller on the PLANT's own sampled linearisation at each of its equilibria
+    across the scenario's range (helper B's ``ms_on_plant``, ``plant_points``, ``range_levels``)."""
+    from pidplus.evaluation._plant_margins import ms_on_plant, plant_points, range_levels
+
+    plant = PLANTS[name]["make"]()
+    pts = plant_points(plant, range_levels(PLANTS[name]["r"]))
+    return [(y, ms_on_plant(ctrl, [(u, y, lin)])) for u, y, lin in pts]
+
+
 def _per_point(ctrl: Any) -> list[tuple[float, float]]:
     """(y, Ms) at each frozen point of the controller's design model."""
     pts = frozen_points(ctrl.model, ctrl.u0, ctrl.y0)
@@ -44,6 +54,7 @@ def _pair(mfile: Path, folder: Path, tag: str, lo: float, hi: float, d: Any) -> 
         ctrl = load_controller(cfile)
         t0 = time.perf_counter()
         out[who] = {"plant": _on_plant(ctrl, d), "ms_points": _per_point(ctrl), "kind": ctrl.schedule.kind,
+                    "ms_plant": _on_plant_ms(ctrl, "ph" if tag.startswith("ph") else tag),
                     "law": ctrl.law, "stdout": r.stdout.strip().splitlines()[-1], "stderr": r.stderr.strip(),
                     "run_s": time.perf_counter() - t0}
     return out
@@ -71,9 +82,10 @@ def ph_oracle_rows() -> dict[str, Any]:
     ms = margin_schedule(m, TARGET, pts)
     spec = LQ(frozen={"y": 7.0}, R=ms.r_at(7.0), R_schedule=ms.weights(TARGET))
     c = SDPPIDPlus(m, spec, u_min=4.0, u_max=40.0, law="velocity", u0=u0, y0=y0)
-    return {"default": {"plant": _on_plant(base, d), "ms_points": _per_point(base)},
+    return {"default": {"plant": _on_plant(base, d), "ms_points": _per_point(base),
+                        "ms_plant": _on_plant_ms(base, "ph")},
             "max_ms": {"plant": _on_plant(c, d), "ms_points": _per_point(c), "R": ms.R.tolist(),
-                       "knots": ms.knots.tolist()}}
+                       "knots": ms.knots.tolist(), "ms_plant": _on_plant_ms(c, "ph")}}
 
 
 def ph_model_rows(folder: Path, mfile: Path | None = None) -> dict[str, Any]:
@@ -89,8 +101,19 @@ def _print(tag: str, rows: dict[str, Any], pi: float) -> None:
         r = rows[who]
         iae = r["plant"]["iae"]
         ms = ", ".join(f"{y:.3g}:{m:.3g}" for y, m in r["ms_points"])
+        mp = ", ".join(f"{y:.3g}:{m:.3g}" for y, m in r["ms_plant"])
         print(f"{tag:28s} {who:8s} IAE {iae:9.1f}  /PI {iae / pi:5.2f}  overshoot "
-              f"{r['plant']['overshoot_pct']:5.1f} %  Ms(y) {ms}")
+              f"{r['plant']['overshoot_pct']:5.1f} %  Ms(y) on the model {ms}; on the plant {mp}")
+
+
+def _recorded_pi() -> Any:
+    """The PI tuned on the pH plant (``PI_PLANT`` of bench/e2e_plants.py) as a baseline PID."""
+    from e2e_plants import PI_PLANT
+
+    from pidplus.evaluation.baselines import PID
+
+    K, Ti = PI_PLANT
+    return PID(kp=K, ki=K / Ti, kd=0.0, dt=PLANTS["ph"]["make"]().dt, u_min=4.0, u_max=40.0)
 
 
 def main() -> None:
@@ -111,6 +134,9 @@ def main() -> None:
                 _print("ph (ph_model.toml)", out["ph-demo"], PI_IAE["ph"])
                 out["ph-ident"] = plant_rows("ph", folder)
                 _print("ph (identify default)", out["ph-ident"], PI_IAE["ph"])
+                pi = _recorded_pi()
+                print(f"{'ph PI tuned on the plant':28s} Ms(y) on the plant "
+                      + ", ".join(f"{y:.3g}:{m:.3g}" for y, m in _on_plant_ms(pi, "ph")))
                 if a.ph_model is not None:
                     out["ph-file"] = ph_model_rows(folder, a.ph_model)
                     _print(f"ph ({a.ph_model.name})", out["ph-file"], PI_IAE["ph"])
