@@ -138,6 +138,26 @@ def test_held_gain_of_a_margin_design_is_the_design_points_weight() -> None:
         dataclasses.replace(ctrl.design, per_sample=True)
 
 
+def test_the_tuning_population_runs_the_margin_kind_like_the_controller() -> None:
+    """tune's vectorised population (the untuned design's score) = the scalar controller, sample by sample."""
+    from pidplus.evaluation._tune import _Population
+
+    m = _model()
+    ctrl, _, _ = _ctrl(m, 1.6)
+    other, _, _ = _ctrl(m, 2.0)
+    pop = _Population([ctrl, other])
+    pop.reset()
+    singles = [copy.copy(ctrl), copy.copy(other)]
+    for c in singles:
+        c.reset(u0=ctrl.u0, y0=ctrl.y0)
+    rng = np.random.default_rng(11)
+    ys = np.clip(4.0 + np.cumsum(rng.normal(0, 0.3, (30, 2)), axis=0), 0.0, 10.0)
+    for k in range(30):
+        up = pop.step(6.0, ys[k])
+        us = [c.step(6.0, float(ys[k, i])) for i, c in enumerate(singles)]
+        np.testing.assert_allclose(up, us, rtol=1e-9, atol=1e-9)
+
+
 def test_weight_schedule_is_monotone_between_knots_and_held_outside() -> None:
     rng = np.random.default_rng(7)
     for _ in range(50):

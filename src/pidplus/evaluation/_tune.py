@@ -429,6 +429,7 @@ class _Population:
             knew = self.c0 + np.einsum("pn,npj->nj", vals, self.C)
         else:
             knew = self.k.copy()
+            sig: dict[str, NDArray[np.float64]] = {}  # the margin kind's signal per run (Eq. M3), by text
             for i in np.flatnonzero(ok):
                 p = self.plans[i]
                 th = p.theta(vals[:, i])
@@ -436,7 +437,13 @@ class _Population:
                     if not p.is_controllable(th):
                         ok[i] = False
                         continue
-                    knew[i], self.P[i] = p.gain(th, self.P[i])
+                    s_i = None
+                    if p.signal is not None:
+                        key = str(p.signal.source)
+                        if key not in sig:
+                            sig[key] = np.broadcast_to(np.asarray(p.signal(self.Y, self.U), float), (N,))
+                        s_i = float(sig[key][i])
+                    knew[i], self.P[i] = p.gain(th, self.P[i], s=s_i)
                 except (ValueError, np.linalg.LinAlgError, ArithmeticError):
                     ok[i] = False
         if not ok.all() or not np.isfinite(knew).all():
