@@ -211,6 +211,18 @@ def test_design_max_ms_writes_the_schedule_and_load_reproduces_the_gains(tmp_pat
     assert modulus_margin(c1, frozen_points(c1.model, c1.u0, c1.y0)) == pytest.approx(1.6, rel=2e-3)
 
 
+def test_design_json_states_the_schedule(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    mfile = _model_file(tmp_path, _model())
+    r = runner.invoke(app, ["design", mfile, "--out", str(tmp_path / "c.toml"), "--u-min", "0", "--u-max",
+                            "20", "--frozen", "y=4", "--max-ms", "1.6", "--local", "off", "--json"])
+    assert r.exit_code == 0, r.output
+    info = json.loads(r.stdout)["margin"]
+    assert info["signal"] == "y[k-1]" and len(info["knots"]) == 6 and all(info["met"])
+    assert np.allclose(info["ms"], 1.6, rtol=2e-3) and np.all(np.diff(info["knots"]) > 0)
+
+
 def test_codegen_refuses_the_margin_kind_in_one_line(tmp_path) -> None:  # type: ignore[no-untyped-def]
     mfile = _model_file(tmp_path, _model())
     out = tmp_path / "c.toml"
