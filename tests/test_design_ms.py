@@ -260,3 +260,33 @@ def test_max_ms_usage_errors(tmp_path) -> None:  # type: ignore[no-untyped-def]
         r = runner.invoke(app, base + extra)
         assert r.exit_code == 2 and word in r.output, r.output
         assert not (tmp_path / "c.toml").exists()
+
+
+def _bench_margin():  # type: ignore[no-untyped-def]
+    """bench/e2e_margin.py (and the e2e_plants helpers it imports), loaded by path."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "bench"
+    if str(bench) not in sys.path:
+        sys.path.insert(0, str(bench))
+    spec = importlib.util.spec_from_file_location("e2e_margin", bench / "e2e_margin.py")
+    mod = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    return mod
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["tank", "hx"])
+def test_on_the_plant_the_margin_design_meets_the_pi_and_holds_its_margin(name: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The user path (experiment, identify, design --max-ms 1.6) run on the first-principles plant:
+    IAE within 1 % of the recorded plant-tuned PI, never worse than the default design by more than
+    1 %, and Ms on the plant's own linearisations within 1.55..1.65 (docs/evaluation.md, issue 26 night)."""
+    e2e = _bench_margin()
+    rows = e2e.plant_rows(name, tmp_path)
+    iae, iae0 = rows["max_ms"]["plant"]["iae"], rows["default"]["plant"]["iae"]
+    assert iae <= 1.01 * e2e.PI_IAE[name] and iae <= 1.01 * iae0, (iae, iae0)
+    ms_plant = [m for _, m in rows["max_ms"]["ms_plant"]]
+    assert 1.55 <= min(ms_plant) and max(ms_plant) <= 1.65, ms_plant
+    assert rows["max_ms"]["kind"] == "margin"
