@@ -285,7 +285,7 @@ def _margin_unmet(ms: Any, max_ms: float) -> str:
     bad = [f"{var}={k:.4g} (least Ms {m:.3g})"
            for k, m, ok in zip(ms.knots, ms.ms, ms.met, strict=True) if not ok]
     return (f"note: Ms <= {max_ms:g} cannot be met at {len(bad)} of {ms.knots.size} frozen point(s): "
-            + ", ".join(bad) + "; the weight of the least Ms is used there (no slower or faster loop of "
+            + ", ".join(bad) + "; the fastest weight within 1 % of the least Ms is used there (no loop of "
             "these weights reaches the target; try other --q, or a larger --max-ms)")
 
 

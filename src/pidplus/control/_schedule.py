@@ -491,16 +491,17 @@ def _bisect_weight(ms_of: Any, target: float, lo: float, hi: float, rtol: float)
     ``ms_of(log10 R)`` is Ms at that weight (inf when unstable).  The grid (decades from the
     fastest, small R, upwards) finds the first weight that meets the target; bisection between it
     and the grid point before it puts Ms at the target within ``rtol`` (Eq. M2).  A target met at
-    the fastest weight is not binding (that weight is returned); one met nowhere returns the weight
-    of the least Ms.
+    the fastest weight is not binding (that weight is returned); one met nowhere returns the fastest
+    weight within 1 % of the least Ms.
     """
     grid = np.arange(lo, hi + 1e-9, 1.0)
     vals = [ms_of(float(x)) for x in grid]
     if vals[0] <= target:
         return float(grid[0]), vals[0], True
     ok = [i for i, v in enumerate(vals) if v <= target]
-    if not ok:
-        i = int(np.argmin(vals))
+    if not ok:  # the fastest weight within 1 % of the least Ms (not the slowest of a flat tail)
+        best = float(np.min(vals))
+        i = next(j for j, v in enumerate(vals) if v <= 1.01 * best)
         return float(grid[i]), vals[i], False
     a, b = float(grid[ok[0] - 1]), float(grid[ok[0]])  # Ms(a) > target >= Ms(b)
     mb = vals[ok[0]]
@@ -530,7 +531,8 @@ def margin_schedule(
         Ms_i(r_i) = max_w |1 / (1 + k_i(r_i) (e^(jw) I - F_i)^(-1) g_i)| = max_ms        (M2)
 
     the smallest such r (the fastest loop with that margin), or the smallest r of the search when
-    the target is not binding there, or the r of the least Ms when no r meets it (``met`` False).
+    the target is not binding there, or, when no r meets it (``met`` False), the smallest r whose
+    Ms is within 1 % of the least Ms of the scan.
     Between the points the weight is interpolated in the scheduling signal s (the signal the
     model's parameters read, ``y[k-1]`` for y-dependent parameters),
 
