@@ -42,6 +42,19 @@ Estimation and Time-Series Analysis*, Ch. 11).  :func:`fit` does this in two ste
    bias that the one-step (equation-error) SDP estimates suffer when the output is noisy.  The
    refined coefficients are kept only if they improve R_T^2.
 
+3. **Smoothed SDPs** (``select="sim"``, the ``"auto"`` parameters): rbf forms with
+   :data:`SMOOTH_CENTRES` centres fitted by the *penalised* output error
+
+       J(c) = sum_k (y_k - y_sim,k)^2 + lambda n s_y^2 sum_p sum_j (Delta^2 d_p,j / t_p)^2      (F.1)
+
+   (Delta^2 d_p,j the second differences of parameter p's centre weights, t_p its magnitude at the
+   start, n the scored samples, s_y the output's spread): the output-error analogue of the
+   back-fitting's IRW prior, whose smoothing level the NVR sets.  Each level lambda of
+   :data:`SMOOTH_LAMBDAS` is one candidate of the selection by simulation error, so the smoothing
+   level is chosen by the free-run error, not the one-step likelihood (needed when the one-step ML
+   NVRs cannot resolve the SDPs: docs/identification-sdp.md section 11).  Such a candidate must also
+   have stable local dynamics across the output range (:func:`_local_ok`).
+
 The result is a :class:`pidplus.model._model.SDPModel` with the fitted SDPs as expression strings, e.g.
 
     "1.0137117271344856e-05*y[k-3]**2 - 0.0013962993283677338*y[k-3] - 0.9912104982413344"
@@ -369,12 +382,11 @@ SIM_CANDIDATES = ("const", "linear", "poly2", "poly3", "pwl2")
 #: the SDP model must beat the linear one on the hold-out by this fraction of its RMS
 LINEAR_MARGIN = 0.02
 #: centres of the smoothed SDPs (rbf forms fitted by the penalised output error of Eq. (F.1)),
-#: tried when the one-step ML NVRs do not resolve the SDPs (at most one per 25 sorted samples)
+#: tried with the other forms chosen by simulation error (at most one per 25 sorted samples, >= 3)
 SMOOTH_CENTRES = 8
 #: the smoothing levels lambda of Eq. (F.1) tried (per scored sample, in units of the output's
 #: spread and of each parameter's magnitude); each is a candidate of the same selection
 SMOOTH_LAMBDAS = (1e-4, 1e-3, 1e-2, 1e-1)
-SMOOTH_ALWAYS = True
 
 
 def _smooth_key(form: str, lam: float) -> str:
@@ -694,8 +706,9 @@ def fit(
     max_nfev : int, optional
         Cap on model simulations per refinement (default 100 per coefficient).
     select : {"sim", "bic"}, default "sim"
-        How ``"auto"`` chooses: ``"sim"`` scores the linear candidates and the forms
-        :data:`SIM_CANDIDATES` (tried jointly for the auto parameters) by simulation error - on
+        How ``"auto"`` chooses: ``"sim"`` scores the linear candidates, the forms
+        :data:`SIM_CANDIDATES` and the smoothed rbf forms of Eq. (F.1) at each level of
+        :data:`SMOOTH_LAMBDAS` (tried jointly for the auto parameters) by simulation error - on
         ``validate`` when given, else by blocked cross-validation (``folds``); ``"bic"`` is the
         weighted fit's BIC of the module docstring (fast, but blind to the response error).
     holdout : float, default 0.25
@@ -937,17 +950,15 @@ def _fit(
         selection = {"method": "holdout", "holdout_fraction": holdout, "folds": 1}
         where = "hold-out"
     sdp_cands = [c for c in SIM_CANDIDATES if c != "const"]
-    # the one-step ML NVRs do not resolve the SDPs: smoothed rbf forms fitted by the penalised output
-    # error of Eq. (F.1), one candidate per smoothing level, join the same selection (issue 26)
-    smooth_on = SMOOTH_ALWAYS or bool(at_bound)
-    smooth_on = smooth_on and bool(auto) and select == "sim" and refine
-    if smooth_on:
+    # smoothed rbf forms fitted by the penalised output error of Eq. (F.1), one candidate per
+    # smoothing level, join the same selection (issue 26): the smoothing level is chosen by the
+    # free-run error, which matters where the one-step ML NVRs do not resolve the SDPs (at a bound)
+    # but also where they do and the free run disagrees (the Wiener plant of tests/test_ident_smooth.py)
+    if auto and select == "sim" and refine:
         M = min(int(np.sum(np.isfinite(res.params[nm].state_values))) for nm in auto)
         K = min(SMOOTH_CENTRES, M // 25)
         if K >= 3:
             sdp_cands += [_smooth_key(f"rbf{K}", lam) for lam in SMOOTH_LAMBDAS]
-        else:
-            smooth_on = False
 
     def with_cand(key: str) -> dict[str, str]:
         return {**dict(forms or {}), **{nm: _split_key(key)[0] for nm in auto}}
