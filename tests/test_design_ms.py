@@ -185,12 +185,18 @@ def _model_file(tmp_path, m: pidplus.SDPModel) -> str:  # type: ignore[no-untype
     return str(path)
 
 
-def test_design_max_ms_writes_the_schedule_and_load_reproduces_the_gains(tmp_path) -> None:  # type: ignore[no-untyped-def]
+def _design_margin(tmp_path, *extra: str):  # type: ignore[no-untyped-def]
+    """``pidplus design --max-ms 1.6`` of the test model at y = 4 (the frozen model as identified)."""
     mfile = _model_file(tmp_path, _model())
     out = tmp_path / "c.toml"
     r = runner.invoke(app, ["design", mfile, "--out", str(out), "--u-min", "0", "--u-max", "20",
-                            "--frozen", "y=4", "--max-ms", "1.6", "--local", "off"])
+                            "--frozen", "y=4", "--max-ms", "1.6", "--local", "off", *extra])
     assert r.exit_code == 0, r.output
+    return out, r
+
+
+def test_design_max_ms_writes_the_schedule_and_load_reproduces_the_gains(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    out, r = _design_margin(tmp_path)
     line = [ln for ln in r.stdout.splitlines() if ln.startswith("Ms at the frozen points")]
     assert len(line) == 1 and line[0].count(": 1.6 (R=") == 6, r.stdout
     text = out.read_text()
@@ -214,21 +220,14 @@ def test_design_max_ms_writes_the_schedule_and_load_reproduces_the_gains(tmp_pat
 def test_design_json_states_the_schedule(tmp_path) -> None:  # type: ignore[no-untyped-def]
     import json
 
-    mfile = _model_file(tmp_path, _model())
-    r = runner.invoke(app, ["design", mfile, "--out", str(tmp_path / "c.toml"), "--u-min", "0", "--u-max",
-                            "20", "--frozen", "y=4", "--max-ms", "1.6", "--local", "off", "--json"])
-    assert r.exit_code == 0, r.output
+    _, r = _design_margin(tmp_path, "--json")
     info = json.loads(r.stdout)["margin"]
     assert info["signal"] == "y[k-1]" and len(info["knots"]) == 6 and all(info["met"])
     assert np.allclose(info["ms"], 1.6, rtol=2e-3) and np.all(np.diff(info["knots"]) > 0)
 
 
 def test_codegen_refuses_the_margin_kind_in_one_line(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    mfile = _model_file(tmp_path, _model())
-    out = tmp_path / "c.toml"
-    r = runner.invoke(app, ["design", mfile, "--out", str(out), "--u-min", "0", "--u-max", "20",
-                            "--frozen", "y=4", "--max-ms", "1.6", "--local", "off"])
-    assert r.exit_code == 0, r.output
+    out, r = _design_margin(tmp_path)
     r = runner.invoke(app, ["codegen", str(out), "--target", "c", "--out", str(tmp_path / "gen")])
     assert r.exit_code == 1 and "margin-scheduled" in r.output and len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "gen").exists()
