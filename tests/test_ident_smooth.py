@@ -181,24 +181,38 @@ def _ph_slope(dt=15.0):
     return lambda ph: float(np.interp(ph, ys, K))
 
 
-def test_ph_cstr_route_resolves_the_gain():
-    """The issue's record: the default route chooses smoothed SDPs, better than linear by its own
-    blocked CV, whose local gain follows the titration curve within a factor 1.5 over pH 6-8.5."""
+def test_ph_cstr_route_resolves_the_gain(tmp_path):
+    """The issue's record and command: the default route chooses smoothed SDPs, better than linear
+    by its own blocked CV, says so in one line, and the written model's local gain follows the
+    titration curve within a factor 1.5 over pH 6-8.5."""
+    import json
+
+    import pandas as pd
+    from typer.testing import CliRunner
+
+    from pidplus.cli import app
+    from pidplus.model import SDPModel
+
     u, y = _ph_record()
     res = sdp(u, y, (1, 1, 1), states={"a1": "y[k-1]", "b1": "y[k-1]"}, offset=True)
     assert "b1" in res.nvr_at_bound  # the one-step ML does not resolve b1(y) here
-    model = fit(res, dt=15.0)
-    ident = model.meta["identification"]
-    sel = ident["selection"]
+    data, out = tmp_path / "ph.csv", tmp_path / "m.toml"
+    pd.DataFrame({"u": u, "y": y}).to_csv(data, index=False)
+    r = CliRunner().invoke(app, ["identify", str(data), "--u", "u", "--y", "y", "--dt", "15", "--sdp",
+                                 "a1=y[k-1],b1=y[k-1]", "--out", str(out), "--json"])
+    assert r.exit_code == 0, r.stderr
+    summary = json.loads(r.stdout)
+    sel = summary["selection"]
     assert not sel["kept_linear"] and "~" in sel["chosen"], sel
     assert sel["final_rms"] < (1 - F.LINEAR_MARGIN) * sel["linear_rms"]
     assert sel["final_rms"] < 0.5 * sel["linear_rms"]  # measured 0.134 against 0.464
-    assert any("smoothing level" in n for n in ident["notes"])
+    assert sum("note: chose the smoothed SDPs rbf8" in line for line in r.stderr.splitlines()) == 1
+    model = SDPModel.load(out)
     slope = _ph_slope()
     levels = np.array([6.0, 6.5, 7.0, 7.5, 8.0, 8.5])
-    r = _gain_ratios(model, levels, slope)
-    assert np.all((r > 1 / 1.5) & (r < 1.5)), r
-    g = np.array([slope(float(v)) for v in levels]) * r
+    ratio = _gain_ratios(model, levels, slope)
+    assert np.all((ratio > 1 / 1.5) & (ratio < 1.5)), ratio
+    g = np.array([slope(float(v)) for v in levels]) * ratio
     assert g.max() / g.min() > 6  # the plant's ~8x variation over pH 6-8.5 is captured
     # the free run of the written model on its own record: far better than the linear one
     assert validate(model, u, y).rms < 0.1
