@@ -104,12 +104,18 @@ def _check_margins_on_the_plant(e2e, name, res):
 RECORDED: dict[str, dict[str, float]] = {
     "tank": {"design": 468.9, "nominal": 432.6, "tuned": 432.5, "pi": 431.5},
     "hx": {"design": 742.3, "nominal": 758.1, "tuned": 758.3, "pi": 756.7},
-    "ph": {"design": 206.0, "nominal": 1844.0, "tuned": 224.5, "pi": 160.6},
+    # after issue-26a (identify resolves the pH SDP: rbf8 SDPs; design on its tangent model at pH 7.1);
+    # before it, with the linear model: 206.0, 1 844, 224.5, 160.6 (docs/evaluation.md)
+    "ph": {"design": 244.5, "nominal": 167.6, "tuned": 218.0, "pi": 260.2},
 }
+#: the PI tuned on the pH plant with its Ms judged on the linear model (K 4.06, Ti 31.9 s: ``PI_PLANT``
+#: of the bench), the reference of the pH bounds below
+PH_PLANT_PI = 160.6
 #: Ms on the plant (the scenario's setpoints and 5 points across its range) of docs/evaluation.md,
 #: "Margins judged on the plant (issue 26, night)", and the IAE of the PI whose Ms is judged there
 MS_PLANT: dict[str, dict[str, float]] = {
-    "ph": {"design": 3.251, "tuned": 3.247, "nominal": math.inf, "pi": 65.92, "pi_plant": 1.456},
+    # after issue-26a; with the linear model: 3.251, 3.247, inf, 65.92 (docs/evaluation.md)
+    "ph": {"design": 2.084, "tuned": 2.651, "nominal": 12.25, "pi": 1.828, "pi_plant": 1.456},
     "tank": {"design": 1.318, "tuned": 1.569, "nominal": 1.569, "pi": 1.563, "pi_plant": 1.600},
     "hx": {"design": 2.665, "tuned": 1.523, "nominal": 1.523, "pi": 1.499, "pi_plant": 1.598},
 }
@@ -145,7 +151,7 @@ def test_time_optimal_bound_on_the_ph_plant_and_its_premise():
     # the first sample of a move is out of any controller's reach: |step| * dt at least
     assert b["move 7 -> 8.5"] >= 1.5 * 15.0 - 1e-9 and b["move 6 -> 7"] >= 1.0 * 15.0 - 1e-9
     assert b["total"] == pytest.approx(89.50, rel=1e-3)
-    assert b["total"] < 0.7 * RECORDED["ph"]["pi"]
+    assert b["total"] < 0.7 * PH_PLANT_PI
     assert e2e.monotone_check("ph", n=100, horizon=8) <= 1e-9
 
 
@@ -188,7 +194,7 @@ def test_the_plants_own_schedule_tuned_on_the_plant_stays_above_0_7x_the_pi():
         assert float(b[0]) / (1.0 + float(a[0])) == pytest.approx(slope, rel=0.05)
     row = e2e.oracle_row()
     assert row["tuned"]["diverged"] == 0.0
-    assert row["tuned"]["iae"] > 0.7 * RECORDED["ph"]["pi"]
+    assert row["tuned"]["iae"] > 0.7 * PH_PLANT_PI
     assert row["tuned"]["iae"] == pytest.approx(ORACLE_IAE, rel=0.02)
 
 
@@ -230,7 +236,7 @@ def test_the_scheduled_pi_law_with_fixed_gains_is_the_plant_tuned_pi():
     run = simulate(d.plant, pid, d.r, y0=d.y0, u0=d.u0)
     ref = float(spec_metrics(run.t, run.r, run.y, run.u)["iae"][0])
     assert iae == pytest.approx(ref, rel=5e-3)
-    assert iae == pytest.approx(RECORDED["ph"]["pi"], rel=2e-3)
+    assert iae == pytest.approx(PH_PLANT_PI, rel=2e-3)
 
 
 def test_a_scheduled_pi_plus_law_reaches_0_7x_the_plant_tuned_pi():
@@ -242,7 +248,7 @@ def test_a_scheduled_pi_plus_law_reaches_0_7x_the_plant_tuned_pi():
     K, Ti = np.array([SCHEDULED_PI["K"]]), np.array([SCHEDULED_PI["Ti"]])
     iae = float(e2e.scheduled_pi_iae(K, Ti, knots=SCHEDULED_PI["knots"])[0])
     assert iae == pytest.approx(SCHEDULED_PI["iae"], rel=1e-3)
-    assert iae <= 0.7 * RECORDED["ph"]["pi"]
+    assert iae <= 0.7 * PH_PLANT_PI
     assert e2e.time_optimal_bound("ph")["total"] < iae  # above the bound of any time-invariant controller
 
 
