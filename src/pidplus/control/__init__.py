@@ -31,10 +31,18 @@ from pidplus.control._local import (
 )
 from pidplus.control._lq import LQResult, input_weight, lq, lq_gain, riccati_step, weight_matrix
 from pidplus.control._margins import (
+    BREAKS,
+    closed_loop,
+    frozen_controller,
     frozen_points,
     loop_ss,
     loop_tf,
     modulus_margin,
+    nmss_controller,
+    pid_controller,
+    plant_loop,
+    plant_margin,
+    plant_modulus_margin,
     sensitivity_peak,
     stable_tf,
 )
@@ -48,8 +56,8 @@ from pidplus.control._mimo import (
 )
 from pidplus.control._nmss import FORMS, MIMONMSS, NMSS, mimo_nmss, nmss, resolve_form, state_names
 from pidplus.control._place import acker, desired_polynomial, place
-from pidplus.control._schedule import K_MAX, KINDS, GainSchedule
-from pidplus.control._specs import LQ, Poles, grouped_weights
+from pidplus.control._schedule import K_MAX, KINDS, GainSchedule, MarginSchedule, margin_schedule
+from pidplus.control._specs import LQ, Poles, WeightSchedule, grouped_weights
 
 __all__ = [
     "GAIN_TOL",
@@ -64,11 +72,22 @@ __all__ = [
     "loop_ss",
     "loop_tf",
     "modulus_margin",
+    "BREAKS",
+    "closed_loop",
+    "frozen_controller",
+    "nmss_controller",
+    "pid_controller",
+    "plant_loop",
+    "plant_margin",
+    "plant_modulus_margin",
     "sensitivity_peak",
     "stable_tf",
     "K_MAX",
     "KINDS",
     "GainSchedule",
+    "MarginSchedule",
+    "margin_schedule",
+    "WeightSchedule",
     "FORMS",
     "NMSS",
     "controllable",
