@@ -275,9 +275,10 @@ def monotone_check(name: str = "ph", n: int = 200, horizon: int = 12, seed: int 
     """Largest amount by which a random admissible input beats the limit input (<= 0: the bound holds).
 
     From the steady state at each level of the scenario, ``n`` random input sequences in the
-    actuator range are run for ``horizon`` samples; at every sample the output must not be above
-    the output under u_max held, nor below the one under u_min held (the comparison principle the
-    bound of :func:`time_optimal_bound` rests on).
+    actuator range are run for ``horizon`` samples; at every sample the output must lie between the
+    outputs under the two limit inputs held (the comparison principle the bound of
+    :func:`time_optimal_bound` rests on; either sign of the plant's gain: the heat exchanger's
+    temperature falls as its input, the flow, rises).
     """
     d = plant_scenario(name)
     p = d.plant
@@ -297,7 +298,8 @@ def monotone_check(name: str = "ph", n: int = 200, horizon: int = 12, seed: int 
         for k in range(horizon):
             X = p.step_state(X, U[k], p.d_at(0))
             y = np.asarray(p.measure(X), float)
-            worst = max(worst, float(np.max(y - ext[d.u_max][k])), float(np.max(ext[d.u_min][k] - y)))
+            hi, lo = np.maximum(ext[d.u_min][k], ext[d.u_max][k]), np.minimum(ext[d.u_min][k], ext[d.u_max][k])
+            worst = max(worst, float(np.max(y - hi)), float(np.max(lo - y)))
     return worst
 
 
