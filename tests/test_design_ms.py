@@ -289,3 +289,29 @@ def test_on_the_plant_the_margin_design_meets_the_pi_and_holds_its_margin(name: 
     ms_plant = [m for _, m in rows["max_ms"]["ms_plant"]]
     assert 1.55 <= min(ms_plant) and max(ms_plant) <= 1.65, ms_plant
     assert rows["max_ms"]["kind"] == "margin"
+
+
+@pytest.mark.parametrize(("a", "b", "noted"), [(-0.954, -4.2, True), (-0.9, 0.05, False)])
+def test_design_without_max_ms_says_when_its_margin_is_above_1_6(tmp_path, a, b, noted):
+    """The default design names its Ms and the remedy when Ms > 1.6, and only then (issue 26).
+
+    The plant of the first case is the heat exchanger's local linearisation (pole 0.954, gain -91):
+    Q = I puts |S|'s peak at the Nyquist frequency.  The Ms is recomputed with scipy.
+    """
+    m = tmp_path / "m.toml"
+    pidplus.SDPModel(a=[a], b=[b], dt=1.0).save(m)
+    r = runner.invoke(app, ["design", str(m), "--out", str(tmp_path / "c.toml"), "--u-min", "-10", "--u-max", "10"])
+    assert r.exit_code == 0, r.output
+    ctrl = load_controller(tmp_path / "c.toml")
+    th = np.array([a, b])
+    F, g = ctrl.schedule.matrices(th)
+    k, _ = ctrl.schedule.gain(th, None)
+    ms = _ms_scipy(np.asarray(F, float), np.asarray(g, float), np.asarray(k, float))
+    assert (ms > 1.6) == noted
+    said = [ln for ln in r.stderr.splitlines() if "--max-ms 1.6" in ln]
+    assert len(said) == (1 if noted else 0)
+    if noted:
+        assert f"largest Ms is {ms:.3g}" in said[0]
+    r2 = runner.invoke(app, ["design", str(m), "--out", str(tmp_path / "c2.toml"), "--u-min", "-10",
+                             "--u-max", "10", "--max-ms", "1.6"])
+    assert r2.exit_code == 0 and "--max-ms 1.6 sets" not in r2.stderr

@@ -226,6 +226,31 @@ def design(
             console.print(_margin_line(msched, max_ms), soft_wrap=True)  # type: ignore[arg-type]
     if msched is not None and not msched.met.all():
         err_console.print(_margin_unmet(msched, max_ms), soft_wrap=True)  # type: ignore[arg-type]
+    if msched is None and demo is None:
+        _note_margin(ctrl)
+
+
+#: the modulus margin above which ``design`` (without ``--max-ms``) points to the margin-scheduled design:
+#: Ms <= 1.6 is the robustness limit of the tuning studies the project follows (Grimholt and Skogestad)
+MS_NOTE = 1.6
+
+
+def _note_margin(ctrl: Any) -> None:
+    """One line when the design's Ms at its model's frozen points exceeds :data:`MS_NOTE` (issue 26)."""
+    import numpy as np
+
+    from pidplus.control import frozen_points, modulus_margin
+
+    try:
+        ms = modulus_margin(ctrl, frozen_points(ctrl.model, ctrl.u0, ctrl.y0))
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+        return
+    if ms > MS_NOTE:
+        what = ("the design is unstable at a frozen point" if not math.isfinite(ms)
+                else f"the design's largest Ms is {ms:.3g} at the frozen points")
+        err_console.print(f"note: {what} of its model (the operating point and equilibria "
+                          f"across its range; a robust loop keeps Ms <= {MS_NOTE:g}): --max-ms {MS_NOTE:g} sets "
+                          "the design's speed at every operating point to hold that margin", soft_wrap=True)
 
 
 def _margin_design(model: Any, spec: Any, max_ms: float, u0: float, y0: float, *,
