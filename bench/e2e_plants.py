@@ -298,7 +298,8 @@ def monotone_check(name: str = "ph", n: int = 200, horizon: int = 12, seed: int 
         for k in range(horizon):
             X = p.step_state(X, U[k], p.d_at(0))
             y = np.asarray(p.measure(X), float)
-            hi, lo = np.maximum(ext[d.u_min][k], ext[d.u_max][k]), np.minimum(ext[d.u_min][k], ext[d.u_max][k])
+            e0, e1 = ext[d.u_min][k], ext[d.u_max][k]
+            hi, lo = np.maximum(e0, e1), np.minimum(e0, e1)
             worst = max(worst, float(np.max(y - hi)), float(np.max(lo - y)))
     return worst
 

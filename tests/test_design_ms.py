@@ -300,7 +300,8 @@ def test_design_without_max_ms_says_when_its_margin_is_above_1_6(tmp_path, a, b,
     """
     m = tmp_path / "m.toml"
     pidplus.SDPModel(a=[a], b=[b], dt=1.0).save(m)
-    r = runner.invoke(app, ["design", str(m), "--out", str(tmp_path / "c.toml"), "--u-min", "-10", "--u-max", "10"])
+    r = runner.invoke(app, ["design", str(m), "--out", str(tmp_path / "c.toml"), "--u-min", "-10",
+                            "--u-max", "10"])
     assert r.exit_code == 0, r.output
     ctrl = load_controller(tmp_path / "c.toml")
     th = np.array([a, b])
