@@ -250,7 +250,8 @@ def _note_margin(ctrl: Any) -> None:
                 else f"the design's largest Ms is {ms:.3g} at the frozen points")
         err_console.print(f"note: {what} of its model (the operating point and equilibria "
                           f"across its range; a robust loop keeps Ms <= {MS_NOTE:g}): "
-                          f"--max-ms {MS_NOTE:g} sets the design's speed at every operating point to hold that margin", soft_wrap=True)
+                          f"--max-ms {MS_NOTE:g} sets the design's speed at every operating point to hold "
+                          "that margin", soft_wrap=True)
 
 
 def _margin_design(model: Any, spec: Any, max_ms: float, u0: float, y0: float, *,
