@@ -29,13 +29,13 @@ PI_IAE = {"tank": 431.5, "hx": 756.7, "ph": 160.6}
 TARGET = 1.6
 
 
-def _on_plant_ms(ctrl: Any, name: str) -> list[tuple[float, float]]:
+def _on_plant_ms(ctrl: Any, name: str, n: int = 5) -> list[tuple[float, float]]:
     """(y, Ms) of the controller on the PLANT's own sampled linearisation at each of its equilibria
     across the scenario's range (helper B's ``ms_on_plant``, ``plant_points``, ``range_levels``)."""
     from pidplus.evaluation._plant_margins import ms_on_plant, plant_points, range_levels
 
     plant = PLANTS[name]["make"]()
-    pts = plant_points(plant, range_levels(PLANTS[name]["r"]))
+    pts = plant_points(plant, range_levels(PLANTS[name]["r"], n))
     return [(y, ms_on_plant(ctrl, [(u, y, lin)])) for u, y, lin in pts]
 
 
@@ -88,6 +88,27 @@ def ph_oracle_rows() -> dict[str, Any]:
                        "knots": ms.knots.tolist(), "ms_plant": _on_plant_ms(c, "ph")}}
 
 
+def ph_oracle_sweep(targets: tuple[float, ...] = (1.6, 1.5, 1.4), n: int = 9) -> list[dict[str, Any]]:
+    """The margin-scheduled design on ``oracle_ph_model`` at several targets and ``n`` equilibria.
+
+    What the SDP-PID+ structure reaches on pH with the plant's own first-order schedule when the
+    margin is judged on the plant (the rows of docs/evaluation.md, "Where issue 26 stands"): IAE on the
+    plant, overshoot, and Ms on the plant's sampled linearisations across the scenario's range.
+    """
+    d = plant_scenario("ph")
+    m = oracle_ph_model()
+    u0, y0 = m.steady_state(y=7.0)
+    pts = frozen_points(m, u0, y0, n=n)
+    rows = []
+    for target in targets:
+        ms = margin_schedule(m, target, pts)
+        spec = LQ(frozen={"y": 7.0}, R=ms.r_at(7.0), R_schedule=ms.weights(target))
+        c = SDPPIDPlus(m, spec, u_min=4.0, u_max=40.0, law="velocity", u0=u0, y0=y0)
+        rows.append({"target": target, "plant": _on_plant(c, d), "ms_plant": _on_plant_ms(c, "ph"),
+                     "ms_plant_21": max(v for _, v in _on_plant_ms(c, "ph", 21))})
+    return rows
+
+
 def ph_model_rows(folder: Path, mfile: Path | None = None) -> dict[str, Any]:
     """pH with an SDP model file (default: the pH demonstrator's ``ph_model.toml``)."""
     from importlib.resources import files
@@ -121,7 +142,16 @@ def main() -> None:
     ap.add_argument("--plants", default="tank,hx,ph")
     ap.add_argument("--ph-model", type=Path, default=None, help="also a pH SDP model file (e.g. issue-26a's)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--ph-oracle-sweep", action="store_true",
+                    help="only the margin-scheduled design on the pH plant's own schedule, targets 1.6-1.4")
     a = ap.parse_args()
+    if a.ph_oracle_sweep:
+        for row in ph_oracle_sweep():
+            mp = ", ".join(f"{y:.3g}:{m:.3g}" for y, m in row["ms_plant"])
+            print(f"target {row['target']:g}: IAE {row['plant']['iae']:.1f}, overshoot "
+                  f"{row['plant']['overshoot_pct']:.1f} %, Ms on the plant {mp} (21 points: worst "
+                  f"{row['ms_plant_21']:.3g})")
+        return
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
