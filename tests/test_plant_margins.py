@@ -331,17 +331,10 @@ def test_tune_pid_judges_the_margin_on_the_plant_when_asked():
     assert any("the plant's own" in n for n in r_plant.notes)
 
     def ms_scipy(c):  # the PI u = -(K + K dt/Ti / (1 - z^-1)) y on P = C (zI - A)^-1 B, by scipy
-        worst = 1.0
-        for _, _, (A, B, C, D) in pts:
-            pn, pd = sig.ss2tf(A, B, C, D)
-            kp, ki = float(c.kp), float(c.ki)
-            cn, cd = np.array([kp + ki * c.dt, -kp]), np.array([1.0, -1.0])
-            char = np.polyadd(np.polymul(pd, cd), np.polymul(pn[0], cn))
-            if np.max(np.abs(np.roots(char))) >= 1.0:
-                return math.inf
-            _, S = sig.freqz(np.polymul(pd, cd), char, worN=_omega())
-            worst = max(worst, float(np.max(np.abs(S))))
-        return worst
+        from pi_margin_ref import pi_ms_scipy
+
+        kp, ki = float(c.kp), float(c.ki)
+        return pi_ms_scipy(kp, kp / ki, c.dt, pts)
 
     assert r_plant.figures["ms"] == pytest.approx(ms_scipy(c_plant), rel=1e-9)
     assert r_plant.feasible and ms_scipy(c_plant) <= 1.2 + 1e-9

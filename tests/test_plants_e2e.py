@@ -55,21 +55,9 @@ def test_user_path_on_the_plant(name, tmp_path):
 
 
 def _pi_ms_scipy(K, Ti, dt, points):
-    """Ms of the PI u = -(K + K dt/Ti / (1 - z^-1)) y on each (A, B, C, D), by scipy's transfer functions."""
-    import scipy.signal as sig
+    from pi_margin_ref import pi_ms_scipy
 
-    from pidplus.control._margins import _omega
-
-    worst = 1.0
-    for _, _, (A, B, C, D) in points:
-        pn, pd = sig.ss2tf(A, B, C, D)
-        cn, cd = np.array([K + K / Ti * dt, -K]), np.array([1.0, -1.0])
-        char = np.polyadd(np.polymul(pd, cd), np.polymul(pn[0], cn))
-        if np.max(np.abs(np.roots(char))) >= 1.0:
-            return math.inf
-        _, S = sig.freqz(np.polymul(pd, cd), char, worN=_omega())
-        worst = max(worst, float(np.max(np.abs(S))))
-    return worst
+    return pi_ms_scipy(K, Ti, dt, points)
 
 
 def _check_margins_on_the_plant(e2e, name, res):
