@@ -19,7 +19,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from e2e_plants import PLANTS, _on_plant, _pidplus, experiment, oracle_ph_model, plant_scenario
+import numpy as np
+from e2e_plants import (
+    PLANTS,
+    _on_plant,
+    _pidplus,
+    experiment,
+    first_order_sdp,
+    oracle_ph_model,
+    plant_scenario,
+)
 
 from pidplus.control import LQ, frozen_points, margin_schedule, modulus_margin
 from pidplus.runtime import SDPPIDPlus, load_controller
@@ -95,9 +104,13 @@ def ph_oracle_sweep(targets: tuple[float, ...] = (1.6, 1.5, 1.4), n: int = 9) ->
     margin is judged on the plant (the rows of docs/evaluation.md, "Where issue 26 stands"): IAE on the
     plant, overshoot, and Ms on the plant's sampled linearisations across the scenario's range.
     """
+    return _margin_rows(oracle_ph_model(), targets, n)
+
+
+def _margin_rows(m: Any, targets: tuple[float, ...], n: int) -> list[dict[str, Any]]:
+    """The margin-scheduled design on ``m`` (LQ frozen at pH 7, velocity law) at each target, on the plant."""
     d = plant_scenario("ph")
-    m = oracle_ph_model()
-    u0, y0 = m.steady_state(y=7.0)
+    u0, y0 = m.steady_state(y=7.0, guess=15.0)
     pts = frozen_points(m, u0, y0, n=n)
     rows = []
     for target in targets:
@@ -106,6 +119,37 @@ def ph_oracle_sweep(targets: tuple[float, ...] = (1.6, 1.5, 1.4), n: int = 9) ->
         c = SDPPIDPlus(m, spec, u_min=4.0, u_max=40.0, law="velocity", u0=u0, y0=y0)
         rows.append({"target": target, "plant": _on_plant(c, d), "ms_plant": _on_plant_ms(c, "ph"),
                      "ms_plant_21": max(v for _, v in _on_plant_ms(c, "ph", 21))})
+    return rows
+
+
+def ph_fit_sweep(folder: Path, inflations: tuple[float, ...] = (1.0, 1.4, 1.8),
+                 targets: tuple[float, ...] = (1.6, 1.4), n: int = 9) -> list[dict[str, Any]]:
+    """The margin-scheduled design on a smoothed fit of the identified pH model's local linearisations.
+
+    The user path's pH record and ``identify`` route (:func:`plant_rows`), the model's local
+    linearisation at 81 equilibria across its range, fitted as :func:`first_order_sdp` (pole degree 6,
+    log b degree 12), its gain multiplied by each of ``inflations`` (a design that buys margin against
+    the model's gain error), then :func:`_margin_rows` at each target.
+    """
+    from pidplus.model import SDPModel
+
+    data = experiment("ph", folder)
+    mfile = folder / "ph-model.toml"
+    _pidplus("identify", str(data), "--u", "u", "--y", "y", "--dt", f"{PLANTS['ph']['make']().dt:g}",
+             "--sdp", "a1=y[k-1],b1=y[k-1]", "--out", str(mfile))
+    m = SDPModel.load(mfile)
+    lo, hi = m.bounds["y"]
+    ys, pole, b = [], [], []
+    for y in np.linspace(lo, hi, 81):
+        u, yy = m.steady_state(y=float(y), guess=15.0)
+        lin = m.linearise(u, yy)
+        ys.append(yy)
+        pole.append(-lin.a[0])
+        b.append(lin.b[0])
+    rows = []
+    for g in inflations:
+        fitted = first_order_sdp(np.array(ys), np.array(pole), g * np.array(b), lo, hi, dt=m.dt)
+        rows += [{"inflation": g, **row} for row in _margin_rows(fitted, targets, n)]
     return rows
 
 
@@ -144,7 +188,16 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--ph-oracle-sweep", action="store_true",
                     help="only the margin-scheduled design on the pH plant's own schedule, targets 1.6-1.4")
+    ap.add_argument("--ph-fit-sweep", action="store_true",
+                    help="only the margin design on a smoothed fit of the identified pH model, gain inflated")
     a = ap.parse_args()
+    if a.ph_fit_sweep:
+        with tempfile.TemporaryDirectory() as tmp:
+            for row in ph_fit_sweep(Path(tmp)):
+                print(f"gain x {row['inflation']:g}, target {row['target']:g}: "
+                      f"IAE {row['plant']['iae']:.1f}, "
+                      f"Ms on the plant (21 points) {row['ms_plant_21']:.3g}")
+        return
     if a.ph_oracle_sweep:
         for row in ph_oracle_sweep():
             mp = ", ".join(f"{y:.3g}:{m:.3g}" for y, m in row["ms_plant"])

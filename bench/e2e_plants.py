@@ -28,6 +28,7 @@ another design: the integration run of issue 26).
 
     python bench/e2e_plants.py [--plants ph,tank,hx] [--json out.json] [--no-pi] [--design-args ARGS]
     python bench/e2e_plants.py --ph-demo     # the rows of the pH demonstrator's own SDP model
+    python bench/e2e_plants.py --bounds      # the time-optimal bound on each plant, its premise checked
     python bench/e2e_plants.py --ph-bounds   # pH: the time-optimal bound, the plant's own schedule (issue 26)
     python bench/e2e_plants.py --ph-scheduled-pi   # the best scheduled PI+ law searched on the plant
 
@@ -311,8 +312,6 @@ def oracle_ph_model(lo: float = 5.0, hi: float = 10.0) -> Any:
     its residence-time pole there (both from the first-principles plant, not identified); fitted by
     Chebyshev least squares in pH (log K).  The best schedule a first-order SDP model can give.
     """
-    from pidplus.model import SDPModel
-
     p = PHCSTR()
     us = np.linspace(4.0, 40.0, 2001)
     ys = np.array([float(p.steady_output(u)) for u in us])
@@ -323,18 +322,32 @@ def oracle_ph_model(lo: float = 5.0, hi: float = 10.0) -> Any:
     qt = P["q1"] + P["q2"] + uu
     h = (qt / p.Cv) ** (1.0 / P["n"]) - P["z"]
     pole = np.exp(-p.dt * qt / (P["A"] * h))
+    return first_order_sdp(yy, pole, kk * (1 - pole), lo, hi, dt=p.dt,
+                           name="the pH plant's own local gain and residence time")
+
+
+def first_order_sdp(ys: np.ndarray, pole: np.ndarray, b: np.ndarray, lo: float, hi: float, *, dt: float,
+                    deg_pole: int = 6, deg_b: int = 12, name: str = "") -> Any:
+    """A first-order SDP model with a1(y) = -pole(y), b1(y) = b(y) > 0 given at the levels ``ys``.
+
+    Chebyshev least squares in y on [lo, hi] (the pole with degree ``deg_pole``, log b with
+    ``deg_b``), clipped to the range: the form of :func:`oracle_ph_model`, also used to schedule a
+    smoothed fit of an identified model's local linearisations (``bench/e2e_margin.py``).
+    """
+    from pidplus.model import SDPModel
+
     mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    t = (yy - mid) / half
+    t = (np.asarray(ys, float) - mid) / half
     cheb = np.polynomial.chebyshev
-    cb = cheb.Chebyshev.fit(t, np.log(kk * (1 - pole)), 12, domain=[-1, 1])
-    cp = cheb.Chebyshev.fit(t, pole, 6, domain=[-1, 1])
+    cb = cheb.Chebyshev.fit(t, np.log(b), deg_b, domain=[-1, 1])
+    cp = cheb.Chebyshev.fit(t, pole, deg_pole, domain=[-1, 1])
     var = f"((y[k-1] - {mid!r})/{half!r})"
 
     def text(c: Any) -> str:
         return " + ".join(f"({float(v)!r})*{var}**{i}" for i, v in enumerate(cheb.cheb2poly(c.coef)))
 
-    return SDPModel(a=[f"-({text(cp)})"], b=[f"exp({text(cb)})"], dt=p.dt, bounds={"y": (lo, hi)}, clip=True,
-                    name="the pH plant's own local gain and residence time")
+    return SDPModel(a=[f"-({text(cp)})"], b=[f"exp({text(cb)})"], dt=dt, bounds={"y": (lo, hi)}, clip=True,
+                    name=name)
 
 
 def oracle_row(max_iter: int = 30) -> dict[str, Any]:
@@ -453,6 +466,8 @@ def main() -> None:
     ap.add_argument("--ph-demo", action="store_true", help="only the rows of the pH demonstrator's model")
     ap.add_argument("--ph-bounds", action="store_true",
                     help="only the pH bounds: time-optimal IAE; the plant's own schedule tuned on it")
+    ap.add_argument("--bounds", action="store_true",
+                    help="only the time-optimal bound and its monotonicity check on each of --plants")
     ap.add_argument("--ph-scheduled-pi", action="store_true",
                     help="only the best scheduled PI (the PI+ law of a first-order SDP-PID+) on the plant")
     args = ap.parse_args()
@@ -460,6 +475,11 @@ def main() -> None:
         t0 = time.perf_counter()
         row = scheduled_pi_search()
         print("scheduled PI searched on the plant:", row, f"{time.perf_counter() - t0:.0f} s")
+        return
+    if args.bounds:
+        for name in args.plants.split(","):
+            print(f"{name}: time-optimal lower bound {time_optimal_bound(name)}, monotone check (<= 0 holds) "
+                  f"{monotone_check(name):.3g}")
         return
     if args.ph_bounds:
         print("time-optimal lower bound (any time-invariant controller):", time_optimal_bound("ph"))
