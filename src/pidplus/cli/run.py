@@ -91,6 +91,13 @@ def design(
                      "equilibria across the range) the input weight R is set so that Ms equals this target, "
                      "and R is scheduled with the measurement between them (e.g. 1.6)"),
     ] = None,
+    reference_tau: Annotated[
+        float | None,
+        typer.Option("--reference-tau", help="two degrees of freedom: the setpoint drives a reference "
+                     "trajectory with this time constant (s; 0 = as fast as the model and the actuator "
+                     "allow) shaped on the model, its model input is applied and the feedback acts on what "
+                     "the model got wrong (Eqs. R1-R4); the margins are the feedback's"),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")] = False,
     v0: Annotated[
         list[str] | None,
@@ -125,6 +132,9 @@ def design(
                              "(1.6 is usual, 1.4 more robust)")
     if local not in ("auto", "on", "off"):
         raise UsageError(f"--local {local!r}: choose auto, on or off")
+    if reference_tau is not None and not (math.isfinite(reference_tau) and 0.0 <= reference_tau <= 1e9):
+        raise UsageError(f"--reference-tau {reference_tau:g}: give the reference's time constant in seconds, "
+                         ">= 0 (0 = as fast as the model and the actuator allow)")
     if fixed and poles is not None:
         raise UsageError("--fixed goes with an LQ design (the frozen point's gain held); pole placement "
                          "on an SDP model is placed per sample: use --lq --fixed for a held gain")
@@ -167,6 +177,8 @@ def design(
             else LQ(Q=demo.design.Q, R=demo.design.R, frozen=fz, scheduled=not fixed)
         )
     kw: dict[str, Any] = {"u_min": lo, "u_max": hi, "du_max": du_max}
+    if reference_tau is not None:
+        kw["reference_tau"] = reference_tau
     levels = _frozen(v0, "--v0") or {}
     names = tuple(getattr(mdl, "inputs", ()) or ())
     if names or levels:
@@ -215,6 +227,8 @@ def design(
             info["design_point"] = {"u": plan["point"][0], "y": plan["point"][1]}
             info["relevance"] = plan["relevance"].to_dict()
             info["design_model"] = "local linearisation" if lm is not None else "frozen model"
+        if reference_tau is not None:
+            info["reference_tau"] = reference_tau
         if msched is not None:
             info["margin"] = {"max_ms": max_ms, "signal": msched.signal, "knots": msched.knots.tolist(),
                               "R": msched.R.tolist(), "ms": msched.ms.tolist(), "met": msched.met.tolist()}
@@ -224,6 +238,10 @@ def design(
         console.print("gains at the start: " + ", ".join(f"{k}={v:.4g}" for k, v in gains.items()))
         if msched is not None:
             console.print(_margin_line(msched, max_ms), soft_wrap=True)  # type: ignore[arg-type]
+        if reference_tau is not None:
+            console.print(f"reference: tau = {reference_tau:g} s on the model (two degrees of freedom: the "
+                          "margins above are the feedback's, which the reference does not change)",
+                          soft_wrap=True)
     if msched is not None and not msched.met.all():
         err_console.print(_margin_unmet(msched, max_ms), soft_wrap=True)  # type: ignore[arg-type]
     if msched is None and demo is None:

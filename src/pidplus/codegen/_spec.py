@@ -138,6 +138,12 @@ def spec_of(ctrl: SDPPIDPlus, name: str = "pidplus", *, riccati_iter: int | None
             f"structure={ctrl.structure!r} is not supported by the code generator yet; use "
             f"structure='unity' or 'feedback' (or run the Python controller)"
         )
+    if getattr(ctrl, "reference_tau", None) is not None:  # issue 26: the model reference is not emitted
+        raise ConfigError(
+            "the model reference (design --reference-tau: the model's one-step map run per sample) is not "
+            "supported by the code generator yet; run the Python controller, or design without "
+            "--reference-tau"
+        )
     if ctrl.schedule.kind == "margin":  # issue 26: a Riccati solution per sample with R(y), not emitted
         raise ConfigError(
             "the margin-scheduled weight (design --max-ms: the LQ design of every sample with R(y)) is not "

@@ -413,7 +413,7 @@ def controller_scenario(ctrl: SDPPIDPlus, *, name: str | None = None) -> Demonst
                       u_limits=(float(ctrl.u_min), float(ctrl.u_max)))
     opts: dict[str, Any] = {"du_max": ctrl.du_max, "form": ctrl.form, "law": ctrl.law,
                             "on_nonfinite": ctrl.on_nonfinite}
-    for key in ("structure", "y_range", "dy_max"):
+    for key in ("structure", "y_range", "dy_max", "reference_tau"):
         value = getattr(ctrl, key, None)
         if value is not None:
             opts[key] = value

@@ -1379,7 +1379,8 @@ def _untuned(d: Demonstrator, ev: _Evaluator, space: _Space,
         with np.errstate(all="ignore"):
             probe = space.build(space.x0)
             opts = {k: getattr(probe, k) for k in ("u_min", "u_max", "du_max", "u0", "y0", "form", "law",
-                                                   "structure", "on_nonfinite") if hasattr(probe, k)}
+                                                   "structure", "on_nonfinite", "reference_tau")
+                    if hasattr(probe, k)}
             opts.update({k: v for k, v in d.controller_options.items() if k not in opts})
             ctrl = SDPPIDPlus(d.model, design, **opts)
     except (ValueError, ArithmeticError, np.linalg.LinAlgError, TypeError):
@@ -1651,8 +1652,8 @@ FROZEN_SDP = "SDP-PID+ (tuned, gains frozen)"
 
 def _with_design(c: SDPPIDPlus, design: Any) -> SDPPIDPlus:
     """Return the same controller (model, limits, options) with another design."""
-    opts = {k: getattr(c, k) for k in ("u_min", "u_max", "du_max", "u0", "y0", "form", "law", "structure")
-            if hasattr(c, k)}
+    opts = {k: getattr(c, k) for k in ("u_min", "u_max", "du_max", "u0", "y0", "form", "law", "structure",
+                                       "reference_tau") if hasattr(c, k)}
     return SDPPIDPlus(c.model, design, **opts)
 
 

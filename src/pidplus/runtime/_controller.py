@@ -43,6 +43,7 @@ from pidplus.control._schedule import K_MAX, GainSchedule
 from pidplus.control._specs import LQ, Poles
 from pidplus.errors import DesignError
 from pidplus.model._history import LagBuffer
+from pidplus.runtime._reference import ModelReference
 
 __all__ = [
     "SDPPIDPlus", "BatchSDPPIDPlus", "GainPlan", "LAWS", "SIGNAL_MAX", "STRUCTURES", "back_calculate",
@@ -239,6 +240,13 @@ class SDPPIDPlus:
         name -> level or a sequence in ``model.inputs`` order; default 0.0 each).  Their lag states
         carry the LQ feedforward gains; :meth:`step` then needs ``v=`` (docs/conventions.md,
         "Multivariable NMSS and measured inputs").
+    reference_tau : float, optional
+        Two degrees of freedom (issue 26, Eqs. R1-R4, :mod:`pidplus.runtime._reference`): the setpoint
+        drives a reference trajectory y_m with time constant ``reference_tau`` (seconds; 0 = as fast
+        as the model and the actuator allow) shaped on the model's own one-step map, the model input
+        u_ff that follows it is applied, and the law acts on y_m - y.  The loop's margins are the
+        feedback's alone.  Not with ``law="incremental"``, ``structure="forward"`` or measured
+        inputs; ``None`` (default): the setpoint enters the law directly.
 
     Attributes
     ----------
@@ -277,6 +285,7 @@ class SDPPIDPlus:
         dy_max: float | None = None,
         k_max: float = K_MAX,
         v0: Mapping[str, float] | Sequence[float] | float | None = None,
+        reference_tau: float | None = None,
     ) -> None:
         self.u_min, self.u_max, self.du_max = _check_limits(u_min, u_max, du_max)
         if on_nonfinite not in ("hold", "raise"):
@@ -316,6 +325,17 @@ class SDPPIDPlus:
         self._feedback = structure != "unity"  # the error-like states act on -y (or -y_hat)
         self._forward = structure == "forward"
         self._plaus = y_range is not None or dy_max is not None
+        self.reference_tau = None if reference_tau is None else float(reference_tau)
+        self._ref: ModelReference | None = None
+        if reference_tau is not None:
+            if law == "incremental" or structure == "forward":
+                raise ValueError(f"the model reference (reference_tau) is written for the state and velocity "
+                                 f"laws with structure 'unity' or 'feedback', got law={law!r}, "
+                                 f"structure={structure!r}; drop reference_tau or change them")
+            from pidplus.control._local import identified_model
+
+            self._ref = ModelReference(identified_model(model), reference_tau, self.dt)
+        self._duff = 0.0  # the last sample's reference increment u_ff,k - u_ff,(k-1) (Eq. R4)
         # the hot path reads its configuration in one tuple unpacking
         self._cfg = (p.n, p.nb, self._has_de, self._filtered, self._feedback, self._forward,
                      p.kind not in ("fixed", "affine") or self._aff1_possible(p), law != "incremental")
@@ -353,7 +373,7 @@ class SDPPIDPlus:
         # the flat automatic sample of step(): the state law on a fixed or single-parameter affine gain
         self._lean_cfg: tuple[Any, ...] | None = None
         self._lean: tuple[Any, ...] | None = None  # the configuration and the state lists (_bind)
-        if (self._state_law and not self._forward and not self._plaus and not p.nv
+        if (self._state_law and not self._forward and not self._plaus and not p.nv and self._ref is None
                 and (p.kind == "fixed" or (self._aff1 is not None and self._aff1[4]))):
             aff = None
             if self._aff1 is not None:  # (with at least one varying gain)
@@ -489,6 +509,9 @@ class SDPPIDPlus:
         self._manual: float | None = None
         self._bypass = False
         self.n_uncontrollable = self.n_nonfinite = self.n_implausible = self.n_limited = 0
+        self._duff = 0.0
+        if self._ref is not None:
+            self._ref.reset(self._u0, self._y0)
         self._bind()
 
     def set_manual(self, u: float, *, bypass_rate: bool = False) -> None:
@@ -764,6 +787,12 @@ class SDPPIDPlus:
         self._x_list = self._x_now()  # before the histories change
         n, nb, has_de, filtered, feedback, forward, general, state_law = self._cfg
         eh, U, Y = self._eh, self._U, self._Y  # before the update U[2 + j] = u_(k-1-j)
+        # -- reference (Eqs. R1-R3): the law follows y_m, the model's input u_ff is added ----------
+        ref, duff, ref_next = self._ref, 0.0, None
+        if ref is not None and self._manual is None:
+            ym, uff, ym_next = ref.propose(r, self.u_min, self.u_max, self.du_max)
+            if ym == ym:  # the model could be evaluated (else: r itself, no increment, re-seeded)
+                r, duff, ref_next = ym, uff - ref.U[0], (uff, ym_next)
         e = r - y
         if forward:  # the internal model: y_hat_k from its own past outputs and the inputs
             Yh = self._Yh
@@ -819,9 +848,10 @@ class SDPPIDPlus:
             x = state_vector(z, s, de, eh[2:n], U[2 : nb + 1], has_de)
         # -- law: u = -k x (Eq. 24) or the incremental law (Eq. 36) ------------------------------
         if state_law:
-            u_raw: float = law(k, x)
+            u_law: float = law(k, x)
         else:
-            u_raw = incremental_u(incremental_coefficients(k, self.states, n), eh, U[1:], n, nb)
+            u_law = incremental_u(incremental_coefficients(k, self.states, n), eh, U[1:], n, nb)
+        u_raw = u_law + duff  # (Eq. R4; duff = 0 without the reference)
         # -- limits: manual value or rate limit, then the actuator limits ----------------------
         manual = self._manual
         if manual is None:
@@ -833,12 +863,12 @@ class SDPPIDPlus:
         else:
             u = limit(manual, U[2], self.u_min, self.u_max, None if self._bypass else self.du_max,
                       _clip_float)
-        # -- back-calculation: -k x' = u (anti-windup, bumpless transfer) -----------------------
-        if u != u_raw:
-            if manual is None:
-                self.n_limited += 1
+        # -- back-calculation: -k x' = u (anti-windup, bumpless transfer; the reference's increment) -
+        limited = manual is None and u != u_raw
+        if u != u_law:
+            self.n_limited += limited
             if k[0] != 0.0:
-                x[0] = z = back_calculate(z, u_raw, u, k[0])
+                x[0] = z = back_calculate(z, u_law, u, k[0])
         # -- commit: only finite states (check before commit), else reject the sample ----------
         if not -math.inf < z + u_raw < math.inf:  # (a non-finite y_hat lands here too)
             eh.pop(0)
@@ -847,8 +877,8 @@ class SDPPIDPlus:
             Y.append(y_last)
             if k_old is not None:
                 k[:] = k_old
-            if manual is None:
-                self.n_limited -= u != u_raw
+            if u != u_law:
+                self.n_limited -= limited
             return self._reject(r, y, False)
         if k is not self._k:  # a new gain from the general schedules
             self._k = k
@@ -863,7 +893,12 @@ class SDPPIDPlus:
         U[1] = u
         U.insert(1, u)
         U.pop()
-        self._x_list, self._u_raw = x, u_raw
+        self._x_list, self._u_raw, self._duff = x, u_law, duff
+        if ref is not None:
+            if ref_next is not None:
+                ref.commit(*ref_next)
+            else:  # manual mode, or the model failed: the reference restarts at the measurement
+                ref.seed(u, y)
         if self._plaus:
             self._y_ref, self._dy_n = y, 1
         return u
@@ -931,8 +966,11 @@ class SDPPIDPlus:
                    else "feedforward" if t >= nx else "P")
             terms[key] -= ki * xi
         terms["u_raw"] = self._u_raw
+        if self._ref is not None:  # the reference's increment (Eq. R4) joins the law's output
+            terms["reference"] = self._duff
+            terms["u_raw"] = self._u_raw + self._duff
         terms["u"] = u
-        terms["back_calculation"] = u - self._u_raw
+        terms["back_calculation"] = u - terms["u_raw"]
         return terms
 
     def __repr__(self) -> str:
@@ -952,6 +990,8 @@ class SDPPIDPlus:
             setattr(new, name, v if v is None else list(v))
         new._vh = [list(h) for h in self._vh]
         new._v_last = list(self._v_last)
+        if self._ref is not None:
+            new._ref = self._ref.copy()
         if self._P is not None:
             new._P = np.array(self._P)
         new._bind()
@@ -979,9 +1019,66 @@ class SDPPIDPlus:
         """Deprecated name of :attr:`schedule`."""
         return self.schedule
 
-    def batch(self, n_runs: int) -> BatchSDPPIDPlus:
-        """Return a vectorised controller running ``n_runs`` independent loops at once (same design)."""
+    def batch(self, n_runs: int) -> BatchSDPPIDPlus | ScalarRuns:
+        """Return a vectorised controller running ``n_runs`` independent loops at once (same design).
+
+        With the model reference (``reference_tau``), which the batch does not vectorise, the runs
+        are copies of this controller stepped one by one (:class:`ScalarRuns`, the same interface).
+        """
+        if self._ref is not None:
+            return ScalarRuns(self, n_runs)
         return BatchSDPPIDPlus(self, n_runs)
+
+
+class ScalarRuns:
+    """``n_runs`` copies of a scalar :class:`SDPPIDPlus` with the batch interface, stepped one by one.
+
+    For the configurations :class:`BatchSDPPIDPlus` does not vectorise (the model reference): each
+    run is the scalar controller itself, so its outputs are the scalar's by construction.
+    """
+
+    _COUNTERS = ("n_uncontrollable", "n_nonfinite", "n_implausible", "n_limited")
+
+    def __init__(self, ctrl: SDPPIDPlus, n_runs: int) -> None:
+        n_runs = int(n_runs)
+        if n_runs < 1:
+            raise ValueError(f"n_runs must be at least 1, got {n_runs}")
+        self.N = n_runs
+        self.runs = [copy.copy(ctrl) for _ in range(n_runs)]
+        for name in ("schedule", "model", "design", "u_min", "u_max", "du_max", "dt", "law", "structure",
+                     "states", "inputs", "on_nonfinite", "y_range", "dy_max", "k_max", "reference_tau"):
+            setattr(self, name, getattr(ctrl, name))
+        self.reset()
+
+    def reset(self, u0: float | None = None, y0: float | None = None, *,
+              v0: Sequence[float] | None = None) -> None:
+        """Every run back to the operating point (u0, y0) with zero error (see ``SDPPIDPlus.reset``)."""
+        for c in self.runs:
+            c.reset(u0, y0, v0=v0)
+
+    @property
+    def u0(self) -> float:
+        return self.runs[0].u0
+
+    @property
+    def y0(self) -> float:
+        return self.runs[0].y0
+
+    def step(self, r: NDArray[np.float64] | float, y: NDArray[np.float64],
+             u_applied: NDArray[np.float64] | None = None, *, v: Any = None) -> NDArray[np.float64]:
+        """One sample of every run: arrays of shape (n_runs,) in and out (``r`` may be a scalar)."""
+        if v is not None:
+            raise ValueError("the model reference is written for models without measured inputs")
+        ra = np.broadcast_to(np.asarray(r, dtype=float), (self.N,))
+        ya = np.asarray(y, dtype=float).reshape(self.N)
+        ua = None if u_applied is None else np.broadcast_to(np.asarray(u_applied, dtype=float), (self.N,))
+        return np.array([c.step(float(ra[i]), float(ya[i]), None if ua is None else float(ua[i]))
+                         for i, c in enumerate(self.runs)])
+
+    def __getattr__(self, name: str) -> Any:
+        if name in ScalarRuns._COUNTERS:
+            return np.array([getattr(c, name) for c in self.__dict__["runs"]], dtype=int)
+        raise AttributeError(name)
 
 
 def initial_state(
@@ -1053,6 +1150,9 @@ class BatchSDPPIDPlus:
     """
 
     def __init__(self, ctrl: SDPPIDPlus, n_runs: int) -> None:
+        if getattr(ctrl, "reference_tau", None) is not None:
+            raise ValueError("batch mode does not run the model reference (reference_tau) yet; simulate the "
+                             "controller with pidplus.sim.simulate, or design without --reference-tau")
         if ctrl.law not in ("state", "velocity"):
             raise ValueError("batch mode runs the state-feedback law (Eq. 24) and its velocity form")
         self.law = ctrl.law

@@ -34,6 +34,7 @@ that is commissioned is exactly the one that was designed and evaluated.  Layout
     u0 = 0.0                        # optional operating point (default 0)
     y0 = 0.0
     # optional, for controllers that support them: structure, y_range = [lo, hi], dy_max
+    # reference_tau = 30.0          # optional: the model reference (two degrees of freedom, Eqs. R1-R4)
 
 Any further top-level table (e.g. ``[identification]``) is model metadata, as in a model file.
 A model with measured inputs carries its ``[inputs.NAME]`` tables (the MISO model file) and
@@ -100,7 +101,7 @@ __all__ = [
 FORMAT = 1
 
 #: constructor options that newer controllers accept; written only when set, passed only when present
-_OPTIONAL = ("structure", "y_range", "dy_max")
+_OPTIONAL = ("structure", "y_range", "dy_max", "reference_tau")
 
 #: at most this many channels (outputs, inputs, measured inputs) in a controller file
 MAX_CHANNELS = 64
@@ -221,6 +222,7 @@ class ControllerSection(_Strict):
     y_range: Annotated[list[_Finite], Field(min_length=2, max_length=2)] | None = None
     dy_max: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
     v0: Annotated[dict[str, _Finite], Field(max_length=MAX_CHANNELS)] | None = None
+    reference_tau: Annotated[float, Field(ge=0, le=1e9, allow_inf_nan=False)] | None = None
 
     @model_validator(mode="after")
     def _limits(self) -> ControllerSection:

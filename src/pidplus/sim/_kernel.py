@@ -974,6 +974,8 @@ def _plan(plant: Any, c: Any, N: int) -> KernelPlan:
         raise Unsupported("on_nonfinite='raise' runs on the numpy path")
     if not c.auto:
         raise Unsupported("manual mode runs on the numpy path")
+    if getattr(c, "reference_tau", None) is not None:
+        raise Unsupported("the model reference (reference_tau) runs on the scalar path")
     if c.structure != "unity":
         raise Unsupported(f"structure {c.structure!r} runs on the numpy path")
     if c.y_range is not None or c.dy_max is not None:

@@ -1,0 +1,143 @@
+"""The model reference of a two-degree-of-freedom SDP-PID+ (issue 26; docs/conventions.md Eqs. R1-R4).
+
+The NMSS law u_k = -k_k x_k (Eq. 24) acts on the error r - y: how fast a setpoint change is
+followed and how robust the loop is are set by the same gain.  On a plant whose gain changes
+ninefold (the pH CSTR) a gain that keeps its margin where the plant is steep is slow where it is
+flat.  The model reference splits the two: the setpoint drives a reference trajectory y_m shaped
+on the identified model itself, the input u_ff that makes the **model** follow it is applied
+directly, and the feedback acts only on what the model got wrong (y_m - y):
+
+* (R1) target   y*_(k+d)  = p y_m,(k+d-1) + (1 - p) r_k,   p = exp(-dt / tau) (tau = 0: p = 0),
+* (R2) inverse  u_ff,k    = the input at which the model's output d samples on is y*_(k+d),
+  clipped into the actuator limits (and the rate limit), so y_m is a trajectory the model can
+  follow with an admissible input;
+* (R3) model    y_m,(k+1) = the model's one-step map of (y_m, u_ff) (Eq. 1 with the SDPs
+  evaluated on the reference's own histories);
+* (R4) the law  u_k = -k_k x_k(y_m,k - y_k) + (u_ff,k - u_ff,(k-1)), the integral state absorbing
+  the increment (back-calculation), so the sum is the applied input and the next sample's law
+  starts from it.
+
+With the model exact the plant follows y_m and the feedback term is zero (tested); the loop's
+margins (Ms, the plant's stability) are those of the feedback alone, which the reference does not
+enter.  tau sets how much the reference trusts the model: tau = 0 is as fast as the model and the
+actuator allow (the model's time-optimal move), a larger tau leaves the feedback more of the move.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+__all__ = ["ModelReference"]
+
+#: secant iterations of the inverse (R2); a model affine in its newest input (Eq. 1 with SDPs that
+#: do not read that input) is solved exactly by the first one
+_SECANT_ITER = 12
+
+
+class ModelReference:
+    """The reference trajectory y_m and its model input u_ff (Eqs. R1-R3) for one SISO model.
+
+    Parameters
+    ----------
+    model : SDP-TF model
+        The identified model (its ``output(Y, U)`` one-step map, ``lags`` and ``delay``).
+    tau : float
+        Time constant of the reference (R1), seconds, >= 0.
+    dt : float
+        Sampling interval of the model.
+
+    The state is two lists: ``Y[i]`` = y_m,(k-i) and ``U[j]`` = u_ff,(k-1-j) at sample k.
+    """
+
+    def __init__(self, model: Any, tau: float, dt: float) -> None:
+        tau = float(tau)
+        if not (math.isfinite(tau) and tau >= 0.0):
+            raise ValueError(f"reference tau = {tau!r} must be a finite time constant >= 0 s "
+                             "(0: as fast as the model and the actuator allow)")
+        if getattr(model, "inputs", ()):
+            raise ValueError("the model reference (--reference-tau) is written for models without measured "
+                             "inputs; design without it")
+        self.model, self.tau, self.dt = model, tau, float(dt)
+        self.pole = 0.0 if tau == 0.0 else math.exp(-self.dt / tau)
+        self.delay = max(int(getattr(model, "delay", 1)), 1)
+        ly, lu = model.lags
+        self._ny = max(int(ly), 1) + self.delay + 1
+        self._nu = max(int(lu), 1) + self.delay + 1
+        self.Y: list[float] = []
+        self.U: list[float] = []
+
+    def reset(self, u0: float, y0: float) -> None:
+        """Start at the equilibrium (u0, y0): every past y_m is y0, every past u_ff is u0."""
+        self.Y = [float(y0)] * self._ny
+        self.U = [float(u0)] * self._nu
+
+    def _out(self, Y: list[float], U: list[float]) -> float:
+        """Return the model's y_t from Y = [y_(t-1), ..] and U = [u_t, u_(t-1), ..] (Eq. 1)."""
+        return float(self.model.output([math.nan, *Y], U))
+
+    def _predict(self, c: float) -> list[float]:
+        """y_m,(k+1) .. y_m,(k+d) with u_ff,k = c (and later inputs c: they do not reach k + d)."""
+        Y, U = list(self.Y), [c, *self.U]  # U[0] = u_ff,k
+        out = []
+        for _ in range(self.delay):
+            y = self._out(Y, [c, *U])
+            out.append(y)
+            Y.insert(0, y)
+            U.insert(0, c)
+        return out
+
+    def propose(self, r: float, u_min: float, u_max: float, du_max: float | None) -> tuple[float, float,
+                                                                                           float]:
+        """Return (y_m,k, u_ff,k, y_m,(k+1)) for setpoint r_k (Eqs. R1-R3), the state unchanged.
+
+        ``nan`` values when the model cannot be evaluated (the caller falls back to r, no increment).
+        """
+        ym_now = self.Y[0]
+        lo, hi = u_min, u_max
+        if du_max is not None:
+            lo, hi = max(lo, self.U[0] - du_max), min(hi, self.U[0] + du_max)
+        c_prev = min(max(self.U[0], lo), hi)
+        with_nan = (math.nan, math.nan, math.nan)
+        try:
+            last = (self._predict(c_prev)[-2] if self.delay > 1 else ym_now)
+            target = self.pole * last + (1.0 - self.pole) * r  # (R1)
+            # (R2) the secant iteration on c -> y_m,(k+d) (exact in one step for an affine map)
+            c0, f0 = c_prev, self._predict(c_prev)[-1] - target
+            c1 = c0 + max(1.0, abs(c0)) * 1e-3 if hi - c0 > 0 else c0 - max(1.0, abs(c0)) * 1e-3
+            f1 = self._predict(c1)[-1] - target
+            c = c0
+            for _ in range(_SECANT_ITER):
+                if not (math.isfinite(f0) and math.isfinite(f1)):
+                    return with_nan
+                if f1 == f0:
+                    c = c1
+                    break
+                c = min(max(c1 - f1 * (c1 - c0) / (f1 - f0), lo), hi)
+                if c == c1 or abs(c - c1) <= 1e-12 * max(1.0, abs(c)):
+                    break
+                c0, f0, c1 = c1, f1, c
+                f1 = self._predict(c1)[-1] - target
+            y_next = self._predict(c)[0]  # (R3)
+        except (ArithmeticError, ValueError):
+            return with_nan
+        if not (math.isfinite(y_next) and math.isfinite(c)):
+            return with_nan
+        return ym_now, c, y_next
+
+    def commit(self, u_ff: float, y_next: float) -> None:
+        """Advance the histories: u_ff,k applied to the model, y_m,(k+1) its output."""
+        self.U.insert(0, u_ff)
+        self.U.pop()
+        self.Y.insert(0, y_next)
+        self.Y.pop()
+
+    def seed(self, u: float, y: float) -> None:
+        """Re-seed at the measurement (manual mode, a re-seed after a model failure): bumpless return."""
+        self.reset(u, y)
+
+    def copy(self) -> ModelReference:
+        new = object.__new__(ModelReference)
+        new.__dict__.update(self.__dict__)
+        new.Y, new.U = list(self.Y), list(self.U)
+        return new

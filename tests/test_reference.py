@@ -1,0 +1,174 @@
+"""The model reference of a two-degree-of-freedom SDP-PID+ (issue 26, Eqs. R1-R4, runtime/_reference.py).
+
+Checked against closed forms: on a plant that is the model itself the output follows the first-order
+reference r + (y0 - r) p^k exactly and the applied input is the model's inverse of it, so the feedback
+adds nothing (Eq. R4); with the actuator limit binding the output is the model's own saturated
+trajectory; on a plant the model gets wrong the integral still brings the output to the setpoint.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from typer.testing import CliRunner
+
+import pidplus
+from pidplus.cli import app
+from pidplus.control import LQ
+from pidplus.runtime import SDPPIDPlus, load_controller, save_controller
+from pidplus.sim import simulate, simulate_batch
+
+runner = CliRunner()
+
+
+def _sdp() -> pidplus.SDPModel:
+    """A first-order plant whose gain grows 6x across its range (0..10), pole 0.9 (0.8 at the top)."""
+    return pidplus.SDPModel(a=["-0.9 + 0.01*y[k-1]"], b=["0.1*(1 + 0.5*y[k-1])"], dt=1.0,
+                            bounds={"y": (0.0, 10.0)})
+
+
+def _eq(m: pidplus.SDPModel, y: float) -> float:
+    """The model's equilibrium input at output y."""
+    return float(m.steady_state(y=y)[0])
+
+
+@settings(max_examples=40, deadline=None)
+@given(a=st.floats(0.3, 0.95), b=st.floats(0.2, 2.0), p=st.floats(0.0, 0.9), r=st.floats(-2.0, 2.0))
+def test_on_its_own_model_the_loop_follows_the_first_order_reference_exactly(a: float, b: float, p: float,
+                                                                            r: float) -> None:
+    """y_k = r + (y0 - r) p^k (Eq. R1) and u_k = (y*_(k+1) - a y_k) / b: the model's inverse (Eq. R2)."""
+    m = pidplus.SDPModel(a=[-a], b=[b], dt=1.0)
+    tau = 0.0 if p == 0.0 else -1.0 / math.log(p)
+    c = SDPPIDPlus(m, LQ(), u_min=-1e6, u_max=1e6, u0=0.0, y0=0.0, reference_tau=tau)
+    T = 40
+    res = simulate(m, c, np.full(T, r), y0=0.0, u0=0.0)
+    k = np.arange(T)
+    y_ref = r + (0.0 - r) * p ** k
+    assert np.allclose(res.y, y_ref, atol=1e-9 * (1 + abs(r)))
+    u_ref = (r + (0.0 - r) * p ** (k + 1) - a * y_ref) / b
+    assert np.allclose(res.u, u_ref, atol=1e-8 * (1 + abs(r)) / b)
+    # the feedback's share: only the reference's increments move the input (the error stays 0)
+    assert c.components["reference"] == pytest.approx(res.u[-1] - res.u[-2], abs=1e-9)
+
+
+def test_with_the_limit_binding_the_output_is_the_models_saturated_trajectory() -> None:
+    """tau = 0 and a move the actuator cannot make in one sample: u at the limit, y the model's under it.
+
+    The velocity law: with the state law a scheduled gain moves the input whenever it changes, even
+    at zero error (the integral state carries the operating point), with or without the reference.
+    """
+    m = _sdp()
+    y0, r = 2.0, 8.0
+    u0 = _eq(m, y0)
+    c = SDPPIDPlus(m, LQ(frozen={"y": 5.0}), u_min=0.0, u_max=3.0, u0=u0, y0=y0, reference_tau=0.0,
+                   law="velocity")
+    res = simulate(m, c, np.full(60, r), y0=y0, u0=u0)
+    # independently: the model driven at u_max until one more sample would pass r, then its inverse
+    y, ys, us = y0, [], []
+    for _ in range(60):
+        ys.append(y)
+        a1, b1 = -0.9 + 0.01 * y, 0.1 * (1 + 0.5 * y)
+        u = min(max((r + a1 * y) / b1, 0.0), 3.0)
+        us.append(u)
+        y = -a1 * y + b1 * u
+    assert np.allclose(res.y, ys, atol=1e-9) and np.allclose(res.u, us, atol=1e-9)
+    assert res.u.max() == 3.0 and abs(res.y[-1] - r) < 1e-9
+
+
+@pytest.mark.parametrize("gain", [0.6, 1.5])
+def test_on_a_plant_the_model_gets_wrong_the_integral_reaches_the_setpoint(gain: float) -> None:
+    m = _sdp()
+    plant = pidplus.SDPModel(a=["-0.9 + 0.01*y[k-1]"], b=[f"{gain}*0.1*(1 + 0.5*y[k-1])"], dt=1.0)
+    y0 = 4.0
+    u0 = float(plant.steady_state(y=y0)[0])
+    c = SDPPIDPlus(m, LQ(frozen={"y": 4.0}), u_min=0.0, u_max=20.0, u0=u0, y0=y0, reference_tau=3.0)
+    r = np.r_[np.full(10, 4.0), np.full(150, 6.0), np.full(150, 3.0)]
+    res = simulate(plant, c, r, y0=y0, u0=u0)
+    assert abs(res.y[159] - 6.0) < 1e-3 and abs(res.y[-1] - 3.0) < 1e-3
+    assert np.all(np.isfinite(res.u)) and res.u.min() >= 0.0 and res.u.max() <= 20.0
+
+
+def test_the_reference_changes_tracking_not_the_loop() -> None:
+    """A disturbance at a constant setpoint: the same response with and without the reference (R4)."""
+    m = _sdp()
+    y0 = 4.0
+    u0 = _eq(m, y0)
+    kw = dict(u_min=0.0, u_max=20.0, u0=u0, y0=y0)
+    a = SDPPIDPlus(m, LQ(frozen={"y": 4.0}), **kw)  # type: ignore[arg-type]
+    b = SDPPIDPlus(m, LQ(frozen={"y": 4.0}), reference_tau=5.0, **kw)  # type: ignore[arg-type]
+    d = np.r_[np.zeros(20), np.full(80, 0.5)]
+    ra = simulate(m, a, np.full(100, y0), y0=y0, u0=u0, d_out=d)
+    rb = simulate(m, b, np.full(100, y0), y0=y0, u0=u0, d_out=d)
+    assert np.allclose(ra.u, rb.u, atol=1e-12) and np.allclose(ra.y, rb.y, atol=1e-12)
+
+
+def test_the_file_keeps_the_reference_and_batch_runs_are_the_scalar_runs(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    m = _sdp()
+    y0 = 4.0
+    u0 = _eq(m, y0)
+    c = SDPPIDPlus(m, LQ(frozen={"y": 4.0}), u_min=0.0, u_max=20.0, u0=u0, y0=y0, reference_tau=4.0)
+    path = save_controller(c, tmp_path / "c.toml")
+    assert "reference_tau = 4.0" in path.read_text()
+    c2 = load_controller(path)
+    assert c2.reference_tau == 4.0
+    r = np.r_[np.full(5, 4.0), np.full(40, 7.0)]
+    r1, r2 = simulate(m, c, r, y0=y0, u0=u0), simulate(m, c2, r, y0=y0, u0=u0)
+    assert np.array_equal(r1.u, r2.u)
+    br = simulate_batch(m, c, r, 3, y0=y0, u0=u0)
+    for i in range(3):
+        assert np.array_equal(br.u[:, i], r1.u)
+    # a copy runs on its own histories
+    c3 = copy.copy(c)
+    c3.step(7.0, 4.0)
+    assert c.components["reference"] != c3.components["reference"] or c.u_history != c3.u_history
+
+
+def test_manual_mode_restarts_the_reference_at_the_measurement() -> None:
+    """Back to automatic: the reference starts where the plant is, not where it was left.
+
+    With the setpoint at the measurement, the first automatic input is the model's input that holds
+    the output there (the reference's move from the manual value, Eq. R2), the feedback adding
+    nothing (zero error).
+    """
+    m = _sdp()
+    y0 = 4.0
+    u0 = _eq(m, y0)
+    c = SDPPIDPlus(m, LQ(frozen={"y": 4.0}), u_min=0.0, u_max=20.0, u0=u0, y0=y0, reference_tau=4.0,
+                   law="velocity")
+    c.set_manual(u0 + 1.0)
+    for _ in range(5):
+        c.step(5.0, 5.0)
+    c.set_auto()
+    u = c.step(5.0, 5.0)
+    assert u == pytest.approx(_eq(m, 5.0), abs=1e-9)
+    assert c.components["reference"] == pytest.approx(_eq(m, 5.0) - (u0 + 1.0), abs=1e-9)
+
+
+def test_refusals_name_the_option() -> None:
+    m = _sdp()
+    for kw in ({"law": "incremental", "form": "pi+"}, {"structure": "forward"}):
+        with pytest.raises(ValueError, match="reference_tau"):
+            SDPPIDPlus(m, LQ(frozen={"y": 4.0}), u_min=0, u_max=20, reference_tau=1.0, **kw)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=">= 0"):
+        SDPPIDPlus(m, LQ(frozen={"y": 4.0}), u_min=0, u_max=20, reference_tau=-1.0)
+
+
+def test_cli_design_writes_it_and_codegen_refuses_it_in_one_line(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    mfile = tmp_path / "m.toml"
+    _sdp().save(mfile)
+    out = tmp_path / "c.toml"
+    base = ["design", str(mfile), "--out", str(out), "--u-min", "0", "--u-max", "20", "--frozen", "y=4"]
+    r = runner.invoke(app, [*base, "--reference-tau", "-2"])
+    assert r.exit_code == 2 and "--reference-tau" in r.output and not out.exists()
+    r = runner.invoke(app, [*base, "--reference-tau", "6"])
+    assert r.exit_code == 0, r.output
+    assert "reference: tau = 6 s" in r.stdout
+    assert load_controller(out).reference_tau == 6.0
+    r = runner.invoke(app, ["codegen", str(out), "--target", "c", "--out", str(tmp_path / "gen")])
+    assert r.exit_code == 1 and "model reference" in r.output and len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "gen").exists()
