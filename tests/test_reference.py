@@ -172,3 +172,30 @@ def test_cli_design_writes_it_and_codegen_refuses_it_in_one_line(tmp_path) -> No
     r = runner.invoke(app, ["codegen", str(out), "--target", "c", "--out", str(tmp_path / "gen")])
     assert r.exit_code == 1 and "model reference" in r.output and len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "gen").exists()
+
+
+def test_tune_scores_the_reference_law_it_returns() -> None:
+    """tune's evaluator runs the controller with its reference: its IAE is the scalar simulation's."""
+    from pidplus.evaluation._tune import Spec, _Evaluator, _Space, spec_metrics
+    from pidplus.sim.plants import Demonstrator
+
+    m = _sdp()
+    y0 = 4.0
+    u0 = _eq(m, y0)
+    c = SDPPIDPlus(m, LQ(frozen={"y": 4.0}), u_min=0.0, u_max=20.0, u0=u0, y0=y0, reference_tau=3.0,
+                   law="velocity")
+    r = np.r_[np.full(5, 4.0), np.full(60, 7.0), np.full(60, 3.0)]
+    z = np.zeros(r.size)
+    d = Demonstrator(name="t", plant=m, model=m, design=c.design, u_min=0.0, u_max=20.0, y_label="y",
+                     u_label="u", r=r, y0=y0, u0=u0, d_out=z, d_in=z, noise_std=0.0)
+    space = _Space("one", ["x"], np.zeros(1), np.ones(1), np.zeros(1), lambda x: copy.deepcopy(c),
+                   lambda x: {})
+    ev = _Evaluator(d, Spec(criterion="iae"), space, 0, False)
+    figs, ok = ev.simulate(np.zeros((1, 1)))
+    res = simulate(m, copy.deepcopy(c), r, y0=y0, u0=u0)
+    iae = spec_metrics(res.t, res.r, res.y, res.u, u_limits=(0.0, 20.0))["iae"]
+    assert ok[0] and figs["iae"][0] == pytest.approx(float(np.ravel(iae)[0]), rel=1e-12)
+    one_dof = SDPPIDPlus(m, LQ(frozen={"y": 4.0}), u_min=0.0, u_max=20.0, u0=u0, y0=y0, law="velocity")
+    res1 = simulate(m, one_dof, r, y0=y0, u0=u0)
+    iae1 = float(np.ravel(spec_metrics(res1.t, res1.r, res1.y, res1.u, u_limits=(0.0, 20.0))["iae"])[0])
+    assert abs(figs["iae"][0] - iae1) > 0.05 * iae1  # and it is not the 1-DOF law's score

@@ -831,7 +831,9 @@ class _Evaluator:
                     ok[i] = False
             ctrl = None
             if ctrls:
-                vectorised = getattr(ctrls[0], "law", "state") in ("state", "velocity")
+                # the model reference (reference_tau) is run by each controller itself (_Each)
+                vectorised = (getattr(ctrls[0], "law", "state") in ("state", "velocity")
+                              and getattr(ctrls[0], "reference_tau", None) is None)
                 ctrl = _Population(ctrls, D) if vectorised else _Each(ctrls, D)
         figs = {k: np.full(P, np.nan) for k in (*CRITERIA, "overshoot_pct", "settling_time",
                                                "band_after_rise_pct", "tv_u", "max_du", "saturated_pct",
