@@ -24,7 +24,9 @@ For each plant of :mod:`pidplus.sim.plants` (pH CSTR, Torricelli tank, heat exch
    that nothing between the 5 points is missed).
 
 ``--design-args "--max-ms 1.6"`` passes extra options to ``pidplus design`` (the user path with
-another design: the integration run of issue 26).
+another design: the integration run of issue 26).  With ``--reference-tau`` among them, the PIs are
+also run with the same model reference (:class:`ReferencePI`: rows ``pi_ref``, ``pi_plant_ref``), so
+the two-degree-of-freedom SDP-PID+ is compared with PIs that have it too.
 
     python bench/e2e_plants.py [--plants ph,tank,hx] [--json out.json] [--no-pi] [--design-args ARGS]
     python bench/e2e_plants.py --ph-demo     # the rows of the pH demonstrator's own SDP model
@@ -40,6 +42,7 @@ points (of the design model; the PI's of the identified model or of the plant), 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import shlex
 import tempfile
@@ -152,6 +155,40 @@ def _on_plant(ctrl: Any, d: Demonstrator) -> dict[str, float]:
     return {k: float(v[0]) for k, v in m.items()}
 
 
+class ReferencePI:
+    """A PI given the same model reference as ``design --reference-tau`` (Eqs. R1-R4): the fair comparator.
+
+    The PI (``pidplus.evaluation.baselines.PID``) acts on y_m - y, the reference's increment is added
+    and the PI's integral is preloaded to the applied input (``set_output``, Eq. R4), so the PI and
+    the SDP-PID+ rows differ only in their feedback.  The reference is
+    :class:`pidplus.runtime._reference.ModelReference` itself (one implementation).
+    """
+
+    def __init__(self, pi: Any, model: Any, tau: float, u_min: float, u_max: float, u0: float,
+                 y0: float) -> None:
+        from pidplus.runtime._reference import ModelReference
+
+        self.pi, self.ref = pi, ModelReference(model, tau, pi.dt)
+        self.dt, self.u_min, self.u_max, self._u0, self._y0 = pi.dt, u_min, u_max, u0, y0
+        self.reset()
+
+    def reset(self) -> None:
+        self.pi.reset()
+        self.ref.reset(self._u0, self._y0)
+
+    def step(self, r: float, y: float) -> float:
+        ym, uff, ynext = self.ref.propose(r, self.u_min, self.u_max, None)
+        ok = ym == ym
+        u = float(self.pi.step(ym if ok else r, y)) + (uff - self.ref.U[0] if ok else 0.0)
+        u = min(max(u, self.u_min), self.u_max)
+        self.pi.set_output(u)
+        if ok:
+            self.ref.commit(uff, ynext)
+        else:
+            self.ref.seed(u, y)
+        return u
+
+
 def user_path(name: str, folder: Path, *, pi: bool = True, design_args: str = "") -> dict[str, Any]:
     """Run steps 1-6 for plant ``name``; return the figures (see the module docstring)."""
     cfg = PLANTS[name]
@@ -197,6 +234,10 @@ def user_path(name: str, folder: Path, *, pi: bool = True, design_args: str = ""
         out["pi_plant_params"] = ppres.params
         out["pi_plant_feasible"] = ppres.feasible
         ctrls.update(pi=pic, pi_plant=pp)
+        if ctrl.reference_tau is not None:  # the same PIs given the controller's model reference
+            for who, c in (("pi", pic), ("pi_plant", pp)):
+                rc = ReferencePI(copy.deepcopy(c), ident, ctrl.reference_tau, lo, hi, d.u0, d.y0)
+                out[f"{who}_ref"] = _on_plant(rc, d)
     for who, c in ctrls.items():
         out[f"{who}_ms_plant"] = ms_on_plant(c, pts)
         out[f"{who}_ms_plant_dense"] = ms_on_plant(c, dense)
@@ -514,6 +555,11 @@ def main() -> None:
                 print(f"{name:5s} {who:8s} IAE {f['iae']:10.4g} ({ratio:5.2f}x PI)  overshoot "
                       f"{f['overshoot_pct']:6.2f} %  Ms {ms if ms is None else f'{ms:.3g}'}  Ms on the plant "
                       f"{res[f'{who}_ms_plant']:.3g} (dense {res[f'{who}_ms_plant_dense']:.3g})")
+            for who in ("pi_ref", "pi_plant_ref"):  # the PIs given the same model reference (no Ms change)
+                f = res.get(who)
+                if f is not None:
+                    print(f"{name:5s} {who:12s} IAE {f['iae']:10.4g} ({f['iae'] / pi['iae']:5.2f}x PI)  "
+                          f"overshoot {f['overshoot_pct']:6.2f} %  (the feedback of {who[:-4]})")
             print(f"{name}: {res['elapsed_s']:.0f} s; {res['design_note'][:200]}")
             print(f"{name}: default tune scored {res['tuned_spec'].robust} over {res['tuned_spec'].plants}, "
                   f"kept untuned {res['tuned_kept_untuned']}; notes: {res['tuned_notes']}")

@@ -56,6 +56,21 @@ def test_on_its_own_model_the_loop_follows_the_first_order_reference_exactly(a: 
     assert c.components["reference"] == pytest.approx(res.u[-1] - res.u[-2], abs=1e-9)
 
 
+@settings(max_examples=30, deadline=None)
+@given(delay=st.integers(1, 3), p=st.floats(0.0, 0.8), r=st.floats(-2.0, 2.0),
+       a2=st.floats(-0.2, 0.2), b2=st.floats(0.0, 0.5))
+def test_higher_orders_and_delays_follow_the_reference_after_the_delay(delay: int, p: float, r: float,
+                                                                       a2: float, b2: float) -> None:
+    """n = 2, m = 2, delay d: y_k = r + (y0 - r) p^max(k - d + 1, 0) (Eq. R1 d samples on, R2 exact)."""
+    m = pidplus.SDPModel(a=[-1.1, 0.3 + a2], b=[0.5, b2], delay=delay, dt=1.0)
+    tau = 0.0 if p == 0.0 else -1.0 / math.log(p)
+    c = SDPPIDPlus(m, LQ(), u_min=-1e6, u_max=1e6, u0=0.0, y0=0.0, reference_tau=tau)
+    T = 30
+    res = simulate(m, c, np.full(T, r), y0=0.0, u0=0.0)
+    k = np.arange(T)
+    assert np.allclose(res.y, r + (0.0 - r) * p ** np.maximum(k - delay + 1, 0), atol=1e-7 * (1 + abs(r)))
+
+
 def test_with_the_limit_binding_the_output_is_the_models_saturated_trajectory() -> None:
     """tau = 0 and a move the actuator cannot make in one sample: u at the limit, y the model's under it.
 

@@ -328,13 +328,15 @@ class SDPPIDPlus:
         self.reference_tau = None if reference_tau is None else float(reference_tau)
         self._ref: ModelReference | None = None
         if reference_tau is not None:
-            if law == "incremental" or structure == "forward":
+            if law == "incremental" or structure != "unity":
                 raise ValueError(f"the model reference (reference_tau) is written for the state and velocity "
-                                 f"laws with structure 'unity' or 'feedback', got law={law!r}, "
-                                 f"structure={structure!r}; drop reference_tau or change them")
+                                 f"laws with structure 'unity' (its error states act on y_m - y), got "
+                                 f"law={law!r}, structure={structure!r}; drop reference_tau or change them")
             from pidplus.control._local import identified_model
 
             self._ref = ModelReference(identified_model(model), reference_tau, self.dt)
+        #: the indices of the input-lag states u[k-1].. in x (the reference's share of them, Eq. R4)
+        self._iu = [i for i, name in enumerate(self.schedule.states) if name.startswith("u[")]
         self._duff = 0.0  # the last sample's reference increment u_ff,k - u_ff,(k-1) (Eq. R4)
         # the hot path reads its configuration in one tuple unpacking
         self._cfg = (p.n, p.nb, self._has_de, self._filtered, self._feedback, self._forward,
@@ -792,7 +794,7 @@ class SDPPIDPlus:
         if ref is not None and self._manual is None:
             ym, uff, ym_next = ref.propose(r, self.u_min, self.u_max, self.du_max)
             if ym == ym:  # the model could be evaluated (else: r itself, no increment, re-seeded)
-                r, duff, ref_next = ym, uff - ref.U[0], (uff, ym_next)
+                r, ref_next = ym, (uff, ym_next)
         e = r - y
         if forward:  # the internal model: y_hat_k from its own past outputs and the inputs
             Yh = self._Yh
@@ -851,7 +853,12 @@ class SDPPIDPlus:
             u_law: float = law(k, x)
         else:
             u_law = incremental_u(incremental_coefficients(k, self.states, n), eh, U[1:], n, nb)
-        u_raw = u_law + duff  # (Eq. R4; duff = 0 without the reference)
+        if ref_next is not None:  # (Eq. R4) the increment of u_ff,k + sum_j k_u,j u_ff,(k-j): the law on u - u_ff
+            Uf = ref.U  # Uf[j] = u_ff,(k-1-j)
+            duff = ref_next[0] - Uf[0]
+            for j, i in enumerate(self._iu):
+                duff += k[i] * (Uf[j] - Uf[j + 1])
+        u_raw = u_law + duff  # (duff = 0 without the reference)
         # -- limits: manual value or rate limit, then the actuator limits ----------------------
         manual = self._manual
         if manual is None:
