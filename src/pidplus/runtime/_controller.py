@@ -853,7 +853,7 @@ class SDPPIDPlus:
             u_law: float = law(k, x)
         else:
             u_law = incremental_u(incremental_coefficients(k, self.states, n), eh, U[1:], n, nb)
-        if ref_next is not None:  # (Eq. R4) the increment of u_ff,k + sum_j k_u,j u_ff,(k-j): the law on u - u_ff
+        if ref is not None and ref_next is not None:  # (Eq. R4): the law on u - u_ff
             Uf = ref.U  # Uf[j] = u_ff,(k-1-j)
             duff = ref_next[0] - Uf[0]
             for j, i in enumerate(self._iu):
