@@ -25,7 +25,8 @@ For each plant of :mod:`pidplus.sim.plants` (pH CSTR, Torricelli tank, heat exch
 
 ``--design-args "--max-ms 1.6"`` passes extra options to ``pidplus design`` (the user path with
 another design: the integration run of issue 26).  With ``--reference-tau`` among them, the PIs are
-also run with the same model reference (:class:`ReferencePI`: rows ``pi_ref``, ``pi_plant_ref``), so
+also run with the same model reference (``pidplus.evaluation.baselines.ReferencePID``: rows ``pi_ref``,
+``pi_plant_ref``), so
 the two-degree-of-freedom SDP-PID+ is compared with PIs that have it too.
 
     python bench/e2e_plants.py [--plants ph,tank,hx] [--json out.json] [--no-pi] [--design-args ARGS]
@@ -55,6 +56,7 @@ import numpy as np
 from pidplus.control import LQ
 from pidplus.evaluation._plant_margins import ms_on_plant, plant_points, range_levels
 from pidplus.evaluation._tune import Spec, spec_metrics, tune, tune_pid
+from pidplus.evaluation.baselines import ReferencePID
 from pidplus.runtime import load_controller
 from pidplus.sim import simulate
 from pidplus.sim.plants import PHCSTR, Demonstrator, HeatExchanger, TorricelliTank
@@ -155,40 +157,6 @@ def _on_plant(ctrl: Any, d: Demonstrator) -> dict[str, float]:
     return {k: float(v[0]) for k, v in m.items()}
 
 
-class ReferencePI:
-    """A PI given the same model reference as ``design --reference-tau`` (Eqs. R1-R4): the fair comparator.
-
-    The PI (``pidplus.evaluation.baselines.PID``) acts on y_m - y, the reference's increment is added
-    and the PI's integral is preloaded to the applied input (``set_output``, Eq. R4), so the PI and
-    the SDP-PID+ rows differ only in their feedback.  The reference is
-    :class:`pidplus.runtime._reference.ModelReference` itself (one implementation).
-    """
-
-    def __init__(self, pi: Any, model: Any, tau: float, u_min: float, u_max: float, u0: float,
-                 y0: float) -> None:
-        from pidplus.runtime._reference import ModelReference
-
-        self.pi, self.ref = pi, ModelReference(model, tau, pi.dt)
-        self.dt, self.u_min, self.u_max, self._u0, self._y0 = pi.dt, u_min, u_max, u0, y0
-        self.reset()
-
-    def reset(self) -> None:
-        self.pi.reset()
-        self.ref.reset(self._u0, self._y0)
-
-    def step(self, r: float, y: float) -> float:
-        ym, uff, ynext = self.ref.propose(r, self.u_min, self.u_max, None)
-        ok = ym == ym
-        u = float(self.pi.step(ym if ok else r, y)) + (uff - self.ref.U[0] if ok else 0.0)
-        u = min(max(u, self.u_min), self.u_max)
-        self.pi.set_output(u)
-        if ok:
-            self.ref.commit(uff, ynext)
-        else:
-            self.ref.seed(u, y)
-        return u
-
-
 def user_path(name: str, folder: Path, *, pi: bool = True, design_args: str = "") -> dict[str, Any]:
     """Run steps 1-6 for plant ``name``; return the figures (see the module docstring)."""
     cfg = PLANTS[name]
@@ -236,7 +204,7 @@ def user_path(name: str, folder: Path, *, pi: bool = True, design_args: str = ""
         ctrls.update(pi=pic, pi_plant=pp)
         if ctrl.reference_tau is not None:  # the same PIs given the controller's model reference
             for who, c in (("pi", pic), ("pi_plant", pp)):
-                rc = ReferencePI(copy.deepcopy(c), ident, ctrl.reference_tau, lo, hi, d.u0, d.y0)
+                rc = ReferencePID(copy.deepcopy(c), ident, ctrl.reference_tau, u0=d.u0, y0=d.y0)
                 out[f"{who}_ref"] = _on_plant(rc, d)
     for who, c in ctrls.items():
         out[f"{who}_ms_plant"] = ms_on_plant(c, pts)

@@ -214,3 +214,32 @@ def test_tune_scores_the_reference_law_it_returns() -> None:
     res1 = simulate(m, one_dof, r, y0=y0, u0=u0)
     iae1 = float(np.ravel(spec_metrics(res1.t, res1.r, res1.y, res1.u, u_limits=(0.0, 20.0))["iae"])[0])
     assert abs(figs["iae"][0] - iae1) > 0.05 * iae1  # and it is not the 1-DOF law's score
+
+
+@settings(max_examples=25, deadline=None)
+@given(a=st.floats(0.3, 0.95), b=st.floats(0.2, 2.0), p=st.floats(0.0, 0.9), r=st.floats(-2.0, 2.0))
+def test_a_pid_given_the_reference_follows_it_on_its_own_model(a: float, b: float, p: float, r: float) -> None:
+    """ReferencePID: the same closed form as the SDP-PID+ (the PID's error stays 0, u = u_ff)."""
+    from pidplus.evaluation.baselines import PID, ReferencePID
+
+    m = pidplus.SDPModel(a=[-a], b=[b], dt=1.0)
+    tau = 0.0 if p == 0.0 else -1.0 / math.log(p)
+    c = ReferencePID(PID(kp=0.3, ki=0.1, kd=0.0, dt=1.0, u_min=-1e6, u_max=1e6), m, tau, u0=0.0, y0=0.0)
+    res = simulate(m, c, np.full(30, r), y0=0.0, u0=0.0)
+    k = np.arange(30)
+    assert np.allclose(res.y, r + (0.0 - r) * p ** k, atol=1e-9 * (1 + abs(r)))
+
+
+def test_compare_runs_the_pids_with_the_same_reference(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from pidplus import compare
+
+    m = pidplus.SDPModel(a=[-1.5, 0.56], b=[0.1], delay=3, dt=1.0)  # gain 1.667, dead time: the rules apply
+    with_ref = SDPPIDPlus(m, LQ(), u_min=0.0, u_max=20.0, u0=3.0, y0=5.0, reference_tau=2.0)
+    without = SDPPIDPlus(m, LQ(), u_min=0.0, u_max=20.0, u0=3.0, y0=5.0)
+    pa, pb = save_controller(with_ref, tmp_path / "a.toml"), save_controller(without, tmp_path / "b.toml")
+    ta, tb = compare(str(pa)).table, compare(str(pb)).table
+    refs = [n for n in ta.index if n.endswith(" + reference")]
+    assert refs and not [n for n in tb.index if n.endswith(" + reference")]
+    for n in refs:  # each is its PID's row with the reference: another run, not a copy
+        base = n[: -len(" + reference")]
+        assert ta.loc[base, "status"] == "ok" and ta.loc[n, "iae"] != ta.loc[base, "iae"]

@@ -34,6 +34,7 @@ white measurement noise of 1 % of the setpoint step.  The segment length is twic
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import warnings
@@ -976,6 +977,16 @@ def compare(
             status[label] = "not tuned"
             continue
         results[label] = run(tuned.pid)
+    tau = getattr(sdp_ctrl, "reference_tau", None)
+    if tau is not None:  # the same PIDs given the controller's model reference: the feedback compared alone
+        from pidplus.control._local import identified_model
+        from pidplus.evaluation.baselines import ReferencePID
+
+        for label in [n for n in order if n in tunings and n in results]:
+            pid = copy.deepcopy(tunings[label].pid)
+            rl = f"{label} + reference"
+            results[rl] = run(ReferencePID(pid, identified_model(d.model), tau, u0=d.u0, y0=d.y0))
+            order.append(rl)
     for label, ctrl in custom.items():
         results[label] = run(ctrl)
         order.append(label)

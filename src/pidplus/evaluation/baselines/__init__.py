@@ -25,7 +25,7 @@ from pidplus.evaluation.baselines._experiments import (
     relay_test,
     step_test,
 )
-from pidplus.evaluation.baselines._pid import PID
+from pidplus.evaluation.baselines._pid import PID, ReferencePID
 from pidplus.evaluation.baselines._tuning import (
     RULES,
     TuneResult,
@@ -43,6 +43,7 @@ __all__ = [
     "DecentralisedPI",
     "FOPDT",
     "PID",
+    "ReferencePID",
     "RULES",
     "Plant",
     "RelayTest",

@@ -22,7 +22,7 @@ ISA, 1995, Ch. 3 (setpoint weighting, derivative filter, anti-windup, bumpless t
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -406,3 +406,53 @@ class PID:
         self._last_pd = np.asarray(pd, dtype=float)
         self._u = np.asarray(u, dtype=float)
         return _out(self._u.copy())
+
+
+class ReferencePID:
+    """A :class:`PID` given the model reference of a two-degree-of-freedom SDP-PID+ (Eqs. R1-R4).
+
+    The PID acts on y_m - y, the reference's input increment u_ff,k - u_ff,(k-1) is added, and the
+    PID's integral is preloaded to the applied input (:meth:`PID.set_output`), so the next sample
+    continues from it (Eq. R4 for a PID, whose law has no input-lag states).  The reference is
+    :class:`pidplus.runtime._reference.ModelReference` (the SDP-PID+'s own), so a comparison of the
+    two differs only in the feedback (issue 26: ``compare`` of a controller file with
+    ``reference_tau``, ``bench/e2e_plants.py``).  Scalar signals only.
+
+    Parameters
+    ----------
+    pid : PID
+        The feedback (its limits are the loop's).
+    model : SDP-TF model
+        The identified model the reference is shaped on.
+    tau : float
+        The reference's time constant (s, >= 0; Eq. R1).
+    u0, y0 : float
+        The operating point at :meth:`reset` (an equilibrium of the model).
+    """
+
+    def __init__(self, pid: PID, model: Any, tau: float, *, u0: float, y0: float) -> None:
+        from pidplus.runtime._reference import ModelReference
+
+        self.pid, self.ref = pid, ModelReference(model, tau, pid.dt)
+        self.dt = pid.dt
+        self.u_min, self.u_max = float(np.min(pid.u_min)), float(np.max(pid.u_max))
+        self._u0, self._y0 = float(u0), float(y0)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start at the operating point: the PID's own reset, the reference at (u0, y0)."""
+        self.pid.reset()
+        self.ref.reset(self._u0, self._y0)
+
+    def step(self, r: float, y: float) -> float:
+        """One sample: the reference's y_m and u_ff (Eqs. R1-R3), the PID on y_m - y, their sum (R4)."""
+        ym, uff, ynext = self.ref.propose(float(r), self.u_min, self.u_max, None)
+        ok = ym == ym  # the model could be evaluated (else the setpoint itself, the reference re-seeded)
+        u = float(self.pid.step(ym if ok else r, y)) + (uff - self.ref.U[0] if ok else 0.0)
+        u = min(max(u, self.u_min), self.u_max)
+        self.pid.set_output(u)
+        if ok:
+            self.ref.commit(uff, ynext)
+        else:
+            self.ref.seed(u, float(y))
+        return u
