@@ -218,7 +218,8 @@ def test_tune_scores_the_reference_law_it_returns() -> None:
 
 @settings(max_examples=25, deadline=None)
 @given(a=st.floats(0.3, 0.95), b=st.floats(0.2, 2.0), p=st.floats(0.0, 0.9), r=st.floats(-2.0, 2.0))
-def test_a_pid_given_the_reference_follows_it_on_its_own_model(a: float, b: float, p: float, r: float) -> None:
+def test_a_pid_given_the_reference_follows_it_on_its_own_model(a: float, b: float, p: float,
+                                                              r: float) -> None:
     """ReferencePID: the same closed form as the SDP-PID+ (the PID's error stays 0, u = u_ff)."""
     from pidplus.evaluation.baselines import PID, ReferencePID
 

@@ -984,6 +984,8 @@ def compare(
 
         for label in [n for n in order if n in tunings and n in results]:
             pid = copy.deepcopy(tunings[label].pid)
+            if pid is None:  # (a tuned row has its PID)
+                continue
             rl = f"{label} + reference"
             results[rl] = run(ReferencePID(pid, identified_model(d.model), tau, u0=d.u0, y0=d.y0))
             order.append(rl)
