@@ -37,14 +37,30 @@ def _eq(m: pidplus.SDPModel, y: float) -> float:
     return float(m.steady_state(y=y)[0])
 
 
+def _tau(p: float) -> float:
+    """The reference time constant (dt = 1) of pole p (Eq. R1)."""
+    return 0.0 if p == 0.0 else -1.0 / math.log(p)
+
+
 @settings(max_examples=40, deadline=None)
-@given(a=st.floats(0.3, 0.95), b=st.floats(0.2, 2.0), p=st.floats(0.0, 0.9), r=st.floats(-2.0, 2.0))
+@given(a=st.floats(0.3, 0.95), b=st.floats(0.2, 2.0), p=st.floats(0.0, 0.9), r=st.floats(-2.0, 2.0),
+       which=st.sampled_from(["SDP-PID+", "PID"]))
 def test_on_its_own_model_the_loop_follows_the_first_order_reference_exactly(a: float, b: float, p: float,
-                                                                            r: float) -> None:
-    """y_k = r + (y0 - r) p^k (Eq. R1) and u_k = (y*_(k+1) - a y_k) / b: the model's inverse (Eq. R2)."""
+                                                                            r: float, which: str) -> None:
+    """y_k = r + (y0 - r) p^k (Eq. R1) and u_k = (y*_(k+1) - a y_k) / b: the model's inverse (Eq. R2).
+
+    For the SDP-PID+ and for a PID given the same reference (``ReferencePID``): the feedback's
+    error stays 0, so the input is the reference's alone.
+    """
+    from pidplus.evaluation.baselines import PID, ReferencePID
+
     m = pidplus.SDPModel(a=[-a], b=[b], dt=1.0)
-    tau = 0.0 if p == 0.0 else -1.0 / math.log(p)
-    c = SDPPIDPlus(m, LQ(), u_min=-1e6, u_max=1e6, u0=0.0, y0=0.0, reference_tau=tau)
+    c: object
+    if which == "PID":
+        pid = PID(kp=0.3, ki=0.1, kd=0.0, dt=1.0, u_min=-1e6, u_max=1e6)
+        c = ReferencePID(pid, m, _tau(p), u0=0.0, y0=0.0)
+    else:
+        c = SDPPIDPlus(m, LQ(), u_min=-1e6, u_max=1e6, u0=0.0, y0=0.0, reference_tau=_tau(p))
     T = 40
     res = simulate(m, c, np.full(T, r), y0=0.0, u0=0.0)
     k = np.arange(T)
@@ -52,8 +68,8 @@ def test_on_its_own_model_the_loop_follows_the_first_order_reference_exactly(a: 
     assert np.allclose(res.y, y_ref, atol=1e-9 * (1 + abs(r)))
     u_ref = (r + (0.0 - r) * p ** (k + 1) - a * y_ref) / b
     assert np.allclose(res.u, u_ref, atol=1e-8 * (1 + abs(r)) / b)
-    # the feedback's share: only the reference's increments move the input (the error stays 0)
-    assert c.components["reference"] == pytest.approx(res.u[-1] - res.u[-2], abs=1e-9)
+    if isinstance(c, SDPPIDPlus):  # the feedback's share: only the reference's increments move the input
+        assert c.components["reference"] == pytest.approx(res.u[-1] - res.u[-2], abs=1e-9)
 
 
 @settings(max_examples=30, deadline=None)
@@ -63,8 +79,7 @@ def test_higher_orders_and_delays_follow_the_reference_after_the_delay(delay: in
                                                                        a2: float, b2: float) -> None:
     """n = 2, m = 2, delay d: y_k = r + (y0 - r) p^max(k - d + 1, 0) (Eq. R1 d samples on, R2 exact)."""
     m = pidplus.SDPModel(a=[-1.1, 0.3 + a2], b=[0.5, b2], delay=delay, dt=1.0)
-    tau = 0.0 if p == 0.0 else -1.0 / math.log(p)
-    c = SDPPIDPlus(m, LQ(), u_min=-1e6, u_max=1e6, u0=0.0, y0=0.0, reference_tau=tau)
+    c = SDPPIDPlus(m, LQ(), u_min=-1e6, u_max=1e6, u0=0.0, y0=0.0, reference_tau=_tau(p))
     T = 30
     res = simulate(m, c, np.full(T, r), y0=0.0, u0=0.0)
     k = np.arange(T)
@@ -214,21 +229,6 @@ def test_tune_scores_the_reference_law_it_returns() -> None:
     res1 = simulate(m, one_dof, r, y0=y0, u0=u0)
     iae1 = float(np.ravel(spec_metrics(res1.t, res1.r, res1.y, res1.u, u_limits=(0.0, 20.0))["iae"])[0])
     assert abs(figs["iae"][0] - iae1) > 0.05 * iae1  # and it is not the 1-DOF law's score
-
-
-@settings(max_examples=25, deadline=None)
-@given(a=st.floats(0.3, 0.95), b=st.floats(0.2, 2.0), p=st.floats(0.0, 0.9), r=st.floats(-2.0, 2.0))
-def test_a_pid_given_the_reference_follows_it_on_its_own_model(a: float, b: float, p: float,
-                                                              r: float) -> None:
-    """ReferencePID: the same closed form as the SDP-PID+ (the PID's error stays 0, u = u_ff)."""
-    from pidplus.evaluation.baselines import PID, ReferencePID
-
-    m = pidplus.SDPModel(a=[-a], b=[b], dt=1.0)
-    tau = 0.0 if p == 0.0 else -1.0 / math.log(p)
-    c = ReferencePID(PID(kp=0.3, ki=0.1, kd=0.0, dt=1.0, u_min=-1e6, u_max=1e6), m, tau, u0=0.0, y0=0.0)
-    res = simulate(m, c, np.full(30, r), y0=0.0, u0=0.0)
-    k = np.arange(30)
-    assert np.allclose(res.y, r + (0.0 - r) * p ** k, atol=1e-9 * (1 + abs(r)))
 
 
 def test_compare_runs_the_pids_with_the_same_reference(tmp_path) -> None:  # type: ignore[no-untyped-def]
