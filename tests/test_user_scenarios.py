@@ -129,3 +129,21 @@ def test_tune_help_names_the_accepted_files():
 ])
 def test_describe_design_states_the_actual_design(design, opts, text):
     assert describe_design(design, opts) == text
+
+
+def test_robustness_runs_at_the_users_operating_point(hx_file):
+    """robustness --u0/--y0 builds the scenario there, as compare does (the nominal run starts at u0)."""
+    from pidplus.evaluation._montecarlo import robustness
+
+    at = robustness(str(hx_file), draws=4, seed=1, scheduler="serial", u0=0.3)
+    d = at_operating_point(resolve_target(str(hx_file)), u0=0.3)
+    assert at.to_dict()["draws"] == 4
+    assert np.isclose(at.nominal.u[0], d.u0, atol=0.05) and np.isclose(at.nominal.y[0], d.y0, atol=1e-6)
+    default = robustness(str(hx_file), draws=4, seed=1, scheduler="serial")
+    assert not np.isclose(default.nominal.y[0], d.y0, atol=1e-3)  # the file's own point is elsewhere
+    res = CliRunner().invoke(app, ["robustness", str(hx_file), "--draws", "4", "--u0", "50"])
+    assert res.exit_code == 1
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and "u = 50" in lines[0] and "--u0/--y0" in lines[0]
+    res = CliRunner().invoke(app, ["robustness", "reeling", "--draws", "4", "--u0", "1"])
+    assert res.exit_code == 1 and len(res.output.strip().splitlines()) == 1 and "--u0/--y0" in res.output

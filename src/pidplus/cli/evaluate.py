@@ -264,8 +264,16 @@ def robustness_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON")] = False,
     progress: Annotated[bool | None, typer.Option("--progress/--no-progress", help="progress bar")] = None,
     reading: Annotated[Reading, typer.Option(help="bitumen: reading of Eq. (37)(ii)")] = Reading.corrected,
+    u0: Annotated[float | None, typer.Option(
+        "--u0", help="model/controller file: operating-point input of the scenario")] = None,
+    y0: Annotated[float | None, typer.Option(
+        "--y0", help="model/controller file: operating-point output (the steady input at it)")] = None,
 ) -> None:
-    """Monte Carlo robustness of the nominal controller against plant-parameter uncertainty."""
+    """Monte Carlo robustness of the nominal controller against plant-parameter uncertainty.
+
+    On a model or controller file the scenario is built at the file's operating point (or
+    --u0/--y0, as in `compare`); a scenario outside the model's identified range is refused.
+    """
     _check_target(target)
     _check_outputs("robustness", png=png)
     if scheduler is not None and scheduler not in ("serial", "processes", "dask") and "://" not in scheduler:
@@ -291,7 +299,7 @@ def robustness_cmd(
         rr = robustness(target, draws=draws, ranges=ranges, seed=seed, chunk=chunk, scheduler=sched,
                         progress=progress, workers=workers, samples=samples,
                         controller="SDP-PID+" if controller is LoopController.sdp else "PID+ (linear)",
-                        reading=reading.value)
+                        reading=reading.value, u0=u0, y0=y0)
     except RangeError as exc:
         raise UsageError(f"--ranges: {exc}") from exc
     except (ValueError, TypeError, OSError) as exc:

@@ -1125,6 +1125,8 @@ def robustness(
     controller: Any = "SDP-PID+",
     noise_std: float | None = None,
     reading: str = "corrected",
+    u0: float | None = None,
+    y0: float | None = None,
 ) -> RobustnessResult:
     """Monte Carlo robustness of the nominal controller (see the module docstring).
 
@@ -1162,12 +1164,21 @@ def robustness(
         Measurement noise (default: the scenario's).
     reading : str
         Bitumen tank: reading of Eq. (37)(ii).
+    u0, y0 : float, optional
+        The user's operating point (a model or controller file): the automatic scenario is built
+        there (:func:`pidplus.evaluation._comparison.at_operating_point`, as ``compare`` does); a
+        scenario outside the model's identified range is refused (``ValueError``).
 
     Returns
     -------
     RobustnessResult
     """
-    from pidplus.evaluation._comparison import linear_controller, resolve_target
+    from pidplus.evaluation._comparison import (
+        at_operating_point,
+        check_scenario_range,
+        linear_controller,
+        resolve_target,
+    )
 
     t0 = time.perf_counter()
     if not (isinstance(draws, int | np.integer) and draws >= 1):
@@ -1178,6 +1189,9 @@ def robustness(
     if cov_source is None and hasattr(target, "cov") and hasattr(target, "params"):
         cov_source = target
     d = resolve_target(target, reading=reading)
+    if u0 is not None or y0 is not None:
+        d = at_operating_point(d, u0=u0, y0=y0)
+        check_scenario_range(d)
     plant = d.plant
     if not isinstance(plant, SDPModel):  # a first-principles plant (the pH CSTR) has no SDP parameters
         raise ValueError(f"{d.name}: the plant is a first-principles {type(plant).__name__}, whose "
