@@ -34,6 +34,8 @@ the two-degree-of-freedom SDP-PID+ is compared with PIs that have it too.
     python bench/e2e_plants.py --bounds      # the time-optimal bound on each plant, its premise checked
     python bench/e2e_plants.py --ph-bounds   # pH: the time-optimal bound, the plant's own schedule (issue 26)
     python bench/e2e_plants.py --ph-scheduled-pi   # the best scheduled PI+ law searched on the plant
+    python bench/e2e_plants.py --reference-sweep ph --design-args "--max-ms 1.4" --taus none,0,9.3,21.6
+                                             # the model reference's TAU: IAE on the plant, robust score
 
 Prints one row per controller: IAE on the plant, overshoot (% of the largest move), Ms at the frozen
 points (of the design model; the PI's of the identified model or of the plant), Ms on the plant.
@@ -465,6 +467,58 @@ def scheduled_pi_search(max_iter: int = 60, popsize: int = 16, seed: int = 0,
             "knots": list(knots), "n_generations": int(es.countiter), "n_evals": int(es.countevals)}
 
 
+def reference_sweep(name: str, folder: Path, design_args: str, taus: list[float | None], *,
+                    route: str = "sdp") -> dict[str, Any]:
+    """The model reference's TAU on plant ``name``: IAE on the plant and the model's robust score (issue 26).
+
+    Steps 1-3 of :func:`user_path` (``route="linear"``: ``identify --search n=1:1,m=1:1,delay=1:1``
+    instead of the SDP route), then for each TAU (``None``: without the reference) the designed
+    controller with that ``reference_tau``: its IAE on the plant scenario, its Ms on the plant, and
+    the worst IAE over the identified model at its own local gains across its range on
+    :func:`model_scenario` (``tune``'s robust set of a controller file: the rule of choosing TAU by
+    it was tried and dropped, docs/evaluation.md).  Also the relative gains of that set on the model
+    scenario and on the controller file's automatic scenario (another operating point).
+    """
+    from pidplus.control import identified_model
+    from pidplus.evaluation._comparison import apply_scenario, controller_scenario, identified_plant
+    from pidplus.evaluation._tune import _Evaluator, _Space, resolve_robust
+    from pidplus.runtime._file import controller_from_dict, controller_to_dict
+
+    cfg = PLANTS[name]
+    data = experiment(name, folder)
+    dt = cfg["make"]().dt
+    mfile, cfile = folder / f"{name}-model.toml", folder / f"{name}-c.toml"
+    how = ["--sdp", "a1=y[k-1],b1=y[k-1]"] if route == "sdp" else ["--search", "n=1:1,m=1:1,delay=1:1"]
+    _pidplus("identify", str(data), "--u", "u", "--y", "y", "--dt", f"{dt:g}", *how, "--out", str(mfile))
+    lo, hi = cfg["u"]
+    _pidplus("design", str(mfile), "--out", str(cfile), "--u-min", f"{lo:g}", "--u-max", f"{hi:g}",
+             *shlex.split(design_args))
+    base = load_controller(cfile)
+    d = plant_scenario(name)
+    dense = margin_points(name, MARGIN_LEVELS)
+    ident = identified_model(base.model)
+    dm = apply_scenario(identified_plant(controller_scenario(base)), model_scenario(ident, (lo, hi)))
+    spec = resolve_robust(Spec(criterion="iae"), dm)
+    out: dict[str, Any] = {"plant": name, "route": route, "design_args": design_args, "rows": []}
+    for tau in taus:
+        dd = controller_to_dict(base)
+        dd["controller"].pop("reference_tau", None)
+        if tau is not None:
+            dd["controller"]["reference_tau"] = tau
+        c = controller_from_dict(dd)
+        space = _Space("one", ["x"], np.zeros(1), np.ones(1), np.zeros(1), lambda x, c=c: copy.deepcopy(c),
+                       lambda x: {})
+        ev = _Evaluator(dm, spec, space, 0, False)
+        robust = float(ev.simulate(np.zeros((1, 1)))[0]["iae"][0])
+        out["rows"].append({"tau": tau, "plant_iae": _on_plant(c, d)["iae"], "robust_model_iae": robust,
+                            "ms_plant_dense": ms_on_plant(c, dense)})
+        out["gains_model_scenario"] = [float(g) for g in ev.draws]
+    auto = identified_plant(controller_scenario(base))
+    ev_auto = _Evaluator(auto, resolve_robust(Spec(criterion="iae"), auto), space, 0, False)
+    out["gains_auto_scenario"] = [float(g) for g in ev_auto.draws]
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plants", default="ph,tank,hx")
@@ -479,7 +533,23 @@ def main() -> None:
                     help="only the time-optimal bound and its monotonicity check on each of --plants")
     ap.add_argument("--ph-scheduled-pi", action="store_true",
                     help="only the best scheduled PI (the PI+ law of a first-order SDP-PID+) on the plant")
+    ap.add_argument("--reference-sweep", metavar="PLANT",
+                    help="only the model reference's TAU on PLANT (with --design-args, --taus, --route)")
+    ap.add_argument("--taus", default="none,0,5,10,20", help="reference time constants, s (none: without)")
+    ap.add_argument("--route", default="sdp", choices=("sdp", "linear"), help="--reference-sweep: the model")
     args = ap.parse_args()
+    if args.reference_sweep:
+        taus = [None if t == "none" else float(t) for t in args.taus.split(",")]
+        with tempfile.TemporaryDirectory() as tmp:
+            res = reference_sweep(args.reference_sweep, Path(tmp), args.design_args, taus, route=args.route)
+        print(f"{res['plant']} ({res['route']} model), design {res['design_args']}:")
+        for row in res["rows"]:
+            print(f"  tau {row['tau']}: IAE on the plant {row['plant_iae']:.4g}, Ms on the plant "
+                  f"{row['ms_plant_dense']:.3g}, worst IAE over the model's range gains "
+                  f"{row['robust_model_iae']:.5g}")
+        for which in ("model", "auto"):
+            print(f"  range gains, {which} scenario:", np.round(res[f"gains_{which}_scenario"], 2).tolist())
+        return
     if args.ph_scheduled_pi:
         t0 = time.perf_counter()
         row = scheduled_pi_search()

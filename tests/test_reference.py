@@ -244,3 +244,24 @@ def test_compare_runs_the_pids_with_the_same_reference(tmp_path) -> None:  # typ
     for n in refs:  # each is its PID's row with the reference: another run, not a copy
         base = n[: -len(" + reference")]
         assert ta.loc[base, "status"] == "ok" and ta.loc[n, "iae"] != ta.loc[base, "iae"]
+
+
+def test_scalar_runs_of_a_population_are_candidate_major_copies() -> None:
+    """ScalarRuns([a, b], 2) (tune's fallback): runs a, a, b, b, each its controller's own step."""
+    from pidplus.runtime._controller import ScalarRuns
+
+    m = _sdp()
+    u0 = _eq(m, 4.0)
+    a = SDPPIDPlus(m, LQ(frozen={"y": 4.0}), u_min=0.0, u_max=20.0, u0=u0, y0=4.0, law="incremental",
+                   form="pi+")
+    b = SDPPIDPlus(m, LQ(R=5.0, frozen={"y": 4.0}), u_min=0.0, u_max=20.0, u0=u0, y0=4.0, reference_tau=2.0)
+    pop = ScalarRuns([a, b], 2)
+    singles = [copy.copy(c) for c in (a, a, b, b)]
+    for c in singles:
+        c.reset()
+    rng = np.random.default_rng(3)
+    for _ in range(25):
+        y = 4.0 + rng.normal(0.0, 0.5, 4)
+        want = [c.step(6.0, float(yi)) for c, yi in zip(singles, y, strict=True)]
+        np.testing.assert_array_equal(pop.step(6.0, y), want)
+    assert pop.n_limited.shape == (4,)

@@ -979,15 +979,15 @@ def compare(
         results[label] = run(tuned.pid)
     tau = getattr(sdp_ctrl, "reference_tau", None)
     if tau is not None:  # the same PIDs given the controller's model reference: the feedback compared alone
-        from pidplus.control._local import identified_model
         from pidplus.evaluation.baselines import ReferencePID
 
-        for label in [n for n in order if n in tunings and n in results]:
-            pid = copy.deepcopy(tunings[label].pid)
-            if pid is None:  # (a tuned row has its PID)
+        for label in [n for n in order if n in results and n in tunings]:
+            pid = tunings[label].pid
+            if pid is None:  # (a row with results has its PID)
                 continue
             rl = f"{label} + reference"
-            results[rl] = run(ReferencePID(pid, identified_model(d.model), tau, u0=d.u0, y0=d.y0))
+            results[rl] = run(ReferencePID(copy.deepcopy(pid), identified_model(d.model), tau, u0=d.u0,
+                                           y0=d.y0))
             order.append(rl)
     for label, ctrl in custom.items():
         results[label] = run(ctrl)

@@ -44,7 +44,7 @@ from pidplus.control._specs import LQ, Poles
 from pidplus.errors import DesignError
 from pidplus.evaluation._report import json_clean
 from pidplus.evaluation.baselines._pid import PID
-from pidplus.runtime._controller import SDPPIDPlus
+from pidplus.runtime._controller import ScalarRuns, SDPPIDPlus
 from pidplus.sim._simulation import _first_change, setpoint_changes, simulate, simulate_batch
 from pidplus.sim.plants import Demonstrator
 
@@ -496,30 +496,6 @@ class _Population:
         return u
 
 
-class _Each:
-    """A population of designs run by their own :meth:`SDPPIDPlus.step`, one run at a time.
-
-    The fallback of :class:`_Population` for what it does not vectorise (the incremental law of
-    Eq. 36, e.g. the pH demonstrator's SDP-PI+): exact by construction (each run *is* its
-    candidate's controller; ``repeat`` copies each), at the cost of one Python call per run and
-    sample.  Runs are candidate-major like :class:`_Population`.
-    """
-
-    def __init__(self, ctrls: Sequence[SDPPIDPlus], repeat: int = 1) -> None:
-        self.runs = [c if j == 0 else copy.deepcopy(c) for c in ctrls for j in range(int(repeat))]
-        c0 = ctrls[0]
-        self.u_min, self.u_max, self.du_max, self.dt = c0.u_min, c0.u_max, c0.du_max, c0.dt
-        self.u0, self.y0 = float(c0.u0), float(c0.y0)
-
-    def reset(self) -> None:
-        for c in self.runs:
-            c.reset()
-
-    def step(self, r: Any, y: NDArray[np.float64]) -> NDArray[np.float64]:
-        ra = np.broadcast_to(np.asarray(r, dtype=float), (len(self.runs),))
-        return np.array([c.step(float(ri), float(yi)) for c, ri, yi in zip(self.runs, ra, y, strict=True)])
-
-
 class _Measured:
     """A controller that sees ``y + noise[k]``: one noise sequence shared by every run."""
 
@@ -831,10 +807,10 @@ class _Evaluator:
                     ok[i] = False
             ctrl = None
             if ctrls:
-                # the model reference (reference_tau) is run by each controller itself (_Each)
+                # the incremental law and the model reference run in copies of each candidate (ScalarRuns)
                 vectorised = (getattr(ctrls[0], "law", "state") in ("state", "velocity")
                               and getattr(ctrls[0], "reference_tau", None) is None)
-                ctrl = _Population(ctrls, D) if vectorised else _Each(ctrls, D)
+                ctrl = _Population(ctrls, D) if vectorised else ScalarRuns(ctrls, D)
         figs = {k: np.full(P, np.nan) for k in (*CRITERIA, "overshoot_pct", "settling_time",
                                                "band_after_rise_pct", "tv_u", "max_du", "saturated_pct",
                                                "diverged", "ms")}

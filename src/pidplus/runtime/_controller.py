@@ -245,8 +245,8 @@ class SDPPIDPlus:
         drives a reference trajectory y_m with time constant ``reference_tau`` (seconds; 0 = as fast
         as the model and the actuator allow) shaped on the model's own one-step map, the model input
         u_ff that follows it is applied, and the law acts on y_m - y.  The loop's margins are the
-        feedback's alone.  Not with ``law="incremental"``, ``structure="forward"`` or measured
-        inputs; ``None`` (default): the setpoint enters the law directly.
+        feedback's alone.  Only with ``structure="unity"`` and the state or velocity law, not with
+        measured inputs; ``None`` (default): the setpoint enters the law directly.
 
     Attributes
     ----------
@@ -337,7 +337,6 @@ class SDPPIDPlus:
             self._ref = ModelReference(identified_model(model), reference_tau, self.dt)
         #: the indices of the input-lag states u[k-1].. in x (the reference's share of them, Eq. R4)
         self._iu = [i for i, name in enumerate(self.schedule.states) if name.startswith("u[")]
-        self._duff = 0.0  # the last sample's reference increment u_ff,k - u_ff,(k-1) (Eq. R4)
         # the hot path reads its configuration in one tuple unpacking
         self._cfg = (p.n, p.nb, self._has_de, self._filtered, self._feedback, self._forward,
                      p.kind not in ("fixed", "affine") or self._aff1_possible(p), law != "incremental")
@@ -511,7 +510,7 @@ class SDPPIDPlus:
         self._manual: float | None = None
         self._bypass = False
         self.n_uncontrollable = self.n_nonfinite = self.n_implausible = self.n_limited = 0
-        self._duff = 0.0
+        self._duff = 0.0  # the last sample's reference increment (Eq. R4; :attr:`components`)
         if self._ref is not None:
             self._ref.reset(self._u0, self._y0)
         self._bind()
@@ -1038,23 +1037,30 @@ class SDPPIDPlus:
 
 
 class ScalarRuns:
-    """``n_runs`` copies of a scalar :class:`SDPPIDPlus` with the batch interface, stepped one by one.
+    """Copies of scalar :class:`SDPPIDPlus` controllers with the batch interface, stepped one by one.
 
-    For the configurations :class:`BatchSDPPIDPlus` does not vectorise (the model reference): each
-    run is the scalar controller itself, so its outputs are the scalar's by construction.
+    For what :class:`BatchSDPPIDPlus` does not vectorise (the model reference, the incremental law):
+    each run is a copy of its controller, so its outputs are the scalar's by construction, at the
+    cost of one Python call per run and sample.  ``ctrl`` is one controller (``n_runs`` copies of
+    it) or a population of candidates (``n_runs`` copies of each, candidate-major: ``tune``'s).
+    The configuration attributes are the first controller's.
     """
 
     _COUNTERS = ("n_uncontrollable", "n_nonfinite", "n_implausible", "n_limited")
 
-    def __init__(self, ctrl: SDPPIDPlus, n_runs: int) -> None:
+    def __init__(self, ctrl: SDPPIDPlus | Sequence[SDPPIDPlus], n_runs: int = 1) -> None:
         n_runs = int(n_runs)
         if n_runs < 1:
             raise ValueError(f"n_runs must be at least 1, got {n_runs}")
-        self.N = n_runs
-        self.runs = [copy.copy(ctrl) for _ in range(n_runs)]
+        ctrls = [ctrl] if isinstance(ctrl, SDPPIDPlus) else list(ctrl)
+        if not ctrls:
+            raise ValueError("ScalarRuns needs at least one controller")
+        self.runs = [copy.copy(c) for c in ctrls for _ in range(n_runs)]
+        self.N = len(self.runs)
+        c0 = ctrls[0]
         for name in ("schedule", "model", "design", "u_min", "u_max", "du_max", "dt", "law", "structure",
                      "states", "inputs", "on_nonfinite", "y_range", "dy_max", "k_max", "reference_tau"):
-            setattr(self, name, getattr(ctrl, name))
+            setattr(self, name, getattr(c0, name))
         self.reset()
 
     def reset(self, u0: float | None = None, y0: float | None = None, *,
@@ -1158,8 +1164,8 @@ class BatchSDPPIDPlus:
 
     def __init__(self, ctrl: SDPPIDPlus, n_runs: int) -> None:
         if getattr(ctrl, "reference_tau", None) is not None:
-            raise ValueError("batch mode does not run the model reference (reference_tau) yet; simulate the "
-                             "controller with pidplus.sim.simulate, or design without --reference-tau")
+            raise ValueError("BatchSDPPIDPlus does not vectorise the model reference (reference_tau); use "
+                             "ctrl.batch(n_runs), which runs copies of the scalar controller (ScalarRuns)")
         if ctrl.law not in ("state", "velocity"):
             raise ValueError("batch mode runs the state-feedback law (Eq. 24) and its velocity form")
         self.law = ctrl.law

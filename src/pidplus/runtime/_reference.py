@@ -13,14 +13,16 @@ directly, and the feedback acts only on what the model got wrong (y_m - y):
   follow with an admissible input;
 * (R3) model    y_m,(k+1) = the model's one-step map of (y_m, u_ff) (Eq. 1 with the SDPs
   evaluated on the reference's own histories);
-* (R4) the law  u_k = -k_k x_k(y_m,k - y_k) + (u_ff,k - u_ff,(k-1)), the integral state absorbing
-  the increment (back-calculation), so the sum is the applied input and the next sample's law
-  starts from it.
+* (R4) the law  u_k = u_ff,k - k_k x~_k, x~_k the NMSS state of the deviation from the
+  reference (error y_m,k - y_k, input lags u - u_ff), run by :class:`~pidplus.runtime.SDPPIDPlus`
+  as its law on the applied histories plus the reference's increment, the integral state
+  absorbing it.
 
-With the model exact the plant follows y_m and the feedback term is zero (tested); the loop's
-margins (Ms, the plant's stability) are those of the feedback alone, which the reference does not
-enter.  tau sets how much the reference trusts the model: tau = 0 is as fast as the model and the
-actuator allow (the model's time-optimal move), a larger tau leaves the feedback more of the move.
+With the model exact the plant follows y_m and the feedback term is zero (to rounding; tested);
+the loop's margins (Ms, the plant's stability) are those of the feedback alone, which the
+reference does not enter.  tau sets how much the reference trusts the model: tau = 0 is as fast
+as the model and the actuator allow (the model's time-optimal move), a larger tau leaves the
+feedback more of the move.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from typing import Any
 __all__ = ["ModelReference"]
 
 #: secant iterations of the inverse (R2); a model affine in its newest input (Eq. 1 with SDPs that
-#: do not read that input) is solved exactly by the first one
+#: do not read that input) is solved by the first step, to rounding
 _SECANT_ITER = 12
 
 
@@ -78,10 +80,10 @@ class ModelReference:
 
     def _predict(self, c: float) -> list[float]:
         """y_m,(k+1) .. y_m,(k+d) with u_ff,k = c (and later inputs c: they do not reach k + d)."""
-        Y, U = list(self.Y), [c, *self.U]  # U[0] = u_ff,k
+        Y, U = list(self.Y), [c, *self.U]  # U = [u_(t-1), ..] for t = k + 1: U[0] = u_ff,k
         out = []
         for _ in range(self.delay):
-            y = self._out(Y, [c, *U])
+            y = self._out(Y, [c, *U])  # u_t itself (c) does not reach y_t
             out.append(y)
             Y.insert(0, y)
             U.insert(0, c)
@@ -100,25 +102,34 @@ class ModelReference:
         c_prev = min(max(self.U[0], lo), hi)
         with_nan = (math.nan, math.nan, math.nan)
         try:
-            last = (self._predict(c_prev)[-2] if self.delay > 1 else ym_now)
+            p0 = self._predict(c_prev)
+            last = p0[-2] if self.delay > 1 else ym_now  # y_m,(k+d-1): set by past inputs only
             target = self.pole * last + (1.0 - self.pole) * r  # (R1)
-            # (R2) the secant iteration on c -> y_m,(k+d) (exact in one step for an affine map)
-            c0, f0 = c_prev, self._predict(c_prev)[-1] - target
+            # (R2) the secant iteration on c -> y_m,(k+d) (exact in one step for an affine map);
+            # p1 is the prediction of c1, kept so the answer's is not computed again
+            c0, f0 = c_prev, p0[-1] - target
             c1 = c0 + max(1.0, abs(c0)) * 1e-3 if hi - c0 > 0 else c0 - max(1.0, abs(c0)) * 1e-3
-            f1 = self._predict(c1)[-1] - target
-            c = c0
+            p1 = self._predict(c1)
+            f1 = p1[-1] - target
+            c, pc = c0, p0
             for _ in range(_SECANT_ITER):
                 if not (math.isfinite(f0) and math.isfinite(f1)):
                     return with_nan
                 if f1 == f0:
-                    c = c1
+                    c, pc = c1, p1
                     break
                 c = min(max(c1 - f1 * (c1 - c0) / (f1 - f0), lo), hi)
-                if c == c1 or abs(c - c1) <= 1e-12 * max(1.0, abs(c)):
+                if c == c1:
+                    pc = p1
+                    break
+                if abs(c - c1) <= 1e-12 * max(1.0, abs(c)):
+                    pc = self._predict(c)
                     break
                 c0, f0, c1 = c1, f1, c
-                f1 = self._predict(c1)[-1] - target
-            y_next = self._predict(c)[0]  # (R3)
+                p1 = self._predict(c1)
+                f1 = p1[-1] - target
+                pc = p1
+            y_next = pc[0]  # (R3)
         except (ArithmeticError, ValueError):
             return with_nan
         if not (math.isfinite(y_next) and math.isfinite(c)):
