@@ -61,7 +61,7 @@ from pidplus.evaluation._tune import Spec, spec_metrics, tune, tune_pid
 from pidplus.evaluation.baselines import ReferencePID
 from pidplus.runtime import load_controller
 from pidplus.sim import simulate
-from pidplus.sim.plants import PHCSTR, Demonstrator, HeatExchanger, TorricelliTank
+from pidplus.sim.plants import PHCSTR, CoupledTanks, Demonstrator, HeatExchanger, TorricelliTank
 
 #: plant name -> (factory(disturbance), experiment levels, hold samples, u range, scenario levels on the
 #: plant (output), disturbance (before, after), y label)
@@ -75,6 +75,10 @@ PLANTS: dict[str, dict[str, Any]] = {
     "hx": {"make": lambda d=None: HeatExchanger(disturbance=d), "levels": [0.3, 0.15, 0.5, 0.22, 0.65, 0.12,
                                                                         0.4, 0.3],
            "hold": 150, "u": (0.05, 0.8), "r": [60.0, 75.0, 48.0, 60.0], "dist": (20.0, 25.0)},
+    # held back: added after the issue-26 defaults were chosen on the three above, to check them
+    "tank2": {"make": lambda d=None: CoupledTanks(disturbance=d), "levels": [8.0, 5.0, 11.0, 6.5, 13.5, 4.5,
+                                                                            10.0, 15.0, 8.0],
+              "hold": 150, "u": (0.0, 20.0), "r": [12.0, 25.0, 8.0, 12.0], "dist": (0.0, 1.0)},
 }
 #: the spec of the PI tuned on the plant (the plant is known exactly: nominal)
 SPEC = Spec(criterion="iae", max_ms=1.6)

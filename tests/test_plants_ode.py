@@ -15,7 +15,7 @@ from scipy.optimize import brentq
 
 from pidplus.evaluation.baselines import PID
 from pidplus.sim import simulate, simulate_batch
-from pidplus.sim.plants import PH_PARAMETERS, PHCSTR, HeatExchanger, TorricelliTank
+from pidplus.sim.plants import PH_PARAMETERS, PHCSTR, CoupledTanks, HeatExchanger, TorricelliTank
 
 
 def _ph_reference(q1: float, q2: float, q3: float) -> float:
@@ -71,7 +71,7 @@ def test_ph_gain_changes_many_fold_between_ph_6_and_9():
 
 
 @pytest.mark.parametrize("make,u0,u1", [(PHCSTR, 15.6, 17.0), (TorricelliTank, 11.0, 15.0),
-                                       (HeatExchanger, 0.3, 0.6)])
+                                       (HeatExchanger, 0.3, 0.6), (CoupledTanks, 8.0, 13.0)])
 def test_sampled_trajectory_matches_solve_ivp(make, u0, u1):
     plant = make()
     u = np.r_[np.full(3, u0), np.full(30, u1), np.full(20, 0.5 * (u0 + u1))]
@@ -79,7 +79,7 @@ def test_sampled_trajectory_matches_solve_ivp(make, u0, u1):
     ref = _ivp_samples(plant, u, plant.steady_state(u0))
     np.testing.assert_allclose(y, ref, atol=1e-7)
     # the step settles at the analytic steady state
-    long = plant.simulate(np.r_[u0, np.full(400, u1)])
+    long = plant.simulate(np.r_[u0, np.full(800, u1)])
     assert long[-1] == pytest.approx(plant.steady_output(u1), abs=1e-6)
 
 
@@ -97,6 +97,21 @@ def test_analytic_equilibria_of_tank_and_exchanger():
     k = hx.UA / hx.c
     assert hx.steady_output(0.4) == pytest.approx((0.4 * 20 + k * 120) / (0.4 + k))
     assert hx.time_constant(0.1) / hx.time_constant(0.7) == pytest.approx((0.7 + k) / (0.1 + k))
+
+
+def test_coupled_tanks_equilibria_and_local_poles():
+    """(C2) in closed form; the sampled linearisation's poles are exp(-dt / T_i) of (C3)."""
+    p = CoupledTanks()
+    r = np.sqrt(2 * 981)
+    for q in (5.0, 9.0, 14.0):
+        assert p.steady_output(q) == pytest.approx((q / (0.057 * r)) ** 2)
+        assert p.steady_state(q)[0] == pytest.approx((q / (0.071 * r)) ** 2)
+        A, _, _, _ = p.sampled_linearisation(q)
+        poles = np.sort(np.linalg.eigvals(A).real)
+        np.testing.assert_allclose(poles, np.sort(np.exp(-p.dt / p.time_constants(q))), rtol=1e-6)
+    # the leak lowers only the lower tank
+    assert p.steady_output(9.0, 1.0) == pytest.approx((8.0 / (0.057 * r)) ** 2)
+    assert p.steady_state(9.0, 1.0)[0] == pytest.approx(p.steady_state(9.0)[0])
 
 
 def test_closed_loop_through_simulate_resets_the_plant_and_batches():

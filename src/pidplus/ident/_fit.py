@@ -877,6 +877,7 @@ def _fit(
 
     N = y.size
     bounds = data_bounds(u, y)
+    lead_ok = not _data_inverse(u, y, int(res.structure[2]))
 
     def stable(fs: list[ParamFit], local: bool = False) -> bool:
         """Tell whether a candidate is acceptable: stable frozen models, a gain of one sign over the data.
@@ -887,7 +888,13 @@ def _fit(
         """
         mdl = _to_model(res, fs, dt, name, bounds, clip)
         c = check_model(mdl, bounds, grid=7, n_obs=N)
-        return bool(c["stable"] and c["gain_sign_constant"] and (not local or _local_ok(mdl)))
+        if not (c["stable"] and c["gain_sign_constant"] and (not local or _local_ok(mdl))):
+            return False
+        # an inverse response the record's own steps do not show is a factorisation of the SDPs
+        # within the noise, not the plant (issue 26: the coupled tanks' best-fitting linear-form
+        # n=2, m=2 model turns b1 negative above 15 cm, a dip of 0.03 cm under 0.06 cm of noise,
+        # and its design is unstable on the plant there)
+        return not lead_ok or _inverse_response(mdl) is None
 
     auto = [nm for nm in names if not res.params[nm].constant and
             _parse_form(nm, forms.get(nm, "auto"))[0] == "auto"]
@@ -1091,7 +1098,8 @@ def _fit(
         fell_back = bool(rejected) and chosen is None
         if rejected:
             notes.append(f"the {', '.join(rejected)} SDP model(s) refitted on the whole record are unstable "
-                         "(frozen or local) or change their gain sign over the data range; "
+                         "(frozen or local), change their gain sign over the data range or have an "
+                         "inverse response the record's steps do not show; "
                          + (f"took the next best, {chosen}" if chosen is not None
                             else f"kept the linear model ({_LIN_LABEL[best_lin]})"))  # type: ignore[index]
         if fell_back:
@@ -1187,6 +1195,14 @@ def _fit(
         notes.append(f"fit on the data: {on} RMS {fig:.4g}; fit for control: {ident['relevance']['message']}")
     notes.extend(checks["warnings"])
     ident["checks"] = checks
+    at = _inverse_response(model) if lead_ok else None
+    if at is not None:
+        ident["inverse_response"] = at
+        notes.append(
+            f"the model's local linearisation has an inverse response at y = {at:.4g} (its first input "
+            "coefficient against the sign of its gain) that the record's steps do not show: a fit "
+            "within the noise, which a design takes for the plant's; "
+            "a smaller numerator order m, or the leading b constant (--sdp b1=const), avoids it")
     ident["notes"] = notes
     model.meta["identification"] = ident
     return model
@@ -1222,6 +1238,85 @@ def _local_ok(model: SDPModel, points: int = 7) -> bool:
         guess = u0
     g = np.asarray(gains)
     return bool(np.all(g > 0) or np.all(g < 0))
+
+
+def _inverse_lead(b: Any, rel: float = 0.1) -> bool:
+    """Tell whether numerator coefficients ``b`` (in lag order) start with an inverse response.
+
+    The step response's first sizeable sample is the first b_j with |b_j| >= ``rel`` max |b| (smaller
+    leading terms are the fit's rounding); against the static gain's sign, sign(sum b) for a stable
+    denominator, an opposite sign is an inverse response (a real zero outside the unit circle).
+    """
+    bb = np.asarray(b, dtype=float).ravel()
+    top = float(np.max(np.abs(bb))) if bb.size else 0.0
+    if bb.size < 2 or not top > 0.0 or not np.all(np.isfinite(bb)):
+        return False
+    lead = float(bb[np.flatnonzero(np.abs(bb) >= rel * top)[0]])
+    total = float(np.sum(bb))
+    return total != 0.0 and math.copysign(1.0, lead) != math.copysign(1.0, total)
+
+
+def _data_inverse(u: Any, y: Any, delay: int, *, rel_step: float = 0.1, early: int = 3,
+                  k_sigma: float = 3.0) -> bool:
+    """Tell whether the record's input steps show an inverse response (issue 26).
+
+    At every input step (|u_k - u_(k-1)| >= ``rel_step`` of u's range) held for ``early`` + 5
+    samples, the ``early`` samples from the first one the step can move (``delay``) are compared
+    with the level before it, in the direction of the change the hold ends with: an inverse
+    response moves against it by more than ``k_sigma`` noise deviations (the noise from the second
+    differences of y, median absolute deviation, exact for white noise on a smooth response).
+    True when a third of the judged steps (at least one) do.  Records without steps (a PRBS of
+    small moves, noise only) give False: nothing contradicts a model there.
+    """
+    uu = np.asarray(u, dtype=float).ravel()
+    yy = np.asarray(y, dtype=float).ravel()
+    if uu.size < 10 or not np.all(np.isfinite(uu)) or not np.all(np.isfinite(yy)):
+        return False
+    span = float(np.ptp(uu))
+    if not span > 0.0:
+        return False
+    d2 = np.diff(yy, 2)
+    sigma = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6.0)
+    steps = np.flatnonzero(np.abs(np.diff(uu)) >= rel_step * span) + 1
+    ends = np.r_[steps[1:], uu.size]
+    judged = against = 0
+    for k, e in zip(steps, ends, strict=True):
+        first, last = k - 1 + delay, e - 1
+        if last - first < early + 5 or k < 1:
+            continue
+        before = yy[k - 1]
+        direction = math.copysign(1.0, yy[last] - before) if yy[last] != before else 0.0
+        if direction == 0.0 or abs(yy[last] - before) <= k_sigma * sigma:
+            continue
+        judged += 1
+        dip = float(np.min(direction * (yy[first:first + early] - before)))
+        against += dip < -k_sigma * sigma
+    return judged > 0 and 3 * against >= judged
+
+
+def _inverse_response(model: SDPModel, points: int = 7) -> float | None:
+    """Return the first output level where the model's local linearisation has an inverse response.
+
+    At ``points`` levels over ``model.bounds["y"]`` (as :func:`_local_ok`) the local numerator
+    beta_j (:meth:`SDPModel.linearise`) is judged by :func:`_inverse_lead`; ``None`` when there is
+    none, or no range, or a level has no equilibrium (:func:`_local_ok` judges that).
+    """
+    from pidplus.errors import ModelError
+
+    b = (model.bounds or {}).get("y")
+    if b is None or not b[1] > b[0]:
+        return None
+    guess: float | None = None
+    for yv in np.linspace(b[0], b[1], 1 if model.is_linear else points):
+        try:
+            u0, y0 = model.steady_state(y=float(yv), guess=guess)
+            lin = model.linearise(u0, y0)
+        except (ModelError, ValueError, ArithmeticError):
+            return None
+        if _inverse_lead(lin.b):
+            return float(yv)
+        guess = u0
+    return None
 
 
 def relevance_note(model: SDPModel) -> dict[str, Any]:

@@ -23,6 +23,7 @@ from pidplus.sim._simulation import SimResult, simulate
 
 __all__ = [
     "BITUMEN_READINGS",
+    "CoupledTanks",
     "FOPDTMatrix",
     "HeatExchanger",
     "ODEPlant",
@@ -664,6 +665,57 @@ class TorricelliTank(ODEPlant):
         """Eq. (T2)."""
         q = np.maximum(np.asarray(u, dtype=float) - (0.0 if d is None else d), 0.0)
         return np.asarray((q / (self.a * np.sqrt(2.0 * self.g))) ** 2, dtype=float)[None]
+
+
+class CoupledTanks(ODEPlant):
+    """Two Torricelli tanks in series: the inflow fills the upper tank, which drains into the lower one.
+
+        A1 dh1/dt = q_in - a1 sqrt(2 g h1)                            (C1)
+        A2 dh2/dt = a1 sqrt(2 g h1) - a2 sqrt(2 g h2) - q_leak
+
+    Input u = q_in (cm^3/s), output y = h2, the lower level (cm); the disturbance an extra outflow of
+    the lower tank.  Steady levels h_i = ((q - [i = 2] q_leak) / (a_i sqrt(2 g)))^2 (C2); local time
+    constants (A_i / a_i) sqrt(2 h_i / g) (C3): a second-order plant whose both poles move with the
+    level.  Defaults: tanks 1 and 2 of Johansson's quadruple tank (A1 = 28, A2 = 32 cm^2, a1 =
+    0.071, a2 = 0.057 cm^2, g = 981 cm/s^2; K. H. Johansson, IEEE Trans. Control Systems Technology
+    8(3), 2000), stacked as the SISO coupled-tank rig; dt = 5 s.  A plant held back from the tuning
+    of the issue-26 defaults (docs/evaluation.md).
+    """
+
+    name = "coupled tanks"
+    u_range = (0.0, 20.0)
+    y_range = (0.0, 60.0)
+
+    def __init__(self, dt: float = 5.0, A1: float = 28.0, A2: float = 32.0, a1: float = 0.071,
+                 a2: float = 0.057, g: float = 981.0, disturbance: Any = None,
+                 measured: bool = False) -> None:
+        super().__init__(disturbance, measured)
+        self.dt, self.A1, self.A2 = float(dt), float(A1), float(A2)
+        self.a1, self.a2, self.g = float(a1), float(a2), float(g)
+        self.d_name = "q_leak"  # an extra outflow of the lower tank (cm^3/s), nominal 0
+
+    def rhs(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Eq. (C1), the disturbance an extra outflow of the lower tank."""
+        h1, h2 = np.maximum(x[0], 0.0), np.maximum(x[1], 0.0)
+        q12 = self.a1 * np.sqrt(2.0 * self.g * h1)
+        return np.stack([(np.maximum(u, 0.0) - q12) / self.A1,
+                         (q12 - d - self.a2 * np.sqrt(2.0 * self.g * h2)) / self.A2])
+
+    def measure(self, x: np.ndarray) -> np.ndarray:
+        """Return the lower level h2 (cm)."""
+        return np.maximum(x[1], 0.0)
+
+    def steady_state(self, u: Any, d: Any = None) -> np.ndarray:
+        """Eq. (C2)."""
+        q = np.maximum(np.asarray(u, dtype=float), 0.0)
+        q2 = np.maximum(q - (0.0 if d is None else d), 0.0)
+        r = np.sqrt(2.0 * self.g)
+        return np.stack([(q / (self.a1 * r)) ** 2, (q2 / (self.a2 * r)) ** 2]).astype(float)
+
+    def time_constants(self, u: Any) -> np.ndarray:
+        """Eq. (C3): the local time constants (s) of the two tanks at the steady state of u."""
+        h = self.steady_state(u)
+        return np.array([self.A1 / self.a1, self.A2 / self.a2]) * np.sqrt(2.0 * h / self.g)
 
 
 class HeatExchanger(ODEPlant):
