@@ -92,7 +92,9 @@ def parse_assignments(text: str, option: str) -> dict[str, str]:
         name, value = name.strip(), value.strip()
         if not sep or not value:
             raise UsageError(f"{option}: {part!r} is not name=value; write e.g. a1=y[k-1],b1=const")
-        if not _PARAM.match(name) and name != "offset" and not _VPARAM.match(name):
+        if name in ("a*", "b*") and option == "--sdp":
+            pass  # every a_i / b_j of each structure the search tries (expand_wildcards)
+        elif not _PARAM.match(name) and name != "offset" and not _VPARAM.match(name):
             raise UsageError(
                 f"{option}: unknown parameter name {name!r}; use a1..an, b<delay>..b<delay+m-1>, offset "
                 "or a measured input's <input>.b<j> (e.g. acid.b2)"
@@ -120,6 +122,27 @@ def structure_from_names(names: list[str]) -> tuple[int, int, int]:
             "add the missing ones as b<j>=const"
         )
     return len(a), len(b), b[0]
+
+
+#: the most structures the SDP structure search (``--sdp "a*=...,b*=..."`` with ``--search``) fits:
+#: each is a whole SDP route (KF/FIS back-fitting, forms by cross-validation; 2-60 s on this machine)
+SDP_SEARCH_MAX = 8
+
+
+def expand_wildcards(states: dict[str, str], n: int, m: int, d: int) -> dict[str, str]:
+    """Return the --sdp states of structure {n, m, d}: ``a*``/``b*`` on every a_i/b_j, named ones override.
+
+    A named a_i or b_j outside the structure is dropped (the structure does not have it); ``a*`` or
+    ``b*`` absent means those parameters are constant.
+    """
+    out = {f"a{i}": states.get("a*", "const") for i in range(1, n + 1)}
+    out.update({f"b{j}": states.get("b*", "const") for j in range(d, d + m)})
+    for k, v in states.items():
+        if k in ("a*", "b*"):
+            continue
+        if k == "offset" or k in out:
+            out[k] = v
+    return out
 
 
 def input_structures_from_names(names: list[str], vnames: list[str]) -> dict[str, tuple[int, int]]:
@@ -379,7 +402,9 @@ def identify(
     y: Annotated[str, typer.Option("--y", help="output column")],
     out: Annotated[Path, typer.Option("--out", "-o", help="model file to write (TOML)")] = Path("model.toml"),
     search_spec: Annotated[str | None, typer.Option("--search", help="e.g. n=1:3,m=1:3,delay=1:6")] = None,
-    sdp_spec: Annotated[str | None, typer.Option("--sdp", help='e.g. "a1=y[k-3],b3=const"')] = None,
+    sdp_spec: Annotated[str | None, typer.Option(
+        "--sdp", help='e.g. "a1=y[k-3],b3=const"; with --search, "a*=y[k-1],b*=y[k-1]" fits the SDP route at '
+                      'every structure of the search and keeps the best')] = None,
     form_spec: Annotated[str | None, typer.Option("--form", help="e.g. a1=poly2,b3=linear")] = None,
     criterion: Annotated[
         str,
@@ -502,9 +527,24 @@ def identify(
     forms: dict[str, str] | None = None
     v_fixed: dict[str, tuple[int, int]] = {}
     sdp_v_note: str | None = None
+    wild: dict[str, str] | None = None
     if sdp_spec is not None:
         states = parse_assignments(sdp_spec, "--sdp")
         _check_states(states)
+        if "a*" in states or "b*" in states:
+            if ranges is None:
+                raise UsageError('--sdp with a*/b* gives the states of every parameter of the orders '
+                                 '--search tries: add --search, e.g. --search n=1:2,m=1:2,delay=1:3')
+            if vnames:
+                raise UsageError("--sdp with a*/b* searches u's orders without measured inputs: name the "
+                                 "parameters (e.g. a1=y[k-1],b1=y[k-1]) with --v")
+            count = len(ranges["n"]) * len(ranges["m"]) * len(ranges["delay"])
+            if count > SDP_SEARCH_MAX:
+                raise UsageError(f"--sdp with a*/b*: --search gives {count} structures, each a whole SDP "
+                                 f"fit; narrow n, m and delay to at most {SDP_SEARCH_MAX} (e.g. "
+                                 "n=1:2,m=1:2,delay=1:2)")
+            wild = states
+            states = expand_wildcards(wild, 1, 1, 1)  # replaced by the search's structures below
         n, m, d = structure_from_names([k for k in states if k != "offset" and "." not in k])
         v_fixed = input_structures_from_names(list(states), vnames)
         if vnames:
@@ -514,6 +554,9 @@ def identify(
                               "only sets the measured inputs' default delay range")
             ranges = {"n": [n], "m": [m], "delay": [d]}
         forms = parse_assignments(form_spec, "--form") if form_spec else None
+        if forms and wild is not None:
+            raise UsageError("--form names parameters of one structure; with --sdp a*/b* the structure is "
+                             "searched and the forms are chosen by cross-validation: drop --form")
         if forms:
             _check_forms(forms, states)
     elif form_spec is not None:
@@ -748,8 +791,21 @@ def identify(
 
             checks = check_model(model, bounds, n_obs=int(uu.size))
     else:
+        if wild is not None:  # the SDP route over the search's orders, the delay the linear search's
+            assert ranges is not None
+            n, m, d, states, sdp_table, searched = _sdp_structure_search(
+                uu, yy, wild, ranges, use_offset, val, dt, data.name, clip, criterion, as_json)
+            summary["sdp_search"] = sdp_table
+            notes.append(
+                f"SDP structure search ({len(sdp_table)} structures {{n, m, delay}}, by n and m = n first; a "
+                f"later one is kept only when it beats the one kept by {100 * SDP_ORDER_MARGIN:g} %): "
+                + ", ".join(f"{{{r['n']}, {r['m']}, {r['delay']}}} {r['score']:.4g}"
+                            + ("" if r["sdp"] else " (linear)")
+                            + (f" ({r['lead_const']} constant)" if "lead_const" in r else "")
+                            for r in sdp_table))
         if (
-            ranges is not None
+            wild is None
+            and ranges is not None
             and best is not None
             and (n, m, d) != (int(best["n"]), int(best["m"]), int(best["delay"]))
         ):
@@ -770,18 +826,15 @@ def identify(
                 + f" (structure {how}): their numerators are estimated with the SDPs (constant unless "
                 "--sdp gives them a state)"
             )
-        with _status("SDP estimation (KF/FIS back-fitting, ML NVRs)", off=as_json):
-            result = sdp(uu, yy, (n, m, d), states=st, offset=use_offset, v=vv or None, inputs=vin or None)
-        with _status("SDP parameterisation (forms by hold-out simulation error)", off=as_json):
-            model = fit(
-                result,
-                forms=forms,
-                validate=val,
-                dt=dt,
-                name=f"identified from {data.name}",
-                clip=clip,
-                folds=2 if criterion == "sim" else 1,
-            )
+        if wild is not None:
+            result, model = searched  # the structure search fitted it
+        else:
+            with _status("SDP estimation (KF/FIS back-fitting, ML NVRs)", off=as_json):
+                result = sdp(uu, yy, (n, m, d), states=st, offset=use_offset, v=vv or None,
+                             inputs=vin or None)
+            with _status("SDP parameterisation (forms by hold-out simulation error)", off=as_json):
+                model = fit(result, forms=forms, validate=val, dt=dt, name=f"identified from {data.name}",
+                            clip=clip, folds=2 if criterion == "sim" else 1)
         ident = model.meta["identification"]
         checks = ident["checks"]
         notes.extend(ident.get("notes", []))
@@ -833,7 +886,8 @@ def identify(
         + (
             "ranked by BIC of the closed-loop IV fits"
             if closed_res is not None
-            else (f"ranked by {rank_by}" if states is None else "structure from --sdp")
+            else (f"ranked by {rank_by}" if states is None
+                  else ("by the SDP structure search" if wild is not None else "structure from --sdp"))
         )
     )
     if states is not None:
@@ -870,6 +924,92 @@ def identify(
         console.print(
             f"model: {path}\nfigures: {', '.join(figs)}", markup=False, highlight=False, soft_wrap=True
         )
+
+
+#: relative improvement of the selection RMS that a larger SDP structure needs over every smaller one
+SDP_ORDER_MARGIN = 0.05
+
+
+def _sdp_structure_search(
+    uu: np.ndarray, yy: np.ndarray, wild: dict[str, str], ranges: dict[str, list[int]], use_offset: bool,
+    val: tuple[Any, ...] | None, dt: float, name: str, clip: bool, criterion: str | None,
+    quiet: bool,
+) -> tuple[int, int, int, dict[str, str], list[dict[str, Any]], tuple[Any, Any]]:
+    """Fit the SDP route at every structure of ``ranges``: the chosen one, the table, its fit.
+
+    Each structure's states are :func:`expand_wildcards` of ``wild``; its score is the route's own
+    selection figure of the model it returns (``final_rms``: the validation RMS with ``--validate``,
+    else the blocked 2-fold cross-validation RMS; the same blocks for every structure).  A model the
+    route's checks refuse (unstable, an integrator, a near pole-zero cancellation) scores inf.
+
+    With m >= 2, when the route returns the linear model or one whose local linearisation has an
+    inverse response the record does not show (:func:`pidplus.ident._fit._inverse_response`), the
+    structure is refitted with its leading b constant (the remedy that note names) and that fit is
+    used when it is an SDP model.
+
+    The walk: by n, and for each n the numerator order m = n first (a continuous plant of order n
+    sampled under a zero-order hold has n numerator terms: its sampling zeros; the coupled tanks'
+    m = 1 model fits as well as m = 2 and its margin-scheduled design has Ms 4.9 on the plant
+    against 1.6 on the model), then the others by m, then the delay.  A later structure replaces
+    the kept one only when its score is below (1 - :data:`SDP_ORDER_MARGIN`) times the kept one's:
+    parsimony, as the linear route's margin.  The delay is searched too: the linear search's
+    delay is a linear model's (on the heat exchanger it ranks delay 2 first; the SDP route's best
+    is delay 1).
+    """
+    import math
+
+    from pidplus.ident import fit
+    from pidplus.ident._sdp import sdp
+
+    def one(n: int, m: int, d: int, st: dict[str, str]) -> dict[str, Any]:
+        row: dict[str, Any] = {"n": n, "m": m, "delay": d, "score": math.inf, "sdp": False}
+        with _status(f"SDP structure search: {{{n}, {m}, {d}}}", off=quiet):
+            try:
+                res = sdp(uu, yy, (n, m, d), states={k: v for k, v in st.items() if v.lower() != "const"},
+                          offset=use_offset or "offset" in st)
+                mdl = fit(res, validate=val, dt=dt, name=f"identified from {name}", clip=clip,
+                          folds=2 if criterion == "sim" else 1)
+            except (DataError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                return {**row, "error": str(exc).splitlines()[0][:200]}
+        ident = mdl.meta["identification"]
+        ck = ident.get("checks", {})
+        row["sdp"] = not mdl.is_linear
+        if not ck.get("stable", True) or ck.get("integrator") or ck.get("cancellation"):
+            return {**row, "error": "; ".join(ck.get("warnings", [])) or "not usable"}
+        score = float(ident.get("selection", {}).get("final_rms", math.nan))
+        if val is not None and ident.get("rms_val") is not None:
+            score = float(ident["rms_val"])
+        return {**row, "score": score if math.isfinite(score) else math.inf, "forms": ident.get("forms", {}),
+                "inverse": ident.get("inverse_response") is not None, "states": st, "_fit": (res, mdl)}
+
+    grid = sorted(((n, m, d) for n in ranges["n"] for m in ranges["m"] for d in ranges["delay"]),
+                  key=lambda p: (p[0], p[1] != p[0], p[1], p[2]))
+    rows: list[dict[str, Any]] = []
+    for n, m, d in grid:
+        st = expand_wildcards(wild, n, m, d)
+        row = one(n, m, d, st)
+        lead = f"b{d}"
+        if m >= 2 and st.get(lead, "const").lower() != "const" and (not row["sdp"] or row.get("inverse")):
+            alt = one(n, m, d, {**st, lead: "const"})
+            if alt["sdp"] and math.isfinite(alt["score"]) and not alt.get("inverse"):
+                row = {**alt, "lead_const": lead}
+        rows.append(row)
+    kept: dict[str, Any] | None = None
+    for r in rows:
+        better = kept is None or r["score"] < (1.0 - SDP_ORDER_MARGIN) * kept["score"]
+        if math.isfinite(r["score"]) and better:
+            kept = r
+    if kept is None:
+        raise DataError(
+            "the SDP structure search found no acceptable model at any order of --search ("
+            + "; ".join(f"{{{r['n']}, {r['m']}, {r['delay']}}}: {r.get('error', 'no score')}" for r in rows)
+            + "); try other states, --offset on, or the linear route (--search without --sdp)")
+    kept["chosen"] = True
+    fitted, states = kept.pop("_fit"), kept.pop("states")
+    for r in rows:
+        r.pop("_fit", None)
+        r.pop("states", None)
+    return int(kept["n"]), int(kept["m"]), int(kept["delay"]), states, rows, fitted
 
 
 def _oe_refinement(
