@@ -1,10 +1,13 @@
-"""The user path on the three first-principles plants (issue 26), run on the plants themselves.
+"""The user path on the first-principles plants (issue 26), run on the plants themselves.
 
-For each plant of :mod:`pidplus.sim.plants` (pH CSTR, Torricelli tank, heat exchanger):
+For each plant of :mod:`pidplus.sim.plants` (pH CSTR, Torricelli tank, heat exchanger; and the
+coupled tanks, ``tank2``, added after the path's options were chosen on the other three):
 
 1. an identification experiment: multi-level steps of the input (levels and seeds not those of
    ``bench/ph_identify.py``), 0.2 % measurement noise, written to CSV;
-2. ``pidplus identify data.csv --u u --y y --dt DT --sdp "a1=y[k-1],b1=y[k-1]"`` (the issue's route);
+2. ``pidplus identify data.csv --u u --y y --dt DT --search n=1:2,m=1:2,delay=1:2 --sdp
+   "a*=y[k-1],b*=y[k-1]"`` (the SDP structure search; on the first three plants it writes the
+   models of the issue's route ``--sdp "a1=y[k-1],b1=y[k-1]"``);
 3. ``pidplus design model.toml --out c.toml --u-min LO --u-max HI`` (defaults);
 4. the tuning of that controller file on the identified model (``pidplus.evaluation.tune``, the
    function behind ``pidplus tune``) to the spec "minimise IAE subject to Ms <= 1.6" with no robust
@@ -80,6 +83,10 @@ PLANTS: dict[str, dict[str, Any]] = {
                                                                             10.0, 15.0, 8.0],
               "hold": 150, "u": (0.0, 20.0), "r": [12.0, 25.0, 8.0, 12.0], "dist": (0.0, 1.0)},
 }
+#: the identification of the user path: the SDP structure search, every a_i and b_j on y[k-1] (on the
+#: tank, the heat exchanger and pH it writes the same models as ``--sdp a1=y[k-1],b1=y[k-1]``, the
+#: path's route before the coupled tanks; there that route kept a linear first-order model)
+IDENTIFY = ["--search", "n=1:2,m=1:2,delay=1:2", "--sdp", "a*=y[k-1],b*=y[k-1]"]
 #: the spec of the PI tuned on the plant (the plant is known exactly: nominal)
 SPEC = Spec(criterion="iae", max_ms=1.6)
 #: the default robust score of a controller file (``robust="auto"`` resolved): the worst over the model's
@@ -170,8 +177,7 @@ def user_path(name: str, folder: Path, *, pi: bool = True, design_args: str = ""
     data = experiment(name, folder)
     dt = cfg["make"]().dt
     mfile, cfile = folder / f"{name}-model.toml", folder / f"{name}-c.toml"
-    _pidplus("identify", str(data), "--u", "u", "--y", "y", "--dt", f"{dt:g}", "--sdp", "a1=y[k-1],b1=y[k-1]",
-             "--out", str(mfile))
+    _pidplus("identify", str(data), "--u", "u", "--y", "y", "--dt", f"{dt:g}", *IDENTIFY, "--out", str(mfile))
     lo, hi = cfg["u"]
     des = _pidplus("design", str(mfile), "--out", str(cfile), "--u-min", f"{lo:g}", "--u-max", f"{hi:g}",
                    *shlex.split(design_args))
@@ -492,7 +498,7 @@ def reference_sweep(name: str, folder: Path, design_args: str, taus: list[float 
     data = experiment(name, folder)
     dt = cfg["make"]().dt
     mfile, cfile = folder / f"{name}-model.toml", folder / f"{name}-c.toml"
-    how = ["--sdp", "a1=y[k-1],b1=y[k-1]"] if route == "sdp" else ["--search", "n=1:1,m=1:1,delay=1:1"]
+    how = IDENTIFY if route == "sdp" else ["--search", "n=1:1,m=1:1,delay=1:1"]
     _pidplus("identify", str(data), "--u", "u", "--y", "y", "--dt", f"{dt:g}", *how, "--out", str(mfile))
     lo, hi = cfg["u"]
     _pidplus("design", str(mfile), "--out", str(cfile), "--u-min", f"{lo:g}", "--u-max", f"{hi:g}",

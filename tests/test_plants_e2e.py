@@ -109,6 +109,22 @@ MS_PLANT: dict[str, dict[str, float]] = {
 }
 PI_PLANT_IAE = {"ph": 327.0, "tank": 429.5, "hx": 753.1}
 
+@pytest.mark.slow  # ~6 min on this machine: identify's structure search, tune, two PI searches
+def test_coupled_tanks_held_back_user_path_holds_on_the_plant(tmp_path):
+    """The plant held back from the path's options (docs/evaluation.md, "A plant held back"): with the
+    SDP structure search and the documented two-degree-of-freedom design, the identified model is
+    second order, the loop is stable on the plant and beats both PIs tuned on the plant; ``tune``
+    is not worse on the plant by more than 10 %."""
+    e2e = _bench()
+    res = e2e.user_path("tank2", tmp_path, design_args="--max-ms 1.6 --reference-tau 0")
+    ctrl = res["_controllers"]["design"]
+    assert res["identified"] == "SDP" and ctrl.model.n == 2
+    assert res["design"]["diverged"] == 0.0 and math.isfinite(res["design_ms_plant_dense"])
+    assert res["design"]["iae"] <= res["pi"]["iae"] and res["design"]["iae"] <= res["pi_plant"]["iae"]
+    assert res["tuned"]["iae"] <= 1.10 * res["design"]["iae"]
+    assert res["design_ms_plant_dense"] < 1.8  # 1.71 recorded: over the 1.6 on the model (the docs say so)
+
+
 @pytest.mark.slow  # ~1 min on a loaded machine
 def test_the_ph_demonstrators_model_tuned_by_default_is_not_worse_on_the_plant():
     """The pH demonstrator's SDP model (``ph_model.toml``) designed and tuned with the defaults: the

@@ -1471,7 +1471,8 @@ def _against_untuned(best: DesignResult, base: tuple[SDPPIDPlus, dict[str, float
         ev.space = saved
     kept.controller, kept.x, kept.names = ctrl0, [], []
     kept.kept_untuned, kept.untuned = True, best.untuned
-    notes.append(f"no tuned design did better than the untuned one ({than}): kept the untuned design")
+    notes.append(f"no tuned design did better than the untuned one on every plant of the robust set "
+                 f"({than}): kept the untuned design")
     kept.notes = notes
     return kept
 
