@@ -316,3 +316,25 @@ def test_design_without_max_ms_says_when_its_margin_is_above_1_6(tmp_path, a, b,
     r2 = runner.invoke(app, ["design", str(m), "--out", str(tmp_path / "c2.toml"), "--u-min", "-10",
                              "--u-max", "10", "--max-ms", "1.6"])
     assert r2.exit_code == 0 and "--max-ms 1.6 sets" not in r2.stderr
+
+
+@pytest.mark.parametrize("target", [1.2, 1.6, 2.5, 4.0])
+def test_design_says_when_the_margin_binds_nowhere(tmp_path, target: float) -> None:  # type: ignore[no-untyped-def]
+    """The one-line note appears exactly when every frozen point's Ms is > 1 % under the target (the loop
+    is then the weight search's fastest); the Ms figures are the JSON's, recomputed by the schedule."""
+    import json
+
+    mfile = _model_file(tmp_path, _model())
+    out = tmp_path / "c.toml"
+    r = runner.invoke(app, ["design", mfile, "--out", str(out), "--u-min", "0", "--u-max", "20",
+                            "--frozen", "y=4", "--max-ms", f"{target:g}", "--local", "off", "--json"])
+    assert r.exit_code == 0, r.output
+    info = json.loads(r.stdout)["margin"]
+    slack = all(info["met"]) and all(m < 0.99 * target for m in info["ms"])
+    noted = "binds at none" in r.stderr
+    assert noted == slack, (info["ms"], r.stderr)
+    if noted:
+        assert min(info["R"]) == pytest.approx(1e-6, rel=1e-9)  # the fastest weight of the search
+        assert len([ln for ln in r.stderr.splitlines() if "binds at none" in ln]) == 1
+    if target == 4.0:
+        assert noted  # this model's fastest loop has Ms below 4 at every frozen point

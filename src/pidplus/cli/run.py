@@ -244,6 +244,9 @@ def design(
                           soft_wrap=True)
     if msched is not None and not msched.met.all():
         err_console.print(_margin_unmet(msched, max_ms), soft_wrap=True)  # type: ignore[arg-type]
+    slack = _margin_slack(msched, max_ms) if msched is not None else None  # type: ignore[arg-type]
+    if slack is not None:
+        err_console.print(slack, soft_wrap=True)
     if msched is None and demo is None:
         _note_margin(ctrl)
 
@@ -331,6 +334,27 @@ def _margin_unmet(ms: Any, max_ms: float) -> str:
     return (f"note: Ms <= {max_ms:g} cannot be met at {len(bad)} of {ms.knots.size} frozen point(s): "
             + ", ".join(bad) + "; the fastest weight within 1 % of the least Ms is used there (no loop of "
             "these weights reaches the target; try other --q, or a larger --max-ms)")
+
+
+def _margin_slack(ms: Any, max_ms: float) -> str | None:
+    """One line when the target binds nowhere: the loop is the search's fastest (issue 26), else None.
+
+    A frozen point whose Ms at the fastest weight of the search is more than 1 % under the target
+    does not bind (``_bisect_weight`` returns that weight).  When none binds, the design is the
+    fastest loop of the search, whose margin rests on the model's fast dynamics, the part an
+    identification experiment tests least: on the coupled tanks (docs/evaluation.md) such a loop
+    had Ms 1.18-1.49 on its model and 1.71 on the plant.
+    """
+    import numpy as np
+
+    m = np.asarray(ms.ms, dtype=float)
+    if not (np.all(np.asarray(ms.met, bool)) and m.size and np.all(m < 0.99 * max_ms)):
+        return None
+    r = float(np.min(ms.R))
+    return (f"note: Ms <= {max_ms:g} binds at none of the {m.size} frozen point(s) (at most "
+            f"{float(m.max()):.3g}): the loop is the fastest the weight search allows (R = {r:.3g}), and its "
+            "margin rests on the model's fast dynamics, which a step experiment tests least; a loop that "
+            "keeps a margin for them: a smaller --max-ms, or the LQ design without it (--lq)")
 
 
 def _cli_words(msg: str) -> str:
