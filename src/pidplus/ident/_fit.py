@@ -1202,7 +1202,8 @@ def _fit(
             f"the model's local linearisation has an inverse response at y = {at:.4g} (its first input "
             "coefficient against the sign of its gain) that the record's steps do not show: a fit "
             "within the noise, which a design takes for the plant's; "
-            "a smaller numerator order m, or the leading b constant (--sdp b1=const), avoids it")
+            f"a smaller numerator order m, or the leading b constant (--sdp b{int(res.structure[2])}=const), "
+            "avoids it")
     ident["notes"] = notes
     model.meta["identification"] = ident
     return model
