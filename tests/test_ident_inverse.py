@@ -128,3 +128,17 @@ def test_a_real_inverse_response_is_kept():
     assert _inverse_response(model) is not None
     for _, zeros, total in _local_zeros(model, 5):
         assert total > 0 and any(z.real > 1.0 for z in zeros)
+
+
+@settings(max_examples=200, deadline=None)
+@given(b1=st.floats(-5, 5).filter(lambda v: abs(v) > 1e-3), b2=st.floats(-5, 5))
+def test_inverse_lead_of_two_terms_is_a_real_zero_beyond_one(b1, b2):
+    """For b1 z + b2 with |b1| >= 10 % of max |b|: an inverse lead iff the zero -b2/b1 is real and > 1
+    (numpy's root, an independent route), the sum of b not zero."""
+    from pidplus.ident._fit import _inverse_lead
+
+    if abs(b1) < 0.1 * max(abs(b1), abs(b2)) or abs(b1 + b2) < 1e-9:
+        return  # the lead is b2 (a delay the fit rounds away), or no static gain
+    zero = np.roots([b1, b2])
+    beyond = zero.size == 1 and abs(zero[0].imag) < 1e-12 and zero[0].real > 1.0
+    assert _inverse_lead([b1, b2]) == beyond
