@@ -54,6 +54,8 @@ def test_data_inverse_is_false_without_steps_or_on_bad_input():
     assert not _data_inverse(np.zeros(200), rng.normal(size=200), 1)  # no step at all
     assert not _data_inverse(np.ones(5), np.ones(5), 1)  # too short
     assert not _data_inverse(np.r_[np.zeros(100), np.ones(100)], np.full(200, np.nan), 1)
+    t = np.arange(500)
+    assert not _data_inverse(np.sin(0.01 * t), rng.normal(size=500), 1)  # smooth input: no step at all
 
 
 def _tanks_record(seed=26):

@@ -1279,6 +1279,8 @@ def _data_inverse(u: Any, y: Any, delay: int, *, rel_step: float = 0.1, early: i
     d2 = np.diff(yy, 2)
     sigma = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6.0)
     steps = np.flatnonzero(np.abs(np.diff(uu)) >= rel_step * span) + 1
+    if steps.size == 0:  # a smooth input (a slow sine, a ramp): no step to judge
+        return False
     ends = np.r_[steps[1:], uu.size]
     judged = against = 0
     for k, e in zip(steps, ends, strict=True):
