@@ -39,6 +39,8 @@ the two-degree-of-freedom SDP-PID+ is compared with PIs that have it too.
     python bench/e2e_plants.py --ph-scheduled-pi   # the best scheduled PI+ law searched on the plant
     python bench/e2e_plants.py --reference-sweep ph --design-args "--max-ms 1.4" --taus none,0,9.3,21.6
                                              # the model reference's TAU: IAE on the plant, robust score
+    python bench/e2e_plants.py --designs tank2 --design-list ";--max-ms 1.6" [--identify-args ARGS]
+                                             # one identification, several designs run on the plant
 
 Prints one row per controller: IAE on the plant, overshoot (% of the largest move), Ms at the frozen
 points (of the design model; the PI's of the identified model or of the plant), Ms on the plant.
@@ -529,6 +531,38 @@ def reference_sweep(name: str, folder: Path, design_args: str, taus: list[float 
     return out
 
 
+def design_variants(name: str, folder: Path, designs: list[str],
+                    identify_args: list[str] | None = None) -> dict[str, Any]:
+    """Identify plant ``name``'s experiment once, then run each ``pidplus design`` option set on the plant.
+
+    ``identify_args`` (default :data:`IDENTIFY`) replace the user path's identification options, e.g.
+    the fixed first-order route ``--sdp "a1=y[k-1],b1=y[k-1]"`` the path had before the structure
+    search.  Each row: IAE and overshoot on the plant scenario, Ms on the plant (dense grid), the
+    Ms line and notes of ``design`` (docs/evaluation.md, "A plant held back").
+    """
+    cfg = PLANTS[name]
+    data = experiment(name, folder)
+    dt = cfg["make"]().dt
+    mfile, cfile = folder / f"{name}-model.toml", folder / f"{name}-c.toml"
+    how = IDENTIFY if identify_args is None else identify_args
+    ident = _pidplus("identify", str(data), "--u", "u", "--y", "y", "--dt", f"{dt:g}", *how,
+                     "--out", str(mfile))
+    lo, hi = cfg["u"]
+    d, dense = plant_scenario(name), margin_points(name, MARGIN_LEVELS)
+    rows = []
+    for args in designs:
+        des = _pidplus("design", str(mfile), "--out", str(cfile), "--u-min", f"{lo:g}", "--u-max", f"{hi:g}",
+                       *shlex.split(args))
+        c = load_controller(cfile)
+        f = _on_plant(c, d)
+        lines = [ln for ln in (des.stdout + "\n" + des.stderr).splitlines()
+                 if ln.startswith("Ms at the frozen points") or "binds at none" in ln]
+        rows.append({"design_args": args, "iae": f["iae"], "overshoot_pct": f["overshoot_pct"],
+                     "ms_plant_dense": ms_on_plant(c, dense), "margin_lines": lines})
+    chose = [ln for ln in ident.stderr.splitlines() if ln.startswith("chose")]
+    return {"plant": name, "identify_args": how, "chose": chose[0] if chose else "", "rows": rows}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plants", default="ph,tank,hx")
@@ -547,7 +581,23 @@ def main() -> None:
                     help="only the model reference's TAU on PLANT (with --design-args, --taus, --route)")
     ap.add_argument("--taus", default="none,0,5,10,20", help="reference time constants, s (none: without)")
     ap.add_argument("--route", default="sdp", choices=("sdp", "linear"), help="--reference-sweep: the model")
+    ap.add_argument("--designs", metavar="PLANT",
+                    help="only: identify PLANT once, run each of --design-list on the plant")
+    ap.add_argument("--design-list", default=";--max-ms 1.6",
+                    help='--designs: option sets of `pidplus design`, ";"-separated ("" = the defaults)')
+    ap.add_argument("--identify-args", help="--designs: identification options instead of the user path's")
     args = ap.parse_args()
+    if args.designs:
+        with tempfile.TemporaryDirectory() as tmp:
+            res = design_variants(args.designs, Path(tmp), args.design_list.split(";"),
+                                  None if args.identify_args is None else shlex.split(args.identify_args))
+        print(f"{res['plant']}: identify {' '.join(res['identify_args'])}: {res['chose']}")
+        for row in res["rows"]:
+            print(f"  design [{row['design_args']}]: IAE on the plant {row['iae']:.5g}, overshoot "
+                  f"{row['overshoot_pct']:.3g} %, Ms on the plant {row['ms_plant_dense']:.3g}")
+            for ln in row["margin_lines"]:
+                print("    " + ln)
+        return
     if args.reference_sweep:
         taus = [None if t == "none" else float(t) for t in args.taus.split(",")]
         with tempfile.TemporaryDirectory() as tmp:

@@ -1,10 +1,10 @@
 """An SDP model may not invent an inverse response the record does not show (issue 26).
 
 On the coupled tanks (two Torricelli tanks in series, ``CoupledTanks``: second order, no inverse
-response) the best-fitting n = 2, m = 2 SDP candidate turned b1 negative above 15 cm: a dip of
-0.03 cm under 0.06 cm of noise, invisible in the fit and fatal to the design (unstable on the
-plant).  ``fit`` now rejects such candidates unless the record's own steps show an inverse
-response (``_data_inverse``); a plant that has one keeps it.
+response) the best-fitting n = 2, m = 2 SDP candidate turned its local b1 negative above 15 cm, a
+first-sample dip the free-run fit hardly weighs, and its design was unstable on the plant.
+``fit`` now rejects such candidates unless the record's own steps show an inverse response
+(``_data_inverse``); a plant that has one keeps it.
 """
 
 from __future__ import annotations

@@ -472,8 +472,6 @@ def identify(
     """
     from pidplus.ident import search, sriv
     from pidplus.ident._checks import data_bounds
-    from pidplus.ident._fit import fit
-    from pidplus.ident._sdp import sdp
     from pidplus.ident._validate import min_samples_for
 
     # ---- every option and the data checked before any estimation
@@ -826,15 +824,9 @@ def identify(
                 + f" (structure {how}): their numerators are estimated with the SDPs (constant unless "
                 "--sdp gives them a state)"
             )
-        if wild is not None:
-            result, model = searched  # the structure search fitted it
-        else:
-            with _status("SDP estimation (KF/FIS back-fitting, ML NVRs)", off=as_json):
-                result = sdp(uu, yy, (n, m, d), states=st, offset=use_offset, v=vv or None,
-                             inputs=vin or None)
-            with _status("SDP parameterisation (forms by hold-out simulation error)", off=as_json):
-                model = fit(result, forms=forms, validate=val, dt=dt, name=f"identified from {data.name}",
-                            clip=clip, folds=2 if criterion == "sim" else 1)
+        result, model = searched if wild is not None else _sdp_route(  # the search fitted it already
+            uu, yy, (n, m, d), st, use_offset, val, dt, data.name, clip, criterion, quiet=as_json,
+            forms=forms, v=vv or None, inputs=vin or None)
         ident = model.meta["identification"]
         checks = ident["checks"]
         notes.extend(ident.get("notes", []))
@@ -930,6 +922,28 @@ def identify(
 SDP_ORDER_MARGIN = 0.05
 
 
+def _sdp_route(
+    uu: np.ndarray, yy: np.ndarray, triad: tuple[int, int, int], states: dict[str, str], offset: bool,
+    val: tuple[Any, ...] | None, dt: float, name: str, clip: bool, criterion: str | None, *, quiet: bool,
+    forms: dict[str, str] | None = None, v: dict[str, np.ndarray] | None = None,
+    inputs: dict[str, tuple[int, int]] | None = None, label: str = "",
+) -> tuple[Any, Any]:
+    """Run the SDP route at one structure: back-fitting (``sdp``), then forms and refinement (``fit``).
+
+    ``states``: the non-constant ones.  ``label`` prefixes the two spinner texts (the search's
+    structure); ``quiet`` (``--json``) shows none.
+    """
+    from pidplus.ident import fit
+    from pidplus.ident._sdp import sdp
+
+    with _status(f"{label}SDP estimation (KF/FIS back-fitting, ML NVRs)", off=quiet):
+        result = sdp(uu, yy, triad, states=states, offset=offset, v=v, inputs=inputs)
+    with _status(f"{label}SDP parameterisation (forms by hold-out simulation error)", off=quiet):
+        model = fit(result, forms=forms, validate=val, dt=dt, name=f"identified from {name}", clip=clip,
+                    folds=2 if criterion == "sim" else 1)
+    return result, model
+
+
 def _sdp_structure_search(
     uu: np.ndarray, yy: np.ndarray, wild: dict[str, str], ranges: dict[str, list[int]], use_offset: bool,
     val: tuple[Any, ...] | None, dt: float, name: str, clip: bool, criterion: str | None,
@@ -949,7 +963,7 @@ def _sdp_structure_search(
 
     The walk: by n, and for each n the numerator order m = n first (a continuous plant of order n
     sampled under a zero-order hold has n numerator terms: its sampling zeros; the coupled tanks'
-    m = 1 model fits as well as m = 2 and its margin-scheduled design has Ms 4.9 on the plant
+    m = 1 model fits as well as m = 2 and its margin-scheduled design has Ms 4.87 on the plant
     against 1.6 on the model), then the others by m, then the delay.  A later structure replaces
     the kept one only when its score is below (1 - :data:`SDP_ORDER_MARGIN`) times the kept one's:
     parsimony, as the linear route's margin.  The delay is searched too: the linear search's
@@ -958,19 +972,14 @@ def _sdp_structure_search(
     """
     import math
 
-    from pidplus.ident import fit
-    from pidplus.ident._sdp import sdp
-
     def one(n: int, m: int, d: int, st: dict[str, str]) -> dict[str, Any]:
         row: dict[str, Any] = {"n": n, "m": m, "delay": d, "score": math.inf, "sdp": False}
-        with _status(f"SDP structure search: {{{n}, {m}, {d}}}", off=quiet):
-            try:
-                res = sdp(uu, yy, (n, m, d), states={k: v for k, v in st.items() if v.lower() != "const"},
-                          offset=use_offset or "offset" in st)
-                mdl = fit(res, validate=val, dt=dt, name=f"identified from {name}", clip=clip,
-                          folds=2 if criterion == "sim" else 1)
-            except (DataError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
-                return {**row, "error": str(exc).splitlines()[0][:200]}
+        try:
+            res, mdl = _sdp_route(uu, yy, (n, m, d), {k: v for k, v in st.items() if v.lower() != "const"},
+                                  use_offset or "offset" in st, val, dt, name, clip, criterion, quiet=quiet,
+                                  label=f"structure {{{n}, {m}, {d}}}: ")
+        except (DataError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+            return {**row, "error": str(exc).splitlines()[0][:200]}
         ident = mdl.meta["identification"]
         ck = ident.get("checks", {})
         row["sdp"] = not mdl.is_linear

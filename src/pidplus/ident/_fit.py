@@ -877,7 +877,9 @@ def _fit(
 
     N = y.size
     bounds = data_bounds(u, y)
-    lead_ok = not _data_inverse(u, y, int(res.structure[2]))
+    # a numerator of one term has no inverse response: the check (7 equilibria per candidate and fold)
+    # is run only for m >= 2, and only when the record's steps do not show one themselves
+    check_lead = res.structure[1] >= 2 and not _data_inverse(u, y, int(res.structure[2]))
 
     def stable(fs: list[ParamFit], local: bool = False) -> bool:
         """Tell whether a candidate is acceptable: stable frozen models, a gain of one sign over the data.
@@ -892,9 +894,9 @@ def _fit(
             return False
         # an inverse response the record's own steps do not show is a factorisation of the SDPs
         # within the noise, not the plant (issue 26: the coupled tanks' best-fitting linear-form
-        # n=2, m=2 model turns b1 negative above 15 cm, a dip of 0.03 cm under 0.06 cm of noise,
-        # and its design is unstable on the plant there)
-        return not lead_ok or _inverse_response(mdl) is None
+        # n=2, m=2 model turns its local b1 negative above 15 cm, and its design was unstable on the
+        # plant there)
+        return not check_lead or _inverse_response(mdl) is None
 
     auto = [nm for nm in names if not res.params[nm].constant and
             _parse_form(nm, forms.get(nm, "auto"))[0] == "auto"]
@@ -1195,7 +1197,7 @@ def _fit(
         notes.append(f"fit on the data: {on} RMS {fig:.4g}; fit for control: {ident['relevance']['message']}")
     notes.extend(checks["warnings"])
     ident["checks"] = checks
-    at = _inverse_response(model) if lead_ok else None
+    at = _inverse_response(model) if check_lead else None
     if at is not None:
         ident["inverse_response"] = at
         notes.append(
@@ -1285,7 +1287,7 @@ def _data_inverse(u: Any, y: Any, delay: int, *, rel_step: float = 0.1, early: i
     judged = against = 0
     for k, e in zip(steps, ends, strict=True):
         first, last = k - 1 + delay, e - 1
-        if last - first < early + 5 or k < 1:
+        if last - first < early + 5:
             continue
         before = yy[k - 1]
         direction = math.copysign(1.0, yy[last] - before) if yy[last] != before else 0.0
