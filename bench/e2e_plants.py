@@ -66,7 +66,14 @@ from pidplus.evaluation._tune import Spec, spec_metrics, tune, tune_pid
 from pidplus.evaluation.baselines import ReferencePID
 from pidplus.runtime import load_controller
 from pidplus.sim import simulate
-from pidplus.sim.plants import PHCSTR, CoupledTanks, Demonstrator, HeatExchanger, TorricelliTank
+from pidplus.sim.plants import (
+    PHCSTR,
+    CoupledTanks,
+    Demonstrator,
+    ExothermicCSTR,
+    HeatExchanger,
+    TorricelliTank,
+)
 
 #: plant name -> (factory(disturbance), experiment levels, hold samples, u range, scenario levels on the
 #: plant (output), disturbance (before, after), y label)
@@ -84,6 +91,11 @@ PLANTS: dict[str, dict[str, Any]] = {
     "tank2": {"make": lambda d=None: CoupledTanks(disturbance=d), "levels": [8.0, 5.0, 11.0, 6.5, 13.5, 4.5,
                                                                             10.0, 15.0, 8.0],
               "hold": 150, "u": (0.0, 20.0), "r": [12.0, 25.0, 8.0, 12.0], "dist": (0.0, 1.0)},
+    # held back: added after the one-command options were chosen on the four above (2026-12-21,
+    # levels and scenario written by analogy to tank2 before any run): the Henson-Seborg CSTR
+    "cstr": {"make": lambda d=None: ExothermicCSTR(disturbance=d),
+             "levels": [292.0, 286.0, 297.0, 289.0, 300.0, 283.0, 295.0, 301.0, 292.0],
+             "hold": 150, "u": (280.0, 302.0), "r": [315.0, 326.0, 308.0, 315.0], "dist": (350.0, 355.0)},
 }
 #: the identification of the user path: the SDP structure search, every a_i and b_j on y[k-1] (on the
 #: tank, the heat exchanger and pH it writes the same models as ``--sdp a1=y[k-1],b1=y[k-1]``, the

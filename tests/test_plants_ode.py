@@ -15,7 +15,14 @@ from scipy.optimize import brentq
 
 from pidplus.evaluation.baselines import PID
 from pidplus.sim import simulate, simulate_batch
-from pidplus.sim.plants import PH_PARAMETERS, PHCSTR, CoupledTanks, HeatExchanger, TorricelliTank
+from pidplus.sim.plants import (
+    PH_PARAMETERS,
+    PHCSTR,
+    CoupledTanks,
+    ExothermicCSTR,
+    HeatExchanger,
+    TorricelliTank,
+)
 
 
 def _ph_reference(q1: float, q2: float, q3: float) -> float:
@@ -71,7 +78,8 @@ def test_ph_gain_changes_many_fold_between_ph_6_and_9():
 
 
 @pytest.mark.parametrize("make,u0,u1", [(PHCSTR, 15.6, 17.0), (TorricelliTank, 11.0, 15.0),
-                                       (HeatExchanger, 0.3, 0.6), (CoupledTanks, 8.0, 13.0)])
+                                       (HeatExchanger, 0.3, 0.6), (CoupledTanks, 8.0, 13.0),
+                                       (ExothermicCSTR, 290.0, 301.0)])
 def test_sampled_trajectory_matches_solve_ivp(make, u0, u1):
     plant = make()
     u = np.r_[np.full(3, u0), np.full(30, u1), np.full(20, 0.5 * (u0 + u1))]
@@ -112,6 +120,43 @@ def test_coupled_tanks_equilibria_and_local_poles():
     # the leak lowers only the lower tank
     assert p.steady_output(9.0, 1.0) == pytest.approx((8.0 / (0.057 * r)) ** 2)
     assert p.steady_state(9.0, 1.0)[0] == pytest.approx(p.steady_state(9.0)[0])
+
+
+def test_exothermic_cstr_benchmark_point_branch_and_local_dynamics():
+    """(R2) at Henson and Seborg's nominal point; the cold branch ends at the turning point of T_c(T);
+    the sampled linearisation is expm of the analytic Jacobian of (R1) (written here independently)."""
+    from scipy.linalg import expm
+
+    p = ExothermicCSTR()
+    C, T = p.steady_state(300.0)
+    assert C == pytest.approx(0.8773, abs=1e-4) and T == pytest.approx(324.48, abs=0.01)  # the benchmark's
+    np.testing.assert_allclose(p.rhs(p.steady_state(300.0), np.float64(300.0), np.float64(350.0)), 0.0,
+                               atol=1e-12)
+    tc_ign, t_ign = p.ignition()
+    assert 303.0 < tc_ign < 303.5 and 334.0 < t_ign < 337.0
+    h = 1e-3
+    assert p.coolant_for(t_ign - h) < tc_ign and p.coolant_for(t_ign + h) <= tc_ign + 1e-6  # a maximum
+    assert p.steady_output(tc_ign - 0.05) < t_ign + 1.0  # still cold just below it
+    assert p.steady_output(tc_ign + 0.05) > 360.0  # only the ignited branch above it
+    # the static gain grows towards ignition, the slower pole towards 1
+    k0, ER, qV, J, beta = 7.2e10 / 60.0, 8750.0, 1.0 / 60.0, 5e4 / 239.0, 5e4 / 23900.0 / 60.0
+    gains, slow = [], []
+    for tc in (282.0, 292.0, 301.0):
+        C, T = p.steady_state(tc)
+        k = k0 * np.exp(-ER / T)
+        dk = k * ER / T**2
+        Jc = np.array([[-qV - k, -dk * C], [J * k, -qV + J * dk * C - beta]])
+        Ad = expm(Jc * p.dt)
+        Bd = np.linalg.solve(Jc, (Ad - np.eye(2)) @ np.array([0.0, beta]))
+        A, B, Cm, _ = p.sampled_linearisation(tc)
+        np.testing.assert_allclose(A, Ad, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(B.ravel(), Bd, rtol=1e-6, atol=1e-9)
+        gains.append((Cm @ np.linalg.solve(np.eye(2) - A, B)).item())
+        slow.append(np.abs(np.linalg.eigvals(A)).max())
+    assert gains[0] < gains[1] < gains[2] and gains[2] / gains[0] > 2.5
+    assert slow[0] < slow[2] < 1.0
+    with pytest.raises(ValueError, match="no steady state"):
+        p.steady_state(100.0)
 
 
 def test_closed_loop_through_simulate_resets_the_plant_and_batches():

@@ -24,6 +24,7 @@ from pidplus.sim._simulation import SimResult, simulate
 __all__ = [
     "BITUMEN_READINGS",
     "CoupledTanks",
+    "ExothermicCSTR",
     "FOPDTMatrix",
     "HeatExchanger",
     "ODEPlant",
@@ -716,6 +717,94 @@ class CoupledTanks(ODEPlant):
         """Eq. (C3): the local time constants (s) of the two tanks at the steady state of u."""
         h = self.steady_state(u)
         return np.array([self.A1 / self.a1, self.A2 / self.a2]) * np.sqrt(2.0 * h / self.g)
+
+
+class ExothermicCSTR(ODEPlant):
+    """A jacketed CSTR with a first-order exothermic reaction A -> B, its temperature set by the coolant.
+
+        dC/dt = (q / V) (C_f - C) - k0 exp(-E / (R T)) C                                    (R1)
+        dT/dt = (q / V) (T_f - T) + J k0 exp(-E / (R T)) C + beta (T_c - T)
+
+    with J = -dH / (rho c_p) and beta = UA / (V rho c_p).  Input u = T_c, the coolant temperature
+    (K); output y = T, the reactor temperature (K); the disturbance stream the feed temperature
+    T_f (K).  The steady state solves (R2): C = (q/V) C_f / (q/V + k(T)) and
+    T_c = T - ((q/V) (T_f - T) + J k(T) C) / beta, an explicit T_c(T); this class keeps the cold
+    (low-conversion) branch, the smallest T whose T_c(T) is the input, which exists up to the
+    ignition point, the turning point of T_c(T) (T_c = 303.2 K, T = 336 K with the defaults; above
+    it only the ignited branch is left).  Towards it the static gain dT/dT_c grows without bound and
+    the slower pole approaches 1: a plant whose gain and speed both move with the operating point,
+    and not an SDP-TF.  Defaults: the CSTR benchmark of Henson and Seborg (M. A. Henson and D. E.
+    Seborg, *Nonlinear Process Control*, Prentice Hall, 1997, ch. 1; the parameters of Morningred
+    et al., Chem. Eng. Sci. 47(4), 1992, with E/R = 8 750 K): q = 100 L/min, V = 100 L,
+    C_f = 1 mol/L, T_f = 350 K, k0 = 7.2e10 1/min, dH = -5e4 J/mol, rho = 1 000 g/L,
+    c_p = 0.239 J/(g K), UA = 5e4 J/(min K); here in seconds, dt = 5 s.  A plant held back from the
+    choice of the issue-26 one-command options (docs/evaluation.md).
+    """
+
+    name = "exothermic CSTR"
+    u_range = (280.0, 302.0)
+    y_range = (290.0, 340.0)
+
+    def __init__(self, dt: float = 5.0, q: float = 100.0, V: float = 100.0, C_f: float = 1.0,
+                 T_f: float = 350.0, k0: float = 7.2e10, E_R: float = 8750.0, dH: float = -5e4,
+                 rho: float = 1000.0, c_p: float = 0.239, UA: float = 5e4, disturbance: Any = None,
+                 measured: bool = False) -> None:
+        super().__init__(disturbance, measured)
+        self.dt = float(dt)
+        # per second (the benchmark's constants are per minute)
+        self.qV, self.C_f, self.k0, self.E_R = q / V / 60.0, float(C_f), float(k0) / 60.0, float(E_R)
+        self.J, self.beta = -float(dH) / (rho * c_p), float(UA) / (V * rho * c_p) / 60.0
+        self.d_name, self.d_nominal = "T_f", float(T_f)
+
+    def rate(self, T: Any) -> Any:
+        """k(T) = k0 exp(-E / (R T)) (1/s)."""
+        return self.k0 * np.exp(-self.E_R / np.asarray(T, dtype=float))
+
+    def rhs(self, x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Eq. (R1), the disturbance the feed temperature."""
+        C, T = x[0], x[1]
+        r = self.rate(T) * C
+        return np.stack([self.qV * (self.C_f - C) - r, self.qV * (d - T) + self.J * r + self.beta * (u - T)])
+
+    def measure(self, x: np.ndarray) -> np.ndarray:
+        """Return the reactor temperature T (K)."""
+        return x[1]
+
+    def coolant_for(self, T: Any, d: Any = None) -> Any:
+        """Eq. (R2): the coolant temperature whose steady state is the reactor temperature T."""
+        T = np.asarray(T, dtype=float)
+        tf = self.d_nominal if d is None else float(d)
+        k = self.rate(T)
+        C = self.qV * self.C_f / (self.qV + k)
+        return T - (self.qV * (tf - T) + self.J * k * C) / self.beta
+
+    def steady_state(self, u: Any, d: Any = None) -> np.ndarray:
+        """Eq. (R2) on the cold branch: the smallest T with coolant_for(T) = u (brentq on a grid bracket)."""
+        from scipy.optimize import brentq
+
+        grid = np.linspace(250.0, 500.0, 2501)
+        g = self.coolant_for(grid, d)
+        us = np.atleast_1d(np.asarray(u, dtype=float))
+        Ts = np.empty(us.shape)
+        for i, uv in np.ndenumerate(us):
+            s = g - uv
+            j = np.flatnonzero(np.sign(s[:-1]) != np.sign(s[1:]))
+            if j.size == 0:
+                raise ValueError(f"coolant temperature {uv:g} K has no steady state in T = 250-500 K "
+                                 f"({self.name})")
+            a, b = grid[j[0]], grid[j[0] + 1]
+            Ts[i] = brentq(lambda T, uv=uv: float(self.coolant_for(T, d)) - uv, a, b, xtol=1e-13, rtol=1e-15)
+        k = self.rate(Ts)
+        C = self.qV * self.C_f / (self.qV + k)
+        out = np.stack([C, Ts]).astype(float)
+        return out[:, 0] if np.ndim(u) == 0 else out
+
+    def ignition(self, d: Any = None) -> tuple[float, float]:
+        """Return the turning point of the cold branch: (T_c, T) above which it no longer exists."""
+        grid = np.linspace(250.0, 500.0, 25001)
+        g = self.coolant_for(grid, d)
+        j = int(np.argmax(np.diff(g) < 0))
+        return float(g[j]), float(grid[j])
 
 
 class HeatExchanger(ODEPlant):
