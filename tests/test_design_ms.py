@@ -338,3 +338,33 @@ def test_design_says_when_the_margin_binds_nowhere(tmp_path, target: float) -> N
         assert len([ln for ln in r.stderr.splitlines() if "binds at none" in ln]) == 1
     if target == 4.0:
         assert noted  # this model's fastest loop has Ms below 4 at every frozen point
+
+
+def test_tune_keeps_the_tighter_margin_a_design_was_given(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A margin-scheduled design (target 1.3) tuned to a spec of Ms <= 1.6: scored on the model's range
+    (the default) the tuned loop keeps 1.3, the room the design left for the model's error, and the
+    result says so and states the margin it met; ``robust="nominal"`` trusts the model and uses 1.6."""
+    from pidplus.evaluation._tune import Spec, tune
+    from pidplus.runtime import save_controller
+
+    m = _model()
+    ctrl, _, _ = _ctrl(m, 1.3)
+    path = save_controller(ctrl, tmp_path / "c13.toml")
+    r = np.r_[np.full(20, 4.0), np.full(80, 6.0), np.full(80, 3.0)]
+    scen = {"r": r, "y0": ctrl.y0, "u0": ctrl.u0, "noise_std": 0.0, "u_min": 0.0, "u_max": 20.0}
+    kept, res = tune(str(path), Spec(criterion="iae", max_ms=1.6), scenario=scen, max_iter=1, popsize=4,
+                     raise_infeasible=False)
+    assert res.spec.max_ms == pytest.approx(1.3)
+    assert any("tighter than the spec's Ms <= 1.6" in n for n in res.notes)
+    assert res.figures["ms"] <= 1.3 * (1 + 1e-6)
+    assert modulus_margin(kept, frozen_points(m, ctrl.u0, ctrl.y0)) <= 1.3 * (1 + 1e-3)
+    _, nom = tune(str(path), Spec(criterion="iae", max_ms=1.6, robust="nominal"), scenario=scen, max_iter=1,
+                  popsize=4, raise_infeasible=False)
+    assert nom.spec.max_ms == pytest.approx(1.6)
+    assert not any("tighter than the spec" in n for n in nom.notes)
+    # a design without a target, or a looser one: the spec's margin
+    loose, _, _ = _ctrl(m, 2.0)
+    _, lres = tune(str(save_controller(loose, tmp_path / "c20.toml")), Spec(criterion="iae", max_ms=1.6),
+                   scenario=scen, max_iter=1, popsize=4,
+                   raise_infeasible=False)
+    assert lres.spec.max_ms == pytest.approx(1.6)

@@ -109,20 +109,50 @@ MS_PLANT: dict[str, dict[str, float]] = {
 }
 PI_PLANT_IAE = {"ph": 327.0, "tank": 429.5, "hx": 753.1}
 
-@pytest.mark.slow  # ~6 min on this machine: identify's structure search, tune, two PI searches
-def test_coupled_tanks_held_back_user_path_holds_on_the_plant(tmp_path):
-    """The plant held back from the path's options (docs/evaluation.md, "A plant held back"): with the
-    SDP structure search and the documented two-degree-of-freedom design, the identified model is
-    second order, the loop is stable on the plant and beats both PIs tuned on the plant; ``tune``
-    is not worse on the plant by more than 10 %."""
+#: the one design command of docs/evaluation.md ("One command on five plants"): the margin target on
+#: the model below the spec's 1.6, for the model's error (it held <= 1.6 on every plant's own
+#: linearisations), and the model reference at its time-optimal move
+ONE_COMMAND = "--max-ms 1.3 --reference-tau 0"
+#: the PI tuned on the held-back plants with its Ms judged on the plant (docs/evaluation.md)
+HELD_BACK_PI_PLANT = {"tank2": 3139.0, "cstr": 755.2}
+
+
+@pytest.mark.slow  # ~6 min (tank2), ~3 min (cstr) on this machine: structure search, tune, two PI searches
+@pytest.mark.parametrize("name", ["tank2", "cstr"])
+def test_held_back_plants_user_path_holds_on_the_plant(name, tmp_path):
+    """The plants held back from the path's options (docs/evaluation.md: the coupled tanks from the
+    structure search and the reference, the exothermic CSTR from the one command): with the SDP
+    structure search and the one command, the loop holds Ms <= 1.6 on the plant's own
+    linearisations, beats both PIs tuned on the plant, and ``tune`` is not worse on the plant by
+    more than 10 %."""
     e2e = _bench()
-    res = e2e.user_path("tank2", tmp_path, design_args="--max-ms 1.6 --reference-tau 0")
+    res = e2e.user_path(name, tmp_path, design_args=ONE_COMMAND)
     ctrl = res["_controllers"]["design"]
     assert res["identified"] == "SDP" and ctrl.model.n == 2
-    assert res["design"]["diverged"] == 0.0 and math.isfinite(res["design_ms_plant_dense"])
+    assert res["design"]["diverged"] == 0.0 and res["tuned"]["diverged"] == 0.0
     assert res["design"]["iae"] <= res["pi"]["iae"] and res["design"]["iae"] <= res["pi_plant"]["iae"]
+    assert res["pi_plant"]["iae"] == pytest.approx(HELD_BACK_PI_PLANT[name], rel=0.02)
     assert res["tuned"]["iae"] <= 1.10 * res["design"]["iae"]
-    assert res["design_ms_plant_dense"] < 1.8  # 1.71 recorded: over the 1.6 on the model (the docs say so)
+    assert res["design_ms_plant_dense"] <= 1.6  # the spec's margin, on the plant
+    assert res["tuned_ms"] <= 1.6 + 1e-9
+
+
+@pytest.mark.slow  # ~2 min: three identifications, one design each, run on the plants
+def test_one_command_holds_the_margin_on_the_three_plants_and_beats_the_plant_tuned_pi():
+    """The one command on the tank, the heat exchanger and pH (docs/evaluation.md): IAE on the plant
+    at most the PI holding its margin on the plant, Ms <= 1.6 on the plant's own linearisations; on
+    pH 0.89x, short of the 0.7x the issue asks (recorded, so a change shows)."""
+    import tempfile
+
+    e2e = _bench()
+    got = {}
+    for name in ("tank", "hx", "ph"):
+        with tempfile.TemporaryDirectory() as tmp:
+            row = e2e.design_variants(name, Path(tmp), [ONE_COMMAND])["rows"][0]
+        assert row["ms_plant_dense"] <= 1.6, name
+        assert row["iae"] <= PI_PLANT_IAE[name], name
+        got[name] = row["iae"]
+    assert got["ph"] / PI_PLANT_IAE["ph"] == pytest.approx(0.891, abs=0.01)
 
 
 @pytest.mark.slow  # ~1 min on a loaded machine

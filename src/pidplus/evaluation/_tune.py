@@ -1280,7 +1280,11 @@ def tune(
     derivative state's high-frequency gain; see :func:`_other_forms`).  When a robust score is asked
     but the model gives one plant (one gain across its range: a linear model), the untuned design's
     Ms becomes the margin limit if it is tighter than ``max_ms``: the model cannot say how wrong it
-    is, and the tuned loop gives up none of the robustness the untuned design had.  The default
+    is, and the tuned loop gives up none of the robustness the untuned design had.  Likewise a
+    margin-scheduled design (``design --max-ms``) whose target is tighter than ``max_ms`` keeps its
+    target unless ``robust="nominal"``: the designer's room for the model's error, which no score on
+    the model sees (on the coupled tanks a tune to 1.6 on the model of a 1.3 design was unstable on
+    the plant's own linearisations; docs/evaluation.md).  The default
     ``spec.robust = "auto"`` (:func:`resolve_robust`) scores a scenario whose plant is the model
     itself (a model or controller file) over the model's range, not on the model alone; a tuned
     design that wins on a robust set but is worse than the untuned one on the nominal model by more
@@ -1298,6 +1302,19 @@ def tune(
     if spec._auto and spec.robust != "nominal":
         notes.append(f"scored on the model alone, so robust by default: worst over {ev.draws.size} "
                      "plant(s), the model's local gains over its range; robust='nominal' trusts the model")
+    target_ms = getattr(getattr(d.design, "R_schedule", None), "max_ms", None)
+    if target_ms is not None and spec.robust != "nominal" and (spec.max_ms is None
+                                                               or target_ms < spec.max_ms):
+        # a margin-scheduled design (design --max-ms) whose target is tighter than the spec's: that
+        # target is the room its designer left for the model's error, which a score on the model cannot
+        # see; the tuned loop keeps it (docs/evaluation.md, "One command on five plants")
+        was = "no margin" if spec.max_ms is None else f"Ms <= {spec.max_ms:.3g}"
+        notes.append(f"the design holds Ms <= {target_ms:.3g} at its frozen points (design --max-ms), "
+                     f"tighter than the spec's {was}: the tuned loop keeps it, the room left for the model's "
+                     "error; --robust nominal trusts the model and uses the spec's")
+        spec = spec.model_copy(update={"max_ms": float(target_ms)})
+        ev = _Evaluator(d, spec, space, seed, pid=False)
+        base = _untuned(d, ev, space, scheduled)
     if base is not None and spec.robust != "nominal" and ev.draws.size == 1:
         # the robust set is the nominal plant alone (a model with one gain across its range): the model
         # cannot say how wrong it is, so the tuned loop keeps at least the untuned design's margin
