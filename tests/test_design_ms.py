@@ -368,3 +368,23 @@ def test_tune_keeps_the_tighter_margin_a_design_was_given(tmp_path) -> None:  # 
                    scenario=scen, max_iter=1, popsize=4,
                    raise_infeasible=False)
     assert lres.spec.max_ms == pytest.approx(1.6)
+
+
+def test_design_says_when_the_margin_leaves_the_loop_idle_at_most_points() -> None:
+    """The rule of the note (cli/run.py ``_margin_idle``) on schedules like the measured ones: the
+    held gain of two pH records (binds at one point, Ms 1.00-1.01 elsewhere) is named; a schedule
+    meeting the target everywhere, or one whose other loops act (Ms 1.1), is not."""
+    from types import SimpleNamespace
+
+    from pidplus.cli.run import _margin_idle
+
+    def sched(ms: list[float], R: list[float]) -> SimpleNamespace:
+        return SimpleNamespace(knots=np.linspace(4.3, 9.7, len(ms)), ms=np.array(ms), R=np.array(R),
+                               met=np.ones(len(ms), bool), signal=None)
+
+    held = _margin_idle(sched([1.01, 1.0, 1.0, 1.3, 1.0], [7.6e4] * 5), 1.3)
+    assert held is not None and "4 of 5" in held and "binds at y=8.35" in held and "R = 7.6e+04" in held
+    assert _margin_idle(sched([1.3] * 5, [1.0, 2.0, 3.0, 4.0, 5.0]), 1.3) is None
+    assert _margin_idle(sched([1.1, 1.1, 1.3, 1.1, 1.09], [7.0] * 5), 1.3) is None
+    scheduled = _margin_idle(sched([1.005, 1.01, 1.3, 1.0], [9.0, 3.0, 1.0, 40.0]), 1.3)
+    assert scheduled is not None and "one weight" not in scheduled

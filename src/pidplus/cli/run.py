@@ -247,6 +247,9 @@ def design(
     slack = _margin_slack(msched, max_ms) if msched is not None else None  # type: ignore[arg-type]
     if slack is not None:
         err_console.print(slack, soft_wrap=True)
+    idle = _margin_idle(msched, max_ms) if msched is not None else None  # type: ignore[arg-type]
+    if idle is not None:
+        err_console.print(idle, soft_wrap=True)
     if msched is None and demo is None:
         _note_margin(ctrl)
 
@@ -355,6 +358,38 @@ def _margin_slack(ms: Any, max_ms: float) -> str | None:
             f"{float(m.max()):.3g}): the loop is the fastest the weight search allows (R = {r:.3g}), and its "
             "margin rests on the model's fast dynamics, which a step experiment tests least; a loop that "
             "keeps a margin for them: a smaller --max-ms, or the LQ design without it (--lq)")
+
+
+#: Ms under which a frozen loop barely acts (|S| <= 1.02 at every frequency: the feedback changes
+#: the plant's response by at most 2 %)
+MS_IDLE = 1.02
+
+
+def _margin_idle(ms: Any, max_ms: float) -> str | None:
+    """One line when the target binds at a few points and leaves the loop idle at most others, else None.
+
+    With one weight for the whole range (a held gain: the model's local dynamics could not be
+    scheduled) the steepest point sets it, and where the model is flatter the loop barely acts
+    (Ms < :data:`MS_IDLE`).  Measured on two pH records other than the bench's (docs/evaluation.md,
+    "The pH path on records it was not chosen on"): such loops had 14.7x and 14.9x the IAE of the PI
+    tuned on the plant.
+    """
+    import numpy as np
+
+    m, R = np.asarray(ms.ms, dtype=float), np.asarray(ms.R, dtype=float)
+    idle = m < MS_IDLE
+    if m.size < 3 or 2 * int(idle.sum()) < m.size or not np.any(m >= 0.99 * max_ms):
+        return None
+    var = "y" if ms.signal is None or ms.signal[0] == "y" else "u"
+    binds = ", ".join(f"{var}={k:.4g}" for k, v in zip(ms.knots, m, strict=True) if v >= 0.99 * max_ms)
+    one = bool(np.ptp(R) == 0.0)
+    return (f"note: the loop barely acts at {int(idle.sum())} of {m.size} frozen points (Ms < {MS_IDLE:g}): "
+            f"Ms <= {max_ms:g} binds at {binds}"
+            + (f", and one weight (R = {float(R[0]):.3g}) holds for the whole range, the model's local "
+               "dynamics not scheduled" if one else "")
+            + "; such a loop leaves the setpoint to the model (a reference) and the disturbances "
+            "uncorrected: a larger --max-ms, or an identification whose local dynamics vary smoothly "
+            "(a record with more levels where the gain changes)")
 
 
 def _cli_words(msg: str) -> str:
