@@ -368,6 +368,14 @@ def test_tune_keeps_the_tighter_margin_a_design_was_given(tmp_path) -> None:  # 
                    scenario=scen, max_iter=1, popsize=4,
                    raise_infeasible=False)
     assert lres.spec.max_ms == pytest.approx(1.6)
+    # a held weight (no R_schedule: one gain for the range) keeps its target too, through the file
+    held = SDPPIDPlus(m, LQ(frozen={"y": ctrl.y0}, R=2.0, scheduled=False, max_ms=1.3), u_min=0.0, u_max=20.0,
+                      u0=ctrl.u0, y0=ctrl.y0)
+    hpath = save_controller(held, tmp_path / "held.toml")
+    assert "max_ms = 1.3" in hpath.read_text() and load_controller(hpath).design.max_ms == 1.3
+    _, hres = tune(str(hpath), Spec(criterion="iae", max_ms=1.6), scenario=scen, max_iter=1, popsize=4,
+                   raise_infeasible=False)
+    assert hres.spec.max_ms == pytest.approx(1.3)
 
 
 def test_design_says_when_the_margin_leaves_the_loop_idle_at_most_points() -> None:

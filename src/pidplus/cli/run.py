@@ -319,7 +319,7 @@ def _margin_design(model: Any, spec: Any, max_ms: float, u0: float, y0: float, *
         raise DesignError(f"the margin-scheduled design cannot be computed: {exc}") from None
     ws = ms.weights(max_ms)
     s0 = y0 if ws is None or ws.which == "y" else u0
-    return replace(spec, R=ms.r_at(s0), R_schedule=ws), ms
+    return replace(spec, R=ms.r_at(s0), R_schedule=ws, max_ms=float(max_ms)), ms
 
 
 def _margin_line(ms: Any, max_ms: float) -> str:

@@ -168,6 +168,10 @@ class LQ:
         29-30) of the frozen F_k, g_k with R = R(s_k) (Eq. M3); ``R`` is then the weight at the
         design point (informational).  With ``scheduled=False`` the gain of the design point's
         weight R(s_0) is held (the linear PID+ of the same design).
+    max_ms : float, optional
+        The modulus margin the weights were set for (``design --max-ms``; informational, also for a
+        held weight, which has no ``R_schedule``): ``pidplus tune`` keeps it when it is tighter than
+        its spec's (:func:`pidplus.tune`).
     """
 
     Q: object = 1.0
@@ -180,6 +184,7 @@ class LQ:
     #: the group weights an :meth:`LQ.grouped` design was built from (informational; Q holds them)
     groups: Mapping[str, float] | None = None
     R_schedule: WeightSchedule | None = None
+    max_ms: float | None = None
 
     @classmethod
     def grouped(
@@ -222,6 +227,8 @@ class LQ:
         if self.R_schedule is not None and self.per_sample:
             raise ValueError("R_schedule (the margin-scheduled weight) solves the design at every sample; "
                              "it cannot be combined with per_sample=True")
+        if self.max_ms is not None and not (np.isfinite(self.max_ms) and self.max_ms > 1.0):
+            raise ValueError(f"max_ms must be a modulus margin > 1, got {self.max_ms}")
 
 
 @dataclass(frozen=True)

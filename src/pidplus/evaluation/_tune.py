@@ -1302,7 +1302,8 @@ def tune(
     if spec._auto and spec.robust != "nominal":
         notes.append(f"scored on the model alone, so robust by default: worst over {ev.draws.size} "
                      "plant(s), the model's local gains over its range; robust='nominal' trusts the model")
-    target_ms = getattr(getattr(d.design, "R_schedule", None), "max_ms", None)
+    target_ms = getattr(d.design, "max_ms", None) or getattr(getattr(d.design, "R_schedule", None), "max_ms",
+                                                                   None)
     if target_ms is not None and spec.robust != "nominal" and (spec.max_ms is None
                                                                or target_ms < spec.max_ms):
         # a margin-scheduled design (design --max-ms) whose target is tighter than the spec's: that

@@ -22,6 +22,7 @@ that is commissioned is exactly the one that was designed and evaluated.  Layout
     per_sample = false              # optional (Riccati at every sample, Eq. 28)
     # optional: the margin-scheduled input weight (design --max-ms; Eq. M3 of docs/conventions.md)
     # R_schedule = { signal = "y[k-1]", knots = [6.0, 7.0, 8.0], R = [0.5, 2.0, 9.0], max_ms = 1.6 }
+    # max_ms = 1.6               # the Ms target of design --max-ms (also of a held weight); tune keeps it
     # kind = "poles"; poles = [0.5, [0.6, 0.1], [0.6, -0.1]]   ([re, im] for a complex pole)
 
     [controller]
@@ -165,6 +166,7 @@ class LQDesign(_Strict):
     max_iter: Annotated[int, Field(gt=0)] = 200
     tol: Annotated[float, Field(gt=0)] = 1e-10
     R_schedule: WeightScheduleTable | None = None
+    max_ms: Annotated[float, Field(gt=1, allow_inf_nan=False)] | None = None
 
     @model_validator(mode="after")
     def _combo(self) -> LQDesign:
@@ -185,6 +187,7 @@ class LQDesign(_Strict):
             max_iter=self.max_iter,
             tol=self.tol,
             R_schedule=None if self.R_schedule is None else self.R_schedule.spec(),
+            max_ms=self.max_ms,
         )
 
 
@@ -379,6 +382,8 @@ def controller_to_dict(ctrl: SDPPIDPlus | MIMOSDPPIDPlus) -> dict[str, Any]:
         if ws is not None:  # floats written by repr: the loaded schedule is the same numbers
             design["R_schedule"] = {"signal": ws.signal, "knots": list(ws.knots), "R": list(ws.R),
                                     **({"max_ms": float(ws.max_ms)} if ws.max_ms is not None else {})}
+        if d.max_ms is not None:
+            design["max_ms"] = float(d.max_ms)
     elif isinstance(d, Poles):
         design = {"kind": "poles", "poles": _toml(np.atleast_1d(np.asarray(d.poles, dtype=complex)))}
         if d.frozen is not None:
