@@ -1,7 +1,8 @@
 """The user path on the first-principles plants (issue 26), run on the plants themselves.
 
-For each plant of :mod:`pidplus.sim.plants` (pH CSTR, Torricelli tank, heat exchanger; and the
-coupled tanks, ``tank2``, added after the path's options were chosen on the other three):
+For each plant of :mod:`pidplus.sim.plants` (pH CSTR, Torricelli tank, heat exchanger; the coupled
+tanks, ``tank2``, added after the path's options were chosen on the other three; and the exothermic
+CSTR, ``cstr``, added after the one command ``--max-ms 1.3 --reference-tau 0`` was chosen on the four):
 
 1. an identification experiment: multi-level steps of the input (levels and seeds not those of
    ``bench/ph_identify.py``), 0.2 % measurement noise, written to CSV;
