@@ -41,7 +41,8 @@ the two-degree-of-freedom SDP-PID+ is compared with PIs that have it too.
     python bench/e2e_plants.py --reference-sweep ph --design-args "--max-ms 1.4" --taus none,0,9.3,21.6
                                              # the model reference's TAU: IAE on the plant, robust score
     python bench/e2e_plants.py --designs tank2 --design-list ";--max-ms 1.6" [--identify-args ARGS]
-                                             # one identification, several designs run on the plant
+                               [--levels 8,5,11 --seed 7]   # one identification (of another record),
+                                             # several designs run on the plant
 
 Prints one row per controller: IAE on the plant, overshoot (% of the largest move), Ms at the frozen
 points (of the design model; the PI's of the identified model or of the plant), Ms on the plant.
@@ -131,13 +132,17 @@ def _pidplus(*args: str) -> Any:
     return r
 
 
-def experiment(name: str, folder: Path, seed: int = 26) -> Path:
-    """Write the identification experiment of plant ``name`` (multi-level steps) to CSV."""
+def experiment(name: str, folder: Path, seed: int = 26, levels: list[float] | None = None) -> Path:
+    """Write the identification experiment of plant ``name`` (multi-level steps) to CSV.
+
+    ``levels`` and ``seed`` replace the plant's own (another record of the same plant: the pH path on
+    records it was not chosen on, docs/evaluation.md).
+    """
     import pandas as pd
 
     cfg = PLANTS[name]
     plant = cfg["make"]()
-    u = np.concatenate([np.full(cfg["hold"], v) for v in cfg["levels"]])
+    u = np.concatenate([np.full(cfg["hold"], v) for v in (cfg["levels"] if levels is None else levels)])
     y = plant.simulate(u)
     y = y + np.random.default_rng(seed).normal(0.0, 0.002 * float(np.ptp(y)), y.size)
     path = folder / f"{name}.csv"
@@ -544,17 +549,18 @@ def reference_sweep(name: str, folder: Path, design_args: str, taus: list[float 
     return out
 
 
-def design_variants(name: str, folder: Path, designs: list[str],
-                    identify_args: list[str] | None = None) -> dict[str, Any]:
+def design_variants(name: str, folder: Path, designs: list[str], identify_args: list[str] | None = None,
+                    *, levels: list[float] | None = None, seed: int = 26) -> dict[str, Any]:
     """Identify plant ``name``'s experiment once, then run each ``pidplus design`` option set on the plant.
 
     ``identify_args`` (default :data:`IDENTIFY`) replace the user path's identification options, e.g.
     the fixed first-order route ``--sdp "a1=y[k-1],b1=y[k-1]"`` the path had before the structure
-    search.  Each row: IAE and overshoot on the plant scenario, Ms on the plant (dense grid), the
-    Ms line and notes of ``design`` (docs/evaluation.md, "A plant held back").
+    search; ``levels`` and ``seed`` another experiment (:func:`experiment`).  Each row: IAE and
+    overshoot on the plant scenario, Ms on the plant (dense grid), the Ms line and notes of ``design``
+    (docs/evaluation.md, "A plant held back").
     """
     cfg = PLANTS[name]
-    data = experiment(name, folder)
+    data = experiment(name, folder, seed, levels)
     dt = cfg["make"]().dt
     mfile, cfile = folder / f"{name}-model.toml", folder / f"{name}-c.toml"
     how = IDENTIFY if identify_args is None else identify_args
@@ -569,7 +575,7 @@ def design_variants(name: str, folder: Path, designs: list[str],
         c = load_controller(cfile)
         f = _on_plant(c, d)
         lines = [ln for ln in (des.stdout + "\n" + des.stderr).splitlines()
-                 if ln.startswith("Ms at the frozen points") or "binds at none" in ln]
+                 if ln.startswith("Ms at the frozen points") or "binds at none" in ln or "barely acts" in ln]
         rows.append({"design_args": args, "iae": f["iae"], "overshoot_pct": f["overshoot_pct"],
                      "ms_plant_dense": ms_on_plant(c, dense), "margin_lines": lines})
     chose = [ln for ln in ident.stderr.splitlines() if ln.startswith("chose")]
@@ -599,11 +605,19 @@ def main() -> None:
     ap.add_argument("--design-list", default=";--max-ms 1.6",
                     help='--designs: option sets of `pidplus design`, ";"-separated ("" = the defaults)')
     ap.add_argument("--identify-args", help="--designs: identification options instead of the user path's")
+    ap.add_argument("--levels", help="--designs: the experiment's input levels, comma-separated (a record "
+                    "other than the plant's own)")
+    ap.add_argument("--seed", type=int, default=26, help="--designs: the experiment's noise seed")
     args = ap.parse_args()
     if args.designs:
         with tempfile.TemporaryDirectory() as tmp:
-            res = design_variants(args.designs, Path(tmp), args.design_list.split(";"),
-                                  None if args.identify_args is None else shlex.split(args.identify_args))
+            try:
+                res = design_variants(args.designs, Path(tmp), args.design_list.split(";"),
+                                      None if args.identify_args is None else shlex.split(args.identify_args),
+                                      levels=None if args.levels is None else
+                                      [float(v) for v in args.levels.split(",")], seed=args.seed)
+            except RuntimeError as exc:  # a command refused the record: its one line
+                raise SystemExit(str(exc)) from None
         print(f"{res['plant']}: identify {' '.join(res['identify_args'])}: {res['chose']}")
         for row in res["rows"]:
             print(f"  design [{row['design_args']}]: IAE on the plant {row['iae']:.5g}, overshoot "

@@ -1295,13 +1295,7 @@ def tune(
     spec = spec if isinstance(spec, Spec) else Spec(**dict(spec or {}))
     d = _resolve(model, scenario, reading)
     spec = resolve_robust(spec, d, stated_plant=_stated_plant(model, scenario))
-    space = _sdp_space(d, search, scheduled, form, structure)
-    ev = _Evaluator(d, spec, space, seed, pid=False)
-    base = _untuned(d, ev, space, scheduled)
-    notes: list[str] = []
-    if spec._auto and spec.robust != "nominal":
-        notes.append(f"scored on the model alone, so robust by default: worst over {ev.draws.size} "
-                     "plant(s), the model's local gains over its range; robust='nominal' trusts the model")
+    kept_target = None
     target_ms = getattr(d.design, "max_ms", None) or getattr(getattr(d.design, "R_schedule", None), "max_ms",
                                                                    None)
     if target_ms is not None and spec.robust != "nominal" and (spec.max_ms is None
@@ -1310,12 +1304,19 @@ def tune(
         # target is the room its designer left for the model's error, which a score on the model cannot
         # see; the tuned loop keeps it (docs/evaluation.md, "One command on five plants")
         was = "no margin" if spec.max_ms is None else f"Ms <= {spec.max_ms:.3g}"
-        notes.append(f"the design holds Ms <= {target_ms:.3g} at its frozen points (design --max-ms), "
-                     f"tighter than the spec's {was}: the tuned loop keeps it, the room left for the model's "
-                     "error; --robust nominal trusts the model and uses the spec's")
+        kept_target = (f"the design holds Ms <= {target_ms:.3g} at its frozen points (design --max-ms), "
+                       f"tighter than the spec's {was}: the tuned loop keeps it, the room left for the "
+                       "model's error; --robust nominal trusts the model and uses the spec's")
         spec = spec.model_copy(update={"max_ms": float(target_ms)})
-        ev = _Evaluator(d, spec, space, seed, pid=False)
-        base = _untuned(d, ev, space, scheduled)
+    space = _sdp_space(d, search, scheduled, form, structure)
+    ev = _Evaluator(d, spec, space, seed, pid=False)
+    base = _untuned(d, ev, space, scheduled)
+    notes: list[str] = []
+    if spec._auto and spec.robust != "nominal":
+        notes.append(f"scored on the model alone, so robust by default: worst over {ev.draws.size} "
+                     "plant(s), the model's local gains over its range; robust='nominal' trusts the model")
+    if kept_target is not None:
+        notes.append(kept_target)
     if base is not None and spec.robust != "nominal" and ev.draws.size == 1:
         # the robust set is the nominal plant alone (a model with one gain across its range): the model
         # cannot say how wrong it is, so the tuned loop keeps at least the untuned design's margin
