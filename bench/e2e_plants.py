@@ -607,8 +607,14 @@ def main() -> None:
     ap.add_argument("--identify-args", help="--designs: identification options instead of the user path's")
     ap.add_argument("--levels", help="--designs: the experiment's input levels, comma-separated (a record "
                     "other than the plant's own)")
+    ap.add_argument("--trust", type=float, help="the reference's TRUST (Eq. R5: the data's input range "
+                    "widened by TRUST x its span; negative: the actuator limits, as before R5)")
     ap.add_argument("--seed", type=int, default=26, help="--designs: the experiment's noise seed")
     args = ap.parse_args()
+    if args.trust is not None:  # the model reference's trusted input range (Eq. R5), for a sweep
+        import pidplus.runtime._reference as reference
+
+        reference.TRUST = None if args.trust < 0 else args.trust
     if args.designs:
         with tempfile.TemporaryDirectory() as tmp:
             try:

@@ -265,3 +265,54 @@ def test_scalar_runs_of_a_population_are_candidate_major_copies() -> None:
         want = [c.step(6.0, float(yi)) for c, yi in zip(singles, y, strict=True)]
         np.testing.assert_array_equal(pop.step(6.0, y), want)
     assert pop.n_limited.shape == (4,)
+
+
+@pytest.mark.parametrize("which", ["SDP-PID+", "PID"])
+@settings(max_examples=25, deadline=None)
+@given(lo=st.floats(-1.0, 1.0), span=st.floats(0.5, 3.0), frac=st.floats(0.0, 1.0), y0f=st.floats(0.0, 1.0))
+def test_the_reference_trusts_the_model_within_its_data_input_range(which: str, lo: float, span: float,
+                                                                    frac: float, y0f: float) -> None:
+    """Eq. R5: a setpoint whose steady input lies in the data's input range widened by TRUST x its span
+    gets u_ff clipped into that range; on its own model the loop is the model driven by the clipped
+    inverse (computed here by hand) and reaches r without offset.  A setpoint beyond keeps the
+    actuator limits (its first move is the model's unclipped inverse)."""
+    from pidplus.evaluation.baselines import PID, ReferencePID
+    from pidplus.runtime._reference import TRUST
+
+    assert TRUST is not None
+    hi = lo + span
+    tlo, thi = lo - TRUST * span, hi + TRUST * span
+    m = pidplus.SDPModel(a=[-0.9], b=[0.1], dt=1.0, bounds={"y": (lo, hi), "u": (lo, hi)})  # steady y = u
+
+    def run(y0: float, r: float) -> object:
+        c: object
+        if which == "PID":
+            pid = PID(kp=0.3, ki=0.1, kd=0.0, dt=1.0, u_min=-1e3, u_max=1e3, u0=y0)
+            c = ReferencePID(pid, m, 0.0, u0=y0, y0=y0)
+        else:
+            c = SDPPIDPlus(m, LQ(), u_min=-1e3, u_max=1e3, u0=y0, y0=y0, reference_tau=0.0)
+        return simulate(m, c, np.full(80, r), y0=y0, u0=y0)
+
+    y0 = tlo + y0f * (thi - tlo)
+    r = tlo + frac * (thi - tlo)  # inside the trusted range: clipped
+    res = run(y0, r)
+    y, ys, us = y0, [], []
+    for _ in range(80):
+        ys.append(y)
+        u = min(max((r - 0.9 * y) / 0.1, tlo), thi)
+        us.append(u)
+        y = 0.9 * y + 0.1 * u
+    assert np.allclose(res.y, ys, atol=1e-9) and np.allclose(res.u, us, atol=1e-8)
+    assert res.u.min() >= tlo - 1e-12 and res.u.max() <= thi + 1e-12
+    r_out = thi + 0.5 + frac  # beyond: the actuator limits, the model's inverse in one move
+    res = run(y0, r_out)
+    assert res.u[0] == pytest.approx((r_out - 0.9 * y0) / 0.1, rel=1e-9)
+    assert res.y[1] == pytest.approx(r_out, abs=1e-9)
+
+
+def test_a_model_without_a_data_input_range_keeps_the_actuator_limits() -> None:
+    """Eq. R5 needs the model's ``bounds["u"]``: without it the first move is the unclipped inverse."""
+    m = pidplus.SDPModel(a=[-0.9], b=[0.1], dt=1.0, bounds={"y": (0.0, 1.0)})
+    c = SDPPIDPlus(m, LQ(), u_min=-1e3, u_max=1e3, u0=0.0, y0=0.0, reference_tau=0.0)
+    res = simulate(m, c, np.full(10, 0.8), y0=0.0, u0=0.0)
+    assert res.u[0] == pytest.approx(8.0, rel=1e-9)

@@ -13,6 +13,13 @@ directly, and the feedback acts only on what the model got wrong (y_m - y):
   follow with an admissible input;
 * (R3) model    y_m,(k+1) = the model's one-step map of (y_m, u_ff) (Eq. 1 with the SDPs
   evaluated on the reference's own histories);
+* (R5) trust    while the setpoint's steady input (the model's static map inverted at r) lies in
+  the model's data input range widened by ``TRUST`` times its span on each side, u_ff is also
+  clipped into that range: beyond its data the model's inverse is an extrapolation, and a move
+  it plans there (the pH model's steep ends) is one the feedback has to undo.  A setpoint whose
+  steady input lies beyond it (or that has none) keeps the actuator limits, so the reference
+  still reaches r and the loop has no offset.  A model without a data range (no ``bounds``) is
+  trusted up to the actuator limits.
 * (R4) the law  u_k = u_ff,k - k_k x~_k, x~_k the NMSS state of the deviation from the
   reference (error y_m,k - y_k, input lags u - u_ff), run by :class:`~pidplus.runtime.SDPPIDPlus`
   as its law on the applied histories plus the reference's increment, the integral state
@@ -31,6 +38,11 @@ import math
 from typing import Any
 
 __all__ = ["ModelReference"]
+
+#: (R5) the model's input range is trusted this far beyond its data, as a fraction of the data's span
+#: on each side (0.5: chosen on the pH bench record, checked on two others and the four other
+#: plants; docs/evaluation.md "The reference trusts the model within its data")
+TRUST: float | None = 0.5
 
 #: secant iterations of the inverse (R2); a model affine in its newest input (Eq. 1 with SDPs that
 #: do not read that input) is solved by the first step, to rounding
@@ -68,6 +80,14 @@ class ModelReference:
         self._nu = max(int(lu), 1) + self.delay + 1
         self.Y: list[float] = []
         self.U: list[float] = []
+        b = (getattr(model, "bounds", None) or {}).get("u")
+        self.trusted: tuple[float, float] | None = None
+        if TRUST is not None and b is not None and all(math.isfinite(float(v)) for v in b):
+            lo, hi = float(b[0]), float(b[1])
+            w = TRUST * (hi - lo)
+            self.trusted = (lo - w, hi + w)
+        self._r_key: float | None = None  # the setpoint whose (R5) answer is cached
+        self._r_in = False
 
     def reset(self, u0: float, y0: float) -> None:
         """Start at the equilibrium (u0, y0): every past y_m is y0, every past u_ff is u0."""
@@ -77,6 +97,23 @@ class ModelReference:
     def _out(self, Y: list[float], U: list[float]) -> float:
         """Return the model's y_t from Y = [y_(t-1), ..] and U = [u_t, u_(t-1), ..] (Eq. 1)."""
         return float(self.model.output([math.nan, *Y], U))
+
+    def _trusts(self, r: float) -> bool:
+        """(R5) Whether the model's steady input for setpoint r lies in its trusted input range."""
+        if self.trusted is None:
+            return False
+        if r != self._r_key:
+            from pidplus.model._model import steady_state_u
+
+            lo, hi = self.trusted
+            try:
+                us = steady_state_u(self.model, r, guess=min(max(self.U[0], lo), hi))
+                tol = 1e-9 * max(1.0, hi - lo)  # a setpoint at the range's end is inside
+                self._r_in = bool(lo - tol <= us <= hi + tol)
+            except (ArithmeticError, ValueError):  # no steady state near: the actuator limits
+                self._r_in = False
+            self._r_key = r
+        return self._r_in
 
     def _predict(self, c: float) -> list[float]:
         """y_m,(k+1) .. y_m,(k+d) with u_ff,k = c (and later inputs c: they do not reach k + d)."""
@@ -97,6 +134,10 @@ class ModelReference:
         """
         ym_now = self.Y[0]
         lo, hi = u_min, u_max
+        if self._trusts(r):  # (R5) the model's inverse within its data
+            lo, hi = max(lo, self.trusted[0]), min(hi, self.trusted[1])  # type: ignore[index]
+            if lo > hi:
+                lo, hi = u_min, u_max
         if du_max is not None:
             lo, hi = max(lo, self.U[0] - du_max), min(hi, self.U[0] + du_max)
         c_prev = min(max(self.U[0], lo), hi)
