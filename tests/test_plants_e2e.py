@@ -141,7 +141,8 @@ def test_held_back_plants_user_path_holds_on_the_plant(name, tmp_path):
 def test_one_command_holds_the_margin_on_the_three_plants_and_beats_the_plant_tuned_pi():
     """The one command on the tank, the heat exchanger and pH (docs/evaluation.md): IAE on the plant
     at most the PI holding its margin on the plant, Ms <= 1.6 on the plant's own linearisations; on
-    pH 0.89x, short of the 0.7x the issue asks (recorded, so a change shows)."""
+    pH 0.682x, the 0.7x the issue asks, with the reference trusting the model within its data
+    (Eq. R5; 0.891x before it: recorded, so a change shows)."""
     import tempfile
 
     e2e = _bench()
@@ -152,7 +153,8 @@ def test_one_command_holds_the_margin_on_the_three_plants_and_beats_the_plant_tu
         assert row["ms_plant_dense"] <= 1.6, name
         assert row["iae"] <= PI_PLANT_IAE[name], name
         got[name] = row["iae"]
-    assert got["ph"] / PI_PLANT_IAE["ph"] == pytest.approx(0.891, abs=0.01)
+    assert got["ph"] / PI_PLANT_IAE["ph"] <= 0.70
+    assert got["ph"] / PI_PLANT_IAE["ph"] == pytest.approx(0.6824, abs=0.005)
 
 
 @pytest.mark.slow  # ~1 min on a loaded machine

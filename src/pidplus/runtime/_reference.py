@@ -40,9 +40,9 @@ from typing import Any
 __all__ = ["ModelReference"]
 
 #: (R5) the model's input range is trusted this far beyond its data, as a fraction of the data's span
-#: on each side (0.5: chosen on the pH bench record, checked on two others and the four other
+#: on each side (0.25: chosen on the pH bench record, checked on two others and the four other
 #: plants; docs/evaluation.md "The reference trusts the model within its data")
-TRUST: float | None = 0.5
+TRUST: float | None = 0.25
 
 #: secant iterations of the inverse (R2); a model affine in its newest input (Eq. 1 with SDPs that
 #: do not read that input) is solved by the first step, to rounding
