@@ -197,8 +197,23 @@ def test_cli_design_writes_it_and_codegen_refuses_it_in_one_line(tmp_path) -> No
     assert r.exit_code == 2 and "--reference-tau" in r.output and not out.exists()
     r = runner.invoke(app, [*base, "--reference-tau", "6"])
     assert r.exit_code == 0, r.output
-    assert "reference: tau = 6 s" in r.stdout
+    assert "reference: tau = 6 s" in r.stdout and "trusted" not in r.stdout  # no data range of u
     assert load_controller(out).reference_tau == 6.0
+    assert load_controller(out).reference_trusted_u is None
+    m2 = tmp_path / "m2.toml"  # with the record's input range (Eq. R5): named, and in --json
+    pidplus.SDPModel(a=["-0.9 + 0.01*y[k-1]"], b=["0.1*(1 + 0.5*y[k-1])"], dt=1.0,
+                     bounds={"y": (0.0, 10.0), "u": (2.0, 6.0)}).save(m2)
+    r = runner.invoke(app, ["design", str(m2), "--out", str(out), "--u-min", "0", "--u-max", "20", "--frozen",
+                            "y=4", "--reference-tau", "0"])
+    assert r.exit_code == 0, r.output
+    assert "the model's inverse trusted for u in [1, 7]" in r.stdout
+    assert load_controller(out).reference_trusted_u == (1.0, 7.0)
+    import json
+
+    r = runner.invoke(app, ["design", str(m2), "--out", str(out), "--u-min", "0", "--u-max", "20", "--frozen",
+                            "y=4", "--reference-tau", "0", "--json"])
+    assert json.loads(r.stdout)["reference_trusted_u"] == [1.0, 7.0]
+    r = runner.invoke(app, [*base, "--reference-tau", "6"])
     r = runner.invoke(app, ["codegen", str(out), "--target", "c", "--out", str(tmp_path / "gen")])
     assert r.exit_code == 1 and "model reference" in r.output and len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "gen").exists()

@@ -229,6 +229,8 @@ def design(
             info["design_model"] = "local linearisation" if lm is not None else "frozen model"
         if reference_tau is not None:
             info["reference_tau"] = reference_tau
+            trusted = ctrl.reference_trusted_u
+            info["reference_trusted_u"] = None if trusted is None else list(trusted)
         if msched is not None:
             info["margin"] = {"max_ms": max_ms, "signal": msched.signal, "knots": msched.knots.tolist(),
                               "R": msched.R.tolist(), "ms": msched.ms.tolist(), "met": msched.met.tolist()}
@@ -239,8 +241,15 @@ def design(
         if msched is not None:
             console.print(_margin_line(msched, max_ms), soft_wrap=True)  # type: ignore[arg-type]
         if reference_tau is not None:
+            from pidplus.runtime._reference import TRUST
+
+            trusted = ctrl.reference_trusted_u
+            where = ("" if trusted is None else
+                     f"; the model's inverse trusted for u in [{trusted[0]:.4g}, {trusted[1]:.4g}], the "
+                     f"record's range widened by {100 * (TRUST or 0.0):g} % of its span on each side "
+                     "(Eq. R5; the actuator limits for a setpoint whose steady input lies beyond)")
             console.print(f"reference: tau = {reference_tau:g} s on the model (two degrees of freedom: the "
-                          "margins above are the feedback's, which the reference does not change)",
+                          f"margins above are the feedback's, which the reference does not change){where}",
                           soft_wrap=True)
     if msched is not None and not msched.met.all():
         err_console.print(_margin_unmet(msched, max_ms), soft_wrap=True)  # type: ignore[arg-type]

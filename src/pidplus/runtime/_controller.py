@@ -546,6 +546,14 @@ class SDPPIDPlus:
             self.manual_u = _clip_float(self._manual, self.u_min, self.u_max)
 
     @property
+    def reference_trusted_u(self) -> tuple[float, float] | None:
+        """The input range the model reference trusts its model in (Eq. R5), or None.
+
+        None without a reference or for a model without a data range (the actuator limits then).
+        """
+        return None if self._ref is None else self._ref.trusted
+
+    @property
     def auto(self) -> bool:
         """True in automatic mode."""
         return self._manual is None
