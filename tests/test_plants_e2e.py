@@ -141,7 +141,7 @@ def test_held_back_plants_user_path_holds_on_the_plant(name, tmp_path):
 def test_one_command_holds_the_margin_on_the_three_plants_and_beats_the_plant_tuned_pi():
     """The one command on the tank, the heat exchanger and pH (docs/evaluation.md): IAE on the plant
     at most the PI holding its margin on the plant, Ms <= 1.6 on the plant's own linearisations; on
-    pH 0.682x, the 0.7x the issue asks, with the reference trusting the model within its data
+    pH 0.697x, the 0.7x the issue asks, with the reference trusting the model within its data
     (Eq. R5; 0.891x before it: recorded, so a change shows)."""
     import tempfile
 
@@ -154,7 +154,7 @@ def test_one_command_holds_the_margin_on_the_three_plants_and_beats_the_plant_tu
         assert row["iae"] <= PI_PLANT_IAE[name], name
         got[name] = row["iae"]
     assert got["ph"] / PI_PLANT_IAE["ph"] <= 0.70
-    assert got["ph"] / PI_PLANT_IAE["ph"] == pytest.approx(0.6824, abs=0.005)
+    assert got["ph"] / PI_PLANT_IAE["ph"] == pytest.approx(0.6965, abs=0.005)
 
 
 @pytest.mark.slow  # ~1 min on a loaded machine

@@ -40,9 +40,10 @@ from typing import Any
 __all__ = ["ModelReference"]
 
 #: (R5) the model's input range is trusted this far beyond its data, as a fraction of the data's span
-#: on each side (0.25: chosen on the pH bench record, checked on two others and the four other
-#: plants; docs/evaluation.md "The reference trusts the model within its data")
-TRUST: float | None = 0.25
+#: on each side (0.5: the smallest of a sweep, on three pH records and the four other plants, at
+#: which no plant does worse than with the actuator limits; at 0.25 the Torricelli tank's IAE is
+#: 1.18x its PI's; docs/evaluation.md "The reference trusts the model within its data")
+TRUST: float | None = 0.5
 
 #: secant iterations of the inverse (R2); a model affine in its newest input (Eq. 1 with SDPs that
 #: do not read that input) is solved by the first step, to rounding
