@@ -206,13 +206,17 @@ def test_cli_design_writes_it_and_codegen_refuses_it_in_one_line(tmp_path) -> No
     r = runner.invoke(app, ["design", str(m2), "--out", str(out), "--u-min", "0", "--u-max", "20", "--frozen",
                             "y=4", "--reference-tau", "0"])
     assert r.exit_code == 0, r.output
-    assert "the model's inverse trusted for u in [1, 7]" in r.stdout
-    assert load_controller(out).reference_trusted_u == (1.0, 7.0)
+    from pidplus.runtime._reference import TRUST
+
+    assert TRUST is not None
+    lo, hi = 2.0 - 4.0 * TRUST, 6.0 + 4.0 * TRUST
+    assert f"the model's inverse trusted for u in [{lo:.4g}, {hi:.4g}]" in r.stdout
+    assert load_controller(out).reference_trusted_u == (lo, hi)
     import json
 
     r = runner.invoke(app, ["design", str(m2), "--out", str(out), "--u-min", "0", "--u-max", "20", "--frozen",
                             "y=4", "--reference-tau", "0", "--json"])
-    assert json.loads(r.stdout)["reference_trusted_u"] == [1.0, 7.0]
+    assert json.loads(r.stdout)["reference_trusted_u"] == [lo, hi]
     r = runner.invoke(app, [*base, "--reference-tau", "6"])
     r = runner.invoke(app, ["codegen", str(out), "--target", "c", "--out", str(tmp_path / "gen")])
     assert r.exit_code == 1 and "model reference" in r.output and len(r.output.strip().splitlines()) == 1
