@@ -74,7 +74,7 @@ def test_on_its_own_model_the_loop_follows_the_first_order_reference_exactly(a: 
 
 @settings(max_examples=30, deadline=None)
 @given(delay=st.integers(1, 3), p=st.floats(0.0, 0.8), r=st.floats(-2.0, 2.0),
-       a2=st.floats(-0.2, 0.2), b2=st.floats(0.0, 0.5))
+       a2=st.floats(-0.2, 0.2), b2=st.floats(0.0, 0.45))
 def test_higher_orders_and_delays_follow_the_reference_after_the_delay(delay: int, p: float, r: float,
                                                                        a2: float, b2: float) -> None:
     """n = 2, m = 2, delay d: y_k = r + (y0 - r) p^max(k - d + 1, 0) (Eq. R1 d samples on, R2 exact)."""
@@ -84,6 +84,49 @@ def test_higher_orders_and_delays_follow_the_reference_after_the_delay(delay: in
     res = simulate(m, c, np.full(T, r), y0=0.0, u0=0.0)
     k = np.arange(T)
     assert np.allclose(res.y, r + (0.0 - r) * p ** np.maximum(k - delay + 1, 0), atol=1e-7 * (1 + abs(r)))
+
+
+@settings(max_examples=25, deadline=None)
+@given(a=st.floats(0.3, 0.95), b1=st.floats(0.1, 1.0), ratio=st.floats(1.05, 3.0), r=st.floats(-2.0, 2.0),
+       which=st.sampled_from(["SDP-PID+", "PID"]))
+def test_a_nonminimum_phase_numerator_gets_the_held_inverse(a: float, b1: float, ratio: float, r: float,
+                                                             which: str) -> None:
+    """(R6) b2 > b1: the zero at -b2/b1 lies outside the unit circle, so the one-move inverse rings.
+
+    The reference then holds its input over the numerator's span: u_k = c with the model's output two
+    samples on, under u_k = u_(k+1) = c, at the target (tau = 0: r), computed here by hand,
+    c = (r - a^2 y_k - a b2 u_(k-1)) / (a b1 + b1 + b2).  On the model itself the loop applies exactly
+    that input and settles at r; the one-move inverse (``HOLD = False``) grows until the limits.
+    """
+    import pidplus.runtime._reference as reference
+    from pidplus.evaluation.baselines import PID, ReferencePID
+
+    b2 = ratio * b1
+    m = pidplus.SDPModel(a=[-a], b=[b1, b2], dt=1.0)
+
+    def loop() -> object:
+        if which == "PID":
+            return ReferencePID(PID(kp=0.3, ki=0.1, kd=0.0, dt=1.0, u_min=-1e6, u_max=1e6), m, 0.0,
+                                u0=0.0, y0=0.0)
+        return SDPPIDPlus(m, LQ(), u_min=-1e6, u_max=1e6, u0=0.0, y0=0.0, reference_tau=0.0)
+
+    T = 40
+    res = simulate(m, loop(), np.full(T, r), y0=0.0, u0=0.0)
+    y, u_prev, us = 0.0, 0.0, []
+    for _ in range(T):
+        c = (r - a * a * y - a * b2 * u_prev) / (a * b1 + b1 + b2)
+        us.append(c)
+        y, u_prev = a * y + b1 * c + b2 * u_prev, c
+    assert np.allclose(res.u, us, atol=1e-8 * (1 + abs(r)) / b1)
+    assert abs(res.y[-1] - r) <= 1e-6 * (1 + abs(r))
+    if abs(r) > 0.1 and ratio >= 1.2:  # the one-move inverse alone: u_k = -(b2/b1) u_(k-1) + ...
+        saved = reference.HOLD
+        reference.HOLD = False
+        try:
+            ring = simulate(m, loop(), np.full(T, r), y0=0.0, u0=0.0)
+        finally:
+            reference.HOLD = saved
+        assert np.max(np.abs(ring.u)) > 10 * np.max(np.abs(res.u))
 
 
 def test_with_the_limit_binding_the_output_is_the_models_saturated_trajectory() -> None:

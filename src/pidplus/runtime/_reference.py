@@ -45,9 +45,43 @@ __all__ = ["ModelReference"]
 #: 1.18x its PI's; docs/evaluation.md "The reference trusts the model within its data")
 TRUST: float | None = 0.5
 
+#: (R6) hold the inverse's input over the numerator's span when the numerator is non-minimum phase
+#: (False: the one-move inverse of R2 for any numerator; docs/evaluation.md, the pH record 7)
+HOLD = True
+
 #: secant iterations of the inverse (R2); a model affine in its newest input (Eq. 1 with SDPs that
 #: do not read that input) is solved by the first step, to rounding
 _SECANT_ITER = 12
+
+
+def _nonminimum_phase(model: Any, levels: int = 9) -> bool:
+    """(R6) Whether the model's frozen numerator has a zero with |z| >= 1 at an equilibrium of its range.
+
+    Checked at ``levels`` equilibria across ``bounds["y"]`` (a linear model or one without a range:
+    its frozen numerator at the origin); a level without an equilibrium is skipped.
+    """
+    import numpy as np
+
+    yb = (getattr(model, "bounds", None) or {}).get("y")
+    pts: list[tuple[float, float] | None] = [None]
+    if yb is not None and not model.is_linear:
+        pts = []
+        for lv in np.linspace(float(yb[0]), float(yb[1]), levels):
+            try:
+                pts.append(model.steady_state(y=float(lv)))
+            except (ArithmeticError, ValueError):
+                continue
+    for pt in pts:
+        try:
+            _, b = model.frozen() if pt is None and model.is_linear else model.frozen(
+                **({} if pt is None else {"u": pt[0], "y": pt[1]}))
+        except (ArithmeticError, ValueError, TypeError):
+            continue
+        b = np.trim_zeros(np.asarray(b, dtype=float), "f")
+        if b.size > 1 and np.all(np.isfinite(b)) and b[0] != 0.0:
+            if float(np.max(np.abs(np.roots(b)))) >= 1.0 - 1e-9:
+                return True
+    return False
 
 
 class ModelReference:
@@ -77,8 +111,13 @@ class ModelReference:
         self.pole = 0.0 if tau == 0.0 else math.exp(-self.dt / tau)
         self.delay = max(int(getattr(model, "delay", 1)), 1)
         ly, lu = model.lags
-        self._ny = max(int(ly), 1) + self.delay + 1
-        self._nu = max(int(lu), 1) + self.delay + 1
+        # (R6) the horizon: d (the one-move inverse), or d + m - 1 (the input held over the numerator's
+        # span) for a numerator with a zero on or outside the unit circle, whose exact inverse rings
+        m = max(len(getattr(model, "b_params", ()) or ()), 1)
+        self.held = HOLD and m > 1 and _nonminimum_phase(model)
+        self.horizon = self.delay + m - 1 if self.held else self.delay
+        self._ny = max(int(ly), 1) + self.horizon + 1
+        self._nu = max(int(lu), 1) + self.horizon + 1
         self.Y: list[float] = []
         self.U: list[float] = []
         b = (getattr(model, "bounds", None) or {}).get("u")
@@ -117,10 +156,10 @@ class ModelReference:
         return self._r_in
 
     def _predict(self, c: float) -> list[float]:
-        """y_m,(k+1) .. y_m,(k+d) with u_ff,k = c (and later inputs c: they do not reach k + d)."""
+        """y_m,(k+1) .. y_m,(k+h) with u_ff held at c from k on (h = d: later inputs do not reach k + d)."""
         Y, U = list(self.Y), [c, *self.U]  # U = [u_(t-1), ..] for t = k + 1: U[0] = u_ff,k
         out = []
-        for _ in range(self.delay):
+        for _ in range(self.horizon):
             y = self._out(Y, [c, *U])  # u_t itself (c) does not reach y_t
             out.append(y)
             Y.insert(0, y)
@@ -145,7 +184,7 @@ class ModelReference:
         with_nan = (math.nan, math.nan, math.nan)
         try:
             p0 = self._predict(c_prev)
-            last = p0[-2] if self.delay > 1 else ym_now  # y_m,(k+d-1): set by past inputs only
+            last = p0[-2] if self.horizon > 1 else ym_now  # y_m,(k+h-1)
             target = self.pole * last + (1.0 - self.pole) * r  # (R1)
             # (R2) the secant iteration on c -> y_m,(k+d) (exact in one step for an affine map);
             # p1 is the prediction of c1, kept so the answer's is not computed again
