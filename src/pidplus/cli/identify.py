@@ -985,6 +985,9 @@ def _sdp_structure_search(
         row["sdp"] = not mdl.is_linear
         if not ck.get("stable", True) or ck.get("integrator") or ck.get("cancellation"):
             return {**row, "error": "; ".join(ck.get("warnings", [])) or "not usable"}
+        if ident.get("diverged") or ident.get("diverged_val"):  # the route would refuse it as the answer
+            return {**row, "error": "its free run diverges on the " + (
+                "validation" if ident.get("diverged_val") else "estimation") + " input"}
         score = float(ident.get("selection", {}).get("final_rms", math.nan))
         if val is not None and ident.get("rms_val") is not None:
             score = float(ident["rms_val"])

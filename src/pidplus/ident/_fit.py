@@ -898,6 +898,11 @@ def _fit(
         # plant there)
         return not check_lead or _inverse_response(mdl) is None
 
+    def diverges(fs: list[ParamFit]) -> bool:
+        """Tell whether the candidate's free run on the estimation input leaves the data range."""
+        rule: bool | str = "tangent" if clip is True else clip
+        return bool(validate_fig(_to_model(res, fs, dt, name, bounds, rule), u, y, v).diverged)
+
     auto = [nm for nm in names if not res.params[nm].constant and
             _parse_form(nm, forms.get(nm, "auto"))[0] == "auto"]
     # the linear model may replace the SDPs only when no form was given explicitly
@@ -1090,7 +1095,11 @@ def _fit(
                 if ck is None or best_lin is None:
                     raise
                 continue
-            if not (auto and ck is not None and best_lin is not None) or stable(fr[0], smooth > 0):
+            # a candidate refitted on the whole record must also follow that record's input in its free
+            # run: one that leaves the data range there is the next candidate's turn (issue 26: pH
+            # record 4's {1, 1, 1} scored 0.2256 by cross-validation and diverged refitted)
+            if not (auto and ck is not None and best_lin is not None) or (
+                    stable(fr[0], smooth > 0) and not diverges(fr[0])):
                 chosen, forms = ck, forms_k
                 fits, r2_wls, refined = fr
                 break
@@ -1100,8 +1109,8 @@ def _fit(
         fell_back = bool(rejected) and chosen is None
         if rejected:
             notes.append(f"the {', '.join(rejected)} SDP model(s) refitted on the whole record are unstable "
-                         "(frozen or local), change their gain sign over the data range or have an "
-                         "inverse response the record's steps do not show; "
+                         "(frozen or local), change their gain sign over the data range, have an "
+                         "inverse response the record's steps do not show or diverge on the record's input; "
                          + (f"took the next best, {chosen}" if chosen is not None
                             else f"kept the linear model ({_LIN_LABEL[best_lin]})"))  # type: ignore[index]
         if fell_back:
