@@ -308,7 +308,7 @@ def _margin_design(model: Any, spec: Any, max_ms: float, u0: float, y0: float, *
     if not spec.scheduled or model.is_linear:
         held = dict(spec.frozen) if spec.frozen else {"y": y0, "u": u0}
     if held is not None and identified is not None and not identified.is_linear:
-        pts = frozen_points(identified, u0, y0)
+        pts = _held_points(identified, u0, y0)
         loops = []
         for u, y in pts:
             lin = identified.linearise(u, y)
@@ -329,6 +329,60 @@ def _margin_design(model: Any, spec: Any, max_ms: float, u0: float, y0: float, *
     ws = ms.weights(max_ms)
     s0 = y0 if ws is None or ws.which == "y" else u0
     return replace(spec, R=ms.r_at(s0), R_schedule=ws, max_ms=float(max_ms)), ms
+
+
+def _record_levels(model: Any) -> list[float] | None:
+    """Return the output levels the identification record settled at (``identification.levels``), or None.
+
+    Written by ``pidplus identify`` (:func:`pidplus.ident.settled_levels`); a model file is the
+    user's, so the entry is checked: a list of at most ``MAX_LEVELS`` finite numbers.
+    """
+    from pidplus.errors import ModelError
+    from pidplus.ident._checks import MAX_LEVELS
+
+    raw = ((getattr(model, "meta", None) or {}).get("identification") or {}).get("levels")
+    if raw is None:
+        return None
+    ok = isinstance(raw, (list, tuple)) and len(raw) <= MAX_LEVELS and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in raw)
+    if not ok:
+        raise ModelError(
+            f"identification.levels in the model file must be a list of at most {MAX_LEVELS} finite numbers "
+            "(the output levels the record settled at, written by pidplus identify); remove the entry to "
+            "judge the margin at equilibria across the model's range")
+    return [float(v) for v in raw]
+
+
+def _held_points(identified: Any, u0: float, y0: float) -> list[tuple[float, float]]:
+    """Return the points at which a held gain's margin is judged: the design point, the record's levels.
+
+    The equilibria of the identified model at the output levels its record settled at (where the
+    data pin the static map and the dynamics around it), inside its range; with fewer than two of
+    them (a record without holds, a model written by hand) the equilibria across the range
+    (``frozen_points``).  Between the levels a fitted SDP model's local dynamics are interpolated:
+    on three pH records they had a local pole of 0.96-0.97 and 3-8x the plant's gain where the
+    record has no level, and one weight set there left the loop idle (docs/evaluation.md).
+    """
+    from pidplus.control import frozen_points
+    from pidplus.errors import ModelError
+
+    levels = _record_levels(identified)
+    yb = (identified.bounds or {}).get("y")
+    pts: list[tuple[float, float]] = []
+    if levels and yb is not None:
+        tol = 1e-9 * max(1.0, abs(yb[1] - yb[0]))
+        for lv in levels:
+            if not yb[0] - tol <= lv <= yb[1] + tol:
+                continue
+            try:
+                u, y = identified.steady_state(y=lv, guess=u0)
+            except (ModelError, ValueError, ArithmeticError):
+                continue
+            if math.isfinite(u) and math.isfinite(y):
+                pts.append((float(u), float(y)))
+    if len(pts) < 2:
+        return frozen_points(identified, u0, y0)
+    return [(float(u0), float(y0)), *pts]
 
 
 def _margin_line(ms: Any, max_ms: float) -> str:

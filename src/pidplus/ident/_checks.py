@@ -49,6 +49,55 @@ def data_bounds(u: NDArray[np.float64], y: NDArray[np.float64]) -> dict[str, tup
     return out
 
 
+#: a hold of the input shorter than this many samples is not a steady level (settled_levels)
+MIN_HOLD = 20
+#: at most this many levels are kept (the longest holds first; the list is stored in the model file)
+MAX_LEVELS = 40
+
+
+def settled_levels(u: Any, y: Any, *, min_hold: int = MIN_HOLD, rel_tol: float = 0.02) -> list[float]:
+    """Return the output levels at which the record settled under a held input (sorted, distinct).
+
+    A hold is a run of at least ``min_hold`` samples of one input value; it settled when the mean of
+    its last quarter differs from the mean of the quarter before by at most ``rel_tol`` times the
+    record's output range.  The level is that last quarter's mean.  Levels within ``rel_tol`` of the
+    range of a kept one are merged (the longer hold's kept), and at most :data:`MAX_LEVELS` are
+    returned.  These are the equilibria the record pins (the static map there is measured; between
+    them a fitted SDP model's local dynamics are interpolated): ``pidplus design`` judges a held
+    gain's margin at them (docs/conventions.md, "Where the margin of a held gain is judged").
+    A record without such holds (a PRBS, a ramp) gives [].
+    """
+    uu, yy = np.asarray(u, float).ravel(), np.asarray(y, float).ravel()
+    if uu.size != yy.size or uu.size < min_hold:
+        return []
+    fin = np.isfinite(yy)
+    if not fin.any():
+        return []
+    span = float(np.ptp(yy[fin]))
+    if not span > 0.0:
+        return []
+    change = np.flatnonzero(np.diff(uu) != 0.0) + 1
+    holds: list[tuple[int, float]] = []
+    for seg in np.split(np.arange(uu.size), change):
+        n = seg.size
+        if n < min_hold or not np.isfinite(uu[seg[0]]):
+            continue
+        q = n // 4
+        last, prev = yy[seg[n - q:]], yy[seg[n - 2 * q: n - q]]
+        last, prev = last[np.isfinite(last)], prev[np.isfinite(prev)]
+        if last.size == 0 or prev.size == 0:
+            continue
+        if abs(float(last.mean()) - float(prev.mean())) <= rel_tol * span:
+            holds.append((n, float(last.mean())))
+    kept: list[float] = []
+    for _, lv in sorted(holds, key=lambda h: -h[0]):
+        if len(kept) >= MAX_LEVELS:
+            break
+        if all(abs(lv - k) > rel_tol * span for k in kept):
+            kept.append(lv)
+    return sorted(kept)
+
+
 def _signals(model: Any) -> set[str]:
     sig: set[str] = set()
     measured = [q for mi in getattr(model, "measured", ()) for q in mi.b]  # state-dependent v numerators too

@@ -1177,6 +1177,10 @@ def _fit(
         "extrapolation": extrap,
         "initial_state": f"the first K = {est.K} measured outputs (pidplus.ident.validate)",
     }
+    if not v:  # the output levels the record settled at under a held input (design judges margins there)
+        from pidplus.ident._checks import settled_levels
+
+        ident["levels"] = settled_levels(u, y)
     if val_data is not None:
         vr = validate_fig(model, *val_data)
         ident.update({"rt2_val": vr.rt2, "rms_val": vr.rms, "diverged_val": vr.diverged,
