@@ -141,8 +141,9 @@ def test_held_back_plants_user_path_holds_on_the_plant(name, tmp_path):
 def test_one_command_holds_the_margin_on_the_three_plants_and_beats_the_plant_tuned_pi():
     """The one command on the tank, the heat exchanger and pH (docs/evaluation.md): IAE on the plant
     at most the PI holding its margin on the plant, Ms <= 1.6 on the plant's own linearisations; on
-    pH 0.697x, the 0.7x the issue asks, with the reference trusting the model within its data
-    (Eq. R5; 0.891x before it: recorded, so a change shows)."""
+    pH 0.691x, the 0.7x the issue asks, with the reference trusting the model within its data
+    (Eq. R5; 0.891x before it) and the held gain judged at the record's levels (0.697x before:
+    recorded, so a change shows)."""
     import tempfile
 
     e2e = _bench()
@@ -154,7 +155,34 @@ def test_one_command_holds_the_margin_on_the_three_plants_and_beats_the_plant_tu
         assert row["iae"] <= PI_PLANT_IAE[name], name
         got[name] = row["iae"]
     assert got["ph"] / PI_PLANT_IAE["ph"] <= 0.70
-    assert got["ph"] / PI_PLANT_IAE["ph"] == pytest.approx(0.6965, abs=0.005)
+    assert got["ph"] / PI_PLANT_IAE["ph"] == pytest.approx(0.6905, abs=0.005)
+
+
+#: pH records the one command was not chosen on (docs/evaluation.md, "The margin of a held gain judged
+#: at the record's levels"): levels, noise seed, the IAE on the plant recorded with the levels rule
+OTHER_PH_RECORDS = {
+    7: ([15.2, 12.0, 10.5, 13.8, 16.0, 17.0, 18.5, 16.4, 14.2, 11.8, 15.2], 7, 329.9),
+    11: ([14.8, 12.2, 11.0, 13.0, 15.9, 16.8, 17.5, 16.3, 14.0, 12.5, 14.8], 11, 392.9),
+    4: ([15.6, 12.5, 11.2, 13.6, 16.2, 17.1, 17.8, 16.6, 14.1, 11.9, 15.6], 26, 356.7),
+}
+
+
+@pytest.mark.slow  # ~5 min: three structure searches, one design each, run on the plant
+def test_the_one_command_on_ph_records_it_was_not_chosen_on():
+    """Three other pH records (the structure search keeps {1, 2, 1}, {2, 1, 2}, {2, 1, 1} there): with
+    the held gain judged at the record's levels and the held-input reference (R6) the loop acts
+    (2.9x, 2.5x, 1.44x the plant-tuned PI before, the loop idle) and holds Ms <= 1.6 on the plant;
+    within 1.25x of the PI holding its margin on the plant, not the 0.7x of the bench's record."""
+    import tempfile
+
+    e2e = _bench()
+    for rec, (levels, seed, iae) in OTHER_PH_RECORDS.items():
+        with tempfile.TemporaryDirectory() as tmp:
+            row = e2e.design_variants("ph", Path(tmp), [ONE_COMMAND], levels=levels, seed=seed)["rows"][0]
+        assert row["ms_plant_dense"] <= 1.6, rec
+        assert row["iae"] <= 1.25 * PI_PLANT_IAE["ph"], rec
+        assert row["iae"] == pytest.approx(iae, rel=0.02), rec
+        assert not any("barely acts" in ln for ln in row["margin_lines"]), rec
 
 
 @pytest.mark.slow  # ~1 min on a loaded machine
