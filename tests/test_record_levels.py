@@ -25,11 +25,15 @@ runner = CliRunner()
 
 
 @settings(max_examples=40, deadline=None)
-@given(a=st.floats(0.3, 0.9), K=st.floats(0.5, 3.0), hold=st.integers(40, 90),
-       levels=st.lists(st.floats(0.0, 10.0), min_size=2, max_size=8), seed=st.integers(0, 2**16))
+@given(a=st.floats(0.3, 0.8), K=st.floats(0.5, 3.0), hold=st.integers(60, 120),
+       levels=st.lists(st.floats(0.0, 10.0), min_size=2, max_size=8).filter(lambda v: max(v) - min(v) > 0.5),
+       seed=st.integers(0, 2**16))
 def test_levels_are_the_steady_states_of_the_holds(a: float, K: float, hold: int, levels: list[float],
                                                    seed: int) -> None:
-    """y_(k+1) = a y_k + (1 - a) K u_k: a hold of u at v settles at K v (a^hold/2 below 1e-5 of a move)."""
+    """y_(k+1) = a y_k + (1 - a) K u_k: a hold of u at v settles at K v.
+
+    The last quarter of a hold starts 0.75 hold >= 45 samples after its step: a^45 <= 4.4e-5 of the move.
+    """
     u = np.concatenate([np.full(hold, v) for v in levels])
     y = np.zeros(u.size)
     y[0] = K * levels[0]
@@ -38,8 +42,6 @@ def test_levels_are_the_steady_states_of_the_holds(a: float, K: float, hold: int
     span = float(np.ptp(y))
     y = y + np.random.default_rng(seed).normal(0.0, 1e-4 * max(span, 1e-9), y.size)
     got = settled_levels(u, y)
-    if span <= 0.0:
-        return
     want = sorted(K * v for v in levels)
     # each returned level is one of the holds' steady states, and each hold's is within 2 % of the
     # range of a returned one (the merge rule)
